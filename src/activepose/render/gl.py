@@ -183,7 +183,9 @@ class GLRenderer:
         ibo = self.ctx.buffer(np.asarray(shaded.faces, dtype="i4").tobytes())
         vao = self.ctx.vertex_array(self._prog, [(vbo, "3f 3f", "in_pos", "in_normal")], ibo)
         vao_mask = self.ctx.vertex_array(self._mask_prog, [(vbo, "3f 12x", "in_pos")], ibo)
-        self._meshes[key] = (vao, vao_mask, vbo, ibo)
+        lo, hi = shaded.bounds
+        corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+        self._meshes[key] = (vao, vao_mask, vbo, ibo, corners)
 
     def has_mesh(self, key: str) -> bool:
         return key in self._meshes
@@ -255,14 +257,35 @@ class GLRenderer:
         self._check_items(items)
         self._setup(K)
         self._mask_fbo.use()
-        out = np.zeros((len(items), self.height, self.width), dtype=bool)
+        H, W = self.height, self.width
+        out = np.zeros((len(items), H, W), dtype=bool)
         for i, it in enumerate(items):
+            box = self._screen_box(K, it)
+            if box is None:
+                continue
+            x0, y0, x1, y1 = box
             self._mask_fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
             self._mask_prog["u_T_c_o"].write(np.asarray(it.T_c_o, dtype="f4").T.tobytes())
             self._meshes[it.mesh_key][1].render()
-            buf = np.frombuffer(self._mask_fbo.read(components=1, attachment=0), np.uint8)
-            out[i] = buf.reshape(self.height, self.width)[::-1] > 0
+            # Reading back only the item's screen box: full-frame reads dominate otherwise.
+            buf = self._mask_fbo.read(viewport=(x0, H - y1, x1 - x0, y1 - y0), components=1, attachment=0)
+            out[i, y0:y1, x0:x1] = np.frombuffer(buf, np.uint8).reshape(y1 - y0, x1 - x0)[::-1] > 0
         return out
+
+    def _screen_box(self, K: np.ndarray, it: RenderItem) -> tuple[int, int, int, int] | None:
+        """Pixel box [x0, x1) × [y0, y1) (OpenCV rows) that holds the item, None if off-screen."""
+        corners = self._meshes[it.mesh_key][4]
+        p = corners @ np.asarray(it.T_c_o)[:3, :3].T + np.asarray(it.T_c_o)[:3, 3]
+        if (p[:, 2] <= self.near).any():
+            return 0, 0, self.width, self.height  # straddles the camera plane: read it all
+        uv = p[:, :2] / p[:, 2:] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
+        x0, y0 = np.floor(uv.min(0)).astype(int) - 1
+        x1, y1 = np.ceil(uv.max(0)).astype(int) + 2
+        x0, y0 = max(x0, 0), max(y0, 0)
+        x1, y1 = min(x1, self.width), min(y1, self.height)
+        if x1 <= x0 or y1 <= y0:
+            return None
+        return int(x0), int(y0), int(x1), int(y1)
 
     def _check_items(self, items: Sequence[RenderItem]) -> None:
         for it in items:

@@ -1,0 +1,26 @@
+"""activepose: active multi-view 6D pose estimation of textureless, shiny and transparent parts in bins.
+
+Heavy submodules (renderers, physics, networks) load on first use, so ``import activepose`` is light.
+"""
+
+from __future__ import annotations
+
+import importlib
+
+__version__ = "0.1.0"
+
+__all__ = ["ObjectModel", "builtin_part", "geometry", "objects", "render", "synth", "data", "__version__"]
+
+_LAZY = {
+    "ObjectModel": ("activepose.objects", "ObjectModel"),
+    "builtin_part": ("activepose.objects", "builtin_part"),
+}
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        mod, attr = _LAZY[name]
+        return getattr(importlib.import_module(mod), attr)
+    if name in ("geometry", "objects", "render", "synth", "data"):
+        return importlib.import_module(f"activepose.{name}")
+    raise AttributeError(f"module 'activepose' has no attribute {name!r}")

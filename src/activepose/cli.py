@@ -1,0 +1,183 @@
+"""The ``activepose`` command: a thin layer over the library."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+__all__ = ["main"]
+
+log = logging.getLogger("activepose")
+
+
+def _parts_range(text: str) -> tuple[int, int]:
+    try:
+        if "-" in text:
+            a, b = text.split("-", 1)
+            return int(a), int(b)
+        return int(text), int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected N or MIN-MAX, got {text!r}") from None
+
+
+def _load_model(args):
+    from .objects import DEFAULT_PART, ObjectModel, builtin_part
+
+    if getattr(args, "model", None):
+        info = args.models_info
+        if args.symmetry:
+            info = json.loads(args.symmetry)
+        return ObjectModel.from_file(args.model, models_info=info)
+    return builtin_part(args.part or DEFAULT_PART)
+
+
+def _cmd_model_list(args) -> int:
+    from rich.console import Console
+    from rich.table import Table
+
+    from .objects import DEFAULT_PART, describe_parts
+
+    t = Table(title="built-in parts")
+    for col in ("name", "size (mm)", "symmetry", "description"):
+        t.add_column(col)
+    for d in describe_parts():
+        name = d["name"] + (" (default)" if d["name"] == DEFAULT_PART else "")
+        size = d["size_mm"]
+        size = " × ".join(f"{v:.0f}" for v in size) if not isinstance(size, (int, float)) else f"{size:.0f}"
+        t.add_row(name, size, str(d["symmetry"]), d["description"])
+    Console().print(t)
+    return 0
+
+
+def _cmd_model_inspect(args) -> int:
+    from rich.console import Console
+
+    from .objects import ObjectModel, inspect_model, write_models_info
+
+    report = inspect_model(args.file)
+    Console().print_json(json.dumps(report, default=str))
+    if args.write_info:
+        model = ObjectModel.from_file(args.file, models_info=None, units=args.units)
+        from .objects.symmetry import detect_symmetries
+
+        sym = detect_symmetries(model)
+        entry = model.to_models_info_entry()
+        entry.update(sym.to_models_info())
+        obj_id = model.obj_id or 1
+        write_models_info({obj_id: entry}, args.write_info)
+        log.info("wrote %s", args.write_info)
+    return 0
+
+
+def _cmd_model_preview(args) -> int:
+    from PIL import Image
+
+    from .objects import builtin_part
+    from .render.preview import preview_image
+
+    model = builtin_part(args.name) if not Path(args.name).exists() else _model_from_path(args.name)
+    img = preview_image(model, size=args.size, backend=args.renderer)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f".{out.name}.tmp.png")
+    Image.fromarray(img).save(tmp)
+    tmp.replace(out)
+    log.info("wrote %s", out)
+    return 0
+
+
+def _model_from_path(path):
+    from .objects import ObjectModel
+
+    return ObjectModel.from_file(path)
+
+
+def _cmd_synth(args) -> int:
+    from rich.console import Console
+
+    from .synth import SynthConfig, generate_dataset
+
+    model = _load_model(args)
+    cfg = SynthConfig(scenes=args.scenes, views=args.views, parts=args.parts, width=args.width,
+                      height=args.height, material=args.material, monochrome=args.monochrome,
+                      seed=args.seed, renderer=args.renderer, image_format=args.image_format)
+    summary = generate_dataset(model, args.out, cfg, workers=args.workers, overwrite=args.overwrite,
+                               progress=not args.quiet)
+    Console(stderr=True).print(
+        f"[green]wrote[/green] {args.out}: {summary['scenes']} scenes, {summary['views']} views, "
+        f"{summary['parts_total']} parts, {summary['s_per_view'] * 1000:.0f} ms per view "
+        f"({summary['workers']} worker{'s' if summary['workers'] > 1 else ''})"
+    )
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from .synth.randomize import MATERIALS
+
+    p = argparse.ArgumentParser(prog="activepose", description=__doc__.strip().split("\n")[0] + " "
+                                "Finds 6D poses of parts in a bin from RGB views with known camera poses.")
+    p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    m = sub.add_parser("model", help="built-in parts and CAD model inspection")
+    msub = m.add_subparsers(dest="model_command", required=True)
+    ml = msub.add_parser("list", help="print the built-in parts")
+    ml.set_defaults(func=_cmd_model_list)
+    mi = msub.add_parser("inspect", help="diameter, extents and symmetries detected from the mesh")
+    mi.add_argument("file", help="PLY/STL/OBJ mesh")
+    mi.add_argument("--write-info", metavar="JSON", help="write a BOP models_info.json with the detected symmetries")
+    mi.add_argument("--units", choices=["mm", "m", "auto"], default="auto", help="mesh units (default: auto)")
+    mi.set_defaults(func=_cmd_model_inspect)
+    mp = msub.add_parser("preview", help="picture of a part: matte, metal, transparent and its edge map")
+    mp.add_argument("name", help="built-in part name or a mesh file")
+    mp.add_argument("--out", required=True, help="PNG to write")
+    mp.add_argument("--size", type=int, default=256, help="tile size in pixels")
+    mp.add_argument("--renderer", choices=["auto", "gl", "tiny"], default="auto")
+    mp.set_defaults(func=_cmd_model_preview)
+
+    s = sub.add_parser("synth", help="physics-made synthetic bins rendered from many views (BOP layout)")
+    src = s.add_mutually_exclusive_group()
+    src.add_argument("--part", help="built-in part name (default: zigzag)")
+    src.add_argument("--model", help="PLY/STL/OBJ of your own part (mm, BOP models_info.json beside it)")
+    s.add_argument("--models-info", help="BOP models_info.json for --model (default: the one beside it)")
+    s.add_argument("--symmetry", help='symmetries for --model as a models_info entry in JSON, e.g. '
+                   '\'{"symmetries_continuous": [{"axis": [0,0,1], "offset": [0,0,0]}]}\'')
+    s.add_argument("--scenes", type=int, default=2, help="number of bins (default 2)")
+    s.add_argument("--views", type=int, default=8, help="views per bin, out of 55 candidates (default 8)")
+    s.add_argument("--parts", type=_parts_range, default=(10, 20), help="parts per bin, N or MIN-MAX (default 10-20)")
+    s.add_argument("--out", required=True, help="output dataset folder (must not exist, see --overwrite)")
+    s.add_argument("--material", choices=MATERIALS, default="random", help="part material family")
+    s.add_argument("--monochrome", action="store_true", help="grey images, like ROBI's Ensenso")
+    s.add_argument("--width", type=int, default=640)
+    s.add_argument("--height", type=int, default=480)
+    s.add_argument("--seed", type=int, default=0, help="results are identical for the same seed")
+    s.add_argument("--workers", type=int, default=1, help="parallel processes (one scene each)")
+    s.add_argument("--renderer", choices=["auto", "gl", "tiny"], default="auto")
+    s.add_argument("--image-format", choices=["jpg", "png"], default="jpg", help="rgb/ format (default jpg)")
+    s.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
+    s.add_argument("--quiet", action="store_true", help="no progress bar")
+    s.set_defaults(func=_cmd_synth)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    from rich.logging import RichHandler
+
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(message)s",
+                        handlers=[RichHandler(show_time=False, show_path=False)])
+    try:
+        return int(args.func(args) or 0)
+    except (FileNotFoundError, FileExistsError, ValueError, KeyError) as e:
+        msg = e.args[0] if isinstance(e, KeyError) and e.args else str(e)
+        log.error("%s", msg)
+        if args.verbose:
+            raise
+        return 2
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

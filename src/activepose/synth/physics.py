@@ -1,0 +1,206 @@
+"""Physics-made bins: identical parts dropped into a bin with pybullet until they rest.
+
+A mesh's plain convex hull makes interlocking parts (brackets, clips) slide over each other and
+jitter forever, so each part gets a V-HACD convex decomposition, computed once and cached on disk
+under a hash of the mesh.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import logging
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import trimesh
+from scipy.spatial.transform import Rotation
+
+from ..geometry.so3 import random_rotation
+
+__all__ = ["BinSpec", "bin_mesh", "convex_decomposition", "drop_parts", "cache_dir"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class BinSpec:
+    """An open box standing on the world floor, centred on the world origin (z up), metres."""
+
+    size_x: float = 0.30
+    """Inner length along world x."""
+    size_y: float = 0.22
+    """Inner width along world y."""
+    height: float = 0.10
+    """Wall height above the floor (z = 0 is the floor's top surface)."""
+    wall: float = 0.01
+    """Wall and floor thickness."""
+
+
+def bin_mesh(spec: BinSpec) -> trimesh.Trimesh:
+    """Render mesh of the bin (floor and four walls) in the world frame."""
+    t, h = spec.wall, spec.height
+    ox, oy = spec.size_x / 2 + t, spec.size_y / 2 + t
+    boxes = [
+        ((2 * ox, 2 * oy, t), (0, 0, -t / 2)),
+        ((t, 2 * oy, h), (ox - t / 2, 0, h / 2)),
+        ((t, 2 * oy, h), (-ox + t / 2, 0, h / 2)),
+        ((2 * ox - 2 * t, t, h), (0, oy - t / 2, h / 2)),
+        ((2 * ox - 2 * t, t, h), (0, -oy + t / 2, h / 2)),
+    ]
+    parts = []
+    for ext, c in boxes:
+        b = trimesh.creation.box(ext)
+        b.apply_translation(c)
+        parts.append(b)
+    return trimesh.util.concatenate(parts)
+
+
+def cache_dir() -> Path:
+    """Where derived per-part files (convex decompositions, template banks) are cached."""
+    root = os.environ.get("ACTIVEPOSE_CACHE") or os.path.join(os.path.expanduser("~"), ".cache", "activepose")
+    p = Path(root)
+    p.mkdir(parents=True, exist_ok=True)
+    return p
+
+
+@contextlib.contextmanager
+def _silence_stdout():
+    """V-HACD prints its progress from C straight to file descriptor 1; hide it."""
+    try:
+        fd = os.dup(1)
+    except OSError:  # pragma: no cover - no stdout at all
+        yield
+        return
+    with open(os.devnull, "w") as null:
+        os.dup2(null.fileno(), 1)
+        try:
+            yield
+        finally:
+            os.dup2(fd, 1)
+            os.close(fd)
+
+
+def convex_decomposition(mesh: trimesh.Trimesh, resolution: int = 100_000, max_hulls_vertices: int = 32) -> Path:
+    """Path to a cached V-HACD decomposition (OBJ, one object per convex piece) of ``mesh`` (metres)."""
+    import pybullet as p
+
+    h = hashlib.sha1()
+    h.update(np.ascontiguousarray(mesh.vertices, dtype=np.float64).tobytes())
+    h.update(np.ascontiguousarray(mesh.faces, dtype=np.int64).tobytes())
+    h.update(f"{resolution}-{max_hulls_vertices}".encode())
+    out = cache_dir() / "vhacd" / f"{h.hexdigest()[:16]}.obj"
+    if out.exists():
+        return out
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory() as tmp:
+        src = Path(tmp) / "in.obj"
+        mesh.export(src)
+        dst = Path(tmp) / "out.obj"
+        cid = p.connect(p.DIRECT)
+        try:
+            with _silence_stdout():
+                p.vhacd(str(src), str(dst), str(Path(tmp) / "log.txt"), resolution=resolution,
+                        maxNumVerticesPerCH=max_hulls_vertices, physicsClientId=cid)
+        finally:
+            p.disconnect(cid)
+        if not dst.exists() or dst.stat().st_size == 0:
+            raise RuntimeError(f"V-HACD produced no decomposition for a mesh of {len(mesh.faces)} faces")
+        tmp_out = out.with_suffix(f".{os.getpid()}.tmp")
+        tmp_out.write_bytes(dst.read_bytes())
+        os.replace(tmp_out, out)  # atomic: parallel workers may race to build the same file
+    return out
+
+
+def drop_parts(mesh: trimesh.Trimesh, n: int, spec: BinSpec = BinSpec(), seed: int | np.random.Generator = 0,
+               density: float = 2700.0, max_steps: int = 2400, time_step: float = 1.0 / 240.0,
+               decomposition: Path | None = None) -> np.ndarray:
+    """Drop ``n`` copies of ``mesh`` into the bin and let them settle.
+
+    Parts are released in a column of random positions and orientations above the bin, then
+    simulated until every part is slower than 1 cm/s and 0.1 rad/s (or ``max_steps`` pass).
+    Parts that end up outside the bin are removed.
+
+    Returns:
+        T_w_o: (M, 4, 4) resting poses of the M <= n parts inside the bin, metres.
+    """
+    import pybullet as p
+
+    if n < 1:
+        raise ValueError(f"need at least one part to drop, got n={n}")
+    rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
+    decomposition = decomposition or convex_decomposition(mesh)
+    cid = p.connect(p.DIRECT)
+    try:
+        p.setGravity(0, 0, -9.81, physicsClientId=cid)
+        p.setPhysicsEngineParameter(fixedTimeStep=time_step, numSolverIterations=20, physicsClientId=cid)
+        t, h = spec.wall, spec.height
+        ox, oy = spec.size_x / 2 + t, spec.size_y / 2 + t
+        H = 3.0 * h  # physical walls are taller than rendered ones so that nothing bounces out
+        walls = [
+            ((ox, oy, t / 2), (0, 0, -t / 2)),
+            ((t / 2, oy, H / 2), (ox - t / 2, 0, H / 2)),
+            ((t / 2, oy, H / 2), (-ox + t / 2, 0, H / 2)),
+            ((ox, t / 2, H / 2), (0, oy - t / 2, H / 2)),
+            ((ox, t / 2, H / 2), (0, -oy + t / 2, H / 2)),
+        ]
+        for half, c in walls:
+            cs = p.createCollisionShape(p.GEOM_BOX, halfExtents=half, physicsClientId=cid)
+            b = p.createMultiBody(0, cs, basePosition=c, physicsClientId=cid)
+            p.changeDynamics(b, -1, lateralFriction=0.6, restitution=0.05, physicsClientId=cid)
+
+        col = p.createCollisionShape(p.GEOM_MESH, fileName=str(decomposition), physicsClientId=cid)
+        volume = float(abs(mesh.volume)) if mesh.is_volume else float(mesh.convex_hull.volume)
+        mass = max(density * volume, 1e-3)
+        r = 0.5 * float(np.linalg.norm(mesh.extents))
+        margin = r + 0.005
+        # pybullet reports the pose of the inertial frame; keeping it at the mesh origin (the
+        # bounding-box centre) makes reported poses the mesh poses, at a small cost in dynamics.
+        bodies = []
+        per_wave = max(1, int((spec.size_x - 2 * margin) * (spec.size_y - 2 * margin) / (2.2 * r) ** 2))
+        top = 0.0  # height of the pile so far
+        # Parts are released in waves just above the pile, as a bin is filled in practice: a tall
+        # column released at once falls far, bounces hard and takes long to come to rest.
+        for i in range(n):
+            if i and i % per_wave == 0:
+                for _ in range(90):
+                    p.stepSimulation(physicsClientId=cid)
+                top = max(p.getBasePositionAndOrientation(b, physicsClientId=cid)[0][2] for b in bodies)
+            pos = [
+                rng.uniform(-spec.size_x / 2 + margin, spec.size_x / 2 - margin) if spec.size_x > 2 * margin else 0,
+                rng.uniform(-spec.size_y / 2 + margin, spec.size_y / 2 - margin) if spec.size_y > 2 * margin else 0,
+                max(top, 0.0) + 1.2 * r + rng.uniform(0, 0.5 * r),
+            ]
+            q = Rotation.from_matrix(random_rotation(rng)).as_quat()
+            b = p.createMultiBody(mass, col, basePosition=pos, baseOrientation=q.tolist(),
+                                  physicsClientId=cid)
+            p.changeDynamics(b, -1, lateralFriction=0.5, restitution=0.05, linearDamping=0.05,
+                             angularDamping=0.05, physicsClientId=cid)
+            bodies.append(b)
+        for step in range(max_steps):
+            p.stepSimulation(physicsClientId=cid)
+            if step % 60 == 59:
+                v = np.array([np.r_[p.getBaseVelocity(b, physicsClientId=cid)] for b in bodies]).reshape(-1, 2, 3)
+                if (np.linalg.norm(v[:, 0], axis=1).max() < 0.01
+                        and np.linalg.norm(v[:, 1], axis=1).max() < 0.1):
+                    log.debug("settled after %d steps", step + 1)
+                    break
+        else:
+            log.info("parts still moving after %d steps; taking their poses anyway", max_steps)
+        poses = []
+        for b in bodies:
+            pos, q = p.getBasePositionAndOrientation(b, physicsClientId=cid)
+            T = np.eye(4)
+            T[:3, :3] = Rotation.from_quat(q).as_matrix()
+            T[:3, 3] = pos
+            inside = abs(pos[0]) < spec.size_x / 2 and abs(pos[1]) < spec.size_y / 2 and -0.01 < pos[2] < 0.5
+            if inside:
+                poses.append(T)
+        if len(poses) < n:
+            log.info("%d of %d parts left the bin and were removed", n - len(poses), n)
+        return np.array(poses).reshape(-1, 4, 4)
+    finally:
+        p.disconnect(cid)

@@ -1,0 +1,123 @@
+"""Physics bins and BOP datasets, with the real physics engine and renderer."""
+
+import json
+
+import numpy as np
+import pytest
+
+from activepose.data import list_scenes, load_scene
+from activepose.geometry.camera import project
+from activepose.objects import builtin_part
+from activepose.synth import BinSpec, SynthConfig, drop_parts, generate_dataset, render_scene
+
+SMALL = dict(width=160, height=120, views=2, parts=(4, 6))
+
+
+@pytest.fixture(scope="module")
+def zigzag():
+    return builtin_part("zigzag")
+
+
+def test_drop_parts_rest_inside_bin_deterministically(zigzag):
+    spec = BinSpec()
+    T1 = drop_parts(zigzag.mesh, 12, spec, seed=3)
+    T2 = drop_parts(zigzag.mesh, 12, spec, seed=3)
+    np.testing.assert_allclose(T1, T2)
+    assert len(T1) >= 11
+    t = T1[:, :3, 3]
+    assert (np.abs(t[:, 0]) < spec.size_x / 2).all() and (np.abs(t[:, 1]) < spec.size_y / 2).all()
+    # Resting, not hovering: every part is lower than a few part sizes, some touch the floor.
+    assert t[:, 2].max() < 4 * zigzag.diameter
+    pts = np.einsum("nij,pj->npi", T1[:, :3, :3], zigzag.points) + t[:, None]
+    lowest = pts[..., 2].min(axis=1)
+    assert lowest.min() > -0.003 and (lowest < 0.003).sum() >= 3
+    # Parts do not interpenetrate much: origins are apart by a fair fraction of the part size.
+    d = np.linalg.norm(t[:, None] - t[None], axis=-1) + np.eye(len(t))
+    assert d.min() > 0.05 * zigzag.diameter
+
+
+def test_render_scene_is_deterministic_and_consistent(zigzag):
+    cfg = SynthConfig(seed=5, **SMALL)
+    a = render_scene(zigzag, cfg, 0, None)
+    b = render_scene(zigzag, cfg, 0, None)
+    for va, vb in zip(a["arrays"], b["arrays"], strict=True):
+        np.testing.assert_array_equal(va["rgb"], vb["rgb"])
+        np.testing.assert_array_equal(va["instance"], vb["instance"])
+    c = render_scene(zigzag, SynthConfig(seed=6, **SMALL), 0, None)
+    assert not np.array_equal(a["T_w_o"][:1], c["T_w_o"][:1])
+    # The rendered instance of each well-visible part lies where its pose projects it.
+    K = a["K"]
+    for v in range(len(a["arrays"])):
+        T_c_w = np.linalg.inv(a["T_w_c"][v])
+        for i, info in enumerate(a["info"][str(v)]):
+            if info["visib_fract"] < 0.9:
+                continue
+            p_c = (T_c_w @ a["T_w_o"][i])[:3, 3]
+            u, w = np.round(project(K, p_c)).astype(int)
+            x0, y0, bw, bh = info["bbox_obj"]
+            assert x0 - 1 <= u <= x0 + bw + 1 and y0 - 1 <= w <= y0 + bh + 1
+
+
+def test_dataset_layout_and_round_trip(zigzag, tmp_path):
+    out = tmp_path / "ds"
+    cfg = SynthConfig(scenes=2, seed=1, material="metal", image_format="png", **SMALL)
+    summary = generate_dataset(zigzag, out, cfg, progress=False)
+    assert summary["scenes"] == 2 and summary["views"] == 4
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no partial folders left
+    info = json.loads((out / "models" / "models_info.json").read_text())
+    assert abs(info["1"]["diameter"] - zigzag.diameter * 1000) < 1e-6
+    assert (out / "models" / "obj_000001.ply").exists()
+    scenes = list_scenes(out)
+    assert [p.name for p in scenes] == ["000000", "000001"]
+    sc = load_scene(scenes[0])
+    assert sc.K.shape == (2, 3, 3) and sc.T_w_c.shape == (2, 4, 4) and sc.T_w_o is not None
+    for v in range(2):
+        assert sc.rgb(v).shape == (120, 160, 3)
+        depth = sc.depth(v)
+        T_c_w = np.linalg.inv(sc.T_w_c[v])
+        for g in sc.gt[v]:
+            # scene_gt (camera frame) agrees with the world poses and the camera pose.
+            np.testing.assert_allclose(g["T_c_o"], T_c_w @ sc.T_w_o[g["gt_id"]], atol=1e-6)
+            vis, full, edge = sc.mask_visib(v, g["gt_id"]), sc.mask(v, g["gt_id"]), sc.edge(v, g["gt_id"])
+            assert not (vis & ~full).any() and not (edge & ~vis).any()
+            assert 0.0 <= g["visib_fract"] <= 1.0
+            if full.sum():
+                assert abs(g["visib_fract"] - vis.sum() / full.sum()) < 1e-9
+            if vis.sum() > 30:
+                assert edge.any()
+                # Depth of the visible part is within a part diameter of its centre's depth.
+                z = depth[vis]
+                assert np.abs(np.median(z) - g["T_c_o"][2, 3]) < zigzag.diameter
+
+
+def test_existing_output_is_refused_and_failures_leave_nothing(zigzag, tmp_path, monkeypatch):
+    out = tmp_path / "ds"
+    out.mkdir()
+    with pytest.raises(FileExistsError, match="ds"):
+        generate_dataset(zigzag, out, SynthConfig(**SMALL), progress=False)
+    # A camera that sees nothing: principal point far outside the image.
+    bad = SynthConfig(K=(200.0, 0, -5000.0, 0, 200.0, -5000.0, 0, 0, 1), **SMALL)
+    with pytest.raises(ValueError, match="sees none"):
+        generate_dataset(zigzag, tmp_path / "new", bad, progress=False)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ds"]
+
+
+def test_bad_config_is_rejected():
+    with pytest.raises(ValueError, match="material"):
+        SynthConfig(material="wood")
+    with pytest.raises(ValueError, match="candidate"):
+        SynthConfig(views=60)
+    with pytest.raises(ValueError, match="parts"):
+        SynthConfig(parts=(5, 2))
+
+
+@pytest.mark.slow
+def test_workers_do_not_change_the_result(zigzag, tmp_path):
+    cfg = SynthConfig(scenes=2, seed=2, image_format="png", **{**SMALL, "views": 1})
+    generate_dataset(zigzag, tmp_path / "a", cfg, workers=1, progress=False)
+    generate_dataset(zigzag, tmp_path / "b", cfg, workers=2, progress=False)
+    for s in ("000000", "000001"):
+        for f in ("scene_gt.json", "scene_gt_info.json", "scene_camera.json"):
+            assert (tmp_path / "a" / s / f).read_text() == (tmp_path / "b" / s / f).read_text()
+        assert (tmp_path / "a" / s / "rgb" / "000000.png").read_bytes() == \
+            (tmp_path / "b" / s / "rgb" / "000000.png").read_bytes()
