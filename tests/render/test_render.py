@@ -154,3 +154,12 @@ def test_edge_map_of_box_has_silhouette_and_creases(backends):
 def test_edge_maps_shape_error():
     with pytest.raises(ValueError, match=r"\(4, 4\)"):
         edge_maps(np.zeros((4, 4)), np.zeros((4, 5, 3)), np.zeros((4, 4), int))
+
+
+@pytest.mark.parametrize("backend", ["gl", "tiny"])
+def test_background_colour_leaves_ids_and_depth_empty(backends, backend):
+    out = backends[backend].render(K_small, [RenderItem("sphere", _T(np.eye(3), [0, 0, 0.35]), 1)],
+                                   background=(0.3, 0.5, 0.7))
+    empty = out.instance != 1
+    assert (out.instance[empty] == 0).all() and (out.depth[empty] == 0).all()
+    np.testing.assert_allclose(out.rgb[empty].mean(0), [0.3 * 255, 0.5 * 255, 0.7 * 255], atol=2)

@@ -112,7 +112,10 @@ void main() {
         float fresnel = 0.04 + 0.96 * pow(1.0 - cos_t, 5.0);
         vec2 uv = gl_FragCoord.xy / u_viewport + n.xy * vec2(1.0, -1.0) * u_refraction / u_viewport.x;
         vec3 behind = texture(u_bg, clamp(uv, vec2(0.0), vec2(1.0))).rgb * mix(vec3(1.0), albedo, 0.3);
-        vec3 glass = (1.0 - fresnel) * behind + fresnel * environment(r)
+        // Light crossing a thick part at a grazing angle is bent away and absorbed: transparent
+        // parts show dark rims around a clear centre, the cue that makes them visible at all.
+        float rim = mix(0.2, 1.0, pow(cos_t, 0.7));
+        vec3 glass = (1.0 - fresnel) * behind * rim + fresnel * environment(r)
                    + u_light_intensity * max(u_specular, 0.5) * spec;
         color = mix(color, glass, u_transparency);
     }
@@ -167,6 +170,10 @@ class GLRenderer:
         self._bg_geom = self.ctx.texture(size, 4, dtype="f4")
         self._bg_inst = self.ctx.texture(size, 1, dtype="i4")
         self._bg_fbo = self.ctx.framebuffer([self._bg, self._bg_geom, self._bg_inst], self._depth)
+        # Clearing a framebuffer writes the clear colour's bits into integer attachments too, so the
+        # background colour is cleared through framebuffers that hold the colour texture alone.
+        self._color_only = self.ctx.framebuffer([self._color])
+        self._bg_only = self.ctx.framebuffer([self._bg])
         self._mask_tex = self.ctx.texture(size, 1, dtype="f1")
         self._mask_fbo = self.ctx.framebuffer([self._mask_tex], self._depth)
 
@@ -231,11 +238,9 @@ class GLRenderer:
         self._check_items(items)
         self._setup(K)
         if any(it.material.transparency > 0 for it in items):
-            self._bg_fbo.use()
-            self._bg_fbo.clear(*background, 1.0)
+            self._clear(self._bg_fbo, self._bg_only, background)
             self._draw([it for it in items if it.material.transparency == 0], light, use_bg=False)
-        self._fbo.use()
-        self._fbo.clear(*background, 1.0)
+        self._clear(self._fbo, self._color_only, background)
         self._draw(items, light, use_bg=True)
         H, W = self.height, self.width
         rgb = np.frombuffer(self._fbo.read(components=3, attachment=0), np.uint8).reshape(H, W, 3)
@@ -251,6 +256,12 @@ class GLRenderer:
             instance=np.ascontiguousarray(inst),
             normals=np.ascontiguousarray(geom[..., :3]),
         )
+
+    @staticmethod
+    def _clear(fbo, color_only, background) -> None:
+        fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
+        color_only.clear(*background, 1.0)
+        fbo.use()
 
     def render_masks(self, K: np.ndarray, items: Sequence[RenderItem]) -> np.ndarray:
         """Unoccluded silhouette of each item rendered alone: (N, H, W) bool (BOP ``mask/``)."""

@@ -1,0 +1,71 @@
+"""The command line, run in-process and as a real subprocess."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from activepose.cli import main
+
+
+def test_help_runs_without_gpu_or_network():
+    r = subprocess.run([sys.executable, "-m", "activepose.cli", "--help"], capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == 0
+    for cmd in ("synth", "model"):
+        assert cmd in r.stdout
+
+
+def test_model_list_prints_every_builtin_part(capsys):
+    from activepose.objects import BUILTIN_PARTS
+
+    assert main(["model", "list"]) == 0
+    out = capsys.readouterr().out
+    for name in BUILTIN_PARTS:
+        assert name in out
+    assert "zigzag (default)" in out
+
+
+def test_synth_writes_dataset_and_refuses_to_overwrite(tmp_path):
+    out = tmp_path / "ds"
+    args = ["synth", "--part", "gear", "--scenes", "1", "--views", "2", "--parts", "3", "--width", "128",
+            "--height", "96", "--out", str(out), "--quiet", "--seed", "4"]
+    assert main(args) == 0
+    info = json.loads((out / "dataset_info.json").read_text())
+    assert info["model"] == "gear" and info["config"]["seed"] == 4
+    assert Image.open(out / "000000" / "rgb" / "000000.jpg").size == (128, 96)
+    assert main(args) == 2  # exists: clear error, exit code 2
+    assert main(args + ["--overwrite"]) == 0
+
+
+def test_synth_with_own_model_file(tmp_path):
+    from activepose.objects import builtin_part
+
+    mesh = builtin_part("dsub").mesh.copy()
+    mesh.apply_scale(1000.0)  # a user's CAD file in millimetres
+    path = tmp_path / "part.stl"
+    mesh.export(path)
+    sym = json.dumps({"symmetries_discrete": [np.diag([-1.0, -1.0, 1.0, 1.0]).ravel().tolist()]})
+    out = tmp_path / "ds"
+    assert main(["synth", "--model", str(path), "--symmetry", sym, "--scenes", "1", "--views", "1",
+                 "--parts", "2", "--width", "96", "--height", "72", "--out", str(out), "--quiet"]) == 0
+    info = json.loads((out / "models" / "models_info.json").read_text())
+    assert 20 <= info["1"]["diameter"] <= 100  # mm
+
+
+def test_missing_model_file_is_a_clear_error(tmp_path, caplog):
+    assert main(["synth", "--model", str(tmp_path / "nope.ply"), "--out", str(tmp_path / "o"), "--quiet"]) == 2
+    assert "nope.ply" in caplog.text
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("name", ["zigzag"])
+def test_model_preview_writes_png(tmp_path, name):
+    out = tmp_path / "p.png"
+    assert main(["model", "preview", name, "--out", str(out), "--size", "64"]) == 0
+    img = np.asarray(Image.open(out))
+    assert img.shape == (64, 256, 3)
+    assert img[:, 192:].max() == 255  # the edge-map tile has edges
