@@ -58,7 +58,21 @@ def _cmd_model_inspect(args) -> int:
     from .objects import ObjectModel, inspect_model, write_models_info
 
     report = inspect_model(args.file)
-    Console().print_json(json.dumps(report, default=str))
+    con = Console()
+    if args.json:
+        con.print_json(json.dumps(report, default=str))
+    else:
+        ext = " × ".join(f"{v:.2f}" for v in report["extents_mm"])
+        con.print(f"[bold]{report['name']}[/bold]  ({report['path']})")
+        con.print(f"  diameter      {report['diameter_mm']:.3f} mm")
+        con.print(f"  extents       {ext} mm")
+        con.print(f"  mesh          {report['n_vertices']} vertices, {report['n_faces']} faces, "
+                  f"{'watertight' if report['watertight'] else 'not watertight'}")
+        det = report["detected"]
+        con.print(f"  symmetry      {det['summary']}  ({det['n_rotations']} rotations, detected from the mesh)")
+        if report.get("declared") is not None and report.get("agrees") is not None:
+            verdict = "[green]agrees[/green]" if report["agrees"] else "[red]disagrees[/red]"
+            con.print(f"  models_info   {verdict} with the declared symmetries")
     if args.write_info:
         model = ObjectModel.from_file(args.file, models_info=None, units=args.units)
         from .objects.symmetry import detect_symmetries
@@ -129,6 +143,7 @@ def build_parser() -> argparse.ArgumentParser:
     mi = msub.add_parser("inspect", help="diameter, extents and symmetries detected from the mesh")
     mi.add_argument("file", help="PLY/STL/OBJ mesh")
     mi.add_argument("--write-info", metavar="JSON", help="write a BOP models_info.json with the detected symmetries")
+    mi.add_argument("--json", action="store_true", help="print the full report as JSON")
     mi.add_argument("--units", choices=["mm", "m", "auto"], default="auto", help="mesh units (default: auto)")
     mi.set_defaults(func=_cmd_model_inspect)
     mp = msub.add_parser("preview", help="picture of a part: matte, metal, transparent and its edge map")

@@ -121,3 +121,12 @@ def test_workers_do_not_change_the_result(zigzag, tmp_path):
             assert (tmp_path / "a" / s / f).read_text() == (tmp_path / "b" / s / f).read_text()
         assert (tmp_path / "a" / s / "rgb" / "000000.png").read_bytes() == \
             (tmp_path / "b" / s / "rgb" / "000000.png").read_bytes()
+
+
+def test_tiny_renderer_fallback_makes_the_same_annotations(zigzag):
+    gl = render_scene(zigzag, SynthConfig(seed=7, renderer="gl", **SMALL), 0, None)
+    tiny = render_scene(zigzag, SynthConfig(seed=7, renderer="tiny", **SMALL), 0, None)
+    for v in range(SMALL["views"]):
+        a, b = gl["arrays"][v]["instance"], tiny["arrays"][v]["instance"]
+        both = (a > 0) | (b > 0)
+        assert (a[both] == b[both]).mean() > 0.97

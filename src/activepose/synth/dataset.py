@@ -193,10 +193,11 @@ def render_scene(model, cfg: SynthConfig, scene_id: int, out_dir: Path | None) -
                 write_png(out_dir / "edge" / name, edges & vis)
         infos[str(im_id)] = view_info
         if out_dir is not None:
+            img = rgb[..., 0] if cfg.monochrome else rgb  # grey files stay one-channel
             if cfg.image_format == "jpg":
-                Image.fromarray(rgb).save(out_dir / "rgb" / f"{im_id:06d}.jpg", format="JPEG", quality=95)
+                Image.fromarray(img).save(out_dir / "rgb" / f"{im_id:06d}.jpg", format="JPEG", quality=95)
             else:
-                write_png(out_dir / "rgb" / f"{im_id:06d}.png", rgb)
+                write_png(out_dir / "rgb" / f"{im_id:06d}.png", img)
             depth = np.where(inst > 0, out.depth, out.depth * (out.instance == _BIN_ID))
             write_png(out_dir / "depth" / f"{im_id:06d}.png",
                              np.clip(np.round(depth * 1000.0 / DEPTH_SCALE_MM), 0, 65535).astype(np.uint16))

@@ -1,0 +1,18 @@
+"""Parts: ``ObjectModel`` (mesh, diameter, samples, symmetry group), built-in parametric parts,
+numerical symmetry detection and BOP ``models_info.json`` I/O. Everything in metres."""
+
+from activepose.objects.builtin import BUILTIN_PARTS, DEFAULT_PART, builtin_part, describe_parts
+from activepose.objects.model import ObjectModel
+from activepose.objects.symmetry import SymmetryReport, detect_symmetries, inspect_model, write_models_info
+
+__all__ = [
+    "ObjectModel",
+    "builtin_part",
+    "describe_parts",
+    "BUILTIN_PARTS",
+    "DEFAULT_PART",
+    "detect_symmetries",
+    "SymmetryReport",
+    "inspect_model",
+    "write_models_info",
+]

@@ -1,0 +1,600 @@
+"""``ObjectModel``: one rigid part — mesh, diameter, surface samples and its symmetry group.
+
+Everything inside is in **metres** in the object frame. BOP files are millimetres; they are
+converted here, at load time, and back in :meth:`ObjectModel.to_models_info_entry`.
+
+Symmetries are held twice:
+
+* ``symmetries_discrete`` ``(D, 4, 4)`` and ``symmetries_continuous`` (axis + offset) as
+  declared, BOP style, so ``models_info.json`` can be written back unchanged in meaning
+  (the discrete set is completed to its group, as BOP lists every element);
+* ``symmetries`` ``(S, 3, 3)`` / ``symmetry_offsets`` ``(S, 3)``: the finite group the estimator
+  and the metrics use — continuous symmetries discretised every ``continuous_step_deg``,
+  products with the discrete ones, identity first. ``p ↦ R p + t`` maps the part onto itself.
+
+The default continuous step is 5°: the closest discretised equivalent is then at most 2.5° away,
+well inside the 10° of the 5 mm / 10° metric and the estimator's 30° gate, while a
+continuous axis with a 2-fold flip stays at 144 elements. BOP's toolkit discretises more finely
+(~1.1°), which only costs time here.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import re
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import trimesh
+
+from activepose.geometry import so3
+from activepose.objects import symmetry as _sym
+
+__all__ = [
+    "ObjectModel",
+    "DEFAULT_CONTINUOUS_STEP_DEG",
+    "DEFAULT_N_POINTS",
+    "mesh_diameter",
+    "sample_surface_points",
+    "find_models_info_entry",
+]
+
+_LOG = logging.getLogger(__name__)
+
+DEFAULT_CONTINUOUS_STEP_DEG = 5.0
+DEFAULT_N_POINTS = 1000
+_POINTS_SEED = 0
+_MM = 1e-3  # metres per millimetre
+_OBJ_ID_RE = re.compile(r"obj_(\d+)")
+_ROT_ATOL = 1e-3  # printed files may carry only a few digits; mirrors and scales are far off
+
+Units = Literal["mm", "m", "auto"]
+
+
+@dataclass(frozen=True, eq=False, repr=False)
+class ObjectModel:
+    """A rigid part in metres. Build with :meth:`from_file` or :meth:`from_trimesh`.
+
+    Attributes:
+        name: human-readable name.
+        mesh: triangle mesh, metres, object frame. Treat as read-only (it keys caches).
+        diameter: largest vertex-to-vertex distance (m), exact over the convex hull.
+        points: ``(N, 3)`` evenly spread surface samples (m), deterministic.
+        symmetries: ``(S, 3, 3)`` symmetry rotations, identity first.
+        symmetry_offsets: ``(S, 3)`` translations (m): ``p ↦ R p + t``; zero when the axes
+            pass through the origin (the BOP convention).
+        symmetries_discrete: ``(D, 4, 4)`` declared discrete symmetries (translation in m),
+            identity excluded, completed to a group.
+        symmetries_continuous: declared continuous symmetries, each
+            ``{"axis": (3,) unit, "offset": (3,) m}`` (a point on the axis).
+        continuous_step_deg: discretisation step of the continuous symmetries.
+        obj_id: BOP object id, when known.
+        source: file the mesh came from, when any.
+        model_hash: sha1 of the geometry and the symmetry group; keys template caches.
+    """
+
+    name: str
+    mesh: trimesh.Trimesh
+    diameter: float
+    points: np.ndarray
+    symmetries: np.ndarray
+    symmetry_offsets: np.ndarray
+    symmetries_discrete: np.ndarray
+    symmetries_continuous: tuple[dict[str, np.ndarray], ...]
+    continuous_step_deg: float
+    obj_id: int | None
+    source: Path | None
+    model_hash: str
+
+    # ------------------------------------------------------------------ constructors
+
+    @classmethod
+    def from_file(
+        cls,
+        path: str | Path,
+        models_info: str | Path | Mapping[str, Any] | None = None,
+        name: str | None = None,
+        units: Units = "auto",
+        continuous_step_deg: float = DEFAULT_CONTINUOUS_STEP_DEG,
+        n_points: int = DEFAULT_N_POINTS,
+    ) -> ObjectModel:
+        """Load a PLY/STL/OBJ mesh and its BOP symmetry entry.
+
+        Args:
+            path: mesh file. A BOP name ``obj_NNNNNN.ply`` gives the object id.
+            models_info: a BOP ``models_info.json`` path (entry looked up by the id in the file
+                name), one entry as a dict, or a whole ``{id: entry}`` mapping. ``None``: use the
+                ``models_info.json`` beside the file if it has an entry for this id, else no
+                symmetry.
+            name: defaults to ``names.json`` beside the file (id → name) or the file stem.
+            units: units of the file. ``"auto"``: millimetres when a models_info entry with a
+                diameter is used (BOP is mm); otherwise millimetres when the largest extent
+                exceeds 1.0 (no bin-picking part is a metre long), else metres.
+            continuous_step_deg: discretisation step of continuous symmetries.
+            n_points: number of surface samples in ``points``.
+
+        Raises:
+            FileNotFoundError: the mesh or the models_info file does not exist.
+            ValueError: unreadable/empty/degenerate mesh, missing entry, bad symmetry.
+        """
+        path = Path(path)
+        if not path.exists():
+            raise FileNotFoundError(f"{path}: mesh file does not exist")
+        if not path.is_file():
+            raise ValueError(f"{path}: not a regular file")
+        if path.stat().st_size == 0:
+            raise ValueError(f"{path}: mesh file is empty")
+        try:
+            loaded = trimesh.load(str(path), force="mesh")
+        except Exception as exc:  # trimesh raises many types for corrupt files
+            raise ValueError(f"{path}: cannot read mesh ({type(exc).__name__}: {exc})") from exc
+        if not isinstance(loaded, trimesh.Trimesh):
+            raise ValueError(f"{path}: file holds no triangle mesh (got {type(loaded).__name__})")
+
+        entry, entry_where = find_models_info_entry(path, models_info)
+        obj_id = _obj_id_from_name(path)
+        scale = _resolve_scale(units, loaded, entry, str(path))
+        if name is None:
+            name = _name_from_names_json(path, obj_id) or path.stem
+
+        disc, cont = (np.zeros((0, 4, 4)), [])
+        if entry is not None:
+            disc, cont = _parse_bop_symmetries(entry, scale, entry_where)
+        model = cls._build(
+            mesh=loaded,
+            scale=scale,
+            name=name,
+            discrete=disc,
+            continuous=cont,
+            step_deg=continuous_step_deg,
+            obj_id=obj_id,
+            source=path,
+            n_points=n_points,
+            where=str(path),
+        )
+        if entry is not None and "diameter" in entry and scale == _MM:
+            declared = float(entry["diameter"]) * _MM
+            if abs(declared - model.diameter) > 0.05 * model.diameter:
+                _LOG.warning(
+                    "%s: models_info diameter %.3f mm differs from the mesh's %.3f mm (units?)",
+                    path, declared / _MM, model.diameter / _MM,
+                )
+        return model
+
+    @classmethod
+    def from_trimesh(
+        cls,
+        mesh: trimesh.Trimesh,
+        name: str,
+        symmetries_discrete: Sequence[Any] | np.ndarray | None = None,
+        symmetries_continuous: Sequence[Mapping[str, Any]] | None = None,
+        units: Units = "m",
+        continuous_step_deg: float = DEFAULT_CONTINUOUS_STEP_DEG,
+        obj_id: int | None = None,
+        source: str | Path | None = None,
+        n_points: int = DEFAULT_N_POINTS,
+    ) -> ObjectModel:
+        """Wrap an in-memory mesh (copied).
+
+        Args:
+            mesh: triangle mesh in ``units``.
+            symmetries_discrete: rotations ``(3, 3)``, rigid transforms ``(4, 4)`` or BOP rows of
+                16 floats; translations in ``units``. The identity may be omitted.
+            symmetries_continuous: ``{"axis": (3,), "offset": (3,) in units}``; offset optional.
+            units: ``"m"``, ``"mm"`` or ``"auto"`` (mm when the largest extent exceeds 1.0).
+        """
+        if not isinstance(mesh, trimesh.Trimesh):
+            raise ValueError(f"{name}: expected a trimesh.Trimesh, got {type(mesh).__name__}")
+        scale = _resolve_scale(units, mesh, None, name)
+        disc = _as_rigid_array(symmetries_discrete, scale, name)
+        cont = _as_continuous(symmetries_continuous, scale, name)
+        return cls._build(
+            mesh=mesh,
+            scale=scale,
+            name=name,
+            discrete=disc,
+            continuous=cont,
+            step_deg=continuous_step_deg,
+            obj_id=obj_id,
+            source=Path(source) if source is not None else None,
+            n_points=n_points,
+            where=name,
+        )
+
+    def with_symmetries(
+        self,
+        symmetries_discrete: Sequence[Any] | np.ndarray | None = None,
+        symmetries_continuous: Sequence[Mapping[str, Any]] | None = None,
+        continuous_step_deg: float | None = None,
+    ) -> ObjectModel:
+        """Same geometry with other symmetries (metres), e.g. from :func:`detect_symmetries`."""
+        where = str(self.source) if self.source else self.name
+        disc = _as_rigid_array(symmetries_discrete, 1.0, where)
+        cont = _as_continuous(symmetries_continuous, 1.0, where)
+        step = self.continuous_step_deg if continuous_step_deg is None else continuous_step_deg
+        R, t, disc_full = _symmetry_set(disc, cont, step, self.diameter, where)
+        return replace(
+            self,
+            symmetries=R,
+            symmetry_offsets=t,
+            symmetries_discrete=disc_full,
+            symmetries_continuous=tuple(cont),
+            continuous_step_deg=float(step),
+            model_hash=_model_hash(self.mesh, R, t),
+        )
+
+    @classmethod
+    def _build(
+        cls,
+        *,
+        mesh: trimesh.Trimesh,
+        scale: float,
+        name: str,
+        discrete: np.ndarray,
+        continuous: list[dict[str, np.ndarray]],
+        step_deg: float,
+        obj_id: int | None,
+        source: Path | None,
+        n_points: int,
+        where: str,
+    ) -> ObjectModel:
+        mesh = _checked_mesh(mesh, where)
+        if scale != 1.0:
+            mesh.apply_scale(scale)
+        if n_points < 1:
+            raise ValueError(f"{where}: n_points must be positive, got {n_points}")
+        diameter = mesh_diameter(mesh.vertices)
+        R, t, disc_full = _symmetry_set(discrete, continuous, step_deg, diameter, where)
+        points = sample_surface_points(mesh, n_points, seed=_POINTS_SEED)
+        for arr in (points, R, t, disc_full):
+            arr.setflags(write=False)
+        return cls(
+            name=str(name),
+            mesh=mesh,
+            diameter=float(diameter),
+            points=points,
+            symmetries=R,
+            symmetry_offsets=t,
+            symmetries_discrete=disc_full,
+            symmetries_continuous=tuple(continuous),
+            continuous_step_deg=float(step_deg),
+            obj_id=obj_id,
+            source=source,
+            model_hash=_model_hash(mesh, R, t),
+        )
+
+    # ------------------------------------------------------------------ views
+
+    @property
+    def bounds(self) -> np.ndarray:
+        """``(2, 3)`` axis-aligned bounds (m): min row, max row."""
+        return np.asarray(self.mesh.bounds, dtype=float)
+
+    @property
+    def extents(self) -> np.ndarray:
+        """``(3,)`` bounding-box size (m)."""
+        return np.asarray(self.mesh.extents, dtype=float)
+
+    @property
+    def n_symmetries(self) -> int:
+        return int(len(self.symmetries))
+
+    @property
+    def is_symmetric(self) -> bool:
+        return self.n_symmetries > 1
+
+    @property
+    def symmetry_transforms(self) -> np.ndarray:
+        """``(S, 4, 4)`` rigid symmetry transforms (m)."""
+        T = np.tile(np.eye(4), (self.n_symmetries, 1, 1))
+        T[:, :3, :3] = self.symmetries
+        T[:, :3, 3] = self.symmetry_offsets
+        return T
+
+    def to_models_info_entry(self) -> dict[str, Any]:
+        """BOP ``models_info.json`` entry in millimetres."""
+        lo, size = self.bounds[0] / _MM, self.extents / _MM
+        entry: dict[str, Any] = {
+            "diameter": float(self.diameter / _MM),
+            "min_x": float(lo[0]),
+            "min_y": float(lo[1]),
+            "min_z": float(lo[2]),
+            "size_x": float(size[0]),
+            "size_y": float(size[1]),
+            "size_z": float(size[2]),
+        }
+        if len(self.symmetries_discrete):
+            entry["symmetries_discrete"] = [
+                _sym.bop_matrix(T[:3, :3], T[:3, 3], 1.0 / _MM) for T in self.symmetries_discrete
+            ]
+        if self.symmetries_continuous:
+            entry["symmetries_continuous"] = [
+                {
+                    "axis": [float(v) for v in c["axis"]],
+                    "offset": [float(v) for v in np.asarray(c["offset"]) / _MM],
+                }
+                for c in self.symmetries_continuous
+            ]
+        return entry
+
+    def __repr__(self) -> str:
+        ext = ", ".join(f"{e * 1e3:.1f}" for e in self.extents)
+        return (
+            f"ObjectModel(name={self.name!r}, obj_id={self.obj_id}, faces={len(self.mesh.faces)}, "
+            f"extents_mm=({ext}), diameter_mm={self.diameter * 1e3:.2f}, symmetries={self.n_symmetries})"
+        )
+
+
+# ---------------------------------------------------------------------- geometry helpers
+
+
+def mesh_diameter(vertices: np.ndarray) -> float:
+    """Largest distance between two vertices ``(V, 3)``: exact, searched over the convex hull only."""
+    from scipy.spatial import ConvexHull, QhullError
+
+    v = np.asarray(vertices, dtype=float)
+    try:
+        hv = v[ConvexHull(v).vertices]
+    except (QhullError, ValueError):  # flat or tiny input: every vertex is a candidate
+        hv = v
+    best = 0.0
+    chunk = max(1, 4_000_000 // max(len(hv), 1))  # bound the (chunk, H) distance block
+    for i in range(0, len(hv), chunk):
+        d2 = np.sum((hv[i : i + chunk, None, :] - hv[None, :, :]) ** 2, axis=-1)
+        best = max(best, float(d2.max()))
+    return float(np.sqrt(best))
+
+
+def sample_surface_points(mesh: trimesh.Trimesh, n: int, seed: int = _POINTS_SEED) -> np.ndarray:
+    """``(n, 3)`` evenly spread surface points, deterministic for a given ``seed``.
+
+    Same rejection scheme as ``trimesh.sample.sample_surface_even`` (oversample, drop points
+    closer than a radius), but the radius shrinks until ``n`` points survive: its default radius
+    returns far fewer on thin-walled parts (e.g. 395 of 1000). Falls back to plain area-weighted
+    sampling if even that fails.
+    """
+    from trimesh.points import remove_close
+
+    radius = float(np.sqrt(mesh.area / (3.0 * n)))
+    pts, _ = trimesh.sample.sample_surface(mesh, 4 * n, seed=seed)
+    for _ in range(6):
+        kept, _mask = remove_close(pts, radius)
+        if len(kept) >= n:
+            return np.ascontiguousarray(kept[:n], dtype=float)
+        radius *= 0.7
+    pts, _ = trimesh.sample.sample_surface(mesh, n, seed=seed)
+    return np.ascontiguousarray(pts, dtype=float)
+
+
+def _checked_mesh(mesh: trimesh.Trimesh, where: str) -> trimesh.Trimesh:
+    """Copy of ``mesh`` after rejecting what no renderer or metric can use."""
+    if len(mesh.faces) == 0 or len(mesh.vertices) == 0:
+        raise ValueError(f"{where}: mesh has no faces")
+    v = np.asarray(mesh.vertices)
+    if not np.all(np.isfinite(v)):
+        raise ValueError(f"{where}: mesh has NaN or infinite vertex coordinates")
+    mesh = mesh.copy()
+    ext = np.asarray(mesh.extents, dtype=float)
+    if not np.isfinite(mesh.area) or mesh.area <= 0.0:
+        raise ValueError(f"{where}: degenerate mesh (zero surface area)")
+    if ext.min() <= 1e-9 * ext.max():
+        raise ValueError(f"{where}: degenerate mesh (flat: zero extent along axis {int(ext.argmin())})")
+    if mesh.is_watertight and abs(mesh.volume) <= 1e-9 * float(np.prod(ext)):
+        raise ValueError(f"{where}: degenerate mesh (closed but zero volume)")
+    return mesh
+
+
+def _model_hash(mesh: trimesh.Trimesh, R: np.ndarray, t: np.ndarray) -> str:
+    h = hashlib.sha1(b"activepose.ObjectModel/v1")
+    h.update(np.ascontiguousarray(mesh.vertices, dtype=np.float64).tobytes())
+    h.update(np.ascontiguousarray(mesh.faces, dtype=np.int64).tobytes())
+    # Rounded so that float noise in equivalent symmetry sets does not change the key.
+    h.update(np.round(np.ascontiguousarray(R, dtype=np.float64), 9).tobytes())
+    h.update(np.round(np.ascontiguousarray(t, dtype=np.float64), 9).tobytes())
+    return h.hexdigest()
+
+
+# ---------------------------------------------------------------------- units, names, entries
+
+
+def _resolve_scale(units: str, mesh: trimesh.Trimesh, entry: Mapping[str, Any] | None, where: str) -> float:
+    """Metres per file unit."""
+    if units == "m":
+        return 1.0
+    if units == "mm":
+        return _MM
+    if units != "auto":
+        raise ValueError(f"{where}: units must be 'mm', 'm' or 'auto', got {units!r}")
+    if entry is not None and "diameter" in entry:
+        return _MM
+    ext = np.asarray(mesh.extents, dtype=float) if len(mesh.vertices) else np.zeros(3)
+    return _MM if np.all(np.isfinite(ext)) and ext.max() > 1.0 else 1.0
+
+
+def _obj_id_from_name(path: Path) -> int | None:
+    m = _OBJ_ID_RE.search(path.stem)
+    return int(m.group(1)) if m else None
+
+
+def _name_from_names_json(path: Path, obj_id: int | None) -> str | None:
+    names = path.parent / "names.json"
+    if obj_id is None or not names.is_file():
+        return None
+    try:
+        table = json.loads(names.read_text())
+    except (OSError, json.JSONDecodeError):
+        _LOG.warning("%s: unreadable, ignoring names", names)
+        return None
+    value = table.get(str(obj_id)) if isinstance(table, dict) else None
+    return str(value) if value is not None else None
+
+
+def _looks_like_entry(d: Mapping[str, Any]) -> bool:
+    keys = {"diameter", "symmetries_discrete", "symmetries_continuous", "min_x", "size_x"}
+    return bool(keys & set(d.keys())) or len(d) == 0
+
+
+def find_models_info_entry(
+    mesh_path: Path, models_info: str | Path | Mapping[str, Any] | None
+) -> tuple[dict[str, Any] | None, str]:
+    """The BOP entry for ``mesh_path`` and a label naming where it came from (for messages).
+
+    ``models_info``: a path, one entry, an ``{id: entry}`` mapping, or ``None`` (look beside the
+    mesh; no file or no entry there means no entry, not an error).
+    """
+    obj_id = _obj_id_from_name(mesh_path)
+    if models_info is None:
+        beside = mesh_path.parent / "models_info.json"
+        if not beside.is_file() or obj_id is None:
+            return None, ""
+        table = _read_models_info(beside)
+        entry = table.get(str(obj_id))
+        if entry is None:
+            return None, ""
+        return _checked_entry(entry, f"{beside} entry {obj_id}"), f"{beside} entry {obj_id}"
+    if isinstance(models_info, Mapping):
+        if _looks_like_entry(models_info):
+            return _checked_entry(models_info, f"{mesh_path} (models_info dict)"), f"{mesh_path} models_info"
+        return _entry_for(models_info, obj_id, mesh_path, "the given models_info mapping")
+    info_path = Path(models_info)
+    if not info_path.exists():
+        raise FileNotFoundError(f"{info_path}: models_info file does not exist")
+    return _entry_for(_read_models_info(info_path), obj_id, mesh_path, str(info_path))
+
+
+def _entry_for(
+    table: Mapping[str, Any], obj_id: int | None, mesh_path: Path, label: str
+) -> tuple[dict[str, Any], str]:
+    if obj_id is None:
+        raise ValueError(
+            f"{mesh_path}: cannot pick an entry from {label}: the file name has no obj_NNNNNN id"
+        )
+    entry = table.get(str(obj_id), table.get(obj_id) if isinstance(obj_id, int) else None)
+    if entry is None:
+        ids = ", ".join(sorted(map(str, table.keys()))[:20])
+        raise ValueError(f"{label}: no entry for object {obj_id} ({mesh_path.name}); ids: {ids}")
+    where = f"{label} entry {obj_id}"
+    return _checked_entry(entry, where), where
+
+
+def _read_models_info(path: Path) -> dict[str, Any]:
+    try:
+        table = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{path}: invalid JSON ({exc})") from exc
+    except OSError as exc:
+        raise ValueError(f"{path}: cannot read ({exc})") from exc
+    if not isinstance(table, dict):
+        raise ValueError(f"{path}: expected a JSON object mapping object ids to entries")
+    return table
+
+
+def _checked_entry(entry: Any, where: str) -> dict[str, Any]:
+    if not isinstance(entry, Mapping):
+        raise ValueError(f"{where}: entry must be a JSON object, got {type(entry).__name__}")
+    return dict(entry)
+
+
+def _parse_bop_symmetries(
+    entry: Mapping[str, Any], scale: float, where: str
+) -> tuple[np.ndarray, list[dict[str, np.ndarray]]]:
+    """BOP symmetries (mm rows of 16 floats, axis/offset dicts) → metres."""
+    raw_disc = entry.get("symmetries_discrete", []) or []
+    if not isinstance(raw_disc, Sequence) or isinstance(raw_disc, str):
+        raise ValueError(f"{where}: symmetries_discrete must be a list")
+    disc = np.zeros((len(raw_disc), 4, 4))
+    for i, row in enumerate(raw_disc):
+        disc[i] = _rigid_from_any(row, scale, f"{where}: symmetries_discrete[{i}]")
+    raw_cont = entry.get("symmetries_continuous", []) or []
+    if not isinstance(raw_cont, Sequence) or isinstance(raw_cont, str):
+        raise ValueError(f"{where}: symmetries_continuous must be a list")
+    cont = [_continuous_from_any(c, scale, f"{where}: symmetries_continuous[{i}]") for i, c in enumerate(raw_cont)]
+    return disc, cont
+
+
+def _rigid_from_any(value: Any, scale: float, where: str) -> np.ndarray:
+    """A ``(4, 4)`` rigid transform in metres from a 3x3, 4x4 or 16-float BOP row."""
+    try:
+        a = np.asarray(value, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{where}: not numeric ({exc})") from exc
+    if a.size == 16:
+        a = a.reshape(4, 4)
+    elif a.size == 9:
+        a = np.block([[a.reshape(3, 3), np.zeros((3, 1))], [np.zeros((1, 3)), np.ones((1, 1))]])
+    else:
+        raise ValueError(f"{where}: expected 9 or 16 numbers (3x3 or 4x4), got {a.size}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{where}: contains NaN or infinite values")
+    R = a[:3, :3]
+    if not bool(so3.is_rotation(R, atol=_ROT_ATOL)):
+        raise ValueError(
+            f"{where}: not a rotation (det={np.linalg.det(R):.6f}, "
+            f"|RᵀR - I|max={np.abs(R.T @ R - np.eye(3)).max():.2e})"
+        )
+    out = np.eye(4)
+    out[:3, :3] = so3.project_to_so3(R)  # drop the rounding of printed files
+    out[:3, 3] = a[:3, 3] * scale
+    return out
+
+
+def _continuous_from_any(value: Any, scale: float, where: str) -> dict[str, np.ndarray]:
+    if not isinstance(value, Mapping) or "axis" not in value:
+        raise ValueError(f"{where}: expected {{'axis': [x, y, z], 'offset': [x, y, z]}}")
+    try:
+        axis = np.asarray(value["axis"], dtype=float).reshape(3)
+        offset = np.asarray(value.get("offset", [0.0, 0.0, 0.0]), dtype=float).reshape(3) * scale
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{where}: axis and offset must be 3 numbers ({exc})") from exc
+    norm = float(np.linalg.norm(axis))
+    if not np.isfinite(norm) or norm < 1e-9 or not np.all(np.isfinite(offset)):
+        raise ValueError(f"{where}: axis must be a finite non-zero vector, got {value['axis']}")
+    return {"axis": axis / norm, "offset": offset}
+
+
+def _as_rigid_array(values: Sequence[Any] | np.ndarray | None, scale: float, where: str) -> np.ndarray:
+    if values is None:
+        return np.zeros((0, 4, 4))
+    if isinstance(values, np.ndarray) and values.ndim == 2 and values.shape in ((3, 3), (4, 4)):
+        values = [values]  # one matrix, not a list of rows
+    rigid = [_rigid_from_any(v, scale, f"{where}: symmetries_discrete[{i}]") for i, v in enumerate(values)]
+    return np.stack(rigid) if rigid else np.zeros((0, 4, 4))
+
+
+def _as_continuous(values: Sequence[Mapping[str, Any]] | None, scale: float, where: str) -> list[dict]:
+    if values is None:
+        return []
+    if isinstance(values, Mapping):
+        values = [values]
+    return [_continuous_from_any(v, scale, f"{where}: symmetries_continuous[{i}]") for i, v in enumerate(values)]
+
+
+def _symmetry_set(
+    discrete: np.ndarray,
+    continuous: list[dict[str, np.ndarray]],
+    step_deg: float,
+    length_scale: float,
+    where: str,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Full group ``(S,3,3)``, ``(S,3)`` and the discrete part completed to a group ``(D,4,4)``."""
+    if not (0.0 < step_deg <= 180.0):
+        raise ValueError(f"{where}: continuous_step_deg must be in (0, 180], got {step_deg}")
+    # Printed files carry ~6 digits; 5e-4 (0.03°, 25 µm on a 50 mm part) still merges their products.
+    atol = 5e-4
+    try:
+        Rd, td = _sym.close_group(discrete[:, :3, :3], discrete[:, :3, 3], length_scale=length_scale, atol=atol)
+        R, t = _sym.symmetry_group(
+            Rd[1:], td[1:], [(c["axis"], c["offset"]) for c in continuous],
+            step_deg=step_deg, length_scale=length_scale, atol=atol,
+        )
+    except ValueError as exc:
+        raise ValueError(f"{where}: {exc}") from exc
+    disc_full = np.tile(np.eye(4), (len(Rd) - 1, 1, 1))
+    disc_full[:, :3, :3] = Rd[1:]
+    disc_full[:, :3, 3] = td[1:]
+    return R, t, disc_full
