@@ -19,9 +19,10 @@ import numpy as np
 import trimesh
 from scipy.spatial.transform import Rotation
 
+from ..cache import cache_dir
 from ..geometry.so3 import random_rotation
 
-__all__ = ["BinSpec", "bin_mesh", "convex_decomposition", "drop_parts", "cache_dir"]
+__all__ = ["BinSpec", "bin_mesh", "convex_decomposition", "drop_parts"]
 
 log = logging.getLogger(__name__)
 
@@ -59,14 +60,6 @@ def bin_mesh(spec: BinSpec) -> trimesh.Trimesh:
     return trimesh.util.concatenate(parts)
 
 
-def cache_dir() -> Path:
-    """Where derived per-part files (convex decompositions, template banks) are cached."""
-    root = os.environ.get("ACTIVEPOSE_CACHE") or os.path.join(os.path.expanduser("~"), ".cache", "activepose")
-    p = Path(root)
-    p.mkdir(parents=True, exist_ok=True)
-    return p
-
-
 @contextlib.contextmanager
 def _silence_stdout():
     """V-HACD prints its progress from C straight to file descriptor 1; hide it."""
@@ -92,7 +85,7 @@ def convex_decomposition(mesh: trimesh.Trimesh, resolution: int = 100_000, max_h
     h.update(np.ascontiguousarray(mesh.vertices, dtype=np.float64).tobytes())
     h.update(np.ascontiguousarray(mesh.faces, dtype=np.int64).tobytes())
     h.update(f"{resolution}-{max_hulls_vertices}".encode())
-    out = cache_dir() / "vhacd" / f"{h.hexdigest()[:16]}.obj"
+    out = cache_dir("vhacd") / f"{h.hexdigest()[:16]}.obj"
     if out.exists():
         return out
     out.parent.mkdir(parents=True, exist_ok=True)
