@@ -77,14 +77,19 @@ def _silence_stdout():
             os.close(fd)
 
 
-def convex_decomposition(mesh: trimesh.Trimesh, resolution: int = 100_000, max_hulls_vertices: int = 32) -> Path:
-    """Path to a cached V-HACD decomposition (OBJ, one object per convex piece) of ``mesh`` (metres)."""
+def convex_decomposition(mesh: trimesh.Trimesh, resolution: int = 50_000, max_hulls_vertices: int = 32,
+                         concavity: float = 0.01, depth: int = 8) -> Path:
+    """Path to a cached V-HACD decomposition (OBJ, one object per convex piece) of ``mesh`` (metres).
+
+    The defaults keep pieces few (a T fitting: 10, not 61 with V-HACD's own defaults): contact
+    cost grows with the number of hull pairs, and a 61-hull part never settles in a pile.
+    """
     import pybullet as p
 
     h = hashlib.sha1()
     h.update(np.ascontiguousarray(mesh.vertices, dtype=np.float64).tobytes())
     h.update(np.ascontiguousarray(mesh.faces, dtype=np.int64).tobytes())
-    h.update(f"{resolution}-{max_hulls_vertices}".encode())
+    h.update(f"{resolution}-{max_hulls_vertices}-{concavity}-{depth}".encode())
     out = cache_dir("vhacd") / f"{h.hexdigest()[:16]}.obj"
     if out.exists():
         return out
@@ -97,7 +102,8 @@ def convex_decomposition(mesh: trimesh.Trimesh, resolution: int = 100_000, max_h
         try:
             with _silence_stdout():
                 p.vhacd(str(src), str(dst), str(Path(tmp) / "log.txt"), resolution=resolution,
-                        maxNumVerticesPerCH=max_hulls_vertices, physicsClientId=cid)
+                        maxNumVerticesPerCH=max_hulls_vertices, concavity=concavity, depth=depth,
+                        physicsClientId=cid)
         finally:
             p.disconnect(cid)
         if not dst.exists() or dst.stat().st_size == 0:
@@ -157,28 +163,57 @@ def drop_parts(mesh: trimesh.Trimesh, n: int, spec: BinSpec = BinSpec(), seed: i
         top = 0.0  # height of the pile so far
         # Parts are released in waves just above the pile, as a bin is filled in practice: a tall
         # column released at once falls far, bounces hard and takes long to come to rest.
+        wave: list[np.ndarray] = []  # spawn points of the current wave
         for i in range(n):
             if i and i % per_wave == 0:
                 for _ in range(90):
                     p.stepSimulation(physicsClientId=cid)
                 top = max(p.getBasePositionAndOrientation(b, physicsClientId=cid)[0][2] for b in bodies)
-            pos = [
-                rng.uniform(-spec.size_x / 2 + margin, spec.size_x / 2 - margin) if spec.size_x > 2 * margin else 0,
-                rng.uniform(-spec.size_y / 2 + margin, spec.size_y / 2 - margin) if spec.size_y > 2 * margin else 0,
-                max(top, 0.0) + 1.2 * r + rng.uniform(0, 0.5 * r),
-            ]
+                wave = []
+            # Spawn spheres must not overlap: two parts created inside each other fight the
+            # penetration solver for ever and never settle.
+            z = max(top, 0.0) + 1.2 * r + rng.uniform(0, 0.5 * r)
+            for _ in range(100):
+                pos = np.array([
+                    rng.uniform(-spec.size_x / 2 + margin, spec.size_x / 2 - margin) if spec.size_x > 2 * margin else 0,
+                    rng.uniform(-spec.size_y / 2 + margin, spec.size_y / 2 - margin) if spec.size_y > 2 * margin else 0,
+                    z,
+                ])
+                if all(np.linalg.norm(pos - w) > 2.05 * r for w in wave):
+                    break
+            else:
+                z += 2.2 * r
+                pos[2] = z
+            wave.append(pos)
             q = Rotation.from_matrix(random_rotation(rng)).as_quat()
-            b = p.createMultiBody(mass, col, basePosition=pos, baseOrientation=q.tolist(),
+            b = p.createMultiBody(mass, col, basePosition=pos.tolist(), baseOrientation=q.tolist(),
                                   physicsClientId=cid)
-            p.changeDynamics(b, -1, lateralFriction=0.5, restitution=0.05, linearDamping=0.05,
-                             angularDamping=0.05, physicsClientId=cid)
+            # Bullet's sleeping freezes parts whose motion stays below its thresholds for a while:
+            # without it, solver jitter on many-hull parts keeps a resting pile creeping for ever.
+            p.changeDynamics(b, -1, lateralFriction=0.6, restitution=0.05, linearDamping=0.05,
+                             angularDamping=0.05, activationState=p.ACTIVATION_STATE_ENABLE_SLEEPING,
+                             physicsClientId=cid)
             bodies.append(b)
+        def _poses():
+            st = [p.getBasePositionAndOrientation(b, physicsClientId=cid) for b in bodies]
+            return np.array([s[0] for s in st]), np.array([s[1] for s in st])
+
+        # Settled means the poses stop changing: contact solvers leave velocity noise on parts
+        # that rest (a gear on its teeth, a T fitting's 49 hulls), so velocities never all vanish.
+        last_t, last_q = _poses()
         for step in range(max_steps):
+            if step == 240:
+                # The drop is over; heavy damping ends the slow creeping that is left without
+                # changing where the parts lie.
+                for b in bodies:
+                    p.changeDynamics(b, -1, linearDamping=0.9, angularDamping=0.9, physicsClientId=cid)
             p.stepSimulation(physicsClientId=cid)
             if step % 60 == 59:
-                v = np.array([np.r_[p.getBaseVelocity(b, physicsClientId=cid)] for b in bodies]).reshape(-1, 2, 3)
-                if (np.linalg.norm(v[:, 0], axis=1).max() < 0.01
-                        and np.linalg.norm(v[:, 1], axis=1).max() < 0.1):
+                t_now, q_now = _poses()
+                moved = np.linalg.norm(t_now - last_t, axis=1).max()
+                turned = 2 * np.arccos(np.clip(np.abs(np.einsum("ij,ij->i", q_now, last_q)), 0, 1)).max()
+                last_t, last_q = t_now, q_now
+                if moved < 3e-4 and turned < np.radians(0.5):
                     log.debug("settled after %d steps", step + 1)
                     break
         else:
