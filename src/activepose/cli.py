@@ -128,6 +128,54 @@ def _cmd_synth(args) -> int:
     return 0
 
 
+def _cmd_templates(args) -> int:
+    from rich.console import Console
+
+    from .match import TemplateBank, TemplateConfig
+
+    model = _load_model(args)
+    cfg = TemplateConfig(n_views=args.views, n_inplane=args.inplane, n_features=args.features,
+                         prune_symmetric=not args.no_prune, renderer=args.renderer)
+    bank = TemplateBank.build(model, args.z_r, args.roi_size, cfg, progress=not args.quiet)
+    out = bank.save(args.out)
+    Console(stderr=True).print(
+        f"[green]wrote[/green] {out}: {len(bank)} templates ({bank.meta['n_views_kept']} views × {args.inplane} "
+        f"rolls, symmetric views {'kept' if args.no_prune else 'pruned'}), z_r = {bank.z_r:.3f} m, "
+        f"RoI {bank.roi_size} px, focal {bank.focal:.1f} px, {bank.meta['build_s']:.1f} s"
+    )
+    return 0
+
+
+def _cmd_train(args) -> int:
+    # torch is imported here, not at the top: `activepose --help` must not need it.
+    from .detect.centernet import CenterNetConfig
+    from .detect.train import train_detector
+    from .net.checkpoint import export_weights
+    from .net.mecnet import MECNetConfig
+    from .net.resnet import ResNetConfig
+    from .net.train import TrainConfig, train_mecnet
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    common = dict(device=args.device, threads=args.threads, seed=args.seed, progress=not args.quiet,
+                  max_steps=args.max_steps)
+    det_ck, mec_ck = out / "detector.pt", out / "mecnet.pt"
+    if args.net in ("detector", "both"):
+        cfg = TrainConfig(minutes=args.detector_minutes, batch=args.detector_batch, **common)
+        p = train_detector(args.data, det_ck, cfg, CenterNetConfig(), part=args.part, resume=args.resume)
+        log.info("detector: %d steps in %.1f min -> %s", p["steps"], p["elapsed_s"] / 60, det_ck)
+    if args.net in ("mecnet", "both"):
+        cfg = TrainConfig(minutes=args.mecnet_minutes, batch=args.mecnet_batch, **common)
+        net_cfg = MECNetConfig(encoder=ResNetConfig(width=args.width))
+        p = train_mecnet(args.data, mec_ck, cfg, net_cfg, part=args.part, resume=args.resume,
+                         cache=out / "crop_cache")
+        log.info("MEC-Net: %d steps in %.1f min -> %s", p["steps"], p["elapsed_s"] / 60, mec_ck)
+    if args.export:
+        export_weights(det_ck, mec_ck, args.export)
+        log.info("wrote weights %s (%.1f MB)", args.export, Path(args.export).stat().st_size / 1e6)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     from .synth.randomize import MATERIALS
 
@@ -175,6 +223,42 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
     s.set_defaults(func=_cmd_synth)
+
+    t = sub.add_parser("templates", help="build a part's LINE-2D template bank at the canonical distance")
+    tsrc = t.add_mutually_exclusive_group()
+    tsrc.add_argument("--part", help="built-in part name (default: zigzag)")
+    tsrc.add_argument("--model", help="PLY/STL/OBJ of your own part (mm, BOP models_info.json beside it)")
+    t.add_argument("--models-info", help="BOP models_info.json for --model (default: the one beside it)")
+    t.add_argument("--symmetry", help="symmetries for --model as a models_info entry in JSON (see synth)")
+    t.add_argument("--out", required=True, help="bank file to write (.npz, compressed)")
+    t.add_argument("--z-r", type=float, default=0.6, help="canonical distance z_r in metres (default 0.6)")
+    t.add_argument("--roi-size", type=int, default=128, help="canonical RoI side l_r in pixels (default 128)")
+    t.add_argument("--views", type=int, default=642, help="view directions on the sphere (default 642)")
+    t.add_argument("--inplane", type=int, default=36, help="in-plane rotations per view (default 36)")
+    t.add_argument("--features", type=int, default=64, help="features per template (default 64)")
+    t.add_argument("--no-prune", action="store_true", help="keep views that are symmetric copies of others")
+    t.add_argument("--renderer", choices=["auto", "gl", "tiny"], default="auto")
+    t.add_argument("--quiet", action="store_true", help="no progress bar")
+    t.set_defaults(func=_cmd_templates)
+
+    tr = sub.add_parser("train", help="train the detector and MEC-Net on a synthetic dataset (CPU-first)")
+    tr.add_argument("--data", required=True, help="BOP dataset from `activepose synth` (10%% of scenes held out)")
+    tr.add_argument("--out", required=True, help="folder for checkpoints (detector.pt, mecnet.pt) and caches")
+    tr.add_argument("--part", help="part name (default: the one recorded in the dataset)")
+    tr.add_argument("--net", choices=["both", "detector", "mecnet"], default="both", help="what to train")
+    tr.add_argument("--detector-minutes", type=float, default=20.0, help="detector wall-time budget (default 20)")
+    tr.add_argument("--mecnet-minutes", type=float, default=35.0, help="MEC-Net wall-time budget (default 35)")
+    tr.add_argument("--detector-batch", type=int, default=16)
+    tr.add_argument("--mecnet-batch", type=int, default=32)
+    tr.add_argument("--width", type=int, default=32, help="MEC-Net ResNet-18 width: 32 half (default), 64 full")
+    tr.add_argument("--max-steps", type=int, default=None, help="stop after N steps (quick checks)")
+    tr.add_argument("--device", choices=["cpu", "cuda"], default="cpu")
+    tr.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
+    tr.add_argument("--seed", type=int, default=0)
+    tr.add_argument("--resume", action="store_true", help="continue from the checkpoints in --out")
+    tr.add_argument("--export", metavar="PT", help="write a weights file (both networks) for FramePredictor.load")
+    tr.add_argument("--quiet", action="store_true", help="no progress bar")
+    tr.set_defaults(func=_cmd_train)
     return p
 
 

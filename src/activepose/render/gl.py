@@ -182,6 +182,10 @@ class GLRenderer:
         """Upload ``mesh`` (trimesh, metres) under ``key``; sharp edges stay sharp in the shading."""
         if key in self._meshes:
             return
+        with self.ctx:  # each renderer makes its own context current (several may live in one process)
+            self._add_mesh(key, mesh, smooth_angle_deg)
+
+    def _add_mesh(self, key: str, mesh, smooth_angle_deg: float) -> None:
         import trimesh
 
         shaded = trimesh.graph.smooth_shade(mesh, angle=np.radians(smooth_angle_deg))
@@ -234,6 +238,12 @@ class GLRenderer:
     def render(self, K: np.ndarray, items: Sequence[RenderItem], light: Light | None = None,
                background: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> RenderOutput:
         """Render ``items`` seen through ``K`` (3, 3); returns RGB, depth, instance ids and normals."""
+        # Without making our context current, a renderer created earlier in the same process would
+        # draw into (and read back from) the most recently created one.
+        with self.ctx:
+            return self._render(K, items, light, background)
+
+    def _render(self, K, items, light, background) -> RenderOutput:
         light = light or Light()
         self._check_items(items)
         self._setup(K)
@@ -265,6 +275,10 @@ class GLRenderer:
 
     def render_masks(self, K: np.ndarray, items: Sequence[RenderItem]) -> np.ndarray:
         """Unoccluded silhouette of each item rendered alone: (N, H, W) bool (BOP ``mask/``)."""
+        with self.ctx:
+            return self._render_masks(K, items)
+
+    def _render_masks(self, K: np.ndarray, items: Sequence[RenderItem]) -> np.ndarray:
         self._check_items(items)
         self._setup(K)
         self._mask_fbo.use()

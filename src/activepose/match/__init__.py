@@ -1,0 +1,21 @@
+"""Orientation from edge maps: LINE-2D templates at a canonical distance, canonical re-crop with the
+viewing-ray correction, and the multi-scale ("simultaneous") variant (paper §3.3.1, DESIGN §4-5)."""
+
+from .line2d import Line2DParams
+from .multiscale import MultiScaleBank
+from .roi import canonical_side, crop_edge_roi, estimate_orientation, ray_rotation
+from .templates import Match, MatchParams, StaleTemplateBank, TemplateBank, TemplateConfig
+
+__all__ = [
+    "Line2DParams",
+    "Match",
+    "MatchParams",
+    "MultiScaleBank",
+    "StaleTemplateBank",
+    "TemplateBank",
+    "TemplateConfig",
+    "canonical_side",
+    "crop_edge_roi",
+    "estimate_orientation",
+    "ray_rotation",
+]

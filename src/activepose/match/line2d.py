@@ -1,0 +1,562 @@
+"""LINE-2D on edge maps: quantised orientations, spreading, response maps and template scoring.
+
+Hinterstoisser et al.'s LINE-2D scores a template by summing, over its sparse features, how well
+the query's gradient orientation near each feature agrees with the feature's own orientation.
+Here both the templates and the query are *edge maps* (rendered ones for templates, MEC-Net's or
+ground truth for queries), so the orientation of a pixel is the orientation of the edge line
+through it, taken from the structure tensor of the blurred edge map: unlike the plain gradient it
+is well defined on the ridge of a 1-px line, where the templates' features sit.
+
+Pipeline for a query RoI ``(H, W)``:
+
+1. :func:`edge_orientations` — orientation bin ``0..7`` of every edge pixel (``-1`` elsewhere);
+   bins split ``[0, π)`` (a line has no polarity), bin ``b`` is centred on ``b · 22.5°``.
+2. :func:`spread_orientations` — OR of the one-hot orientation bits over a ``T × T`` block, which
+   makes the score tolerant to ±T/2 px of misalignment.
+3. :func:`response_maps` — ``(8, H, W)`` uint8: 4 where the spread bits hold the feature's bin,
+   1 where they hold a neighbouring bin, 0 otherwise (LINE-MOD's lookup table).
+4. :func:`score_templates` — for templates ``idx`` at per-template base shifts and a window of
+   relative shifts, ``Σ_f response[label_f, y_f + dy, x_f + dx] / (4 F)``, in ``[0, 1]``.
+
+:func:`score_templates` is a numba kernel (the fast path, single threaded);
+:func:`score_templates_reference` is the same sum in plain numpy, one template at a time, kept
+to test the kernel against. Scores are exactly equal (integer sums, same normalisation).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = [
+    "N_BINS",
+    "Line2DParams",
+    "edge_orientations",
+    "edge_orientations_reference",
+    "spread_responses",
+    "select_features",
+    "spread_orientations",
+    "response_maps",
+    "window_offsets",
+    "score_templates",
+    "score_templates_reference",
+    "flat_feature_index",
+    "screen_templates",
+]
+
+log = logging.getLogger(__name__)
+
+N_BINS = 8
+"""Orientation bins over [0, π); bin b is centred on b·π/8."""
+
+_BIN_WIDTH = np.pi / N_BINS
+_RESPONSE_EXACT = 4  # LINE-MOD's lookup: same bin scores 4, a neighbouring bin 1
+_RESPONSE_NEIGHBOUR = 1
+
+
+@dataclass(frozen=True)
+class Line2DParams:
+    """How edge maps become LINE-2D orientations and features (shared by templates and queries)."""
+
+    edge_threshold: float = 0.3
+    """Edge-map value above which a pixel counts as an edge pixel (maps are in [0, 1])."""
+    grad_sigma: float = 1.0
+    """Gaussian sigma (px) of the derivative filters applied to the edge map."""
+    tensor_sigma: float = 1.0
+    """Gaussian sigma (px) over which the structure tensor is averaged."""
+    min_coherence: float = 0.3
+    """Edge pixels whose structure tensor is less coherent than this (corners, junctions, blobs)
+    get no orientation: it would be noise."""
+    feature_coherence: float = 0.6
+    """Template features are drawn only from edge pixels at least this coherent (straight edges)."""
+
+
+def _check_edge(edge: np.ndarray, name: str = "edge") -> np.ndarray:
+    edge = np.asarray(edge)
+    if edge.ndim != 2 or min(edge.shape) < 3:
+        raise ValueError(f"{name} must be a 2-D edge map (H, W) with H, W >= 3, got shape {edge.shape}")
+    if edge.dtype == bool:
+        return edge.astype(np.float32)
+    edge = edge.astype(np.float32, copy=False)
+    if not np.all(np.isfinite(edge)):
+        raise ValueError(f"{name} contains NaN or infinite values")
+    return edge
+
+
+def _binomial(sigma: float) -> np.ndarray:
+    """Smallest odd binomial kernel whose variance (n - 1) / 4 reaches ``sigma²`` (3 taps minimum)."""
+    n = max(3, int(np.ceil(4.0 * sigma * sigma)) + 1)
+    n += 1 - n % 2
+    k = np.array([1.0])
+    for _ in range(n - 1):
+        k = np.convolve(k, [1.0, 1.0])
+    return (k / k.sum()).astype(np.float32)
+
+
+def _correlate_sep(a: np.ndarray, kx: np.ndarray, ky: np.ndarray) -> np.ndarray:
+    """Separable correlation with zero padding, as a few shifted-slice sums (short kernels on small
+    RoIs: several times faster than scipy.ndimage's general filters)."""
+    H, W = a.shape
+    rx, ry = len(kx) // 2, len(ky) // 2
+    p = np.zeros((H, W + 2 * rx), np.float32)
+    p[:, rx:rx + W] = a
+    t = np.zeros((H, W), np.float32)
+    for i, w in enumerate(kx):
+        if w:
+            t += w * p[:, i:i + W]
+    p = np.zeros((H + 2 * ry, W), np.float32)
+    p[ry:ry + H] = t
+    out = np.zeros((H, W), np.float32)
+    for i, w in enumerate(ky):
+        if w:
+            out += w * p[i:i + H]
+    return out
+
+
+def edge_orientations(edge: np.ndarray, params: Line2DParams = Line2DParams()
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Quantised line orientation of every edge pixel (compiled; same as :func:`edge_orientations_reference`).
+
+    Args:
+        edge: ``(H, W)`` edge map, bool or float in ``[0, 1]``.
+
+    Returns:
+        ``labels (H, W) int8`` bin ``0..7`` or ``-1``; ``angle (H, W) float32`` in ``[0, π)``;
+        ``coherence (H, W) float32`` — see :func:`edge_orientations_reference`.
+    """
+    e = _check_edge(edge)
+    k = _preprocess_kernels()
+    if k is None:  # pragma: no cover
+        return edge_orientations_reference(e, params)
+    g = _binomial(params.grad_sigma)
+    t = _binomial(params.tensor_sigma)
+    dk = np.ascontiguousarray(np.convolve(g, [0.5, 0.0, -0.5])[1:-1][::-1], dtype=np.float32)
+    labels = np.empty(e.shape, np.int8)
+    angle = np.empty(e.shape, np.float32)
+    coherence = np.empty(e.shape, np.float32)
+    k[0](np.ascontiguousarray(e), g, dk, t, np.float32(params.edge_threshold), np.float32(params.min_coherence),
+         labels, angle, coherence)
+    return labels, angle, coherence
+
+
+def edge_orientations_reference(edge: np.ndarray, params: Line2DParams = Line2DParams()
+                                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Quantised line orientation of every edge pixel (plain numpy).
+
+    Args:
+        edge: ``(H, W)`` edge map, bool or float in ``[0, 1]``.
+
+    Returns:
+        ``labels (H, W) int8`` bin ``0..7`` or ``-1`` (not an edge pixel, or incoherent);
+        ``angle (H, W) float32`` orientation of the edge normal in ``[0, π)`` (image x right,
+        y down, angle from +x towards +y); ``coherence (H, W) float32`` in ``[0, 1]``; both 0 off
+        the edge pixels (``edge <= edge_threshold``).
+    """
+    e = _check_edge(edge)
+    g = _binomial(params.grad_sigma)
+    t = _binomial(params.tensor_sigma)
+    dk = np.convolve(g, [0.5, 0.0, -0.5])[1:-1].astype(np.float32)  # derivative of the smoothing kernel
+    # Correlation with reversed derivative taps gives +∂/∂x (towards larger x).
+    gx = _correlate_sep(e, dk[::-1], g)
+    gy = _correlate_sep(e, g, dk[::-1])
+    jxx = _correlate_sep(gx * gx, t, t)
+    jxy = _correlate_sep(gx * gy, t, t)
+    jyy = _correlate_sep(gy * gy, t, t)
+    # The dominant eigenvector of the tensor is the edge normal (mod π); half-angle in (-π/2, π/2].
+    diff = jxx - jyy
+    half = np.float32(0.5) * np.arctan2(2.0 * jxy, diff)
+    tr = jxx + jyy
+    coherence = np.sqrt(diff * diff + 4.0 * jxy * jxy) / np.maximum(tr, np.float32(1e-12))
+    ok = (e > params.edge_threshold) & (coherence >= params.min_coherence) & (tr > 1e-8)
+    # +8.5 keeps the value positive so truncation is rounding; & 7 wraps bin 8 (= π) onto bin 0.
+    labels = (half * np.float32(N_BINS / np.pi) + np.float32(N_BINS + 0.5)).astype(np.int8) & (N_BINS - 1)
+    labels[~ok] = -1
+    angle = half + np.float32(np.pi) * (half < 0)
+    on = e > params.edge_threshold  # like the compiled version: angle and coherence only on edge pixels
+    angle = np.where(on, angle, np.float32(0.0))
+    coherence = np.where(on, coherence, np.float32(0.0)).astype(np.float32)
+    return labels, angle, coherence
+
+
+def select_features(labels: np.ndarray, coherence: np.ndarray, n: int,
+                    params: Line2DParams = Line2DParams()) -> np.ndarray:
+    """Up to ``n`` well-spread feature pixels ``(F, 2)`` int (x, y), F ≤ n, in farthest-point order.
+
+    Candidates are pixels with a label and coherence ≥ ``params.feature_coherence`` (all labelled
+    pixels if too few are that coherent). Farthest-point sampling from the most coherent one makes
+    every prefix of the result well spread too, so a coarse search can use the first features only.
+    """
+    ys, xs = np.nonzero(labels >= 0)
+    if len(xs) == 0:
+        return np.zeros((0, 2), dtype=np.int64)
+    c = coherence[ys, xs]
+    strong = c >= params.feature_coherence
+    if strong.sum() >= n:
+        ys, xs, c = ys[strong], xs[strong], c[strong]
+    pts = np.stack([xs, ys], axis=1).astype(np.float64)
+    n = min(int(n), len(pts))
+    chosen = np.empty(n, dtype=np.int64)
+    chosen[0] = int(np.argmax(c))
+    d2 = np.sum((pts - pts[chosen[0]]) ** 2, axis=1)
+    for i in range(1, n):
+        # Ties broken towards coherent pixels: a tiny bonus that never outweighs one pixel of distance.
+        k = int(np.argmax(d2 + 1e-3 * c))
+        chosen[i] = k
+        d2 = np.minimum(d2, np.sum((pts - pts[k]) ** 2, axis=1))
+    return np.stack([xs[chosen], ys[chosen]], axis=1).astype(np.int64)
+
+
+def spread_orientations(labels: np.ndarray, T: int) -> np.ndarray:
+    """OR of one-hot orientation bits over the ``T × T`` block centred on each pixel: ``(H, W) uint8``.
+
+    For even ``T`` the block reaches one pixel further up/left than down/right.
+    """
+    labels = np.asarray(labels)
+    if labels.ndim != 2:
+        raise ValueError(f"labels must be (H, W), got {labels.shape}")
+    T = int(T)
+    if T < 1:
+        raise ValueError(f"spread T must be >= 1, got {T}")
+    bits = np.where(labels >= 0, np.left_shift(1, np.maximum(labels, 0)), 0).astype(np.uint8)
+    lo = T // 2  # block offsets -lo .. T - 1 - lo
+    H, W = bits.shape
+    # Separable OR: rows, then columns; padding with zeros means "no orientation" beyond the RoI.
+    p = np.zeros((H, W + T - 1), np.uint8)
+    p[:, lo:lo + W] = bits
+    row = np.zeros_like(bits)
+    for k in range(T):
+        row |= p[:, k:k + W]
+    p = np.zeros((H + T - 1, W), np.uint8)
+    p[lo:lo + H] = row
+    out = np.zeros_like(bits)
+    for k in range(T):
+        out |= p[k:k + H]
+    return out
+
+
+def spread_responses(labels: np.ndarray, T: int) -> np.ndarray:
+    """``response_maps(spread_orientations(labels, T))`` in one compiled pass: ``(8, H, W) uint8``."""
+    labels = np.asarray(labels)
+    if labels.ndim != 2:
+        raise ValueError(f"labels must be (H, W), got {labels.shape}")
+    k = _preprocess_kernels()
+    if k is None or int(T) < 1:  # pragma: no cover
+        return response_maps(spread_orientations(labels, T))
+    out = np.empty((N_BINS,) + labels.shape, np.uint8)
+    k[1](np.ascontiguousarray(labels, dtype=np.int8), int(T), _LUT, out)
+    return out
+
+
+def _response_lut() -> np.ndarray:
+    lut = np.zeros((N_BINS, 256), dtype=np.uint8)
+    b = np.arange(256)
+    for o in range(N_BINS):
+        near = ((b >> ((o + 1) % N_BINS)) & 1) | ((b >> ((o - 1) % N_BINS)) & 1)
+        lut[o] = np.where((b >> o) & 1, _RESPONSE_EXACT, np.where(near, _RESPONSE_NEIGHBOUR, 0))
+    return lut
+
+
+_LUT = _response_lut()
+
+
+def response_maps(spread_bits: np.ndarray) -> np.ndarray:
+    """``(8, H, W) uint8`` similarity of each orientation bin to the spread query bits (0, 1 or 4)."""
+    spread_bits = np.asarray(spread_bits, dtype=np.uint8)
+    if spread_bits.ndim != 2:
+        raise ValueError(f"spread_bits must be (H, W), got {spread_bits.shape}")
+    return _LUT[:, spread_bits]
+
+
+def window_offsets(radius: int, step: int) -> np.ndarray:
+    """Shifts ``(D, 2)`` int (dx, dy) on a square grid ``-radius..radius`` with ``step``; (0, 0) included."""
+    radius, step = int(radius), max(int(step), 1)
+    r = np.arange(0, radius + 1, step)
+    r = np.unique(np.concatenate([-r, r]))
+    dy, dx = np.meshgrid(r, r, indexing="ij")
+    return np.stack([dx.ravel(), dy.ravel()], axis=1).astype(np.int64)
+
+
+def _check_score_args(responses, xy, labels, n_valid, idx, base, window):
+    responses = np.ascontiguousarray(responses, dtype=np.uint8)
+    if responses.ndim != 3 or responses.shape[0] != N_BINS:
+        raise ValueError(f"responses must be ({N_BINS}, H, W) uint8, got {responses.shape}")
+    xy = np.asarray(xy)
+    labels = np.asarray(labels)
+    n_valid = np.asarray(n_valid)
+    if xy.ndim != 3 or xy.shape[2] != 2 or labels.shape != xy.shape[:2] or n_valid.shape != xy.shape[:1]:
+        raise ValueError(f"need xy (N, F, 2), labels (N, F), n_valid (N,); got {xy.shape}, {labels.shape}, "
+                         f"{n_valid.shape}")
+    idx = np.asarray(idx, dtype=np.int64).reshape(-1)
+    base = np.asarray(base, dtype=np.int64)
+    if base.shape == (2,):
+        base = np.broadcast_to(base, (len(idx), 2))
+    window = np.asarray(window, dtype=np.int64)
+    if base.shape != (len(idx), 2) or window.ndim != 2 or window.shape[1] != 2:
+        raise ValueError(f"need base (M, 2) or (2,) and window (D, 2); got {base.shape}, {window.shape}")
+    if len(idx) and (idx.min() < 0 or idx.max() >= len(xy)):
+        raise ValueError(f"template indices out of range [0, {len(xy)})")
+    return responses, xy, labels, n_valid, idx, base, window
+
+
+def score_templates_reference(responses: np.ndarray, xy: np.ndarray, labels: np.ndarray, n_valid: np.ndarray,
+                              idx: np.ndarray, base: np.ndarray, window: np.ndarray,
+                              max_features: int | None = None) -> np.ndarray:
+    """Plain-numpy LINE-2D scores, one template and one shift at a time (the reference).
+
+    Args:
+        responses: ``(8, H, W)`` uint8 from :func:`response_maps`.
+        xy: ``(N, F, 2)`` int feature pixels (x, y) of every template in RoI coordinates.
+        labels: ``(N, F)`` orientation bins; ``n_valid (N,)``: features ``:n_valid[n]`` are real.
+        idx: ``(M,)`` templates to score; ``base``: ``(M, 2)`` or ``(2,)`` shift (dx, dy) per template.
+        window: ``(D, 2)`` shifts added to ``base``.
+        max_features: use only the first this many features of each template.
+
+    Returns:
+        ``(M, D)`` float32 scores in ``[0, 1]``; features that fall outside the map count 0.
+        A template with no features scores 0.
+    """
+    responses, xy, labels, n_valid, idx, base, window = _check_score_args(
+        responses, xy, labels, n_valid, idx, base, window)
+    _, H, W = responses.shape
+    out = np.zeros((len(idx), len(window)), dtype=np.float32)
+    for m, n in enumerate(idx):
+        F = int(n_valid[n]) if max_features is None else min(int(n_valid[n]), int(max_features))
+        if F == 0:
+            continue
+        lab = labels[n, :F].astype(np.int64)
+        for d, (dx, dy) in enumerate(window):
+            x = xy[n, :F, 0].astype(np.int64) + base[m, 0] + dx
+            y = xy[n, :F, 1].astype(np.int64) + base[m, 1] + dy
+            inside = (x >= 0) & (x < W) & (y >= 0) & (y < H)
+            total = int(responses[lab[inside], y[inside], x[inside]].astype(np.int64).sum())
+            out[m, d] = total / (_RESPONSE_EXACT * F)
+    return out
+
+
+_PRE = None
+_PRE_TRIED = False
+
+
+def _preprocess_kernels():
+    """Compiled orientation and spread+response kernels (None without numba)."""
+    global _PRE, _PRE_TRIED
+    if _PRE_TRIED:
+        return _PRE
+    _PRE_TRIED = True
+    try:
+        import numba
+    except ImportError:  # pragma: no cover
+        return None
+
+    @numba.njit(cache=True, nogil=True)
+    def corr_sep(a, kx, ky):  # pragma: no cover - compiled; zero padding as _correlate_sep
+        H, W = a.shape
+        rx, ry = kx.shape[0] // 2, ky.shape[0] // 2
+        p = np.zeros((H + 2 * ry, W + 2 * rx), np.float32)
+        p[ry:ry + H, rx:rx + W] = a
+        tmp = np.zeros((H + 2 * ry, W), np.float32)
+        for y in range(ry, ry + H):
+            for i in range(kx.shape[0]):
+                w = kx[i]
+                for x in range(W):
+                    tmp[y, x] += w * p[y, x + i]
+        out = np.zeros((H, W), np.float32)
+        for y in range(H):
+            for i in range(ky.shape[0]):
+                w = ky[i]
+                for x in range(W):
+                    out[y, x] += w * tmp[y + i, x]
+        return out
+
+    @numba.njit(cache=True, nogil=True)
+    def orient(e, g, dk, t, thr, min_coh, labels, angle, coherence):  # pragma: no cover - compiled
+        gx = corr_sep(e, dk, g)
+        gy = corr_sep(e, g, dk)
+        jxx = corr_sep(gx * gx, t, t)
+        jxy = corr_sep(gx * gy, t, t)
+        jyy = corr_sep(gy * gy, t, t)
+        H, W = e.shape
+        scale = np.float32(N_BINS / np.pi)
+        for y in range(H):
+            for x in range(W):
+                labels[y, x] = -1
+                angle[y, x] = 0.0
+                coherence[y, x] = 0.0
+                if not e[y, x] > thr:  # the arctangent only where it is used
+                    continue
+                d = jxx[y, x] - jyy[y, x]
+                o = jxy[y, x]
+                tr = jxx[y, x] + jyy[y, x]
+                half = np.float32(0.5) * np.float32(np.arctan2(np.float32(2.0) * o, d))
+                coh = np.float32(np.sqrt(d * d + np.float32(4.0) * o * o)) / max(tr, np.float32(1e-12))
+                coherence[y, x] = coh
+                angle[y, x] = half + np.float32(np.pi) if half < 0 else half
+                if coh >= min_coh and tr > 1e-8:
+                    labels[y, x] = np.int8(np.int64(half * scale + np.float32(N_BINS + 0.5)) & (N_BINS - 1))
+
+    @numba.njit(cache=True, nogil=True)
+    def spread_resp(labels, T, lut, out):  # pragma: no cover - compiled
+        H, W = labels.shape
+        lo = T // 2
+        row = np.zeros((H, W), np.uint8)
+        for y in range(H):
+            for x in range(W):
+                lab = labels[y, x]
+                if lab >= 0:
+                    b = np.uint8(1 << lab)
+                    for k in range(T):
+                        xx = x - (T - 1 - lo) + k  # pixels this one reaches: x - (T-1-lo) .. x + lo
+                        if 0 <= xx < W:
+                            row[y, xx] |= b
+        for y in range(H):
+            for x in range(W):
+                b = np.uint8(0)
+                for k in range(T):
+                    yy = y - lo + k
+                    if 0 <= yy < H:
+                        b |= row[yy, x]
+                for o in range(N_BINS):
+                    out[o, y, x] = lut[o, b]
+
+    _PRE = (orient, spread_resp)
+    return _PRE
+
+
+def _make_kernel():
+    try:
+        import numba
+    except ImportError:  # pragma: no cover - numba is a declared dependency
+        log.warning("numba is not installed: LINE-2D scoring falls back to the slow numpy reference")
+        return None
+
+    @numba.njit(cache=True, nogil=True, boundscheck=False)
+    def kernel(resp, xy, labels, n_valid, idx, base, window, max_f, out):  # pragma: no cover - compiled
+        n_bins, H, W = resp.shape
+        flat = resp.reshape(n_bins * H * W)
+        D = window.shape[0]
+        woff = np.empty(D, np.int64)
+        wx_lo, wx_hi, wy_lo, wy_hi = window[0, 0], window[0, 0], window[0, 1], window[0, 1]
+        for d in range(D):
+            woff[d] = window[d, 1] * W + window[d, 0]
+            wx_lo, wx_hi = min(wx_lo, window[d, 0]), max(wx_hi, window[d, 0])
+            wy_lo, wy_hi = min(wy_lo, window[d, 1]), max(wy_hi, window[d, 1])
+        acc = np.empty(D, np.int64)
+        for m in range(idx.shape[0]):
+            n = idx[m]
+            F = min(n_valid[n], max_f)
+            for d in range(D):
+                acc[d] = 0
+            for f in range(F):
+                x = np.int64(xy[n, f, 0]) + base[m, 0]
+                y = np.int64(xy[n, f, 1]) + base[m, 1]
+                plane = np.int64(labels[n, f]) * (H * W)
+                if x + wx_lo >= 0 and x + wx_hi < W and y + wy_lo >= 0 and y + wy_hi < H:
+                    r = plane + y * W + x
+                    for d in range(D):
+                        acc[d] += flat[r + woff[d]]
+                else:  # the window reaches past the map: outside counts 0, as in the reference
+                    for d in range(D):
+                        xd, yd = x + window[d, 0], y + window[d, 1]
+                        if 0 <= xd < W and 0 <= yd < H:
+                            acc[d] += flat[plane + yd * W + xd]
+            s = 1.0 / (4.0 * F) if F > 0 else 0.0
+            for d in range(D):
+                out[m, d] = acc[d] * s
+
+    @numba.njit(cache=True, nogil=True, boundscheck=False)
+    def screen(flat_resp, flat_idx, n_valid, max_f, out):  # pragma: no cover - compiled
+        for n in range(flat_idx.shape[0]):
+            F = min(n_valid[n], max_f)
+            acc = 0
+            for f in range(F):
+                acc += flat_resp[flat_idx[n, f]]
+            out[n] = acc / (4.0 * F) if F > 0 else 0.0
+
+    return kernel, screen
+
+
+_KERNEL = None
+_SCREEN = None
+_KERNEL_TRIED = False
+
+
+def _kernels():
+    global _KERNEL, _SCREEN, _KERNEL_TRIED
+    if not _KERNEL_TRIED:
+        k = _make_kernel()
+        _KERNEL, _SCREEN = k if k is not None else (None, None)
+        _KERNEL_TRIED = True
+    return _KERNEL, _SCREEN
+
+
+def flat_feature_index(xy: np.ndarray, labels: np.ndarray, height: int, width: int) -> np.ndarray:
+    """``(N, F) int32`` index of each feature into ``responses.reshape(-1)`` of ``(8, height, width)`` maps.
+
+    ``xy`` must lie inside the maps. Precomputed once per bank so that screening is a pure gather.
+    """
+    xy = np.asarray(xy)
+    if xy.size and (xy.min() < 0 or xy[..., 0].max() >= width or xy[..., 1].max() >= height):
+        raise ValueError(f"feature pixels fall outside the {width}×{height} maps")
+    if N_BINS * height * width >= 2**31:
+        raise ValueError("response maps too large for int32 indices")
+    return (np.asarray(labels, np.int32) * (height * width) + xy[..., 1].astype(np.int32) * width
+            + xy[..., 0].astype(np.int32))
+
+
+def screen_templates(responses: np.ndarray, flat_idx: np.ndarray, n_valid: np.ndarray,
+                     max_features: int | None = None, backend: str = "numba", validate: bool = True) -> np.ndarray:
+    """Scores ``(N,)`` of every template at zero shift from :func:`flat_feature_index` indices.
+
+    Equal to :func:`score_templates` with ``window = [[0, 0]]``; a pure gather, the screening pass
+    over a whole bank. ``backend="reference"`` is the plain-numpy version. ``validate=False`` skips
+    the range check of ``flat_idx`` (a scan of the whole bank, a third of the time) for indices
+    already checked by their owner.
+    """
+    responses = np.ascontiguousarray(responses, dtype=np.uint8)
+    if responses.ndim != 3 or responses.shape[0] != N_BINS:
+        raise ValueError(f"responses must be ({N_BINS}, H, W) uint8, got {responses.shape}")
+    flat_idx = np.asarray(flat_idx)
+    n_valid = np.asarray(n_valid)
+    if flat_idx.ndim != 2 or n_valid.shape != flat_idx.shape[:1]:
+        raise ValueError(f"need flat_idx (N, F) and n_valid (N,), got {flat_idx.shape}, {n_valid.shape}")
+    if validate and flat_idx.size and (flat_idx.min() < 0 or flat_idx.max() >= responses.size):
+        raise ValueError("flat_idx does not index these response maps (built for another RoI size?)")
+    max_f = flat_idx.shape[1] if max_features is None else int(max_features)
+    flat = responses.reshape(-1)
+    _, screen = _kernels()
+    if backend == "reference" or screen is None:
+        F = np.minimum(n_valid, max_f)
+        vals = flat[flat_idx[:, :max_f]].astype(np.int64)
+        vals[np.arange(vals.shape[1])[None, :] >= F[:, None]] = 0
+        with np.errstate(invalid="ignore", divide="ignore"):
+            out = vals.sum(axis=1) / (4.0 * F)
+        return np.where(F > 0, out, 0.0).astype(np.float32)
+    out = np.empty(len(flat_idx), dtype=np.float32)
+    screen(flat, np.ascontiguousarray(flat_idx, dtype=np.int32), np.ascontiguousarray(n_valid, dtype=np.int32),
+           max_f, out)
+    return out
+
+
+def score_templates(responses: np.ndarray, xy: np.ndarray, labels: np.ndarray, n_valid: np.ndarray,
+                    idx: np.ndarray, base: np.ndarray, window: np.ndarray,
+                    max_features: int | None = None) -> np.ndarray:
+    """The same scores as :func:`score_templates_reference`, from a compiled numba kernel (the fast path).
+
+    A feature whose whole window lies inside the maps takes the inner loop without bounds checks;
+    the others are checked per shift, so any input is safe and gives the reference's scores.
+    """
+    kernel, _ = _kernels()
+    if kernel is None:  # pragma: no cover
+        return score_templates_reference(responses, xy, labels, n_valid, idx, base, window, max_features)
+    responses, xy, labels, n_valid, idx, base, window = _check_score_args(
+        responses, xy, labels, n_valid, idx, base, window)
+    out = np.zeros((len(idx), len(window)), dtype=np.float32)
+    if len(idx) == 0 or len(window) == 0:
+        return out
+    max_f = xy.shape[1] if max_features is None else int(max_features)
+    # Conversions are no-ops for a TemplateBank's arrays (stored in these dtypes).
+    kernel(responses, np.ascontiguousarray(xy, dtype=np.int16), np.ascontiguousarray(labels, dtype=np.uint8),
+            np.ascontiguousarray(n_valid, dtype=np.int32), idx, np.ascontiguousarray(base), window, max_f, out)
+    return out

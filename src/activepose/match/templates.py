@@ -1,0 +1,631 @@
+"""LINE-2D template bank of one part at the canonical distance z_r, and its matcher.
+
+Templates (DESIGN §4): the part at ``t_c_o = [0, 0, z_r]`` is rendered into an ``l_r × l_r`` RoI
+from every view direction of a Fibonacci view sphere, its edge map taken with
+:func:`activepose.render.edge_maps` (the definition MEC-Net's edge targets use), and up to
+``n_features`` well-spread LINE-2D features picked on it. Each feature keeps its pixel offset in
+the RoI, its orientation bin and **its 3D point in the object frame** (back-projected from the
+template's depth; the next-best-view Fisher information re-projects them).
+
+In-plane rotations are not rendered: rolling the camera about its optical axis rotates the image
+exactly about the principal point (the RoI centre, ``fx = fy``), so the features of roll ``α`` are
+the view's features rotated by ``α`` (positions and orientations), with the same 3D points. Only
+``n_views`` renders are needed for ``n_views × n_inplane`` templates.
+
+Symmetric views are pruned: a view direction ``d`` and ``Sᵀ d`` (``S`` a symmetry) give the same
+images up to roll, so only directions in a Dirichlet domain of the symmetry group (plus a margin of
+about two covering radii, so that no orientation loses its nearest template) are kept.
+
+Matching screens, then scores. Every template is screened with its first ``screen_features``
+features (well spread: farthest-point order) against a widely spread query (T = 9, which also
+absorbs a few pixels of translation error); the best ``candidates`` are then scored with all their
+features at the finer spread over a window of shifts. ``exhaustive=True`` scores every template in
+full instead (plain LINE-2D). A rotation hierarchy (coarse views and rolls, then their children)
+was tried first and lost the right basin in 1 query of 5: a 15° roll moves the RoI's rim by
+13 px, more than a coarse spread forgives. Each of the top-k (at least ``nms_deg`` apart) is then
+refined to the score-weighted mean of the scored templates within ``refine_deg`` of it: the grid
+is ~8.6° × 10°, the refinement brings the median error from ~6° to ~4° (more top-1 hits < 10°).
+
+Files: ``np.savez_compressed`` with the arrays and a JSON header (format version, model hash,
+build parameters); :meth:`TemplateBank.cached` keys them by model hash + parameters under
+``cache_dir("templates")`` and rebuilds stale or unreadable files.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import logging
+import os
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from ..geometry import so3
+from ..geometry.camera import back_project, intrinsics
+from ..geometry.viewpoints import view_sphere_rotations
+from ..render.edges import EdgeParams, edge_maps
+from . import line2d
+
+__all__ = ["TemplateConfig", "MatchParams", "Match", "TemplateBank", "StaleTemplateBank", "FORMAT_VERSION",
+           "DEFAULT_Z_R", "DEFAULT_ROI_SIZE"]
+
+log = logging.getLogger(__name__)
+
+FORMAT_VERSION = 1
+"""Bumped whenever the file layout or the meaning of a stored array changes."""
+DEFAULT_Z_R = 0.6
+"""Canonical distance (m): mid-range of the bin cameras (0.4-0.8 m), so the templates' perspective is
+close to the queries'; it gave more top-1 hits than 0.3 m (the RoI scale is set by ``fill``)."""
+DEFAULT_ROI_SIZE = 128
+"""Canonical RoI side l_r (px): 128 beat 96 and 64 on 640×480 views (more template detail)."""
+
+_GENERIC = np.array([0.5377, 0.3183, 0.7808])  # reference of the Dirichlet domain: on no symmetry axis
+_GENERIC /= np.linalg.norm(_GENERIC)
+
+
+class StaleTemplateBank(ValueError):
+    """A template file that does not belong to the requested model/parameters or this code version."""
+
+
+@dataclass(frozen=True)
+class TemplateConfig:
+    """What a template bank is made of (part of the cache key)."""
+
+    n_views: int = 642
+    """View directions on the Fibonacci sphere before symmetry pruning (642: ~8.6° apart)."""
+    n_inplane: int = 36
+    """In-plane rotations per view (36: every 10°)."""
+    max_polar_deg: float = 180.0
+    """View directions within this angle of object +z (180: the whole sphere)."""
+    n_features: int = 64
+    """Features per template (fewer where the edge map has fewer usable pixels)."""
+    min_features: int = 12
+    """Templates left with fewer features (edge-on views, rolls that push features out) are dropped."""
+    fill: float = 0.8
+    """Part diameter as a fraction of the RoI side at z_r; sets the template focal length."""
+    focal: float | None = None
+    """Template focal length (px); None: ``fill · roi_size · z_r / diameter``."""
+    prune_symmetric: bool = True
+    """Keep only view directions in one symmetry domain (plus margin)."""
+    edge: EdgeParams = field(default_factory=EdgeParams)
+    """Edge definition of the rendered templates (the training targets' one)."""
+    line2d: line2d.Line2DParams = field(default_factory=line2d.Line2DParams)
+    """Orientation extraction, shared by templates and queries."""
+    renderer: str = "auto"
+    """Renderer backend for the templates: auto, gl or tiny (not part of the cache key)."""
+
+    def __post_init__(self):
+        if self.n_views < 1 or self.n_inplane < 1 or self.n_features < 1:
+            raise ValueError(f"n_views, n_inplane, n_features must be >= 1, got {self.n_views}, "
+                             f"{self.n_inplane}, {self.n_features}")
+        if self.n_features > 255:
+            raise ValueError(f"n_features must be <= 255 (stored as uint8 indices), got {self.n_features}")
+        if not 0.0 < self.fill <= 1.5:
+            raise ValueError(f"fill must be in (0, 1.5], got {self.fill}")
+
+    def key_dict(self) -> dict:
+        d = asdict(self)
+        d.pop("renderer")  # backends agree to the pixel convention; the bank does not depend on it
+        return d
+
+
+@dataclass(frozen=True)
+class MatchParams:
+    """How a query RoI is matched (not stored with the bank)."""
+
+    screen_spread: int = 9
+    """T of the screening pass over every template: wide, so that it also absorbs a few pixels of
+    translation error without searching shifts."""
+    screen_features: int = 32
+    """Features per template in the screening pass (the first ones, which are well spread)."""
+    screen_radius: int = 0
+    """Shifts searched by the screening pass (px in the RoI; 0: the RoI centre only)."""
+    screen_step: int = 4
+    """Step of the screening pass's shift grid (px)."""
+    candidates: int = 256
+    """Templates kept by the screening pass and scored in full."""
+    spread: int = 5
+    """T of the full scoring: query orientations spread over T × T px."""
+    search_radius: int = 4
+    """Shifts searched by the full scoring around the screening pass's best shift (px)."""
+    search_step: int = 2
+    """Step of that shift grid (px)."""
+    nms_deg: float = 10.0
+    """Top-k results are at least this far apart (symmetry-aware), so they are distinct hypotheses."""
+    refine_deg: float = 16.0
+    """Each result is refined to the score-weighted mean of the scored templates within this angle
+    (symmetry-aware) of it: an estimate between grid points. 0 turns refinement off."""
+    refine_temperature: float = 0.02
+    """Weights ``exp((s - s_best) / temperature)``: how fast a lower score loses its say."""
+    min_edge_pixels: int = 20
+    """Queries with fewer oriented edge pixels return no match."""
+    exhaustive: bool = False
+    """Score every template in full (plain LINE-2D) instead of screening first."""
+    backend: str = "numba"
+    """``numba`` (fast path) or ``reference`` (plain numpy) scoring."""
+
+    def __post_init__(self):
+        if self.backend not in ("numba", "reference"):
+            raise ValueError(f"backend must be 'numba' or 'reference', got {self.backend!r}")
+        if self.candidates < 1:
+            raise ValueError(f"candidates must be >= 1, got {self.candidates}")
+
+
+class Match(tuple):
+    """One hypothesis. Unpacks as ``(R_c_o, score)`` (DESIGN §5); more in attributes.
+
+    Attributes:
+        R_c_o: ``(3, 3)`` object-to-camera rotation.
+        score: LINE-2D similarity in ``[0, 1]``.
+        offset: ``(2,)`` (dx, dy) shift of the template that matched, in RoI pixels (the object's
+            projected centre lies that far from the RoI centre); :func:`estimate_orientation`
+            converts it to image pixels in ``offset_px``.
+        template: index of the template in its bank.
+    """
+
+    R_c_o: np.ndarray
+    score: float
+
+    def __new__(cls, R_c_o: np.ndarray, score: float, offset=(0, 0), template: int = -1, **extra):
+        self = super().__new__(cls, (R_c_o, float(score)))
+        self.R_c_o = R_c_o
+        self.score = float(score)
+        self.offset = np.asarray(offset, dtype=float)
+        self.template = int(template)
+        for k, v in extra.items():
+            setattr(self, k, v)
+        return self
+
+    def __repr__(self) -> str:
+        ang = np.degrees(np.linalg.norm(so3.log(self.R_c_o)))
+        return (f"Match(score={self.score:.3f}, template={self.template}, rotation={ang:.1f}°, "
+                f"offset=({self.offset[0]:.1f}, {self.offset[1]:.1f}))")
+
+
+# ---------------------------------------------------------------------------------------- build
+
+
+def _prune_views(dirs: np.ndarray, symmetries: np.ndarray, margin: float) -> np.ndarray:
+    """Mask ``(V,)`` of view directions ``(V, 3)`` within ``margin`` rad of the symmetry domain of g.
+
+    A direction ``d`` is in the Dirichlet domain when no symmetric copy ``S d`` is closer to the
+    generic reference ``g``; the margin keeps the directions just outside it, which are the nearest
+    templates of orientations just inside.
+    """
+    if len(symmetries) <= 1:
+        return np.ones(len(dirs), dtype=bool)
+    cos_self = np.clip(dirs @ _GENERIC, -1.0, 1.0)
+    orbit = np.einsum("sij,vj->svi", symmetries, dirs)  # S d for every symmetry
+    cos_best = np.clip((orbit @ _GENERIC).max(axis=0), -1.0, 1.0)
+    return np.arccos(cos_self) <= np.arccos(cos_best) + margin
+
+
+def _view_features(out, R: np.ndarray, z_r: float, K: np.ndarray, cfg: TemplateConfig):
+    """Features of one rendered view: offsets from the RoI centre (F, 2) float, angles (F,), 3D points (F, 3)."""
+    edges = edge_maps(out.depth, out.normals, out.instance, cfg.edge)
+    labels, angle, coherence = line2d.edge_orientations(edges, cfg.line2d)
+    xy = line2d.select_features(labels, coherence, cfg.n_features, cfg.line2d)
+    if len(xy) == 0:
+        return np.zeros((0, 2)), np.zeros(0), np.zeros((0, 3))
+    x, y = xy[:, 0], xy[:, 1]
+    depth = out.depth[y, x]
+    if np.any(depth <= 0):  # edge pixels lie on the part by definition; guard against a backend bug
+        raise RuntimeError("template feature without depth: edge map and depth disagree")
+    p_c = back_project(K, xy.astype(float), depth)
+    p_o = (p_c - np.array([0.0, 0.0, z_r])) @ R  # Rᵀ (p_c - t), row vectors
+    c = K[0, 2]
+    return xy.astype(float) - c, angle[y, x].astype(float), p_o
+
+
+def _roll(base_xy: np.ndarray, base_angle: np.ndarray, alpha: float, roi_size: int):
+    """Features of a view rolled by ``alpha``: (xy (F, 2) int RoI pixels, labels (F,), kept (F,) bool)."""
+    c, s = np.cos(alpha), np.sin(alpha)
+    # Image x right, y down: rolling the camera frame by exp(α e_z) rotates pixels by the same matrix.
+    x = c * base_xy[:, 0] - s * base_xy[:, 1]
+    y = s * base_xy[:, 0] + c * base_xy[:, 1]
+    centre = (roi_size - 1) / 2.0
+    xi = np.floor(x + centre + 0.5).astype(np.int64)
+    yi = np.floor(y + centre + 0.5).astype(np.int64)
+    kept = (xi >= 0) & (xi < roi_size) & (yi >= 0) & (yi < roi_size)
+    theta = (base_angle + alpha) % np.pi
+    lab = np.floor(theta / (np.pi / line2d.N_BINS) + 0.5).astype(np.int64) % line2d.N_BINS
+    return np.stack([xi, yi], axis=1), lab, kept
+
+
+def _progress(enabled: bool):
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
+
+    return Progress("[progress.description]{task.description}", BarColumn(), MofNCompleteColumn(),
+                    TimeRemainingColumn(), disable=not enabled, transient=False)
+
+
+# ----------------------------------------------------------------------------------------- bank
+
+
+class TemplateBank:
+    """Templates of one part at the canonical distance, with the LINE-2D matcher (screen, then score).
+
+    Build with :meth:`build` (or :meth:`cached`), read with :meth:`load`. Arrays (N templates,
+    F = ``n_features`` slots, V kept views):
+
+    * ``R_c_o (N, 3, 3)``: template orientation (object at ``[0, 0, z_r]``);
+    * ``offsets (N, F, 2) int16``: feature pixel (x, y) in the RoI (column, row from the top-left
+      pixel); the object origin projects on the RoI centre ``((l_r - 1) / 2, (l_r - 1) / 2)``;
+    * ``labels (N, F) uint8``: orientation bin 0..7; ``n_valid (N,)``: slots ``:n_valid`` are used;
+    * ``source (N, F) uint8``: index of each feature in its view's list, so that
+      ``points_o[view[n], source[n, f]]`` is the feature's 3D point (object frame, m);
+    * ``view (N,)``, ``inplane (N,)``: view and roll index; ``view_dirs (V, 3)``;
+    * ``points_o (V, F, 3) float32``; ``symmetries (S, 3, 3)`` of the part;
+    * ``distance (N,)``: the distance (m) each template was rendered at (``z_r``; differs only in
+      the multi-scale bank).
+    """
+
+    def __init__(self, arrays: dict[str, np.ndarray], meta: dict, match_params: MatchParams = MatchParams()):
+        self.meta = meta
+        self.R_c_o = np.asarray(arrays["R_c_o"], dtype=np.float64)
+        self.offsets = np.ascontiguousarray(arrays["offsets"], dtype=np.int16)
+        self.labels = np.ascontiguousarray(arrays["labels"], dtype=np.uint8)
+        self.n_valid = np.ascontiguousarray(arrays["n_valid"], dtype=np.int32)
+        self.source = np.asarray(arrays["source"], dtype=np.uint8)
+        self.view = np.asarray(arrays["view"], dtype=np.int32)
+        self.inplane = np.asarray(arrays["inplane"], dtype=np.int32)
+        self.view_dirs = np.asarray(arrays["view_dirs"], dtype=np.float64)
+        self.points_o = np.asarray(arrays["points_o"], dtype=np.float32)
+        self.symmetries = np.asarray(arrays["symmetries"], dtype=np.float64)
+        N, F = self.labels.shape
+        self.distance = np.asarray(arrays.get("distance", np.full(N, float(meta["z_r"]))), dtype=np.float64)
+        self.match_params = match_params
+        if (self.R_c_o.shape != (N, 3, 3) or self.offsets.shape != (N, F, 2) or self.n_valid.shape != (N,)
+                or self.source.shape != (N, F) or self.view.shape != (N,) or self.distance.shape != (N,)):
+            raise ValueError("template bank arrays have inconsistent shapes")
+        if N and (self.offsets.min() < 0 or self.offsets.max() >= self.roi_size):
+            raise ValueError(f"template feature offsets fall outside the {self.roi_size}² RoI")
+        self._flat = line2d.flat_feature_index(self.offsets, self.labels, self.roi_size, self.roi_size)
+
+    # ------------------------------------------------------------------ properties
+
+    @property
+    def z_r(self) -> float:
+        """Canonical distance (m) of the templates."""
+        return float(self.meta["z_r"])
+
+    @property
+    def roi_size(self) -> int:
+        """RoI side l_r (px)."""
+        return int(self.meta["roi_size"])
+
+    @property
+    def focal(self) -> float:
+        """Template focal length (px)."""
+        return float(self.meta["focal"])
+
+    @property
+    def K(self) -> np.ndarray:
+        """``(3, 3)`` intrinsics of the template RoI (principal point at its centre)."""
+        c = (self.roi_size - 1) / 2.0
+        return intrinsics(self.focal, self.focal, c, c)
+
+    @property
+    def model_hash(self) -> str:
+        return str(self.meta["model_hash"])
+
+    def __len__(self) -> int:
+        return len(self.R_c_o)
+
+    def __repr__(self) -> str:
+        return (f"TemplateBank({self.meta.get('model_name')!r}, {len(self)} templates, {len(self.view_dirs)} views, "
+                f"z_r={self.z_r:.3f} m, roi={self.roi_size}, focal={self.focal:.1f} px)")
+
+    def features(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Template ``n``'s features: offsets ``(F, 2)`` int (RoI px), labels ``(F,)``, 3D points ``(F, 3)`` m."""
+        F = int(self.n_valid[n])
+        pts = self.points_o[self.view[n], self.source[n, :F]]
+        return self.offsets[n, :F].astype(np.int64), self.labels[n, :F].astype(np.int64), pts.astype(np.float64)
+
+    # ------------------------------------------------------------------ building
+
+    @staticmethod
+    def cache_key(model, z_r: float, roi_size: int, config: TemplateConfig) -> str:
+        """sha1 of everything the bank depends on: code format, model hash and parameters."""
+        blob = json.dumps({"format": FORMAT_VERSION, "model_hash": model.model_hash, "z_r": round(float(z_r), 9),
+                           "roi_size": int(roi_size), "config": config.key_dict()}, sort_keys=True, default=str)
+        return hashlib.sha1(blob.encode()).hexdigest()
+
+    @classmethod
+    def build(cls, model, z_r: float = DEFAULT_Z_R, roi_size: int = DEFAULT_ROI_SIZE,
+              config: TemplateConfig = TemplateConfig(),
+              progress: bool = False) -> TemplateBank:
+        """Render the templates of ``model`` at ``t = [0, 0, z_r]`` (m) into ``roi_size²`` RoIs."""
+        z_r, roi_size = float(z_r), int(roi_size)
+        if not z_r > 0:
+            raise ValueError(f"z_r must be > 0 m, got {z_r}")
+        if roi_size < 16 or roi_size > 1024:
+            raise ValueError(f"roi_size must be in [16, 1024], got {roi_size}")
+        if z_r <= 0.5 * model.diameter:
+            raise ValueError(f"z_r = {z_r:.3f} m puts the camera inside the part (diameter {model.diameter:.3f} m)")
+        t0 = time.perf_counter()
+        focal = config.focal or config.fill * roi_size * z_r / model.diameter
+        c = (roi_size - 1) / 2.0
+        K = intrinsics(focal, focal, c, c)
+        I = config.n_inplane
+        R_all, d_all = view_sphere_rotations(config.n_views, I, config.max_polar_deg, return_directions=True)
+        R_views, dirs = R_all[::I], d_all[::I]
+        spacing = np.sqrt(4.0 * np.pi / config.n_views)
+        symmetries = np.asarray(model.symmetries, dtype=np.float64)
+        keep = _prune_views(dirs, symmetries, 1.3 * spacing) if config.prune_symmetric else np.ones(len(dirs), bool)
+        views = np.flatnonzero(keep)
+
+        from ..render import make_renderer
+        from ..render.types import RenderItem
+
+        r = make_renderer(config.renderer, roi_size, roi_size, near=max(z_r - model.diameter, 1e-3),
+                          far=z_r + 2.0 * model.diameter)
+        F = config.n_features
+        base = []
+        try:
+            r.add_mesh("part", model.mesh)
+            with _progress(progress) as bar:
+                task = bar.add_task(f"templates {model.name}", total=len(views))
+                for v in views:
+                    T = np.eye(4)
+                    T[:3, :3] = R_views[v]
+                    T[2, 3] = z_r
+                    out = r.render(K, [RenderItem("part", T, 1)])
+                    base.append(_view_features(out, R_views[v], z_r, K, config))
+                    bar.advance(task)
+        finally:
+            r.release()
+        t_render = time.perf_counter() - t0
+
+        # In-plane copies from each view's features.
+        R_list, off, lab, src, nv, view_idx, roll_idx = [], [], [], [], [], [], []
+        points = np.zeros((len(views), F, 3), np.float32)
+        for vi, (bxy, bang, p_o) in enumerate(base):
+            points[vi, :len(p_o)] = p_o
+            for j in range(I):
+                xy, lb, kept = _roll(bxy, bang, 2.0 * np.pi * j / I, roi_size)
+                k = np.flatnonzero(kept)
+                if len(k) < config.min_features:
+                    continue
+                o = np.zeros((F, 2), np.int16)
+                o[:len(k)] = xy[k]
+                lab_j = np.zeros(F, np.uint8)
+                lab_j[:len(k)] = lb[k]
+                s = np.zeros(F, np.uint8)
+                s[:len(k)] = k
+                R_list.append(R_all[views[vi] * I + j])
+                off.append(o)
+                lab.append(lab_j)
+                src.append(s)
+                nv.append(len(k))
+                view_idx.append(vi)
+                roll_idx.append(j)
+        if not R_list:
+            raise ValueError(f"{model.name}: no template has {config.min_features} features; is the part "
+                             f"visible at z_r = {z_r} m with focal {focal:.1f} px?")
+        R_c_o = np.stack(R_list)
+        view_idx = np.array(view_idx)
+        roll_idx = np.array(roll_idx)
+
+        meta = {
+            "format": FORMAT_VERSION, "model_hash": model.model_hash, "model_name": model.name,
+            "z_r": z_r, "roi_size": roi_size, "focal": float(focal), "config": config.key_dict(),
+            "cache_key": cls.cache_key(model, z_r, roi_size, config), "diameter": float(model.diameter),
+            "n_views_kept": int(len(views)), "build_s": time.perf_counter() - t0, "render_s": t_render,
+        }
+        arrays = {
+            "R_c_o": R_c_o, "offsets": np.stack(off), "labels": np.stack(lab), "n_valid": np.array(nv, np.int32),
+            "source": np.stack(src), "view": view_idx.astype(np.int32), "inplane": roll_idx.astype(np.int32),
+            "view_dirs": dirs[views], "points_o": points, "symmetries": symmetries,
+        }
+        bank = cls(arrays, meta)
+        log.info("built %r in %.1f s (%d renders)", bank, meta["build_s"], len(views))
+        return bank
+
+    # ------------------------------------------------------------------ files
+
+    def _arrays(self) -> dict[str, np.ndarray]:
+        return {"R_c_o": self.R_c_o, "offsets": self.offsets, "labels": self.labels, "n_valid": self.n_valid,
+                "source": self.source, "view": self.view, "inplane": self.inplane, "view_dirs": self.view_dirs,
+                "points_o": self.points_o, "symmetries": self.symmetries, "distance": self.distance}
+
+    def save(self, path: str | os.PathLike) -> Path:
+        """Write a compressed ``.npz`` atomically (a reader never sees half a file)."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        buf = io.BytesIO()
+        np.savez_compressed(buf, meta=np.array(json.dumps(self.meta)), **self._arrays())
+        tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+        tmp.write_bytes(buf.getvalue())
+        os.replace(tmp, path)
+        return path
+
+    @classmethod
+    def load(cls, path: str | os.PathLike, model=None, expect_key: str | None = None) -> TemplateBank:
+        """Read a bank written by :meth:`save`.
+
+        Raises:
+            FileNotFoundError: no such file.
+            StaleTemplateBank: unreadable, written by another format version, built for another
+                model (``model`` given: its ``model_hash`` must match) or other parameters
+                (``expect_key`` given).
+        """
+        path = Path(path)
+        if not path.exists():
+            raise FileNotFoundError(f"{path}: no template bank file")
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                meta = json.loads(str(z["meta"]))
+                arrays = {k: z[k] for k in z.files if k != "meta"}
+        except Exception as e:  # zip, pickle or JSON damage all mean the same to the caller
+            raise StaleTemplateBank(f"{path}: not a readable template bank ({type(e).__name__}: {e})") from e
+        if meta.get("format") != FORMAT_VERSION:
+            raise StaleTemplateBank(f"{path}: template format {meta.get('format')} but this code reads "
+                                    f"{FORMAT_VERSION}; rebuild it (activepose templates ...)")
+        if model is not None and meta.get("model_hash") != model.model_hash:
+            raise StaleTemplateBank(f"{path}: built for model {meta.get('model_name')!r} (hash "
+                                    f"{str(meta.get('model_hash'))[:12]}), not {model.name!r} (hash "
+                                    f"{model.model_hash[:12]}); the mesh or its symmetries changed: rebuild it")
+        if expect_key is not None and meta.get("cache_key") != expect_key:
+            raise StaleTemplateBank(f"{path}: built with other parameters (key {str(meta.get('cache_key'))[:12]}, "
+                                    f"expected {expect_key[:12]}); rebuild it")
+        try:
+            return cls(arrays, meta)
+        except (KeyError, ValueError) as e:
+            raise StaleTemplateBank(f"{path}: damaged template bank ({e})") from e
+
+    @classmethod
+    def cache_path(cls, model, z_r: float = DEFAULT_Z_R, roi_size: int = DEFAULT_ROI_SIZE,
+                   config: TemplateConfig = TemplateConfig(),
+                   cache: str | os.PathLike | None = None) -> Path:
+        from ..cache import cache_dir
+
+        folder = Path(cache) if cache is not None else cache_dir("templates")
+        safe = "".join(ch if ch.isalnum() or ch in "-_" else "_" for ch in model.name)
+        return folder / f"{safe}-{cls.cache_key(model, z_r, roi_size, config)[:16]}.npz"
+
+    @classmethod
+    def cached(cls, model, z_r: float = DEFAULT_Z_R, roi_size: int = DEFAULT_ROI_SIZE,
+               config: TemplateConfig = TemplateConfig(),
+               cache: str | os.PathLike | None = None, progress: bool = False) -> TemplateBank:
+        """The bank from the on-disk cache, built (and saved) when missing, stale or unreadable."""
+        path = cls.cache_path(model, z_r, roi_size, config, cache)
+        key = cls.cache_key(model, z_r, roi_size, config)
+        if path.exists():
+            try:
+                return cls.load(path, model=model, expect_key=key)
+            except StaleTemplateBank as e:
+                log.warning("%s; rebuilding", e)
+        bank = cls.build(model, z_r, roi_size, config, progress=progress)
+        bank.save(path)
+        return bank
+
+    # ------------------------------------------------------------------ matching
+
+    def _check_roi(self, edge_roi: np.ndarray) -> np.ndarray:
+        edge_roi = np.asarray(edge_roi)
+        if edge_roi.shape != (self.roi_size, self.roi_size):
+            raise ValueError(f"edge_roi must be ({self.roi_size}, {self.roi_size}) at the canonical scale, got "
+                             f"{edge_roi.shape}; use estimate_orientation() for a full image")
+        return edge_roi
+
+    def responses(self, edge_roi: np.ndarray, params: MatchParams | None = None):
+        """Full and screening response maps ``(8, l_r, l_r)`` of a query, and its count of oriented pixels."""
+        p = params or self.match_params
+        labels, _, _ = line2d.edge_orientations(edge_roi, self.line2d_params)
+        n = int(np.count_nonzero(labels >= 0))
+        full = line2d.spread_responses(labels, p.spread)
+        screen = full if p.exhaustive else line2d.spread_responses(labels, p.screen_spread)
+        return full, screen, n
+
+    @property
+    def line2d_params(self) -> line2d.Line2DParams:
+        return line2d.Line2DParams(**self.meta["config"]["line2d"])
+
+    def match(self, edge_roi: np.ndarray, top_k: int = 5, params: MatchParams | None = None) -> list[Match]:
+        """Best ``top_k`` templates for an edge RoI already at canonical scale, best first.
+
+        Args:
+            edge_roi: ``(l_r, l_r)`` edge map (bool or float in [0, 1]); the object's projected
+                centre near the RoI centre.
+
+        Returns:
+            ``Match`` items (unpack as ``(R_c_o, score)``), at least ``nms_deg`` apart; ``[]`` when
+            the RoI holds fewer than ``min_edge_pixels`` oriented edge pixels (logged).
+        """
+        p = params or self.match_params
+        edge_roi = self._check_roi(edge_roi)
+        full, screen, n_px = self.responses(edge_roi, p)
+        return self.match_responses(full, screen, n_px, top_k, p)
+
+    def match_responses(self, full: np.ndarray, screen: np.ndarray, n_px: int, top_k: int = 5,
+                        params: MatchParams | None = None, shift=(0, 0)) -> list[Match]:
+        """:meth:`match` on precomputed response maps; ``shift`` (dx, dy) places the bank's RoI inside
+        larger maps (the position there of the RoI's top-left pixel)."""
+        p = params or self.match_params
+        if n_px < p.min_edge_pixels:
+            log.info("no match: the edge RoI has %d oriented edge pixels (< %d)", n_px, p.min_edge_pixels)
+            return []
+        score = line2d.score_templates if p.backend == "numba" else line2d.score_templates_reference
+        shift = np.asarray(shift, dtype=np.int64)
+        win = line2d.window_offsets(p.search_radius, p.search_step)
+        if p.exhaustive:
+            idx = np.arange(len(self))
+            base = np.broadcast_to(shift, (len(idx), 2))
+        else:
+            if p.screen_radius == 0 and screen.shape[1:] == (self.roi_size, self.roi_size) and not shift.any():
+                best = line2d.screen_templates(screen, self._flat, self.n_valid, p.screen_features, p.backend,
+                                               validate=False)  # checked in __init__
+                best_off = np.zeros((len(self), 2), np.int64)
+            else:  # shifted or inside larger maps (multi-scale): the general kernel
+                swin = line2d.window_offsets(p.screen_radius, p.screen_step)
+                s = score(screen, self.offsets, self.labels, self.n_valid, np.arange(len(self)), shift, swin,
+                          max_features=p.screen_features)
+                best_d = np.argmax(s, axis=1)
+                best = s[np.arange(len(self)), best_d]
+                best_off = swin[best_d]
+            n_c = min(p.candidates, len(self))
+            idx = np.argpartition(-best, n_c - 1)[:n_c]
+            base = best_off[idx] + shift
+        s = score(full, self.offsets, self.labels, self.n_valid, idx, base, win)
+        best_d = np.argmax(s, axis=1)
+        best = s[np.arange(len(idx)), best_d]
+        offs = base - shift + win[best_d]
+        return self._top_k(idx, best, offs, top_k, p)
+
+    def _aligned(self, R: np.ndarray, others: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """For ``others (M, 3, 3)``: the symmetric copy ``R' S`` closest to ``R`` and its angle's cosine."""
+        # tr(Rᵀ R' S) = <R' , R Sᵀ>_F: one (M, 9) @ (9, S) product scores every template and symmetry.
+        Q = (R[None] @ np.swapaxes(self.symmetries, -1, -2)).reshape(-1, 9)
+        tr = others.reshape(-1, 9) @ Q.T
+        k = np.argmax(tr, axis=1)
+        return others @ self.symmetries[k], (tr[np.arange(len(others)), k] - 1.0) / 2.0
+
+    def _top_k(self, idx: np.ndarray, scores: np.ndarray, offs: np.ndarray, top_k: int, p: MatchParams) -> list[Match]:
+        order = np.argsort(-scores, kind="stable")
+        chosen: list[int] = []
+        cos_nms = np.cos(np.radians(p.nms_deg))
+        for o in order:
+            if len(chosen) >= top_k:
+                break
+            if chosen and p.nms_deg > 0:
+                _, cos = self._aligned(self.R_c_o[idx[o]], self.R_c_o[idx[chosen]])
+                if np.max(cos) > cos_nms:
+                    continue
+            chosen.append(int(o))
+        R_all = self.R_c_o[idx]
+        R_out = R_all[chosen]
+        if p.refine_deg > 0 and chosen:
+            R_out = self._refine(R_out, R_all, scores, scores[chosen], p)
+        return [Match(R_out[i], float(scores[o]), offs[o], int(idx[o]), view=int(self.view[idx[o]]),
+                      distance=float(self.distance[idx[o]])) for i, o in enumerate(chosen)]
+
+    def _refine(self, R_best: np.ndarray, R_all: np.ndarray, scores: np.ndarray, s_best: np.ndarray,
+                p: MatchParams) -> np.ndarray:
+        """Score-weighted means ``(k, 3, 3)`` of the scored templates near each of ``R_best (k, 3, 3)``."""
+        k, S = len(R_best), len(self.symmetries)
+        # tr(R_bᵀ R_m S) for every best b, scored template m and symmetry S, as one product.
+        Q = (R_best[:, None] @ np.swapaxes(self.symmetries, -1, -2)[None]).reshape(k * S, 9)
+        tr = (R_all.reshape(-1, 9) @ Q.T).reshape(len(R_all), k, S)
+        sym = np.argmax(tr, axis=2)  # (M, k) closest symmetric copy
+        cos = (np.take_along_axis(tr, sym[..., None], axis=2)[..., 0] - 1.0) / 2.0
+        m_i, b_i = np.nonzero(cos > np.cos(np.radians(p.refine_deg)))
+        aligned = R_all[m_i] @ self.symmetries[sym[m_i, b_i]]
+        phi = so3.log(np.swapaxes(R_best[b_i], -1, -2) @ aligned)
+        w = np.exp((scores[m_i] - s_best[b_i]) / p.refine_temperature)
+        # Weighted mean in the tangent space at each best template (its neighbours are a few degrees off).
+        num = np.zeros((k, 3))
+        np.add.at(num, b_i, w[:, None] * phi)
+        den = np.bincount(b_i, weights=w, minlength=k)
+        return R_best @ so3.exp(num / np.maximum(den, 1e-12)[:, None])
+
+    def with_params(self, **changes) -> TemplateBank:
+        """The same bank (arrays shared) with other default :class:`MatchParams`."""
+        b = object.__new__(TemplateBank)
+        b.__dict__.update(self.__dict__)
+        b.match_params = replace(self.match_params, **changes)
+        return b

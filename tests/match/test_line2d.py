@@ -1,0 +1,116 @@
+"""LINE-2D primitives: orientations of edge lines, spreading, responses, and fast vs reference scoring."""
+
+import numpy as np
+import pytest
+
+from activepose.match import line2d
+
+
+def _line(deg_normal: float, size: int = 64, width: float = 0.7) -> np.ndarray:
+    yy, xx = np.mgrid[0:size, 0:size]
+    th = np.radians(deg_normal)
+    d = (xx - size / 2) * np.cos(th) + (yy - size / 2) * np.sin(th)
+    return (np.abs(d) < width).astype(np.float32)
+
+
+@pytest.mark.parametrize("deg", [0.0, 22.5, 45.0, 90.0, 112.5, 157.5])
+def test_orientation_of_a_straight_edge_is_its_normal(deg):
+    labels, angle, _ = line2d.edge_orientations(_line(deg))
+    on = labels >= 0
+    assert on.sum() > 40
+    # The bin of the normal (mod π), for nearly every pixel of the line.
+    expected = int(round(deg / 22.5)) % 8
+    assert np.mean(labels[on] == expected) > 0.9
+    diff = np.abs((np.median(angle[on]) - np.radians(deg) + np.pi / 2) % np.pi - np.pi / 2)
+    assert np.degrees(diff) < 3.0
+
+
+def test_empty_and_bad_edge_maps():
+    labels, _, _ = line2d.edge_orientations(np.zeros((32, 32)))
+    assert (labels < 0).all()
+    with pytest.raises(ValueError, match="2-D"):
+        line2d.edge_orientations(np.zeros((4, 4, 3)))
+    with pytest.raises(ValueError, match="NaN"):
+        line2d.edge_orientations(np.full((8, 8), np.nan))
+
+
+def test_spread_covers_a_centred_block():
+    lab = np.full((15, 15), -1, np.int8)
+    lab[7, 7] = 3
+    bits = line2d.spread_orientations(lab, 5)
+    assert (bits[5:10, 5:10] == 1 << 3).all()
+    assert bits.sum() == 25 * (1 << 3)
+
+
+def test_response_lookup_exact_neighbour_and_wraparound():
+    bits = np.array([[1 << 0, 1 << 7, 1 << 3, 0]], np.uint8)
+    r = line2d.response_maps(bits)
+    assert r.shape == (8, 1, 4)
+    assert r[0, 0].tolist() == [4, 1, 0, 0]  # bin 7 neighbours bin 0 (orientations wrap at π)
+    assert r[7, 0].tolist() == [1, 4, 0, 0]
+    assert r[3, 0].tolist() == [0, 0, 4, 0]
+    assert r[2, 0, 2] == 1 and r[4, 0, 2] == 1
+
+
+def test_select_features_are_spread_and_prefix_spread():
+    e = np.zeros((64, 64))
+    e[10:54, 10] = e[10:54, 53] = e[10, 10:54] = e[53, 10:54] = 1
+    labels, _, coh = line2d.edge_orientations(e)
+    xy = line2d.select_features(labels, coh, 16)
+    assert len(xy) == 16 and (labels[xy[:, 1], xy[:, 0]] >= 0).all()
+    d = np.linalg.norm(xy[:, None] - xy[None], axis=-1) + np.eye(16) * 1e9
+    assert d.min() >= 5  # 16 points on a 176-px loop: well apart
+    d4 = d[:4, :4]
+    assert d4.min() > 20  # the first four already span the square
+
+
+def _random_case(rng, N=40, F=24, H=48, W=40):
+    responses = rng.integers(0, 5, (8, H, W)).astype(np.uint8)
+    xy = np.stack([rng.integers(0, W, (N, F)), rng.integers(0, H, (N, F))], axis=-1).astype(np.int16)
+    labels = rng.integers(0, 8, (N, F)).astype(np.uint8)
+    n_valid = rng.integers(0, F + 1, N).astype(np.int32)
+    return responses, xy, labels, n_valid
+
+
+def test_fast_scoring_equals_reference_including_shifts_past_the_border():
+    rng = np.random.default_rng(0)
+    responses, xy, labels, n_valid = _random_case(rng)
+    idx = rng.integers(0, len(xy), 30)
+    base = rng.integers(-6, 7, (30, 2))
+    win = line2d.window_offsets(5, 2)
+    fast = line2d.score_templates(responses, xy, labels, n_valid, idx, base, win)
+    ref = line2d.score_templates_reference(responses, xy, labels, n_valid, idx, base, win)
+    assert fast.shape == (30, len(win))
+    np.testing.assert_allclose(fast, ref, rtol=0, atol=1e-6)
+    assert fast.max() <= 1.0 and fast.min() >= 0.0
+    # A prefix of the features (the screening pass) agrees as well.
+    np.testing.assert_allclose(
+        line2d.score_templates(responses, xy, labels, n_valid, idx, base, win, max_features=7),
+        line2d.score_templates_reference(responses, xy, labels, n_valid, idx, base, win, max_features=7), atol=1e-6)
+
+
+def test_screening_gather_equals_scoring_at_zero_shift():
+    rng = np.random.default_rng(1)
+    responses, xy, labels, n_valid = _random_case(rng)
+    flat = line2d.flat_feature_index(xy, labels, *responses.shape[1:])
+    for max_f in (None, 5):
+        ref = line2d.score_templates_reference(responses, xy, labels, n_valid, np.arange(len(xy)), (0, 0),
+                                               [[0, 0]], max_features=max_f)[:, 0]
+        for backend in ("numba", "reference"):
+            got = line2d.screen_templates(responses, flat, n_valid, max_f, backend=backend)
+            np.testing.assert_allclose(got, ref, atol=1e-6)
+    with pytest.raises(ValueError, match="another RoI size"):
+        line2d.screen_templates(responses[:, :10], flat, n_valid)
+
+
+def test_a_template_matches_its_own_edge_map_perfectly():
+    e = _line(30.0, 64) + _line(120.0, 64)
+    labels, _, coh = line2d.edge_orientations(e)
+    xy = line2d.select_features(labels, coh, 32)
+    lab = labels[xy[:, 1], xy[:, 0]]
+    resp = line2d.response_maps(line2d.spread_orientations(labels, 3))
+    win = line2d.window_offsets(4, 1)
+    s = line2d.score_templates(resp, xy[None].astype(np.int16), lab[None].astype(np.uint8), [len(xy)], [0],
+                               (0, 0), win)[0]
+    assert s[np.flatnonzero((win == 0).all(1))[0]] == pytest.approx(1.0)
+    assert s.max() == pytest.approx(1.0)
