@@ -163,3 +163,18 @@ def test_background_colour_leaves_ids_and_depth_empty(backends, backend):
     empty = out.instance != 1
     assert (out.instance[empty] == 0).all() and (out.depth[empty] == 0).all()
     np.testing.assert_allclose(out.rgb[empty].mean(0), [0.3 * 255, 0.5 * 255, 0.7 * 255], atol=2)
+
+
+def test_two_gl_renderers_in_one_process_keep_their_own_context():
+    a = make_renderer("gl", 64, 48)
+    a.add_mesh("m", trimesh.creation.icosphere(subdivisions=2, radius=0.03))
+    b = make_renderer("gl", 96, 72)  # created later: becomes the current context
+    b.add_mesh("m", trimesh.creation.box((0.06, 0.06, 0.06)))
+    K_a = np.array([[80.0, 0, 31.5], [0, 80.0, 23.5], [0, 0, 1]])
+    item = RenderItem("m", _T(np.eye(3), [0, 0, 0.3]), 1)
+    sphere = a.render(K_a, [item]).instance == 1
+    box = b.render(K_a * [[1.5], [1.5], [1]], [item]).instance == 1
+    assert sphere.shape == (48, 64) and box.shape == (72, 96)
+    # a's silhouette is a disc (no pixel in the corners of its bounding box), b's a square.
+    ys, xs = np.nonzero(sphere)
+    assert not sphere[ys.min(), xs.min()] and box[np.nonzero(box)[0].min(), np.nonzero(box)[1].min()]
