@@ -9,7 +9,9 @@ import importlib
 
 __version__ = "0.1.0"
 
-__all__ = ["ObjectModel", "builtin_part", "geometry", "objects", "render", "synth", "data", "__version__"]
+_SUBPACKAGES = ("geometry", "objects", "render", "synth", "data", "match", "estimate", "evaluate", "net", "detect")
+
+__all__ = ["ObjectModel", "builtin_part", *_SUBPACKAGES, "__version__"]
 
 _LAZY = {
     "ObjectModel": ("activepose.objects", "ObjectModel"),
@@ -21,6 +23,6 @@ def __getattr__(name: str):
     if name in _LAZY:
         mod, attr = _LAZY[name]
         return getattr(importlib.import_module(mod), attr)
-    if name in ("geometry", "objects", "render", "synth", "data"):
+    if name in _SUBPACKAGES:
         return importlib.import_module(f"activepose.{name}")
     raise AttributeError(f"module 'activepose' has no attribute {name!r}")

@@ -1,0 +1,21 @@
+"""Evaluation: ADD* and (5 mm, 10°) over the symmetric ground-truth set, scene-level matching (paper §5.4)."""
+
+from .metrics import (
+    EvalConfig,
+    SceneEvaluation,
+    add_star,
+    evaluate_scene,
+    match_estimates,
+    symmetric_errors,
+    within_5mm_10deg,
+)
+
+__all__ = [
+    "add_star",
+    "within_5mm_10deg",
+    "symmetric_errors",
+    "match_estimates",
+    "evaluate_scene",
+    "EvalConfig",
+    "SceneEvaluation",
+]

@@ -1,0 +1,44 @@
+"""Multi-view estimation: translation, data association, symmetry-aware orientation mixture, scene state.
+
+Paper §3.1–3.3; the DESIGN §5 contract is :func:`estimate_translation` and :class:`OrientationMixture`.
+"""
+
+from .association import AssociationConfig, associate, epipolar_chi2, fundamental_matrix, propose_objects
+from .orientation import Component, MixtureBank, OrientationMixture, mixture_entropy_upper_bound
+from .scene import Measurements, ObjectEstimate, SceneConfig, SceneEstimator, ViewReport
+from .simulate import NoiseModel, SimulatedView, simulate_view, simulate_views
+from .translation import (
+    CHI2_2DOF_99,
+    TranslationResult,
+    differential_entropy,
+    estimate_translation,
+    fit_translation,
+    triangulate,
+)
+
+__all__ = [
+    "estimate_translation",
+    "fit_translation",
+    "TranslationResult",
+    "triangulate",
+    "differential_entropy",
+    "CHI2_2DOF_99",
+    "OrientationMixture",
+    "Component",
+    "MixtureBank",
+    "mixture_entropy_upper_bound",
+    "AssociationConfig",
+    "associate",
+    "epipolar_chi2",
+    "fundamental_matrix",
+    "propose_objects",
+    "Measurements",
+    "SceneConfig",
+    "SceneEstimator",
+    "ObjectEstimate",
+    "ViewReport",
+    "NoiseModel",
+    "SimulatedView",
+    "simulate_view",
+    "simulate_views",
+]

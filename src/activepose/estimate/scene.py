@@ -1,0 +1,608 @@
+"""``SceneEstimator``: every part of one bin, updated view by view (paper §3, DESIGN §1).
+
+Per view: detections are associated with the objects already known (:func:`association.associate`);
+each object seen again is refined by Gauss-Newton from its previous estimate over all its views, and a
+view that then fails the 99 % χ² deletion test is taken out of the object and its detection returned
+to the pool; unexplained detections of all views form a pool from which new objects are triangulated
+(:func:`association.propose_objects`); weakly supported objects whose every detection other
+objects explain are dissolved and their detections handed over; finally every new (object, view)
+pair contributes its orientation measurement to the object's mixture. All objects are handled together in batched calls.
+
+State is structure-of-arrays: observation ``(object, view)`` cells for the centres, a
+:class:`~activepose.estimate.orientation.MixtureBank` whose slot is the view index for orientations.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from activepose.geometry import camera, se3, so3
+
+from .association import AssociationConfig, Pool, associate, propose_objects
+from .orientation import Component, MixtureBank, mixture_entropy_upper_bound
+from .translation import (
+    CHI2_2DOF_99,
+    cameras_from_poses,
+    check_covariances,
+    deletion_chi2,
+    differential_entropy,
+    gauss_newton,
+    innovation_chi2,
+)
+
+__all__ = ["Measurements", "SceneConfig", "ObjectEstimate", "ViewReport", "SceneEstimator"]
+
+_LOG = logging.getLogger(__name__)
+
+OrientFn = Callable[[int, int, np.ndarray], "tuple[np.ndarray, float] | None"]
+
+
+@dataclass(frozen=True)
+class Measurements:
+    """What the per-frame front end reports for one view: ``D`` detections. Validated on construction."""
+
+    u: np.ndarray
+    """``(D, 2)`` 2D object centres (px)."""
+    cov_u: np.ndarray
+    """``(D, 2, 2)`` their covariances (px²), symmetric positive definite."""
+    R_c_o: np.ndarray | None = None
+    """``(D, 3, 3)`` orientation measurements, or ``None`` (then supply ``orient`` to ``add_view``)."""
+    score: np.ndarray | None = None
+    """``(D,)`` confidence of each orientation (> 0); ``None`` means 1."""
+
+    def __post_init__(self):
+        u = np.asarray(self.u, dtype=float).reshape(-1, 2) if np.size(self.u) == 0 else np.asarray(self.u, float)
+        if u.ndim != 2 or u.shape[1] != 2:
+            raise ValueError(f"Measurements.u must have shape (D, 2), got {u.shape}")
+        if not np.all(np.isfinite(u)):
+            raise ValueError(f"Measurements.u (shape {u.shape}) contains NaN or infinite values")
+        D = len(u)
+        cov = np.asarray(self.cov_u, dtype=float)
+        if D == 0:
+            cov = cov.reshape(0, 2, 2)
+        if cov.shape != (D, 2, 2):
+            raise ValueError(f"Measurements.cov_u must have shape ({D}, 2, 2) to match u {u.shape}, got {cov.shape}")
+        check_covariances(cov, "Measurements.cov_u")
+        R = self.R_c_o
+        if R is not None:
+            R = np.asarray(R, dtype=float)
+            if D == 0:
+                R = R.reshape(0, 3, 3)
+            if R.shape != (D, 3, 3):
+                raise ValueError(f"Measurements.R_c_o must have shape ({D}, 3, 3), got {R.shape}")
+            if D:
+                so3.check_rotation(R, "Measurements.R_c_o")
+        s = self.score
+        if s is not None:
+            s = np.asarray(s, dtype=float).reshape(-1)
+            if s.shape != (D,):
+                raise ValueError(f"Measurements.score must have shape ({D},), got {np.shape(self.score)}")
+            if not np.all(np.isfinite(s) & (s > 0)):
+                bad = s[~(np.isfinite(s) & (s > 0))]
+                raise ValueError(f"Measurements.score must be positive and finite, got {bad}")
+        for name, a in (("u", u), ("cov_u", cov), ("R_c_o", R), ("score", s)):
+            if a is not None:
+                a = np.array(a, copy=True)
+                a.setflags(write=False)
+            object.__setattr__(self, name, a)
+
+    def __len__(self) -> int:
+        return len(self.u)
+
+
+@dataclass(frozen=True)
+class SceneConfig:
+    """Settings of a :class:`SceneEstimator`."""
+
+    association: AssociationConfig = field(default_factory=AssociationConfig)
+    """Gates of association and object creation (its ``workspace`` should be the bin)."""
+    gate: float = CHI2_2DOF_99
+    """χ²(2) deletion gate of a view already in an object's translation fit (99 %)."""
+    orientation_gate_deg: float = 30.0
+    """Max-mixture acceptance gate."""
+    orientation_sigma_deg: float | None = None
+    """Per-axis σ of an orientation measurement of score 1, for calibrated orientation covariances;
+    ``None``: the paper's ``Λ = score·I``."""
+    g_t: float = 1.0
+    """Weight of the translation entropy in ``h_6D``."""
+    g_phi: float = 1.0
+    """Weight of the orientation entropy in ``h_6D``."""
+    max_iter: int = 10
+    """Gauss-Newton iteration cap of a translation update."""
+
+
+@dataclass(frozen=True)
+class ObjectEstimate:
+    """The state of one object."""
+
+    id: int
+    """Stable identifier (creation order)."""
+    T_w_o: np.ndarray
+    """``(4, 4)`` pose: best orientation component and the translation; identity rotation if no orientation yet."""
+    t_w_o: np.ndarray
+    """``(3,)`` translation (m)."""
+    cov_t: np.ndarray
+    """``(3, 3)`` translation covariance (m²)."""
+    R_w_o: np.ndarray | None
+    """``(3, 3)`` heaviest orientation component, ``None`` without orientation measurements."""
+    cov_R: np.ndarray | None
+    """``(3, 3)`` its covariance (rad², world-frame tangent)."""
+    components: tuple[Component, ...]
+    """Orientation mixture, heaviest first; ``Component.measurements`` are view indices."""
+    entropy_t: float
+    """Translation differential entropy (nats)."""
+    entropy_R: float
+    """Upper bound of the orientation mixture entropy (nats) from the component covariances (NaN if none)."""
+    entropy_6d: float
+    """``g_t·entropy_t + g_phi·entropy_R``."""
+    views: tuple[int, ...]
+    """Views whose centre is in the translation fit."""
+    detections: tuple[int, ...]
+    """Detection index in each of ``views``."""
+    rejected_views: tuple[int, ...]
+    """Views whose detection was taken out by the χ² gate."""
+    misses: int
+    """Views in which the object projects inside the image, in front of the camera, yet has no detection."""
+
+    @property
+    def n_views(self) -> int:
+        return len(self.views)
+
+    @property
+    def support(self) -> float:
+        """``n_views / (n_views + misses)``: near 1 for a real, unoccluded part; low for a wrong pairing
+        (a "ghost" seen only where it was made) or a part hidden in most views. A ranking score."""
+        return self.n_views / (self.n_views + self.misses)
+
+
+@dataclass(frozen=True)
+class ViewReport:
+    """What :meth:`SceneEstimator.add_view` did with one view."""
+
+    view: int
+    """Index of the view."""
+    matched: dict[int, int]
+    """Detection index → id of the existing object it was associated with."""
+    created: tuple[int, ...]
+    """Ids of the objects created."""
+    dissolved: tuple[int, ...]
+    """Ids of young objects dissolved because better-supported objects took their detections."""
+    rejected: tuple[tuple[int, int], ...]
+    """``(object id, view)`` observations the χ² gate took out of objects."""
+    reassigned: tuple[tuple[int, tuple[int, ...]], ...]
+    """``(removed id, receiving ids)``: objects dissolved because others explained all their detections
+    (a wrong pairing of identical parts, or one part split into two objects)."""
+    unexplained: tuple[int, ...]
+    """Detections of this view left in the pool."""
+    observations: int
+    """(object, view) observations this update added: the matched detections kept, plus every
+    observation of each object created (the unit of the per-update timings)."""
+    seconds: dict[str, float]
+    """Time per stage: ``associate``, ``translation``, ``create``, ``orientation``, ``total``."""
+
+
+class SceneEstimator:
+    """All parts of one bin, estimated incrementally as views arrive.
+
+    >>> cfg = SceneConfig(association=AssociationConfig(workspace=box))          # doctest: +SKIP
+    >>> est = SceneEstimator(model.symmetries, cfg)                               # doctest: +SKIP
+    >>> report = est.add_view(Measurements(u, cov_u, R_c_o, score), T_w_c, K)   # doctest: +SKIP
+    >>> [(o.T_w_o, o.cov_t, o.entropy_6d, o.views) for o in est.objects()]     # doctest: +SKIP
+    """
+
+    def __init__(self, symmetries, config: SceneConfig = SceneConfig()):
+        """``symmetries``: the part's ``(S, 3, 3)`` symmetry rotations or its ``ObjectModel``."""
+        self.config = config
+        self.bank = MixtureBank(symmetries, config.orientation_gate_deg, config.orientation_sigma_deg)
+        self._T = np.zeros((0, 4, 4))
+        self._R_c_w = np.zeros((0, 3, 3))
+        self._t_c_w = np.zeros((0, 3))
+        self._K = np.zeros((0, 3, 3))
+        self._meas: list[Measurements] = []
+        self._owner: list[np.ndarray] = []   # per view (D,): object id or -1
+        self._fresh: list[np.ndarray] = []   # per view (D,): not yet tried for new objects
+        self._orient: list[OrientFn | None] = []
+        self.n_obj = 0
+        self._alive = np.zeros(0, dtype=bool)
+        self._t = np.zeros((0, 3))
+        self._H = np.zeros((0, 3, 3))
+        self._det = np.zeros((0, 0), dtype=int)      # (M, V) detection index or -1
+        self._u = np.zeros((0, 0, 2))                # (M, V, 2) its centre, kept in step with _det
+        self._cov = np.zeros((0, 0, 2, 2))           # (M, V, 2, 2) its covariance (identity where none)
+        self._W = np.zeros((0, 0, 2, 2))             # (M, V, 2, 2) the inverse
+        self._tried = np.zeros((0, 0), dtype=bool)   # (M, V) orientation of that cell already asked for
+        self._rejected: list[set[int]] = []
+
+    # -- properties ----------------------------------------------------------
+
+    @property
+    def n_views(self) -> int:
+        return len(self._meas)
+
+    @property
+    def T_w_c(self) -> np.ndarray:
+        """``(V, 4, 4)`` camera poses added so far."""
+        return self._T.copy()
+
+    # -- storage -------------------------------------------------------------
+
+    def _grow_objects(self, n: int) -> np.ndarray:
+        ids = np.arange(self.n_obj, self.n_obj + n)
+        self.n_obj += n
+        V = self.n_views
+        self._alive = np.r_[self._alive, np.ones(n, dtype=bool)]
+        self._t = np.concatenate([self._t, np.zeros((n, 3))])
+        self._H = np.concatenate([self._H, np.tile(np.eye(3), (n, 1, 1))])
+        self._det = np.concatenate([self._det, np.full((n, V), -1, dtype=int)])
+        self._u = np.concatenate([self._u, np.zeros((n, V, 2))])
+        self._cov = np.concatenate([self._cov, np.broadcast_to(np.eye(2), (n, V, 2, 2))])
+        self._W = np.concatenate([self._W, np.broadcast_to(np.eye(2), (n, V, 2, 2))])
+        self._tried = np.concatenate([self._tried, np.zeros((n, V), dtype=bool)])
+        self._rejected += [set() for _ in range(n)]
+        self.bank.add_objects(n)
+        return ids
+
+    def _obs(self, objs: np.ndarray):
+        """Observation arrays of objects: ``u (m, V, 2)``, ``W``, ``cov (m, V, 2, 2)``, ``valid (m, V)``."""
+        return self._u[objs], self._W[objs], self._cov[objs], self._det[objs] >= 0
+
+    def _attach(self, objs, w: int, dets) -> None:
+        """Detections ``dets`` of view ``w`` now belong to objects ``objs`` (arrays or scalars alike)."""
+        objs, dets = np.asarray(objs, dtype=int), np.asarray(dets, dtype=int)
+        m = self._meas[w]
+        self._det[objs, w] = dets
+        self._owner[w][dets] = objs
+        self._fresh[w][dets] = False
+        self._u[objs, w] = m.u[dets]
+        cov = m.cov_u[dets]
+        self._cov[objs, w] = cov
+        a, b, c = cov[..., 0, 0], cov[..., 0, 1], cov[..., 1, 1]
+        det = a * c - b * b
+        self._W[objs, w] = np.stack([np.stack([c, -b], -1), np.stack([-b, a], -1)], -2) / det[..., None, None]
+
+    def _detach(self, o: int, w: int) -> None:
+        """View ``w`` no longer observes object ``o``; its detection goes back to the pool, fresh."""
+        d = self._det[o, w]
+        self._det[o, w] = -1
+        self._cov[o, w] = self._W[o, w] = np.eye(2)
+        self._tried[o, w] = False
+        self._owner[w][d] = -1
+        self._fresh[w][d] = True
+
+    # -- the update ----------------------------------------------------------
+
+    def add_view(
+        self,
+        measurements: Measurements,
+        T_w_c: np.ndarray,
+        K: np.ndarray,
+        orient: OrientFn | None = None,
+    ) -> ViewReport:
+        """Take one view: detections ``measurements`` seen by a camera at ``T_w_c (4, 4)`` with intrinsics ``K (3, 3)``.
+
+        ``orient(view, det, t_c_o)`` -> ``(R_c_o, score)`` or ``None`` supplies orientations when the
+        measurements carry none (the canonical re-crop needs the translation first); it is kept and
+        may be called later for this view's detections when they start a new object.
+        Raises ``ValueError`` for invalid inputs; the state is unchanged then.
+        """
+        t_start = time.perf_counter()
+        if not isinstance(measurements, Measurements):
+            raise ValueError(f"measurements must be a Measurements, got {type(measurements).__name__}")
+        T_w_c = np.asarray(T_w_c, dtype=float)
+        if T_w_c.shape != (4, 4):
+            raise ValueError(f"T_w_c must have shape (4, 4), got {T_w_c.shape}")
+        se3.check_T(T_w_c, "T_w_c")
+        K = camera.check_K(np.asarray(K, dtype=float))
+        if K.shape != (3, 3):
+            raise ValueError(f"K must have shape (3, 3), got {K.shape}")
+        if measurements.R_c_o is None and orient is None and len(measurements):
+            _LOG.debug("view %d: no orientation measurements and no orient callback", self.n_views)
+
+        v = self.n_views
+        R_c_w, t_c_w = cameras_from_poses(T_w_c)
+        self._T = np.concatenate([self._T, T_w_c[None]])
+        self._R_c_w = np.concatenate([self._R_c_w, R_c_w[None]])
+        self._t_c_w = np.concatenate([self._t_c_w, t_c_w[None]])
+        self._K = np.concatenate([self._K, K[None]])
+        self._meas.append(measurements)
+        D = len(measurements)
+        self._owner.append(np.full(D, -1, dtype=int))
+        self._fresh.append(np.ones(D, dtype=bool))
+        self._orient.append(orient)
+        self._det = np.concatenate([self._det, np.full((self.n_obj, 1), -1, dtype=int)], axis=1)
+        self._u = np.concatenate([self._u, np.zeros((self.n_obj, 1, 2))], axis=1)
+        self._cov = np.concatenate([self._cov, np.broadcast_to(np.eye(2), (self.n_obj, 1, 2, 2))], axis=1)
+        self._W = np.concatenate([self._W, np.broadcast_to(np.eye(2), (self.n_obj, 1, 2, 2))], axis=1)
+        self._tried = np.concatenate([self._tried, np.zeros((self.n_obj, 1), dtype=bool)], axis=1)
+        seconds: dict[str, float] = {}
+
+        # 1. associate with the objects already known
+        t0 = time.perf_counter()
+        alive = np.flatnonzero(self._alive)
+        matched: dict[int, int] = {}
+        if len(alive) and D:
+            cov_t = np.linalg.inv(self._H[alive])
+            m, d, _ = associate(self._t[alive], cov_t, measurements.u, measurements.cov_u,
+                                R_c_w, t_c_w, K, self.config.association.gate)
+            objs = alive[m]
+            self._attach(objs, v, d)
+            matched = {int(a): int(b) for a, b in zip(d, objs, strict=True)}
+        seconds["associate"] = time.perf_counter() - t0
+
+        # 2. refine the objects seen again; take out views failing the deletion test
+        t0 = time.perf_counter()
+        rejected: list[tuple[int, int]] = []
+        seen = np.array(sorted(set(matched.values())), dtype=int)
+        if len(seen):
+            rejected = self._refine(seen)
+        seconds["translation"] = time.perf_counter() - t0
+
+        # 3. new objects from the pool; objects whose detections others explain dissolved
+        t0 = time.perf_counter()
+        created, dissolved = self._create()
+        reassigned = self._reclaim(rejected)
+        created = [o for o in created if self._alive[o]]
+        seconds["create"] = time.perf_counter() - t0
+
+        # 4. an orientation measurement for every observation that has not had its chance yet
+        t0 = time.perf_counter()
+        self._add_orientations(np.argwhere(self._alive[:, None] & (self._det >= 0) & ~self._tried))
+        seconds["orientation"] = time.perf_counter() - t0
+        seconds["total"] = time.perf_counter() - t_start
+        matched = {d: o for d, o in matched.items() if self._owner[v][d] == o}
+        return ViewReport(
+            view=v,
+            matched=matched,
+            created=tuple(int(o) for o in created),
+            dissolved=tuple(int(o) for o in dissolved),
+            rejected=tuple(rejected),
+            reassigned=tuple(reassigned),
+            unexplained=tuple(int(d) for d in np.flatnonzero(self._owner[v] < 0)),
+            observations=len(matched) + int((self._det[created] >= 0).sum()),
+            seconds=seconds,
+        )
+
+    def _refine(self, objs: np.ndarray) -> list[tuple[int, int]]:
+        """Gauss-Newton on ``objs`` from their current estimates; iteratively reject the worst failing view."""
+        rejected: list[tuple[int, int]] = []
+        todo = objs
+        for _ in range(self.n_views):
+            u, W, cov, valid = self._obs(todo)
+            t, H, _cost, _it, ok = gauss_newton(self._t[todo], u, W, valid, self._R_c_w, self._t_c_w, self._K,
+                                                self.config.max_iter)
+            self._t[todo[ok]] = t[ok]
+            self._H[todo[ok]] = H[ok]
+            d2 = deletion_chi2(t, H, u, W, cov, valid, self._R_c_w, self._t_c_w, self._K)
+            d2 = np.where(np.isnan(d2), -np.inf, d2)
+            worst = np.argmax(d2, axis=1)
+            fail = ok & (d2[np.arange(len(todo)), worst] > self.config.gate) & (valid.sum(axis=1) >= 3)
+            if not fail.any():
+                break
+            for o, w in zip(todo[fail], worst[fail], strict=True):
+                self._release(int(o), int(w))
+                self._rejected[o].add(int(w))
+                rejected.append((int(o), int(w)))
+            todo = todo[fail]
+        return rejected
+
+    def _release(self, o: int, w: int) -> None:
+        """Take view ``w`` out of object ``o``; its detection goes back to the pool."""
+        self._detach(o, w)
+        if w < self.bank.n_slots and self.bank.assign[o, w] >= 0:
+            self.bank.remove(np.array([o]), np.array([w]))
+
+    def _dissolve(self, o: int) -> None:
+        for w in np.flatnonzero(self._det[o] >= 0):
+            self._detach(o, int(w))
+        self._alive[o] = False
+        self.bank.clear(np.array([o]))
+
+    def _pool(self) -> Pool:
+        young = self._alive & ((self._det >= 0).sum(axis=1) == 2) if self.n_obj else np.zeros(0, dtype=bool)
+        view, det, fresh, owner = [], [], [], []
+        for w, own in enumerate(self._owner):
+            keep = own < 0
+            if self.n_obj:
+                keep |= (own >= 0) & young[np.maximum(own, 0)]
+            idx = np.flatnonzero(keep)
+            view.append(np.full(len(idx), w))
+            det.append(idx)
+            fresh.append(self._fresh[w][idx])
+            owner.append(own[idx])
+        view, det = np.concatenate(view).astype(int), np.concatenate(det).astype(int)
+        u = np.array([self._meas[w].u[d] for w, d in zip(view, det, strict=True)]).reshape(-1, 2)
+        cov = np.array([self._meas[w].cov_u[d] for w, d in zip(view, det, strict=True)]).reshape(-1, 2, 2)
+        return Pool(view=view, det=det, u=u, cov=cov, fresh=np.concatenate(fresh), owner=np.concatenate(owner))
+
+    def _create(self) -> tuple[list[int], list[int]]:
+        created: list[int] = []
+        dissolved: list[int] = []
+        for _round in range(3):  # dissolving young objects frees detections for another round
+            pool = self._pool()
+            if not (pool.fresh & (pool.owner < 0)).any():
+                break
+            hyps = propose_objects(pool, self._T, self._R_c_w, self._t_c_w, self._K, self.config.association)
+            for fr in self._fresh:
+                fr[:] = False
+            freed = False
+            dup = self._duplicates(hyps)
+            accepted = []
+            for h, is_dup in zip(hyps, dup, strict=True):
+                if any(not self._alive[o] for o in h.steals):
+                    continue  # an earlier hypothesis of this round changed what it was built on
+                if is_dup and self._duplicates([h], exclude=h.steals)[0]:  # recheck: objects may have gone
+                    continue
+                for o in h.steals:
+                    self._dissolve(o)
+                    dissolved.append(o)
+                    freed = True
+                accepted.append(h)
+            for o, h in zip(self._grow_objects(len(accepted)), accepted, strict=True):
+                for w, d in zip(h.views, h.dets, strict=True):
+                    self._attach(o, int(w), d)
+                self._t[o] = h.t_w_o
+                self._H[o] = h.H
+                created.append(int(o))
+            if not freed:
+                break
+        # Objects created then dissolved within the same update are of no interest to the caller.
+        gone = set(dissolved)
+        created_live = [o for o in created if o not in gone]
+        dissolved = [o for o in dissolved if o not in set(created)]
+        return created_live, dissolved
+
+    def _reclaim(self, rejected: list[tuple[int, int]]) -> list[tuple[int, tuple[int, ...]]]:
+        """Dissolve objects whose every detection another object explains; hand the detections over.
+
+        Candidates are weakly supported objects (three views or fewer, or detected in under 60 % of the
+        views it should appear in): wrong pairings among identical parts, or one part split in two.
+        A detection is explained by an object that has no detection in that view, has at least as
+        many views as the candidate, and gates it (χ²(2) innovation). Refits of the receivers may
+        reject views; those are appended to ``rejected``.
+        """
+        out: list[tuple[int, tuple[int, ...]]] = []
+        alive = np.flatnonzero(self._alive)
+        if len(alive) < 2:
+            return out
+        n_views = (self._det[alive] >= 0).sum(axis=1)
+        support = n_views / np.maximum(n_views + self._misses(alive), 1)
+        weak = (n_views <= 3) | (support < 0.6)
+        order = np.lexsort((support[weak], n_views[weak]))
+        gate = self.config.association.gate
+        for g in alive[weak][order]:
+            if not self._alive[g]:
+                continue
+            views = np.flatnonzero(self._det[g] >= 0)
+            others = np.flatnonzero(self._alive)
+            others = others[(others != g) & ((self._det[others] >= 0).sum(axis=1) >= len(views))]
+            claims: dict[int, int] = {}
+            for w in views:
+                lack = others[self._det[others, w] < 0]
+                if len(lack) == 0:
+                    break
+                d = self._det[g, w]
+                m = self._meas[w]
+                d2 = innovation_chi2(self._t[lack], np.linalg.inv(self._H[lack]), m.u[d : d + 1], m.cov_u[d : d + 1],
+                                     self._R_c_w[w], self._t_c_w[w], self._K[w])[:, 0]
+                k = int(np.argmin(d2))
+                if not d2[k] < gate:
+                    break
+                claims[int(w)] = int(lack[k])
+            else:
+                dets = {int(w): int(self._det[g, w]) for w in views}
+                self._dissolve(int(g))
+                for w, o in claims.items():
+                    self._attach(o, w, dets[w])
+                receivers = np.array(sorted(set(claims.values())))
+                rejected += self._refine(receivers)
+                out.append((int(g), tuple(int(o) for o in receivers)))
+        return out
+
+    def _duplicates(self, hyps, exclude=()) -> np.ndarray:
+        """Per hypothesis, whether it lies within the duplicate gate (χ²(3)) of a live object."""
+        alive = np.flatnonzero(self._alive)
+        alive = alive[~np.isin(alive, exclude)]
+        if len(alive) == 0 or len(hyps) == 0:
+            return np.zeros(len(hyps), dtype=bool)
+        t_h = np.array([h.t_w_o for h in hyps])
+        cov_h = np.linalg.inv(np.array([h.H for h in hyps]))
+        cov = np.linalg.inv(self._H[alive])[None] + cov_h[:, None]            # (h, m, 3, 3)
+        e = self._t[alive][None] - t_h[:, None]
+        d2 = np.einsum("hmi,hmi->hm", e, np.linalg.solve(cov, e[..., None])[..., 0])
+        return np.any(d2 < self.config.association.duplicate_gate, axis=1)
+
+    def _add_orientations(self, cells: np.ndarray) -> None:
+        """Ask for the orientation of observation cells ``(object, view) (n, 2)`` once each."""
+        if len(cells) == 0:
+            return
+        self._tried[cells[:, 0], cells[:, 1]] = True
+        objs, slots, Ms, scores = [], [], [], []
+        for w in np.unique(cells[:, 1]):
+            sel = cells[cells[:, 1] == w, 0]
+            dets = self._det[sel, w]
+            meas = self._meas[w]
+            if meas.R_c_o is not None:
+                objs.append(sel)
+                slots.append(np.full(len(sel), w))
+                Ms.append(self._T[w, :3, :3] @ meas.R_c_o[dets])
+                scores.append(np.ones(len(sel)) if meas.score is None else meas.score[dets])
+                continue
+            if self._orient[w] is None:
+                continue
+            for o, d in zip(sel, dets, strict=True):
+                t_c_o = self._R_c_w[w] @ self._t[o] + self._t_c_w[w]
+                # The callback is the caller's code (re-crop + template matching): whatever it does
+                # wrong costs this one measurement, not the update half-applied.
+                try:
+                    got = self._orient[w](int(w), int(d), t_c_o)
+                    if got is None:
+                        continue
+                    R_c_o = so3.check_rotation(np.asarray(got[0], dtype=float), "orient()[0]")
+                    score = float(got[1])
+                    if R_c_o.shape != (3, 3) or not (np.isfinite(score) and score > 0):
+                        raise ValueError(f"need a (3, 3) rotation and a score > 0, got {R_c_o.shape} and {score}")
+                except Exception as exc:  # any failure of user code is logged and skipped
+                    _LOG.warning("view %d detection %d: orientation callback failed, skipped: %s", w, d, exc)
+                    continue
+                objs.append(np.array([o]))
+                slots.append(np.array([w]))
+                Ms.append((self._T[w, :3, :3] @ R_c_o)[None])
+                scores.append(np.array([score]))
+        if objs:
+            self.bank.add(np.concatenate(objs), np.concatenate(slots), np.concatenate(Ms), np.concatenate(scores))
+
+    # -- queries ----------------------------------------------------------
+
+    def _misses(self, objs: np.ndarray) -> np.ndarray:
+        """Per object, the views where it projects inside the image (``2·(cx, cy) + 1`` wide, the
+        centred-principal-point convention) in front of the camera, without a detection."""
+        if self.n_views == 0 or len(objs) == 0:
+            return np.zeros(len(objs), dtype=int)
+        p_c = (self._R_c_w @ self._t[objs][:, None, :, None])[..., 0] + self._t_c_w
+        z = p_c[..., 2]
+        zs = np.where(z > 1e-6, z, 1.0)
+        uv = (self._K[:, :2, :] @ p_c[..., None])[..., 0] / zs[..., None]
+        size = 2.0 * self._K[:, :2, 2] + 1.0
+        inside = (z > 1e-6) & np.all((uv >= -0.5) & (uv <= size - 0.5), axis=-1)
+        return (inside & (self._det[objs] < 0)).sum(axis=1)
+
+    def objects(self) -> list[ObjectEstimate]:
+        """Every live object: pose, covariances, entropies, the views used."""
+        alive = np.flatnonzero(self._alive)
+        if len(alive) == 0:
+            return []
+        cov_t = np.linalg.inv(self._H[alive])
+        cov_t = 0.5 * (cov_t + np.swapaxes(cov_t, -1, -2))
+        h_t = differential_entropy(cov_t)
+        misses = self._misses(alive)
+        all_comps = self.bank.components_of(alive)
+        out = []
+        for i, o in enumerate(alive):
+            comps = tuple(all_comps[i])
+            R = comps[0].R_w_o if comps else None
+            cov_R = comps[0].cov if comps else None
+            h_R = mixture_entropy_upper_bound(np.array([c.weight for c in comps]),
+                                              np.array([c.cov for c in comps]).reshape(-1, 3, 3))
+            views = np.flatnonzero(self._det[o] >= 0)
+            out.append(ObjectEstimate(
+                id=int(o),
+                T_w_o=se3.make_T(np.eye(3) if R is None else R, self._t[o]),
+                t_w_o=self._t[o].copy(),
+                cov_t=cov_t[i],
+                R_w_o=R,
+                cov_R=cov_R,
+                components=comps,
+                entropy_t=float(h_t[i]),
+                entropy_R=float(h_R),
+                entropy_6d=float(self.config.g_t * h_t[i] + self.config.g_phi * h_R),
+                views=tuple(int(w) for w in views),
+                detections=tuple(int(self._det[o, w]) for w in views),
+                rejected_views=tuple(sorted(self._rejected[o])),
+                misses=int(misses[i]),
+            ))
+        return out

@@ -1,0 +1,247 @@
+"""SceneEstimator: a bin of identical touching parts from simulated views, incremental behaviour,
+gating of bad detections, the orientation callback, bad input."""
+
+import numpy as np
+import pytest
+
+from activepose.estimate import (
+    AssociationConfig,
+    Measurements,
+    NoiseModel,
+    SceneConfig,
+    SceneEstimator,
+    simulate_views,
+)
+from activepose.estimate.simulate import confusion_axes
+from activepose.evaluate import evaluate_scene, within_5mm_10deg
+from activepose.geometry import camera, se3, so3, viewpoints
+from activepose.objects import builtin_part
+
+K0 = camera.intrinsics(554.3, 554.3, 319.5, 239.5)
+BIN = ((-0.18, -0.14, -0.02), (0.18, 0.14, 0.12))
+CFG = SceneConfig(association=AssociationConfig(workspace=BIN))
+
+
+def dense_bin(rng, n_x=5, n_y=4, spacing=0.028):
+    """Two layers of parts whose centres are a part's width apart: touching, all identical."""
+    g = np.stack(np.meshgrid((np.arange(n_x) - (n_x - 1) / 2) * spacing,
+                             (np.arange(n_y) - (n_y - 1) / 2) * spacing), -1).reshape(-1, 2)
+    low = np.c_[g, np.full(len(g), 0.008)]
+    high = np.c_[g[: n_x + 1] + spacing / 2, np.full(n_x + 1, 0.022)]
+    t = np.r_[low, high] + rng.normal(scale=0.002, size=(len(low) + len(high), 3))
+    return se3.make_T(so3.random_rotation(rng, len(t)), t)
+
+
+def run_scene(model, T_w_o, T_w_c, noise, seed, visib=None, config=CFG):
+    sims = simulate_views(T_w_o, T_w_c, K0, noise, seed, visib, model.symmetries,
+                          confusion_axes(model.points, model.symmetries))
+    est = SceneEstimator(model, config)
+    reports = [est.add_view(s.measurements, T_w_c[v], K0) for v, s in enumerate(sims)]
+    return est, sims, reports
+
+
+def sources(est, sims):
+    """For each object, the ground-truth instance behind each of its detections."""
+    return [[int(sims[v].gt_index[d]) for v, d in zip(o.views, o.detections, strict=True)] for o in est.objects()]
+
+
+def majority(g):
+    vals, counts = np.unique(g, return_counts=True)
+    return int(vals[np.argmax(counts)]), int(len(g) - counts.max())
+
+
+def test_dense_bin_of_identical_touching_parts():
+    model = builtin_part("zigzag")
+    rng = np.random.default_rng(0)
+    T_w_o = dense_bin(rng)
+    assert len(T_w_o) == 26
+    T_w_c = viewpoints.candidate_views(55, seed=5)[rng.choice(55, 8, replace=False)]
+    est, sims, reports = run_scene(model, T_w_o, T_w_c, NoiseModel.constant(1.5, 5.0, 0.2), 1)
+    objs = est.objects()
+    maj = [majority(g) for g in sources(est, sims)]
+    # Parts stacked along the viewing direction project within a pixel or two of each other in some
+    # views and can swap those detections (nothing in a centre tells them apart): a few per object.
+    assert all(wrong <= 2 for _, wrong in maj), sources(est, sims)
+    assert len(objs) <= 27  # at most one unconfirmed extra object
+    ev = evaluate_scene(np.stack([o.T_w_o for o in objs]), T_w_o, model.points, model, model.diameter)
+    assert np.all(ev.match >= 0)  # every part found, one-to-one
+    assert all(maj[i][0] == g for g, i in enumerate(ev.match))  # by the object made of its detections
+    assert ev.strict_rate >= 0.95 and ev.add_rate >= 0.95
+    assert reports[1].created and not reports[0].created  # objects start from two views
+    assert reports[1].observations == 2 * len(reports[1].created)
+
+
+
+def test_physics_bin_of_24_parts():
+    pytest.importorskip("pybullet")
+    from activepose.synth import drop_parts
+
+    model = builtin_part("zigzag")
+    T_w_o = drop_parts(model.mesh, 24, seed=3)
+    T_w_c = viewpoints.candidate_views(55, seed=7)[::7]
+    est, sims, _ = run_scene(model, T_w_o, T_w_c, NoiseModel.constant(1.5, 5.0, 0.2), 2)
+    maj = [majority(g) for g in sources(est, sims)]
+    assert all(wrong <= 1 for _, wrong in maj)
+    assert sorted(m for m, _ in maj) == list(range(len(T_w_o)))
+    t_err = [np.linalg.norm(o.t_w_o - T_w_o[m, :3, 3]) for o, (m, _) in zip(est.objects(), maj, strict=True)]
+    assert np.max(t_err) < 0.005
+
+
+def test_entropy_falls_and_views_accumulate():
+    model = builtin_part("gear")
+    rng = np.random.default_rng(3)
+    T_w_o = dense_bin(rng, 3, 2, 0.045)
+    T_w_c = viewpoints.candidate_views(55, seed=9)[::9]
+    sims = simulate_views(T_w_o, T_w_c, K0, NoiseModel.constant(1.5, 5.0, 0.0), 4, None, model.symmetries)
+    est = SceneEstimator(model, SceneConfig(association=AssociationConfig(workspace=BIN), orientation_sigma_deg=5.0))
+    h_prev = n_prev = None
+    for v, s in enumerate(sims):
+        est.add_view(s.measurements, T_w_c[v], K0)
+        if v >= 1:
+            objs = sorted(est.objects(), key=lambda o: o.id)
+            assert len(objs) == 10
+            n = np.array([o.n_views for o in objs])
+            h = np.array([o.entropy_6d for o in objs])
+            assert np.all(np.isfinite(h))
+            # the 99 % gate may drop an honest view now and then (1 % per test): most grow every view
+            assert np.mean(n == v + 1) >= 0.8
+            if h_prev is not None:
+                grew = n > n_prev
+                assert np.all(h[grew] < h_prev[grew])
+            h_prev, n_prev = h, n
+    for o in est.objects():
+        assert o.R_w_o is not None and so3.is_rotation(o.R_w_o)
+        assert o.cov_t.shape == (3, 3) and o.cov_R.shape == (3, 3)
+        assert o.entropy_6d == pytest.approx(o.entropy_t + o.entropy_R)
+        assert len(o.components) == 1 and o.components[0].measurements == o.views
+
+
+def test_bad_detection_is_not_used():
+    """A detection 15 px off its part in a later view is not associated (it fails the χ² gate) and is
+    reported as unexplained; the part's estimate stays accurate."""
+    model = builtin_part("zigzag")
+    T_w_o = se3.make_T(np.eye(3)[None], np.array([[0.0, 0.0, 0.02], [0.08, 0.0, 0.02]]))
+    T_w_c = viewpoints.candidate_views(55, seed=11)[::11]
+    sims = simulate_views(T_w_o, T_w_c, K0, NoiseModel.constant(1.0, 3.0, 0.0), 5)
+    est = SceneEstimator(model, CFG)
+    for v, s in enumerate(sims):
+        m = s.measurements
+        if v == 3:
+            u = m.u.copy()
+            u[m.u[:, 0].argmin()] += [15.0, 0.0]
+            m = Measurements(u, m.cov_u, m.R_c_o, m.score)
+        rep = est.add_view(m, T_w_c[v], K0)
+        if v == 3:
+            assert len(rep.unexplained) == 1
+    for o in est.objects():
+        assert o.n_views >= 4
+        assert np.min(np.linalg.norm(T_w_o[:, :3, 3] - o.t_w_o, axis=1)) < 0.003
+
+
+def test_wrong_depth_pairing_is_repaired():
+    """The second view's detection slides along the epipolar line (so the first two views agree on a
+    wrong depth); later views expose it and the object ends up without that view."""
+    model = builtin_part("zigzag")
+    t = np.array([0.0, 0.0, 0.02])
+    T_w_c = viewpoints.candidate_views(55, seed=13)[::11]
+    est = SceneEstimator(model, CFG)
+    for v in range(5):
+        u = camera.project(K0, se3.transform_points(se3.inv_T(T_w_c[v]), t[None]))
+        if v == 1:
+            # the same ray from view 0, 3 cm deeper: consistent with view 0, wrong for the others
+            ray = t - T_w_c[0, :3, 3]
+            deeper = t + 0.03 * ray / np.linalg.norm(ray)
+            u = camera.project(K0, se3.transform_points(se3.inv_T(T_w_c[1]), deeper[None]))
+        est.add_view(Measurements(u, np.eye(2)[None], np.eye(3)[None], np.ones(1)), T_w_c[v], K0)
+    objs = est.objects()
+    assert len(objs) == 1
+    assert 1 not in objs[0].views and len(objs[0].views) >= 3
+    assert np.linalg.norm(objs[0].t_w_o - t) < 1e-3
+
+
+def test_orientation_callback_is_used_for_every_view_of_a_new_object():
+    model = builtin_part("zigzag")
+    T_w_o = se3.make_T(so3.exp(np.array([0.3, 0.2, 0.1]))[None], np.array([[0.0, 0.0, 0.02]]))
+    T_w_c = viewpoints.candidate_views(55, seed=15)[::14]
+    calls = []
+
+    def orient_for(v):
+        def orient(view, det, t_c_o):
+            calls.append((view, det))
+            T_c_o = se3.inv_T(T_w_c[view]) @ T_w_o[0]
+            assert np.linalg.norm(t_c_o - T_c_o[:3, 3]) < 0.01  # it gets the current translation estimate
+            return T_c_o[:3, :3], 0.8
+        return orient
+
+    est = SceneEstimator(model, CFG)
+    for v in range(4):
+        u = camera.project(K0, se3.transform_points(se3.inv_T(T_w_c[v]), T_w_o[:, :3, 3]))
+        est.add_view(Measurements(u, np.eye(2)[None]), T_w_c[v], K0, orient=orient_for(v))
+    assert sorted(calls) == [(0, 0), (1, 0), (2, 0), (3, 0)]
+    (o,) = est.objects()
+    assert within_5mm_10deg(o.R_w_o, o.t_w_o, T_w_o[0, :3, :3], T_w_o[0, :3, 3], model.symmetries)
+    assert o.components[0].score == pytest.approx(3.2)
+
+
+def test_failing_orientation_callback_skips_the_measurement(caplog):
+    model = builtin_part("zigzag")
+    T_w_c = viewpoints.candidate_views(55, seed=17)[::20]
+    est = SceneEstimator(model, CFG)
+
+    def broken(view, det, t_c_o):
+        if view == 0:
+            raise RuntimeError("matcher crashed")
+        return np.eye(3) * 2, 1.0  # not a rotation
+
+    for v in range(2):
+        u = camera.project(K0, se3.transform_points(se3.inv_T(T_w_c[v]), np.array([[0.0, 0.0, 0.02]])))
+        est.add_view(Measurements(u, np.eye(2)[None]), T_w_c[v], K0, orient=broken)
+    (o,) = est.objects()
+    assert o.R_w_o is None and o.n_views == 2
+    assert "matcher crashed" in caplog.text and "not a rotation" in caplog.text
+
+
+def test_without_orientations_objects_have_translation_only():
+    model = builtin_part("zigzag")
+    T_w_c = viewpoints.candidate_views(55, seed=16)[::20]
+    est = SceneEstimator(model, CFG)
+    for v in range(2):
+        u = camera.project(K0, se3.transform_points(se3.inv_T(T_w_c[v]), np.array([[0.0, 0.0, 0.02]])))
+        est.add_view(Measurements(u, np.eye(2)[None]), T_w_c[v], K0)
+    (o,) = est.objects()
+    assert o.R_w_o is None and o.components == () and np.isnan(o.entropy_R)
+    assert np.isfinite(o.entropy_t)
+
+
+@pytest.mark.parametrize(
+    "make, message",
+    [
+        (lambda: Measurements(np.array([[np.nan, 1.0]]), np.eye(2)[None]), "NaN"),
+        (lambda: Measurements(np.zeros((2, 2)), np.eye(2)[None]), r"\(2, 2, 2\)"),
+        (lambda: Measurements(np.zeros((1, 2)), -np.eye(2)[None]), "positive definite"),
+        (lambda: Measurements(np.zeros((1, 2)), np.eye(2)[None], 2 * np.eye(3)[None]), "not a rotation"),
+        (lambda: Measurements(np.zeros((1, 2)), np.eye(2)[None], np.eye(3)[None], np.array([0.0])), "positive"),
+        (lambda: Measurements(np.zeros((1, 3)), np.eye(2)[None]), r"\(D, 2\)"),
+    ],
+)
+def test_bad_measurements(make, message):
+    with pytest.raises(ValueError, match=message):
+        make()
+
+
+def test_bad_view_leaves_the_state_unchanged():
+    model = builtin_part("zigzag")
+    est = SceneEstimator(model, CFG)
+    m = Measurements(np.array([[320.0, 240.0]]), np.eye(2)[None])
+    T = viewpoints.candidate_views(55)[0]
+    bad_T = T.copy()
+    bad_T[0, 0] = 3.0
+    with pytest.raises(ValueError, match="not a rotation"):
+        est.add_view(m, bad_T, K0)
+    with pytest.raises(ValueError, match="fx, fy > 0"):
+        est.add_view(m, T, np.diag([-1.0, 1.0, 1.0]))
+    with pytest.raises(ValueError, match="Measurements"):
+        est.add_view((np.zeros((1, 2)), np.eye(2)[None]), T, K0)
+    assert est.n_views == 0 and est.objects() == []
+    est.add_view(Measurements(np.zeros((0, 2)), np.zeros((0, 2, 2))), T, K0)  # an empty view is fine
+    assert est.n_views == 1
