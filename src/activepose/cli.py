@@ -153,7 +153,7 @@ def _cmd_train(args) -> int:
     from .net.checkpoint import export_weights
     from .net.mecnet import MECNetConfig
     from .net.resnet import ResNetConfig
-    from .net.train import TrainConfig, train_mecnet
+    from .net.train import TrainConfig, calibrate_checkpoint, train_mecnet
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -170,9 +170,72 @@ def _cmd_train(args) -> int:
         p = train_mecnet(args.data, mec_ck, cfg, net_cfg, part=args.part, resume=args.resume,
                          cache=out / "crop_cache")
         log.info("MEC-Net: %d steps in %.1f min -> %s", p["steps"], p["elapsed_s"] / 60, mec_ck)
+    if args.net == "calibrate":
+        calibrate_checkpoint(args.data, mec_ck, cache=out / "crop_cache", progress=not args.quiet)
     if args.export:
         export_weights(det_ck, mec_ck, args.export)
         log.info("wrote weights %s (%.1f MB)", args.export, Path(args.export).stat().st_size / 1e6)
+    return 0
+
+
+def _int_list(text: str) -> tuple[int, ...]:
+    try:
+        return tuple(int(x) for x in text.split(",") if x.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
+
+
+def _cmd_active(args) -> int:
+    from rich.console import Console
+
+    from .data.bop import load_scene, scene_dir
+    from .match import TemplateBank
+    from .nbv import (
+        ActiveConfig,
+        ActiveSession,
+        EdgePoints,
+        LearnedMeasurementsUnavailable,
+        NBVConfig,
+        StoppingRule,
+        make_policy,
+        write_results,
+    )
+
+    if args.measurements == "learned":
+        log.error("%s", LearnedMeasurementsUnavailable.MESSAGE)
+        return 3
+    dataset = Path(args.dataset)
+    if getattr(args, "model", None) or args.part:
+        model = _load_model(args)
+    elif (dataset / "models" / "obj_000001.ply").exists():
+        model = _model_from_path(dataset / "models" / "obj_000001.ply")
+    else:
+        model = _load_model(args)
+    scene = load_scene(scene_dir(dataset, args.scene))
+    init = args.init if args.init else tuple(range(args.init_views))
+    if args.no_templates:
+        edges = EdgePoints.from_model(model, args.edge_points)
+    else:
+        edges = EdgePoints.from_bank(TemplateBank.cached(model), args.edge_points, model.symmetries)
+    policy = make_policy(args.policy, edges, NBVConfig(target=args.target, occlusion_aware=args.occlusion_aware),
+                         seed=args.seed)
+    visibility = None
+    if args.occlusion_aware and args.policy == "nbv":
+        from .nbv import VisibilityPredictor
+
+        visibility = VisibilityPredictor(model)
+    config = ActiveConfig(init_views=init, stop=StoppingRule(args.max_views, args.entropy_threshold))
+    session = ActiveSession.from_scene(scene, model, policy, edges, config, args.measurements, seed=args.seed,
+                                       visibility=visibility)
+    result = session.run(lambda r: log.info("views %s: entropy %.1f nats, %d parts, (5 mm, 10°) %.3f",
+                                            [scene.im_ids[v] for v in r.views], r.entropy, r.n_objects,
+                                            r.strict_rate))
+    out = Path(args.out)
+    write_results(result, scene, args.scene, out, args.json, policy=args.policy)
+    Console(stderr=True).print(
+        f"[green]wrote[/green] {out} and {Path(args.json) if args.json else out.with_suffix('.json')}: "
+        f"views {[scene.im_ids[v] for v in result.views]} ({result.stop_reason}), "
+        f"{len(result.estimator.objects())} parts, {result.seconds:.2f} s")
     return 0
 
 
@@ -245,7 +308,8 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--data", required=True, help="BOP dataset from `activepose synth` (10%% of scenes held out)")
     tr.add_argument("--out", required=True, help="folder for checkpoints (detector.pt, mecnet.pt) and caches")
     tr.add_argument("--part", help="part name (default: the one recorded in the dataset)")
-    tr.add_argument("--net", choices=["both", "detector", "mecnet"], default="both", help="what to train")
+    tr.add_argument("--net", choices=["both", "detector", "mecnet", "calibrate"], default="both",
+                    help="what to train; calibrate: only refit Σ_u of the MEC-Net checkpoint in --out")
     tr.add_argument("--detector-minutes", type=float, default=20.0, help="detector wall-time budget (default 20)")
     tr.add_argument("--mecnet-minutes", type=float, default=35.0, help="MEC-Net wall-time budget (default 35)")
     tr.add_argument("--detector-batch", type=int, default=16)
@@ -259,6 +323,35 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--export", metavar="PT", help="write a weights file (both networks) for FramePredictor.load")
     tr.add_argument("--quiet", action="store_true", help="no progress bar")
     tr.set_defaults(func=_cmd_train)
+
+    a = sub.add_parser("active", help="active pose estimation on a dataset scene: nbv, random or max-distance views")
+    a.add_argument("--dataset", required=True, help="BOP-layout dataset folder (activepose synth --views 55)")
+    a.add_argument("--scene", type=int, required=True, help="scene id; its views are the candidate set")
+    ainit = a.add_mutually_exclusive_group()
+    ainit.add_argument("--init-views", type=int, default=2, help="start from the first N views (default 2)")
+    ainit.add_argument("--init", type=_int_list, help="start from these view indices instead, e.g. 3,17")
+    a.add_argument("--max-views", type=int, default=6, help="view budget, initial views included (default 6)")
+    a.add_argument("--policy", choices=["nbv", "random", "max-distance"], default="nbv")
+    a.add_argument("--measurements", choices=["learned", "simulated"], default="learned",
+                   help="learned: detector + MEC-Net + LINE-2D (not available yet); simulated: from ground truth "
+                   "with the view-dependent noise model")
+    a.add_argument("--occlusion-aware", action="store_true",
+                   help="nbv: weight predicted information by visibility rendered from the current estimate")
+    a.add_argument("--target", type=int, help="nbv: reduce the entropy of this object id only")
+    a.add_argument("--entropy-threshold", type=float, help="stop once the summed entropy (nats) is below this")
+    a.add_argument("--edge-points", type=int, default=32, help="template edge points per part and view (default 32)")
+    a.add_argument("--no-templates", action="store_true",
+                   help="orientation information from the model's surface points instead of the template bank's "
+                   "edge points (no bank to build; less faithful)")
+    asrc = a.add_mutually_exclusive_group()
+    asrc.add_argument("--part", help="built-in part (default: the dataset's models/obj_000001.ply)")
+    asrc.add_argument("--model", help="PLY/STL/OBJ of the part")
+    a.add_argument("--models-info", help="BOP models_info.json for --model")
+    a.add_argument("--symmetry", help="symmetries for --model as a models_info entry in JSON")
+    a.add_argument("--seed", type=int, default=0, help="simulated measurements and the random policy")
+    a.add_argument("--out", required=True, help="BOP results CSV; the JSON goes beside it (see --json)")
+    a.add_argument("--json", help="JSON output path (default: --out with .json)")
+    a.set_defaults(func=_cmd_active)
     return p
 
 

@@ -1,0 +1,93 @@
+"""Next-best-view: Fisher-information entropy of every part's pose, view policies, the active loop (paper §4).
+
+Occlusion-aware prediction (not in the paper) renders the current estimate of the bin to predict
+each part's visibility from each candidate (:mod:`activepose.nbv.visibility`, imported lazily: it
+needs a renderer).
+"""
+
+from .active import (
+    MEASUREMENTS,
+    Acquired,
+    ActiveConfig,
+    ActiveResult,
+    ActiveSession,
+    LearnedMeasurementsUnavailable,
+    StepRecord,
+    scene_ground_truth,
+    simulated_acquisitions,
+    write_results,
+)
+from .information import (
+    EdgePoints,
+    InformationConfig,
+    PredictedEntropy,
+    SceneBelief,
+    build_belief,
+    current_entropy,
+    entropy_from_information,
+    gmm_entropy_upper_bound,
+    orientation_information,
+    pose_entropy,
+    predict_entropy,
+    project_jacobian_batch,
+    rotation_jacobian,
+    translation_information,
+    translation_jacobian,
+)
+from .policies import (
+    POLICIES,
+    Choice,
+    Decision,
+    MaxDistancePolicy,
+    NBVConfig,
+    NBVPolicy,
+    Policy,
+    RandomPolicy,
+    StoppingRule,
+    farthest_candidate,
+    make_policy,
+    scene_objective,
+)
+from .visibility import VisibilityConfig, VisibilityPredictor
+
+__all__ = [
+    "InformationConfig",
+    "EdgePoints",
+    "SceneBelief",
+    "PredictedEntropy",
+    "project_jacobian_batch",
+    "translation_jacobian",
+    "translation_information",
+    "rotation_jacobian",
+    "orientation_information",
+    "entropy_from_information",
+    "gmm_entropy_upper_bound",
+    "pose_entropy",
+    "build_belief",
+    "current_entropy",
+    "predict_entropy",
+    "POLICIES",
+    "Decision",
+    "Choice",
+    "Policy",
+    "NBVConfig",
+    "NBVPolicy",
+    "RandomPolicy",
+    "MaxDistancePolicy",
+    "StoppingRule",
+    "make_policy",
+    "scene_objective",
+    "farthest_candidate",
+    "VisibilityConfig",
+    "VisibilityPredictor",
+    "MEASUREMENTS",
+    "ActiveConfig",
+    "Acquired",
+    "StepRecord",
+    "ActiveResult",
+    "ActiveSession",
+    "LearnedMeasurementsUnavailable",
+    "scene_ground_truth",
+    "simulated_acquisitions",
+    "write_results",
+]

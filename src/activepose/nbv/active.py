@@ -1,0 +1,420 @@
+"""``ActiveSession``: the active loop (paper §4.2) over a dataset scene or a live camera callback.
+
+Start from the initial views, then repeatedly: pack the estimate (:func:`build_belief`), predict
+visibility if the policy wants it, ask the policy, acquire the chosen view, update the
+:class:`~activepose.estimate.SceneEstimator`, record entropy, the view and (with ground truth) accuracy;
+stop at the view budget or the entropy threshold (:class:`StoppingRule`). The candidate set is the
+scene's views; the initial views are the same for every policy (DESIGN §5).
+
+``measurements="simulated"`` draws each view's measurements once, from ground truth with the
+simulator's view-dependent :class:`~activepose.estimate.NoiseModel` (visible fractions from the
+dataset), so every policy sees the same realisation of a view. ``"learned"`` is not wired yet.
+"""
+
+from __future__ import annotations
+
+import copy
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from activepose.estimate import Measurements, NoiseModel, SceneConfig, SceneEstimator, simulate_view
+from activepose.estimate.association import AssociationConfig
+from activepose.estimate.simulate import confusion_axes
+from activepose.evaluate import EvalConfig, evaluate_scene
+from activepose.geometry import se3
+
+from .information import (
+    EdgePoints,
+    InformationConfig,
+    SceneBelief,
+    build_belief,
+    current_entropy,
+    predict_entropy,
+)
+from .policies import Decision, Policy, StoppingRule, scene_objective
+
+__all__ = ["ActiveConfig", "Acquired", "StepRecord", "ActiveResult", "ActiveSession", "MEASUREMENTS",
+           "LearnedMeasurementsUnavailable", "simulated_acquisitions", "scene_ground_truth", "write_results"]
+
+_LOG = logging.getLogger(__name__)
+
+MEASUREMENTS = ("simulated", "learned")
+
+# The synthetic bin (BinSpec defaults, 0.30 × 0.22 × 0.10 m) with a margin: where parts may be created.
+_BIN_WORKSPACE = ((-0.17, -0.13, -0.01), (0.17, 0.13, 0.12))
+
+
+class LearnedMeasurementsUnavailable(NotImplementedError):
+    """``--measurements learned`` needs the detector + MEC-Net + LINE-2D front end wired to the estimator."""
+
+    MESSAGE = ("--measurements learned is not available yet: it needs the learned measurements of issue 5/7 "
+               "(detector + MEC-Net centres and LINE-2D orientations wired into the estimator); use "
+               "--measurements simulated")
+
+
+@dataclass(frozen=True)
+class ActiveConfig:
+    """Settings of an :class:`ActiveSession`."""
+
+    init_views: tuple[int, ...] = (0, 1)
+    """Candidate indices acquired first, the same for every policy."""
+    stop: StoppingRule = field(default_factory=StoppingRule)
+    """View budget and entropy threshold."""
+    information: InformationConfig = field(default_factory=InformationConfig)
+    """Measurement models of the entropies recorded (and of NBV unless its own config differs)."""
+    scene: SceneConfig = field(default_factory=lambda: SceneConfig(association=AssociationConfig(
+        workspace=_BIN_WORKSPACE)))
+    """The estimator's settings."""
+
+    def __post_init__(self):
+        if len(self.init_views) < 1:
+            raise ValueError("ActiveConfig.init_views needs at least one view (the paper starts from 2)")
+        if len(set(self.init_views)) != len(self.init_views):
+            raise ValueError(f"ActiveConfig.init_views has repeats: {self.init_views}")
+
+
+@dataclass(frozen=True)
+class Acquired:
+    """One acquired view."""
+
+    measurements: Measurements
+    """What the front end reports."""
+    intensity: np.ndarray | None = None
+    """``(D,)`` edge-map intensity of each detection in [0, 1] (``Σ_m`` of past views); ``None``: 1."""
+
+
+@dataclass(frozen=True)
+class StepRecord:
+    """The state after one step (step 0: the initial views)."""
+
+    views: tuple[int, ...]
+    """Candidate indices used so far, in acquisition order."""
+    chosen: int | None
+    """View added at this step (``None`` for the initial state)."""
+    predicted_entropy: float
+    """Scene objective (nats) predicted for ``chosen`` before acquiring it (NaN at step 0)."""
+    entropy: float
+    """Scene objective (nats, summed ``h_6D``) after the update."""
+    entropy_same_parts: float
+    """The objective after the update over the parts the prediction was made for (NaN at step 0)."""
+    n_objects: int
+    """Parts estimated."""
+    add_rate: float
+    """ADD* < 10 % diameter share of counted trials (NaN without ground truth)."""
+    strict_rate: float
+    """(5 mm, 10°) share (NaN without ground truth)."""
+    reason: str
+    """The policy's reason."""
+    seconds: dict[str, float]
+    """``belief``, ``visibility``, ``choose``, ``acquire``, ``update`` of this step."""
+
+
+@dataclass(frozen=True)
+class ActiveResult:
+    """The whole run."""
+
+    steps: tuple[StepRecord, ...]
+    """One per step, the initial state first."""
+    stop_reason: str
+    """Why the loop ended."""
+    estimator: SceneEstimator
+    """The final estimate (``.objects()``)."""
+    belief: SceneBelief
+    """The final packed belief."""
+    seconds: float
+    """Wall time of the run."""
+
+    @property
+    def views(self) -> tuple[int, ...]:
+        return self.steps[-1].views
+
+
+def simulated_acquisitions(T_w_o: np.ndarray, T_w_c: np.ndarray, K: np.ndarray, visib: np.ndarray, model,
+                           noise: NoiseModel | None = None, seed: int = 0) -> list[Acquired]:
+    """Every candidate view's measurements, drawn once (``T_w_c (N, 4, 4)``, ``visib (N, G)``).
+
+    The intensity of a detection is the true visible fraction of the part it comes from: the share
+    of its edges the edge map would show (0.5 for a false detection).
+    """
+    noise = NoiseModel() if noise is None else noise
+    rng = np.random.default_rng(seed)
+    axes = confusion_axes(model.points, model.symmetries)
+    K = np.broadcast_to(np.asarray(K, float), (len(T_w_c), 3, 3))
+    out = []
+    for v in range(len(T_w_c)):
+        s = simulate_view(T_w_o, T_w_c[v], K[v], noise, rng, visib[v], model.symmetries, axes)
+        inten = np.where(s.gt_index >= 0, visib[v][np.maximum(s.gt_index, 0)], 0.5)
+        out.append(Acquired(s.measurements, inten))
+    return out
+
+
+class ActiveSession:
+    """The active loop's state: candidates, the estimator, the views used and the record.
+
+    >>> s = ActiveSession.from_scene(scene, model, policy, edges)      # doctest: +SKIP
+    >>> res = s.run(); [(r.chosen, r.entropy, r.strict_rate) for r in res.steps]  # doctest: +SKIP
+    """
+
+    def __init__(self, candidates: np.ndarray, K: np.ndarray, acquire: Callable[[int], Acquired | Measurements],
+                 model, policy: Policy, edges: EdgePoints, config: ActiveConfig = ActiveConfig(),
+                 visibility=None, ground_truth: tuple[np.ndarray, np.ndarray] | None = None):
+        """``candidates (N, 4, 4)`` camera poses, ``K (3, 3)`` or ``(N, 3, 3)``; ``acquire(index)`` moves
+        the camera there and returns its measurements (a live camera, or a dataset); ``visibility``:
+        a :class:`~activepose.nbv.visibility.VisibilityPredictor` for policies that need it;
+        ``ground_truth``: ``(T_w_o (G, 4, 4), visib (N, G))`` to record accuracy."""
+        self.candidates = se3.check_T(np.asarray(candidates, float).reshape(-1, 4, 4), "candidates")
+        N = len(self.candidates)
+        self.K = np.array(np.broadcast_to(np.asarray(K, float), (N, 3, 3)))
+        bad = [v for v in config.init_views if not 0 <= v < N]
+        if bad:
+            raise ValueError(f"initial views {bad} are not among the {N} candidates")
+        self.acquire = acquire
+        self.model = model
+        self.policy = policy
+        self.edges = edges
+        self.config = config
+        self.visibility = visibility
+        self.ground_truth = ground_truth
+        self.estimator = SceneEstimator(model, config.scene)
+        self.views: list[int] = []
+        self._intensity: list[np.ndarray | None] = []
+
+    @classmethod
+    def from_scene(cls, scene, model, policy: Policy, edges: EdgePoints, config: ActiveConfig = ActiveConfig(),
+                   measurements: str = "simulated", noise: NoiseModel | None = None, seed: int = 0,
+                   visibility=None) -> ActiveSession:
+        """A dataset scene (``activepose.data.bop.BopScene``): its views are the candidates."""
+        if measurements not in MEASUREMENTS:
+            raise ValueError(f"unknown measurements {measurements!r}; choose one of {', '.join(MEASUREMENTS)}")
+        if measurements == "learned":
+            raise LearnedMeasurementsUnavailable(LearnedMeasurementsUnavailable.MESSAGE)
+        T_w_o, visib = scene_ground_truth(scene)
+        return cls.simulated(scene.T_w_c, scene.K, T_w_o, visib, model, policy, edges, config, noise, seed, visibility)
+
+    @classmethod
+    def simulated(cls, T_w_c: np.ndarray, K: np.ndarray, T_w_o: np.ndarray, visib: np.ndarray, model,
+                  policy: Policy, edges: EdgePoints, config: ActiveConfig = ActiveConfig(),
+                  noise: NoiseModel | None = None, seed: int = 0, visibility=None) -> ActiveSession:
+        """Candidates ``T_w_c (N, 4, 4)`` over parts ``T_w_o (G, 4, 4)`` with visible fractions ``visib (N, G)``;
+        measurements drawn once per view (:func:`simulated_acquisitions`)."""
+        acq = simulated_acquisitions(T_w_o, T_w_c, K, visib, model, noise, seed)
+        return cls(T_w_c, K, lambda v: acq[v], model, policy, edges, config, visibility, (T_w_o, visib))
+
+    # -- state ---------------------------------------------------------------------
+
+    def _add(self, v: int) -> float:
+        t0 = time.perf_counter()
+        got = self.acquire(int(v))
+        got = got if isinstance(got, Acquired) else Acquired(got)
+        dt = time.perf_counter() - t0
+        self.estimator.add_view(got.measurements, self.candidates[v], self.K[v])
+        self.views.append(int(v))
+        self._intensity.append(got.intensity)
+        return dt
+
+    def belief(self, estimator: SceneEstimator | None = None, views: list[int] | None = None,
+               intensity: list | None = None) -> SceneBelief:
+        """The current estimate packed for scoring (estimator view ``k`` is candidate ``views[k]``)."""
+        est = self.estimator if estimator is None else estimator
+        views = self.views if views is None else views
+        inten = self._intensity if intensity is None else intensity
+        objs = est.objects()
+        det = {o.id: dict(zip(o.views, o.detections, strict=True)) for o in objs}
+
+        def intensity_of(obj: int, k: int) -> float:
+            a = inten[k]
+            d = det[obj].get(k)
+            return 1.0 if a is None or d is None else float(a[d])
+
+        return build_belief(objs, self.candidates[views], self.K[views], self.edges, self.config.information,
+                            intensity_of)
+
+    def objective(self, belief: SceneBelief, ids: np.ndarray | None = None) -> float:
+        """The policy's objective (summed ``h_6D``, or its target part's) of ``belief``, over the parts
+        with ``ids`` if given (to compare beliefs that know different parts)."""
+        h = current_entropy(belief, self.config.information).h_6d[0]
+        keep = np.ones(len(belief), bool) if ids is None else np.isin(belief.ids, ids)
+        target = getattr(getattr(self.policy, "config", None), "target", None)
+        return float(scene_objective(h[keep], belief.ids[keep], target))
+
+    def accuracy(self) -> tuple[float, float]:
+        """ADD* and (5 mm, 10°) rates over the ground truth visible > 75 % in the views used."""
+        if self.ground_truth is None:
+            return float("nan"), float("nan")
+        T_gt, visib = self.ground_truth
+        objs = self.estimator.objects()
+        T = np.stack([o.T_w_o for o in objs]) if objs else np.zeros((0, 4, 4))
+        ev = evaluate_scene(T, T_gt, self.model.points, self.model, self.model.diameter, visib[self.views],
+                            config=EvalConfig())
+        return ev.add_rate, ev.strict_rate
+
+    def decision(self, belief: SceneBelief) -> tuple[Decision, float]:
+        remaining = np.setdiff1d(np.arange(len(self.candidates)), self.views)
+        t0 = time.perf_counter()
+        visib = None
+        if self.policy.needs_visibility and self.visibility is not None and len(belief) and len(remaining):
+            T_w_o = np.tile(np.eye(4), (len(belief), 1, 1))
+            T_w_o[:, :3, :3] = belief.R[np.arange(len(belief)), np.argmax(belief.w, axis=1)]
+            T_w_o[:, :3, 3] = belief.t
+            visib = np.zeros((len(self.candidates), len(belief)))
+            try:
+                visib[remaining] = self.visibility.predict(T_w_o, self.candidates[remaining], self.K[remaining])
+            except Exception as exc:  # a renderer failure must not stop the robot: score without it
+                _LOG.warning("visibility prediction failed (%s); scoring with full visibility", exc)
+                visib = None
+        return Decision(belief, self.candidates, self.K, remaining, self.candidates[self.views], visib), \
+            time.perf_counter() - t0
+
+    def predicted(self, belief: SceneBelief, v: int, visib=None) -> float:
+        """Objective predicted after candidate ``v`` (constant measurement quality, or with ``visib (M,)``)."""
+        pe = predict_entropy(belief, self.candidates[v : v + 1], self.K[v : v + 1], self.edges,
+                             self.config.information, None if visib is None else visib[None])
+        target = getattr(getattr(self.policy, "config", None), "target", None)
+        return float(scene_objective(pe.h_6d, belief.ids, target)[0])
+
+    def outcomes(self, candidates: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """For each candidate (default: all remaining) the objective actually reached by acquiring it next,
+        over the parts believed now, and the ids of those parts. Copies the estimator per candidate:
+        for evaluating the prediction, not for the loop."""
+        belief = self.belief()
+        if candidates is None:
+            candidates = np.setdiff1d(np.arange(len(self.candidates)), self.views)
+        out = np.full(len(candidates), np.nan)
+        for i, v in enumerate(candidates):
+            est = copy.deepcopy(self.estimator)
+            got = self.acquire(int(v))
+            got = got if isinstance(got, Acquired) else Acquired(got)
+            est.add_view(got.measurements, self.candidates[v], self.K[v])
+            b = self.belief(est, self.views + [int(v)], self._intensity + [got.intensity])
+            out[i] = self.objective(b, belief.ids)
+        return out, belief.ids
+
+    # -- the loop ------------------------------------------------------------------
+
+    def _record(self, chosen, predicted, entropy_same, reason, seconds, belief) -> StepRecord:
+        add, strict = self.accuracy()
+        return StepRecord(tuple(self.views), chosen, predicted, self.objective(belief), entropy_same, len(belief),
+                          add, strict, reason, seconds)
+
+    def run(self, progress: Callable[[StepRecord], None] | None = None) -> ActiveResult:
+        """Initial views, then policy-chosen views until the stopping rule; never raises on bad candidates."""
+        t_start = time.perf_counter()
+        steps: list[StepRecord] = []
+        if not self.views:
+            t0 = time.perf_counter()
+            t_acq = sum(self._add(v) for v in self.config.init_views)
+            t_upd = time.perf_counter() - t0 - t_acq
+            t0 = time.perf_counter()
+            belief = self.belief()
+            steps.append(self._record(None, float("nan"), float("nan"), "initial views",
+                                      {"acquire": t_acq, "update": t_upd, "belief": time.perf_counter() - t0}, belief))
+            if progress:
+                progress(steps[-1])
+        else:
+            belief = self.belief()
+        stop = None
+        while True:
+            stop = self.config.stop.reason(len(self.views), self.objective(belief))
+            if stop:
+                break
+            dec, t_vis = self.decision(belief)
+            t0 = time.perf_counter()
+            choice = self.policy.choose(dec)
+            t_choose = time.perf_counter() - t0
+            if choice.index is None:
+                stop = f"no view chosen: {choice.reason}"
+                break
+            v = int(choice.index)
+            pred = self.predicted(belief, v)
+            ids = belief.ids
+            t0 = time.perf_counter()
+            t_acq = self._add(v)
+            t_upd = time.perf_counter() - t0 - t_acq
+            t0 = time.perf_counter()
+            belief = self.belief()
+            t_bel = time.perf_counter() - t0
+            same = self.objective(belief, ids)
+            steps.append(self._record(v, pred, same, choice.reason,
+                                      {"visibility": t_vis, "choose": t_choose, "acquire": t_acq, "update": t_upd,
+                                       "belief": t_bel}, belief))
+            if progress:
+                progress(steps[-1])
+        _LOG.info("active loop stopped: %s", stop)
+        return ActiveResult(tuple(steps), stop, self.estimator, belief, time.perf_counter() - t_start)
+
+
+def scene_ground_truth(scene) -> tuple[np.ndarray, np.ndarray]:
+    """``T_w_o (G, 4, 4)`` and ``visib (V, G)`` of a ``BopScene`` (instances in ``scene_gt`` order)."""
+    if not scene.gt or not scene.gt[0]:
+        raise ValueError(f"{scene.path}: no ground truth in view 0; simulated measurements need it")
+    if scene.T_w_o is not None:
+        T_w_o = scene.T_w_o
+    else:
+        T_w_o = np.array([scene.T_w_c[0] @ g["T_c_o"] for g in scene.gt[0]])
+    G = len(T_w_o)
+    visib = np.zeros((len(scene.gt), G))
+    for v, view in enumerate(scene.gt):
+        for g in view[:G]:
+            visib[v, g["gt_id"]] = g["visib_fract"]
+    return T_w_o, visib
+
+
+def write_results(result: ActiveResult, scene, scene_id: int, csv_path, json_path=None, obj_id: int = 1,
+                  policy: str = "") -> None:
+    """BOP results CSV (``scene_id,im_id,obj_id,score,R,t,time``, mm; one row per estimated part for each
+    view used, the pose in that view's camera frame) and a JSON with world poses, covariances,
+    entropies and the views chosen in order (DESIGN §5). Both written atomically."""
+    import json
+    import os
+    import tempfile
+    from pathlib import Path
+
+    csv_path = Path(csv_path)
+    json_path = csv_path.with_suffix(".json") if json_path is None else Path(json_path)
+    objs = result.estimator.objects()
+    T_w_c = scene.T_w_c
+    lines = ["scene_id,im_id,obj_id,score,R,t,time"]
+    for v in result.views:
+        for o in objs:
+            T = se3.inv_T(T_w_c[v]) @ o.T_w_o
+            R = " ".join(f"{x:.8f}" for x in T[:3, :3].ravel())
+            t = " ".join(f"{x:.4f}" for x in 1000.0 * T[:3, 3])
+            lines.append(f"{scene_id},{scene.im_ids[v]},{obj_id},{o.support:.4f},{R},{t},{result.seconds:.4f}")
+    doc = {
+        "scene_id": scene_id,
+        "policy": policy,
+        "units": {"t_w_o": "mm", "cov_t": "m^2", "cov_R": "rad^2 (world-frame tangent)", "entropy": "nats"},
+        "views_chosen": [int(scene.im_ids[v]) for v in result.views],
+        "stop_reason": result.stop_reason,
+        "objects": [{
+            "id": o.id, "R_w_o": o.T_w_o[:3, :3].tolist(), "t_w_o": (1000.0 * o.t_w_o).tolist(),
+            "cov_t": o.cov_t.tolist(), "cov_R": None if o.cov_R is None else o.cov_R.tolist(),
+            "entropy_t": o.entropy_t, "entropy_R": None if np.isnan(o.entropy_R) else o.entropy_R,
+            "entropy_6d": o.entropy_6d, "views": [int(scene.im_ids[v]) for v in (result.views[k] for k in o.views)],
+            "support": o.support} for o in objs],
+        "nbv_entropy": {int(i): float(h) for i, h in zip(result.belief.ids, current_entropy(result.belief).h_6d[0],
+                                                         strict=True)},
+        "steps": [{"views": [int(scene.im_ids[v]) for v in r.views],
+                   "chosen": None if r.chosen is None else int(scene.im_ids[r.chosen]),
+                   "predicted_entropy": _num(r.predicted_entropy), "entropy": _num(r.entropy),
+                   "n_objects": r.n_objects, "add_rate": _num(r.add_rate), "strict_rate": _num(r.strict_rate),
+                   "reason": r.reason} for r in result.steps],
+    }
+    for path, text in ((csv_path, "\n".join(lines) + "\n"), (json_path, json.dumps(doc, indent=1))):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+        try:
+            with os.fdopen(fd, "w") as f:
+                f.write(text)
+            os.replace(tmp, path)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+
+
+def _num(x: float):
+    return None if x is None or not np.isfinite(x) else float(x)

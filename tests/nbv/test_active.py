@@ -1,0 +1,143 @@
+"""ActiveSession on a small hand-made dataset scene (simulated measurements), and ``activepose active``."""
+
+import csv
+import json
+
+import numpy as np
+import pytest
+
+from activepose.cli import main
+from activepose.data.bop import atomic_write_json, camera_entry, gt_entry, load_scene
+from activepose.estimate import NoiseModel
+from activepose.geometry import camera, candidate_views, se3, so3
+from activepose.nbv import (
+    ActiveConfig,
+    ActiveSession,
+    EdgePoints,
+    LearnedMeasurementsUnavailable,
+    StoppingRule,
+    make_policy,
+    scene_ground_truth,
+    write_results,
+)
+from activepose.objects import builtin_part
+
+K = camera.intrinsics(554.3, 554.3, 319.5, 239.5)
+
+
+@pytest.fixture(scope="module")
+def model():
+    return builtin_part("zigzag")
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory, model):
+    """One BOP scene: 9 parts on a grid, 16 candidate views, visible fractions made up per view."""
+    rng = np.random.default_rng(0)
+    xy = np.stack(np.meshgrid([-0.08, 0, 0.08], [-0.06, 0, 0.06]), -1).reshape(-1, 2)[:9]
+    T_w_o = np.stack([se3.make_T(so3.random_rotation(rng), np.r_[p, 0.02]) for p in xy])
+    T_w_c = candidate_views(16, distance_range=(0.45, 0.7), max_polar_deg=40.0)
+    visib = rng.uniform(0.3, 1.0, size=(16, len(T_w_o)))
+    root = tmp_path_factory.mktemp("ds")
+    sc = root / "test" / "000000"
+    sc.mkdir(parents=True)
+    cams, gts, infos = {}, {}, {}
+    for v in range(16):
+        cams[str(v)] = camera_entry(K, T_w_c[v], 1.0)
+        gts[str(v)] = [gt_entry(1, np.linalg.inv(T_w_c[v]) @ T) for T in T_w_o]
+        infos[str(v)] = [{"visib_fract": float(f)} for f in visib[v]]
+    atomic_write_json(sc / "scene_camera.json", cams)
+    atomic_write_json(sc / "scene_gt.json", gts)
+    atomic_write_json(sc / "scene_gt_info.json", infos)
+    return root, T_w_o, visib
+
+
+def _session(model, scene, name, **kw):
+    edges = EdgePoints.from_model(model, 24)
+    cfg = ActiveConfig(init_views=(0, 1), stop=StoppingRule(5))
+    return ActiveSession.from_scene(scene, model, make_policy(name, edges), edges, cfg,
+                                    noise=NoiseModel(outlier_rate=0.05), seed=3, **kw)
+
+
+def test_scene_ground_truth_reads_the_dataset(dataset):
+    root, T_w_o, visib = dataset
+    T, v = scene_ground_truth(load_scene(root / "test" / "000000"))
+    np.testing.assert_allclose(T, T_w_o, atol=1e-6)
+    np.testing.assert_allclose(v, visib, atol=1e-6)
+
+
+@pytest.mark.parametrize("name", ["nbv", "random", "max-distance"])
+def test_session_records_every_step(model, dataset, name):
+    scene = load_scene(dataset[0] / "test" / "000000")
+    res = _session(model, scene, name).run()
+    assert [len(s.views) for s in res.steps] == [2, 3, 4, 5]
+    assert res.steps[0].views == (0, 1) and res.steps[0].chosen is None
+    assert len(set(res.views)) == 5 and "budget" in res.stop_reason
+    for s in res.steps[1:]:
+        assert s.chosen == s.views[-1]
+        assert np.isfinite(s.predicted_entropy) and np.isfinite(s.entropy)
+        assert 0.0 <= s.strict_rate <= 1.0 and 0.0 <= s.add_rate <= 1.0
+    # predicted entropy falls with every view; the entropy reached may rise a little at one step (an
+    # outlier orientation opens a mixture component: −ln w grows) but falls over the run
+    assert all(s.predicted_entropy < p.entropy for p, s in zip(res.steps[:-1], res.steps[1:], strict=True))
+    assert res.steps[-1].entropy_same_parts < res.steps[1].entropy
+    assert res.steps[-1].add_rate >= 0.5
+
+
+def test_outcomes_rank_like_the_prediction(model, dataset):
+    from scipy.stats import spearmanr
+
+    scene = load_scene(dataset[0] / "test" / "000000")
+    s = _session(model, scene, "nbv")
+    for v in (0, 1):  # the session driven by hand: initial views, then every candidate tried
+        s._add(v)
+    belief = s.belief()
+    cands = np.arange(2, 16)
+    pred = np.array([s.predicted(belief, int(v)) for v in cands])
+    got, ids = s.outcomes(cands)
+    assert set(ids) == set(belief.ids)
+    assert spearmanr(pred, got).statistic > 0.3
+
+
+def test_learned_measurements_say_they_are_missing(model, dataset):
+    scene = load_scene(dataset[0] / "test" / "000000")
+    edges = EdgePoints.from_model(model, 8)
+    with pytest.raises(LearnedMeasurementsUnavailable, match="issue 5/7"):
+        ActiveSession.from_scene(scene, model, make_policy("random"), edges, measurements="learned")
+    with pytest.raises(ValueError, match="not among"):
+        ActiveSession(scene.T_w_c, scene.K, lambda v: None, model, make_policy("random"), edges,
+                      ActiveConfig(init_views=(0, 99)))
+
+
+def test_cli_active_writes_bop_csv_and_json(dataset, tmp_path):
+    root = dataset[0]
+    out = tmp_path / "res.csv"
+    rc = main(["active", "--dataset", str(root), "--scene", "0", "--init", "2,5", "--max-views", "4",
+               "--policy", "max-distance", "--measurements", "simulated", "--part", "zigzag", "--no-templates",
+               "--out", str(out)])
+    assert rc == 0
+    rows = list(csv.DictReader(out.open()))
+    assert list(rows[0]) == ["scene_id", "im_id", "obj_id", "score", "R", "t", "time"]
+    doc = json.loads(out.with_suffix(".json").read_text())
+    assert doc["views_chosen"][:2] == [2, 5] and len(doc["views_chosen"]) == 4
+    assert {r["im_id"] for r in rows} == {str(v) for v in doc["views_chosen"]}
+    assert len(rows) == 4 * len(doc["objects"])
+    o = doc["objects"][0]
+    assert len(o["t_w_o"]) == 3 and np.shape(o["cov_t"]) == (3, 3) and "entropy_6d" in o
+    # the CSV pose is the world pose seen from that view's camera, in mm
+    scene = load_scene(root / "test" / "000000")
+    r = rows[0]
+    v = scene.im_ids.index(int(r["im_id"]))
+    T_w_o = se3.make_T(np.array(o["R_w_o"]), np.array(o["t_w_o"]) / 1000.0)
+    T_c_o = np.linalg.inv(scene.T_w_c[v]) @ T_w_o
+    np.testing.assert_allclose(np.array(r["t"].split(), float), 1000 * T_c_o[:3, 3], atol=1e-2)
+    assert main(["active", "--dataset", str(root), "--scene", "0", "--measurements", "learned",
+                 "--out", str(tmp_path / "x.csv")]) == 3
+
+
+def test_write_results_is_atomic_and_standalone(model, dataset, tmp_path):
+    scene = load_scene(dataset[0] / "test" / "000000")
+    res = _session(model, scene, "random").run()
+    write_results(res, scene, 0, tmp_path / "a" / "r.csv", tmp_path / "a" / "r_info.json", policy="random")
+    assert (tmp_path / "a" / "r_info.json").exists()
+    assert not list((tmp_path / "a").glob(".*tmp"))
