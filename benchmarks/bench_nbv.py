@@ -17,7 +17,8 @@ first two). Written atomically to benchmarks/results/nbv.md and nbv.png:
 5. candidate scoring time, 55 candidates × 20 parts.
 
 Policies: ``nbv`` (the paper: constant measurement quality), ``nbv-occ`` (predicted information
-weighted by visibility rendered from the current estimate), ``max-distance``, ``random``.
+weighted by visibility rendered from the current estimate), ``max-distance`` (farthest camera
+centre), ``max-angle`` (farthest viewing direction), ``random``.
 """
 
 from __future__ import annotations
@@ -53,7 +54,7 @@ from activepose.objects import builtin_part
 
 ROOT = Path(__file__).resolve().parents[1]
 log = logging.getLogger("bench_nbv")
-POLICIES = ("nbv", "nbv-occ", "max-distance", "random")
+POLICIES = ("nbv", "nbv-occ", "max-distance", "max-angle", "random")
 
 
 def _atomic_write(path: Path, data: bytes) -> None:
@@ -205,7 +206,8 @@ def plot(res: dict, views: np.ndarray, path: Path) -> None:
     W, H, L, R_, T, B = 900, 420, 70, 170, 30, 50
     img = Image.new("RGB", (W, H), "white")
     d = ImageDraw.Draw(img)
-    colours = {"nbv": (200, 30, 30), "nbv-occ": (230, 140, 0), "max-distance": (30, 90, 200), "random": (90, 90, 90)}
+    colours = {"nbv": (200, 30, 30), "nbv-occ": (230, 140, 0), "max-distance": (30, 90, 200),
+               "max-angle": (40, 160, 60), "random": (90, 90, 90)}
     panels = [("(5 mm, 10°) %", "strict"), ("ADD* %", "add")]
     pw = (W - L - R_) // 2 - 20
     for k, (title, key) in enumerate(panels):

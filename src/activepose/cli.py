@@ -331,7 +331,8 @@ def build_parser() -> argparse.ArgumentParser:
     ainit.add_argument("--init-views", type=int, default=2, help="start from the first N views (default 2)")
     ainit.add_argument("--init", type=_int_list, help="start from these view indices instead, e.g. 3,17")
     a.add_argument("--max-views", type=int, default=6, help="view budget, initial views included (default 6)")
-    a.add_argument("--policy", choices=["nbv", "random", "max-distance"], default="nbv")
+    a.add_argument("--policy", choices=["nbv", "random", "max-distance", "max-angle"], default="nbv",
+                   help="max-distance: farthest camera centre; max-angle: farthest viewing direction")
     a.add_argument("--measurements", choices=["learned", "simulated"], default="learned",
                    help="learned: detector + MEC-Net + LINE-2D (not available yet); simulated: from ground truth "
                    "with the view-dependent noise model")

@@ -119,3 +119,19 @@ def test_stopping_rule():
     assert rule.reason(3, float("nan")) is None
     with pytest.raises(ValueError):
         StoppingRule(max_views=0)
+
+
+def test_max_distance_metrics_differ_on_a_near_and_a_far_camera():
+    from activepose.geometry.viewpoints import look_at
+    from activepose.nbv import MaxDistancePolicy
+    from activepose.nbv.policies import farthest_candidate
+
+    visited = look_at(np.array([[0.0, 0.0, 0.5]]), np.zeros((1, 3)), up=(0, 1, 0))
+    # Candidate 0: same direction, far away; candidate 1: 30° off, close.
+    eyes = np.array([[0.0, 0.0, 1.5], [0.25, 0.0, 0.433]])
+    cands = look_at(eyes, np.zeros((2, 3)), up=(0, 1, 0))
+    rem = np.array([0, 1])
+    assert farthest_candidate(cands, rem, visited, "position")[0] == 0
+    assert farthest_candidate(cands, rem, visited, "angle")[0] == 1
+    with pytest.raises(ValueError, match="metric"):
+        MaxDistancePolicy("manhattan")

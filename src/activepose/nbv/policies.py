@@ -23,7 +23,7 @@ __all__ = ["Decision", "Choice", "Policy", "NBVConfig", "NBVPolicy", "RandomPoli
 
 _LOG = logging.getLogger(__name__)
 
-POLICIES = ("nbv", "random", "max-distance")
+POLICIES = ("nbv", "random", "max-distance", "max-angle")
 """Names accepted by :func:`make_policy` (and ``activepose active --policy``)."""
 
 
@@ -67,15 +67,24 @@ def scene_objective(h_6d: np.ndarray, ids: np.ndarray, target: int | None = None
     return np.nansum(h_6d, axis=-1)
 
 
-def farthest_candidate(candidates: np.ndarray, remaining: np.ndarray, visited: np.ndarray) -> tuple[int, np.ndarray]:
-    """Remaining candidate whose camera centre is farthest from its nearest visited one, and the
-    negated distances ``(N,)`` (lower is better, NaN where not remaining)."""
-    c = candidates[:, :3, 3]
+def farthest_candidate(candidates: np.ndarray, remaining: np.ndarray, visited: np.ndarray,
+                       metric: str = "position") -> tuple[int, np.ndarray]:
+    """Remaining candidate farthest from its nearest visited camera, and the negated distances
+    ``(N,)`` (lower is better, NaN where not remaining).
+
+    ``metric="position"``: Euclidean distance between camera centres (metres). ``"angle"``: angle
+    between optical axes (rad), i.e. the farthest *viewing direction*, whatever the distance.
+    """
+    if metric not in ("position", "angle"):
+        raise ValueError(f"metric must be 'position' or 'angle', got {metric!r}")
     scores = np.full(len(candidates), np.nan)
     if len(visited) == 0:
         d = np.zeros(len(remaining))
+    elif metric == "position":
+        d = np.linalg.norm(candidates[remaining, None, :3, 3] - visited[None, :, :3, 3], axis=-1).min(axis=1)
     else:
-        d = np.linalg.norm(c[remaining, None] - visited[None, :, :3, 3], axis=-1).min(axis=1)
+        cos = np.einsum("ri,vi->rv", candidates[remaining, :3, 2], visited[:, :3, 2])
+        d = np.arccos(np.clip(cos, -1.0, 1.0)).min(axis=1)
     scores[remaining] = -d
     return int(remaining[int(np.argmax(d))]), scores
 
@@ -114,15 +123,23 @@ class RandomPolicy(Policy):
 
 
 class MaxDistancePolicy(Policy):
-    """The remaining candidate farthest from the camera positions already visited."""
+    """The remaining candidate farthest from the cameras already visited.
 
-    name = "max-distance"
+    The paper's "farthest from previous observations" does not say in what space; ``metric``
+    picks camera positions (default) or viewing directions (``"angle"``).
+    """
+
+    def __init__(self, metric: str = "position"):
+        if metric not in ("position", "angle"):
+            raise ValueError(f"metric must be 'position' or 'angle', got {metric!r}")
+        self.metric = metric
+        self.name = "max-distance" if metric == "position" else "max-angle"
 
     def choose(self, decision: Decision) -> Choice:
         if (c := self._empty(decision)) is not None:
             return c
-        i, scores = farthest_candidate(decision.candidates, decision.remaining, decision.visited)
-        return Choice(i, scores, "farthest from the visited cameras")
+        i, scores = farthest_candidate(decision.candidates, decision.remaining, decision.visited, self.metric)
+        return Choice(i, scores, f"farthest from the visited cameras ({self.metric})")
 
 
 @dataclass(frozen=True)
@@ -210,4 +227,6 @@ def make_policy(name: str, edges: EdgePoints | None = None, config: NBVConfig = 
         return RandomPolicy(seed)
     if name == "max-distance":
         return MaxDistancePolicy()
+    if name == "max-angle":
+        return MaxDistancePolicy(metric="angle")
     raise ValueError(f"unknown policy {name!r}; choose one of {', '.join(POLICIES)}")
