@@ -95,7 +95,7 @@ def corner_errors(model, bank, K, W, H, n: int, seed: int) -> dict:
     """Median error and top-1 rate with/without the ray correction, parts near the four corners."""
     r = make_renderer("auto", W, H, near=0.05, far=3.0)
     rng = np.random.default_rng(seed)
-    out = {k: [] for k in ("homography+ray", "homography, no ray", "scale+ray", "scale, no ray")}
+    out = {k: [] for k in ("homography+ray", "homography, no ray", "scale+ray", "scale, no ray", "re-ranked")}
     angles = []
     try:
         r.add_mesh("p", model.mesh)
@@ -110,9 +110,13 @@ def corner_errors(model, bank, K, W, H, n: int, seed: int) -> dict:
             T[:3, :3], T[:3, 3] = R, t
             o = r.render(K, [RenderItem("p", T, 1)])
             e = edge_maps(o.depth, o.normals, o.instance)
-            for key, kw in (("homography+ray", {}), ("homography, no ray", {"ray_correction": False}),
-                            ("scale+ray", {"warp": "scale"}),
-                            ("scale, no ray", {"warp": "scale", "ray_correction": False})):
+            # LINE-2D alone for the four warp / correction variants (the correction's own effect), then the
+            # default pipeline (homography + R_ray + chamfer re-ranking).
+            for key, kw in (("homography+ray", {"rerank": None}),
+                            ("homography, no ray", {"ray_correction": False, "rerank": None}),
+                            ("scale+ray", {"warp": "scale", "rerank": None}),
+                            ("scale, no ray", {"warp": "scale", "ray_correction": False, "rerank": None}),
+                            ("re-ranked", {})):
                 res = estimate_orientation(e, t, K, bank, top_k=1, **kw)
                 out[key].append(sym_err_deg(res[0].R_c_o, R, model.symmetries) if res else 180.0)
     finally:
@@ -155,10 +159,15 @@ def main() -> None:
         e0, T0, K0 = cases[0]
         estimate_orientation(e0, T0[:3, 3], K0, bank)  # JIT warm-up, not timed
         seq = evaluate(model, bank, cases, lambda e, T, K, b=bank: estimate_orientation(e, T[:3, 3], K, b, top_k=5))
+        # LINE-2D's own ranking (no chamfer refinement / re-ranking), on the same instances: the "before".
+        l2d = evaluate(model, bank, cases,
+                       lambda e, T, K, b=bank: estimate_orientation(e, T[:3, 3], K, b, top_k=5, rerank=None))
         results[label] = {"part": model.name, "templates": len(bank), "views": int(bank.meta["n_views_kept"]),
-                          "symmetries": int(len(model.symmetries)), "build_s": build_s, **seq}
+                          "symmetries": int(len(model.symmetries)), "build_s": build_s, **seq,
+                          "line2d_only": l2d}
         print(f"{label:28s} n={seq['n']:4d} top1 {seq['top1']:.3f} top5 {seq['top5']:.3f} "
-              f"median {seq['median_deg']:.1f}° {seq['ms_median']:.2f} ms  build {build_s:.1f} s", flush=True)
+              f"median {seq['median_deg']:.1f}° {seq['ms_median']:.2f} ms  build {build_s:.1f} s | LINE-2D only "
+              f"top1 {l2d['top1']:.3f} top5 {l2d['top5']:.3f} {l2d['ms_median']:.2f} ms", flush=True)
         if model.name == args.multiscale_part:
             t0 = time.perf_counter()
             ms_bank = MultiScaleBank.build(model, K_img)
@@ -171,10 +180,13 @@ def main() -> None:
             ms_match(*cases[0])
             # Interleaved in the same run, so load changes on the shared machine hit both alike.
             seq2 = evaluate(model, bank, cases, lambda e, T, K, b=bank: estimate_orientation(e, T[:3, 3], K, b))
+            seq2_l2d = evaluate(model, bank, cases,
+                                lambda e, T, K, b=bank: estimate_orientation(e, T[:3, 3], K, b, rerank=None))
             mres = evaluate(model, ms_bank, cases, ms_match)
             multi = {"part": label, "templates": len(ms_bank), "distances": ms_bank.distances.tolist(),
-                     "roi": ms_bank.roi_size, "build_s": ms_build, "sequential": seq2, "multiscale": mres,
-                     "ratio": mres["ms_median"] / seq2["ms_median"]}
+                     "roi": ms_bank.roi_size, "build_s": ms_build, "sequential": seq2, "sequential_line2d": seq2_l2d,
+                     "multiscale": mres, "ratio": mres["ms_median"] / seq2["ms_median"],
+                     "ratio_line2d": mres["ms_median"] / seq2_l2d["ms_median"]}
             print(f"  multi-scale: {mres['ms_median']:.2f} ms vs {seq2['ms_median']:.2f} ms "
                   f"({multi['ratio']:.1f}×), top1 {mres['top1']:.3f}", flush=True)
         if model.name in args.corner_parts:
@@ -186,6 +198,8 @@ def main() -> None:
     pooled_n = sum(r["n"] for r in results.values())
     pooled1 = sum(r["top1"] * r["n"] for r in results.values()) / max(pooled_n, 1)
     pooled5 = sum(r["top5"] * r["n"] for r in results.values()) / max(pooled_n, 1)
+    l2d1 = sum(r["line2d_only"]["top1"] * r["n"] for r in results.values()) / max(pooled_n, 1)
+    l2d5 = sum(r["line2d_only"]["top5"] * r["n"] for r in results.values()) / max(pooled_n, 1)
     ms_all = [r["ms_median"] for r in results.values()]
     lines = [f"# Orientation from edge maps ({platform.processor() or platform.machine()}, pinned to one core, "
              f"{time.strftime('%Y-%m-%d')})", "",
@@ -195,40 +209,53 @@ def main() -> None:
              f"Ground-truth edge maps (`edges & instance`) of held-out synthetic bins ({args.scenes} scenes × "
              f"{args.views} views of {cfg.width}×{cfg.height}, 10-20 parts each, seed {args.seed}; the matcher's "
              f"parameters were chosen on seed 123), instances with `visib_fract > {VISIB}`, matched at the "
-             "ground-truth translation (canonical re-crop, LINE-2D, viewing-ray correction). Hit: symmetry-aware "
-             "angle < 10°. Default bank: 642 views × 36 rolls before symmetry pruning, 64 features, z_r = 0.6 m, "
-             "l_r = 128 px. ms: re-crop + match per object (median), one core.", "",
-             "| part | instances | top-1 < 10° | top-5 < 10° | median error | ms / object | templates (views) | "
-             "bank build s |", "|---|---|---|---|---|---|---|---|"]
+             "ground-truth translation (canonical re-crop, LINE-2D top 16, viewing-ray correction, then chamfer "
+             "refinement + re-ranking at image resolution: `activepose.match.refine`). Hit: symmetry-aware "
+             "angle < 10°. Default bank: 642 views × 36 rolls before symmetry pruning, 64 features + 192 dense "
+             "edge points per view, z_r = 0.6 m, l_r = 128 px. ms: re-crop + match + re-rank per object (median), "
+             "one core. *LINE-2D only*: the same run without the re-ranking stage (`rerank=None`).", "",
+             "| part | instances | top-1 < 10° | top-5 < 10° | median error | ms / object | LINE-2D only: top-1 | "
+             "top-5 | ms | templates (views) | bank build s |", "|---|---|---|---|---|---|---|---|---|---|---|"]
     for label, r in results.items():
+        o = r["line2d_only"]
         lines.append(f"| {label} | {r['n']} | {100 * r['top1']:.1f} % | {100 * r['top5']:.1f} % | "
-                     f"{r['median_deg']:.1f}° | {r['ms_median']:.2f} | {r['templates']} ({r['views']}) | "
+                     f"{r['median_deg']:.1f}° | {r['ms_median']:.2f} | {100 * o['top1']:.1f} % | "
+                     f"{100 * o['top5']:.1f} % | {o['ms_median']:.2f} | {r['templates']} ({r['views']}) | "
                      f"{r['build_s']:.1f} |")
     lines += ["", f"**All parts pooled: top-1 {100 * pooled1:.1f} % (target ≥ 90 %), top-5 {100 * pooled5:.1f} % "
-              f"over {pooled_n} instances; per-object time {min(ms_all):.2f}-{max(ms_all):.2f} ms "
-              f"(median per part; target ≤ 5 ms).**" if results else "no results", ""]
+              f"over {pooled_n} instances (LINE-2D only: {100 * l2d1:.1f} %, {100 * l2d5:.1f} %); per-object time "
+              f"{min(ms_all):.2f}-{max(ms_all):.2f} ms (median per part; target ≤ 5 ms).**" if results
+              else "no results", ""]
     if multi:
-        s, m = multi["sequential"], multi["multiscale"]
+        s, m, sl = multi["sequential"], multi["multiscale"], multi["sequential_line2d"]
         lines += ["## Sequential (canonical re-crop) vs simultaneous (multi-scale), same run", "",
                   f"{multi['part']}: {multi['templates']} multi-scale templates at {len(multi['distances'])} distances "
                   f"{min(multi['distances']):.2f}-{max(multi['distances']):.2f} m on a {multi['roi']}² raw crop "
-                  f"(built in {multi['build_s']:.1f} s); the two timed interleaved on the same instances.", "",
+                  f"(built in {multi['build_s']:.1f} s); the two timed one after the other on the same instances "
+                  "(the re-crop with and without re-ranking too). Multi-scale matching got faster than in earlier "
+                  "runs (16.5 ms) from the rewritten greedy NMS in `TemplateBank._top_k`, which its 9 × 256 "
+                  "candidates exercise most.", "",
                   "| variant | ms / object (median) | mean | p90 | top-1 < 10° | top-5 < 10° |",
                   "|---|---|---|---|---|---|",
                   f"| canonical re-crop (sequential) | {s['ms_median']:.2f} | {s['ms_mean']:.2f} | {s['ms_p90']:.2f} | "
                   f"{100 * s['top1']:.1f} % | {100 * s['top5']:.1f} % |",
+                  f"| canonical re-crop, LINE-2D only | {sl['ms_median']:.2f} | {sl['ms_mean']:.2f} | "
+                  f"{sl['ms_p90']:.2f} | {100 * sl['top1']:.1f} % | {100 * sl['top5']:.1f} % |",
                   f"| multi-scale (simultaneous) | {m['ms_median']:.2f} | {m['ms_mean']:.2f} | {m['ms_p90']:.2f} | "
                   f"{100 * m['top1']:.1f} % | {100 * m['top5']:.1f} % |", "",
-                  f"Multi-scale is **{multi['ratio']:.1f}×** slower (target ≥ 4×; paper 197.7 / 48.5 ms = 4.1×).", ""]
+                  f"Multi-scale (LINE-2D only, no re-ranking) is **{multi['ratio']:.1f}×** slower than the canonical "
+                  f"re-crop with re-ranking and {multi['ratio_line2d']:.1f}× slower than it without (target ≥ 4×; "
+                  "paper 197.7 / 48.5 ms = 4.1×).", ""]
     if corner:
         lines += ["## Viewing-ray correction near the image corners", "",
                   f"{args.corner_n} random orientations per part, centres at 12 % of the image size from the four "
-                  "corners, z 0.45-0.6 m; top-1 error (median) and top-1 < 10°.", "",
+                  "corners, z 0.45-0.6 m; top-1 error (median) and top-1 < 10°. LINE-2D alone in the first four "
+                  "columns (the correction's own effect); the last is the default pipeline with re-ranking.", "",
                   "| part | ray angle | homography + R_ray | homography, no R_ray | scale crop + R_ray | "
-                  "scale crop, no R_ray |", "|---|---|---|---|---|---|"]
+                  "scale crop, no R_ray | homography + R_ray + re-rank |", "|---|---|---|---|---|---|---|"]
         for label, c in corner.items():
             cells = [f"{c[k]['median_deg']:.1f}° ({100 * c[k]['top1']:.0f} %)" for k in
-                     ("homography+ray", "homography, no ray", "scale+ray", "scale, no ray")]
+                     ("homography+ray", "homography, no ray", "scale+ray", "scale, no ray", "re-ranked")]
             lines.append(f"| {label} | {c['ray_deg']:.0f}° | " + " | ".join(cells) + " |")
         lines.append("")
     text = "\n".join(lines)

@@ -110,7 +110,11 @@ def test_rendered_known_pose_is_matched_back_within_10_deg(bank, renderer, zigza
         ms = estimate_orientation(e, t, K, bank, top_k=5)
         assert 1 <= len(ms) <= 5
         R_top, score = ms[0]  # DESIGN §5: unpacks as (R_c_o, score)
-        assert 0.0 <= score <= 1.0 and [m.score for m in ms] == sorted((m.score for m in ms), reverse=True)
+        assert 0.0 <= score <= 1.0 and all(0.0 <= m.score <= 1.0 for m in ms)
+        # Best first: by the chamfer re-ranking's cost (default), by LINE-2D score without it.
+        assert [m.chamfer for m in ms] == sorted(m.chamfer for m in ms)
+        l2d = estimate_orientation(e, t, K, bank, top_k=5, rerank=None)
+        assert [m.score for m in l2d] == sorted((m.score for m in l2d), reverse=True)
         hits += _err_deg(R_top, R, zigzag.symmetries) < 10.0
     assert hits == 4
 
@@ -123,8 +127,10 @@ def test_viewing_ray_correction_near_an_image_corner(bank, renderer, zigzag):
     for i, k in enumerate((40, 1500, 3100)):
         R = R_ray @ _near_template(bank, k, 2.0, 10 + i)  # the template's view, seen along the ray
         e = _edges(renderer, "zigzag", _T(R, t))
-        on = estimate_orientation(e, t, K, bank, top_k=1)
-        off = estimate_orientation(e, t, K, bank, top_k=1, ray_correction=False)
+        # LINE-2D alone, so that the correction's effect is not mixed with the chamfer refinement's.
+        on = estimate_orientation(e, t, K, bank, top_k=1, rerank=None)
+        off = estimate_orientation(e, t, K, bank, top_k=1, ray_correction=False, rerank=None)
+        assert _err_deg(estimate_orientation(e, t, K, bank, top_k=1)[0].R_c_o, R, zigzag.symmetries) < 10.0
         errs_on.append(_err_deg(on[0].R_c_o, R, zigzag.symmetries))
         errs_off.append(_err_deg(off[0].R_c_o, R, zigzag.symmetries))
         assert np.allclose(on[0].R_template, off[0].R_c_o)  # correction is exactly R_ray · R_template

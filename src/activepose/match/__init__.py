@@ -1,8 +1,10 @@
 """Orientation from edge maps: LINE-2D templates at a canonical distance, canonical re-crop with the
-viewing-ray correction, and the multi-scale ("simultaneous") variant (paper §3.3.1, DESIGN §4-5)."""
+viewing-ray correction, chamfer refinement + re-ranking of the top hypotheses at image resolution, and
+the multi-scale ("simultaneous") variant (paper §3.3.1, DESIGN §4-5)."""
 
 from .line2d import Line2DParams
 from .multiscale import MultiScaleBank
+from .refine import RerankParams, rerank
 from .roi import canonical_side, crop_edge_roi, estimate_orientation, ray_rotation
 from .templates import Match, MatchParams, StaleTemplateBank, TemplateBank, TemplateConfig
 
@@ -11,6 +13,7 @@ __all__ = [
     "Match",
     "MatchParams",
     "MultiScaleBank",
+    "RerankParams",
     "StaleTemplateBank",
     "TemplateBank",
     "TemplateConfig",
@@ -18,4 +21,5 @@ __all__ = [
     "crop_edge_roi",
     "estimate_orientation",
     "ray_rotation",
+    "rerank",
 ]

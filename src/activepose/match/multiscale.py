@@ -97,7 +97,7 @@ class MultiScaleBank:
     def _merge(banks: list[TemplateBank], L: int, distances: np.ndarray) -> TemplateBank:
         arrays: dict[str, list] = {k: [] for k in ("R_c_o", "offsets", "labels", "n_valid", "source", "view",
                                                      "inplane", "distance")}
-        dirs, points = [], []
+        dirs, points, e_pts, e_tan, n_edge = [], [], [], [], []
         n_views = 0
         for b, z in zip(banks, distances, strict=True):
             shift = (L - b.roi_size) // 2
@@ -111,9 +111,14 @@ class MultiScaleBank:
             arrays["distance"].append(np.full(len(b), z))
             dirs.append(b.view_dirs)
             points.append(b.points_o)
+            e_pts.append(b.edge_points_o)
+            e_tan.append(b.edge_tangents_o)
+            n_edge.append(b.n_edge)
             n_views += len(b.view_dirs)
         out = {k: np.concatenate(v) for k, v in arrays.items()}
-        out.update(view_dirs=np.concatenate(dirs), points_o=np.concatenate(points), symmetries=banks[0].symmetries)
+        out.update(view_dirs=np.concatenate(dirs), points_o=np.concatenate(points), symmetries=banks[0].symmetries,
+                   edge_points_o=np.concatenate(e_pts), edge_tangents_o=np.concatenate(e_tan),
+                   n_edge=np.concatenate(n_edge))
         meta = dict(banks[0].meta)
         meta.update(roi_size=int(L), z_r=1.0, distances=[float(z) for z in distances],
                     bank_keys=[b.meta["cache_key"] for b in banks])

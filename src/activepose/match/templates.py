@@ -26,6 +26,10 @@ was tried first and lost the right basin in 1 query of 5: a 15° roll moves the 
 refined to the score-weighted mean of the scored templates within ``refine_deg`` of it: the grid
 is ~8.6° × 10°, the refinement brings the median error from ~6° to ~4° (more top-1 hits < 10°).
 
+Each view also keeps ``n_edge_points`` dense edge points with their 3D points and edge tangents in
+the object frame, for :mod:`activepose.match.refine` (chamfer refinement and re-ranking of the top
+hypotheses at image resolution, which :func:`~activepose.match.estimate_orientation` runs by default).
+
 Files: ``np.savez_compressed`` with the arrays and a JSON header (format version, model hash,
 build parameters); :meth:`TemplateBank.cached` keys them by model hash + parameters under
 ``cache_dir("templates")`` and rebuilds stale or unreadable files.
@@ -55,7 +59,7 @@ __all__ = ["TemplateConfig", "MatchParams", "Match", "TemplateBank", "StaleTempl
 
 log = logging.getLogger(__name__)
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 """Bumped whenever the file layout or the meaning of a stored array changes."""
 DEFAULT_Z_R = 0.6
 """Canonical distance (m): mid-range of the bin cameras (0.4-0.8 m), so the templates' perspective is
@@ -85,6 +89,11 @@ class TemplateConfig:
     """Features per template (fewer where the edge map has fewer usable pixels)."""
     min_features: int = 12
     """Templates left with fewer features (edge-on views, rolls that push features out) are dropped."""
+    n_edge_points: int = 192
+    """Dense edge points per view (object-frame point + edge tangent, farthest-point spread) for the
+    chamfer re-ranking (:mod:`activepose.match.refine`): the 64 LINE-2D features are too sparse to
+    tell how well a hypothesis covers the query's edges (192 on a ~100-px template: ~1.5 image px
+    apart on a 40-px part)."""
     fill: float = 0.8
     """Part diameter as a fraction of the RoI side at z_r; sets the template focal length."""
     focal: float | None = None
@@ -102,6 +111,8 @@ class TemplateConfig:
         if self.n_views < 1 or self.n_inplane < 1 or self.n_features < 1:
             raise ValueError(f"n_views, n_inplane, n_features must be >= 1, got {self.n_views}, "
                              f"{self.n_inplane}, {self.n_features}")
+        if self.n_edge_points < 1:
+            raise ValueError(f"n_edge_points must be >= 1, got {self.n_edge_points}")
         if self.n_features > 255:
             raise ValueError(f"n_features must be <= 255 (stored as uint8 indices), got {self.n_features}")
         if not 0.0 < self.fill <= 1.5:
@@ -218,7 +229,28 @@ def _view_features(out, R: np.ndarray, z_r: float, K: np.ndarray, cfg: TemplateC
     p_c = back_project(K, xy.astype(float), depth)
     p_o = (p_c - np.array([0.0, 0.0, z_r])) @ R  # Rᵀ (p_c - t), row vectors
     c = K[0, 2]
-    return xy.astype(float) - c, angle[y, x].astype(float), p_o
+    dense = _dense_edge_points(out, labels, angle, R, z_r, K, cfg)
+    return xy.astype(float) - c, angle[y, x].astype(float), p_o, dense
+
+
+def _dense_edge_points(out, labels, angle, R: np.ndarray, z_r: float, K: np.ndarray,
+                       cfg: TemplateConfig) -> tuple[np.ndarray, np.ndarray]:
+    """``n_edge_points`` spread edge pixels of a view as object-frame points ``(P, 3)`` and unit edge
+    tangents ``(P, 3)`` (the image tangent at the point's depth, rotated into the object frame)."""
+    on = labels >= 0
+    if not on.any():
+        return np.zeros((0, 3)), np.zeros((0, 3))
+    # Every oriented pixel is a candidate (equal weights): coverage of the outline matters, not straightness.
+    xy = line2d.select_features(labels, on.astype(np.float32), cfg.n_edge_points,
+                                replace(cfg.line2d, feature_coherence=0.0))
+    x, y = xy[:, 0], xy[:, 1]
+    depth = out.depth[y, x]
+    if np.any(depth <= 0):
+        raise RuntimeError("template edge point without depth: edge map and depth disagree")
+    p_o = (back_project(K, xy.astype(float), depth) - np.array([0.0, 0.0, z_r])) @ R
+    th = angle[y, x].astype(float)  # the edge normal's angle; the tangent is perpendicular, in the image plane
+    tan_c = np.stack([-np.sin(th), np.cos(th), np.zeros_like(th)], axis=1)
+    return p_o, tan_c @ R
 
 
 def _roll(base_xy: np.ndarray, base_angle: np.ndarray, alpha: float, roi_size: int):
@@ -260,6 +292,8 @@ class TemplateBank:
       ``points_o[view[n], source[n, f]]`` is the feature's 3D point (object frame, m);
     * ``view (N,)``, ``inplane (N,)``: view and roll index; ``view_dirs (V, 3)``;
     * ``points_o (V, F, 3) float32``; ``symmetries (S, 3, 3)`` of the part;
+    * ``edge_points_o``, ``edge_tangents_o (V, P, 3) float32``, ``n_edge (V,)``: per view, ``n_edge``
+      dense edge points and unit edge tangents in the object frame (for the chamfer re-ranking);
     * ``distance (N,)``: the distance (m) each template was rendered at (``z_r``; differs only in
       the multi-scale bank).
     """
@@ -276,11 +310,16 @@ class TemplateBank:
         self.view_dirs = np.asarray(arrays["view_dirs"], dtype=np.float64)
         self.points_o = np.asarray(arrays["points_o"], dtype=np.float32)
         self.symmetries = np.asarray(arrays["symmetries"], dtype=np.float64)
+        self.edge_points_o = np.asarray(arrays["edge_points_o"], dtype=np.float32)
+        self.edge_tangents_o = np.asarray(arrays["edge_tangents_o"], dtype=np.float32)
+        self.n_edge = np.asarray(arrays["n_edge"], dtype=np.int32)
         N, F = self.labels.shape
         self.distance = np.asarray(arrays.get("distance", np.full(N, float(meta["z_r"]))), dtype=np.float64)
         self.match_params = match_params
         if (self.R_c_o.shape != (N, 3, 3) or self.offsets.shape != (N, F, 2) or self.n_valid.shape != (N,)
-                or self.source.shape != (N, F) or self.view.shape != (N,) or self.distance.shape != (N,)):
+                or self.source.shape != (N, F) or self.view.shape != (N,) or self.distance.shape != (N,)
+                or self.edge_points_o.shape[0] != len(self.view_dirs) or self.n_edge.shape != (len(self.view_dirs),)
+                or self.edge_tangents_o.shape != self.edge_points_o.shape):
             raise ValueError("template bank arrays have inconsistent shapes")
         if N and (self.offsets.min() < 0 or self.offsets.max() >= self.roi_size):
             raise ValueError(f"template feature offsets fall outside the {self.roi_size}² RoI")
@@ -384,8 +423,13 @@ class TemplateBank:
         # In-plane copies from each view's features.
         R_list, off, lab, src, nv, view_idx, roll_idx = [], [], [], [], [], [], []
         points = np.zeros((len(views), F, 3), np.float32)
-        for vi, (bxy, bang, p_o) in enumerate(base):
+        P = config.n_edge_points
+        edge_pts = np.zeros((len(views), P, 3), np.float32)
+        edge_tan = np.zeros((len(views), P, 3), np.float32)
+        n_edge = np.zeros(len(views), np.int32)
+        for vi, (bxy, bang, p_o, (e_p, e_t)) in enumerate(base):
             points[vi, :len(p_o)] = p_o
+            edge_pts[vi, :len(e_p)], edge_tan[vi, :len(e_t)], n_edge[vi] = e_p, e_t, len(e_p)
             for j in range(I):
                 xy, lb, kept = _roll(bxy, bang, 2.0 * np.pi * j / I, roi_size)
                 k = np.flatnonzero(kept)
@@ -421,6 +465,7 @@ class TemplateBank:
             "R_c_o": R_c_o, "offsets": np.stack(off), "labels": np.stack(lab), "n_valid": np.array(nv, np.int32),
             "source": np.stack(src), "view": view_idx.astype(np.int32), "inplane": roll_idx.astype(np.int32),
             "view_dirs": dirs[views], "points_o": points, "symmetries": symmetries,
+            "edge_points_o": edge_pts, "edge_tangents_o": edge_tan, "n_edge": n_edge,
         }
         bank = cls(arrays, meta)
         log.info("built %r in %.1f s (%d renders)", bank, meta["build_s"], len(views))
@@ -431,7 +476,8 @@ class TemplateBank:
     def _arrays(self) -> dict[str, np.ndarray]:
         return {"R_c_o": self.R_c_o, "offsets": self.offsets, "labels": self.labels, "n_valid": self.n_valid,
                 "source": self.source, "view": self.view, "inplane": self.inplane, "view_dirs": self.view_dirs,
-                "points_o": self.points_o, "symmetries": self.symmetries, "distance": self.distance}
+                "points_o": self.points_o, "symmetries": self.symmetries, "distance": self.distance,
+                "edge_points_o": self.edge_points_o, "edge_tangents_o": self.edge_tangents_o, "n_edge": self.n_edge}
 
     def save(self, path: str | os.PathLike) -> Path:
         """Write a compressed ``.npz`` atomically (a reader never sees half a file)."""
@@ -589,15 +635,24 @@ class TemplateBank:
         order = np.argsort(-scores, kind="stable")
         chosen: list[int] = []
         cos_nms = np.cos(np.radians(p.nms_deg))
-        for o in order:
-            if len(chosen) >= top_k:
-                break
-            if chosen and p.nms_deg > 0:
-                _, cos = self._aligned(self.R_c_o[idx[o]], self.R_c_o[idx[chosen]])
-                if np.max(cos) > cos_nms:
-                    continue
-            chosen.append(int(o))
         R_all = self.R_c_o[idx]
+        # Greedy NMS by suppression: each accepted hypothesis suppresses everything within nms_deg of it
+        # (one product per accepted one). Same result as testing each candidate against the accepted
+        # ones (the symmetry-aware angle is symmetric), but a symmetric part, whose candidates collapse
+        # onto few distinct orientations, no longer scans hundreds of them one numpy call at a time.
+        suppressed = np.zeros(len(order), dtype=bool)
+        R_ord = R_all[order]
+        pos = 0
+        while len(chosen) < top_k:
+            free = np.flatnonzero(~suppressed[pos:])
+            if len(free) == 0:
+                break
+            pos += int(free[0])
+            chosen.append(int(order[pos]))
+            suppressed[pos] = True
+            if p.nms_deg > 0:
+                _, cos = self._aligned(R_ord[pos], R_ord[pos:])
+                suppressed[pos:] |= cos > cos_nms
         R_out = R_all[chosen]
         if p.refine_deg > 0 and chosen:
             R_out = self._refine(R_out, R_all, scores, scores[chosen], p)

@@ -1,0 +1,670 @@
+"""Re-ranking and local refinement of LINE-2D hypotheses by a chamfer score at full image resolution.
+
+LINE-2D scores a template by its 64 sparse features against a spread, 8-bin quantised query in the
+canonical RoI. On thin parts 35-45 px across, near-symmetric views (a bolt seen from either side,
+a connector flipped) light up the same spread bins, and the right one is in the top 5 far more
+often than first (benchmarks/results/match.md). This stage scores each of the top hypotheses
+again, on the image's own edge map, with what LINE-2D leaves out:
+
+* **exact geometry**: the view's dense edge points (``TemplateBank.edge_points_o``, ~1.5 image px
+  apart) are projected with the hypothesis's full ``R_c_o``, the translation and the image's ``K``
+  (no RoI resampling, no pixel grid of templates);
+* **distances, not bins**: a truncated chamfer distance on the Euclidean distance transform of the
+  query's edges (once per query, on a crop around the part; only distances up to ``distance_cap``
+  are needed, so the fast path splats each edge pixel's neighbourhood, and
+  ``scipy.ndimage.distance_transform_edt`` is its reference);
+* **orientation agreement** of each projected edge tangent with the normal of its nearest query
+  edge pixel (continuous, not 8 bins);
+* **both directions**: the query's edge pixels must be near the hypothesis's edges too, which a
+  hypothesis whose outline is a subset of the query's (a flipped or edge-on view) fails.
+
+Before scoring, every hypothesis is refined by a few Gauss-Newton steps on the truncated chamfer
+distance over a small rotation (3) and the translation's x, y (2): the templates are ~8.6° × 10°
+apart, so the right hypothesis starts a few degrees off and would otherwise lose to a wrong one that
+happens to sit on a grid point. The view's edge points are kept fixed under the small rotation
+(silhouette points slide by a fraction of a pixel per degree; the truncation absorbs it).
+
+Fast paths and references (tests compare them): :func:`refine_and_score` runs one numba kernel for
+Gauss-Newton + both chamfer terms, or the batched-numpy :func:`gauss_newton` + :func:`chamfer_costs`
+(with :func:`reverse_distances_reference`); :func:`capped_distance` is a numba splat, or scipy's
+exact transform capped. numpy on these (16, 192) arrays cost ~6 ms per object, the kernels ~1 ms.
+
+Measured on seed 123 (the tuning seed; GT edges, 640×480): pooled top-1 < 10° from 79 % (LINE-2D
+alone) to ~95 %, the thin built-in parts from 36-58 % to 80-95 %. benchmarks/results/match.md has the
+held-out seed.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+
+from ..geometry import so3
+from ..geometry.camera import check_K
+from . import line2d
+from .roi import canonical_side
+
+__all__ = ["RerankParams", "QueryEdges", "query_edges", "capped_distance", "capped_distance_reference",
+           "project_edges", "chamfer_costs", "reverse_distances", "reverse_distances_reference", "gauss_newton",
+           "refine_and_score", "rerank"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class RerankParams:
+    """How the top LINE-2D hypotheses are refined and re-ranked (see module doc)."""
+
+    candidates: int = 16
+    """LINE-2D hypotheses (at least ``nms_deg`` apart) re-ranked: LINE-2D's top-5 recall is ~94 %, its
+    top-16 ~98 % (seed 123); 16 gave ~1 point more top-1 than 12 for ~0.4 ms."""
+    truncate_px: float = 3.0
+    """Chamfer distances are truncated here (image px): farther points count as missed, so clutter or a
+    missing edge costs a bounded amount (2 px: the same, 4.5 px: 1 point worse)."""
+    orientation_weight: float = 0.0
+    """Weight of the orientation term (|tangent · query normal|, 1 for a missed point) against the
+    normalised distance term, per model point. Off by default: on seed 123 it did not add top-1 hits
+    (0.5: 91.0 %, 0.2: 92.3 %, 0: 92.2 % on the built-in parts) and it needs the distance transform's
+    nearest-pixel indices (2-3× its cost)."""
+    reverse_weight: float = 1.0
+    """Weight of the query → model term (query edge pixels' truncated distance to the projected edges).
+    The term that matters: without it top-1 fell from 85 % to 74 % on the three thinnest parts."""
+    score_weight: float = 0.0
+    """Weight of the LINE-2D score subtracted from the chamfer cost (0: chamfer alone decides)."""
+    iterations: int = 3
+    """Gauss-Newton steps on rotation + translation x, y per hypothesis (0: score only: 75 % instead of
+    85 % top-1 on the three thinnest parts; 5 steps: no better than 3)."""
+    damping: float = 1e-2
+    """Levenberg-Marquardt damping, relative to the normal matrix's diagonal."""
+    max_step_deg: float = 6.0
+    """A Gauss-Newton step rotating more than this is scaled down (the view's edge points only hold
+    near the view they were taken from)."""
+    distance_cap: float = 6.0
+    """Distances are only computed up to here (px; at least ``truncate_px + 3``, so that every value a
+    point nearer than ``truncate_px`` reads, bilinear sample and central-difference gradient alike, is
+    exact): the fast path splats each edge pixel's neighbourhood instead of a full distance transform."""
+    max_query_points: int = 128
+    """Query edge pixels used by the query → model term (evenly strided beyond this; 128 and 256 gave
+    the same top-1 on seed 123, and this term is most of the stage's time)."""
+    backend: str = "numba"
+    """``numba`` (fast path) or ``reference`` (plain numpy) for the query → model distances."""
+
+    def __post_init__(self):
+        if self.backend not in ("numba", "reference"):
+            raise ValueError(f"backend must be 'numba' or 'reference', got {self.backend!r}")
+        if self.candidates < 1 or self.truncate_px <= 0 or self.iterations < 0:
+            raise ValueError("need candidates >= 1, truncate_px > 0, iterations >= 0")
+        if self.distance_cap < self.truncate_px + 3.0:
+            raise ValueError(f"distance_cap must be >= truncate_px + 3, got {self.distance_cap}")
+
+
+@dataclass(frozen=True)
+class QueryEdges:
+    """Distance transform of a query's edges on an image crop (all maps ``(h, w)``, crop pixels)."""
+
+    origin: np.ndarray
+    """``(2,)`` image pixel (x, y) of the crop's top-left pixel."""
+    dist: np.ndarray
+    """Euclidean distance (px) to the nearest edge pixel."""
+    grad: np.ndarray
+    """``(2, h, w)`` d dist / dx, d dist / dy (central differences)."""
+    normal: np.ndarray | None
+    """``(2, h, w)`` unit edge normal (cos, sin) of the nearest edge pixel; None when the orientation
+    term is off (the nearest-pixel indices then need not be computed: 2-3× cheaper)."""
+    points: np.ndarray
+    """``(Q, 2)`` float crop pixels (x, y) of the query's edge pixels (strided to ``max_query_points``)."""
+
+
+_L2D = line2d.Line2DParams()
+
+
+def query_edges(edge_map: np.ndarray, center: np.ndarray, half: float, params: RerankParams = RerankParams(),
+                l2d: line2d.Line2DParams = _L2D) -> QueryEdges | None:
+    """:class:`QueryEdges` of the square crop ``center ± half`` (image px) of ``edge_map``; None without edges."""
+    edge = np.asarray(edge_map)
+    H, W = edge.shape
+    x0, y0 = int(max(np.floor(center[0] - half), 0)), int(max(np.floor(center[1] - half), 0))
+    x1, y1 = int(min(np.ceil(center[0] + half) + 1, W)), int(min(np.ceil(center[1] + half) + 1, H))
+    if x1 - x0 < 3 or y1 - y0 < 3:
+        return None
+    crop = edge[y0:y1, x0:x1].astype(np.float32)
+    on = crop > l2d.edge_threshold
+    if not on.any():
+        return None
+    normal = None
+    if params.orientation_weight > 0:
+        # Orientation of each edge pixel: the structure tensor's (defined on 1-px lines, unlike a gradient).
+        _, angle, _ = line2d.edge_orientations(crop, l2d)
+        dist, (iy, ix) = ndimage.distance_transform_edt(~on, return_indices=True)
+        a = angle[iy, ix]
+        normal = np.stack([np.cos(a), np.sin(a)]).astype(np.float64)
+        dist = np.minimum(dist, params.distance_cap)
+        grad = np.stack(np.gradient(dist)[::-1])
+    else:
+        dist, grad = capped_distance(on, params.distance_cap, params.backend)
+    ys, xs = np.nonzero(on)
+    step = max(1, int(np.ceil(len(xs) / params.max_query_points)))
+    pts = np.stack([xs[::step], ys[::step]], axis=1).astype(np.float64)
+    return QueryEdges(np.array([x0, y0], float), dist, grad, normal, pts)
+
+
+def capped_distance_reference(on: np.ndarray, cap: float) -> tuple[np.ndarray, np.ndarray]:
+    """``min(EDT, cap)`` to the ``True`` pixels of ``on (h, w)`` and its gradient ``(2, h, w)`` (x, y;
+    ``np.gradient``'s central differences): scipy's exact transform, the reference."""
+    dist = np.minimum(ndimage.distance_transform_edt(~on), cap).astype(np.float64)
+    return dist, np.stack(np.gradient(dist)[::-1])
+
+
+_DT = None
+_DT_TRIED = False
+
+
+def _dt_kernel():
+    global _DT, _DT_TRIED
+    if _DT_TRIED:
+        return _DT
+    _DT_TRIED = True
+    try:
+        import numba
+    except ImportError:  # pragma: no cover
+        return None
+
+    @numba.njit(cache=True, nogil=True, boundscheck=False)
+    def dt(on, cap, dist, gx, gy):  # pragma: no cover - compiled
+        h, w = on.shape
+        c2 = cap * cap
+        sq = np.full((h, w), c2)
+        r = int(np.ceil(cap))
+        # Splat: a pixel within cap of an edge pixel has that edge pixel within r rows and columns.
+        for y in range(h):
+            for x in range(w):
+                if on[y, x]:
+                    for yy in range(max(y - r, 0), min(y + r + 1, h)):
+                        dy2 = (yy - y) * (yy - y)
+                        for xx in range(max(x - r, 0), min(x + r + 1, w)):
+                            d2 = dy2 + (xx - x) * (xx - x)
+                            if d2 < sq[yy, xx]:
+                                sq[yy, xx] = d2
+        for y in range(h):
+            for x in range(w):
+                dist[y, x] = min(np.sqrt(sq[y, x]), cap)
+        # np.gradient: central differences inside, one-sided at the borders.
+        for y in range(h):
+            for x in range(w):
+                if w == 1:
+                    gx[y, x] = 0.0
+                elif x == 0:
+                    gx[y, x] = dist[y, 1] - dist[y, 0]
+                elif x == w - 1:
+                    gx[y, x] = dist[y, w - 1] - dist[y, w - 2]
+                else:
+                    gx[y, x] = 0.5 * (dist[y, x + 1] - dist[y, x - 1])
+                if h == 1:
+                    gy[y, x] = 0.0
+                elif y == 0:
+                    gy[y, x] = dist[1, x] - dist[0, x]
+                elif y == h - 1:
+                    gy[y, x] = dist[h - 1, x] - dist[h - 2, x]
+                else:
+                    gy[y, x] = 0.5 * (dist[y + 1, x] - dist[y - 1, x])
+
+    _DT = dt
+    return _DT
+
+
+def capped_distance(on: np.ndarray, cap: float, backend: str = "numba") -> tuple[np.ndarray, np.ndarray]:
+    """:func:`capped_distance_reference` by splatting each edge pixel's ``cap``-neighbourhood (the fast
+    path: ~n_edge · (2 cap + 1)² operations instead of a transform of the whole crop); equal values."""
+    kern = _dt_kernel()
+    if backend == "reference" or kern is None or min(on.shape) < 2:
+        return capped_distance_reference(on, cap)
+    dist = np.empty(on.shape, np.float64)
+    grad = np.empty((2,) + on.shape, np.float64)
+    kern(np.ascontiguousarray(on, np.bool_), float(cap), dist, grad[0], grad[1])
+    return dist, grad
+
+
+def project_edges(R: np.ndarray, t: np.ndarray, K: np.ndarray, pts_o: np.ndarray, tan_o: np.ndarray):
+    """Project hypotheses' edge points: ``uv (k, P, 2)`` image px and unit image tangents ``(k, P, 2)``.
+
+    Args:
+        R: ``(k, 3, 3)`` R_c_o; t: ``(k, 3)`` t_c_o; pts_o, tan_o: ``(k, P, 3)`` object-frame points, tangents.
+    """
+    p = np.einsum("kij,kpj->kpi", R, pts_o) + t[:, None, :]
+    d = np.einsum("kij,kpj->kpi", R, tan_o)
+    z = np.maximum(p[..., 2], 1e-6)
+    fx, fy, s, cx, cy = K[0, 0], K[1, 1], K[0, 1], K[0, 2], K[1, 2]
+    x, y = p[..., 0] / z, p[..., 1] / z
+    uv = np.stack([fx * x + s * y + cx, fy * y + cy], axis=-1)
+    # Image tangent: the projection's Jacobian applied to the 3D tangent.
+    du = np.stack([fx * (d[..., 0] - x * d[..., 2]) + s * (d[..., 1] - y * d[..., 2]),
+                   fy * (d[..., 1] - y * d[..., 2])], axis=-1) / z[..., None]
+    du /= np.maximum(np.linalg.norm(du, axis=-1, keepdims=True), 1e-12)
+    return uv, du
+
+
+def _bilinear(maps: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Bilinear samples of ``maps (C, h, w)`` at crop pixels ``x, y`` (clamped to the crop): ``(C, ...)``."""
+    _, h, w = maps.shape
+    x = np.clip(x, 0.0, w - 1.001)
+    y = np.clip(y, 0.0, h - 1.001)
+    x0, y0 = x.astype(np.int64), y.astype(np.int64)
+    fx, fy = x - x0, y - y0
+    a, b = maps[:, y0, x0], maps[:, y0, x0 + 1]
+    c, d = maps[:, y0 + 1, x0], maps[:, y0 + 1, x0 + 1]
+    return (a + fx * (b - a)) * (1 - fy) + (c + fx * (d - c)) * fy
+
+
+def _sample(q: QueryEdges, uv: np.ndarray, tau: float):
+    """Truncated distance ``(k, P)``, inside-crop mask, and DT gradient ``(2, k, P)`` at image pixels ``uv``."""
+    x, y = uv[..., 0] - q.origin[0], uv[..., 1] - q.origin[1]
+    h, w = q.dist.shape
+    inside = (x >= 0) & (x <= w - 1) & (y >= 0) & (y <= h - 1)
+    d = _bilinear(q.dist[None], x, y)[0]
+    g = _bilinear(q.grad, x, y)
+    d = np.where(inside, np.minimum(d, tau), tau)
+    return d, inside, g, x, y
+
+
+def reverse_distances_reference(query_pts: np.ndarray, uv: np.ndarray, valid: np.ndarray, tau: float) -> np.ndarray:
+    """``(k,)`` mean over query points of the distance to the nearest valid projected point, truncated
+    at ``tau`` (plain numpy, one hypothesis at a time)."""
+    out = np.full(len(uv), tau)
+    if len(query_pts) == 0:
+        return out
+    for h in range(len(uv)):
+        p = uv[h][valid[h]]
+        if len(p) == 0:
+            continue
+        d = np.sqrt(((query_pts[:, None, :] - p[None]) ** 2).sum(-1)).min(axis=1)
+        out[h] = np.minimum(d, tau).mean()
+    return out
+
+
+_REV = None
+_REV_TRIED = False
+
+
+def _reverse_kernel():
+    global _REV, _REV_TRIED
+    if _REV_TRIED:
+        return _REV
+    _REV_TRIED = True
+    try:
+        import numba
+    except ImportError:  # pragma: no cover
+        return None
+
+    @numba.njit(cache=True, nogil=True, boundscheck=False)
+    def rev(q, uv, valid, tau, out):  # pragma: no cover - compiled; same sum as the reference
+        k, P = valid.shape
+        t2 = tau * tau
+        for h in range(k):
+            any_valid = False
+            for p in range(P):
+                if valid[h, p]:
+                    any_valid = True
+                    break
+            if not any_valid or q.shape[0] == 0:
+                out[h] = tau
+                continue
+            acc = 0.0
+            for i in range(q.shape[0]):
+                best = t2
+                qx, qy = q[i, 0], q[i, 1]
+                for p in range(P):
+                    if valid[h, p]:
+                        dx, dy = uv[h, p, 0] - qx, uv[h, p, 1] - qy
+                        d2 = dx * dx + dy * dy
+                        if d2 < best:
+                            best = d2
+                acc += np.sqrt(best)
+            out[h] = acc / q.shape[0]
+
+    _REV = rev
+    return _REV
+
+
+def reverse_distances(query_pts: np.ndarray, uv: np.ndarray, valid: np.ndarray, tau: float,
+                      backend: str = "numba") -> np.ndarray:
+    """:func:`reverse_distances_reference` from a compiled kernel (the fast path); same values."""
+    kern = _reverse_kernel()
+    if backend == "reference" or kern is None:
+        return reverse_distances_reference(query_pts, uv, valid, tau)
+    out = np.empty(len(uv), np.float64)
+    kern(np.ascontiguousarray(query_pts, np.float64), np.ascontiguousarray(uv, np.float64),
+         np.ascontiguousarray(valid, np.bool_), float(tau), out)
+    return out
+
+
+def chamfer_costs(q: QueryEdges, uv: np.ndarray, tan2d: np.ndarray, valid: np.ndarray,
+                  params: RerankParams = RerankParams()) -> np.ndarray:
+    """``(k,)`` cost of each hypothesis (lower is better): model → query truncated distance plus
+    orientation disagreement per point, plus ``reverse_weight`` × query → model distance, all over τ."""
+    tau = params.truncate_px
+    d, inside, _, x, y = _sample(q, uv, tau)
+    per = d / tau
+    if params.orientation_weight > 0:
+        if q.normal is None:
+            raise ValueError("the orientation term needs QueryEdges with normals (query_edges, orientation_weight > 0)")
+        h, w = q.dist.shape
+        xi = np.clip(np.rint(x), 0, w - 1).astype(np.int64)
+        yi = np.clip(np.rint(y), 0, h - 1).astype(np.int64)
+        n = q.normal[:, yi, xi]  # (2, k, P) normal of the nearest query edge pixel
+        ori = np.abs(tan2d[..., 0] * n[0] + tan2d[..., 1] * n[1])  # 0 when the tangent is along the query edge
+        per = per + params.orientation_weight * np.where(d < tau, ori, 1.0)
+    cnt = np.maximum(valid.sum(axis=1), 1)
+    fwd = np.where(valid, per, 0.0).sum(axis=1) / cnt
+    if params.reverse_weight <= 0:
+        return fwd
+    pts = q.points + q.origin
+    rev = reverse_distances(pts, uv, valid, tau, params.backend) / tau
+    return fwd + params.reverse_weight * rev
+
+
+def gauss_newton(q: QueryEdges, R: np.ndarray, t: np.ndarray, K: np.ndarray, pts_o: np.ndarray,
+                 tan_o: np.ndarray, valid: np.ndarray, params: RerankParams = RerankParams()):
+    """Refine ``R (k, 3, 3)``, ``t (k, 3)`` by Gauss-Newton on the truncated chamfer distance.
+
+    Unknowns per hypothesis: a rotation ``ω`` about the object's origin (``R ← exp(ω) R``) and the
+    translation's x, y (z is the caller's: the scale of a 40-px part says little about it). Points
+    beyond ``truncate_px`` have no gradient and drop out, so the step is a robust (truncated) one.
+    """
+    tau = params.truncate_px
+    fx, fy, s = K[0, 0], K[1, 1], K[0, 1]
+    R, t = R.copy(), t.copy()
+    lim = np.radians(params.max_step_deg)
+    for _ in range(params.iterations):
+        qo = np.einsum("kij,kpj->kpi", R, pts_o)
+        p = qo + t[:, None, :]
+        uv, _ = project_edges(R, t, K, pts_o, tan_o)
+        d, inside, g, _, _ = _sample(q, uv, tau)
+        wgt = (valid & inside & (d < tau)).astype(np.float64)
+        z = np.maximum(p[..., 2], 1e-6)
+        x, y = p[..., 0] / z, p[..., 1] / z
+        # d/dp of (u, v): rows (k, P, 3)
+        du = np.stack([fx / z, s / z, -(fx * x + s * y) / z], axis=-1)
+        dv = np.stack([np.zeros_like(z), fy / z, -fy * y / z], axis=-1)
+        gp = g[0][..., None] * du + g[1][..., None] * dv  # d dist / dp, (k, P, 3)
+        # dp/dω = -[qo]×, so d dist/dω = qo × gp; dp/dt_xy = identity's first two columns.
+        J = np.concatenate([np.cross(qo, gp), gp[..., :2]], axis=-1)  # (k, P, 5)
+        Jw = J * wgt[..., None]
+        A = np.einsum("kpi,kpj->kij", Jw, J)
+        b = np.einsum("kpi,kp->ki", Jw, d)
+        A += params.damping * np.eye(5) * (np.einsum("kii->ki", A)[:, None, :] + 1e-12)
+        try:
+            delta = -np.linalg.solve(A, b[..., None])[..., 0]
+        except np.linalg.LinAlgError:  # a hypothesis with no points near edges: singular; leave all as they are
+            break
+        ang = np.linalg.norm(delta[:, :3], axis=1)
+        delta[:, :3] *= np.minimum(1.0, lim / np.maximum(ang, 1e-12))[:, None]
+        R = so3.exp(delta[:, :3]) @ R
+        t[:, :2] += delta[:, 3:]
+    return R, t
+
+
+_RS = None
+_RS_TRIED = False
+
+
+def _refine_kernel():
+    """Compiled Gauss-Newton + cost per hypothesis: the arithmetic of :func:`gauss_newton` and
+    :func:`chamfer_costs`, point by point instead of as (k, P) arrays (numpy's per-call overhead on
+    such small arrays was ~6 ms per object)."""
+    global _RS, _RS_TRIED
+    if _RS_TRIED:
+        return _RS
+    _RS_TRIED = True
+    try:
+        import numba
+    except ImportError:  # pragma: no cover
+        return None
+
+    @numba.njit(cache=True, nogil=True, boundscheck=False)
+    def bil(m, x, y):  # pragma: no cover - compiled; as _bilinear
+        h, w = m.shape
+        x = min(max(x, 0.0), w - 1.001)
+        y = min(max(y, 0.0), h - 1.001)
+        x0, y0 = int(x), int(y)
+        fx, fy = x - x0, y - y0
+        a, b = m[y0, x0], m[y0, x0 + 1]
+        c, d = m[y0 + 1, x0], m[y0 + 1, x0 + 1]
+        return (a + fx * (b - a)) * (1 - fy) + (c + fx * (d - c)) * fy
+
+    @numba.njit(cache=True, nogil=True, boundscheck=False)
+    def bil3(m, gx, gy, x, y):  # pragma: no cover - compiled; bil() of three maps, weights computed once
+        h, w = m.shape
+        x = min(max(x, 0.0), w - 1.001)
+        y = min(max(y, 0.0), h - 1.001)
+        x0, y0 = int(x), int(y)
+        fx, fy = x - x0, y - y0
+        w00, w01, w10, w11 = (1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy
+        d = m[y0, x0] * w00 + m[y0, x0 + 1] * w01 + m[y0 + 1, x0] * w10 + m[y0 + 1, x0 + 1] * w11
+        a = gx[y0, x0] * w00 + gx[y0, x0 + 1] * w01 + gx[y0 + 1, x0] * w10 + gx[y0 + 1, x0 + 1] * w11
+        b = gy[y0, x0] * w00 + gy[y0, x0 + 1] * w01 + gy[y0 + 1, x0] * w10 + gy[y0 + 1, x0 + 1] * w11
+        return d, a, b
+
+    @numba.njit(cache=True, nogil=True, boundscheck=False)
+    def kernel(dist, gx, gy, nx, ny, ox, oy, Kf, R, t, pts, tan, nval, qpts, tau, w_ori, w_rev, iters, damping,
+               lim, out_cost):  # pragma: no cover - compiled
+        h, w = dist.shape
+        fx, s, cx, fy, cy = Kf[0], Kf[1], Kf[2], Kf[3], Kf[4]
+        k = R.shape[0]
+        A = np.empty((5, 5))
+        b = np.empty(5)
+        J = np.empty(5)
+        uv = np.empty((pts.shape[1], 2))
+        for hh in range(k):
+            P = nval[hh]
+            for _ in range(iters):
+                A[:] = 0.0
+                b[:] = 0.0
+                for p in range(P):
+                    q0 = R[hh, 0, 0] * pts[hh, p, 0] + R[hh, 0, 1] * pts[hh, p, 1] + R[hh, 0, 2] * pts[hh, p, 2]
+                    q1 = R[hh, 1, 0] * pts[hh, p, 0] + R[hh, 1, 1] * pts[hh, p, 1] + R[hh, 1, 2] * pts[hh, p, 2]
+                    q2 = R[hh, 2, 0] * pts[hh, p, 0] + R[hh, 2, 1] * pts[hh, p, 1] + R[hh, 2, 2] * pts[hh, p, 2]
+                    z = max(q2 + t[hh, 2], 1e-6)
+                    x, y = (q0 + t[hh, 0]) / z, (q1 + t[hh, 1]) / z
+                    u = fx * x + s * y + cx - ox
+                    v = fy * y + cy - oy
+                    if not (u >= 0 and u <= w - 1 and v >= 0 and v <= h - 1):
+                        continue
+                    d, g0, g1 = bil3(dist, gx, gy, u, v)
+                    if not d < tau:
+                        continue
+                    p0 = g0 * fx / z
+                    p1 = g0 * s / z + g1 * fy / z
+                    p2 = -g0 * (fx * x + s * y) / z - g1 * fy * y / z
+                    J[0] = q1 * p2 - q2 * p1
+                    J[1] = q2 * p0 - q0 * p2
+                    J[2] = q0 * p1 - q1 * p0
+                    J[3] = p0
+                    J[4] = p1
+                    for i in range(5):
+                        b[i] += J[i] * d
+                        for j in range(i, 5):  # upper triangle; mirrored below
+                            A[i, j] += J[i] * J[j]
+                for i in range(5):
+                    b[i] = -b[i]
+                    for j in range(i):
+                        A[i, j] = A[j, i]
+                diag = np.empty(5)
+                for i in range(5):
+                    diag[i] = A[i, i]
+                for i in range(5):
+                    A[i, i] += damping * (diag[i] + 1e-12)
+                # Gaussian elimination with partial pivoting (5 × 5).
+                ok = True
+                for c in range(5):
+                    piv = c
+                    for r in range(c + 1, 5):
+                        if abs(A[r, c]) > abs(A[piv, c]):
+                            piv = r
+                    if abs(A[piv, c]) < 1e-300:
+                        ok = False
+                        break
+                    if piv != c:
+                        for j in range(5):
+                            A[c, j], A[piv, j] = A[piv, j], A[c, j]
+                        b[c], b[piv] = b[piv], b[c]
+                    for r in range(c + 1, 5):
+                        f = A[r, c] / A[c, c]
+                        for j in range(c, 5):
+                            A[r, j] -= f * A[c, j]
+                        b[r] -= f * b[c]
+                if not ok:
+                    break
+                for c in range(4, -1, -1):
+                    acc = b[c]
+                    for j in range(c + 1, 5):
+                        acc -= A[c, j] * b[j]
+                    b[c] = acc / A[c, c]
+                ang = np.sqrt(b[0] * b[0] + b[1] * b[1] + b[2] * b[2])
+                sc = min(1.0, lim / max(ang, 1e-12))
+                wx, wy, wz = b[0] * sc, b[1] * sc, b[2] * sc
+                th = ang * sc
+                # Rodrigues: exp([ω]×)
+                E = np.eye(3)
+                if th > 1e-12:
+                    ax, ay, az = wx / th, wy / th, wz / th
+                    c_, s_ = np.cos(th), np.sin(th)
+                    C = 1.0 - c_
+                    E[0, 0], E[0, 1], E[0, 2] = c_ + ax * ax * C, ax * ay * C - az * s_, ax * az * C + ay * s_
+                    E[1, 0], E[1, 1], E[1, 2] = ay * ax * C + az * s_, c_ + ay * ay * C, ay * az * C - ax * s_
+                    E[2, 0], E[2, 1], E[2, 2] = az * ax * C - ay * s_, az * ay * C + ax * s_, c_ + az * az * C
+                R[hh] = E @ R[hh]
+                t[hh, 0] += b[3]
+                t[hh, 1] += b[4]
+            # Cost of the refined hypothesis.
+            fwd = 0.0
+            for p in range(P):
+                q0 = R[hh, 0, 0] * pts[hh, p, 0] + R[hh, 0, 1] * pts[hh, p, 1] + R[hh, 0, 2] * pts[hh, p, 2]
+                q1 = R[hh, 1, 0] * pts[hh, p, 0] + R[hh, 1, 1] * pts[hh, p, 1] + R[hh, 1, 2] * pts[hh, p, 2]
+                q2 = R[hh, 2, 0] * pts[hh, p, 0] + R[hh, 2, 1] * pts[hh, p, 1] + R[hh, 2, 2] * pts[hh, p, 2]
+                z = max(q2 + t[hh, 2], 1e-6)
+                x, y = (q0 + t[hh, 0]) / z, (q1 + t[hh, 1]) / z
+                u = fx * x + s * y + cx
+                v = fy * y + cy
+                uv[p, 0], uv[p, 1] = u, v
+                u -= ox
+                v -= oy
+                d = tau
+                if u >= 0 and u <= w - 1 and v >= 0 and v <= h - 1:
+                    d = min(bil(dist, u, v), tau)
+                ori = 1.0
+                if w_ori > 0 and d < tau:
+                    d0 = R[hh, 0, 0] * tan[hh, p, 0] + R[hh, 0, 1] * tan[hh, p, 1] + R[hh, 0, 2] * tan[hh, p, 2]
+                    d1 = R[hh, 1, 0] * tan[hh, p, 0] + R[hh, 1, 1] * tan[hh, p, 1] + R[hh, 1, 2] * tan[hh, p, 2]
+                    d2 = R[hh, 2, 0] * tan[hh, p, 0] + R[hh, 2, 1] * tan[hh, p, 1] + R[hh, 2, 2] * tan[hh, p, 2]
+                    du = (fx * (d0 - x * d2) + s * (d1 - y * d2)) / z
+                    dv = fy * (d1 - y * d2) / z
+                    nrm = max(np.sqrt(du * du + dv * dv), 1e-12)
+                    xi = int(min(max(np.rint(u), 0), w - 1))
+                    yi = int(min(max(np.rint(v), 0), h - 1))
+                    ori = abs(du / nrm * nx[yi, xi] + dv / nrm * ny[yi, xi])
+                fwd += d / tau + w_ori * ori
+            cost = fwd / max(P, 1)
+            if w_rev > 0:
+                rev = tau
+                if P > 0 and qpts.shape[0] > 0:
+                    acc = 0.0
+                    t2 = tau * tau
+                    for i in range(qpts.shape[0]):
+                        best = t2
+                        for p in range(P):
+                            ddx, ddy = uv[p, 0] - qpts[i, 0], uv[p, 1] - qpts[i, 1]
+                            d2 = ddx * ddx + ddy * ddy
+                            if d2 < best:
+                                best = d2
+                        acc += np.sqrt(best)
+                    rev = acc / qpts.shape[0]
+                cost += w_rev * rev / tau
+            out_cost[hh] = cost
+
+    _RS = kernel
+    return _RS
+
+
+def refine_and_score(q: QueryEdges, R: np.ndarray, t: np.ndarray, K: np.ndarray, pts_o: np.ndarray,
+                     tan_o: np.ndarray, n_valid: np.ndarray, params: RerankParams = RerankParams()):
+    """:func:`gauss_newton` then :func:`chamfer_costs`: refined ``R (k, 3, 3)``, ``t (k, 3)`` and costs ``(k,)``.
+
+    ``pts_o``, ``tan_o`` ``(k, P, 3)``; the first ``n_valid[h]`` points of hypothesis h are real.
+    ``params.backend == "numba"`` runs one compiled kernel; ``"reference"`` the numpy functions.
+    """
+    valid = np.arange(pts_o.shape[1])[None, :] < np.asarray(n_valid)[:, None]
+    kern = _refine_kernel()
+    if params.backend == "reference" or kern is None:
+        if params.iterations:
+            R, t = gauss_newton(q, R, t, K, pts_o, tan_o, valid, params)
+        uv, tan2d = project_edges(R, t, K, pts_o, tan_o)
+        return R, t, chamfer_costs(q, uv, tan2d, valid, params)
+    R = np.array(R, dtype=np.float64, order="C")
+    t = np.array(t, dtype=np.float64, order="C")
+    cost = np.empty(len(R))
+    Kf = np.array([K[0, 0], K[0, 1], K[0, 2], K[1, 1], K[1, 2]], np.float64)
+    w_ori = float(params.orientation_weight)
+    if w_ori > 0 and q.normal is None:
+        raise ValueError("the orientation term needs QueryEdges with normals (query_edges, orientation_weight > 0)")
+    normal = q.normal if w_ori > 0 else np.zeros((2, 1, 1))
+    kern(q.dist, q.grad[0], q.grad[1], normal[0], normal[1], float(q.origin[0]), float(q.origin[1]), Kf, R, t,
+         np.ascontiguousarray(pts_o, np.float64), np.ascontiguousarray(tan_o, np.float64),
+         np.ascontiguousarray(n_valid, np.int64), np.ascontiguousarray(q.points + q.origin, np.float64),
+         float(params.truncate_px), w_ori, float(params.reverse_weight),
+         int(params.iterations), float(params.damping), float(np.radians(params.max_step_deg)), cost)
+    return R, t, cost
+
+
+def rerank(edge_map: np.ndarray, t_c_o: np.ndarray, K: np.ndarray, bank, matches: list,
+           params: RerankParams = RerankParams(), top_k: int | None = None) -> list:
+    """Refine and re-order :func:`~activepose.match.estimate_orientation`'s hypotheses (best first).
+
+    Args:
+        edge_map: ``(H, W)`` edge map of the image (the one the hypotheses were matched on).
+        t_c_o: ``(3,)`` translation estimate (m); K: ``(3, 3)`` image intrinsics.
+        bank: the :class:`~activepose.match.TemplateBank` the hypotheses come from.
+        matches: ``Match`` items with ``R_c_o`` (camera frame, ray-corrected), ``view`` and ``offset_px``.
+        top_k: return only the best this many (None: all).
+
+    Returns:
+        ``Match`` items (all, or ``top_k``) with refined ``R_c_o``, ordered by chamfer cost; each has
+        ``chamfer`` (the cost) and ``t_refined`` (the refined translation). The input unchanged when
+        the crop holds no edge pixels.
+    """
+    if not matches or top_k == 0:
+        return []
+    K = check_K(K)
+    t_c_o = np.asarray(t_c_o, dtype=float)
+    k = len(matches)
+    R = np.stack([m.R_c_o for m in matches])
+    # The LINE-2D shift of each hypothesis, as a translation at the estimate's depth.
+    off = np.stack([getattr(m, "offset_px", np.zeros(2)) for m in matches])
+    t = np.repeat(t_c_o[None], k, axis=0)
+    t[:, 0] += off[:, 0] * t_c_o[2] / K[0, 0]
+    t[:, 1] += off[:, 1] * t_c_o[2] / K[1, 1]
+    uv0 = K[:2, :2] @ (t_c_o[:2] / t_c_o[2]) + K[:2, 2]
+    side = canonical_side(t_c_o, K, bank.z_r, bank.roi_size, bank.focal).max()
+    q = query_edges(edge_map, uv0, 0.5 * side + 2.0 * params.truncate_px, params, bank.line2d_params)
+    if q is None:
+        log.info("re-ranking skipped: no edge pixels around the part")
+        return list(matches)[:top_k]
+    views = np.array([m.view for m in matches])
+    pts_o = bank.edge_points_o[views].astype(np.float64)
+    tan_o = bank.edge_tangents_o[views].astype(np.float64)
+    R, t, cost = refine_and_score(q, R, t, K, pts_o, tan_o, bank.n_edge[views], params)
+    cost = cost - params.score_weight * np.array([m.score for m in matches])
+    from .templates import Match
+
+    order = np.argsort(cost, kind="stable")[:top_k]
+    out = []
+    for i in order:
+        m = matches[i]
+        extra = {kk: v for kk, v in vars(m).items() if kk not in ("R_c_o", "score", "offset", "template")}
+        extra.update(chamfer=float(cost[i]), t_refined=t[i])
+        if "R_template" in extra:  # keep R_c_o = R_ray · R_template
+            extra["R_template"] = extra["R_template"] @ m.R_c_o.T @ R[i]
+        out.append(Match(R[i], m.score, m.offset, m.template, **extra))
+    return out
