@@ -1,0 +1,144 @@
+"""Checkpoints and shipped weights: what a file holds, and the checks made when loading one.
+
+A training checkpoint holds one network (``kind`` "mecnet" or "detector"), its architecture as a
+plain dict, the part it was trained for, optimiser state and progress. A *weights* file (what ships in
+``activepose/net/weights/<part>.pt``) holds both networks in float16, their architectures, the part and
+the Σ_u calibration, and nothing to resume training with.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from dataclasses import asdict
+from pathlib import Path
+
+import torch
+
+from .mecnet import MECNet, MECNetConfig
+from .resnet import ResNetConfig
+
+__all__ = ["FORMAT", "atomic_save", "load_file", "mecnet_from_arch", "detector_from_arch", "export_weights",
+           "build_network", "shipped_weights", "arch_dict",
+           "pack_state", "unpack_state"]
+
+FORMAT = "activepose-net/1"
+
+
+def atomic_save(obj, path: str | os.PathLike) -> None:
+    """``torch.save`` through a temporary file and an atomic rename (an interrupted save keeps the old file)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    os.close(fd)
+    try:
+        torch.save(obj, tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def load_file(path: str | os.PathLike) -> dict:
+    """Read a checkpoint or weights file of this project; ValueError if it is something else."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: no such weights file")
+    try:
+        obj = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # a truncated or foreign file: say so, not a pickle traceback
+        raise ValueError(f"{path}: not a readable torch file ({type(e).__name__}: {e})") from None
+    if not isinstance(obj, dict) or obj.get("format") != FORMAT:
+        raise ValueError(f"{path}: not an activepose network file (format {FORMAT!r} expected)")
+    return obj
+
+
+def _resnet(d: dict) -> ResNetConfig:
+    return ResNetConfig(width=int(d["width"]), layers=tuple(int(v) for v in d["layers"]))
+
+
+def mecnet_from_arch(arch: dict) -> MECNet:
+    return MECNet(MECNetConfig(encoder=_resnet(arch["encoder"]), decoder_width=int(arch["decoder_width"]),
+                               crop=int(arch["crop"]), full_res=bool(arch.get("full_res", False))))
+
+
+def detector_from_arch(arch: dict):
+    from ..detect.centernet import CenterNet, CenterNetConfig
+
+    return CenterNet(CenterNetConfig(encoder=_resnet(arch["encoder"]), head_width=int(arch["head_width"]),
+                                     image_size=tuple(int(v) for v in arch["image_size"]),
+                                     input_scale=float(arch["input_scale"])))
+
+
+def build_network(kind: str, arch: dict, state: dict, source: str = "checkpoint"):
+    """Network of ``kind`` from its architecture dict and state; ValueError on any mismatch."""
+    try:
+        net = {"mecnet": mecnet_from_arch, "detector": detector_from_arch}[kind](arch)
+    except KeyError as e:
+        raise ValueError(f"{source}: bad {kind} architecture entry (missing {e})") from None
+    state = unpack_state(state)
+    try:
+        net.load_state_dict(state, strict=True)
+    except RuntimeError as e:
+        first = str(e).splitlines()[0]
+        raise ValueError(f"{source}: {kind} weights do not fit the architecture they declare ({first})") from None
+    return net.eval()
+
+
+def export_weights(detector_ckpt: str | os.PathLike, mecnet_ckpt: str | os.PathLike, out: str | os.PathLike) -> dict:
+    """Write a shipped weights file from two training checkpoints of the same part (float16 tensors)."""
+    det, mec = load_file(detector_ckpt), load_file(mecnet_ckpt)
+    if det.get("kind") != "detector" or mec.get("kind") != "mecnet":
+        raise ValueError("export_weights needs a detector checkpoint and a mecnet checkpoint")
+    if det["part"] != mec["part"] or det.get("model_hash") != mec.get("model_hash"):
+        raise ValueError(f"checkpoints are of different parts: {det['part']} vs {mec['part']}")
+
+    w = {"format": FORMAT, "kind": "weights", "part": det["part"], "model_hash": det.get("model_hash"),
+         "detector": {"arch": det["arch"], "state": pack_state(det["state"])},
+         "mecnet": {"arch": mec["arch"], "state": pack_state(mec["state"]),
+                    "cov_scale": float(mec.get("cov_scale", 1.0))},
+         "train": {"detector": det.get("progress", {}), "mecnet": mec.get("progress", {})}}
+    atomic_save(w, out)
+    return w
+
+
+def pack_state(state: dict, min_numel: int = 4096) -> dict:
+    """Compact state for shipping: conv/linear weights as int8 with one float16 scale per output
+    channel (symmetric), the rest float16. Two networks fit in ~6 MB instead of ~11 MB in float16;
+    per-channel int8 weights change the outputs far less than the training noise (the benchmark
+    runs on the unpacked shipped weights)."""
+    out = {}
+    for k, v in state.items():
+        if v.is_floating_point() and v.ndim >= 2 and v.numel() >= min_numel:
+            flat = v.float().reshape(v.shape[0], -1)
+            scale = (flat.abs().amax(1) / 127.0).clamp(min=1e-12)
+            out[k + ".__q8"] = (flat / scale[:, None]).round().clamp(-127, 127).to(torch.int8).reshape(v.shape)
+            out[k + ".__scale"] = scale.half()
+        else:
+            out[k] = v.half() if v.is_floating_point() else v
+    return out
+
+
+def unpack_state(state: dict) -> dict:
+    """Inverse of :func:`pack_state` (float32 tensors); plain state dicts pass through."""
+    out = {}
+    for k, v in state.items():
+        if k.endswith(".__scale"):
+            continue
+        if k.endswith(".__q8"):
+            base = k[: -len(".__q8")]
+            sc = state[base + ".__scale"].float()
+            out[base] = v.float() * sc.reshape((-1,) + (1,) * (v.ndim - 1))
+        else:
+            out[k] = v.float() if v.is_floating_point() else v
+    return out
+
+
+def shipped_weights(part: str) -> Path:
+    """Path of the weights shipped in the package for a built-in part (may not exist)."""
+    return Path(__file__).parent / "weights" / f"{part}.pt"
+
+
+def arch_dict(cfg) -> dict:
+    """Plain dict of a frozen architecture config (stored in checkpoints, no pickled classes)."""
+    return asdict(cfg)

@@ -1,0 +1,120 @@
+"""MEC-Net: ResNet encoder + U-Net decoder with mask, edge-map and centre vector-field heads.
+
+Paper §3.2 (after PoseCNN/PVNet): per 128² crop of a detection, a visible-mask logit, an edge-map
+logit and a unit 2D vector per pixel pointing at the projected object origin; the centre and its
+covariance come from RANSAC voting (:mod:`activepose.net.voting`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from .resnet import ResNetConfig, ResNetEncoder
+
+__all__ = ["MECNetConfig", "MECNet", "MECNetOutput", "mecnet_loss"]
+
+
+@dataclass(frozen=True)
+class MECNetConfig:
+    """Architecture of a :class:`MECNet`."""
+
+    encoder: ResNetConfig = field(default_factory=ResNetConfig)
+    """Backbone; the default is the half-width ResNet-18 (CPU). ``ResNetConfig(width=64)`` is the paper's."""
+    decoder_width: int = 32
+    """Channels of the finest decoder level; coarser levels use 2× and 4× (capped by the skip width)."""
+    crop: int = 128
+    """Input crop side, pixels (a multiple of 32)."""
+    full_res: bool = False
+    """Decode down to stride 1 (with a skip from the pixels); False: heads at stride 2, logits upsampled
+    bilinearly. Crops of ~50 px boxes are upsampled ×2.5, so stride 2 is still finer than an image pixel,
+    at about half the training cost."""
+
+    def __post_init__(self):
+        if self.crop % 32 or self.crop < 32:
+            raise ValueError(f"crop must be a positive multiple of 32, got {self.crop}")
+
+
+@dataclass
+class MECNetOutput:
+    """Raw network output for a batch of B crops of side S."""
+
+    mask: torch.Tensor
+    """(B, S, S) visible-mask logits."""
+    edge: torch.Tensor
+    """(B, S, S) edge-map logits."""
+    field: torch.Tensor
+    """(B, 2, S, S) vector field (x, y) to the centre, not normalised."""
+
+
+def _conv(cin: int, cout: int) -> nn.Sequential:
+    return nn.Sequential(nn.Conv2d(cin, cout, 3, 1, 1, bias=False), nn.BatchNorm2d(cout), nn.ReLU(inplace=True))
+
+
+class _Up(nn.Module):
+    """Upsample ×2, concatenate the skip connection, two 3×3 convolutions."""
+
+    def __init__(self, cin: int, cskip: int, cout: int):
+        super().__init__()
+        self.body = nn.Sequential(_conv(cin + cskip, cout), _conv(cout, cout))
+
+    def forward(self, x, skip):
+        x = F.interpolate(x, size=skip.shape[-2:], mode="bilinear", align_corners=False)
+        return self.body(torch.cat([x, skip], 1))
+
+
+class MECNet(nn.Module):
+    """``forward(x (B, 3, S, S) float, normalised)`` -> :class:`MECNetOutput` at full crop resolution."""
+
+    def __init__(self, cfg: MECNetConfig = MECNetConfig()):
+        super().__init__()
+        self.cfg = cfg
+        self.encoder = ResNetEncoder(cfg.encoder)
+        c = cfg.encoder.channels  # strides 2, 4, 8, 16, 32
+        d = cfg.decoder_width
+        self.up16 = _Up(c[4], c[3], 4 * d)
+        self.up8 = _Up(4 * d, c[2], 2 * d)
+        self.up4 = _Up(2 * d, c[1], 2 * d)
+        self.up2 = _Up(2 * d, c[0], d)
+        # Optional full resolution: a light skip straight from the pixels for 1 px edge precision.
+        if cfg.full_res:
+            self.full = nn.Sequential(_conv(3, d // 2))
+            self.up1 = _Up(d, d // 2, d)
+        self.head = nn.Conv2d(d, 4, 1)  # mask, edge, field x, field y
+
+    def forward(self, x: torch.Tensor) -> MECNetOutput:
+        s = self.cfg.crop
+        if x.ndim != 4 or tuple(x.shape[1:]) != (3, s, s):
+            raise ValueError(f"expected (B, 3, {s}, {s}) crops, got {tuple(x.shape)}")
+        f = self.encoder(x)
+        y = self.up16(f[4], f[3])
+        y = self.up8(y, f[2])
+        y = self.up4(y, f[1])
+        y = self.up2(y, f[0])
+        if self.cfg.full_res:
+            y = self.up1(y, self.full(x))
+        o = self.head(y).float()
+        if not self.cfg.full_res:
+            o = F.interpolate(o, size=(s, s), mode="bilinear", align_corners=False)
+        return MECNetOutput(mask=o[:, 0], edge=o[:, 1], field=o[:, 2:4])
+
+
+def mecnet_loss(out: MECNetOutput, mask: torch.Tensor, edge: torch.Tensor, field: torch.Tensor,
+                weights: tuple[float, float, float] = (1.0, 1.0, 1.0)) -> tuple[torch.Tensor, dict]:
+    """Loss of a batch: mask BCE, class-balanced edge BCE, smooth-L1 of the unit field on mask pixels.
+
+    ``mask``, ``edge``: (B, S, S) float {0, 1} targets; ``field``: (B, 2, S, S) unit vectors (any value
+    off the mask). Returns the total and its parts (floats) for logging.
+    """
+    l_mask = F.binary_cross_entropy_with_logits(out.mask, mask)
+    # Edge pixels are ~3 % of a crop: weight each class by the other's share (HED-style balance).
+    pos = edge.mean(dim=(1, 2), keepdim=True).clamp(1e-3, 1 - 1e-3)
+    w = torch.where(edge > 0.5, 1 - pos, pos) * 2.0
+    l_edge = F.binary_cross_entropy_with_logits(out.edge, edge, weight=w)
+    m = mask.unsqueeze(1)
+    l_field = (F.smooth_l1_loss(out.field, field, reduction="none") * m).sum() / (2 * m.sum()).clamp(min=1.0)
+    total = weights[0] * l_mask + weights[1] * l_edge + weights[2] * l_field
+    return total, {"mask": l_mask.item(), "edge": l_edge.item(), "field": l_field.item()}

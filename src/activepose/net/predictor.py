@@ -1,0 +1,228 @@
+"""Per-frame measurements: detector -> 128² crops -> MEC-Net -> voting, mapped back to the image.
+
+``FramePredictor.load()`` reads the weights shipped for the default part; ``predictor(image)``
+returns one :class:`Detection` per detected instance with a voted centre (DESIGN §5).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from ..detect.centernet import CenterNetDetector
+from ..detect.protocol import Detector, check_image
+from .checkpoint import build_network, load_file, shipped_weights
+from .data import crop_tensor, crop_to_image, square_windows, to_input
+from .mecnet import MECNet
+from .voting import VoteConfig, vote
+
+__all__ = ["Detection", "FramePredictor", "paste_crops"]
+
+log = logging.getLogger(__name__)
+
+INFERENCE_BOX_SCALE = 1.22  # window side / box side: the mean of the training jitter range (1.1, 1.35)
+
+
+@dataclass
+class Detection:
+    """One detected instance in an image of size (H, W)."""
+
+    box: np.ndarray
+    """(4,) xyxy image pixels."""
+    score: float
+    """Detector confidence in [0, 1]."""
+    center: np.ndarray
+    """(2,) voted projection of the object origin, image pixels."""
+    cov: np.ndarray
+    """(2, 2) covariance of ``center``, pixels²."""
+    mask: np.ndarray
+    """(H, W) float32 visible-mask probability (0 outside the crop window)."""
+    edge: np.ndarray
+    """(H, W) float32 edge-map probability (0 outside the crop window)."""
+    inliers: int
+    """Votes of the best centre hypothesis."""
+    det_box: np.ndarray
+    """(4,) the box as it came in (the detector's); ``box`` is the mask-refined one when refining."""
+
+
+def paste_crops(maps: torch.Tensor, windows: np.ndarray, H: int, W: int) -> np.ndarray:
+    """Resample crop maps ``(N, S, S)`` back into ``(N, H, W)`` float32 images (0 outside each window)."""
+    N, S = maps.shape[0], maps.shape[-1]
+    out = np.zeros((N, H, W), np.float32)
+    for n, (cx, cy, L) in enumerate(np.asarray(windows, np.float64)):
+        x0, x1 = max(int(np.floor(cx - L / 2)), 0), min(int(np.ceil(cx + L / 2)), W - 1)
+        y0, y1 = max(int(np.floor(cy - L / 2)), 0), min(int(np.ceil(cy + L / 2)), H - 1)
+        if x1 < x0 or y1 < y0:
+            continue
+        a = L / S
+        xc = (np.arange(x0, x1 + 1) - cx + L / 2) / a - 0.5  # crop pixel coordinates of image pixels
+        yc = (np.arange(y0, y1 + 1) - cy + L / 2) / a - 0.5
+        gx = torch.as_tensor((2 * xc + 1) / S - 1, dtype=torch.float32)
+        gy = torch.as_tensor((2 * yc + 1) / S - 1, dtype=torch.float32)
+        g = torch.stack([gx[None, :].expand(len(gy), -1), gy[:, None].expand(-1, len(gx))], -1)[None]
+        v = F.grid_sample(maps[n][None, None].float(), g, mode="bilinear", padding_mode="zeros", align_corners=False)
+        out[n, y0:y1 + 1, x0:x1 + 1] = v[0, 0].numpy()
+    return out
+
+
+class FramePredictor:
+    """Detector + MEC-Net + voting for the instances of one part."""
+
+    def __init__(self, detector: Detector, mecnet: MECNet, cov_scale: float = 1.0, part: str | None = None,
+                 image_size: tuple[int, int] | None = None, vote_cfg: VoteConfig | None = None, batch: int = 64,
+                 seed: int = 0, refine: bool = True, nms_iou: float = 0.7):
+        self.detector = detector
+        self.mecnet = mecnet.eval()
+        self.cov_scale = float(cov_scale)
+        self.part = part
+        self.image_size = image_size
+        self.vote_cfg = vote_cfg or VoteConfig()
+        self.batch = batch
+        self.seed = seed
+        self.refine = refine
+        self.nms_iou = nms_iou
+
+    @classmethod
+    def load(cls, weights: str | os.PathLike | None = None, part: str | None = None, threshold: float = 0.4,
+             threads: int | None = None) -> FramePredictor:
+        """Load a weights file (None: the weights shipped for ``part``, default the built-in default part).
+
+        ``part``, when given, must match the file's part. ``threshold``: detector score cut (0.4: chosen on
+        the training set's held-out scenes, about 72 % of the well-visible parts at IoU > 0.7 for 20 % false).
+        """
+        from ..objects import DEFAULT_PART
+
+        if threads:
+            torch.set_num_threads(threads)
+        if weights is None:
+            weights = shipped_weights(part or DEFAULT_PART)
+            if not weights.exists():
+                raise FileNotFoundError(f"no shipped weights for part {part or DEFAULT_PART!r} ({weights}); "
+                                        "train them with `activepose train` and pass weights=PATH")
+        w = load_file(weights)
+        if w.get("kind") != "weights":
+            raise ValueError(f"{weights}: a training checkpoint ({w.get('kind')}), not a weights file; "
+                             "export one with `activepose train --export`")
+        if part is not None and w["part"] != part:
+            raise ValueError(f"{weights}: weights are for part {w['part']!r}, not {part!r}")
+        for k in ("detector", "mecnet"):
+            if k not in w or "arch" not in w[k] or "state" not in w[k]:
+                raise ValueError(f"{weights}: missing the {k} network")
+        det = build_network("detector", w["detector"]["arch"], w["detector"]["state"], str(weights))
+        mec = build_network("mecnet", w["mecnet"]["arch"], w["mecnet"]["state"], str(weights))
+        det = det.to(memory_format=torch.channels_last)
+        mec = mec.to(memory_format=torch.channels_last)
+        return cls(CenterNetDetector(det, threshold), mec, w["mecnet"].get("cov_scale", 1.0), part=w["part"],
+                   image_size=det.cfg.image_size)
+
+    def __call__(self, image: np.ndarray) -> list[Detection]:
+        """``image (H, W, 3) uint8`` -> detections sorted by score (empty list when nothing is found)."""
+        image = check_image(image, self.image_size)
+        boxes, scores = self.detector.detect(image)
+        return self.predict_boxes(image, boxes, scores)
+
+    def predict_boxes(self, image: np.ndarray, boxes: np.ndarray, scores: np.ndarray | None = None,
+                      refine: bool | None = None) -> list[Detection]:
+        """MEC-Net and voting on given ``boxes (N, 4)`` xyxy (e.g. ground truth, for evaluation).
+
+        ``refine`` (default: the predictor's setting): replace each box by the bounding box of its
+        predicted visible mask, run MEC-Net again on the re-centred crop, and drop duplicates (refined
+        boxes overlapping a higher-scored one at IoU > ``nms_iou``). The detector's boxes are a few
+        pixels off on ~40 px parts; the mask is far sharper.
+        """
+        image = check_image(image)
+        boxes = np.asarray(boxes, np.float64).reshape(-1, 4)
+        scores = np.ones(len(boxes)) if scores is None else np.asarray(scores, np.float64).reshape(-1)
+        if len(scores) != len(boxes):
+            raise ValueError(f"{len(boxes)} boxes but {len(scores)} scores")
+        if len(boxes) == 0:
+            return []
+        refine = self.refine if refine is None else refine
+        H, W = image.shape[:2]
+        img_t = torch.from_numpy(np.array(image)).permute(2, 0, 1)[None].float() / 255.0
+        det_boxes = boxes
+        r = self._run(img_t, boxes)
+        if refine:
+            mb = self._mask_boxes(r["prob"], r["win"])
+            ok = np.isfinite(mb).all(1)
+            boxes = np.where(ok[:, None], mb, boxes)
+            r = self._run(img_t, boxes)
+        keep = np.flatnonzero(r["valid"])
+        if len(keep) < len(boxes):
+            log.debug("%d of %d detections without a voted centre dropped", len(boxes) - len(keep), len(boxes))
+        if refine and len(keep) > 1:
+            keep = _nms(boxes, scores, keep, self.nms_iou)
+        masks = paste_crops(r["prob"][keep], r["win"][keep], H, W)
+        edge_maps = paste_crops(r["edge"][keep], r["win"][keep], H, W)
+        dets = [Detection(box=boxes[k], score=float(scores[k]), center=r["center"][k], cov=r["cov"][k],
+                          mask=masks[j], edge=edge_maps[j], inliers=int(r["inliers"][k]), det_box=det_boxes[k])
+                for j, k in enumerate(keep)]
+        return sorted(dets, key=lambda d: -d.score)
+
+    def _run(self, img_t: torch.Tensor, boxes: np.ndarray) -> dict:
+        """MEC-Net + voting on the crops of ``boxes`` of one image ``(1, 3, H, W)`` in [0, 1]."""
+        S = self.mecnet.cfg.crop
+        win = square_windows(boxes, INFERENCE_BOX_SCALE)
+        gen = torch.Generator().manual_seed(self.seed)
+        probs, edges, centers, covs, inl, valid = [], [], [], [], [], []
+        with torch.no_grad():
+            for i in range(0, len(win), self.batch):
+                x = to_input(crop_tensor(img_t, win[i:i + self.batch], S)).contiguous(memory_format=torch.channels_last)
+                with torch.autocast("cpu", dtype=torch.bfloat16):
+                    o = self.mecnet(x)
+                p, e = torch.sigmoid(o.mask), torch.sigmoid(o.edge)
+                v = vote(p, o.field, self.vote_cfg, generator=gen)
+                probs.append(p)
+                edges.append(e)
+                centers.append(v.center.numpy())
+                covs.append(v.cov.numpy())
+                inl.append(v.inliers.numpy())
+                valid.append(v.valid.numpy())
+        a2 = (win[:, 2].astype(np.float64) / S) ** 2
+        cov = np.concatenate(covs).astype(np.float64) * (a2 * self.cov_scale)[:, None, None]
+        return {"win": win, "prob": torch.cat(probs), "edge": torch.cat(edges), "cov": cov,
+                "center": crop_to_image(np.concatenate(centers), win, S), "inliers": np.concatenate(inl),
+                "valid": np.concatenate(valid)}
+
+    def _mask_boxes(self, prob: torch.Tensor, win: np.ndarray, min_pixels: int = 16) -> np.ndarray:
+        """Boxes ``(N, 4)`` xyxy (first pixel, one past the last) of the crop masks in image pixels; NaN rows
+        where a mask has fewer than ``min_pixels`` pixels."""
+        S = prob.shape[-1]
+        m = (prob > 0.5).numpy()
+        out = np.full((len(m), 4), np.nan)
+        for n in range(len(m)):
+            if m[n].sum() < min_pixels:
+                continue
+            ys, xs = np.flatnonzero(m[n].any(1)), np.flatnonzero(m[n].any(0))
+            # Pixel edges (±0.5) mapped to the image, then back to the first-pixel / one-past convention.
+            corners = np.array([[[xs[0] - 0.5, ys[0] - 0.5], [xs[-1] + 0.5, ys[-1] + 0.5]]])
+            c = crop_to_image(corners, win[n:n + 1], S)[0] + 0.5
+            out[n] = [c[0, 0], c[0, 1], c[1, 0], c[1, 1]]
+        return out
+
+
+def _nms(boxes: np.ndarray, scores: np.ndarray, idx: np.ndarray, thr: float) -> np.ndarray:
+    """Indices of ``idx`` kept by greedy non-maximum suppression at IoU ``thr``."""
+    order = idx[np.argsort(-scores[idx])]
+    kept: list[int] = []
+    for i in order:
+        b = boxes[i]
+        ok = True
+        for j in kept:
+            c = boxes[j]
+            iw = min(b[2], c[2]) - max(b[0], c[0])
+            ih = min(b[3], c[3]) - max(b[1], c[1])
+            if iw > 0 and ih > 0:
+                inter = iw * ih
+                u = (b[2] - b[0]) * (b[3] - b[1]) + (c[2] - c[0]) * (c[3] - c[1]) - inter
+                if inter / u > thr:
+                    ok = False
+                    break
+        if ok:
+            kept.append(int(i))
+    return np.array(sorted(kept), int)

@@ -1,0 +1,288 @@
+"""Training loop shared by MEC-Net and the detector: time budget, cosine LR, checkpoints, resume.
+
+CPU-first: ``torch.set_num_threads``, bf16 autocast and channels_last (2–3× faster than fp32 on
+this CPU). The learning rate follows a cosine over the *wall-time* budget (or over ``max_steps``
+when given), so a run of N minutes ends annealed whatever the machine's speed; resuming carries the
+elapsed time and step in the checkpoint.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .checkpoint import FORMAT, arch_dict, atomic_save, load_file
+from .data import (
+    AugmentConfig,
+    CropSet,
+    CropSetConfig,
+    augment_crops,
+    build_crop_set,
+    dataset_part,
+    field_targets,
+    to_input,
+)
+from .mecnet import MECNet, MECNetConfig, mecnet_loss
+from .voting import VoteConfig, vote
+
+__all__ = ["TrainConfig", "fit", "train_mecnet", "calibrate_cov", "calibrate_checkpoint", "split_scenes",
+           "evaluate_crops"]
+
+log = logging.getLogger(__name__)
+
+CHI2_2_95 = 5.991464547107979  # 95 % quantile of χ²(2): the 95 % ellipse
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Optimisation settings common to both networks."""
+
+    minutes: float = 30.0
+    """Wall-time budget of the run (LR schedule and stop), resumes included."""
+    max_steps: int | None = None
+    """Stop after this many steps instead (the LR schedule then follows steps); for tests."""
+    batch: int = 32
+    """Samples per step."""
+    lr: float = 2e-3
+    """Peak AdamW learning rate."""
+    weight_decay: float = 1e-4
+    """AdamW weight decay."""
+    warmup_steps: int = 30
+    """Linear warm-up steps."""
+    device: str = "cpu"
+    """cpu or cuda."""
+    threads: int = 2
+    """torch CPU threads (the machine is shared)."""
+    bf16: bool = True
+    """bf16 autocast (CPU and CUDA)."""
+    checkpoint_every_s: float = 120.0
+    """Seconds between checkpoints (also written at the end)."""
+    seed: int = 0
+    """Seed of the batch sampling and augmentation."""
+    progress: bool = True
+    """Rich progress bar."""
+
+    def __post_init__(self):
+        if self.device not in ("cpu", "cuda"):
+            raise ValueError(f"device must be cpu or cuda, got {self.device!r}")
+        if self.device == "cuda" and not torch.cuda.is_available():
+            raise ValueError("device cuda requested but this torch build has no CUDA device")
+        if self.batch < 1 or self.minutes <= 0:
+            raise ValueError("batch must be >= 1 and minutes > 0")
+
+
+def _lr_factor(cfg: TrainConfig, step: int, elapsed: float) -> float:
+    warm = min(1.0, (step + 1) / max(cfg.warmup_steps, 1))
+    frac = step / cfg.max_steps if cfg.max_steps else elapsed / (60.0 * cfg.minutes)
+    return warm * (0.02 + 0.98 * 0.5 * (1 + math.cos(math.pi * min(frac, 1.0))))
+
+
+def fit(model: torch.nn.Module, sample: Callable[[torch.Generator], tuple], loss_fn: Callable, cfg: TrainConfig,
+        checkpoint: str | os.PathLike, meta: dict, resume: bool = False) -> dict:
+    """Train ``model`` on batches ``sample(gen) -> (inputs (B, 3, h, w) float, targets)``.
+
+    ``loss_fn(model_output, targets) -> (loss, parts dict)``. ``meta`` (kind, part, arch, ...) goes
+    into the checkpoint; with ``resume`` an existing checkpoint of the same kind/part/arch continues.
+    Returns the progress dict (steps, elapsed_s, loss history).
+    """
+    torch.set_num_threads(cfg.threads)
+    dev = torch.device(cfg.device)
+    checkpoint = Path(checkpoint)
+    model.to(dev).to(memory_format=torch.channels_last)
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    progress = {"steps": 0, "elapsed_s": 0.0, "history": []}
+    if resume and checkpoint.exists():
+        ck = load_file(checkpoint)
+        for k in ("kind", "part", "arch"):
+            if ck.get(k) != meta.get(k):
+                raise ValueError(f"{checkpoint}: cannot resume, its {k} differs ({ck.get(k)} vs {meta.get(k)})")
+        model.load_state_dict(ck["state"])
+        opt.load_state_dict(ck["optimizer"])
+        gen.set_state(ck["rng"])
+        progress = ck["progress"]
+        log.info("resumed %s at step %d (%.1f min done)", checkpoint, progress["steps"], progress["elapsed_s"] / 60)
+
+    def save():
+        atomic_save({"format": FORMAT, **meta, "state": model.state_dict(), "optimizer": opt.state_dict(),
+                     "rng": gen.get_state(), "progress": progress, "train_config": asdict(cfg)}, checkpoint)
+
+    from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
+    budget = 60.0 * cfg.minutes
+    total = cfg.max_steps if cfg.max_steps else budget
+    done = lambda: progress["steps"] >= cfg.max_steps if cfg.max_steps else progress["elapsed_s"] >= budget  # noqa: E731
+    t_last_ck = time.perf_counter()
+    run_avg = None
+    model.train()
+    with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.fields[info]}"),
+                  TimeRemainingColumn(), disable=not cfg.progress) as bar:
+        task = bar.add_task(f"train {meta.get('kind')}", total=total, info="")
+        while not done():
+            t0 = time.perf_counter()
+            x, targets = sample(gen)
+            x = x.to(dev).contiguous(memory_format=torch.channels_last)
+            for g in opt.param_groups:
+                g["lr"] = cfg.lr * _lr_factor(cfg, progress["steps"], progress["elapsed_s"])
+            with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=cfg.bf16):
+                out = model(x)
+            loss, parts = loss_fn(out, targets)
+            if not torch.isfinite(loss):
+                raise FloatingPointError(f"loss became {float(loss)} at step {progress['steps']}")
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            progress["steps"] += 1
+            progress["elapsed_s"] += time.perf_counter() - t0
+            lv = loss.item()
+            run_avg = lv if run_avg is None else 0.95 * run_avg + 0.05 * lv
+            if progress["steps"] % 10 == 0 or progress["steps"] <= 2:
+                progress["history"].append({"step": progress["steps"], "elapsed_s": progress["elapsed_s"],
+                                            "loss": lv, **parts})
+            bar.update(task, completed=progress["steps"] if cfg.max_steps else progress["elapsed_s"],
+                       info=f"step {progress['steps']} loss {run_avg:.3f}")
+            if progress["steps"] % 100 == 0:
+                log.info("step %d  %.1f min  loss %.4f  %s", progress["steps"], progress["elapsed_s"] / 60, run_avg,
+                         " ".join(f"{k} {v:.3f}" for k, v in parts.items()))
+            if time.perf_counter() - t_last_ck > cfg.checkpoint_every_s:
+                save()
+                t_last_ck = time.perf_counter()
+    model.eval()
+    save()
+    return progress
+
+
+def split_scenes(n: int, val_share: float = 0.1) -> tuple[list[int], list[int]]:
+    """Held-out split by scene (instances of one bin never straddle train and val): last share is val."""
+    n_val = max(1, int(round(n * val_share))) if n > 1 else 0
+    return list(range(n - n_val)), list(range(n - n_val, n))
+
+
+def _crop_sampler(cs: CropSet, batch: int, aug: AugmentConfig, S: int):
+    rgb_all = torch.from_numpy(cs.rgb)
+    mask_all = torch.from_numpy(cs.mask)
+    edge_all = torch.from_numpy(cs.edge)
+    center_all = torch.from_numpy(cs.center)
+
+    def sample(gen: torch.Generator):
+        idx = torch.randint(len(cs), (batch,), generator=gen)
+        don = torch.randint(len(cs), (batch,), generator=gen)
+        rgb = rgb_all[idx].permute(0, 3, 1, 2).float() / 255.0
+        mask, edge = mask_all[idx].float(), edge_all[idx].float()
+        d_rgb = rgb_all[don].permute(0, 3, 1, 2).float() / 255.0
+        rgb, mask, edge = augment_crops(rgb, mask, edge, (d_rgb, mask_all[don].float()), aug, gen)
+        return to_input(rgb), (mask, edge, field_targets(center_all[idx], S))
+
+    return sample
+
+
+def _run_crops(model: MECNet, cs: CropSet, batch: int = 64):
+    """Network outputs (sigmoid mask, sigmoid edge, field) over a crop set, eval mode."""
+    model.eval()
+    outs = []
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+        for i in range(0, len(cs), batch):
+            x = to_input(torch.from_numpy(cs.rgb[i:i + batch])).contiguous(memory_format=torch.channels_last)
+            o = model(x)
+            outs.append((torch.sigmoid(o.mask), torch.sigmoid(o.edge), o.field))
+    return [torch.cat(t) for t in zip(*outs, strict=True)]
+
+
+def calibrate_cov(model: MECNet, val: CropSet, vote_cfg: VoteConfig | None = None, seed: int = 0) -> float:
+    """Scale of Σ_u that puts 95 % of the held-out centre errors inside the 95 % ellipse.
+
+    The hypotheses' spread measures the field's consistency, not the error's size; one scalar
+    fitted on held-out scenes maps it to a calibrated covariance (checked on other scenes by the benchmark).
+    """
+    prob, _, fld = _run_crops(model, val)
+    res = vote(prob, fld, vote_cfg or VoteConfig(), generator=torch.Generator().manual_seed(seed))
+    ok = res.valid.numpy()
+    if ok.sum() < 10:
+        log.warning("too few valid held-out crops (%d) to calibrate Σ_u; scale 1", ok.sum())
+        return 1.0
+    e = (res.center.numpy() - val.center)[ok]
+    d2 = np.einsum("ni,nij,nj->n", e, np.linalg.inv(res.cov.numpy()[ok].astype(np.float64)), e)
+    return float(np.quantile(d2, 0.95) / CHI2_2_95)
+
+
+def evaluate_crops(model: MECNet, cs: CropSet) -> dict:
+    """Mean mask IoU and loss-free summary of a crop set (used for held-out logging)."""
+    prob, _, _ = _run_crops(model, cs)
+    pm = prob.numpy() > 0.5
+    inter = (pm & cs.mask).sum((1, 2))
+    union = (pm | cs.mask).sum((1, 2))
+    return {"mask_iou": float(np.mean(inter / np.maximum(union, 1)))}
+
+
+def train_mecnet(dataset: str | os.PathLike, checkpoint: str | os.PathLike, cfg: TrainConfig | None = None,
+                 net_cfg: MECNetConfig | None = None, crops: CropSetConfig | None = None,
+                 aug: AugmentConfig | None = None,
+                 part: str | None = None, resume: bool = False, cache: str | os.PathLike | None = None) -> dict:
+    """Train MEC-Net on a BOP dataset's crops (10 % of its scenes held out); calibrate Σ_u on them."""
+    from ..data.bop import list_scenes
+
+    cfg, net_cfg = cfg or TrainConfig(), net_cfg or MECNetConfig()
+    crops, aug = crops or CropSetConfig(crop=net_cfg.crop), aug or AugmentConfig()
+    ds_part, model_hash = dataset_part(dataset)
+    part = part or ds_part
+    if part is None:
+        raise ValueError(f"{dataset}: no dataset_info.json naming the part; pass part=")
+    if ds_part is not None and ds_part != part:
+        raise ValueError(f"{dataset} holds part {ds_part!r}, not {part!r}")
+    if crops.crop != net_cfg.crop:
+        raise ValueError(f"crop size of the data ({crops.crop}) and of the network ({net_cfg.crop}) differ")
+    tr, va = split_scenes(len(list_scenes(dataset)))
+    train_set = build_crop_set(dataset, crops, tr, cache=cache, progress=cfg.progress)
+    val_set = build_crop_set(dataset, crops, va, cache=cache, progress=cfg.progress) if va else train_set
+    log.info("MEC-Net: %d training crops, %d held-out crops", len(train_set), len(val_set))
+    model = MECNet(net_cfg)
+    meta = {"kind": "mecnet", "part": part, "model_hash": model_hash, "arch": arch_dict(net_cfg)}
+    sample = _crop_sampler(train_set, cfg.batch, aug, net_cfg.crop)
+
+    def loss_fn(out, t):
+        return mecnet_loss(out, *t)
+
+    torch.manual_seed(cfg.seed)
+    progress = fit(model, sample, loss_fn, cfg, checkpoint, meta, resume=resume)
+    scale = calibrate_cov(model, val_set)
+    held = evaluate_crops(model, val_set)
+    progress["held_out"] = held
+    log.info("MEC-Net held-out mask IoU %.3f, Σ_u scale %.2f", held["mask_iou"], scale)
+    ck = load_file(checkpoint)
+    ck["cov_scale"] = scale
+    ck["progress"] = progress
+    atomic_save(ck, checkpoint)
+    return progress
+
+
+def calibrate_checkpoint(dataset: str | os.PathLike, checkpoint: str | os.PathLike,
+                         vote_cfg: VoteConfig | None = None, cache: str | os.PathLike | None = None,
+                         progress: bool = True) -> float:
+    """Refit the Σ_u scale of a MEC-Net checkpoint on its dataset's held-out scenes (e.g. after the
+    voting changed) and store it in the checkpoint. Returns the scale."""
+    from ..data.bop import list_scenes
+    from .checkpoint import build_network
+
+    ck = load_file(checkpoint)
+    if ck.get("kind") != "mecnet":
+        raise ValueError(f"{checkpoint}: not a MEC-Net checkpoint")
+    ds_part, _ = dataset_part(dataset)
+    if ds_part is not None and ds_part != ck["part"]:
+        raise ValueError(f"{dataset} holds part {ds_part!r}, the checkpoint is for {ck['part']!r}")
+    model = build_network("mecnet", ck["arch"], ck["state"], str(checkpoint))
+    _, va = split_scenes(len(list_scenes(dataset)))
+    crops = CropSetConfig(crop=model.cfg.crop)
+    val = build_crop_set(dataset, crops, va or None, cache=cache, progress=progress)
+    scale = calibrate_cov(model, val, vote_cfg)
+    ck["cov_scale"] = scale
+    atomic_save(ck, checkpoint)
+    log.info("Σ_u scale %.3f from %d held-out crops -> %s", scale, len(val), checkpoint)
+    return scale

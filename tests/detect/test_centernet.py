@@ -1,0 +1,60 @@
+"""Centre-heatmap detector: targets/decoding round trip, the protocol, training steps, bad input."""
+
+import numpy as np
+import pytest
+import torch
+
+from activepose.detect import Detector, check_image
+from activepose.detect.centernet import (
+    CenterNet,
+    CenterNetConfig,
+    CenterNetDetector,
+    centernet_loss,
+    centernet_targets,
+    decode_centernet,
+)
+from activepose.detect.data import build_frame_set, frame_sampler
+from activepose.net.resnet import ResNetConfig
+from activepose.net.train import TrainConfig, fit
+
+TINY = CenterNetConfig(encoder=ResNetConfig(width=8, layers=(1, 1, 1, 1)), head_width=8, image_size=(160, 128))
+
+
+def test_targets_decode_round_trip():
+    boxes = [np.array([[10.0, 12.0, 40.0, 30.0], [50.3, 20.1, 70.9, 60.4]])]
+    hm, wh, off, reg = centernet_targets(boxes, TINY)
+    assert hm.shape == (1, 1, 16, 24) and reg.sum() == 2  # input 96×64 padded from 80×64
+    logit = torch.logit(hm.clamp(1e-4, 1 - 1e-4))
+    got, scores = decode_centernet((logit, wh, off), threshold=0.5)[0]
+    order = np.argsort(got[:, 0])
+    np.testing.assert_allclose(got[order], boxes[0], atol=1e-4)
+    assert (scores > 0.99).all()
+
+
+def test_detector_protocol_and_bad_input():
+    det = CenterNetDetector(CenterNet(TINY))
+    assert isinstance(det, Detector)
+    boxes, scores = det.detect(np.zeros((128, 160, 3), np.uint8))
+    assert boxes.shape[1:] == (4,) and scores.shape == (len(boxes),)
+    with pytest.raises(ValueError, match="trained on 160×128"):
+        det.detect(np.zeros((480, 640, 3), np.uint8))
+    with pytest.raises(ValueError, match="uint8"):
+        check_image(np.zeros((4, 4, 3), np.float32))
+    with pytest.raises(ValueError, match="RGB"):
+        check_image(np.zeros((4, 4), np.uint8))
+
+
+def test_a_few_detector_steps_reduce_the_loss(tiny_dataset, tmp_path):
+    torch.manual_seed(0)
+    frames = build_frame_set(tiny_dataset, TINY, progress=False)
+    assert len(frames.boxes) == 6 and frames.images.shape[1:] == (3, 64, 96)
+    fixed = frame_sampler(frames, 4, TINY, color=0.0)(torch.Generator().manual_seed(0))
+    model = CenterNet(TINY)
+    with torch.no_grad():
+        before = float(centernet_loss(model.eval()(fixed[0]), fixed[1])[0])
+    cfg = TrainConfig(max_steps=25, lr=3e-3, progress=False, warmup_steps=2, threads=1)
+    fit(model, lambda g: fixed, centernet_loss, cfg,
+        tmp_path / "d.pt", {"kind": "detector", "part": "zigzag", "arch": {}})
+    with torch.no_grad():
+        after = float(centernet_loss(model.eval()(fixed[0]), fixed[1])[0])
+    assert after < 0.8 * before

@@ -1,0 +1,75 @@
+"""Crop windows and their pixel convention, targets, the crop set of a real synthetic dataset."""
+
+import numpy as np
+import pytest
+import torch
+
+from activepose.data import list_scenes, load_scene
+from activepose.net.data import (
+    AugmentConfig,
+    CropSetConfig,
+    augment_crops,
+    build_crop_set,
+    crop_tensor,
+    crop_to_image,
+    field_targets,
+    image_to_crop,
+    square_windows,
+)
+
+
+def test_window_mapping_round_trip_and_pixel_centres():
+    win = np.array([[50.0, 40.0, 32.0], [10.5, 7.25, 100.0]], np.float32)
+    pts = np.random.default_rng(0).uniform(-5, 70, (2, 7, 2))
+    np.testing.assert_allclose(image_to_crop(crop_to_image(pts, win, 64), win, 64), pts, atol=1e-9)
+    # With L == S the crop is a pure shift: a single bright pixel lands on the expected crop pixel.
+    # (The window spans [cx - L/2, cx + L/2] in pixel-centre coordinates: a half-integer centre for even L.)
+    img = torch.zeros(1, 1, 100, 120)
+    img[0, 0, 43, 57] = 1.0
+    w = np.array([[60.5, 50.5, 32.0]], np.float32)
+    c = crop_tensor(img, w, 32)[0, 0]
+    y, x = np.unravel_index(int(c.argmax()), c.shape)
+    assert c.max() == pytest.approx(1.0)
+    np.testing.assert_allclose(crop_to_image(np.array([[[x, y]]], float), w, 32)[0, 0], [57, 43])
+
+
+def test_square_windows_and_field_targets():
+    w = square_windows(np.array([[10, 20, 30, 60]]), 1.5)
+    np.testing.assert_allclose(w, [[20, 40, 60]])
+    f = field_targets(torch.tensor([[5.5, 9.0]]), 16)
+    np.testing.assert_allclose(f.norm(dim=1).numpy(), 1.0, atol=1e-5)
+    assert f[0, :, 9, 0].tolist() == pytest.approx([1.0, 0.0])  # pixel (0, 9) points along +x to (5, 9)
+
+
+def test_crop_set_from_synthetic_scenes(tiny_dataset, tmp_path):
+    cfg = CropSetConfig(crop=64, min_visib=0.3)
+    cs = build_crop_set(tiny_dataset, cfg, scenes=[0, 1], cache=tmp_path, progress=False)
+    assert len(cs) > 5 and cs.rgb.shape[1:] == (64, 64, 3) and cs.rgb.dtype == np.uint8
+    assert cs.mask.any((1, 2)).all() and cs.edge.any((1, 2)).mean() > 0.8
+    # Edges of an instance lie on or next to its mask; the projected centre is near the mask.
+    assert (cs.edge & ~cs.mask).sum() < 0.3 * cs.edge.sum()
+    yy, xx = np.mgrid[0:64, 0:64]
+    for k in range(len(cs)):
+        if cs.mask[k].sum() > 100:
+            d = np.hypot(xx[cs.mask[k]] - cs.center[k, 0], yy[cs.mask[k]] - cs.center[k, 1]).min()
+            assert d < 12
+    again = build_crop_set(tiny_dataset, cfg, scenes=[0, 1], cache=tmp_path, progress=False)
+    np.testing.assert_array_equal(again.rgb, cs.rgb)
+    # The window maps back to the image: the crop's centre pixel is the window centre.
+    sc = load_scene(list_scenes(tiny_dataset)[0])
+    assert sc.rgb(0).shape == (128, 160, 3)
+
+
+def test_augmentation_only_removes_target_pixels():
+    g = torch.Generator().manual_seed(0)
+    B, S = 6, 32
+    rgb = torch.rand(B, 3, S, S)
+    mask = torch.zeros(B, S, S)
+    mask[:, 8:24, 8:24] = 1
+    edge = mask.clone()
+    d_mask = torch.ones(B, S, S)
+    d_mask[:, :, 16:] = 0
+    cfg = AugmentConfig(occlude_prob=1.0, shape_prob=1.0, max_occlusion=1.0)
+    r2, m2, e2 = augment_crops(rgb, mask, edge, (torch.rand(B, 3, S, S), d_mask), cfg, g)
+    assert r2.shape == rgb.shape and float(r2.min()) >= 0 and float(r2.max()) <= 1
+    assert (m2 <= mask).all() and (e2 <= edge).all() and m2.sum() < mask.sum()

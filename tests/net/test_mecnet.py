@@ -1,0 +1,53 @@
+"""Encoder and MEC-Net shapes, the loss, and bad inputs."""
+
+import pytest
+import torch
+
+from activepose.net.mecnet import MECNet, MECNetConfig, mecnet_loss
+from activepose.net.resnet import ResNetConfig, ResNetEncoder
+
+TINY = MECNetConfig(encoder=ResNetConfig(width=8, layers=(1, 1, 1, 1)), decoder_width=8, crop=64)
+
+
+def test_full_width_encoder_is_resnet18_sized():
+    enc = ResNetEncoder(ResNetConfig(width=64))
+    n = sum(p.numel() for p in enc.parameters())
+    assert n == 11_176_512  # torchvision's resnet18 without its fc layer
+    half = sum(p.numel() for p in ResNetEncoder(ResNetConfig(width=32)).parameters())
+    assert 0.2 < half / n < 0.3
+
+
+def test_encoder_pyramid_shapes():
+    feats = ResNetEncoder(ResNetConfig(width=8)).eval()(torch.zeros(2, 3, 64, 96))
+    assert [tuple(f.shape) for f in feats] == [(2, 8, 32, 48), (2, 8, 16, 24), (2, 16, 8, 12), (2, 32, 4, 6),
+                                               (2, 64, 2, 3)]
+
+
+@pytest.mark.parametrize("full_res", [False, True])
+def test_mecnet_output_shapes(full_res):
+    cfg = MECNetConfig(encoder=TINY.encoder, decoder_width=8, crop=64, full_res=full_res)
+    out = MECNet(cfg).eval()(torch.zeros(3, 3, 64, 64))
+    assert out.mask.shape == (3, 64, 64) and out.edge.shape == (3, 64, 64) and out.field.shape == (3, 2, 64, 64)
+
+
+def test_bad_crop_shape_is_a_clear_error():
+    with pytest.raises(ValueError, match="crops"):
+        MECNet(TINY)(torch.zeros(1, 3, 96, 96))
+    with pytest.raises(ValueError):
+        MECNetConfig(crop=100)
+
+
+def test_loss_parts_and_mask_weighting():
+    net = MECNet(TINY)
+    out = net(torch.randn(2, 3, 64, 64))
+    mask = torch.zeros(2, 64, 64)
+    mask[:, 20:40, 20:40] = 1
+    edge = torch.zeros(2, 64, 64)
+    edge[:, 20, 20:40] = 1
+    field = torch.zeros(2, 2, 64, 64)
+    total, parts = mecnet_loss(out, mask, edge, field)
+    assert set(parts) == {"mask", "edge", "field"} and torch.isfinite(total)
+    # The field loss ignores pixels off the mask.
+    field2 = field.clone()
+    field2[:, :, :5, :5] = 9.0
+    assert mecnet_loss(out, mask, edge, field2)[1]["field"] == pytest.approx(parts["field"])

@@ -1,0 +1,99 @@
+"""FramePredictor with the shipped default-part weights on a freshly rendered bin; bad input."""
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from activepose.net.checkpoint import shipped_weights
+from activepose.objects import DEFAULT_PART
+
+HAVE_WEIGHTS = shipped_weights(DEFAULT_PART).exists()
+needs_weights = pytest.mark.skipif(not HAVE_WEIGHTS, reason="shipped weights file absent")
+
+
+def _iou(a, b):
+    x0, y0 = np.maximum(a[:2], b[:2])
+    x1, y1 = np.minimum(a[2:], b[2:])
+    inter = max(x1 - x0, 0) * max(y1 - y0, 0)
+    return inter / ((a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter)
+
+
+def test_import_stays_light():
+    code = "import sys, activepose, activepose.net, activepose.detect; sys.exit('torch' in sys.modules)"
+    assert subprocess.run([sys.executable, "-c", code]).returncode == 0
+
+
+@pytest.fixture(scope="module")
+def predictor():
+    from activepose.net import FramePredictor
+
+    return FramePredictor.load()
+
+
+@needs_weights
+def test_shipped_weights_find_parts_in_a_fresh_bin(predictor):
+    from activepose.geometry.camera import project
+    from activepose.objects import builtin_part
+    from activepose.synth import SynthConfig, render_scene
+
+    r = render_scene(builtin_part(DEFAULT_PART), SynthConfig(views=1, parts=(12, 16), seed=4242), 0, None)
+    image = r["arrays"][0]["rgb"]
+    dets = predictor(image)
+    assert dets and all(d.mask.shape == image.shape[:2] and d.edge.shape == image.shape[:2] for d in dets)
+    T_c_w = np.linalg.inv(r["T_w_c"][0])
+    found, errs = 0, []
+    gts = [(i, g) for i, g in enumerate(r["info"]["0"]) if g["visib_fract"] > 0.75]
+    for i, g in gts:
+        x, y, w, h = g["bbox_visib"]
+        box = np.array([x, y, x + w, y + h], float)
+        best = max(dets, key=lambda d: _iou(d.box, box))
+        if _iou(best.box, box) > 0.5:
+            found += 1
+            errs.append(np.linalg.norm(best.center - project(r["K"], (T_c_w @ r["T_w_o"][i])[:3, 3])))
+            assert np.all(np.linalg.eigvalsh(best.cov) > 0)
+            assert 0 <= best.mask.min() and best.mask.max() <= 1
+    assert found >= 0.7 * len(gts)
+    assert np.median(errs) < 4.0
+
+
+@needs_weights
+def test_bad_input_is_a_clear_error_or_empty(predictor):
+    with pytest.raises(ValueError, match="640×480"):
+        predictor(np.zeros((240, 320, 3), np.uint8))
+    with pytest.raises(ValueError, match="uint8"):
+        predictor(np.zeros((480, 640, 3), np.float64))
+    with pytest.raises(ValueError, match="RGB"):
+        predictor(np.zeros((480, 640), np.uint8))
+    assert predictor.predict_boxes(np.zeros((480, 640, 3), np.uint8), np.zeros((0, 4))) == []
+    assert isinstance(predictor(np.full((480, 640, 3), 128, np.uint8)), list)
+    from activepose.net import FramePredictor
+
+    with pytest.raises(ValueError, match="not 'gear'"):
+        FramePredictor.load(shipped_weights(DEFAULT_PART), part="gear")
+
+
+def test_missing_weights_is_a_clear_error(tmp_path):
+    from activepose.net import FramePredictor
+
+    with pytest.raises(FileNotFoundError):
+        FramePredictor.load(tmp_path / "none.pt")
+
+
+def test_mask_boxes_and_nms():
+    import torch
+
+    from activepose.net.data import crop_tensor, square_windows
+    from activepose.net.predictor import FramePredictor, _nms
+
+    img = torch.zeros(1, 1, 120, 160)
+    img[0, 0, 30:61, 40:81] = 1.0  # box [40, 30, 81, 61) in the first-pixel / one-past convention
+    box = np.array([[38.0, 33.0, 84.0, 58.0]])  # a detector-like, slightly wrong box
+    win = square_windows(box, 1.22)
+    prob = crop_tensor(img, win, 128)[:, 0]
+    got = FramePredictor._mask_boxes(None, prob, win)
+    np.testing.assert_allclose(got[0], [40, 30, 81, 61], atol=0.6)
+    assert np.isnan(FramePredictor._mask_boxes(None, torch.zeros(1, 128, 128), win)).all()
+    boxes = np.array([[0, 0, 10, 10], [1, 0, 11, 10], [20, 20, 30, 30]], float)
+    assert _nms(boxes, np.array([0.5, 0.9, 0.4]), np.arange(3), 0.7).tolist() == [1, 2]
