@@ -1,4 +1,4 @@
-"""A tiny synthetic BOP dataset (real physics and renderer) shared by the network tests."""
+"""Fixtures shared by the test packages (tests/net, tests/detect, ...)."""
 
 import pytest
 
