@@ -23,7 +23,6 @@ import argparse
 import hashlib
 import os
 import platform
-import tempfile
 import time
 from pathlib import Path
 
@@ -40,21 +39,14 @@ from activepose.estimate import (
 )
 from activepose.estimate.simulate import confusion_axes
 from activepose.evaluate import EvalConfig, evaluate_scene
+from activepose.io import atomic_write_text
 from activepose.objects import builtin_part
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def _atomic_write(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    atomic_write_text(path, text)
 
 
 def load_scenes(part: str, n: int, views: int, parts: int, seed: int) -> list[dict]:

@@ -28,7 +28,6 @@ import hashlib
 import logging
 import os
 import platform
-import tempfile
 import time
 import warnings
 from pathlib import Path
@@ -40,6 +39,7 @@ from scipy.stats import spearmanr
 
 from activepose.cache import cache_dir
 from activepose.estimate import NoiseModel, simulate_view
+from activepose.io import atomic_write_bytes
 from activepose.match import TemplateBank
 from activepose.nbv import (
     ActiveConfig,
@@ -58,15 +58,7 @@ POLICIES = ("nbv", "nbv-occ", "max-distance", "max-angle", "random")
 
 
 def _atomic_write(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    atomic_write_bytes(path, data)
 
 
 def load_scenes(part: str, n: int, parts: int, seed: int) -> list[dict]:

@@ -14,10 +14,10 @@ import argparse
 import json
 import os
 import platform
-import tempfile
 import time
 from pathlib import Path
 
+from activepose.io import atomic_write_text
 from activepose.objects import BUILTIN_PARTS, ObjectModel, builtin_part, detect_symmetries
 from activepose.objects.symmetry import describe_symmetries, same_rotation_set
 
@@ -36,15 +36,7 @@ def _models(shared: Path) -> list[tuple[str, ObjectModel]]:
 
 
 def _atomic_write(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    atomic_write_text(path, text)
 
 
 def main() -> None:

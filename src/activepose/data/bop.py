@@ -26,6 +26,8 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
+from ..io import atomic_write_json
+
 __all__ = [
     "atomic_write_json",
     "atomic_write_png",
@@ -38,19 +40,6 @@ __all__ = [
     "gt_entry",
     "bbox_xywh",
 ]
-
-
-def atomic_write_json(path: str | os.PathLike, obj, indent: int | None = 1) -> None:
-    """Write JSON through a temporary file in the same folder and an atomic rename."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(obj, f, indent=indent)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def write_png(path: str | os.PathLike, array: np.ndarray, compress_level: int = 1) -> None:

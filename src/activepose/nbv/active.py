@@ -26,6 +26,7 @@ from activepose.estimate.association import AssociationConfig
 from activepose.estimate.simulate import confusion_axes
 from activepose.evaluate import EvalConfig, evaluate_scene
 from activepose.geometry import se3
+from activepose.io import atomic_write_text
 
 from .information import (
     EdgePoints,
@@ -369,8 +370,6 @@ def write_results(result: ActiveResult, scene, scene_id: int, csv_path, json_pat
     view used, the pose in that view's camera frame) and a JSON with world poses, covariances,
     entropies and the views chosen in order (DESIGN §5). Both written atomically."""
     import json
-    import os
-    import tempfile
     from pathlib import Path
 
     csv_path = Path(csv_path)
@@ -404,16 +403,8 @@ def write_results(result: ActiveResult, scene, scene_id: int, csv_path, json_pat
                    "n_objects": r.n_objects, "add_rate": _num(r.add_rate), "strict_rate": _num(r.strict_rate),
                    "reason": r.reason} for r in result.steps],
     }
-    for path, text in ((csv_path, "\n".join(lines) + "\n"), (json_path, json.dumps(doc, indent=1))):
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-        try:
-            with os.fdopen(fd, "w") as f:
-                f.write(text)
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+    atomic_write_text(csv_path, "\n".join(lines) + "\n")
+    atomic_write_text(json_path, json.dumps(doc, indent=1))
 
 
 def _num(x: float):

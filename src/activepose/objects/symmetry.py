@@ -40,8 +40,6 @@ from __future__ import annotations
 import json
 import logging
 import math
-import os
-import tempfile
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -965,6 +963,7 @@ def write_models_info(models: Mapping[int, ObjectModel | Mapping[str, Any]], pat
 
     ``models``: object id → ``ObjectModel`` or a ready entry dict.
     """
+    from activepose.io import atomic_write_text
     from activepose.objects.model import ObjectModel
 
     path = Path(path)
@@ -977,16 +976,4 @@ def write_models_info(models: Mapping[int, ObjectModel | Mapping[str, Any]], pat
             table[str(int(key))] = dict(value)
         else:
             raise TypeError(f"{path}: entry {key} must be an ObjectModel or a dict, got {type(value).__name__}")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(table, f, indent=2)
-            f.write("\n")
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    return atomic_write_text(path, json.dumps(table, indent=2) + "\n")
