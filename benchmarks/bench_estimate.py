@@ -20,7 +20,6 @@ Scenes are rendered once and cached under the activepose cache folder. Not run b
 from __future__ import annotations
 
 import argparse
-import hashlib
 import os
 import platform
 import time
@@ -28,7 +27,6 @@ from pathlib import Path
 
 import numpy as np
 
-from activepose.cache import cache_dir
 from activepose.estimate import (
     AssociationConfig,
     NoiseModel,
@@ -51,24 +49,11 @@ def _atomic_write(path: Path, text: str) -> None:
 
 def load_scenes(part: str, n: int, views: int, parts: int, seed: int) -> list[dict]:
     """Physics bins with camera poses and per-view visible fractions; rendered once, then cached."""
-    from activepose.synth import SynthConfig, render_scene
+    from activepose.synth import SynthConfig, scene_geometry
 
-    key = hashlib.sha1(f"v1/{part}/{views}/{parts}/{seed}".encode()).hexdigest()[:12]
-    folder = cache_dir("bench_estimate")
     model = builtin_part(part)
     cfg = SynthConfig(views=views, parts=(parts, parts), seed=seed, renderer="auto")
-    out = []
-    for s in range(n):
-        f = folder / f"{part}_{key}_{s:04d}.npz"
-        if not f.exists():
-            r = render_scene(model, cfg, s, None)
-            vis = np.array([[d["visib_fract"] for d in r["info"][str(v)]] for v in range(len(r["T_w_c"]))])
-            tmp = f.with_suffix(f".{os.getpid()}.tmp.npz")
-            np.savez(tmp, T_w_o=r["T_w_o"], T_w_c=r["T_w_c"], K=r["K"], visib=vis)
-            os.replace(tmp, f)
-        with np.load(f) as z:
-            out.append({k: z[k] for k in ("T_w_o", "T_w_c", "K", "visib")})
-    return out
+    return [scene_geometry(model, cfg, s, cache="bench_estimate") for s in range(n)]
 
 
 def run_accuracy(model, scenes, noise: NoiseModel, config: SceneConfig, seed: int, checkpoints=(2, 4)) -> dict:

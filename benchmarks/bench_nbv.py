@@ -24,7 +24,6 @@ centre), ``max-angle`` (farthest viewing direction), ``random``.
 from __future__ import annotations
 
 import argparse
-import hashlib
 import logging
 import os
 import platform
@@ -37,7 +36,6 @@ from rich.logging import RichHandler
 from rich.progress import Progress
 from scipy.stats import spearmanr
 
-from activepose.cache import cache_dir
 from activepose.estimate import NoiseModel, simulate_view
 from activepose.io import atomic_write_bytes
 from activepose.match import TemplateBank
@@ -63,25 +61,15 @@ def _atomic_write(path: Path, data: bytes) -> None:
 
 def load_scenes(part: str, n: int, parts: int, seed: int) -> list[dict]:
     """Bins rendered from all 55 candidates (cached): poses, cameras, visible fractions."""
-    from activepose.synth import SynthConfig, render_scene
+    from activepose.synth import SynthConfig, scene_geometry
 
-    key = hashlib.sha1(f"v1/{part}/55/{parts}/{seed}".encode()).hexdigest()[:12]
-    folder = cache_dir("bench_nbv")
     model = builtin_part(part)
     cfg = SynthConfig(views=55, candidates=55, parts=(parts, parts), seed=seed, renderer="auto")
     out = []
     with Progress(transient=True) as prog:
         task = prog.add_task("bins", total=n)
         for s in range(n):
-            f = folder / f"{part}_{key}_{s:04d}.npz"
-            if not f.exists():
-                r = render_scene(model, cfg, s, None)
-                vis = np.array([[d["visib_fract"] for d in r["info"][str(v)]] for v in range(len(r["T_w_c"]))])
-                tmp = f.with_suffix(f".{os.getpid()}.tmp.npz")
-                np.savez(tmp, T_w_o=r["T_w_o"], T_w_c=r["T_w_c"], K=r["K"], visib=vis)
-                os.replace(tmp, f)
-            with np.load(f) as z:
-                out.append({k: z[k] for k in ("T_w_o", "T_w_c", "K", "visib")})
+            out.append(scene_geometry(model, cfg, s, cache="bench_nbv"))
             prog.advance(task)
     return out
 

@@ -130,3 +130,17 @@ def test_tiny_renderer_fallback_makes_the_same_annotations(zigzag):
         a, b = gl["arrays"][v]["instance"], tiny["arrays"][v]["instance"]
         both = (a > 0) | (b > 0)
         assert (a[both] == b[both]).mean() > 0.97
+
+
+def test_scene_geometry_matches_render_and_is_cached(zigzag, tmp_path, monkeypatch):
+    from activepose.synth import scene_geometry
+
+    monkeypatch.setenv("ACTIVEPOSE_CACHE", str(tmp_path))
+    cfg = SynthConfig(seed=9, **SMALL)
+    full = render_scene(zigzag, cfg, 1, None)
+    geo = scene_geometry(zigzag, cfg, 1, cache="geo")
+    np.testing.assert_array_equal(geo["T_w_o"], full["T_w_o"])
+    assert geo["visib"].shape == (SMALL["views"], len(full["T_w_o"]))
+    assert len(list((tmp_path / "geo").glob("*.npz"))) == 1
+    again = scene_geometry(zigzag, cfg, 1, cache="geo")
+    np.testing.assert_array_equal(again["visib"], geo["visib"])

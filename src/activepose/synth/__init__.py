@@ -1,6 +1,6 @@
 """Synthetic training and test data: physics-made bins rendered from many views, in BOP layout."""
 
-from .dataset import SynthConfig, default_K, generate_dataset, render_scene
+from .dataset import SynthConfig, default_K, generate_dataset, render_scene, scene_geometry
 from .physics import BinSpec, bin_mesh, convex_decomposition, drop_parts
 from .randomize import MATERIALS
 
@@ -14,4 +14,5 @@ __all__ = [
     "drop_parts",
     "generate_dataset",
     "render_scene",
+    "scene_geometry",
 ]

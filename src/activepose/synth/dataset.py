@@ -33,7 +33,7 @@ from .randomize import (
     random_sensor,
 )
 
-__all__ = ["SynthConfig", "default_K", "generate_dataset", "render_scene"]
+__all__ = ["SynthConfig", "default_K", "generate_dataset", "render_scene", "scene_geometry"]
 
 log = logging.getLogger(__name__)
 
@@ -217,6 +217,34 @@ def render_scene(model, cfg: SynthConfig, scene_id: int, out_dir: Path | None) -
         result.update(arrays=arrays, cameras=cams, gt=gts, info=infos, T_w_o=T_w_o,
                       T_w_c=cands[view_idx], K=K)
     return result
+
+
+def scene_geometry(model, cfg: SynthConfig, scene_id: int, cache: str | None = None) -> dict[str, np.ndarray]:
+    """Poses and visibility of scene ``scene_id`` without the images: ``T_w_o (N,4,4)``,
+    ``T_w_c (V,4,4)``, ``K (3,3)``, ``visib (V,N)`` visible fractions.
+
+    With ``cache`` (a subfolder name of :func:`activepose.cache.cache_dir`), the arrays are kept
+    on disk keyed by the part and the configuration, so benchmarks render each bin once.
+    """
+    import hashlib
+
+    from ..cache import cache_dir
+
+    f = None
+    if cache is not None:
+        key = hashlib.sha1(f"v1/{model.model_hash}/{cfg}/{scene_id}".encode()).hexdigest()[:16]
+        f = cache_dir(cache) / f"{model.name}_{key}.npz"
+        if f.exists():
+            with np.load(f) as z:
+                return {k: z[k] for k in ("T_w_o", "T_w_c", "K", "visib")}
+    r = render_scene(model, cfg, scene_id, None)
+    vis = np.array([[d["visib_fract"] for d in r["info"][str(v)]] for v in range(len(r["T_w_c"]))])
+    out = {"T_w_o": r["T_w_o"], "T_w_c": r["T_w_c"], "K": r["K"], "visib": vis}
+    if f is not None:
+        tmp = f.with_suffix(f".{os.getpid()}.tmp.npz")
+        np.savez(tmp, **out)
+        os.replace(tmp, f)
+    return out
 
 
 def _scene_job(args):
