@@ -9,13 +9,15 @@ import importlib
 
 __version__ = "0.1.0"
 
-_SUBPACKAGES = ("geometry", "objects", "render", "synth", "data", "match", "estimate", "evaluate", "net", "detect")
+_SUBPACKAGES = ("geometry", "objects", "render", "synth", "data", "match", "estimate", "evaluate", "net", "detect",
+                "nbv", "pipeline")
 
-__all__ = ["ObjectModel", "builtin_part", *_SUBPACKAGES, "__version__"]
+__all__ = ["ObjectModel", "builtin_part", "ActivePoseEstimator", *_SUBPACKAGES, "__version__"]
 
 _LAZY = {
     "ObjectModel": ("activepose.objects", "ObjectModel"),
     "builtin_part": ("activepose.objects", "builtin_part"),
+    "ActivePoseEstimator": ("activepose.pipeline", "ActivePoseEstimator"),
 }
 
 

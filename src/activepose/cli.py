@@ -185,58 +185,183 @@ def _int_list(text: str) -> tuple[int, ...]:
         raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
 
 
-def _cmd_active(args) -> int:
+def _dataset_model(args, dataset: Path):
+    """The part of a dataset: --part/--model, else the built-in part recorded by `activepose synth`,
+    else its models/obj_000001.ply."""
+    from .net.data import dataset_part
+    from .objects import BUILTIN_PARTS, builtin_part
+
+    if getattr(args, "model", None) or getattr(args, "part", None):
+        return _load_model(args)
+    name, _ = dataset_part(dataset)
+    if name in BUILTIN_PARTS:
+        return builtin_part(name)
+    if (dataset / "models" / "obj_000001.ply").exists():
+        return _model_from_path(dataset / "models" / "obj_000001.ply")
+    return _load_model(args)
+
+
+def _frontend(args, model):
+    from .match import TemplateBank
+    from .net import FramePredictor
+    from .pipeline import LearnedFrontEnd, PipelineConfig
+
+    cfg = PipelineConfig(threads=args.threads)
+    weights = args.weights
+    predictor = FramePredictor.load(weights, part=None if weights else model.name, threshold=cfg.detector_threshold,
+                                    threads=args.threads)
+    if weights and predictor.part != model.name:
+        log.warning("weights %s are for part %r, the dataset's part is %r", weights, predictor.part, model.name)
+    return LearnedFrontEnd(predictor, TemplateBank.cached(model, progress=True), cfg.frontend)
+
+
+def _run_session(args, views_init, max_views, policy_name) -> int:
     from rich.console import Console
 
     from .data.bop import load_scene, scene_dir
     from .match import TemplateBank
-    from .nbv import (
-        ActiveConfig,
-        ActiveSession,
-        EdgePoints,
-        LearnedMeasurementsUnavailable,
-        NBVConfig,
-        StoppingRule,
-        make_policy,
-        write_results,
-    )
+    from .nbv import ActiveConfig, ActiveSession, EdgePoints, NBVConfig, StoppingRule, make_policy, write_results
+    from .pipeline import PipelineConfig
 
-    if args.measurements == "learned":
-        log.error("%s", LearnedMeasurementsUnavailable.MESSAGE)
-        return 3
     dataset = Path(args.dataset)
-    if getattr(args, "model", None) or args.part:
-        model = _load_model(args)
-    elif (dataset / "models" / "obj_000001.ply").exists():
-        model = _model_from_path(dataset / "models" / "obj_000001.ply")
-    else:
-        model = _load_model(args)
+    model = _dataset_model(args, dataset)
     scene = load_scene(scene_dir(dataset, args.scene))
-    init = args.init if args.init else tuple(range(args.init_views))
-    if args.no_templates:
+    V = len(scene.im_ids)
+    bad = [v for v in views_init if not 0 <= v < V]
+    if bad:
+        raise ValueError(f"{dataset} scene {args.scene}: views {bad} out of range (the scene has {V} views: 0-{V - 1})")
+    frontend = _frontend(args, model) if args.measurements == "learned" else None
+    if getattr(args, "no_templates", False):
         edges = EdgePoints.from_model(model, args.edge_points)
     else:
-        edges = EdgePoints.from_bank(TemplateBank.cached(model), args.edge_points, model.symmetries)
-    policy = make_policy(args.policy, edges, NBVConfig(target=args.target, occlusion_aware=args.occlusion_aware),
+        bank = frontend.bank if frontend is not None else TemplateBank.cached(model)
+        edges = EdgePoints.from_bank(bank, args.edge_points, model.symmetries)
+    occl = getattr(args, "occlusion_aware", False)
+    policy = make_policy(policy_name, edges, NBVConfig(target=getattr(args, "target", None), occlusion_aware=occl),
                          seed=args.seed)
     visibility = None
-    if args.occlusion_aware and args.policy == "nbv":
+    if occl and policy_name == "nbv":
         from .nbv import VisibilityPredictor
 
         visibility = VisibilityPredictor(model)
-    config = ActiveConfig(init_views=init, stop=StoppingRule(args.max_views, args.entropy_threshold))
+    config = ActiveConfig(init_views=tuple(views_init),
+                          stop=StoppingRule(max_views, getattr(args, "entropy_threshold", None)),
+                          scene=PipelineConfig().scene_config())
     session = ActiveSession.from_scene(scene, model, policy, edges, config, args.measurements, seed=args.seed,
-                                       visibility=visibility)
+                                       visibility=visibility, frontend=frontend)
     result = session.run(lambda r: log.info("views %s: entropy %.1f nats, %d parts, (5 mm, 10°) %.3f",
                                             [scene.im_ids[v] for v in r.views], r.entropy, r.n_objects,
                                             r.strict_rate))
     out = Path(args.out)
-    write_results(result, scene, args.scene, out, args.json, policy=args.policy)
+    write_results(result, scene, args.scene, out, args.json, policy=policy_name, timings_ms=session.timings_ms(),
+                  measurements=args.measurements)
     Console(stderr=True).print(
         f"[green]wrote[/green] {out} and {Path(args.json) if args.json else out.with_suffix('.json')}: "
         f"views {[scene.im_ids[v] for v in result.views]} ({result.stop_reason}), "
         f"{len(result.estimator.objects())} parts, {result.seconds:.2f} s")
     return 0
+
+
+def _cmd_active(args) -> int:
+    init = args.init if args.init else tuple(range(args.init_views))
+    return _run_session(args, init, args.max_views, args.policy)
+
+
+def _cmd_estimate(args) -> int:
+    return _run_session(args, args.views, len(args.views), "random")
+
+
+def _cmd_evaluate(args) -> int:
+    from rich.console import Console
+
+    from .data.bop import list_scenes
+    from .pipeline import EvaluationConfig, evaluate_dataset, write_report
+
+    loader = None
+    if args.robi:
+        from .data.robi import list_robi_scenes, load_robi_scene
+
+        if not args.object:
+            raise ValueError("--robi needs --object (e.g. Zigzag)")
+        dataset = Path(args.robi)
+        paths = list_robi_scenes(dataset, args.object)
+        sensor = args.sensor
+
+        def loader(p):
+            return load_robi_scene(p, sensor=sensor)
+
+        model = _load_model(args)
+    else:
+        dataset = Path(args.dataset)
+        paths = list_scenes(dataset)
+        model = _dataset_model(args, dataset)
+    if args.scenes:
+        paths = paths[: args.scenes]
+    frontend = _frontend(args, model) if args.measurements == "learned" else None
+    cfg = EvaluationConfig(view_counts=args.view_counts, policies=tuple(args.policies), init_views=args.init_views,
+                           max_views=args.max_views, seeds=args.seeds, measurements=args.measurements)
+    result = evaluate_dataset(dataset, model, cfg, frontend, scenes=paths, loader=loader)
+    written = write_report(result, args.out)
+    console = Console()
+    console.print(Path(written["report"]).read_text())
+    console.print(f"[green]wrote[/green] {', '.join(str(p) for p in written.values())}")
+    return 0
+
+
+def _cmd_demo(args) -> int:
+    from rich.console import Console
+    from rich.table import Table
+
+    from .pipeline import DemoConfig, run_demo
+
+    cfg = DemoConfig(part=args.part, parts=args.parts, init_views=args.init_views, max_views=args.max_views,
+                     policy=args.policy, material=args.material, seed=args.seed, weights=args.weights,
+                     threads=args.threads)
+    console = Console()
+    console.print(f"[bold]activepose demo[/bold]: {cfg.parts} × {cfg.part} in a bin, 55 candidate views, "
+                  f"{cfg.init_views} initial views, {cfg.policy} up to {cfg.max_views}")
+
+    def step(r):
+        chosen = "initial views" if r.chosen is None else f"view {r.chosen} chosen ({r.reason})"
+        console.print(f"  {len(r.views)} views: {chosen}; {r.n_objects} parts; entropy {r.entropy:.1f} nats; "
+                      f"ADD* {100 * r.add_rate:.1f} %, (5 mm, 10°) {100 * r.strict_rate:.1f} %")
+
+    res = run_demo(args.out, cfg, progress=not args.quiet, log_step=step)
+    t = Table(title=f"{len(res.parts)} parts estimated ({res.n_gt} in the bin), world frame, after "
+              f"{len(res.views)} views")
+    for col in ("id", "t_w_o (mm)", "rotvec (°)", "σ_t mm", "σ_R °", "views", "ADD* mm", "5mm/10°"):
+        t.add_column(col, justify="right", no_wrap=True)
+    for p in sorted(res.parts, key=lambda p: p.id):
+        ok = ("[yellow]no GT[/yellow]" if p.correct is None
+              else "[green]yes[/green]" if p.correct else "[red]no[/red]")
+        t.add_row(str(p.id), " ".join(f"{x:.0f}" for x in p.t_w_o_mm), " ".join(f"{x:.0f}" for x in p.rotvec_deg),
+                  f"{p.sigma_t_mm:.1f}", f"{p.sigma_R_deg:.1f}", str(p.n_views),
+                  "–" if p.add_mm != p.add_mm else f"{p.add_mm:.1f}", ok)
+    console.print(t)
+    ms = " · ".join(f"{k} {v:.0f}" for k, v in res.timings.items())
+    console.print(f"per view (ms): {ms}")
+    console.print(f"time: {res.seconds['total']:.1f} s (bin {res.seconds['dataset']:.1f} s, networks and templates "
+                  f"{res.seconds['load']:.1f} s, active estimation {res.seconds['active']:.1f} s, pictures "
+                  f"{res.seconds['pictures']:.1f} s)")
+    for k in ("overlays", "curves", "results", "json"):
+        console.print(f"[green]wrote[/green] {res.paths[k]}")
+    return 0
+
+
+def _add_part_args(a, part_help: str = "built-in part (default: the dataset's)") -> None:
+    asrc = a.add_mutually_exclusive_group()
+    asrc.add_argument("--part", help=part_help)
+    asrc.add_argument("--model", help="PLY/STL/OBJ of the part")
+    a.add_argument("--models-info", help="BOP models_info.json for --model")
+    a.add_argument("--symmetry", help="symmetries for --model as a models_info entry in JSON")
+
+
+def _add_learned_args(a) -> None:
+    a.add_argument("--measurements", choices=["learned", "simulated"], default="learned",
+                   help="learned: detector + MEC-Net + LINE-2D (default); simulated: from ground truth with the "
+                   "view-dependent noise model")
+    a.add_argument("--weights", help="weights from `activepose train --export` (default: the part's shipped ones)")
+    a.add_argument("--threads", type=int, help="torch CPU threads")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -333,9 +458,7 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--max-views", type=int, default=6, help="view budget, initial views included (default 6)")
     a.add_argument("--policy", choices=["nbv", "random", "max-distance", "max-angle"], default="nbv",
                    help="max-distance: farthest camera centre; max-angle: farthest viewing direction")
-    a.add_argument("--measurements", choices=["learned", "simulated"], default="learned",
-                   help="learned: detector + MEC-Net + LINE-2D (not available yet); simulated: from ground truth "
-                   "with the view-dependent noise model")
+    _add_learned_args(a)
     a.add_argument("--occlusion-aware", action="store_true",
                    help="nbv: weight predicted information by visibility rendered from the current estimate")
     a.add_argument("--target", type=int, help="nbv: reduce the entropy of this object id only")
@@ -344,15 +467,56 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--no-templates", action="store_true",
                    help="orientation information from the model's surface points instead of the template bank's "
                    "edge points (no bank to build; less faithful)")
-    asrc = a.add_mutually_exclusive_group()
-    asrc.add_argument("--part", help="built-in part (default: the dataset's models/obj_000001.ply)")
-    asrc.add_argument("--model", help="PLY/STL/OBJ of the part")
-    a.add_argument("--models-info", help="BOP models_info.json for --model")
-    a.add_argument("--symmetry", help="symmetries for --model as a models_info entry in JSON")
+    _add_part_args(a)
     a.add_argument("--seed", type=int, default=0, help="simulated measurements and the random policy")
     a.add_argument("--out", required=True, help="BOP results CSV; the JSON goes beside it (see --json)")
     a.add_argument("--json", help="JSON output path (default: --out with .json)")
     a.set_defaults(func=_cmd_active)
+
+    e = sub.add_parser("estimate", help="pose estimation of a dataset scene from given views")
+    e.add_argument("--dataset", required=True, help="BOP-layout dataset folder")
+    e.add_argument("--scene", type=int, required=True, help="scene id")
+    e.add_argument("--views", type=_int_list, required=True, help="view indices, e.g. 0,7,14,21")
+    _add_learned_args(e)
+    _add_part_args(e)
+    e.add_argument("--edge-points", type=int, default=32, help="template edge points per part and view (default 32)")
+    e.add_argument("--seed", type=int, default=0, help="simulated measurements")
+    e.add_argument("--out", required=True, help="BOP results CSV; the JSON goes beside it (see --json)")
+    e.add_argument("--json", help="JSON output path (default: --out with .json)")
+    e.set_defaults(func=_cmd_estimate)
+
+    ev = sub.add_parser("evaluate", help="the paper's tables and curves for a dataset (markdown, CSV, PNG)")
+    esrc = ev.add_mutually_exclusive_group(required=True)
+    esrc.add_argument("--dataset", help="BOP-layout dataset folder")
+    esrc.add_argument("--robi", help="ROBI dataset root (with --object, --sensor and --model)")
+    ev.add_argument("--object", help="ROBI object folder, e.g. Zigzag")
+    ev.add_argument("--sensor", default="Ensenso", choices=["Ensenso", "RealSense"], help="ROBI sensor")
+    ev.add_argument("--scenes", type=int, help="evaluate only the first N scenes")
+    ev.add_argument("--view-counts", type=_int_list, default=(4, 8), help="fixed view counts (default 4,8)")
+    ev.add_argument("--policies", type=lambda t: [x for x in t.split(",") if x],
+                    default=["nbv", "random", "max-distance"], help="policies compared (default nbv,random,"
+                    "max-distance; empty: none)")
+    ev.add_argument("--init-views", type=int, default=2, help="initial views of the active runs (default 2)")
+    ev.add_argument("--max-views", type=int, default=8, help="view budget of the active runs (default 8)")
+    ev.add_argument("--seeds", type=int, default=1, help="seeds of the random policy (default 1)")
+    _add_learned_args(ev)
+    _add_part_args(ev)
+    ev.add_argument("--out", required=True, help="output folder (report.md, CSVs, PNGs)")
+    ev.set_defaults(func=_cmd_evaluate)
+
+    d = sub.add_parser("demo", help="the whole pipeline on a fresh synthetic bin of the default part (offline, CPU)")
+    d.add_argument("--out", default="activepose-demo", help="output folder (default ./activepose-demo)")
+    d.add_argument("--part", default="zigzag", help="built-in part with shipped weights (default zigzag)")
+    d.add_argument("--parts", type=int, default=16, help="parts in the bin (default 16)")
+    d.add_argument("--init-views", type=int, default=2, help="initial views (default 2)")
+    d.add_argument("--max-views", type=int, default=6, help="view budget (default 6)")
+    d.add_argument("--policy", choices=["nbv", "random", "max-distance", "max-angle"], default="nbv")
+    d.add_argument("--material", choices=list(MATERIALS), default="random", help="part material (default random)")
+    d.add_argument("--seed", type=int, default=7, help="seed of the bin (default 7)")
+    d.add_argument("--weights", help="weights file (default: the part's shipped ones)")
+    d.add_argument("--threads", type=int, help="torch CPU threads")
+    d.add_argument("--quiet", action="store_true", help="no progress bars")
+    d.set_defaults(func=_cmd_demo)
     return p
 
 

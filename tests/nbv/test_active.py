@@ -14,7 +14,6 @@ from activepose.nbv import (
     ActiveConfig,
     ActiveSession,
     EdgePoints,
-    LearnedMeasurementsUnavailable,
     StoppingRule,
     make_policy,
     scene_ground_truth,
@@ -99,10 +98,10 @@ def test_outcomes_rank_like_the_prediction(model, dataset):
     assert spearmanr(pred, got).statistic > 0.3
 
 
-def test_learned_measurements_say_they_are_missing(model, dataset):
+def test_learned_measurements_need_a_front_end(model, dataset):
     scene = load_scene(dataset[0] / "test" / "000000")
     edges = EdgePoints.from_model(model, 8)
-    with pytest.raises(LearnedMeasurementsUnavailable, match="issue 5/7"):
+    with pytest.raises(ValueError, match="frontend"):
         ActiveSession.from_scene(scene, model, make_policy("random"), edges, measurements="learned")
     with pytest.raises(ValueError, match="not among"):
         ActiveSession(scene.T_w_c, scene.K, lambda v: None, model, make_policy("random"), edges,
@@ -131,8 +130,14 @@ def test_cli_active_writes_bop_csv_and_json(dataset, tmp_path):
     T_w_o = se3.make_T(np.array(o["R_w_o"]), np.array(o["t_w_o"]) / 1000.0)
     T_c_o = np.linalg.inv(scene.T_w_c[v]) @ T_w_o
     np.testing.assert_allclose(np.array(r["t"].split(), float), 1000 * T_c_o[:3, 3], atol=1e-2)
-    assert main(["active", "--dataset", str(root), "--scene", "0", "--measurements", "learned",
-                 "--out", str(tmp_path / "x.csv")]) == 3
+
+
+def test_cli_active_learned_on_a_dataset_without_images_names_the_file(dataset, tmp_path, caplog):
+    root = dataset[0]
+    assert main(["active", "--dataset", str(root), "--scene", "0", "--measurements", "learned", "--part", "zigzag",
+                 "--out", str(tmp_path / "x.csv")]) == 2
+    assert "rgb: no image 000000" in caplog.text
+    assert not (tmp_path / "x.csv").exists()
 
 
 def test_write_results_is_atomic_and_standalone(model, dataset, tmp_path):

@@ -9,6 +9,7 @@ from .metrics import (
     symmetric_errors,
     within_5mm_10deg,
 )
+from .report import accuracy_table, plot_curves, plot_entropy_accuracy, policy_table, write_csv, write_markdown
 
 __all__ = [
     "add_star",
@@ -18,4 +19,10 @@ __all__ = [
     "evaluate_scene",
     "EvalConfig",
     "SceneEvaluation",
+    "accuracy_table",
+    "policy_table",
+    "plot_curves",
+    "plot_entropy_accuracy",
+    "write_csv",
+    "write_markdown",
 ]

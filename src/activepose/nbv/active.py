@@ -8,7 +8,9 @@ scene's views; the initial views are the same for every policy (DESIGN §5).
 
 ``measurements="simulated"`` draws each view's measurements once, from ground truth with the
 simulator's view-dependent :class:`~activepose.estimate.NoiseModel` (visible fractions from the
-dataset), so every policy sees the same realisation of a view. ``"learned"`` is not wired yet.
+dataset), so every policy sees the same realisation of a view. ``"learned"`` runs the
+:class:`~activepose.pipeline.LearnedFrontEnd` (detector + MEC-Net, LINE-2D on demand) on the scene's
+images, once per view (cached, so policies and the rank-correlation check see the same measurements).
 """
 
 from __future__ import annotations
@@ -39,7 +41,7 @@ from .information import (
 from .policies import Decision, Policy, StoppingRule, scene_objective
 
 __all__ = ["ActiveConfig", "Acquired", "StepRecord", "ActiveResult", "ActiveSession", "MEASUREMENTS",
-           "LearnedMeasurementsUnavailable", "simulated_acquisitions", "scene_ground_truth", "write_results"]
+           "simulated_acquisitions", "learned_acquire", "pack_belief", "scene_ground_truth", "write_results"]
 
 _LOG = logging.getLogger(__name__)
 
@@ -47,14 +49,6 @@ MEASUREMENTS = ("simulated", "learned")
 
 # The synthetic bin (BinSpec defaults, 0.30 × 0.22 × 0.10 m) with a margin: where parts may be created.
 _BIN_WORKSPACE = ((-0.17, -0.13, -0.01), (0.17, 0.13, 0.12))
-
-
-class LearnedMeasurementsUnavailable(NotImplementedError):
-    """``--measurements learned`` needs the detector + MEC-Net + LINE-2D front end wired to the estimator."""
-
-    MESSAGE = ("--measurements learned is not available yet: it needs the learned measurements of issue 5/7 "
-               "(detector + MEC-Net centres and LINE-2D orientations wired into the estimator); use "
-               "--measurements simulated")
 
 
 @dataclass(frozen=True)
@@ -86,6 +80,16 @@ class Acquired:
     """What the front end reports."""
     intensity: np.ndarray | None = None
     """``(D,)`` edge-map intensity of each detection in [0, 1] (``Σ_m`` of past views); ``None``: 1."""
+    orient: Callable[[int, np.ndarray], tuple[np.ndarray, float] | None] | None = None
+    """``orient(detection, t_c_o (3,))`` -> ``(R_c_o, score)`` when the measurements carry no orientations
+    (learned front end: the canonical re-crop needs the translation first)."""
+    seconds: dict[str, float] | None = None
+    """Front-end time per stage (e.g. ``detect``, ``mecnet``, ``orientation``), kept by reference."""
+
+    @classmethod
+    def from_frame(cls, frame) -> Acquired:
+        """From a :class:`~activepose.pipeline.FrameMeasurement` of the learned front end."""
+        return cls(frame.measurements, frame.intensity, frame.orient, frame.seconds)
 
 
 @dataclass(frozen=True)
@@ -153,6 +157,38 @@ def simulated_acquisitions(T_w_o: np.ndarray, T_w_c: np.ndarray, K: np.ndarray, 
     return out
 
 
+def pack_belief(objs, T_w_c: np.ndarray, K: np.ndarray, intensity: list, edges: EdgePoints,
+                config: InformationConfig | None = None) -> SceneBelief:
+    """:func:`~activepose.nbv.information.build_belief` of estimator objects ``objs`` over the views used
+    (``T_w_c (V, 4, 4)``, ``K (V, 3, 3)``), with ``intensity[k]`` the ``(D,)`` edge intensity of view ``k``'s
+    detections (or ``None``: 1)."""
+    det = {o.id: dict(zip(o.views, o.detections, strict=True)) for o in objs}
+
+    def intensity_of(obj: int, k: int) -> float:
+        a = intensity[k]
+        d = det[obj].get(k)
+        return 1.0 if a is None or d is None else float(a[d])
+
+    return build_belief(objs, T_w_c, K, edges, config or InformationConfig(), intensity_of)
+
+
+def _acquired(got) -> Acquired:
+    if isinstance(got, Acquired):
+        return got
+    if isinstance(got, Measurements):
+        return Acquired(got)
+    if hasattr(got, "measurements") and hasattr(got, "orient"):
+        return Acquired.from_frame(got)
+    raise TypeError(f"acquire() must return Acquired, Measurements or a FrameMeasurement, got {type(got).__name__}")
+
+
+def _orient_fn(got: Acquired):
+    if got.orient is None:
+        return None
+    fn = got.orient
+    return lambda _view, det, t_c_o: fn(det, t_c_o)
+
+
 class ActiveSession:
     """The active loop's state: candidates, the estimator, the views used and the record.
 
@@ -183,16 +219,29 @@ class ActiveSession:
         self.estimator = SceneEstimator(model, config.scene)
         self.views: list[int] = []
         self._intensity: list[np.ndarray | None] = []
+        self.reports: list = []
+        """One :class:`~activepose.estimate.ViewReport` per view added (the estimator's stage timings)."""
+        self.acquired: list[Acquired] = []
+        """What was acquired, per view added (front-end timings in ``.seconds``)."""
 
     @classmethod
     def from_scene(cls, scene, model, policy: Policy, edges: EdgePoints, config: ActiveConfig = ActiveConfig(),
                    measurements: str = "simulated", noise: NoiseModel | None = None, seed: int = 0,
-                   visibility=None) -> ActiveSession:
-        """A dataset scene (``activepose.data.bop.BopScene``): its views are the candidates."""
+                   visibility=None, frontend=None) -> ActiveSession:
+        """A dataset scene (``activepose.data.bop.BopScene``): its views are the candidates.
+
+        ``measurements="learned"`` needs ``frontend`` (a :class:`~activepose.pipeline.LearnedFrontEnd`);
+        ground truth, when the scene has it, is only used to record accuracy."""
         if measurements not in MEASUREMENTS:
             raise ValueError(f"unknown measurements {measurements!r}; choose one of {', '.join(MEASUREMENTS)}")
         if measurements == "learned":
-            raise LearnedMeasurementsUnavailable(LearnedMeasurementsUnavailable.MESSAGE)
+            if frontend is None:
+                raise ValueError("measurements='learned' needs a frontend (LearnedFrontEnd)")
+            gt = None
+            if scene.gt and scene.gt[0]:
+                gt = scene_ground_truth(scene)
+            return cls(scene.T_w_c, scene.K, learned_acquire(scene, frontend), model, policy, edges, config,
+                       visibility, gt)
         T_w_o, visib = scene_ground_truth(scene)
         return cls.simulated(scene.T_w_c, scene.K, T_w_o, visib, model, policy, edges, config, noise, seed, visibility)
 
@@ -209,12 +258,13 @@ class ActiveSession:
 
     def _add(self, v: int) -> float:
         t0 = time.perf_counter()
-        got = self.acquire(int(v))
-        got = got if isinstance(got, Acquired) else Acquired(got)
+        got = _acquired(self.acquire(int(v)))
         dt = time.perf_counter() - t0
-        self.estimator.add_view(got.measurements, self.candidates[v], self.K[v])
+        report = self.estimator.add_view(got.measurements, self.candidates[v], self.K[v], _orient_fn(got))
         self.views.append(int(v))
         self._intensity.append(got.intensity)
+        self.reports.append(report)
+        self.acquired.append(got)
         return dt
 
     def belief(self, estimator: SceneEstimator | None = None, views: list[int] | None = None,
@@ -223,16 +273,8 @@ class ActiveSession:
         est = self.estimator if estimator is None else estimator
         views = self.views if views is None else views
         inten = self._intensity if intensity is None else intensity
-        objs = est.objects()
-        det = {o.id: dict(zip(o.views, o.detections, strict=True)) for o in objs}
-
-        def intensity_of(obj: int, k: int) -> float:
-            a = inten[k]
-            d = det[obj].get(k)
-            return 1.0 if a is None or d is None else float(a[d])
-
-        return build_belief(objs, self.candidates[views], self.K[views], self.edges, self.config.information,
-                            intensity_of)
+        return pack_belief(est.objects(), self.candidates[views], self.K[views], inten, self.edges,
+                           self.config.information)
 
     def objective(self, belief: SceneBelief, ids: np.ndarray | None = None) -> float:
         """The policy's objective (summed ``h_6D``, or its target part's) of ``belief``, over the parts
@@ -287,12 +329,25 @@ class ActiveSession:
         out = np.full(len(candidates), np.nan)
         for i, v in enumerate(candidates):
             est = copy.deepcopy(self.estimator)
-            got = self.acquire(int(v))
-            got = got if isinstance(got, Acquired) else Acquired(got)
-            est.add_view(got.measurements, self.candidates[v], self.K[v])
+            got = _acquired(self.acquire(int(v)))
+            est.add_view(got.measurements, self.candidates[v], self.K[v], _orient_fn(got))
             b = self.belief(est, self.views + [int(v)], self._intensity + [got.intensity])
             out[i] = self.objective(b, belief.ids)
         return out, belief.ids
+
+    def timings_ms(self) -> dict[str, float]:
+        """Mean milliseconds per view of each stage: the front end's (``detect``, ``mecnet`` for learned
+        measurements) and the estimator's (``associate``, ``translation``, ``create``, ``orientation``,
+        which holds LINE-2D for learned measurements)."""
+        tot: dict[str, float] = {}
+        for got, rep in zip(self.acquired, self.reports, strict=True):
+            for k, v in (got.seconds or {}).items():
+                if k != "orientation":  # LINE-2D runs inside the estimator's orientation stage, counted there
+                    tot[k] = tot.get(k, 0.0) + v
+            for k in ("associate", "translation", "create", "orientation"):
+                tot[k] = tot.get(k, 0.0) + rep.seconds.get(k, 0.0)
+        n = max(len(self.reports), 1)
+        return {k: 1000.0 * v / n for k, v in tot.items()}
 
     # -- the loop ------------------------------------------------------------------
 
@@ -348,6 +403,23 @@ class ActiveSession:
         return ActiveResult(tuple(steps), stop, self.estimator, belief, time.perf_counter() - t_start)
 
 
+class learned_acquire:  # noqa: N801 - used like a function: acquire = learned_acquire(scene, frontend)
+    """``acquire(view)`` over a dataset scene's images through the learned front end, each view measured
+    once; ``.cache`` maps the views measured so far to their :class:`Acquired`."""
+
+    def __init__(self, scene, frontend):
+        self.scene = scene
+        self.frontend = frontend
+        self.cache: dict[int, Acquired] = {}
+
+    def __call__(self, v: int) -> Acquired:
+        if v not in self.cache:
+            sc = self.scene
+            where = f"{sc.path} view {sc.im_ids[v]}"
+            self.cache[v] = Acquired.from_frame(self.frontend.measure(sc.rgb(v), sc.K[v], where))
+        return self.cache[v]
+
+
 def scene_ground_truth(scene) -> tuple[np.ndarray, np.ndarray]:
     """``T_w_o (G, 4, 4)`` and ``visib (V, G)`` of a ``BopScene`` (instances in ``scene_gt`` order)."""
     if not scene.gt or not scene.gt[0]:
@@ -365,10 +437,11 @@ def scene_ground_truth(scene) -> tuple[np.ndarray, np.ndarray]:
 
 
 def write_results(result: ActiveResult, scene, scene_id: int, csv_path, json_path=None, obj_id: int = 1,
-                  policy: str = "") -> None:
+                  policy: str = "", timings_ms: dict[str, float] | None = None, measurements: str = "") -> None:
     """BOP results CSV (``scene_id,im_id,obj_id,score,R,t,time``, mm; one row per estimated part for each
     view used, the pose in that view's camera frame) and a JSON with world poses, covariances,
-    entropies and the views chosen in order (DESIGN §5). Both written atomically."""
+    entropies, the views chosen in order (DESIGN §5) and ``timings_ms`` (mean ms per view and stage).
+    Both written atomically."""
     import json
     from pathlib import Path
 
@@ -386,6 +459,9 @@ def write_results(result: ActiveResult, scene, scene_id: int, csv_path, json_pat
     doc = {
         "scene_id": scene_id,
         "policy": policy,
+        "measurements": measurements,
+        "timings_ms_per_view": timings_ms or {},
+        "seconds": result.seconds,
         "units": {"t_w_o": "mm", "cov_t": "m^2", "cov_R": "rad^2 (world-frame tangent)", "entropy": "nats"},
         "views_chosen": [int(scene.im_ids[v]) for v in result.views],
         "stop_reason": result.stop_reason,

@@ -9,10 +9,15 @@ from __future__ import annotations
 import logging
 
 from .edges import EdgeParams, edge_map_reference, edge_maps
+from .overlay import STATUS_COLORS, draw_overlay, pose_contours, save_overlay_grid
 from .types import BACKGROUND_ID, Light, Material, RenderItem, RenderOutput
 
 __all__ = [
     "BACKGROUND_ID",
+    "STATUS_COLORS",
+    "draw_overlay",
+    "pose_contours",
+    "save_overlay_grid",
     "EdgeParams",
     "Light",
     "Material",

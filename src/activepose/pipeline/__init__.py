@@ -1,0 +1,36 @@
+"""The product: the learned per-frame front end joined to the multi-view estimator and next-best-view.
+
+- :class:`LearnedFrontEnd`: image → detections with centre and Σ_u (detector + MEC-Net), orientation per
+  detection on demand (canonical re-crop + LINE-2D).
+- :class:`ActivePoseEstimator`: the live API (``add_view``, ``poses``, ``next_best_view``).
+- :func:`evaluate_dataset` / :func:`write_report`: the paper's tables and curves on a dataset.
+- :func:`run_demo`: ``activepose demo``.
+"""
+
+from .demo import DemoConfig, DemoPart, DemoResult, run_demo
+from .estimator import ActivePoseEstimator, NextView, PartPose, PipelineConfig, load_part
+from .evaluation import EvaluationConfig, EvaluationResult, SceneRecord, evaluate_dataset, fixed_views, write_report
+from .frontend import FrameMeasurement, FrontEndConfig, LearnedFrontEnd, check_frame, ridges
+
+__all__ = [
+    "LearnedFrontEnd",
+    "FrontEndConfig",
+    "FrameMeasurement",
+    "check_frame",
+    "ridges",
+    "ActivePoseEstimator",
+    "PipelineConfig",
+    "PartPose",
+    "NextView",
+    "load_part",
+    "EvaluationConfig",
+    "EvaluationResult",
+    "SceneRecord",
+    "evaluate_dataset",
+    "fixed_views",
+    "write_report",
+    "DemoConfig",
+    "DemoPart",
+    "DemoResult",
+    "run_demo",
+]

@@ -1,0 +1,232 @@
+"""``ActivePoseEstimator``: the live API a robot program calls (e.g. from a ROS node).
+
+>>> est = ActivePoseEstimator("zigzag", K)                 # built-in part, its shipped weights  # doctest: +SKIP
+>>> est.add_view(image, T_w_c)                              # (H, W, 3) uint8, camera-to-world (4, 4)  # doctest: +SKIP
+>>> nxt = est.next_best_view(candidate_T_w_c)               # (N, 4, 4)  # doctest: +SKIP
+>>> robot.move_camera_to(nxt.T_w_c); est.add_view(robot.grab(), nxt.T_w_c)  # doctest: +SKIP
+>>> for p in est.poses(): p.T_w_o, p.cov_t, p.cov_R, p.entropy_6d  # doctest: +SKIP
+
+A view that fails validation (image size against K, a non-rigid camera pose, NaNs) raises a
+``ValueError`` naming the problem and leaves the state as it was; a view without detections is
+accepted (it is evidence of absence) and logged.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from activepose.estimate import SceneConfig, SceneEstimator, ViewReport
+from activepose.estimate.association import AssociationConfig
+from activepose.geometry import camera, se3
+
+from .frontend import FrameMeasurement, FrontEndConfig, LearnedFrontEnd
+
+__all__ = ["PipelineConfig", "PartPose", "NextView", "ActivePoseEstimator", "load_part"]
+
+_LOG = logging.getLogger(__name__)
+
+# The synthetic bin of `activepose synth` (0.30 × 0.22 × 0.10 m, world origin at the floor's centre) with a margin.
+DEFAULT_WORKSPACE = ((-0.17, -0.13, -0.01), (0.17, 0.13, 0.12))
+
+
+@dataclass(frozen=True)
+class PipelineConfig:
+    """Settings of the learned pipeline (front end, estimator, NBV)."""
+
+    detector_threshold: float = 0.25
+    """Detector score cut. Lower than the single-image optimum (0.4): the multi-view estimator rejects
+    false detections that do not triangulate, while a missed part cannot be recovered (held-out bins:
+    (5 mm, 10°) at 4 views 74 % at 0.4, 81 % at 0.25)."""
+    workspace: tuple[tuple[float, float, float], tuple[float, float, float]] | None = DEFAULT_WORKSPACE
+    """World-frame box ``(min xyz, max xyz)`` (m) where parts may be created; ``None``: anywhere in front
+    of the cameras. The default is the synthetic bin; set your bin's."""
+    frontend: FrontEndConfig = field(default_factory=FrontEndConfig)
+    """Per-frame settings (Σ_u floor, edge ridges, hypotheses per detection)."""
+    orientation_sigma_deg: float | None = 4.0
+    """Per-axis σ (degrees) of one orientation measurement of LINE-2D score 1, so that the reported
+    orientation covariance means what it says; ``None``: the paper's uncalibrated ``Λ = score·I`` (which
+    reports σ_R ≈ 25–50° for parts within 5°). Single-view errors on MEC-Net edges with the true
+    translation: median 4.8° (about 2.8° per axis), with a tail the mixture's gate handles."""
+    edge_points: int = 32
+    """Template edge points per part and view for the orientation Fisher information."""
+    threads: int | None = None
+    """torch CPU threads (``None``: torch's default)."""
+
+    def scene_config(self) -> SceneConfig:
+        return SceneConfig(association=AssociationConfig(workspace=self.workspace),
+                           orientation_sigma_deg=self.orientation_sigma_deg)
+
+
+@dataclass(frozen=True)
+class PartPose:
+    """One part's estimate, world frame."""
+
+    id: int
+    """Stable identifier."""
+    T_w_o: np.ndarray
+    """``(4, 4)`` pose (heaviest orientation component; identity rotation before any orientation)."""
+    cov_t: np.ndarray
+    """``(3, 3)`` translation covariance (m²)."""
+    cov_R: np.ndarray | None
+    """``(3, 3)`` orientation covariance (rad², world-frame tangent) or ``None``."""
+    entropy_t: float
+    """Translation differential entropy (nats)."""
+    entropy_R: float
+    """Orientation mixture entropy bound (nats; NaN without orientation)."""
+    entropy_6d: float
+    """``h_6D`` (nats)."""
+    n_views: int
+    """Views whose detection is in the estimate."""
+    support: float
+    """``n_views / (n_views + views that should have seen it)``: a confidence for ranking picks."""
+
+    @property
+    def sigma_t_mm(self) -> float:
+        """1-σ translation uncertainty (mm): square root of the largest eigenvalue of ``cov_t``."""
+        return float(1000.0 * np.sqrt(max(np.linalg.eigvalsh(self.cov_t)[-1], 0.0)))
+
+    @property
+    def sigma_R_deg(self) -> float:
+        """1-σ rotation uncertainty (degrees), NaN without orientation."""
+        if self.cov_R is None:
+            return float("nan")
+        return float(np.degrees(np.sqrt(max(np.linalg.eigvalsh(self.cov_R)[-1], 0.0))))
+
+
+@dataclass(frozen=True)
+class NextView:
+    """The answer of :meth:`ActivePoseEstimator.next_best_view`."""
+
+    index: int | None
+    """Chosen candidate (``None``: no candidate)."""
+    T_w_c: np.ndarray | None
+    """``(4, 4)`` its pose."""
+    predicted_entropy: np.ndarray
+    """``(N,)`` predicted scene entropy (nats) after each candidate (NaN where not scored)."""
+    ranking: np.ndarray
+    """``(N,)`` candidate indices, best first (finite scores only)."""
+    reason: str
+    """The policy's reason (fallbacks say so)."""
+
+
+def load_part(model):
+    """An ``ObjectModel``, a built-in part name or a mesh path → ``ObjectModel``."""
+    from activepose.objects import BUILTIN_PARTS, ObjectModel, builtin_part
+
+    if isinstance(model, ObjectModel):
+        return model
+    if isinstance(model, str) and model in BUILTIN_PARTS:
+        return builtin_part(model)
+    return ObjectModel.from_file(model)
+
+
+class ActivePoseEstimator:
+    """Poses of every instance of one part in a bin, view by view, and where to look next."""
+
+    def __init__(self, model="zigzag", K: np.ndarray | None = None, weights=None,
+                 config: PipelineConfig = PipelineConfig(), bank=None, predictor=None):
+        """``model``: ``ObjectModel``, built-in part name or mesh path; ``K (3, 3)``: the camera's intrinsics
+        (or give ``K`` per view); ``weights``: a weights file from ``activepose train --export`` (``None``:
+        the weights shipped for a built-in part); ``bank``/``predictor``: prebuilt ones to share."""
+        from activepose.match import TemplateBank
+        from activepose.nbv import EdgePoints
+        from activepose.net import FramePredictor
+
+        self.model = load_part(model)
+        self.K = None if K is None else camera.check_K(np.asarray(K, float))
+        self.config = config
+        if predictor is None:
+            part = None if weights is not None else self.model.name
+            predictor = FramePredictor.load(weights, part=part, threshold=config.detector_threshold,
+                                            threads=config.threads)
+        elif weights is not None:
+            raise ValueError("give weights or a predictor, not both")
+        self.bank = TemplateBank.cached(self.model) if bank is None else bank
+        self.frontend = LearnedFrontEnd(predictor, self.bank, config.frontend)
+        self.edges = EdgePoints.from_bank(self.bank, config.edge_points, self.model.symmetries)
+        self.estimator = SceneEstimator(self.model, config.scene_config())
+        self.frames: list[FrameMeasurement] = []
+        """What the front end made of each view added."""
+        self.reports: list[ViewReport] = []
+        """What the estimator did with each view."""
+        self.timings: list[dict[str, float]] = []
+        """Seconds per stage of each view: detect, mecnet, associate, translation, create, orientation, total."""
+
+    @property
+    def T_w_c(self) -> np.ndarray:
+        """``(V, 4, 4)`` the camera poses added so far."""
+        return self.estimator.T_w_c
+
+    def _K(self, K) -> np.ndarray:
+        if K is None:
+            if self.K is None:
+                raise ValueError("no intrinsics: pass K to ActivePoseEstimator(...) or to add_view")
+            return self.K
+        return camera.check_K(np.asarray(K, float))
+
+    def add_view(self, image: np.ndarray, T_w_c: np.ndarray, K: np.ndarray | None = None) -> ViewReport:
+        """Add one view: ``image (H, W, 3)`` or ``(H, W)`` uint8 from a camera at ``T_w_c (4, 4)`` (camera-to-world,
+        metres). Raises ``ValueError`` for invalid input (the state is unchanged then)."""
+        t0 = time.perf_counter()
+        where = f"view {len(self.frames)}"
+        T_w_c = np.asarray(T_w_c, float)
+        if T_w_c.shape != (4, 4):
+            raise ValueError(f"{where}: T_w_c must have shape (4, 4), got {T_w_c.shape}")
+        se3.check_T(T_w_c, f"{where}: T_w_c")
+        K = self._K(K)
+        frame = self.frontend.measure(image, K, where)
+        if len(frame) == 0:
+            _LOG.info("%s: no detections", where)
+        report = self.estimator.add_view(frame.measurements, T_w_c, K, lambda _v, d, t: frame.orient(d, t))
+        self.frames.append(frame)
+        self.reports.append(report)
+        timing = dict(frame.seconds)
+        timing.update({k: v for k, v in report.seconds.items() if k != "total"})
+        # LINE-2D runs inside the estimator's orientation stage; report it once, as its own stage.
+        timing["orientation"] = report.seconds.get("orientation", 0.0)
+        timing["total"] = time.perf_counter() - t0
+        self.timings.append(timing)
+        return report
+
+    def poses(self) -> list[PartPose]:
+        """Every part estimated so far (world frame, metres)."""
+        return [PartPose(o.id, o.T_w_o, o.cov_t, o.cov_R, o.entropy_t, o.entropy_R, o.entropy_6d, o.n_views,
+                         o.support) for o in self.estimator.objects()]
+
+    def belief(self):
+        """The estimate packed for NBV scoring (:class:`~activepose.nbv.SceneBelief`)."""
+        from activepose.nbv import pack_belief
+
+        K = self.estimator._K if self.estimator.n_views else np.zeros((0, 3, 3))
+        return pack_belief(self.estimator.objects(), self.T_w_c, K, [f.intensity for f in self.frames], self.edges)
+
+    def next_best_view(self, candidate_T_w_c: np.ndarray, K: np.ndarray | None = None, policy: str = "nbv",
+                       target: int | None = None, seed: int | None = 0) -> NextView:
+        """Rank candidate camera poses ``(N, 4, 4)`` by predicted scene entropy and return the best.
+
+        ``policy``: ``nbv`` (least predicted entropy), ``random``, ``max-distance``, ``max-angle``;
+        ``target``: a part id to reduce the entropy of, instead of the whole bin. Never raises for
+        candidates that see nothing (it falls back to the farthest candidate and says so)."""
+        from activepose.nbv import Decision, NBVConfig, make_policy
+
+        cands = np.asarray(candidate_T_w_c, float)
+        if cands.ndim != 3 or cands.shape[1:] != (4, 4):
+            raise ValueError(f"candidate_T_w_c must have shape (N, 4, 4), got {cands.shape}")
+        N = len(cands)
+        if N == 0:
+            return NextView(None, None, np.zeros(0), np.zeros(0, int), "no candidates")
+        se3.check_T(cands, "candidate_T_w_c")
+        Kc = np.array(np.broadcast_to(self._K(K), (N, 3, 3)))
+        pol = make_policy(policy, self.edges, NBVConfig(target=target), seed=seed)
+        visited = self.T_w_c if self.estimator.n_views else np.zeros((0, 4, 4))
+        choice = pol.choose(Decision(self.belief(), cands, Kc, np.arange(N), visited))
+        scores = np.asarray(choice.scores, float)
+        fin = np.flatnonzero(np.isfinite(scores))
+        ranking = fin[np.argsort(scores[fin], kind="stable")]
+        i = choice.index
+        return NextView(None if i is None else int(i), None if i is None else cands[int(i)].copy(), scores, ranking,
+                        choice.reason)

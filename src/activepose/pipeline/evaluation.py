@@ -1,0 +1,265 @@
+"""Dataset evaluation: the paper's tables (per part ADD* and (5 mm, 10°) at fixed view counts; 2 + 2 NBV
+against the baselines) and accuracy-against-views curves, with learned or simulated measurements.
+
+Each scene's views are measured once (the learned front end is the expensive part) and shared by
+every view count and every policy, so the comparison between policies is on the same images.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["EvaluationConfig", "SceneRecord", "EvaluationResult", "fixed_views", "evaluate_dataset",
+           "write_report"]
+
+_LOG = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class EvaluationConfig:
+    """What :func:`evaluate_dataset` measures."""
+
+    view_counts: tuple[int, ...] = (4, 8)
+    """Fixed view counts of the accuracy table (views spread evenly over the scene's view list)."""
+    policies: tuple[str, ...] = ("nbv", "random", "max-distance")
+    """Policies of the active comparison (empty: no active runs)."""
+    init_views: int = 2
+    """Initial views of the active runs (the scene's first ones, the same for every policy)."""
+    max_views: int = 8
+    """View budget of the active runs (the curves go up to it)."""
+    seeds: int = 1
+    """Random-policy seeds (the other policies are deterministic)."""
+    measurements: str = "learned"
+    """``learned`` (front end) or ``simulated`` (ground truth + the view-dependent noise model)."""
+
+
+@dataclass(frozen=True)
+class SceneRecord:
+    """Accuracy of one run on one scene."""
+
+    scene: str
+    """Scene folder name."""
+    mode: str
+    """``fixed`` or a policy name (``random#seed`` for seeded random runs)."""
+    n_views: tuple[int, ...]
+    """View counts of the curve (one entry for a fixed run)."""
+    add: tuple[float, ...]
+    """ADD* rate after each count."""
+    strict: tuple[float, ...]
+    """(5 mm, 10°) rate after each count."""
+    trials: tuple[int, ...]
+    """Trials counted at each count (weights of the pooled rate)."""
+    entropy: tuple[float, ...] = ()
+    """Summed entropy (nats) after each count (active runs)."""
+    views: tuple[int, ...] = ()
+    """Views used, in order (indices into the scene's view list)."""
+    seconds: float = 0.0
+    """Wall time of the run (front-end time of views measured for the first time included)."""
+
+
+@dataclass
+class EvaluationResult:
+    """Everything :func:`evaluate_dataset` measured."""
+
+    part: str
+    config: EvaluationConfig
+    records: list[SceneRecord] = field(default_factory=list)
+    timings: dict[str, float] = field(default_factory=dict)
+    """Summed seconds per stage over every view measured (learned: detect, mecnet, orientation)."""
+    views_measured: int = 0
+
+    def pooled(self, mode: str, n: int) -> tuple[float, float, int]:
+        """``(ADD*, (5 mm, 10°), trials)`` pooled over scenes (trial-weighted) for runs of ``mode`` at ``n`` views."""
+        a = s = t = 0.0
+        for r in self.records:
+            if (r.mode.split("#")[0] if "#" in r.mode else r.mode) != mode or n not in r.n_views:
+                continue
+            k = r.n_views.index(n)
+            if not np.isfinite(r.add[k]):
+                continue
+            a += r.add[k] * r.trials[k]
+            s += r.strict[k] * r.trials[k]
+            t += r.trials[k]
+        return (a / t, s / t, int(t)) if t else (float("nan"), float("nan"), 0)
+
+    def curve(self, mode: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``n_views (n,)`` and per-scene ``strict``, ``add`` ``(runs, n)`` curves of ``mode``."""
+        rs = [r for r in self.records if r.mode.split("#")[0] == mode]
+        if not rs:
+            return np.zeros(0, int), np.zeros((0, 0)), np.zeros((0, 0))
+        n = min(len(r.n_views) for r in rs)
+        return (np.array(rs[0].n_views[:n]), np.array([r.strict[:n] for r in rs]), np.array([r.add[:n] for r in rs]))
+
+
+def fixed_views(n_available: int, n: int) -> list[int]:
+    """``n`` view indices spread evenly over ``n_available`` (all of them when ``n >= n_available``)."""
+    if n >= n_available:
+        return list(range(n_available))
+    return sorted({int(round(x)) for x in np.linspace(0, n_available - 1, n)})
+
+
+def _rate(session) -> tuple[float, float, int]:
+    from activepose.evaluate import EvalConfig, evaluate_scene
+
+    T_gt, visib = session.ground_truth
+    objs = session.estimator.objects()
+    T = np.stack([o.T_w_o for o in objs]) if objs else np.zeros((0, 4, 4))
+    m = session.model
+    ev = evaluate_scene(T, T_gt, m.points, m, m.diameter, visib[session.views], config=EvalConfig())
+    return ev.add_rate, ev.strict_rate, ev.n_trials
+
+
+def evaluate_dataset(dataset, model, config: EvaluationConfig = EvaluationConfig(), frontend=None,
+                     scenes: list | None = None, loader: Callable | None = None,
+                     progress: bool = True) -> EvaluationResult:
+    """Evaluate every scene (or ``scenes``, folder paths) of a BOP-layout ``dataset`` folder.
+
+    ``frontend``: a :class:`~activepose.pipeline.LearnedFrontEnd` for ``measurements="learned"``;
+    ``loader(path) -> scene`` reads a scene (default :func:`activepose.data.bop.load_scene`; the ROBI
+    reader for ROBI).
+    """
+    from activepose.data.bop import list_scenes, load_scene
+    from activepose.match import TemplateBank
+    from activepose.nbv import (
+        ActiveConfig,
+        ActiveSession,
+        EdgePoints,
+        StoppingRule,
+        learned_acquire,
+        make_policy,
+        scene_ground_truth,
+        simulated_acquisitions,
+    )
+
+    from .estimator import DEFAULT_WORKSPACE, PipelineConfig
+
+    if config.measurements == "learned" and frontend is None:
+        raise ValueError("learned measurements need a frontend (LearnedFrontEnd)")
+    loader = loader or load_scene
+    paths = list(scenes) if scenes is not None else list_scenes(dataset)
+    if not paths:
+        raise FileNotFoundError(f"{dataset}: no scenes to evaluate")
+    bank = frontend.bank if frontend is not None else TemplateBank.cached(model)
+    edges = EdgePoints.from_bank(bank, 32, model.symmetries)
+    result = EvaluationResult(part=model.name, config=config)
+    scene_cfg = PipelineConfig(workspace=DEFAULT_WORKSPACE).scene_config()
+
+    def session(scene, acquire, gt, init, max_views, policy):
+        cfg = ActiveConfig(init_views=tuple(init), stop=StoppingRule(max_views), scene=scene_cfg)
+        return ActiveSession(scene.T_w_c, scene.K, acquire, model, policy, edges, cfg, None, gt)
+
+    from rich.progress import Progress
+
+    with Progress(disable=not progress, transient=True) as bar:
+        task = bar.add_task(f"evaluating {model.name}", total=len(paths))
+        for path in paths:
+            scene = loader(path)
+            gt = scene_ground_truth(scene)
+            V = len(scene.im_ids)
+            if config.measurements == "learned":
+                acquire = learned_acquire(scene, frontend)
+            else:
+                acq = simulated_acquisitions(gt[0], scene.T_w_c, scene.K, gt[1], model, seed=0)
+                acquire = acq.__getitem__
+            for n in config.view_counts:
+                if n > V:
+                    _LOG.warning("%s: %d views asked, the scene has %d; skipped", path, n, V)
+                    continue
+                views = fixed_views(V, n)
+                t0 = time.perf_counter()
+                s = session(scene, acquire, gt, views, len(views), make_policy("random"))
+                s.run()
+                add, strict, trials = _rate(s)
+                result.records.append(SceneRecord(Path(path).name, "fixed", (len(views),), (add,), (strict,),
+                                                  (trials,), views=tuple(views),
+                                                  seconds=time.perf_counter() - t0))
+            if config.policies and V > config.init_views:
+                init = list(range(config.init_views))
+                for name in config.policies:
+                    for seed in range(config.seeds if name == "random" else 1):
+                        t0 = time.perf_counter()
+                        s = session(scene, acquire, gt, init, min(config.max_views, V),
+                                    make_policy(name, edges, seed=seed))
+                        res = s.run()
+                        mode = f"random#{seed}" if name == "random" else name
+                        # Trials at each step: the views used so far (ground truth visible > 75 % there).
+                        trials = []
+                        for r in res.steps:
+                            visib = gt[1][list(r.views)]
+                            trials.append(int((visib > 0.75).sum()))
+                        result.records.append(SceneRecord(
+                            Path(path).name, mode, tuple(len(r.views) for r in res.steps),
+                            tuple(r.add_rate for r in res.steps), tuple(r.strict_rate for r in res.steps),
+                            tuple(trials), tuple(r.entropy for r in res.steps), res.views,
+                            time.perf_counter() - t0))
+            if config.measurements == "learned":
+                for got in acquire.cache.values():
+                    result.views_measured += 1
+                    for k, x in (got.seconds or {}).items():
+                        result.timings[k] = result.timings.get(k, 0.0) + x
+            bar.advance(task)
+    return result
+
+
+def write_report(result: EvaluationResult, out_dir) -> dict[str, Path]:
+    """Markdown tables, CSVs and PNG curves of ``result`` into ``out_dir``; returns the paths written."""
+    from activepose.evaluate.report import (
+        accuracy_table,
+        plot_curves,
+        policy_table,
+        write_csv,
+        write_markdown,
+    )
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths: dict[str, Path] = {}
+    cfg = result.config
+    acc_rows = []
+    for n in cfg.view_counts:
+        a, s, t = result.pooled("fixed", n)
+        if t:
+            acc_rows.append({"part": result.part, "views": n, "add": a, "strict": s, "n": t})
+    pol_rows, curves_strict, curves_add = [], {}, {}
+    n_pol = cfg.init_views + 2
+    for name in cfg.policies:
+        a, s, t = result.pooled(name, n_pol)
+        if t:
+            pol_rows.append({"part": result.part, "policy": name, "add": a, "strict": s, "n": t})
+        nv, strict, add = result.curve(name)
+        if len(nv):
+            curves_strict[name] = (nv, strict)
+            curves_add[name] = (nv, add)
+    text = [f"# Evaluation: {result.part} ({cfg.measurements} measurements)\n",
+            f"{len({r.scene for r in result.records})} scenes; trials are (view, part) pairs with the part "
+            "visible > 75 % in that view.\n"]
+    if acc_rows:
+        text += ["## Accuracy at fixed view counts (paper Tables 2–4)\n", accuracy_table(acc_rows), ""]
+        paths["accuracy_csv"] = write_csv(out / "accuracy.csv", acc_rows)
+    if pol_rows:
+        text += [f"## {cfg.init_views} initial + 2 chosen views (paper Table 6)\n", policy_table(pol_rows), ""]
+        paths["policies_csv"] = write_csv(out / "policies.csv", pol_rows)
+    if curves_strict:
+        paths["curve_strict"] = plot_curves(curves_strict, out / "accuracy_vs_views.png",
+                                            title=f"{result.part}: (5 mm, 10°) against views")
+        paths["curve_add"] = plot_curves(curves_add, out / "add_vs_views.png", ylabel="ADD* accuracy (%)",
+                                         title=f"{result.part}: ADD* against views")
+        text += ["## Accuracy against views (paper Figure 13)\n", "![](accuracy_vs_views.png)",
+                 "![](add_vs_views.png)", ""]
+    if result.views_measured:
+        per = {k: 1000.0 * v / result.views_measured for k, v in result.timings.items()}
+        text += ["## Front-end time per view (ms)\n", "| stage | ms per view |", "|---|---|"]
+        text += [f"| {k} | {v:.1f} |" for k, v in per.items()] + [""]
+    rec_rows = [{"scene": r.scene, "mode": r.mode, "n_views": " ".join(map(str, r.n_views)),
+                 "add": " ".join(f"{x:.4f}" for x in r.add), "strict": " ".join(f"{x:.4f}" for x in r.strict),
+                 "trials": " ".join(map(str, r.trials)), "views": " ".join(map(str, r.views)),
+                 "seconds": f"{r.seconds:.2f}"} for r in result.records]
+    paths["records_csv"] = write_csv(out / "records.csv", rec_rows)
+    paths["report"] = write_markdown(out / "report.md", "\n".join(text) + "\n")
+    return paths

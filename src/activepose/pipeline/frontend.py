@@ -1,0 +1,234 @@
+"""The learned per-frame front end: image → detections, centres with Σ_u, and orientation on demand.
+
+One view goes through the detector and MEC-Net at once (:meth:`LearnedFrontEnd.measure`); the
+orientation of a detection needs the part's translation first (the canonical re-crop scales the edge
+RoI by the part's depth), so it is computed later, when the estimator asks for it through
+:meth:`FrameMeasurement.orient`: canonical re-crop of that detection's edge map, LINE-2D, chamfer
+re-rank, viewing-ray correction (:func:`activepose.match.estimate_orientation`).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from activepose.estimate import Measurements
+from activepose.geometry import camera
+
+__all__ = ["FrontEndConfig", "FrameMeasurement", "LearnedFrontEnd", "check_frame", "ridges"]
+
+_LOG = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class FrontEndConfig:
+    """Settings of a :class:`LearnedFrontEnd`."""
+
+    min_sigma_px: float = 0.5
+    """Floor on each axis of Σ_u (px): voting on a clean crop can report a sub-pixel spread that the
+    network's own bias does not support, and a near-singular Σ_u would dominate every fit."""
+    edge_floor: float = 0.1
+    """Edge probability below which a pixel is not counted in a detection's edge intensity."""
+    thin: bool = True
+    """Match on the ridge lines of the edge probability (non-maximum suppression across each edge) rather
+    than on the probability itself: MEC-Net's edges are 2–4 px wide and blurred, which LINE-2D's gradient
+    orientations and the chamfer both read as two edges. Measured on held-out bins with the true
+    translation: top-1 < 10° 77 % (probability), 83 % (threshold 0.5), 88 % (ridges above 0.3)."""
+    ridge_threshold: float = 0.3
+    """Edge probability a ridge pixel needs."""
+    top_k: int = 5
+    """Orientation hypotheses matched per detection (the best one, after re-ranking, is used)."""
+
+
+@dataclass
+class _Edge:
+    """A detection's edge map stored as its non-zero window (full maps are 1.2 MB each at 640×480)."""
+
+    y0: int
+    x0: int
+    patch: np.ndarray
+
+    @classmethod
+    def of(cls, edge: np.ndarray, thin: bool = False, threshold: float = 0.3) -> _Edge:
+        rows, cols = np.flatnonzero(edge.any(1)), np.flatnonzero(edge.any(0))
+        if len(rows) == 0:
+            return cls(0, 0, np.zeros((0, 0), np.float32))
+        patch = edge[rows[0]:rows[-1] + 1, cols[0]:cols[-1] + 1]
+        return cls(int(rows[0]), int(cols[0]), ridges(patch, threshold) if thin else patch.copy())
+
+    def full(self, H: int, W: int) -> np.ndarray:
+        out = np.zeros((H, W), np.float32)
+        h, w = self.patch.shape
+        out[self.y0:self.y0 + h, self.x0:self.x0 + w] = self.patch
+        return out
+
+
+@dataclass
+class FrameMeasurement:
+    """What the front end made of one image: ``D`` detections."""
+
+    measurements: Measurements
+    """Centres ``u (D, 2)`` px and ``cov_u (D, 2, 2)`` px² (no orientations: see :meth:`orient`)."""
+    boxes: np.ndarray
+    """``(D, 4)`` xyxy px (mask-refined)."""
+    scores: np.ndarray
+    """``(D,)`` detector confidence."""
+    intensity: np.ndarray
+    """``(D,)`` mean edge probability of each detection's edge pixels, in [0, 1] (Σ_m of past views)."""
+    image_size: tuple[int, int]
+    """``(H, W)``."""
+    K: np.ndarray
+    """``(3, 3)`` intrinsics of the image."""
+    seconds: dict[str, float]
+    """``detect``, ``mecnet``; ``orientation`` grows as :meth:`orient` is called."""
+    _edges: list[_Edge] = field(repr=False, default_factory=list)
+    _bank: object = field(repr=False, default=None)
+    _config: FrontEndConfig = field(repr=False, default_factory=FrontEndConfig)
+    orientations: dict[int, tuple[np.ndarray, float]] = field(default_factory=dict)
+    """Detection → ``(R_c_o, score)`` of the orientations computed so far."""
+
+    def __len__(self) -> int:
+        return len(self.boxes)
+
+    def edge_map(self, det: int) -> np.ndarray:
+        """``(H, W)`` float32 edge probability of detection ``det``."""
+        return self._edges[det].full(*self.image_size)
+
+    def orient(self, det: int, t_c_o: np.ndarray) -> tuple[np.ndarray, float] | None:
+        """``(R_c_o (3, 3), score)`` of detection ``det`` for a part at ``t_c_o (3,)`` m; ``None`` if no match."""
+        from activepose.match import estimate_orientation
+
+        t0 = time.perf_counter()
+        try:
+            t_c_o = np.asarray(t_c_o, float).reshape(3)
+            if not np.all(np.isfinite(t_c_o)) or t_c_o[2] <= 0:
+                return None
+            ms = estimate_orientation(self.edge_map(det), t_c_o, self.K, self._bank, top_k=self._config.top_k)
+            if not ms:
+                return None
+            R, score = ms[0]
+            got = (np.asarray(R, float), float(np.clip(score, 1e-3, 1.0)))
+            self.orientations[int(det)] = got
+            return got
+        finally:
+            self.seconds["orientation"] = self.seconds.get("orientation", 0.0) + time.perf_counter() - t0
+
+
+def ridges(edge: np.ndarray, threshold: float = 0.3, sigma: float = 0.7) -> np.ndarray:
+    """``(H, W)`` float32 0/1 ridge lines of an edge probability map ``(H, W)``: pixels above ``threshold``
+    that are maxima of the smoothed map along its direction of strongest (most negative) curvature."""
+    from scipy import ndimage
+
+    e = ndimage.gaussian_filter(np.asarray(edge, np.float32), sigma)
+    gy, gx = np.gradient(e)
+    dyy, dyx = np.gradient(gy)
+    _, dxx = np.gradient(gx)
+    # Eigenvector of the Hessian for its smaller eigenvalue: the normal across a bright ridge.
+    half_tr = 0.5 * (dxx + dyy)
+    lam = half_tr - np.sqrt(np.maximum(half_tr ** 2 - (dxx * dyy - dyx ** 2), 0.0))
+    nx, ny = dyx, lam - dxx
+    norm = np.hypot(nx, ny)
+    flat = norm < 1e-12
+    nx = np.where(flat, 1.0, nx / np.where(flat, 1.0, norm))
+    ny = np.where(flat, 0.0, ny / np.where(flat, 1.0, norm))
+    yy, xx = np.mgrid[: e.shape[0], : e.shape[1]].astype(np.float32)
+    ahead = ndimage.map_coordinates(e, [yy + ny, xx + nx], order=1, mode="nearest")
+    behind = ndimage.map_coordinates(e, [yy - ny, xx - nx], order=1, mode="nearest")
+    return ((e >= ahead) & (e >= behind) & (edge > threshold)).astype(np.float32)
+
+
+def check_frame(image, K, where: str = "image") -> tuple[np.ndarray, np.ndarray]:
+    """Validate one view: ``image (H, W, 3)`` or ``(H, W)`` uint8 and ``K (3, 3)`` whose principal point
+    lies inside it; returns ``(image (H, W, 3) uint8, K)``. ``where`` names the input in errors."""
+    image = np.asarray(image)
+    if image.ndim == 2:
+        image = np.repeat(image[..., None], 3, axis=2)
+    if image.ndim != 3 or image.shape[2] not in (3, 4):
+        raise ValueError(f"{where}: expected an (H, W, 3) image, got shape {image.shape}")
+    if image.dtype != np.uint8:
+        raise ValueError(f"{where}: expected uint8 pixels, got {image.dtype}")
+    image = image[..., :3]
+    K = camera.check_K(np.asarray(K, float))
+    if K.shape != (3, 3):
+        raise ValueError(f"{where}: K must have shape (3, 3), got {K.shape}")
+    H, W = image.shape[:2]
+    cx, cy = K[0, 2], K[1, 2]
+    # A principal point outside the image (or far off its centre) means K belongs to another camera
+    # or resolution, e.g. a 1280×1024 K with a 640×480 image.
+    off_centre = abs(cx - (W - 1) / 2) > 0.3 * W or abs(cy - (H - 1) / 2) > 0.3 * H
+    if not (0 <= cx <= W - 1 and 0 <= cy <= H - 1) or off_centre:
+        raise ValueError(f"{where}: image size {W}×{H} disagrees with K (principal point {cx:.1f}, {cy:.1f})")
+    return image, K
+
+
+class LearnedFrontEnd:
+    """Detector + MEC-Net per image, LINE-2D per detection on demand.
+
+    >>> fe = LearnedFrontEnd(FramePredictor.load(), TemplateBank.cached(model))   # doctest: +SKIP
+    >>> frame = fe.measure(image, K)                                               # doctest: +SKIP
+    >>> estimator.add_view(frame.measurements, T_w_c, K, orient=lambda v, d, t: frame.orient(d, t))  # doctest: +SKIP
+    """
+
+    def __init__(self, predictor, bank, config: FrontEndConfig = FrontEndConfig()):
+        """``predictor``: a :class:`~activepose.net.FramePredictor`; ``bank``: the part's
+        :class:`~activepose.match.TemplateBank`."""
+        self.predictor = predictor
+        self.bank = bank
+        self.config = config
+
+    def warmup(self, K: np.ndarray | None = None, size: tuple[int, int] | None = None) -> float:
+        """Run every stage once on a synthetic frame of ``size`` ``(W, H)`` (default: the network's input
+        size, else 640×480): numba compiles or loads LINE-2D's kernels on first use (~1–8 s), so per-view
+        timings after this are steady-state. Returns the seconds it took."""
+        t0 = time.perf_counter()
+        W, H = size or self.predictor.image_size or (640, 480)
+        if K is None:
+            K = np.array([[W / 1.1547, 0, (W - 1) / 2], [0, W / 1.1547, (H - 1) / 2], [0, 0, 1.0]])
+        self.measure(np.full((H, W, 3), 128, np.uint8), K, "warm-up frame")
+        edge = np.zeros((H, W), np.float32)
+        cy, cx = H // 2, W // 2
+        edge[cy - 20:cy + 20, cx - 30] = edge[cy - 20:cy + 20, cx + 30] = 1.0
+        edge[cy - 20, cx - 30:cx + 30] = edge[cy + 20, cx - 30:cx + 30] = 1.0
+        frame = FrameMeasurement(Measurements(np.zeros((1, 2)), np.eye(2)[None]), np.zeros((1, 4)), np.ones(1),
+                                 np.ones(1), (H, W), np.asarray(K, float), {}, [_Edge.of(edge)], self.bank,
+                                 self.config)
+        frame.orient(0, np.array([0.0, 0.0, float(self.bank.z_r)]))
+        return time.perf_counter() - t0
+
+    def measure(self, image: np.ndarray, K: np.ndarray, where: str = "image") -> FrameMeasurement:
+        """Detections of one ``image (H, W, 3) uint8`` with intrinsics ``K (3, 3)``; empty when nothing is found."""
+        image, K = check_frame(image, K, where)
+        t0 = time.perf_counter()
+        boxes, scores = self.predictor.detector.detect(image)
+        t1 = time.perf_counter()
+        dets = self.predictor.predict_boxes(image, boxes, scores) if len(boxes) else []
+        t2 = time.perf_counter()
+        D = len(dets)
+        u = np.array([d.center for d in dets], float).reshape(D, 2)
+        cov = np.array([d.cov for d in dets], float).reshape(D, 2, 2)
+        cov = 0.5 * (cov + np.swapaxes(cov, -1, -2)) + self.config.min_sigma_px ** 2 * np.eye(2)
+        edges, inten = [], np.ones(D)
+        for i, d in enumerate(dets):
+            e = np.asarray(d.edge, np.float32)
+            on = e[e > self.config.edge_floor]
+            inten[i] = float(on.mean()) if len(on) else 0.0
+            edges.append(_Edge.of(e, self.config.thin, self.config.ridge_threshold))
+        ok = np.all(np.isfinite(u), axis=1) & np.all(np.isfinite(cov), axis=(1, 2))
+        if not ok.all():
+            _LOG.warning("%s: %d detections with a non-finite centre dropped", where, int((~ok).sum()))
+        keep = np.flatnonzero(ok)
+        return FrameMeasurement(
+            measurements=Measurements(u[keep], cov[keep]),
+            boxes=np.array([dets[k].box for k in keep], float).reshape(-1, 4),
+            scores=np.array([dets[k].score for k in keep], float),
+            intensity=inten[keep],
+            image_size=image.shape[:2],
+            K=K,
+            seconds={"detect": t1 - t0, "mecnet": t2 - t1},
+            _edges=[edges[k] for k in keep],
+            _bank=self.bank,
+            _config=self.config,
+        )

@@ -1,0 +1,74 @@
+"""`activepose estimate`, `evaluate` and `demo` end to end on small real inputs."""
+
+import csv
+import json
+
+import numpy as np
+from PIL import Image
+
+from activepose.cli import main
+
+
+def test_estimate_learned_writes_bop_csv_and_timed_json(bin_dataset, tmp_path):
+    out = tmp_path / "est.csv"
+    rc = main(["estimate", "--dataset", str(bin_dataset), "--scene", "0", "--views", "0,2,4,5", "--out", str(out)])
+    assert rc == 0
+    rows = list(csv.DictReader(out.open()))
+    assert rows and set(rows[0]) == {"scene_id", "im_id", "obj_id", "score", "R", "t", "time"}
+    assert {int(r["im_id"]) for r in rows} == {0, 2, 4, 5}
+    R = np.array([float(x) for x in rows[0]["R"].split()]).reshape(3, 3)
+    assert np.allclose(R @ R.T, np.eye(3), atol=1e-6)
+    doc = json.loads(out.with_suffix(".json").read_text())
+    assert doc["measurements"] == "learned" and doc["views_chosen"] == [0, 2, 4, 5]
+    assert {"detect", "mecnet", "associate", "translation", "orientation"} <= set(doc["timings_ms_per_view"])
+    assert doc["objects"] and all(len(o["t_w_o"]) == 3 for o in doc["objects"])
+    # mm in the CSV: the bin is ~0.3 m across, parts 0.3-0.8 m from the camera
+    t = np.array([float(x) for x in rows[0]["t"].split()])
+    assert 200 < t[2] < 1000
+
+
+def test_estimate_refuses_views_out_of_range(bin_dataset, tmp_path, caplog):
+    rc = main(["estimate", "--dataset", str(bin_dataset), "--scene", "0", "--views", "0,9", "--out",
+               str(tmp_path / "x.csv")])
+    assert rc == 2 and "views [9] out of range" in caplog.text
+    assert not (tmp_path / "x.csv").exists()
+
+
+def test_evaluate_writes_tables_and_curves(bin_dataset, tmp_path):
+    out = tmp_path / "eval"
+    rc = main(["evaluate", "--dataset", str(bin_dataset), "--measurements", "simulated", "--view-counts", "2,4",
+               "--policies", "nbv,random,max-distance", "--max-views", "4", "--out", str(out)])
+    assert rc == 0
+    report = (out / "report.md").read_text()
+    assert "ADD* (2 views)" in report and "ADD* (4 views)" in report and "| zigzag |" in report
+    assert "nbv" in report and "max-distance" in report
+    rows = list(csv.DictReader((out / "accuracy.csv").open()))
+    assert [int(r["views"]) for r in rows] == [2, 4]
+    assert all(0 <= float(r["strict"]) <= 1 for r in rows)
+    for png in ("accuracy_vs_views.png", "add_vs_views.png"):
+        assert Image.open(out / png).size[0] > 100
+
+
+def test_evaluate_learned_reports_front_end_time(bin_dataset, tmp_path):
+    out = tmp_path / "eval"
+    rc = main(["evaluate", "--dataset", str(bin_dataset), "--view-counts", "4", "--policies", "", "--out", str(out)])
+    assert rc == 0
+    report = (out / "report.md").read_text()
+    assert "learned measurements" in report and "| mecnet |" in report
+    acc = list(csv.DictReader((out / "accuracy.csv").open()))
+    assert float(acc[0]["add"]) >= 0.5
+
+
+def test_demo_runs_and_writes_pictures(tmp_path, capsys):
+    out = tmp_path / "demo"
+    rc = main(["demo", "--out", str(out), "--parts", "8", "--max-views", "3", "--quiet"])
+    assert rc == 0
+    text = capsys.readouterr().out
+    assert "parts estimated" in text and "5mm/10°" in text
+    for name in ("overlays.png", "accuracy_entropy.png", "results.csv", "results.json"):
+        assert (out / name).exists()
+    img = np.asarray(Image.open(out / "overlays.png").convert("RGB")).astype(int)
+    green = (img[..., 1] > 180) & (img[..., 0] < 100) & (img[..., 2] < 100)
+    assert green.sum() > 200  # correct estimates are outlined in green
+    doc = json.loads((out / "results.json").read_text())
+    assert len(doc["views_chosen"]) == 3 and doc["policy"] == "nbv"

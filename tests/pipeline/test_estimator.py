@@ -1,0 +1,92 @@
+"""ActivePoseEstimator, the live API: views in, poses with covariances out, a next view; bad input."""
+
+import numpy as np
+import pytest
+
+from activepose.data.bop import load_scene, scene_dir
+from activepose.evaluate import EvalConfig, evaluate_scene
+from activepose.geometry import candidate_views
+from activepose.nbv import scene_ground_truth
+from activepose.objects import builtin_part
+from activepose.pipeline import ActivePoseEstimator
+
+
+@pytest.fixture(scope="module")
+def live(bin_dataset, frontend):
+    scene = load_scene(scene_dir(bin_dataset, 0))
+    est = ActivePoseEstimator("zigzag", scene.K[0], bank=frontend.bank, predictor=frontend.predictor)
+    for v in range(4):
+        est.add_view(scene.rgb(v), scene.T_w_c[v])
+    return est, scene
+
+
+def test_poses_of_a_bin_from_four_views(live):
+    est, scene = live
+    poses = est.poses()
+    T_gt, visib = scene_ground_truth(scene)
+    model = builtin_part("zigzag")
+    T = np.stack([p.T_w_o for p in poses])
+    ev = evaluate_scene(T, T_gt, model.points, model, model.diameter, visib[:4], config=EvalConfig())
+    # Held-out bins, 4 views: ADD* 83 % with the shipped weights; this bin of 10 well-spread parts is easier.
+    assert ev.add_rate >= 0.6
+    for p in poses:
+        assert p.cov_t.shape == (3, 3) and np.all(np.linalg.eigvalsh(p.cov_t) > 0)
+        assert 0 < p.sigma_t_mm < 50 and p.n_views >= 2
+        assert np.isfinite(p.entropy_t)
+    good = [p for p in poses if p.cov_R is not None]
+    assert good and all(np.isfinite(p.sigma_R_deg) and p.sigma_R_deg < 20 for p in good)
+    assert len(est.timings) == 4
+    assert {"detect", "mecnet", "associate", "translation", "orientation", "total"} <= set(est.timings[-1])
+
+
+def test_next_best_view_ranks_candidates(live):
+    est, scene = live
+    cands = candidate_views(55)
+    nxt = est.next_best_view(cands)
+    assert nxt.index is not None and np.allclose(nxt.T_w_c, cands[nxt.index])
+    assert nxt.predicted_entropy.shape == (55,) and np.isfinite(nxt.predicted_entropy).all()
+    assert nxt.ranking[0] == nxt.index and len(nxt.ranking) == 55
+    now = sum(p.entropy_6d for p in est.poses())
+    assert nxt.predicted_entropy[nxt.index] < now
+    rnd = est.next_best_view(cands, policy="random", seed=3)
+    assert 0 <= rnd.index < 55
+    empty = est.next_best_view(np.zeros((0, 4, 4)))
+    assert empty.index is None and "no candidates" in empty.reason
+    with pytest.raises(ValueError, match=r"\(N, 4, 4\)"):
+        est.next_best_view(np.eye(4))
+
+
+def test_bad_views_are_refused_and_leave_the_state_alone(live, bin_dataset):
+    est, scene = live
+    n = est.estimator.n_views
+    before = [p.T_w_o for p in est.poses()]
+    img = scene.rgb(4)
+    with pytest.raises(ValueError, match="disagrees with K"):
+        est.add_view(img[:240, :320], scene.T_w_c[4])
+    bad_T = scene.T_w_c[4].copy()
+    bad_T[:3, :3] *= 1.2
+    with pytest.raises(ValueError, match="T_w_c"):
+        est.add_view(img, bad_T)
+    nan_T = scene.T_w_c[4].copy()
+    nan_T[0, 3] = np.nan
+    with pytest.raises(ValueError):
+        est.add_view(img, nan_T)
+    assert est.estimator.n_views == n
+    assert all(np.allclose(a, p.T_w_o) for a, p in zip(before, est.poses(), strict=True))
+
+
+def test_a_view_without_detections_is_accepted(bin_dataset, frontend):
+    scene = load_scene(scene_dir(bin_dataset, 0))
+    est = ActivePoseEstimator("zigzag", scene.K[0], bank=frontend.bank, predictor=frontend.predictor)
+    est.add_view(np.full((480, 640, 3), 100, np.uint8), scene.T_w_c[0])
+    assert est.poses() == [] and est.estimator.n_views == 1
+    nxt = est.next_best_view(candidate_views(10))
+    assert nxt.index is not None  # nothing known yet: the farthest-candidate fallback, said so
+    with pytest.raises(ValueError, match="no intrinsics"):
+        ActivePoseEstimator("zigzag", bank=frontend.bank, predictor=frontend.predictor).add_view(
+            scene.rgb(0), scene.T_w_c[0])
+
+
+def test_weights_for_another_part_are_refused(tmp_path):
+    with pytest.raises(FileNotFoundError, match="no shipped weights for part 'gear'"):
+        ActivePoseEstimator("gear")

@@ -1,0 +1,75 @@
+"""The learned front end on a rendered bin: centres, orientations from MEC-Net edges, input checks."""
+
+import numpy as np
+import pytest
+from scipy import ndimage
+
+from activepose.data.bop import load_scene, scene_dir
+from activepose.geometry import se3, so3
+from activepose.nbv import scene_ground_truth
+from activepose.pipeline import check_frame, ridges
+
+
+def test_ridges_thin_a_blurred_line_onto_its_centre():
+    img = np.zeros((64, 64), np.float32)
+    rr = np.arange(8, 56)
+    img[rr, rr // 2 + 10] = 1.0  # a slanted line x = y / 2 + 10
+    blurred = ndimage.gaussian_filter(img, 1.5)
+    blurred /= blurred.max()
+    r = ridges(blurred, 0.3)
+    ys, xs = np.nonzero(r)
+    assert len(ys) > 30
+    dist = np.abs(xs - (ys // 2 + 10))  # horizontal distance to the line
+    assert np.percentile(dist, 95) <= 1
+    per_row = np.bincount(ys)[12:52]
+    assert per_row.max() <= 2  # one or two pixels wide, where the blurred band is ~7 px
+    assert (blurred > 0.3).sum(axis=1)[12:52].mean() > 2 * per_row.mean()
+
+
+def test_check_frame_errors_name_the_problem():
+    K = np.array([[600.0, 0, 319.5], [0, 600.0, 239.5], [0, 0, 1]])
+    img = np.zeros((480, 640, 3), np.uint8)
+    out, _ = check_frame(img[..., 0], K)
+    assert out.shape == (480, 640, 3)
+    with pytest.raises(ValueError, match="uint8"):
+        check_frame(img.astype(np.float32), K)
+    with pytest.raises(ValueError, match=r"\(480, 640, 5\)"):
+        check_frame(np.zeros((480, 640, 5), np.uint8), K)
+    K_big = np.array([[1083.0, 0, 639.5], [0, 1083.0, 511.5], [0, 0, 1]])
+    with pytest.raises(ValueError, match="view 3: image size 640×480 disagrees with K"):
+        check_frame(img, K_big, "view 3")
+
+
+def test_front_end_centres_and_orientations_on_a_fresh_bin(bin_dataset, frontend):
+    scene = load_scene(scene_dir(bin_dataset, 0))
+    T_w_o, visib = scene_ground_truth(scene)
+    errs_px, errs_deg, n_visible = [], [], 0
+    for v in range(3):
+        f = frontend.measure(scene.rgb(v), scene.K[v])
+        assert len(f) == len(f.measurements) == len(f.intensity) == len(f.boxes)
+        assert np.all((f.intensity >= 0) & (f.intensity <= 1))
+        assert np.all(np.linalg.eigvalsh(f.measurements.cov_u) >= 0.25 - 1e-9)  # the Σ_u floor
+        T_c_o = se3.inv_T(scene.T_w_c[v]) @ T_w_o
+        uv = (scene.K[v] @ T_c_o[:, :3, 3].T).T
+        uv = uv[:, :2] / uv[:, 2:]
+        for g in np.flatnonzero(visib[v] > 0.9):
+            n_visible += 1
+            d = np.linalg.norm(f.measurements.u - uv[g], axis=1)
+            k = int(np.argmin(d))
+            if d[k] > 5:
+                continue
+            errs_px.append(d[k])
+            got = f.orient(k, T_c_o[g, :3, 3])
+            assert got is not None and got[0].shape == (3, 3) and 0 < got[1] <= 1
+            errs_deg.append(np.degrees(np.linalg.norm(so3.log(got[0].T @ T_c_o[g, :3, :3]))))
+        assert f.seconds["detect"] > 0 and f.seconds["mecnet"] > 0 and f.seconds["orientation"] > 0
+    assert len(errs_px) >= 0.7 * n_visible
+    assert np.median(errs_px) < 3.0
+    # Measured 88 % on held-out bins with the true translation (LINE-2D + chamfer on MEC-Net's edge ridges).
+    assert np.mean(np.array(errs_deg) < 10) >= 0.65
+
+
+def test_empty_image_gives_no_detections(frontend):
+    K = np.array([[600.0, 0, 319.5], [0, 600.0, 239.5], [0, 0, 1]])
+    f = frontend.measure(np.full((480, 640, 3), 90, np.uint8), K)
+    assert len(f) == 0 and f.measurements.u.shape == (0, 2)
