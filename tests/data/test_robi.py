@@ -270,3 +270,17 @@ def test_errors(scene_dir, tmp_path):
     gt_path.unlink()
     with pytest.raises(FileNotFoundError, match="GT_world2obj.json: missing"):
         load_robi_scene(scene_dir)
+
+
+def test_cli_evaluate_reads_a_robi_root(tmp_path):
+    from activepose.cli import main
+
+    make_robi(tmp_path / "robi")
+    out = tmp_path / "report"
+    rc = main(["evaluate", "--robi", str(tmp_path / "robi"), "--object", "Zigzag", "--sensor", "Ensenso",
+               "--part", "zigzag", "--measurements", "simulated", "--view-counts", "2", "--policies", "",
+               "--out", str(out)])
+    assert rc == 0
+    text = (out / "report.md").read_text()
+    assert "ADD* (2 views)" in text and "| zigzag |" in text
+    assert main(["evaluate", "--robi", str(tmp_path / "robi"), "--part", "zigzag", "--out", str(out)]) == 2

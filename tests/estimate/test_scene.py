@@ -183,6 +183,65 @@ def test_orientation_callback_is_used_for_every_view_of_a_new_object():
     assert o.components[0].score == pytest.approx(3.2)
 
 
+def _noisy_single_part(seed, sigma_px=3.0):
+    """One part, 4 views, voted centres σ px off (a coarse Σ_u), and its exact projections."""
+    rng = np.random.default_rng(seed)
+    T_w_o = se3.make_T(so3.exp(np.array([0.3, 0.2, 0.1]))[None], np.array([[0.01, -0.02, 0.02]]))
+    T_w_c = viewpoints.candidate_views(55, seed=15)[::14]
+    exact = [camera.project(K0, se3.transform_points(se3.inv_T(T_w_c[v]), T_w_o[:, :3, 3])) for v in range(4)]
+    noisy = [u + rng.normal(scale=sigma_px, size=u.shape) for u in exact]
+    return T_w_o, T_w_c, exact, noisy
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_refined_centres_from_the_callback_replace_the_voted_ones(seed):
+    model = builtin_part("zigzag")
+    T_w_o, T_w_c, exact, noisy = _noisy_single_part(seed)
+    cov = 9.0 * np.eye(2)[None]
+
+    def run(refine: bool, offset=0.0):
+        est = SceneEstimator(model, CFG)
+        for v in range(4):
+            def orient(view, det, t_c_o, v=v):
+                R = (se3.inv_T(T_w_c[view]) @ T_w_o[0])[:3, :3]
+                return (R, 0.9, exact[view][det] + offset) if refine else (R, 0.9)
+            est.add_view(Measurements(noisy[v], cov), T_w_c[v], K0, orient=orient)
+        (o,) = est.objects()
+        return np.linalg.norm(o.t_w_o - T_w_o[0, :3, 3]), o
+
+    err_voted, o_voted = run(False)
+    err_refined, o_refined = run(True)
+    assert err_refined < 0.5e-3 < err_voted or err_refined < 0.2 * err_voted
+    assert np.trace(o_refined.cov_t) < 0.2 * np.trace(o_voted.cov_t)  # σ 0.6 px instead of 3 px
+    # a "refinement" 40 px away (σ 3 px: far outside the 99 % gate) is a wrong hypothesis: ignored
+    err_far, _ = run(True, offset=40.0)
+    assert err_far == pytest.approx(err_voted, abs=1e-9)
+
+
+def test_orientation_is_asked_again_when_the_translation_moves():
+    model = builtin_part("zigzag")
+    T_w_o, T_w_c, exact, noisy = _noisy_single_part(0, sigma_px=4.0)
+
+    def run(reorient_mm):
+        calls = []
+
+        def orient(view, det, t_c_o):
+            calls.append(view)
+            return (se3.inv_T(T_w_c[view]) @ T_w_o[0])[:3, :3], 0.9
+
+        cfg = SceneConfig(association=AssociationConfig(workspace=BIN), reorient_mm=reorient_mm)
+        est = SceneEstimator(model, cfg)
+        for v in range(4):
+            est.add_view(Measurements(noisy[v], 16.0 * np.eye(2)[None]), T_w_c[v], K0, orient=orient)
+        (o,) = est.objects()
+        assert len(o.components) == 1 and sum(c.score for c in o.components) == pytest.approx(0.9 * 4)
+        return calls
+
+    assert sorted(run(None)) == [0, 1, 2, 3]
+    again = run(0.01)  # every later view moves the translation by more than 10 µm
+    assert len(again) > 4 and set(again) == {0, 1, 2, 3}
+
+
 def test_failing_orientation_callback_skips_the_measurement(caplog):
     model = builtin_part("zigzag")
     T_w_c = viewpoints.candidate_views(55, seed=17)[::20]

@@ -39,7 +39,7 @@ __all__ = ["Measurements", "SceneConfig", "ObjectEstimate", "ViewReport", "Scene
 
 _LOG = logging.getLogger(__name__)
 
-OrientFn = Callable[[int, int, np.ndarray], "tuple[np.ndarray, float] | None"]
+OrientFn = Callable[[int, int, np.ndarray], "tuple[np.ndarray, float] | tuple[np.ndarray, float, np.ndarray] | None"]
 
 
 @dataclass(frozen=True)
@@ -114,6 +114,18 @@ class SceneConfig:
     """Weight of the orientation entropy in ``h_6D``."""
     max_iter: int = 10
     """Gauss-Newton iteration cap of a translation update."""
+    refined_center_sigma_px: float = 0.6
+    """σ (px, per axis) of a centre refined by the orientation callback (its optional third return value,
+    e.g. the chamfer alignment of the template's edges at full resolution: median error 0.36 px, p90
+    1.1 px on held-out bins, against 1.0 / 2.5 px for the voted centre)."""
+    refined_center_gate: float = CHI2_2DOF_99
+    """χ²(2) gate of a refined centre against the detection's own centre and Σ_u: a refinement that
+    moved further belongs to a wrong orientation hypothesis and is ignored."""
+    reorient_mm: float | None = None
+    """Ask the ``orient`` callback again for an observation once its object's translation has moved more
+    than this (mm) since the orientation was measured (the canonical re-crop's scale and the viewing
+    ray come from the translation, and an object made from two views starts with the least accurate
+    one); ``None``: each observation is asked once."""
 
 
 @dataclass(frozen=True)
@@ -216,6 +228,7 @@ class SceneEstimator:
         self._cov = np.zeros((0, 0, 2, 2))           # (M, V, 2, 2) its covariance (identity where none)
         self._W = np.zeros((0, 0, 2, 2))             # (M, V, 2, 2) the inverse
         self._tried = np.zeros((0, 0), dtype=bool)   # (M, V) orientation of that cell already asked for
+        self._t_asked = np.zeros((0, 0, 3))           # (M, V, 3) translation the callback was given there
         self._rejected: list[set[int]] = []
 
     # -- properties ----------------------------------------------------------
@@ -243,6 +256,7 @@ class SceneEstimator:
         self._cov = np.concatenate([self._cov, np.broadcast_to(np.eye(2), (n, V, 2, 2))])
         self._W = np.concatenate([self._W, np.broadcast_to(np.eye(2), (n, V, 2, 2))])
         self._tried = np.concatenate([self._tried, np.zeros((n, V), dtype=bool)])
+        self._t_asked = np.concatenate([self._t_asked, np.zeros((n, V, 3))])
         self._rejected += [set() for _ in range(n)]
         self.bank.add_objects(n)
         return ids
@@ -287,7 +301,9 @@ class SceneEstimator:
 
         ``orient(view, det, t_c_o)`` -> ``(R_c_o, score)`` or ``None`` supplies orientations when the
         measurements carry none (the canonical re-crop needs the translation first); it is kept and
-        may be called later for this view's detections when they start a new object.
+        may be called later for this view's detections when they start a new object. It may return a
+        refined centre ``u (2,)`` px as a third value: the observation then uses it, with
+        ``refined_center_sigma_px``, and the object's translation is fitted again.
         Raises ``ValueError`` for invalid inputs; the state is unchanged then.
         """
         t_start = time.perf_counter()
@@ -319,6 +335,7 @@ class SceneEstimator:
         self._cov = np.concatenate([self._cov, np.broadcast_to(np.eye(2), (self.n_obj, 1, 2, 2))], axis=1)
         self._W = np.concatenate([self._W, np.broadcast_to(np.eye(2), (self.n_obj, 1, 2, 2))], axis=1)
         self._tried = np.concatenate([self._tried, np.zeros((self.n_obj, 1), dtype=bool)], axis=1)
+        self._t_asked = np.concatenate([self._t_asked, np.zeros((self.n_obj, 1, 3))], axis=1)
         seconds: dict[str, float] = {}
 
         # 1. associate with the objects already known
@@ -351,6 +368,8 @@ class SceneEstimator:
 
         # 4. an orientation measurement for every observation that has not had its chance yet
         t0 = time.perf_counter()
+        if self.config.reorient_mm is not None:
+            self._forget_stale_orientations()
         self._add_orientations(np.argwhere(self._alive[:, None] & (self._det >= 0) & ~self._tried))
         seconds["orientation"] = time.perf_counter() - t0
         seconds["total"] = time.perf_counter() - t_start
@@ -516,12 +535,30 @@ class SceneEstimator:
         d2 = np.einsum("hmi,hmi->hm", e, np.linalg.solve(cov, e[..., None])[..., 0])
         return np.any(d2 < self.config.association.duplicate_gate, axis=1)
 
+    def _forget_stale_orientations(self) -> None:
+        """Callback orientations measured at a translation now more than ``reorient_mm`` away: taken out
+        of the mixture and marked to be asked again."""
+        asked = self._alive[:, None] & (self._det >= 0) & self._tried
+        asked &= np.array([[self._orient[w] is not None and self._meas[w].R_c_o is None
+                            for w in range(self.n_views)]]) if self.n_views else asked
+        moved = np.linalg.norm(self._t[:, None, :] - self._t_asked, axis=-1) > 1e-3 * self.config.reorient_mm
+        cells = np.argwhere(asked & moved)
+        if len(cells) == 0:
+            return
+        has = cells[:, 1] < self.bank.n_slots
+        has[has] = self.bank.assign[cells[has, 0], cells[has, 1]] >= 0
+        if has.any():
+            self.bank.remove(cells[has, 0], cells[has, 1])
+        self._tried[cells[:, 0], cells[:, 1]] = False
+
     def _add_orientations(self, cells: np.ndarray) -> None:
         """Ask for the orientation of observation cells ``(object, view) (n, 2)`` once each."""
         if len(cells) == 0:
             return
         self._tried[cells[:, 0], cells[:, 1]] = True
+        self._t_asked[cells[:, 0], cells[:, 1]] = self._t[cells[:, 0]]
         objs, slots, Ms, scores = [], [], [], []
+        refined: list[int] = []
         for w in np.unique(cells[:, 1]):
             sel = cells[cells[:, 1] == w, 0]
             dets = self._det[sel, w]
@@ -546,6 +583,8 @@ class SceneEstimator:
                     score = float(got[1])
                     if R_c_o.shape != (3, 3) or not (np.isfinite(score) and score > 0):
                         raise ValueError(f"need a (3, 3) rotation and a score > 0, got {R_c_o.shape} and {score}")
+                    if len(got) > 2 and got[2] is not None and self._use_refined(int(o), int(w), int(d), got[2]):
+                        refined.append(int(o))
                 except Exception as exc:  # any failure of user code is logged and skipped
                     _LOG.warning("view %d detection %d: orientation callback failed, skipped: %s", w, d, exc)
                     continue
@@ -555,6 +594,24 @@ class SceneEstimator:
                 scores.append(np.array([score]))
         if objs:
             self.bank.add(np.concatenate(objs), np.concatenate(slots), np.concatenate(Ms), np.concatenate(scores))
+        if refined:
+            # Views failing the deletion test now go back to the pool (for the next views' new objects).
+            self._refine(np.unique(refined))
+
+    def _use_refined(self, o: int, w: int, d: int, u_new) -> bool:
+        """Use the refined centre ``u_new (2,)`` for observation ``(o, w)`` (detection ``d``) if it passes the gate."""
+        u_new = np.asarray(u_new, dtype=float).reshape(-1)
+        if u_new.shape != (2,) or not np.all(np.isfinite(u_new)):
+            return False
+        m = self._meas[w]
+        e = u_new - m.u[d]
+        if float(e @ np.linalg.solve(m.cov_u[d], e)) > self.config.refined_center_gate:
+            return False
+        s2 = self.config.refined_center_sigma_px ** 2
+        self._u[o, w] = u_new
+        self._cov[o, w] = s2 * np.eye(2)
+        self._W[o, w] = np.eye(2) / s2
+        return True
 
     # -- queries ----------------------------------------------------------
 

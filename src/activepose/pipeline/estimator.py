@@ -51,6 +51,9 @@ class PipelineConfig:
     orientation covariance means what it says; ``None``: the paper's uncalibrated ``Λ = score·I`` (which
     reports σ_R ≈ 25–50° for parts within 5°). Single-view errors on MEC-Net edges with the true
     translation: median 4.8° (about 2.8° per axis), with a tail the mixture's gate handles."""
+    reorient_mm: float | None = 2.0
+    """Match a detection's orientation again once its part's translation moved more than this (mm) since
+    (the canonical re-crop's scale and the viewing ray depend on it)."""
     edge_points: int = 32
     """Template edge points per part and view for the orientation Fisher information."""
     threads: int | None = None
@@ -58,7 +61,7 @@ class PipelineConfig:
 
     def scene_config(self) -> SceneConfig:
         return SceneConfig(association=AssociationConfig(workspace=self.workspace),
-                           orientation_sigma_deg=self.orientation_sigma_deg)
+                           orientation_sigma_deg=self.orientation_sigma_deg, reorient_mm=self.reorient_mm)
 
 
 @dataclass(frozen=True)

@@ -73,6 +73,16 @@ class EvaluationResult:
     timings: dict[str, float] = field(default_factory=dict)
     """Summed seconds per stage over every view measured (learned: detect, mecnet, orientation)."""
     views_measured: int = 0
+    update_timings: dict[str, float] = field(default_factory=dict)
+    """Summed seconds per estimator stage (associate, translation, create, orientation incl. LINE-2D)."""
+    views_updated: int = 0
+    """Views added to an estimator, over every run."""
+
+    def add_updates(self, session) -> None:
+        for rep in session.reports:
+            self.views_updated += 1
+            for k in ("associate", "translation", "create", "orientation"):
+                self.update_timings[k] = self.update_timings.get(k, 0.0) + rep.seconds.get(k, 0.0)
 
     def pooled(self, mode: str, n: int) -> tuple[float, float, int]:
         """``(ADD*, (5 mm, 10°), trials)`` pooled over scenes (trial-weighted) for runs of ``mode`` at ``n`` views."""
@@ -175,6 +185,7 @@ def evaluate_dataset(dataset, model, config: EvaluationConfig = EvaluationConfig
                 t0 = time.perf_counter()
                 s = session(scene, acquire, gt, views, len(views), make_policy("random"))
                 s.run()
+                result.add_updates(s)
                 add, strict, trials = _rate(s)
                 result.records.append(SceneRecord(Path(path).name, "fixed", (len(views),), (add,), (strict,),
                                                   (trials,), views=tuple(views),
@@ -187,6 +198,7 @@ def evaluate_dataset(dataset, model, config: EvaluationConfig = EvaluationConfig
                         s = session(scene, acquire, gt, init, min(config.max_views, V),
                                     make_policy(name, edges, seed=seed))
                         res = s.run()
+                        result.add_updates(s)
                         mode = f"random#{seed}" if name == "random" else name
                         # Trials at each step: the views used so far (ground truth visible > 75 % there).
                         trials = []
@@ -252,10 +264,15 @@ def write_report(result: EvaluationResult, out_dir) -> dict[str, Path]:
                                          title=f"{result.part}: ADD* against views")
         text += ["## Accuracy against views (paper Figure 13)\n", "![](accuracy_vs_views.png)",
                  "![](add_vs_views.png)", ""]
-    if result.views_measured:
-        per = {k: 1000.0 * v / result.views_measured for k, v in result.timings.items()}
-        text += ["## Front-end time per view (ms)\n", "| stage | ms per view |", "|---|---|"]
-        text += [f"| {k} | {v:.1f} |" for k, v in per.items()] + [""]
+    if result.views_measured or result.views_updated:
+        text += ["## Time per view (ms)\n", "| stage | ms per view |", "|---|---|"]
+        for k, v in result.timings.items():
+            if k != "orientation":  # LINE-2D is timed inside the estimator's orientation stage
+                text.append(f"| {k} | {1000.0 * v / max(result.views_measured, 1):.1f} |")
+        for k, v in result.update_timings.items():
+            label = "orientation (LINE-2D + mixture)" if k == "orientation" else k
+            text.append(f"| {label} | {1000.0 * v / max(result.views_updated, 1):.1f} |")
+        text.append("")
     rec_rows = [{"scene": r.scene, "mode": r.mode, "n_views": " ".join(map(str, r.n_views)),
                  "add": " ".join(f"{x:.4f}" for x in r.add), "strict": " ".join(f"{x:.4f}" for x in r.strict),
                  "trials": " ".join(map(str, r.trials)), "views": " ".join(map(str, r.views)),

@@ -39,6 +39,9 @@ class FrontEndConfig:
     translation: top-1 < 10° 77 % (probability), 83 % (threshold 0.5), 88 % (ridges above 0.3)."""
     ridge_threshold: float = 0.3
     """Edge probability a ridge pixel needs."""
+    refine_center: bool = True
+    """Report the centre refined by the chamfer alignment with each orientation (the estimator then
+    uses it instead of the voted one: 0.36 px median error against 1.0 px)."""
     top_k: int = 5
     """Orientation hypotheses matched per detection (the best one, after re-ranking, is used)."""
 
@@ -97,8 +100,10 @@ class FrameMeasurement:
         """``(H, W)`` float32 edge probability of detection ``det``."""
         return self._edges[det].full(*self.image_size)
 
-    def orient(self, det: int, t_c_o: np.ndarray) -> tuple[np.ndarray, float] | None:
-        """``(R_c_o (3, 3), score)`` of detection ``det`` for a part at ``t_c_o (3,)`` m; ``None`` if no match."""
+    def orient(self, det: int, t_c_o: np.ndarray) -> tuple[np.ndarray, float, np.ndarray | None] | None:
+        """``(R_c_o (3, 3), score, u (2,) or None)`` of detection ``det`` for a part at ``t_c_o (3,)`` m: the
+        best orientation and the part's centre refined by aligning its template edges with the edge map
+        (chamfer, full resolution); ``None`` if no match."""
         from activepose.match import estimate_orientation
 
         t0 = time.perf_counter()
@@ -110,7 +115,12 @@ class FrameMeasurement:
             if not ms:
                 return None
             R, score = ms[0]
-            got = (np.asarray(R, float), float(np.clip(score, 1e-3, 1.0)))
+            u = None
+            t_ref = getattr(ms[0], "t_refined", None)
+            if self._config.refine_center and t_ref is not None and t_ref[2] > 0:
+                p = self.K @ np.asarray(t_ref, float)
+                u = p[:2] / p[2]
+            got = (np.asarray(R, float), float(np.clip(score, 1e-3, 1.0)), u)
             self.orientations[int(det)] = got
             return got
         finally:
