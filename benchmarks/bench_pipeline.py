@@ -48,17 +48,22 @@ def main() -> None:
     ap.add_argument("--part", default=DEFAULT_PART)
     ap.add_argument("--weights", help="weights file (default: the shipped ones)")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--distance-range", default="0.4,0.8",
+                    help="camera distances of the candidate views (m), e.g. 0.6,0.6 for a sphere as on a robot")
+    ap.add_argument("--name", default="pipeline", help="result file stem")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results"))
     args = ap.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(message)s", handlers=[RichHandler(show_path=False)])
     warnings.filterwarnings("ignore", category=UserWarning)
 
     model = builtin_part(args.part)
-    data = cache_dir("bench_pipeline") / f"{args.part}_55_s{args.seed}_n{args.scenes}"
+    dr = tuple(float(x) for x in args.distance_range.split(","))
+    tag = "" if dr == (0.4, 0.8) else f"_d{dr[0]:g}-{dr[1]:g}"
+    data = cache_dir("bench_pipeline") / f"{args.part}_55_s{args.seed}_n{args.scenes}{tag}"
     if not (data / "dataset_info.json").exists():
         t0 = time.perf_counter()
-        generate_dataset(model, data, SynthConfig(scenes=args.scenes, views=55, parts=(10, 20), seed=args.seed),
-                         workers=2, overwrite=True)
+        generate_dataset(model, data, SynthConfig(scenes=args.scenes, views=55, parts=(10, 20), seed=args.seed,
+                                                  distance_range=dr), workers=2, overwrite=True)
         log.info("dataset %s: %.0f s", data, time.perf_counter() - t0)
     pcfg = PipelineConfig(threads=args.threads)
     predictor = FramePredictor.load(args.weights, part=None if args.weights else args.part,
@@ -72,13 +77,14 @@ def main() -> None:
     wall = time.perf_counter() - t0
 
     out = Path(args.out)
-    tmp = out / "pipeline_report"
+    tmp = out / f"{args.name}_report"
     paths = write_report(result, tmp)
     for k in ("curve_strict", "curve_add"):
         if k in paths:
-            Path(paths[k]).replace(out / f"pipeline_{Path(paths[k]).name}")
-    body = Path(paths["report"]).read_text().replace("](accuracy_vs_views.png)", "](pipeline_accuracy_vs_views.png)")
-    body = body.replace("](add_vs_views.png)", "](pipeline_add_vs_views.png)")
+            Path(paths[k]).replace(out / f"{args.name}_{Path(paths[k]).name}")
+    body = Path(paths["report"]).read_text()
+    body = body.replace("](accuracy_vs_views.png)", f"]({args.name}_accuracy_vs_views.png)")
+    body = body.replace("](add_vs_views.png)", f"]({args.name}_add_vs_views.png)")
     fixed = [r for r in result.records if r.mode == "fixed"]
     parts_per_view = sum(r.trials[0] for r in fixed if r.n_views == (8,)) / max(
         sum(8 for r in fixed if r.n_views == (8,)), 1)
@@ -89,7 +95,8 @@ def main() -> None:
         "# End to end, learned measurements (`benchmarks/bench_pipeline.py`)",
         "",
         f"`python benchmarks/bench_pipeline.py --scenes {args.scenes} --seed {args.seed} --max-views "
-        f"{args.max_views}` on {platform.node() or 'this machine'} ({os.cpu_count()} cores), "
+        f"{args.max_views} --distance-range {args.distance_range}` on {platform.node() or 'this machine'} "
+        f"({os.cpu_count()} cores), "
         f"{time.strftime('%Y-%m-%d %H:%M')}; weights {args.weights or 'shipped'}; detector threshold "
         f"{pcfg.detector_threshold}; {args.threads} torch threads. Wall time of the evaluation {wall:.0f} s, "
         f"{result.views_measured} views through the front end.",
@@ -100,11 +107,11 @@ def main() -> None:
         f"{sum(per_view_ms.values()) / max(parts_per_view, 1e-9):.1f} ms.",
         "",
     ]
-    atomic_write_text(out / "pipeline.md", "\n".join(lines))
+    atomic_write_text(out / f"{args.name}.md", "\n".join(lines))
     for p in tmp.iterdir():
         p.unlink()
     tmp.rmdir()
-    log.info("wrote %s", out / "pipeline.md")
+    log.info("wrote %s", out / f"{args.name}.md")
 
 
 if __name__ == "__main__":

@@ -114,3 +114,19 @@ def test_a_template_matches_its_own_edge_map_perfectly():
                                (0, 0), win)[0]
     assert s[np.flatnonzero((win == 0).all(1))[0]] == pytest.approx(1.0)
     assert s.max() == pytest.approx(1.0)
+
+
+def test_kernels_are_cacheable_module_globals_and_import_is_numba_free():
+    # numba's disk cache keys a closure by its pickled free variables, which differ per process for a
+    # jitted callee: a kernel defined inside a function would recompile in every new process.
+    import subprocess
+    import sys
+
+    from activepose.match import _compiled, refine, roi
+
+    kernels = [*line2d._preprocess_kernels(), *line2d._kernels(), refine._dt_kernel(), refine._reverse_kernel(),
+               refine._refine_kernel(), roi._warp_kernel()]
+    for k in kernels:
+        assert k.py_func.__closure__ is None and getattr(_compiled, k.py_func.__name__) is k
+    code = "import sys, activepose.match; sys.exit('numba' in sys.modules)"
+    assert subprocess.run([sys.executable, "-c", code]).returncode == 0

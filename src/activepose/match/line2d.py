@@ -346,135 +346,20 @@ def _preprocess_kernels():
         return _PRE
     _PRE_TRIED = True
     try:
-        import numba
+        from . import _compiled
     except ImportError:  # pragma: no cover
         return None
-
-    @numba.njit(cache=True, nogil=True)
-    def corr_sep(a, kx, ky):  # pragma: no cover - compiled; zero padding as _correlate_sep
-        H, W = a.shape
-        rx, ry = kx.shape[0] // 2, ky.shape[0] // 2
-        p = np.zeros((H + 2 * ry, W + 2 * rx), np.float32)
-        p[ry:ry + H, rx:rx + W] = a
-        tmp = np.zeros((H + 2 * ry, W), np.float32)
-        for y in range(ry, ry + H):
-            for i in range(kx.shape[0]):
-                w = kx[i]
-                for x in range(W):
-                    tmp[y, x] += w * p[y, x + i]
-        out = np.zeros((H, W), np.float32)
-        for y in range(H):
-            for i in range(ky.shape[0]):
-                w = ky[i]
-                for x in range(W):
-                    out[y, x] += w * tmp[y + i, x]
-        return out
-
-    @numba.njit(cache=True, nogil=True)
-    def orient(e, g, dk, t, thr, min_coh, labels, angle, coherence):  # pragma: no cover - compiled
-        gx = corr_sep(e, dk, g)
-        gy = corr_sep(e, g, dk)
-        jxx = corr_sep(gx * gx, t, t)
-        jxy = corr_sep(gx * gy, t, t)
-        jyy = corr_sep(gy * gy, t, t)
-        H, W = e.shape
-        scale = np.float32(N_BINS / np.pi)
-        for y in range(H):
-            for x in range(W):
-                labels[y, x] = -1
-                angle[y, x] = 0.0
-                coherence[y, x] = 0.0
-                if not e[y, x] > thr:  # the arctangent only where it is used
-                    continue
-                d = jxx[y, x] - jyy[y, x]
-                o = jxy[y, x]
-                tr = jxx[y, x] + jyy[y, x]
-                half = np.float32(0.5) * np.float32(np.arctan2(np.float32(2.0) * o, d))
-                coh = np.float32(np.sqrt(d * d + np.float32(4.0) * o * o)) / max(tr, np.float32(1e-12))
-                coherence[y, x] = coh
-                angle[y, x] = half + np.float32(np.pi) if half < 0 else half
-                if coh >= min_coh and tr > 1e-8:
-                    labels[y, x] = np.int8(np.int64(half * scale + np.float32(N_BINS + 0.5)) & (N_BINS - 1))
-
-    @numba.njit(cache=True, nogil=True)
-    def spread_resp(labels, T, lut, out):  # pragma: no cover - compiled
-        H, W = labels.shape
-        lo = T // 2
-        row = np.zeros((H, W), np.uint8)
-        for y in range(H):
-            for x in range(W):
-                lab = labels[y, x]
-                if lab >= 0:
-                    b = np.uint8(1 << lab)
-                    for k in range(T):
-                        xx = x - (T - 1 - lo) + k  # pixels this one reaches: x - (T-1-lo) .. x + lo
-                        if 0 <= xx < W:
-                            row[y, xx] |= b
-        for y in range(H):
-            for x in range(W):
-                b = np.uint8(0)
-                for k in range(T):
-                    yy = y - lo + k
-                    if 0 <= yy < H:
-                        b |= row[yy, x]
-                for o in range(N_BINS):
-                    out[o, y, x] = lut[o, b]
-
-    _PRE = (orient, spread_resp)
+    _PRE = (_compiled.orient, _compiled.spread_resp)
     return _PRE
 
 
 def _make_kernel():
     try:
-        import numba
+        from . import _compiled
     except ImportError:  # pragma: no cover - numba is a declared dependency
         log.warning("numba is not installed: LINE-2D scoring falls back to the slow numpy reference")
         return None
-
-    @numba.njit(cache=True, nogil=True, boundscheck=False)
-    def kernel(resp, xy, labels, n_valid, idx, base, window, max_f, out):  # pragma: no cover - compiled
-        n_bins, H, W = resp.shape
-        flat = resp.reshape(n_bins * H * W)
-        D = window.shape[0]
-        woff = np.empty(D, np.int64)
-        wx_lo, wx_hi, wy_lo, wy_hi = window[0, 0], window[0, 0], window[0, 1], window[0, 1]
-        for d in range(D):
-            woff[d] = window[d, 1] * W + window[d, 0]
-            wx_lo, wx_hi = min(wx_lo, window[d, 0]), max(wx_hi, window[d, 0])
-            wy_lo, wy_hi = min(wy_lo, window[d, 1]), max(wy_hi, window[d, 1])
-        acc = np.empty(D, np.int64)
-        for m in range(idx.shape[0]):
-            n = idx[m]
-            F = min(n_valid[n], max_f)
-            for d in range(D):
-                acc[d] = 0
-            for f in range(F):
-                x = np.int64(xy[n, f, 0]) + base[m, 0]
-                y = np.int64(xy[n, f, 1]) + base[m, 1]
-                plane = np.int64(labels[n, f]) * (H * W)
-                if x + wx_lo >= 0 and x + wx_hi < W and y + wy_lo >= 0 and y + wy_hi < H:
-                    r = plane + y * W + x
-                    for d in range(D):
-                        acc[d] += flat[r + woff[d]]
-                else:  # the window reaches past the map: outside counts 0, as in the reference
-                    for d in range(D):
-                        xd, yd = x + window[d, 0], y + window[d, 1]
-                        if 0 <= xd < W and 0 <= yd < H:
-                            acc[d] += flat[plane + yd * W + xd]
-            s = 1.0 / (4.0 * F) if F > 0 else 0.0
-            for d in range(D):
-                out[m, d] = acc[d] * s
-
-    @numba.njit(cache=True, nogil=True, boundscheck=False)
-    def screen(flat_resp, flat_idx, n_valid, max_f, out):  # pragma: no cover - compiled
-        for n in range(flat_idx.shape[0]):
-            F = min(n_valid[n], max_f)
-            acc = 0
-            for f in range(F):
-                acc += flat_resp[flat_idx[n, f]]
-            out[n] = acc / (4.0 * F) if F > 0 else 0.0
-
-    return kernel, screen
+    return _compiled.score, _compiled.screen
 
 
 _KERNEL = None

@@ -166,37 +166,10 @@ def _warp_kernel():
         return _WARP
     _WARP_TRIED = True
     try:
-        import numba
+        from . import _compiled
     except ImportError:  # pragma: no cover
         return None
-
-    @numba.njit(cache=True, nogil=True)
-    def warp(img, Hm, c, out):  # pragma: no cover - compiled; same arithmetic as warp_reference
-        h, w_ = img.shape
-        n = out.shape[0]
-        for i in range(n):
-            gy = i - c
-            for j in range(n):
-                gx = j - c
-                w = Hm[2, 0] * gx + Hm[2, 1] * gy + Hm[2, 2]
-                u = (Hm[0, 0] * gx + Hm[0, 1] * gy + Hm[0, 2]) / w
-                v = (Hm[1, 0] * gx + Hm[1, 1] * gy + Hm[1, 2]) / w
-                if u <= -1.0 or v <= -1.0 or u >= w_ or v >= h:
-                    out[i, j] = 0.0
-                    continue
-                x0 = int(np.floor(u))
-                y0 = int(np.floor(v))
-                fx = np.float32(u - x0)
-                fy = np.float32(v - y0)
-                a = img[y0, x0] if 0 <= x0 < w_ and 0 <= y0 < h else np.float32(0.0)
-                b = img[y0, x0 + 1] if 0 <= x0 + 1 < w_ and 0 <= y0 < h else np.float32(0.0)
-                cc = img[y0 + 1, x0] if 0 <= x0 < w_ and 0 <= y0 + 1 < h else np.float32(0.0)
-                d = img[y0 + 1, x0 + 1] if 0 <= x0 + 1 < w_ and 0 <= y0 + 1 < h else np.float32(0.0)
-                top = a + fx * (b - a)
-                bot = cc + fx * (d - cc)
-                out[i, j] = top + fy * (bot - top)
-
-    _WARP = warp
+    _WARP = _compiled.warp
     return _WARP
 
 

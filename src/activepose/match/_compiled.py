@@ -1,0 +1,401 @@
+"""The compiled kernels of :mod:`activepose.match`, at module top level.
+
+numba's on-disk cache keys a closure by its pickled free variables too, and a jitted callee
+(``orient`` calling ``corr_sep``, ``refine_score`` calling ``bil3``) pickles differently in every
+process: defined inside the lazy accessors, these kernels were recompiled by each new process
+(~7 s before the first orientation estimate) and piled up cache entries. As module globals they
+have no free variables and load from the cache.
+
+Importing this module imports numba; the public modules import it lazily on first use, so
+``import activepose.match`` stays free of numba. Each kernel's arithmetic is that of the
+numpy reference named beside it, which the tests compare it with.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+from .line2d import N_BINS
+
+# LINE-2D preprocessing (line2d.edge_orientations, line2d.spread_responses).
+
+@numba.njit(cache=True, nogil=True)
+def corr_sep(a, kx, ky):  # pragma: no cover - compiled; zero padding as _correlate_sep
+    H, W = a.shape
+    rx, ry = kx.shape[0] // 2, ky.shape[0] // 2
+    p = np.zeros((H + 2 * ry, W + 2 * rx), np.float32)
+    p[ry:ry + H, rx:rx + W] = a
+    tmp = np.zeros((H + 2 * ry, W), np.float32)
+    for y in range(ry, ry + H):
+        for i in range(kx.shape[0]):
+            w = kx[i]
+            for x in range(W):
+                tmp[y, x] += w * p[y, x + i]
+    out = np.zeros((H, W), np.float32)
+    for y in range(H):
+        for i in range(ky.shape[0]):
+            w = ky[i]
+            for x in range(W):
+                out[y, x] += w * tmp[y + i, x]
+    return out
+
+@numba.njit(cache=True, nogil=True)
+def orient(e, g, dk, t, thr, min_coh, labels, angle, coherence):  # pragma: no cover - compiled
+    gx = corr_sep(e, dk, g)
+    gy = corr_sep(e, g, dk)
+    jxx = corr_sep(gx * gx, t, t)
+    jxy = corr_sep(gx * gy, t, t)
+    jyy = corr_sep(gy * gy, t, t)
+    H, W = e.shape
+    scale = np.float32(N_BINS / np.pi)
+    for y in range(H):
+        for x in range(W):
+            labels[y, x] = -1
+            angle[y, x] = 0.0
+            coherence[y, x] = 0.0
+            if not e[y, x] > thr:  # the arctangent only where it is used
+                continue
+            d = jxx[y, x] - jyy[y, x]
+            o = jxy[y, x]
+            tr = jxx[y, x] + jyy[y, x]
+            half = np.float32(0.5) * np.float32(np.arctan2(np.float32(2.0) * o, d))
+            coh = np.float32(np.sqrt(d * d + np.float32(4.0) * o * o)) / max(tr, np.float32(1e-12))
+            coherence[y, x] = coh
+            angle[y, x] = half + np.float32(np.pi) if half < 0 else half
+            if coh >= min_coh and tr > 1e-8:
+                labels[y, x] = np.int8(np.int64(half * scale + np.float32(N_BINS + 0.5)) & (N_BINS - 1))
+
+@numba.njit(cache=True, nogil=True)
+def spread_resp(labels, T, lut, out):  # pragma: no cover - compiled
+    H, W = labels.shape
+    lo = T // 2
+    row = np.zeros((H, W), np.uint8)
+    for y in range(H):
+        for x in range(W):
+            lab = labels[y, x]
+            if lab >= 0:
+                b = np.uint8(1 << lab)
+                for k in range(T):
+                    xx = x - (T - 1 - lo) + k  # pixels this one reaches: x - (T-1-lo) .. x + lo
+                    if 0 <= xx < W:
+                        row[y, xx] |= b
+    for y in range(H):
+        for x in range(W):
+            b = np.uint8(0)
+            for k in range(T):
+                yy = y - lo + k
+                if 0 <= yy < H:
+                    b |= row[yy, x]
+            for o in range(N_BINS):
+                out[o, y, x] = lut[o, b]
+
+
+# LINE-2D scoring (line2d.score_templates, line2d.screen_templates).
+
+@numba.njit(cache=True, nogil=True, boundscheck=False)
+def score(resp, xy, labels, n_valid, idx, base, window, max_f, out):  # pragma: no cover - compiled
+    n_bins, H, W = resp.shape
+    flat = resp.reshape(n_bins * H * W)
+    D = window.shape[0]
+    woff = np.empty(D, np.int64)
+    wx_lo, wx_hi, wy_lo, wy_hi = window[0, 0], window[0, 0], window[0, 1], window[0, 1]
+    for d in range(D):
+        woff[d] = window[d, 1] * W + window[d, 0]
+        wx_lo, wx_hi = min(wx_lo, window[d, 0]), max(wx_hi, window[d, 0])
+        wy_lo, wy_hi = min(wy_lo, window[d, 1]), max(wy_hi, window[d, 1])
+    acc = np.empty(D, np.int64)
+    for m in range(idx.shape[0]):
+        n = idx[m]
+        F = min(n_valid[n], max_f)
+        for d in range(D):
+            acc[d] = 0
+        for f in range(F):
+            x = np.int64(xy[n, f, 0]) + base[m, 0]
+            y = np.int64(xy[n, f, 1]) + base[m, 1]
+            plane = np.int64(labels[n, f]) * (H * W)
+            if x + wx_lo >= 0 and x + wx_hi < W and y + wy_lo >= 0 and y + wy_hi < H:
+                r = plane + y * W + x
+                for d in range(D):
+                    acc[d] += flat[r + woff[d]]
+            else:  # the window reaches past the map: outside counts 0, as in the reference
+                for d in range(D):
+                    xd, yd = x + window[d, 0], y + window[d, 1]
+                    if 0 <= xd < W and 0 <= yd < H:
+                        acc[d] += flat[plane + yd * W + xd]
+        s = 1.0 / (4.0 * F) if F > 0 else 0.0
+        for d in range(D):
+            out[m, d] = acc[d] * s
+
+@numba.njit(cache=True, nogil=True, boundscheck=False)
+def screen(flat_resp, flat_idx, n_valid, max_f, out):  # pragma: no cover - compiled
+    for n in range(flat_idx.shape[0]):
+        F = min(n_valid[n], max_f)
+        acc = 0
+        for f in range(F):
+            acc += flat_resp[flat_idx[n, f]]
+        out[n] = acc / (4.0 * F) if F > 0 else 0.0
+
+
+# Capped distance transform (refine.capped_distance).
+
+@numba.njit(cache=True, nogil=True, boundscheck=False)
+def capped_dt(on, cap, dist, gx, gy):  # pragma: no cover - compiled
+    h, w = on.shape
+    c2 = cap * cap
+    sq = np.full((h, w), c2)
+    r = int(np.ceil(cap))
+    # Splat: a pixel within cap of an edge pixel has that edge pixel within r rows and columns.
+    for y in range(h):
+        for x in range(w):
+            if on[y, x]:
+                for yy in range(max(y - r, 0), min(y + r + 1, h)):
+                    dy2 = (yy - y) * (yy - y)
+                    for xx in range(max(x - r, 0), min(x + r + 1, w)):
+                        d2 = dy2 + (xx - x) * (xx - x)
+                        if d2 < sq[yy, xx]:
+                            sq[yy, xx] = d2
+    for y in range(h):
+        for x in range(w):
+            dist[y, x] = min(np.sqrt(sq[y, x]), cap)
+    # np.gradient: central differences inside, one-sided at the borders.
+    for y in range(h):
+        for x in range(w):
+            if w == 1:
+                gx[y, x] = 0.0
+            elif x == 0:
+                gx[y, x] = dist[y, 1] - dist[y, 0]
+            elif x == w - 1:
+                gx[y, x] = dist[y, w - 1] - dist[y, w - 2]
+            else:
+                gx[y, x] = 0.5 * (dist[y, x + 1] - dist[y, x - 1])
+            if h == 1:
+                gy[y, x] = 0.0
+            elif y == 0:
+                gy[y, x] = dist[1, x] - dist[0, x]
+            elif y == h - 1:
+                gy[y, x] = dist[h - 1, x] - dist[h - 2, x]
+            else:
+                gy[y, x] = 0.5 * (dist[y + 1, x] - dist[y - 1, x])
+
+
+# Query -> model distances (refine.reverse_distances).
+
+@numba.njit(cache=True, nogil=True, boundscheck=False)
+def reverse(q, uv, valid, tau, out):  # pragma: no cover - compiled; same sum as the reference
+    k, P = valid.shape
+    t2 = tau * tau
+    for h in range(k):
+        any_valid = False
+        for p in range(P):
+            if valid[h, p]:
+                any_valid = True
+                break
+        if not any_valid or q.shape[0] == 0:
+            out[h] = tau
+            continue
+        acc = 0.0
+        for i in range(q.shape[0]):
+            best = t2
+            qx, qy = q[i, 0], q[i, 1]
+            for p in range(P):
+                if valid[h, p]:
+                    dx, dy = uv[h, p, 0] - qx, uv[h, p, 1] - qy
+                    d2 = dx * dx + dy * dy
+                    if d2 < best:
+                        best = d2
+            acc += np.sqrt(best)
+        out[h] = acc / q.shape[0]
+
+
+# Gauss-Newton refinement + chamfer cost (refine.refine_and_score).
+
+@numba.njit(cache=True, nogil=True, boundscheck=False)
+def bil(m, x, y):  # pragma: no cover - compiled; as _bilinear
+    h, w = m.shape
+    x = min(max(x, 0.0), w - 1.001)
+    y = min(max(y, 0.0), h - 1.001)
+    x0, y0 = int(x), int(y)
+    fx, fy = x - x0, y - y0
+    a, b = m[y0, x0], m[y0, x0 + 1]
+    c, d = m[y0 + 1, x0], m[y0 + 1, x0 + 1]
+    return (a + fx * (b - a)) * (1 - fy) + (c + fx * (d - c)) * fy
+
+@numba.njit(cache=True, nogil=True, boundscheck=False)
+def bil3(m, gx, gy, x, y):  # pragma: no cover - compiled; bil() of three maps, weights computed once
+    h, w = m.shape
+    x = min(max(x, 0.0), w - 1.001)
+    y = min(max(y, 0.0), h - 1.001)
+    x0, y0 = int(x), int(y)
+    fx, fy = x - x0, y - y0
+    w00, w01, w10, w11 = (1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy
+    d = m[y0, x0] * w00 + m[y0, x0 + 1] * w01 + m[y0 + 1, x0] * w10 + m[y0 + 1, x0 + 1] * w11
+    a = gx[y0, x0] * w00 + gx[y0, x0 + 1] * w01 + gx[y0 + 1, x0] * w10 + gx[y0 + 1, x0 + 1] * w11
+    b = gy[y0, x0] * w00 + gy[y0, x0 + 1] * w01 + gy[y0 + 1, x0] * w10 + gy[y0 + 1, x0 + 1] * w11
+    return d, a, b
+
+@numba.njit(cache=True, nogil=True, boundscheck=False)
+def refine_score(dist, gx, gy, nx, ny, ox, oy, Kf, R, t, pts, tan, nval, qpts, tau, w_ori, w_rev, iters, damping,
+           lim, out_cost):  # pragma: no cover - compiled
+    h, w = dist.shape
+    fx, s, cx, fy, cy = Kf[0], Kf[1], Kf[2], Kf[3], Kf[4]
+    k = R.shape[0]
+    A = np.empty((5, 5))
+    b = np.empty(5)
+    J = np.empty(5)
+    uv = np.empty((pts.shape[1], 2))
+    for hh in range(k):
+        P = nval[hh]
+        for _ in range(iters):
+            A[:] = 0.0
+            b[:] = 0.0
+            for p in range(P):
+                q0 = R[hh, 0, 0] * pts[hh, p, 0] + R[hh, 0, 1] * pts[hh, p, 1] + R[hh, 0, 2] * pts[hh, p, 2]
+                q1 = R[hh, 1, 0] * pts[hh, p, 0] + R[hh, 1, 1] * pts[hh, p, 1] + R[hh, 1, 2] * pts[hh, p, 2]
+                q2 = R[hh, 2, 0] * pts[hh, p, 0] + R[hh, 2, 1] * pts[hh, p, 1] + R[hh, 2, 2] * pts[hh, p, 2]
+                z = max(q2 + t[hh, 2], 1e-6)
+                x, y = (q0 + t[hh, 0]) / z, (q1 + t[hh, 1]) / z
+                u = fx * x + s * y + cx - ox
+                v = fy * y + cy - oy
+                if not (u >= 0 and u <= w - 1 and v >= 0 and v <= h - 1):
+                    continue
+                d, g0, g1 = bil3(dist, gx, gy, u, v)
+                if not d < tau:
+                    continue
+                p0 = g0 * fx / z
+                p1 = g0 * s / z + g1 * fy / z
+                p2 = -g0 * (fx * x + s * y) / z - g1 * fy * y / z
+                J[0] = q1 * p2 - q2 * p1
+                J[1] = q2 * p0 - q0 * p2
+                J[2] = q0 * p1 - q1 * p0
+                J[3] = p0
+                J[4] = p1
+                for i in range(5):
+                    b[i] += J[i] * d
+                    for j in range(i, 5):  # upper triangle; mirrored below
+                        A[i, j] += J[i] * J[j]
+            for i in range(5):
+                b[i] = -b[i]
+                for j in range(i):
+                    A[i, j] = A[j, i]
+            diag = np.empty(5)
+            for i in range(5):
+                diag[i] = A[i, i]
+            for i in range(5):
+                A[i, i] += damping * (diag[i] + 1e-12)
+            # Gaussian elimination with partial pivoting (5 × 5).
+            ok = True
+            for c in range(5):
+                piv = c
+                for r in range(c + 1, 5):
+                    if abs(A[r, c]) > abs(A[piv, c]):
+                        piv = r
+                if abs(A[piv, c]) < 1e-300:
+                    ok = False
+                    break
+                if piv != c:
+                    for j in range(5):
+                        A[c, j], A[piv, j] = A[piv, j], A[c, j]
+                    b[c], b[piv] = b[piv], b[c]
+                for r in range(c + 1, 5):
+                    f = A[r, c] / A[c, c]
+                    for j in range(c, 5):
+                        A[r, j] -= f * A[c, j]
+                    b[r] -= f * b[c]
+            if not ok:
+                break
+            for c in range(4, -1, -1):
+                acc = b[c]
+                for j in range(c + 1, 5):
+                    acc -= A[c, j] * b[j]
+                b[c] = acc / A[c, c]
+            ang = np.sqrt(b[0] * b[0] + b[1] * b[1] + b[2] * b[2])
+            sc = min(1.0, lim / max(ang, 1e-12))
+            wx, wy, wz = b[0] * sc, b[1] * sc, b[2] * sc
+            th = ang * sc
+            # Rodrigues: exp([ω]×)
+            E = np.eye(3)
+            if th > 1e-12:
+                ax, ay, az = wx / th, wy / th, wz / th
+                c_, s_ = np.cos(th), np.sin(th)
+                C = 1.0 - c_
+                E[0, 0], E[0, 1], E[0, 2] = c_ + ax * ax * C, ax * ay * C - az * s_, ax * az * C + ay * s_
+                E[1, 0], E[1, 1], E[1, 2] = ay * ax * C + az * s_, c_ + ay * ay * C, ay * az * C - ax * s_
+                E[2, 0], E[2, 1], E[2, 2] = az * ax * C - ay * s_, az * ay * C + ax * s_, c_ + az * az * C
+            R[hh] = E @ R[hh]
+            t[hh, 0] += b[3]
+            t[hh, 1] += b[4]
+        # Cost of the refined hypothesis.
+        fwd = 0.0
+        for p in range(P):
+            q0 = R[hh, 0, 0] * pts[hh, p, 0] + R[hh, 0, 1] * pts[hh, p, 1] + R[hh, 0, 2] * pts[hh, p, 2]
+            q1 = R[hh, 1, 0] * pts[hh, p, 0] + R[hh, 1, 1] * pts[hh, p, 1] + R[hh, 1, 2] * pts[hh, p, 2]
+            q2 = R[hh, 2, 0] * pts[hh, p, 0] + R[hh, 2, 1] * pts[hh, p, 1] + R[hh, 2, 2] * pts[hh, p, 2]
+            z = max(q2 + t[hh, 2], 1e-6)
+            x, y = (q0 + t[hh, 0]) / z, (q1 + t[hh, 1]) / z
+            u = fx * x + s * y + cx
+            v = fy * y + cy
+            uv[p, 0], uv[p, 1] = u, v
+            u -= ox
+            v -= oy
+            d = tau
+            if u >= 0 and u <= w - 1 and v >= 0 and v <= h - 1:
+                d = min(bil(dist, u, v), tau)
+            ori = 1.0
+            if w_ori > 0 and d < tau:
+                d0 = R[hh, 0, 0] * tan[hh, p, 0] + R[hh, 0, 1] * tan[hh, p, 1] + R[hh, 0, 2] * tan[hh, p, 2]
+                d1 = R[hh, 1, 0] * tan[hh, p, 0] + R[hh, 1, 1] * tan[hh, p, 1] + R[hh, 1, 2] * tan[hh, p, 2]
+                d2 = R[hh, 2, 0] * tan[hh, p, 0] + R[hh, 2, 1] * tan[hh, p, 1] + R[hh, 2, 2] * tan[hh, p, 2]
+                du = (fx * (d0 - x * d2) + s * (d1 - y * d2)) / z
+                dv = fy * (d1 - y * d2) / z
+                nrm = max(np.sqrt(du * du + dv * dv), 1e-12)
+                xi = int(min(max(np.rint(u), 0), w - 1))
+                yi = int(min(max(np.rint(v), 0), h - 1))
+                ori = abs(du / nrm * nx[yi, xi] + dv / nrm * ny[yi, xi])
+            fwd += d / tau + w_ori * ori
+        cost = fwd / max(P, 1)
+        if w_rev > 0:
+            rev = tau
+            if P > 0 and qpts.shape[0] > 0:
+                acc = 0.0
+                t2 = tau * tau
+                for i in range(qpts.shape[0]):
+                    best = t2
+                    for p in range(P):
+                        ddx, ddy = uv[p, 0] - qpts[i, 0], uv[p, 1] - qpts[i, 1]
+                        d2 = ddx * ddx + ddy * ddy
+                        if d2 < best:
+                            best = d2
+                    acc += np.sqrt(best)
+                rev = acc / qpts.shape[0]
+            cost += w_rev * rev / tau
+        out_cost[hh] = cost
+
+
+# Canonical RoI warp (roi.crop_edge_roi).
+
+@numba.njit(cache=True, nogil=True)
+def warp(img, Hm, c, out):  # pragma: no cover - compiled; same arithmetic as warp_reference
+    h, w_ = img.shape
+    n = out.shape[0]
+    for i in range(n):
+        gy = i - c
+        for j in range(n):
+            gx = j - c
+            w = Hm[2, 0] * gx + Hm[2, 1] * gy + Hm[2, 2]
+            u = (Hm[0, 0] * gx + Hm[0, 1] * gy + Hm[0, 2]) / w
+            v = (Hm[1, 0] * gx + Hm[1, 1] * gy + Hm[1, 2]) / w
+            if u <= -1.0 or v <= -1.0 or u >= w_ or v >= h:
+                out[i, j] = 0.0
+                continue
+            x0 = int(np.floor(u))
+            y0 = int(np.floor(v))
+            fx = np.float32(u - x0)
+            fy = np.float32(v - y0)
+            a = img[y0, x0] if 0 <= x0 < w_ and 0 <= y0 < h else np.float32(0.0)
+            b = img[y0, x0 + 1] if 0 <= x0 + 1 < w_ and 0 <= y0 < h else np.float32(0.0)
+            cc = img[y0 + 1, x0] if 0 <= x0 < w_ and 0 <= y0 + 1 < h else np.float32(0.0)
+            d = img[y0 + 1, x0 + 1] if 0 <= x0 + 1 < w_ and 0 <= y0 + 1 < h else np.float32(0.0)
+            top = a + fx * (b - a)
+            bot = cc + fx * (d - cc)
+            out[i, j] = top + fy * (bot - top)
