@@ -1,4 +1,4 @@
-"""The ``activepose`` command: a thin layer over the library."""
+"""The activepose command: a thin layer over the library."""
 
 from __future__ import annotations
 
@@ -249,9 +249,13 @@ def _run_session(args, views_init, max_views, policy_name) -> int:
                           scene=PipelineConfig().scene_config())
     session = ActiveSession.from_scene(scene, model, policy, edges, config, args.measurements, seed=args.seed,
                                        visibility=visibility, frontend=frontend)
+    failed = getattr(session.acquire, "failed", {})
     result = session.run(lambda r: log.info("views %s: entropy %.1f nats, %d parts, (5 mm, 10°) %.3f",
                                             [scene.im_ids[v] for v in r.views], r.entropy, r.n_objects,
                                             r.strict_rate))
+    if failed and len(failed) == len(result.views):
+        raise ValueError(f"{scene.path}: none of the views used could be read ({next(iter(failed.values()))}); "
+                         "nothing written")
     out = Path(args.out)
     write_results(result, scene, args.scene, out, args.json, policy=policy_name, timings_ms=session.timings_ms(),
                   measurements=args.measurements)
@@ -329,15 +333,18 @@ def _cmd_demo(args) -> int:
     res = run_demo(args.out, cfg, progress=not args.quiet, log_step=step)
     t = Table(title=f"{len(res.parts)} parts estimated ({res.n_gt} in the bin), world frame, after "
               f"{len(res.views)} views")
-    for col in ("id", "t_w_o (mm)", "rotvec (°)", "σ_t mm", "σ_R °", "views", "ADD* mm", "5mm/10°"):
+    for col in ("id", "t_w_o (mm)", "rotvec (°)", "σ_t mm", "σ_R °", "views", "support", "ADD* mm", "5mm/10°"):
         t.add_column(col, justify="right", no_wrap=True)
-    for p in sorted(res.parts, key=lambda p: p.id):
+    for p in sorted(res.parts, key=lambda p: p.pose.id):
         ok = ("[yellow]no GT[/yellow]" if p.correct is None
               else "[green]yes[/green]" if p.correct else "[red]no[/red]")
-        t.add_row(str(p.id), " ".join(f"{x:.0f}" for x in p.t_w_o_mm), " ".join(f"{x:.0f}" for x in p.rotvec_deg),
-                  f"{p.sigma_t_mm:.1f}", f"{p.sigma_R_deg:.1f}", str(p.n_views),
+        q = p.pose
+        t.add_row(str(q.id), " ".join(f"{x:.0f}" for x in p.t_w_o_mm), " ".join(f"{x:.0f}" for x in p.rotvec_deg),
+                  f"{q.sigma_t_mm:.1f}", f"{q.sigma_R_deg:.1f}", str(q.n_views), f"{q.support:.2f}",
                   "–" if p.add_mm != p.add_mm else f"{p.add_mm:.1f}", ok)
     console.print(t)
+    console.print("support = views with the part / views that should have seen it; below 0.5 it is often a "
+                  "wrong pairing of identical parts (no GT) or a part first seen in the last views.")
     ms = " · ".join(f"{k} {v:.0f}" for k, v in res.timings.items())
     console.print(f"per view (ms): {ms}")
     console.print(f"time: {res.seconds['total']:.1f} s (bin {res.seconds['dataset']:.1f} s, networks and templates "

@@ -242,6 +242,29 @@ def test_orientation_is_asked_again_when_the_translation_moves():
     assert len(again) > 4 and set(again) == {0, 1, 2, 3}
 
 
+def test_two_views_with_disagreeing_orientations_do_not_make_an_object():
+    model = builtin_part("zigzag")
+    T_w_o, T_w_c, exact, _ = _noisy_single_part(0)
+    R_true = T_w_o[0, :3, :3]
+
+    def run(check: bool, n_views: int):
+        cfg = SceneConfig(association=AssociationConfig(workspace=BIN), check_pair_orientation=check)
+        est = SceneEstimator(model, cfg)
+        for v in range(n_views):
+            def orient(view, det, t_c_o):
+                R_w_o = R_true if view != 1 else so3.exp(np.array([0.0, 0.0, np.pi / 2])) @ R_true  # view 1: 90° off
+                return T_w_c[view, :3, :3].T @ R_w_o, 0.9
+            est.add_view(Measurements(exact[v], np.eye(2)[None]), T_w_c[v], K0, orient=orient)
+        return est
+
+    assert len(run(False, 2).objects()) == 1
+    est = run(True, 2)
+    assert est.objects() == []  # the pair (view 0, view 1) disagrees: dissolved, never paired again
+    (o,) = run(True, 3).objects()  # a third view starts it from another pair and supports it
+    assert o.n_views == 3 and np.linalg.norm(o.t_w_o - T_w_o[0, :3, 3]) < 1e-3
+    assert so3.angle_between(o.R_w_o, R_true) < np.radians(1.0)
+
+
 def test_failing_orientation_callback_skips_the_measurement(caplog):
     model = builtin_part("zigzag")
     T_w_c = viewpoints.candidate_views(55, seed=17)[::20]

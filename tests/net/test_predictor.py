@@ -74,6 +74,30 @@ def test_bad_input_is_a_clear_error_or_empty(predictor):
         FramePredictor.load(shipped_weights(DEFAULT_PART), part="gear")
 
 
+@needs_weights
+def test_another_detector_behind_the_protocol_feeds_mec_net():
+    """E.g. YOLOv8: here a detector that returns the true boxes, on a larger image than the built-in one takes."""
+    from activepose.net import FramePredictor
+    from activepose.objects import builtin_part
+    from activepose.synth import SynthConfig, render_scene
+
+    r = render_scene(builtin_part(DEFAULT_PART), SynthConfig(views=1, parts=(6, 6), seed=77, width=800, height=600),
+                     0, None)
+    image = r["arrays"][0]["rgb"]
+    gts = [g for g in r["info"]["0"] if g["visib_fract"] > 0.75]
+    boxes = np.array([[x, y, x + w, y + h] for x, y, w, h in (g["bbox_visib"] for g in gts)], float)
+
+    class TrueBoxes:
+        def detect(self, img):
+            return boxes, np.linspace(0.9, 0.5, len(boxes))
+
+    p = FramePredictor.load(detector=TrueBoxes())
+    dets = p(image)
+    assert len(dets) >= 0.8 * len(gts) and all(d.mask.shape == (600, 800) for d in dets)
+    with pytest.raises(ValueError, match="detect"):
+        FramePredictor.load(detector=object())
+
+
 def test_missing_weights_is_a_clear_error(tmp_path):
     from activepose.net import FramePredictor
 

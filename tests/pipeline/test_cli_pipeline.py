@@ -34,6 +34,23 @@ def test_estimate_refuses_views_out_of_range(bin_dataset, tmp_path, caplog):
     assert not (tmp_path / "x.csv").exists()
 
 
+def test_estimate_goes_on_past_an_unreadable_view(bin_dataset, tmp_path, caplog):
+    import shutil
+
+    ds = tmp_path / "ds"
+    shutil.copytree(bin_dataset, ds)
+    (ds / "000000" / "rgb" / "000002.jpg").unlink()
+    (ds / "000000" / "rgb" / "000004.jpg").write_bytes(b"not a jpeg")
+    out = tmp_path / "est.csv"
+    rc = main(["estimate", "--dataset", str(ds), "--scene", "0", "--views", "0,2,4,5", "--out", str(out)])
+    assert rc == 0
+    assert "view 2: skipped" in caplog.text and "no image 000002" in caplog.text
+    assert "view 4: skipped" in caplog.text
+    doc = json.loads(out.with_suffix(".json").read_text())
+    assert doc["objects"]  # from views 0 and 5
+    assert all(set(o["views"]) <= {0, 5} for o in doc["objects"])
+
+
 def test_evaluate_writes_tables_and_curves(bin_dataset, tmp_path):
     out = tmp_path / "eval"
     rc = main(["evaluate", "--dataset", str(bin_dataset), "--measurements", "simulated", "--view-counts", "2,4",

@@ -39,6 +39,15 @@ def test_poses_of_a_bin_from_four_views(live):
     assert {"detect", "mecnet", "associate", "translation", "orientation", "total"} <= set(est.timings[-1])
 
 
+def test_poses_filter_by_support_and_views(live):
+    est, _ = live
+    every = est.poses(min_support=0.0, min_views=1)
+    strict = est.poses(min_support=0.6, min_views=3)
+    assert {p.id for p in strict} <= {p.id for p in every}
+    assert all(p.support >= 0.6 and p.n_views >= 3 for p in strict)
+    assert {p.id for p in every} - {p.id for p in strict} == {p.id for p in every if p.support < 0.6 or p.n_views < 3}
+
+
 def test_next_best_view_ranks_candidates(live):
     est, scene = live
     cands = candidate_views(55)

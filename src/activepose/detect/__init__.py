@@ -1,15 +1,17 @@
 """2D detectors of part instances behind one protocol (``detect(image) -> boxes, scores``).
 
 The default is a centre-heatmap detector ("objects as points") on the project's ResNet. Torch is
-imported on first attribute access only. (YOLOv8 through ``ultralytics``, the paper's detector, is
-not provided: it needs torchvision and so the CUDA build of torch.)
+imported on first attribute access only. YOLOv8 through ``ultralytics`` (the paper's detector) is the
+optional extra ``activepose[yolo]`` (:mod:`activepose.detect.yolo`): it needs torchvision, so the CUDA
+build of torch.
 """
 
 from __future__ import annotations
 
 import importlib
 
-__all__ = ["Detector", "check_image", "CenterNet", "CenterNetConfig", "CenterNetDetector", "train_detector"]
+__all__ = ["Detector", "check_image", "CenterNet", "CenterNetConfig", "CenterNetDetector", "train_detector",
+           "YoloDetector", "export_yolo_dataset", "train_yolo"]
 
 _LAZY = {
     "Detector": "protocol",
@@ -18,6 +20,9 @@ _LAZY = {
     "CenterNetConfig": "centernet",
     "CenterNetDetector": "centernet",
     "train_detector": "train",
+    "YoloDetector": "yolo",
+    "export_yolo_dataset": "yolo",
+    "train_yolo": "yolo",
 }
 
 

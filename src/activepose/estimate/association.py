@@ -161,6 +161,9 @@ class Pool:
     """``(N,)`` not yet tried against the rest of the pool: every candidate pair has a fresh member."""
     owner: np.ndarray
     """``(N,)`` -1 for unexplained detections, else the id of the young object holding it."""
+    forbidden: frozenset = frozenset()
+    """``(view_a, det_a, view_b, det_b)`` (``view_a < view_b``) pairs that may not start an object (a
+    pairing already found inconsistent, e.g. by its two orientations)."""
 
 
 @dataclass(frozen=True)
@@ -229,6 +232,11 @@ def propose_objects(
     if not pa:
         return []
     pa, pb = np.concatenate(pa), np.concatenate(pb)
+    if pool.forbidden and len(pa):
+        keys = zip(pool.view[pa].tolist(), pool.det[pa].tolist(), pool.view[pb].tolist(), pool.det[pb].tolist(),
+                   strict=True)
+        allowed = np.array([k not in pool.forbidden for k in keys], dtype=bool)
+        pa, pb = pa[allowed], pb[allowed]
     if len(pa) == 0:
         return []
     va, vb = pool.view[pa], pool.view[pb]

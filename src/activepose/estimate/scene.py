@@ -121,6 +121,11 @@ class SceneConfig:
     refined_center_gate: float = CHI2_2DOF_99
     """χ²(2) gate of a refined centre against the detection's own centre and Σ_u: a refinement that
     moved further belongs to a wrong orientation hypothesis and is ignored."""
+    check_pair_orientation: bool = False
+    """Dissolve an object seen in two views whose two orientation measurements disagree (fall in different
+    mixture components), and never pair those two detections again: among identical parts a wrong
+    pairing triangulates a "ghost" whose per-view orientations (matched at the ghost's depth) are
+    unrelated. It costs the real parts whose one orientation is wrong until a third view supports them."""
     reorient_mm: float | None = None
     """Ask the ``orient`` callback again for an observation once its object's translation has moved more
     than this (mm) since the orientation was measured (the canonical re-crop's scale and the viewing
@@ -229,6 +234,7 @@ class SceneEstimator:
         self._W = np.zeros((0, 0, 2, 2))             # (M, V, 2, 2) the inverse
         self._tried = np.zeros((0, 0), dtype=bool)   # (M, V) orientation of that cell already asked for
         self._t_asked = np.zeros((0, 0, 3))           # (M, V, 3) translation the callback was given there
+        self._forbidden: set[tuple[int, int, int, int]] = set()  # detection pairs that may not start an object
         self._rejected: list[set[int]] = []
 
     # -- properties ----------------------------------------------------------
@@ -371,6 +377,10 @@ class SceneEstimator:
         if self.config.reorient_mm is not None:
             self._forget_stale_orientations()
         self._add_orientations(np.argwhere(self._alive[:, None] & (self._det >= 0) & ~self._tried))
+        if self.config.check_pair_orientation:
+            for o in self._inconsistent_pairs():
+                dissolved.append(o)
+                created = [c for c in created if c != o]
         seconds["orientation"] = time.perf_counter() - t0
         seconds["total"] = time.perf_counter() - t_start
         matched = {d: o for d, o in matched.items() if self._owner[v][d] == o}
@@ -436,7 +446,8 @@ class SceneEstimator:
         view, det = np.concatenate(view).astype(int), np.concatenate(det).astype(int)
         u = np.array([self._meas[w].u[d] for w, d in zip(view, det, strict=True)]).reshape(-1, 2)
         cov = np.array([self._meas[w].cov_u[d] for w, d in zip(view, det, strict=True)]).reshape(-1, 2, 2)
-        return Pool(view=view, det=det, u=u, cov=cov, fresh=np.concatenate(fresh), owner=np.concatenate(owner))
+        return Pool(view=view, det=det, u=u, cov=cov, fresh=np.concatenate(fresh), owner=np.concatenate(owner),
+                    forbidden=frozenset(self._forbidden))
 
     def _create(self) -> tuple[list[int], list[int]]:
         created: list[int] = []
@@ -534,6 +545,21 @@ class SceneEstimator:
         e = self._t[alive][None] - t_h[:, None]
         d2 = np.einsum("hmi,hmi->hm", e, np.linalg.solve(cov, e[..., None])[..., 0])
         return np.any(d2 < self.config.association.duplicate_gate, axis=1)
+
+    def _inconsistent_pairs(self) -> list[int]:
+        """Two-view objects whose orientations sit in different components: dissolved, their pair forbidden."""
+        two = np.flatnonzero(self._alive & ((self._det >= 0).sum(axis=1) == 2))
+        out = []
+        for o in two:
+            (wa, wb) = np.flatnonzero(self._det[o] >= 0)
+            if wb >= self.bank.n_slots:
+                continue
+            ca, cb = self.bank.assign[o, wa], self.bank.assign[o, wb]
+            if ca >= 0 and cb >= 0 and ca != cb:
+                self._forbidden.add((int(wa), int(self._det[o, wa]), int(wb), int(self._det[o, wb])))
+                self._dissolve(int(o))
+                out.append(int(o))
+        return out
 
     def _forget_stale_orientations(self) -> None:
         """Callback orientations measured at a translation now more than ``reorient_mm`` away: taken out

@@ -405,18 +405,27 @@ class ActiveSession:
 
 class learned_acquire:  # noqa: N801 - used like a function: acquire = learned_acquire(scene, frontend)
     """``acquire(view)`` over a dataset scene's images through the learned front end, each view measured
-    once; ``.cache`` maps the views measured so far to their :class:`Acquired`."""
+    once; ``.cache`` maps the views measured so far to their :class:`Acquired`.
+
+    A view whose image is missing, unreadable or disagrees with its K is logged (naming the file and the
+    problem), recorded in ``.failed`` and acquired as a view without detections, so the loop goes on."""
 
     def __init__(self, scene, frontend):
         self.scene = scene
         self.frontend = frontend
         self.cache: dict[int, Acquired] = {}
+        self.failed: dict[int, str] = {}
 
     def __call__(self, v: int) -> Acquired:
         if v not in self.cache:
             sc = self.scene
             where = f"{sc.path} view {sc.im_ids[v]}"
-            self.cache[v] = Acquired.from_frame(self.frontend.measure(sc.rgb(v), sc.K[v], where))
+            try:
+                self.cache[v] = Acquired.from_frame(self.frontend.measure(sc.rgb(v), sc.K[v], where))
+            except (OSError, ValueError) as exc:  # FileNotFoundError, PIL's decode errors, size checks
+                _LOG.error("%s: skipped (%s)", where, exc)
+                self.failed[v] = str(exc)
+                self.cache[v] = Acquired(Measurements(np.zeros((0, 2)), np.zeros((0, 2, 2))))
         return self.cache[v]
 
 

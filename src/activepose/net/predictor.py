@@ -89,8 +89,11 @@ class FramePredictor:
 
     @classmethod
     def load(cls, weights: str | os.PathLike | None = None, part: str | None = None, threshold: float = 0.4,
-             threads: int | None = None) -> FramePredictor:
+             threads: int | None = None, detector: Detector | None = None) -> FramePredictor:
         """Load a weights file (None: the weights shipped for ``part``, default the built-in default part).
+
+        ``detector``: another :class:`~activepose.detect.Detector` to use instead of the file's (e.g. a
+        :class:`~activepose.detect.yolo.YoloDetector`); MEC-Net still comes from the file.
 
         ``part``, when given, must match the file's part. ``threshold``: detector score cut (0.4: chosen on
         the training set's held-out scenes, about 72 % of the well-visible parts at IoU > 0.7 for 20 % false).
@@ -117,8 +120,11 @@ class FramePredictor:
         mec = build_network("mecnet", w["mecnet"]["arch"], w["mecnet"]["state"], str(weights))
         det = det.to(memory_format=torch.channels_last)
         mec = mec.to(memory_format=torch.channels_last)
-        return cls(CenterNetDetector(det, threshold), mec, w["mecnet"].get("cov_scale", 1.0), part=w["part"],
-                   image_size=det.cfg.image_size)
+        if detector is not None and not isinstance(detector, Detector):
+            raise ValueError(f"detector must have detect(image) -> (boxes, scores), got {type(detector).__name__}")
+        # MEC-Net works on crops of any image size; only the built-in detector has a fixed input size.
+        return cls(detector or CenterNetDetector(det, threshold), mec, w["mecnet"].get("cov_scale", 1.0),
+                   part=w["part"], image_size=None if detector is not None else det.cfg.image_size)
 
     def __call__(self, image: np.ndarray) -> list[Detection]:
         """``image (H, W, 3) uint8`` -> detections sorted by score (empty list when nothing is found)."""

@@ -16,6 +16,10 @@ from pathlib import Path
 
 import numpy as np
 
+from activepose.geometry import se3, so3
+
+from .estimator import PartPose, PipelineConfig
+
 __all__ = ["DemoConfig", "DemoPart", "DemoResult", "run_demo"]
 
 _LOG = logging.getLogger(__name__)
@@ -47,20 +51,22 @@ class DemoConfig:
 
 @dataclass(frozen=True)
 class DemoPart:
-    """One estimated part, for the printed table."""
+    """One estimated part and its verdict against the ground truth, for the printed table."""
 
-    id: int
-    t_w_o_mm: np.ndarray
-    """``(3,)`` translation (mm)."""
-    rotvec_deg: np.ndarray
-    """``(3,)`` rotation vector of R_w_o (degrees)."""
-    sigma_t_mm: float
-    sigma_R_deg: float
-    n_views: int
+    pose: PartPose
+    """The estimate (world frame)."""
     correct: bool | None
     """Within (5 mm, 10°) of its matched ground truth; ``None`` when it matches none (a false positive)."""
     add_mm: float
     """ADD* to the matched ground truth (mm; NaN without a match)."""
+
+    @property
+    def t_w_o_mm(self) -> np.ndarray:
+        return 1000.0 * self.pose.T_w_o[:3, 3]
+
+    @property
+    def rotvec_deg(self) -> np.ndarray:
+        return np.degrees(so3.log(self.pose.T_w_o[:3, :3]))
 
 
 @dataclass
@@ -83,7 +89,6 @@ def run_demo(out_dir, config: DemoConfig = DemoConfig(), progress: bool = True, 
     """Make a bin, estimate it actively, write results and pictures under ``out_dir``."""
     from activepose.data.bop import load_scene, scene_dir
     from activepose.evaluate import match_estimates, within_5mm_10deg
-    from activepose.geometry import se3, so3
     from activepose.match import TemplateBank
     from activepose.nbv import (
         ActiveConfig,
@@ -98,7 +103,6 @@ def run_demo(out_dir, config: DemoConfig = DemoConfig(), progress: bool = True, 
     from activepose.objects import builtin_part
     from activepose.synth import SynthConfig, generate_dataset
 
-    from .estimator import PipelineConfig
     from .frontend import LearnedFrontEnd
 
     t_all = time.perf_counter()
@@ -147,32 +151,27 @@ def run_demo(out_dir, config: DemoConfig = DemoConfig(), progress: bool = True, 
         g = est_gt.get(i)
         ok = None if g is None else bool(within_5mm_10deg(o.T_w_o[:3, :3], o.t_w_o, T_gt[g, :3, :3], T_gt[g, :3, 3],
                                                           model))
-        cov_R = o.cov_R
-        parts.append(DemoPart(
-            id=o.id, t_w_o_mm=1000.0 * o.t_w_o, rotvec_deg=np.degrees(so3.log(o.T_w_o[:3, :3])),
-            sigma_t_mm=float(1000.0 * np.sqrt(max(np.linalg.eigvalsh(o.cov_t)[-1], 0.0))),
-            sigma_R_deg=float("nan") if cov_R is None else float(np.degrees(np.sqrt(max(np.linalg.eigvalsh(cov_R)[-1],
-                                                                                          0.0)))),
-            n_views=o.n_views, correct=ok, add_mm=float("nan") if g is None else float(1000.0 * err[i, g])))
+        pose = PartPose(o.id, o.T_w_o, o.cov_t, o.cov_R, o.entropy_t, o.entropy_R, o.entropy_6d, o.n_views,
+                        o.support)
+        parts.append(DemoPart(pose, ok, float("nan") if g is None else float(1000.0 * err[i, g])))
 
     t0 = time.perf_counter()
     paths = {"dataset": data, "results": out / "results.csv", "json": out / "results.json"}
     write_results(res, scene, 0, paths["results"], paths["json"], policy=config.policy,
                   timings_ms=timings)
-    paths.update(_pictures(out, scene, model, res, parts, objs, se3))
+    paths.update(_pictures(out, scene, model, res, parts, objs))
     seconds["pictures"] = time.perf_counter() - t0
     seconds["total"] = time.perf_counter() - t_all
     return DemoResult(parts, list(res.steps), list(res.views), paths, seconds, timings, n_gt=len(T_gt))
 
 
-def _pictures(out: Path, scene, model, res, parts, objs, se3) -> dict[str, Path]:
+def _pictures(out: Path, scene, model, res, parts, objs) -> dict[str, Path]:
     from activepose.evaluate.report import plot_entropy_accuracy
     from activepose.render import make_renderer
     from activepose.render.overlay import draw_overlay, save_overlay_grid
 
-    status = ["unknown" if p.correct is None else ("correct" if p.correct else "wrong") for p in parts]
-    # A false positive is a wrong answer for the robot: draw it red.
-    status = ["wrong" if s == "unknown" else s for s in status]
+    # A false positive is a wrong answer for the robot: drawn red like a wrong pose.
+    status = ["correct" if p.correct else "wrong" for p in parts]
     images, titles = [], []
     H, W = scene.rgb(0).shape[:2]
     renderer = make_renderer("auto", W, H)
@@ -180,7 +179,7 @@ def _pictures(out: Path, scene, model, res, parts, objs, se3) -> dict[str, Path]
         for k, v in enumerate(res.views):
             T_c_o = np.stack([se3.inv_T(scene.T_w_c[v]) @ o.T_w_o for o in objs]) if objs else np.zeros((0, 4, 4))
             images.append(draw_overlay(scene.rgb(v), model, T_c_o, scene.K[v], status,
-                                       labels=[str(p.id) for p in parts], renderer=renderer))
+                                       labels=[str(p.pose.id) for p in parts], renderer=renderer))
             titles.append(f"view {scene.im_ids[v]}" + (" (initial)" if k < len(res.steps[0].views) else " (NBV)"))
     finally:
         release = getattr(renderer, "release", None)

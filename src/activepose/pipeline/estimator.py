@@ -54,6 +54,9 @@ class PipelineConfig:
     reorient_mm: float | None = 2.0
     """Match a detection's orientation again once its part's translation moved more than this (mm) since
     (the canonical re-crop's scale and the viewing ray depend on it)."""
+    check_pair_orientation: bool = False
+    """Dissolve two-view objects whose orientations disagree and forbid that pairing (see
+    :class:`~activepose.estimate.SceneConfig`)."""
     edge_points: int = 32
     """Template edge points per part and view for the orientation Fisher information."""
     threads: int | None = None
@@ -61,7 +64,8 @@ class PipelineConfig:
 
     def scene_config(self) -> SceneConfig:
         return SceneConfig(association=AssociationConfig(workspace=self.workspace),
-                           orientation_sigma_deg=self.orientation_sigma_deg, reorient_mm=self.reorient_mm)
+                           orientation_sigma_deg=self.orientation_sigma_deg, reorient_mm=self.reorient_mm,
+                           check_pair_orientation=self.check_pair_orientation)
 
 
 @dataclass(frozen=True)
@@ -195,10 +199,14 @@ class ActivePoseEstimator:
         self.timings.append(timing)
         return report
 
-    def poses(self) -> list[PartPose]:
-        """Every part estimated so far (world frame, metres)."""
+    def poses(self, min_support: float = 0.0, min_views: int = 2) -> list[PartPose]:
+        """The parts estimated so far (world frame, metres), those seen in at least ``min_views`` views
+        with ``support >= min_support``. For picking, ``min_support=0.6, min_views=3`` drops wrong
+        pairings of identical parts: in the demo's bin after 6 views, all 5 "ghosts" (support 0.33–0.5,
+        2–3 views) and 1 of 16 real parts (first seen in the last views)."""
         return [PartPose(o.id, o.T_w_o, o.cov_t, o.cov_R, o.entropy_t, o.entropy_R, o.entropy_6d, o.n_views,
-                         o.support) for o in self.estimator.objects()]
+                         o.support) for o in self.estimator.objects()
+                if o.support >= min_support and o.n_views >= min_views]
 
     def belief(self):
         """The estimate packed for NBV scoring (:class:`~activepose.nbv.SceneBelief`)."""

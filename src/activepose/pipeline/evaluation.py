@@ -88,7 +88,7 @@ class EvaluationResult:
         """``(ADD*, (5 mm, 10°), trials)`` pooled over scenes (trial-weighted) for runs of ``mode`` at ``n`` views."""
         a = s = t = 0.0
         for r in self.records:
-            if (r.mode.split("#")[0] if "#" in r.mode else r.mode) != mode or n not in r.n_views:
+            if r.mode.split("#")[0] != mode or n not in r.n_views:
                 continue
             k = r.n_views.index(n)
             if not np.isfinite(r.add[k]):
@@ -127,12 +127,13 @@ def _rate(session) -> tuple[float, float, int]:
 
 def evaluate_dataset(dataset, model, config: EvaluationConfig = EvaluationConfig(), frontend=None,
                      scenes: list | None = None, loader: Callable | None = None,
-                     progress: bool = True) -> EvaluationResult:
+                     progress: bool = True, pipeline=None) -> EvaluationResult:
     """Evaluate every scene (or ``scenes``, folder paths) of a BOP-layout ``dataset`` folder.
 
     ``frontend``: a :class:`~activepose.pipeline.LearnedFrontEnd` for ``measurements="learned"``;
     ``loader(path) -> scene`` reads a scene (default :func:`activepose.data.bop.load_scene`; the ROBI
-    reader for ROBI).
+    reader for ROBI); ``pipeline``: the :class:`~activepose.pipeline.PipelineConfig` of the estimator
+    (default: its defaults).
     """
     from activepose.data.bop import list_scenes, load_scene
     from activepose.match import TemplateBank
@@ -147,7 +148,7 @@ def evaluate_dataset(dataset, model, config: EvaluationConfig = EvaluationConfig
         simulated_acquisitions,
     )
 
-    from .estimator import DEFAULT_WORKSPACE, PipelineConfig
+    from .estimator import PipelineConfig
 
     if config.measurements == "learned" and frontend is None:
         raise ValueError("learned measurements need a frontend (LearnedFrontEnd)")
@@ -158,7 +159,7 @@ def evaluate_dataset(dataset, model, config: EvaluationConfig = EvaluationConfig
     bank = frontend.bank if frontend is not None else TemplateBank.cached(model)
     edges = EdgePoints.from_bank(bank, 32, model.symmetries)
     result = EvaluationResult(part=model.name, config=config)
-    scene_cfg = PipelineConfig(workspace=DEFAULT_WORKSPACE).scene_config()
+    scene_cfg = (pipeline or PipelineConfig()).scene_config()
 
     def session(scene, acquire, gt, init, max_views, policy):
         cfg = ActiveConfig(init_views=tuple(init), stop=StoppingRule(max_views), scene=scene_cfg)
@@ -212,6 +213,8 @@ def evaluate_dataset(dataset, model, config: EvaluationConfig = EvaluationConfig
                             time.perf_counter() - t0))
             if config.measurements == "learned":
                 for got in acquire.cache.values():
+                    if got.seconds is None:  # a view that could not be read
+                        continue
                     result.views_measured += 1
                     for k, x in (got.seconds or {}).items():
                         result.timings[k] = result.timings.get(k, 0.0) + x

@@ -55,12 +55,17 @@ class _Edge:
     patch: np.ndarray
 
     @classmethod
-    def of(cls, edge: np.ndarray, thin: bool = False, threshold: float = 0.3) -> _Edge:
+    def of(cls, edge: np.ndarray, thin: bool = False, threshold: float = 0.3, floor: float = 0.1
+           ) -> tuple[_Edge, float]:
+        """The stored edge map of a full-image ``edge (H, W)`` and its intensity: the mean probability
+        of its pixels above ``floor`` (0 without any)."""
         rows, cols = np.flatnonzero(edge.any(1)), np.flatnonzero(edge.any(0))
         if len(rows) == 0:
-            return cls(0, 0, np.zeros((0, 0), np.float32))
+            return cls(0, 0, np.zeros((0, 0), np.float32)), 0.0
         patch = edge[rows[0]:rows[-1] + 1, cols[0]:cols[-1] + 1]
-        return cls(int(rows[0]), int(cols[0]), ridges(patch, threshold) if thin else patch.copy())
+        on = patch[patch > floor]
+        inten = float(on.mean()) if len(on) else 0.0
+        return cls(int(rows[0]), int(cols[0]), ridges(patch, threshold) if thin else patch.copy()), inten
 
     def full(self, H: int, W: int) -> np.ndarray:
         out = np.zeros((H, W), np.float32)
@@ -86,7 +91,8 @@ class FrameMeasurement:
     K: np.ndarray
     """``(3, 3)`` intrinsics of the image."""
     seconds: dict[str, float]
-    """``detect``, ``mecnet``; ``orientation`` grows as :meth:`orient` is called."""
+    """``detect``, ``mecnet`` (MEC-Net + voting, both passes), ``edges`` (ridge extraction); ``orientation``
+    grows as :meth:`orient` is called."""
     _edges: list[_Edge] = field(repr=False, default_factory=list)
     _bank: object = field(repr=False, default=None)
     _config: FrontEndConfig = field(repr=False, default_factory=FrontEndConfig)
@@ -203,7 +209,7 @@ class LearnedFrontEnd:
         edge[cy - 20:cy + 20, cx - 30] = edge[cy - 20:cy + 20, cx + 30] = 1.0
         edge[cy - 20, cx - 30:cx + 30] = edge[cy + 20, cx - 30:cx + 30] = 1.0
         frame = FrameMeasurement(Measurements(np.zeros((1, 2)), np.eye(2)[None]), np.zeros((1, 4)), np.ones(1),
-                                 np.ones(1), (H, W), np.asarray(K, float), {}, [_Edge.of(edge)], self.bank,
+                                 np.ones(1), (H, W), np.asarray(K, float), {}, [_Edge.of(edge)[0]], self.bank,
                                  self.config)
         frame.orient(0, np.array([0.0, 0.0, float(self.bank.z_r)]))
         return time.perf_counter() - t0
@@ -222,10 +228,10 @@ class LearnedFrontEnd:
         cov = 0.5 * (cov + np.swapaxes(cov, -1, -2)) + self.config.min_sigma_px ** 2 * np.eye(2)
         edges, inten = [], np.ones(D)
         for i, d in enumerate(dets):
-            e = np.asarray(d.edge, np.float32)
-            on = e[e > self.config.edge_floor]
-            inten[i] = float(on.mean()) if len(on) else 0.0
-            edges.append(_Edge.of(e, self.config.thin, self.config.ridge_threshold))
+            e, inten[i] = _Edge.of(np.asarray(d.edge, np.float32), self.config.thin, self.config.ridge_threshold,
+                                   self.config.edge_floor)
+            edges.append(e)
+        t3 = time.perf_counter()
         ok = np.all(np.isfinite(u), axis=1) & np.all(np.isfinite(cov), axis=(1, 2))
         if not ok.all():
             _LOG.warning("%s: %d detections with a non-finite centre dropped", where, int((~ok).sum()))
@@ -237,7 +243,7 @@ class LearnedFrontEnd:
             intensity=inten[keep],
             image_size=image.shape[:2],
             K=K,
-            seconds={"detect": t1 - t0, "mecnet": t2 - t1},
+            seconds={"detect": t1 - t0, "mecnet": t2 - t1, "edges": t3 - t2},
             _edges=[edges[k] for k in keep],
             _bank=self.bank,
             _config=self.config,
