@@ -313,6 +313,7 @@ def _cmd_evaluate(args) -> int:
 
 
 def _cmd_demo(args) -> int:
+    from rich import box
     from rich.console import Console
     from rich.table import Table
 
@@ -331,9 +332,10 @@ def _cmd_demo(args) -> int:
                       f"ADD* {100 * r.add_rate:.1f} %, (5 mm, 10°) {100 * r.strict_rate:.1f} %")
 
     res = run_demo(args.out, cfg, progress=not args.quiet, log_step=step)
-    t = Table(title=f"{len(res.parts)} parts estimated ({res.n_gt} in the bin), world frame, after "
+    t = Table(box=box.SIMPLE_HEAD, pad_edge=False,
+              title=f"{len(res.parts)} parts estimated ({res.n_gt} in the bin), world frame, after "
               f"{len(res.views)} views")
-    for col in ("id", "t_w_o (mm)", "rotvec (°)", "σ_t mm", "σ_R °", "views", "support", "ADD* mm", "5mm/10°"):
+    for col in ("id", "t_w_o mm", "rotvec °", "σt mm", "σR °", "views", "supp", "ADD* mm", "ok"):
         t.add_column(col, justify="right", no_wrap=True)
     for p in sorted(res.parts, key=lambda p: p.pose.id):
         ok = ("[yellow]no GT[/yellow]" if p.correct is None
@@ -343,8 +345,9 @@ def _cmd_demo(args) -> int:
                   f"{q.sigma_t_mm:.1f}", f"{q.sigma_R_deg:.1f}", str(q.n_views), f"{q.support:.2f}",
                   "–" if p.add_mm != p.add_mm else f"{p.add_mm:.1f}", ok)
     console.print(t)
-    console.print("support = views with the part / views that should have seen it; below 0.5 it is often a "
-                  "wrong pairing of identical parts (no GT) or a part first seen in the last views.")
+    console.print("σt, σR: 1-σ along the most uncertain axis. supp: views with the part / views that should have "
+                  "seen it (below 0.5 often a wrong pairing of identical parts, 'no GT', or a part first seen in the "
+                  "last views). ok: within 5mm/10° of the ground truth.")
     ms = " · ".join(f"{k} {v:.0f}" for k, v in res.timings.items())
     console.print(f"per view (ms): {ms}")
     console.print(f"time: {res.seconds['total']:.1f} s (bin {res.seconds['dataset']:.1f} s, networks and templates "

@@ -81,7 +81,7 @@ def test_demo_runs_and_writes_pictures(tmp_path, capsys):
     rc = main(["demo", "--out", str(out), "--parts", "8", "--max-views", "3", "--quiet"])
     assert rc == 0
     text = capsys.readouterr().out
-    assert "parts estimated" in text and "5mm/10°" in text
+    assert "parts estimated" in text and "within 5mm/10°" in text and "ADD* mm" in text
     for name in ("overlays.png", "accuracy_entropy.png", "results.csv", "results.json"):
         assert (out / name).exists()
     img = np.asarray(Image.open(out / "overlays.png").convert("RGB")).astype(int)
