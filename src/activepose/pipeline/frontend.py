@@ -203,7 +203,10 @@ class LearnedFrontEnd:
         W, H = size or self.predictor.image_size or (640, 480)
         if K is None:
             K = np.array([[W / 1.1547, 0, (W - 1) / 2], [0, W / 1.1547, (H - 1) / 2], [0, 0, 1.0]])
-        self.measure(np.full((H, W, 3), 128, np.uint8), K, "warm-up frame")
+        blank = np.full((H, W, 3), 128, np.uint8)
+        self.measure(blank, K, "warm-up frame")
+        # A blank frame has no detections: run MEC-Net on a box too (torch builds its kernels on first use).
+        self.predictor.predict_boxes(blank, np.array([[W / 2 - 24, H / 2 - 24, W / 2 + 24, H / 2 + 24]]), np.ones(1))
         edge = np.zeros((H, W), np.float32)
         cy, cx = H // 2, W // 2
         edge[cy - 20:cy + 20, cx - 30] = edge[cy - 20:cy + 20, cx + 30] = 1.0
