@@ -10,7 +10,11 @@ LINE-2D per detection when the estimator asks) and shared by every run below:
 2. active: NBV, Random (2 seeds), Max-Distance from the same 2 initial views up to ``--max-views``
    (paper Table 6 at 2 + 2, Figure 13 as curves);
 3. time per view and stage (detector, MEC-Net, association, translation, creation, orientation incl.
-   LINE-2D), and per view per part.
+   LINE-2D), and per view per part;
+4. on the first ``--rank-scenes`` bins: after the 2 initial views, Spearman rank correlation between
+   the entropy NBV predicts for every remaining candidate and the entropy actually reached by
+   acquiring it (every candidate through the front end), and whether the NBV runs' entropy fell at
+   every step.
 
 Trials are (view, part) pairs with the part visible > 75 % in that view, pooled over bins.
 Written atomically to benchmarks/results/pipeline.md (+ pipeline_*.png).
@@ -51,6 +55,7 @@ def main() -> None:
     ap.add_argument("--distance-range", default="0.4,0.8",
                     help="camera distances of the candidate views (m), e.g. 0.6,0.6 for a sphere as on a robot")
     ap.add_argument("--name", default="pipeline", help="result file stem")
+    ap.add_argument("--rank-scenes", type=int, default=4, help="bins of the rank-correlation check (0: none)")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results"))
     args = ap.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(message)s", handlers=[RichHandler(show_path=False)])
@@ -75,6 +80,8 @@ def main() -> None:
     t0 = time.perf_counter()
     result = evaluate_dataset(data, model, cfg, frontend)
     wall = time.perf_counter() - t0
+
+    rank_lines = _rank_check(data, model, frontend, pcfg, args.rank_scenes, result) if args.rank_scenes else []
 
     out = Path(args.out)
     tmp = out / f"{args.name}_report"
@@ -106,12 +113,59 @@ def main() -> None:
         f"({parts_per_view:.1f} per view in the 8-view runs): "
         f"{sum(per_view_ms.values()) / max(parts_per_view, 1e-9):.1f} ms.",
         "",
+        *rank_lines,
     ]
     atomic_write_text(out / f"{args.name}.md", "\n".join(lines))
     for p in tmp.iterdir():
         p.unlink()
     tmp.rmdir()
     log.info("wrote %s", out / f"{args.name}.md")
+
+
+def _rank_check(data, model, frontend, pcfg, n_scenes, result) -> list[str]:
+    """Spearman ρ between predicted and reached entropy over all remaining candidates, learned measurements."""
+    import numpy as np
+    from scipy.stats import spearmanr
+
+    from activepose.data.bop import list_scenes, load_scene
+    from activepose.nbv import (
+        ActiveConfig,
+        ActiveSession,
+        EdgePoints,
+        StoppingRule,
+        learned_acquire,
+        make_policy,
+        scene_ground_truth,
+    )
+
+    edges = EdgePoints.from_bank(frontend.bank, pcfg.edge_points, model.symmetries)
+    rhos = []
+    t0 = time.perf_counter()
+    for path in list_scenes(data)[:n_scenes]:
+        scene = load_scene(path)
+        cfg = ActiveConfig(init_views=(0, 1), stop=StoppingRule(8), scene=pcfg.scene_config())
+        sess = ActiveSession(scene.T_w_c, scene.K, learned_acquire(scene, frontend), model,
+                             make_policy("nbv", edges), edges, cfg, None, scene_ground_truth(scene))
+        for v in cfg.init_views:
+            sess._add(v)
+        belief = sess.belief()
+        cands = np.setdiff1d(np.arange(len(scene.im_ids)), sess.views)
+        pred = np.array([sess.predicted(belief, int(v)) for v in cands])
+        got, _ = sess.outcomes(cands)
+        rhos.append(spearmanr(pred, got).statistic)
+        log.info("%s: Spearman ρ %.2f over %d candidates", path.name, rhos[-1], len(cands))
+    falls = [all(b < a for a, b in zip(r.entropy[:-1], r.entropy[1:], strict=False))
+             for r in result.records if r.mode == "nbv"]
+    return [
+        "## Predicted against reached entropy (learned measurements)",
+        "",
+        f"After the 2 initial views, over every remaining candidate (each acquired through the front end): "
+        f"Spearman ρ {np.mean(rhos):.2f} (per bin: {', '.join(f'{r:.2f}' for r in rhos)}; {len(rhos)} bins, "
+        f"{time.perf_counter() - t0:.0f} s). The summed entropy of the NBV runs fell at every step in "
+        f"{sum(falls)} of {len(falls)} bins (it sums over the parts known at each step, so a newly found "
+        "part can add to it).",
+        "",
+    ]
 
 
 if __name__ == "__main__":
