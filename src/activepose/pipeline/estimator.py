@@ -201,9 +201,10 @@ class ActivePoseEstimator:
 
     def poses(self, min_support: float = 0.0, min_views: int = 2) -> list[PartPose]:
         """The parts estimated so far (world frame, metres), those seen in at least ``min_views`` views
-        with ``support >= min_support``. For picking, ``min_support=0.6, min_views=3`` drops wrong
-        pairings of identical parts: in the demo's bin after 6 views, all 5 "ghosts" (support 0.33–0.5,
-        2–3 views) and 1 of 16 real parts (first seen in the last views)."""
+        with ``support >= min_support``. Wrong pairings of identical parts ("ghosts") have low support:
+        on 8 held-out bins after 8 views, 17 of 124 estimates matched no part; ``min_support=0.5`` kept
+        none of them and lowered ADD* from 97.7 % to 95.0 % (parts first seen in the last views go too).
+        After 4 views only 3 of 107 were ghosts: filter little early on."""
         return [PartPose(o.id, o.T_w_o, o.cov_t, o.cov_R, o.entropy_t, o.entropy_R, o.entropy_6d, o.n_views,
                          o.support) for o in self.estimator.objects()
                 if o.support >= min_support and o.n_views >= min_views]
