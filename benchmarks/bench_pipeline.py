@@ -34,10 +34,8 @@ from rich.logging import RichHandler
 
 from activepose.cache import cache_dir
 from activepose.io import atomic_write_text
-from activepose.match import TemplateBank
-from activepose.net import FramePredictor
 from activepose.objects import DEFAULT_PART, builtin_part
-from activepose.pipeline import EvaluationConfig, LearnedFrontEnd, PipelineConfig, evaluate_dataset, write_report
+from activepose.pipeline import EvaluationConfig, PipelineConfig, evaluate_dataset, load_frontend, write_report
 from activepose.synth import SynthConfig, generate_dataset
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -71,9 +69,7 @@ def main() -> None:
                                                   distance_range=dr), workers=2, overwrite=True)
         log.info("dataset %s: %.0f s", data, time.perf_counter() - t0)
     pcfg = PipelineConfig(threads=args.threads)
-    predictor = FramePredictor.load(args.weights, part=None if args.weights else args.part,
-                                    threshold=pcfg.detector_threshold, threads=args.threads)
-    frontend = LearnedFrontEnd(predictor, TemplateBank.cached(model), pcfg.frontend)
+    frontend = load_frontend(model, args.weights, pcfg)
     log.info("warm-up %.1f s", frontend.warmup())
     cfg = EvaluationConfig(view_counts=(4, 8), policies=("nbv", "random", "max-distance"), init_views=2,
                            max_views=args.max_views, seeds=2, measurements="learned")

@@ -202,17 +202,9 @@ def _dataset_model(args, dataset: Path):
 
 
 def _frontend(args, model):
-    from .match import TemplateBank
-    from .net import FramePredictor
-    from .pipeline import LearnedFrontEnd, PipelineConfig
+    from .pipeline import PipelineConfig, load_frontend
 
-    cfg = PipelineConfig(threads=args.threads)
-    weights = args.weights
-    predictor = FramePredictor.load(weights, part=None if weights else model.name, threshold=cfg.detector_threshold,
-                                    threads=args.threads)
-    if weights and predictor.part != model.name:
-        log.warning("weights %s are for part %r, the dataset's part is %r", weights, predictor.part, model.name)
-    return LearnedFrontEnd(predictor, TemplateBank.cached(model, progress=True), cfg.frontend)
+    return load_frontend(model, args.weights, PipelineConfig(threads=args.threads), progress=True)
 
 
 def _run_session(args, views_init, max_views, policy_name) -> int:

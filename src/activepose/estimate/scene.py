@@ -248,6 +248,11 @@ class SceneEstimator:
         """``(V, 4, 4)`` camera poses added so far."""
         return self._T.copy()
 
+    @property
+    def K(self) -> np.ndarray:
+        """``(V, 3, 3)`` intrinsics of the views added so far."""
+        return self._K.copy()
+
     # -- storage -------------------------------------------------------------
 
     def _grow_objects(self, n: int) -> np.ndarray:

@@ -284,16 +284,21 @@ class ActiveSession:
         target = getattr(getattr(self.policy, "config", None), "target", None)
         return float(scene_objective(h[keep], belief.ids[keep], target))
 
-    def accuracy(self) -> tuple[float, float]:
-        """ADD* and (5 mm, 10°) rates over the ground truth visible > 75 % in the views used."""
+    def evaluation(self):
+        """:class:`~activepose.evaluate.SceneEvaluation` of the current estimate over the ground truth
+        visible > 75 % in the views used (``None`` without ground truth)."""
         if self.ground_truth is None:
-            return float("nan"), float("nan")
+            return None
         T_gt, visib = self.ground_truth
         objs = self.estimator.objects()
         T = np.stack([o.T_w_o for o in objs]) if objs else np.zeros((0, 4, 4))
-        ev = evaluate_scene(T, T_gt, self.model.points, self.model, self.model.diameter, visib[self.views],
-                            config=EvalConfig())
-        return ev.add_rate, ev.strict_rate
+        return evaluate_scene(T, T_gt, self.model.points, self.model, self.model.diameter, visib[self.views],
+                              config=EvalConfig())
+
+    def accuracy(self) -> tuple[float, float]:
+        """ADD* and (5 mm, 10°) rates over the ground truth visible > 75 % in the views used."""
+        ev = self.evaluation()
+        return (float("nan"), float("nan")) if ev is None else (ev.add_rate, ev.strict_rate)
 
     def decision(self, belief: SceneBelief) -> tuple[Decision, float]:
         remaining = np.setdiff1d(np.arange(len(self.candidates)), self.views)

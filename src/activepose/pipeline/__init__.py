@@ -8,7 +8,7 @@
 """
 
 from .demo import DemoConfig, DemoPart, DemoResult, run_demo
-from .estimator import ActivePoseEstimator, NextView, PartPose, PipelineConfig, load_part
+from .estimator import ActivePoseEstimator, NextView, PartPose, PipelineConfig, load_frontend, load_part
 from .evaluation import EvaluationConfig, EvaluationResult, SceneRecord, evaluate_dataset, fixed_views, write_report
 from .frontend import FrameMeasurement, FrontEndConfig, LearnedFrontEnd, check_frame, ridges
 
@@ -23,6 +23,7 @@ __all__ = [
     "PartPose",
     "NextView",
     "load_part",
+    "load_frontend",
     "EvaluationConfig",
     "EvaluationResult",
     "SceneRecord",

@@ -18,7 +18,7 @@ import numpy as np
 
 from activepose.geometry import se3, so3
 
-from .estimator import PartPose, PipelineConfig
+from .estimator import PartPose, PipelineConfig, load_frontend
 
 __all__ = ["DemoConfig", "DemoPart", "DemoResult", "run_demo"]
 
@@ -89,7 +89,6 @@ def run_demo(out_dir, config: DemoConfig = DemoConfig(), progress: bool = True, 
     """Make a bin, estimate it actively, write results and pictures under ``out_dir``."""
     from activepose.data.bop import load_scene, scene_dir
     from activepose.evaluate import match_estimates, within_5mm_10deg
-    from activepose.match import TemplateBank
     from activepose.nbv import (
         ActiveConfig,
         ActiveSession,
@@ -99,11 +98,9 @@ def run_demo(out_dir, config: DemoConfig = DemoConfig(), progress: bool = True, 
         scene_ground_truth,
         write_results,
     )
-    from activepose.net import FramePredictor
     from activepose.objects import builtin_part
     from activepose.synth import SynthConfig, generate_dataset
 
-    from .frontend import LearnedFrontEnd
 
     t_all = time.perf_counter()
     out = Path(out_dir)
@@ -114,10 +111,8 @@ def run_demo(out_dir, config: DemoConfig = DemoConfig(), progress: bool = True, 
     # Load first: a missing weights file should fail before a minute of rendering.
     t0 = time.perf_counter()
     pcfg = PipelineConfig(threads=config.threads)
-    predictor = FramePredictor.load(config.weights, part=None if config.weights else config.part,
-                                    threshold=pcfg.detector_threshold, threads=config.threads)
-    bank = TemplateBank.cached(model, progress=progress)
-    frontend = LearnedFrontEnd(predictor, bank, pcfg.frontend)
+    frontend = load_frontend(model, config.weights, pcfg, progress=progress)
+    bank = frontend.bank
     frontend.warmup()
     seconds["load"] = time.perf_counter() - t0
 

@@ -25,7 +25,7 @@ from activepose.geometry import camera, se3
 
 from .frontend import FrameMeasurement, FrontEndConfig, LearnedFrontEnd
 
-__all__ = ["PipelineConfig", "PartPose", "NextView", "ActivePoseEstimator", "load_part"]
+__all__ = ["PipelineConfig", "PartPose", "NextView", "ActivePoseEstimator", "load_part", "load_frontend"]
 
 _LOG = logging.getLogger(__name__)
 
@@ -131,6 +131,21 @@ def load_part(model):
     return ObjectModel.from_file(model)
 
 
+def load_frontend(model, weights=None, config: PipelineConfig = PipelineConfig(), bank=None,
+                  progress: bool = False) -> LearnedFrontEnd:
+    """The learned front end of ``model``: ``weights`` (``None``: the shipped weights of the built-in part of
+    that name) at ``config``'s detector threshold and threads, and the part's cached template bank."""
+    from activepose.match import TemplateBank
+    from activepose.net import FramePredictor
+
+    predictor = FramePredictor.load(weights, part=None if weights is not None else model.name,
+                                    threshold=config.detector_threshold, threads=config.threads)
+    if weights is not None and predictor.part != model.name:
+        _LOG.warning("weights %s are for part %r, the model is %r", weights, predictor.part, model.name)
+    bank = TemplateBank.cached(model, progress=progress) if bank is None else bank
+    return LearnedFrontEnd(predictor, bank, config.frontend)
+
+
 class ActivePoseEstimator:
     """Poses of every instance of one part in a bin, view by view, and where to look next."""
 
@@ -141,19 +156,18 @@ class ActivePoseEstimator:
         the weights shipped for a built-in part); ``bank``/``predictor``: prebuilt ones to share."""
         from activepose.match import TemplateBank
         from activepose.nbv import EdgePoints
-        from activepose.net import FramePredictor
 
         self.model = load_part(model)
         self.K = None if K is None else camera.check_K(np.asarray(K, float))
         self.config = config
         if predictor is None:
-            part = None if weights is not None else self.model.name
-            predictor = FramePredictor.load(weights, part=part, threshold=config.detector_threshold,
-                                            threads=config.threads)
+            self.frontend = load_frontend(self.model, weights, config, bank)
         elif weights is not None:
             raise ValueError("give weights or a predictor, not both")
-        self.bank = TemplateBank.cached(self.model) if bank is None else bank
-        self.frontend = LearnedFrontEnd(predictor, self.bank, config.frontend)
+        else:
+            self.frontend = LearnedFrontEnd(predictor, TemplateBank.cached(self.model) if bank is None else bank,
+                                            config.frontend)
+        self.bank = self.frontend.bank
         self.edges = EdgePoints.from_bank(self.bank, config.edge_points, self.model.symmetries)
         self.estimator = SceneEstimator(self.model, config.scene_config())
         self.frames: list[FrameMeasurement] = []
@@ -213,8 +227,8 @@ class ActivePoseEstimator:
         """The estimate packed for NBV scoring (:class:`~activepose.nbv.SceneBelief`)."""
         from activepose.nbv import pack_belief
 
-        K = self.estimator._K if self.estimator.n_views else np.zeros((0, 3, 3))
-        return pack_belief(self.estimator.objects(), self.T_w_c, K, [f.intensity for f in self.frames], self.edges)
+        return pack_belief(self.estimator.objects(), self.T_w_c, self.estimator.K, [f.intensity for f in self.frames],
+                           self.edges)
 
     def next_best_view(self, candidate_T_w_c: np.ndarray, K: np.ndarray | None = None, policy: str = "nbv",
                        target: int | None = None, seed: int | None = 0) -> NextView:

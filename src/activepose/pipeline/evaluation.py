@@ -114,17 +114,6 @@ def fixed_views(n_available: int, n: int) -> list[int]:
     return sorted({int(round(x)) for x in np.linspace(0, n_available - 1, n)})
 
 
-def _rate(session) -> tuple[float, float, int]:
-    from activepose.evaluate import EvalConfig, evaluate_scene
-
-    T_gt, visib = session.ground_truth
-    objs = session.estimator.objects()
-    T = np.stack([o.T_w_o for o in objs]) if objs else np.zeros((0, 4, 4))
-    m = session.model
-    ev = evaluate_scene(T, T_gt, m.points, m, m.diameter, visib[session.views], config=EvalConfig())
-    return ev.add_rate, ev.strict_rate, ev.n_trials
-
-
 def evaluate_dataset(dataset, model, config: EvaluationConfig = EvaluationConfig(), frontend=None,
                      scenes: list | None = None, loader: Callable | None = None,
                      progress: bool = True, pipeline=None) -> EvaluationResult:
@@ -187,7 +176,8 @@ def evaluate_dataset(dataset, model, config: EvaluationConfig = EvaluationConfig
                 s = session(scene, acquire, gt, views, len(views), make_policy("random"))
                 s.run()
                 result.add_updates(s)
-                add, strict, trials = _rate(s)
+                ev = s.evaluation()
+                add, strict, trials = ev.add_rate, ev.strict_rate, ev.n_trials
                 result.records.append(SceneRecord(Path(path).name, "fixed", (len(views),), (add,), (strict,),
                                                   (trials,), views=tuple(views),
                                                   seconds=time.perf_counter() - t0))
