@@ -3,12 +3,22 @@
 import pytest
 
 
-@pytest.fixture(scope="session")
-def tiny_dataset(tmp_path_factory):
+def _tiny(tmp_path_factory, part: str, scenes: int, parts: tuple[int, int], seed: int):
+    """A 160×128 matte dataset of ``scenes`` bins × 2 views of a built-in part."""
     from activepose.objects import builtin_part
     from activepose.synth import SynthConfig, generate_dataset
 
-    out = tmp_path_factory.mktemp("tiny") / "ds"
-    cfg = SynthConfig(scenes=3, views=2, width=160, height=128, parts=(5, 7), seed=3, material="matte")
-    generate_dataset(builtin_part("zigzag"), out, cfg, workers=1, progress=False)
+    out = tmp_path_factory.mktemp(f"tiny_{part}") / "ds"
+    cfg = SynthConfig(scenes=scenes, views=2, width=160, height=128, parts=parts, seed=seed, material="matte")
+    generate_dataset(builtin_part(part), out, cfg, workers=1, progress=False)
     return out
+
+
+@pytest.fixture(scope="session")
+def tiny_dataset(tmp_path_factory):
+    return _tiny(tmp_path_factory, "zigzag", 3, (5, 7), 3)
+
+
+@pytest.fixture(scope="session")
+def tiny_gear_dataset(tmp_path_factory):
+    return _tiny(tmp_path_factory, "gear", 2, (4, 6), 4)

@@ -69,3 +69,19 @@ def test_model_preview_writes_png(tmp_path, name):
     img = np.asarray(Image.open(out))
     assert img.shape == (64, 256, 3)
     assert img[:, 192:].max() == 255  # the edge-map tile has edges
+
+
+def test_train_on_several_datasets_from_shipped_weights(tiny_dataset, tiny_gear_dataset, tmp_path, caplog):
+    from activepose.net.checkpoint import load_file, shipped_weights
+    from activepose.net.data import GENERIC_PART
+
+    data = ["--data", str(tiny_dataset), str(tiny_gear_dataset)]
+    assert main(["train", *data, "--out", str(tmp_path), "--init", "no_such_weights", "--quiet"]) == 2
+    assert "no_such_weights" in caplog.text
+    # The shipped weights by name, MEC-Net only (the shipped detector's input is 640×480, these are 160×128).
+    assert main(["train", *data, "--out", str(tmp_path), "--net", "mecnet", "--init", "zigzag",
+                 "--max-steps", "1", "--mecnet-batch", "4", "--threads", "1", "--quiet"]) == 0
+    ck = load_file(tmp_path / "mecnet.pt")
+    assert ck["part"] == GENERIC_PART and ck["init"] == str(shipped_weights("zigzag"))
+    assert main(["train", *data, "--out", str(tmp_path), "--net", "calibrate", "--quiet"]) == 2
+    assert "one --data" in caplog.text

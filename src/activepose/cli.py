@@ -160,18 +160,29 @@ def _cmd_train(args) -> int:
     common = dict(device=args.device, threads=args.threads, seed=args.seed, progress=not args.quiet,
                   max_steps=args.max_steps)
     det_ck, mec_ck = out / "detector.pt", out / "mecnet.pt"
+    data = args.data[0] if len(args.data) == 1 else args.data
+    init = args.init
+    if init and not Path(init).exists():
+        from .net.checkpoint import shipped_weights
+
+        if not shipped_weights(init).exists():
+            raise ValueError(f"--init {init}: no such weights file, nor shipped weights of that name")
+        init = shipped_weights(init)
     if args.net in ("detector", "both"):
         cfg = TrainConfig(minutes=args.detector_minutes, batch=args.detector_batch, **common)
-        p = train_detector(args.data, det_ck, cfg, CenterNetConfig(), part=args.part, resume=args.resume)
+        p = train_detector(data, det_ck, cfg, CenterNetConfig(), part=args.part, resume=args.resume,
+                           init=init)
         log.info("detector: %d steps in %.1f min -> %s", p["steps"], p["elapsed_s"] / 60, det_ck)
     if args.net in ("mecnet", "both"):
         cfg = TrainConfig(minutes=args.mecnet_minutes, batch=args.mecnet_batch, **common)
         net_cfg = MECNetConfig(encoder=ResNetConfig(width=args.width))
-        p = train_mecnet(args.data, mec_ck, cfg, net_cfg, part=args.part, resume=args.resume,
-                         cache=out / "crop_cache")
+        p = train_mecnet(data, mec_ck, cfg, net_cfg, part=args.part, resume=args.resume,
+                         cache=out / "crop_cache", init=init)
         log.info("MEC-Net: %d steps in %.1f min -> %s", p["steps"], p["elapsed_s"] / 60, mec_ck)
     if args.net == "calibrate":
-        calibrate_checkpoint(args.data, mec_ck, cache=out / "crop_cache", progress=not args.quiet)
+        if len(args.data) > 1:
+            raise ValueError("--net calibrate refits Σ_u on one dataset: give one --data")
+        calibrate_checkpoint(args.data[0], mec_ck, cache=out / "crop_cache", progress=not args.quiet)
     if args.export:
         export_weights(det_ck, mec_ck, args.export)
         log.info("wrote weights %s (%.1f MB)", args.export, Path(args.export).stat().st_size / 1e6)
@@ -432,7 +443,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.set_defaults(func=_cmd_templates)
 
     tr = sub.add_parser("train", help="train the detector and MEC-Net on a synthetic dataset (CPU-first)")
-    tr.add_argument("--data", required=True, help="BOP dataset from `activepose synth` (10%% of scenes held out)")
+    tr.add_argument("--data", required=True, nargs="+",
+                    help="BOP dataset(s) from `activepose synth` (10%% of each one's scenes held out); datasets "
+                         "of several parts train networks for any part (\"generic\")")
     tr.add_argument("--out", required=True, help="folder for checkpoints (detector.pt, mecnet.pt) and caches")
     tr.add_argument("--part", help="part name (default: the one recorded in the dataset)")
     tr.add_argument("--net", choices=["both", "detector", "mecnet", "calibrate"], default="both",
@@ -447,6 +460,8 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
     tr.add_argument("--seed", type=int, default=0)
     tr.add_argument("--resume", action="store_true", help="continue from the checkpoints in --out")
+    tr.add_argument("--init", metavar="PT", help="start from this weights file, or shipped weights by name (e.g. "
+                                               "generic), instead of random: fine-tuning for a new part")
     tr.add_argument("--export", metavar="PT", help="write a weights file (both networks) for FramePredictor.load")
     tr.add_argument("--quiet", action="store_true", help="no progress bar")
     tr.set_defaults(func=_cmd_train)

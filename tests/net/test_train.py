@@ -65,6 +65,7 @@ def test_train_resume_and_export(tiny_dataset, tmp_path):
     train_detector(tiny_dataset, tmp_path / "det.pt", TrainConfig(max_steps=2, batch=2, **QUIET), det_cfg)
     w = export_weights(tmp_path / "det.pt", ck, tmp_path / "zigzag.pt")
     assert w["part"] == "zigzag" and load_file(tmp_path / "zigzag.pt")["kind"] == "weights"
+    assert (tmp_path / "zigzag.pt").read_bytes()[:2] == b"\x1f\x8b"  # shipped weights are gzipped
     with pytest.raises(ValueError, match="detector checkpoint"):
         export_weights(ck, ck, tmp_path / "x.pt")
 
@@ -96,3 +97,56 @@ def test_foreign_files_are_refused(tmp_path):
         load_file(tmp_path / "other.pt")
     with pytest.raises(FileNotFoundError):
         load_file(tmp_path / "missing.pt")
+    (tmp_path / "cut.pt").write_bytes(b"\x1f\x8b\x08\x00" + b"\x00" * 20)  # a gzip header, then nothing
+    with pytest.raises(ValueError, match="not a readable"):
+        load_file(tmp_path / "cut.pt")
+
+
+def test_datasets_of_several_parts_train_generic_weights(tiny_dataset, tiny_gear_dataset, tmp_path):
+    from dataclasses import asdict
+
+    from activepose.detect.centernet import CenterNetConfig
+    from activepose.detect.train import train_detector
+    from activepose.net.checkpoint import initial_state
+    from activepose.net.data import GENERIC_PART, dataset_part, training_part
+    from activepose.net.predictor import FramePredictor
+
+    assert training_part(tiny_dataset) == ("zigzag", dataset_part(tiny_dataset)[1], ["zigzag"])
+    assert training_part([tiny_dataset, tiny_gear_dataset])[::2] == (GENERIC_PART, ["gear", "zigzag"])
+    with pytest.raises(ValueError, match="generic"):
+        training_part([tiny_dataset, tiny_gear_dataset], part="gear")
+    with pytest.raises(ValueError, match="dataset_info"):
+        training_part([tiny_dataset, tmp_path])
+
+    # A zigzag network to start from, then a generic one fine-tuned from it at a negligible rate:
+    # the start must be the zigzag state, not a random one.
+    det_cfg = CenterNetConfig(encoder=ResNetConfig(width=8, layers=(1, 1, 1, 1)), head_width=8, image_size=(160, 128))
+    cfg = TrainConfig(max_steps=1, batch=4, **QUIET)
+    train_mecnet(tiny_dataset, tmp_path / "zm.pt", cfg, TINY, CropSetConfig(crop=64))
+    train_detector(tiny_dataset, tmp_path / "zd.pt", cfg, det_cfg)
+    export_weights(tmp_path / "zd.pt", tmp_path / "zm.pt", tmp_path / "zigzag.pt")
+    start = initial_state(tmp_path / "zigzag.pt", "mecnet", asdict(TINY))
+    slow = TrainConfig(max_steps=1, batch=4, lr=1e-12, **QUIET)
+    both = [tiny_dataset, tiny_gear_dataset]
+    p = train_mecnet(both, tmp_path / "gm.pt", slow, TINY, CropSetConfig(crop=64), init=tmp_path / "zigzag.pt")
+    assert p["steps"] == 1
+    ck = load_file(tmp_path / "gm.pt")
+    assert ck["part"] == GENERIC_PART and ck["parts"] == ["gear", "zigzag"]
+    assert ck["init"] == str(tmp_path / "zigzag.pt")
+    convs = [k for k, v in start.items() if v.ndim >= 2]  # BatchNorm running statistics do move
+    assert convs and all(torch.allclose(ck["state"][k], start[k], atol=1e-6) for k in convs)
+    assert not torch.allclose(MECNet(TINY).state_dict()[convs[0]], start[convs[0]])
+    train_detector(both, tmp_path / "gd.pt", cfg, det_cfg, init=tmp_path / "zd.pt")
+    w = export_weights(tmp_path / "gd.pt", tmp_path / "gm.pt", tmp_path / "generic.pt")
+    assert w["part"] == GENERIC_PART and w["parts"] == ["gear", "zigzag"]
+    with pytest.raises(ValueError, match="different parts"):
+        export_weights(tmp_path / "zd.pt", tmp_path / "gm.pt", tmp_path / "x.pt")
+
+    # Generic weights load for any part; a part's own weights refuse another part.
+    assert FramePredictor.load(tmp_path / "generic.pt", part="dsub").part == GENERIC_PART
+    with pytest.raises(ValueError, match="not 'gear'"):
+        FramePredictor.load(tmp_path / "zigzag.pt", part="gear")
+    with pytest.raises(ValueError, match="architecture"):
+        initial_state(tmp_path / "zigzag.pt", "mecnet", {**asdict(TINY), "decoder_width": 16})
+    with pytest.raises(ValueError, match="not a detector"):
+        initial_state(tmp_path / "zm.pt", "detector", asdict(det_cfg))

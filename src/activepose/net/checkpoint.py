@@ -2,12 +2,15 @@
 
 A training checkpoint holds one network (``kind`` "mecnet" or "detector"), its architecture as a
 plain dict, the part it was trained for, optimiser state and progress. A *weights* file (what ships in
-``activepose/net/weights/<part>.pt``) holds both networks in float16, their architectures, the part and
-the Σ_u calibration, and nothing to resume training with.
+``activepose/net/weights/<part>.pt``, ``generic.pt`` for networks trained on several parts) holds both
+networks packed (int8 convolutions, see :func:`pack_state`), gzipped, their architectures, the part(s)
+and the Σ_u calibration, and nothing to resume training with.
 """
 
 from __future__ import annotations
 
+import gzip
+import io
 import os
 import tempfile
 from dataclasses import asdict
@@ -20,19 +23,29 @@ from .resnet import ResNetConfig
 
 __all__ = ["FORMAT", "atomic_save", "load_file", "mecnet_from_arch", "detector_from_arch", "export_weights",
            "build_network", "shipped_weights", "arch_dict",
-           "pack_state", "unpack_state"]
+           "pack_state", "unpack_state", "initial_state"]
 
 FORMAT = "activepose-net/1"
 
 
-def atomic_save(obj, path: str | os.PathLike) -> None:
-    """``torch.save`` through a temporary file and an atomic rename (an interrupted save keeps the old file)."""
+def atomic_save(obj, path: str | os.PathLike, compress: bool = False) -> None:
+    """``torch.save`` through a temporary file and an atomic rename (an interrupted save keeps the old file).
+
+    ``compress``: gzip the file (shipped weights: the int8 tensors shrink by ~13 %, which keeps two
+    weights files in the package under 10 MB); :func:`load_file` reads both forms.
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
     os.close(fd)
     try:
-        torch.save(obj, tmp)
+        if compress:
+            buf = io.BytesIO()
+            torch.save(obj, buf)
+            # mtime=0: the same weights give the same bytes.
+            Path(tmp).write_bytes(gzip.compress(buf.getvalue(), compresslevel=9, mtime=0))
+        else:
+            torch.save(obj, tmp)
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
@@ -45,7 +58,10 @@ def load_file(path: str | os.PathLike) -> dict:
     if not path.exists():
         raise FileNotFoundError(f"{path}: no such weights file")
     try:
-        obj = torch.load(path, map_location="cpu", weights_only=True)
+        with open(path, "rb") as f:
+            gz = f.read(2) == b"\x1f\x8b"
+        src = io.BytesIO(gzip.decompress(path.read_bytes())) if gz else path
+        obj = torch.load(src, map_location="cpu", weights_only=True)
     except Exception as e:  # a truncated or foreign file: say so, not a pickle traceback
         raise ValueError(f"{path}: not a readable torch file ({type(e).__name__}: {e})") from None
     if not isinstance(obj, dict) or obj.get("format") != FORMAT:
@@ -85,21 +101,50 @@ def build_network(kind: str, arch: dict, state: dict, source: str = "checkpoint"
     return net.eval()
 
 
+def initial_state(path: str | os.PathLike, kind: str, arch: dict) -> dict:
+    """State of the ``kind`` network in a weights file or training checkpoint, to start training from
+    (fine-tuning); ValueError if it holds no such network or its architecture differs from ``arch``."""
+    ck = load_file(path)
+    if ck.get("kind") == "weights":
+        if kind not in ck:
+            raise ValueError(f"{path}: no {kind} network in this weights file")
+        net_arch, state = ck[kind]["arch"], unpack_state(ck[kind]["state"])
+    elif ck.get("kind") == kind:
+        net_arch, state = ck["arch"], ck["state"]
+    else:
+        raise ValueError(f"{path}: a {ck.get('kind')} checkpoint, not a {kind} network or weights file")
+    if net_arch != arch:
+        raise ValueError(f"{path}: its {kind} architecture {net_arch} differs from the one trained {arch}")
+    return state
+
+
 def export_weights(detector_ckpt: str | os.PathLike, mecnet_ckpt: str | os.PathLike, out: str | os.PathLike) -> dict:
-    """Write a shipped weights file from two training checkpoints of the same part (float16 tensors)."""
+    """Write a shipped weights file from two training checkpoints of the same part(s) (packed, gzipped)."""
     det, mec = load_file(detector_ckpt), load_file(mecnet_ckpt)
     if det.get("kind") != "detector" or mec.get("kind") != "mecnet":
         raise ValueError("export_weights needs a detector checkpoint and a mecnet checkpoint")
     if det["part"] != mec["part"] or det.get("model_hash") != mec.get("model_hash"):
         raise ValueError(f"checkpoints are of different parts: {det['part']} vs {mec['part']}")
 
+    if det.get("parts", [det["part"]]) != mec.get("parts", [mec["part"]]):
+        raise ValueError(f"checkpoints were trained on different parts: {det.get('parts')} vs {mec.get('parts')}")
     w = {"format": FORMAT, "kind": "weights", "part": det["part"], "model_hash": det.get("model_hash"),
+         "parts": det.get("parts", [det["part"]]),
          "detector": {"arch": det["arch"], "state": pack_state(det["state"])},
          "mecnet": {"arch": mec["arch"], "state": pack_state(mec["state"]),
                     "cov_scale": float(mec.get("cov_scale", 1.0))},
-         "train": {"detector": det.get("progress", {}), "mecnet": mec.get("progress", {})}}
-    atomic_save(w, out)
+         "train": {"detector": _summary(det), "mecnet": _summary(mec)}}
+    atomic_save(w, out, compress=True)
     return w
+
+
+def _summary(ck: dict) -> dict:
+    """What a weights file keeps of a checkpoint's training record (not the loss history)."""
+    prog = ck.get("progress", {})
+    last = prog.get("history", [{}])[-1] if prog.get("history") else {}
+    return {k: v for k, v in {"steps": prog.get("steps"), "elapsed_s": prog.get("elapsed_s"),
+                              "held_out": prog.get("held_out"), "last": last, "init": ck.get("init")}.items()
+            if v is not None}
 
 
 def pack_state(state: dict, min_numel: int = 4096) -> dict:

@@ -38,6 +38,9 @@ __all__ = [
     "build_crop_set",
     "augment_crops",
     "dataset_part",
+    "training_part",
+    "concat_crop_sets",
+    "GENERIC_PART",
 ]
 
 log = logging.getLogger(__name__)
@@ -158,6 +161,52 @@ def dataset_part(dataset: str | os.PathLike) -> tuple[str | None, str | None]:
         return None, None
     info = json.loads(p.read_text())
     return info.get("model"), info.get("model_hash")
+
+
+GENERIC_PART = "generic"
+"""Part name of networks trained on several parts' datasets: loadable for any part."""
+
+
+def training_part(datasets, part: str | None = None) -> tuple[str, str | None, list[str]]:
+    """(part recorded in the checkpoint, model hash, parts trained on) for one dataset or several.
+
+    One dataset: its recorded part (``part`` must agree with it). Several: :data:`GENERIC_PART` unless
+    they all hold the same part; ValueError names a dataset whose part is unknown or disagrees.
+    """
+    datasets = [datasets] if isinstance(datasets, (str, os.PathLike)) else list(datasets)
+    if not datasets:
+        raise ValueError("no training dataset given")
+    found = [dataset_part(d) for d in datasets]
+    for d, (name, _) in zip(datasets, found, strict=True):
+        if name is None and (part is None or len(datasets) > 1):
+            raise ValueError(f"{d}: no dataset_info.json naming the part; "
+                             + ("pass part=" if len(datasets) == 1 else "give datasets from `activepose synth`"))
+        if len(datasets) == 1 and name is not None and part is not None and name != part:
+            raise ValueError(f"{d} holds part {name!r}, not {part!r}")
+    if len(datasets) == 1:
+        name, h = found[0]
+        return part or name, h, [part or name]
+    names = [n for n, _ in found]
+    hashes = {h for _, h in found}
+    if len(set(names)) == 1 and len(hashes) == 1:
+        return names[0], found[0][1], names[:1]
+    label = part or GENERIC_PART
+    if label != GENERIC_PART:
+        raise ValueError(f"datasets hold parts {sorted(set(names))}; part= must be {GENERIC_PART!r} or left out")
+    return label, None, sorted(set(names))
+
+
+def concat_crop_sets(sets: list[CropSet]) -> CropSet:
+    """One crop set from several (scene indices offset so they stay distinct)."""
+    if len(sets) == 1:
+        return sets[0]
+    offset, scenes = 0, []
+    for cs in sets:
+        scenes.append(cs.scene + offset)
+        offset += int(cs.scene.max()) + 1 if len(cs) else 0
+    fields = ("rgb", "mask", "edge", "center", "window")
+    return CropSet(**{k: np.concatenate([getattr(cs, k) for cs in sets]) for k in fields},
+                   scene=np.concatenate(scenes).astype(np.int32))
 
 
 def _cache_key(dataset: Path, cfg: CropSetConfig, scenes: list[Path]) -> str:

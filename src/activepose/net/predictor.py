@@ -17,7 +17,7 @@ import torch.nn.functional as F
 from ..detect.centernet import CenterNetDetector
 from ..detect.protocol import Detector, check_image
 from .checkpoint import build_network, load_file, shipped_weights
-from .data import crop_tensor, crop_to_image, square_windows, to_input
+from .data import GENERIC_PART, crop_tensor, crop_to_image, square_windows, to_input
 from .mecnet import MECNet
 from .voting import VoteConfig, vote
 
@@ -90,12 +90,14 @@ class FramePredictor:
     @classmethod
     def load(cls, weights: str | os.PathLike | None = None, part: str | None = None, threshold: float = 0.4,
              threads: int | None = None, detector: Detector | None = None) -> FramePredictor:
-        """Load a weights file (None: the weights shipped for ``part``, default the built-in default part).
+        """Load a weights file (None: the weights shipped for ``part``, default the built-in default part;
+        the shipped generic weights for a part without its own).
 
         ``detector``: another :class:`~activepose.detect.Detector` to use instead of the file's (e.g. a
         :class:`~activepose.detect.yolo.YoloDetector`); MEC-Net still comes from the file.
 
-        ``part``, when given, must match the file's part. ``threshold``: detector score cut (0.4: chosen on
+        ``part``, when given, must match the file's part, or the file must be generic (trained on several
+        parts, :data:`~activepose.net.data.GENERIC_PART`). ``threshold``: detector score cut (0.4: chosen on
         the training set's held-out scenes, about 72 % of the well-visible parts at IoU > 0.7 for 20 % false).
         """
         from ..objects import DEFAULT_PART
@@ -104,6 +106,10 @@ class FramePredictor:
             torch.set_num_threads(threads)
         if weights is None:
             weights = shipped_weights(part or DEFAULT_PART)
+            if not weights.exists() and shipped_weights(GENERIC_PART).exists():
+                log.info("no weights shipped for part %r: the generic weights (trained on several parts)",
+                         part or DEFAULT_PART)
+                weights = shipped_weights(GENERIC_PART)
             if not weights.exists():
                 raise FileNotFoundError(f"no shipped weights for part {part or DEFAULT_PART!r} ({weights}); "
                                         "train them with `activepose train` and pass weights=PATH")
@@ -111,7 +117,7 @@ class FramePredictor:
         if w.get("kind") != "weights":
             raise ValueError(f"{weights}: a training checkpoint ({w.get('kind')}), not a weights file; "
                              "export one with `activepose train --export`")
-        if part is not None and w["part"] != part:
+        if part is not None and w["part"] not in (part, GENERIC_PART):
             raise ValueError(f"{weights}: weights are for part {w['part']!r}, not {part!r}")
         for k in ("detector", "mecnet"):
             if k not in w or "arch" not in w[k] or "state" not in w[k]:

@@ -19,16 +19,18 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .checkpoint import FORMAT, arch_dict, atomic_save, load_file
+from .checkpoint import FORMAT, arch_dict, atomic_save, initial_state, load_file
 from .data import (
     AugmentConfig,
     CropSet,
     CropSetConfig,
     augment_crops,
     build_crop_set,
+    concat_crop_sets,
     dataset_part,
     field_targets,
     to_input,
+    training_part,
 )
 from .mecnet import MECNet, MECNetConfig, mecnet_loss
 from .voting import VoteConfig, vote
@@ -222,29 +224,37 @@ def evaluate_crops(model: MECNet, cs: CropSet) -> dict:
     return {"mask_iou": float(np.mean(inter / np.maximum(union, 1)))}
 
 
-def train_mecnet(dataset: str | os.PathLike, checkpoint: str | os.PathLike, cfg: TrainConfig | None = None,
+def train_mecnet(dataset, checkpoint: str | os.PathLike, cfg: TrainConfig | None = None,
                  net_cfg: MECNetConfig | None = None, crops: CropSetConfig | None = None,
                  aug: AugmentConfig | None = None,
-                 part: str | None = None, resume: bool = False, cache: str | os.PathLike | None = None) -> dict:
-    """Train MEC-Net on a BOP dataset's crops (10 % of its scenes held out); calibrate Σ_u on them."""
+                 part: str | None = None, resume: bool = False, cache: str | os.PathLike | None = None,
+                 init: str | os.PathLike | None = None) -> dict:
+    """Train MEC-Net on the crops of one BOP dataset or several (10 % of each one's scenes held out);
+    calibrate Σ_u on the held-out crops.
+
+    Several datasets of different parts give a network for any part (``part`` "generic"). ``init``: a
+    weights file or MEC-Net checkpoint to start from (fine-tuning); ignored when resuming.
+    """
     from ..data.bop import list_scenes
 
     cfg, net_cfg = cfg or TrainConfig(), net_cfg or MECNetConfig()
     crops, aug = crops or CropSetConfig(crop=net_cfg.crop), aug or AugmentConfig()
-    ds_part, model_hash = dataset_part(dataset)
-    part = part or ds_part
-    if part is None:
-        raise ValueError(f"{dataset}: no dataset_info.json naming the part; pass part=")
-    if ds_part is not None and ds_part != part:
-        raise ValueError(f"{dataset} holds part {ds_part!r}, not {part!r}")
+    datasets = [dataset] if isinstance(dataset, (str, os.PathLike)) else list(dataset)
+    part, model_hash, parts = training_part(datasets, part)
     if crops.crop != net_cfg.crop:
         raise ValueError(f"crop size of the data ({crops.crop}) and of the network ({net_cfg.crop}) differ")
-    tr, va = split_scenes(len(list_scenes(dataset)))
-    train_set = build_crop_set(dataset, crops, tr, cache=cache, progress=cfg.progress)
-    val_set = build_crop_set(dataset, crops, va, cache=cache, progress=cfg.progress) if va else train_set
-    log.info("MEC-Net: %d training crops, %d held-out crops", len(train_set), len(val_set))
+    train_sets, val_sets = [], []
+    for d in datasets:
+        tr, va = split_scenes(len(list_scenes(d)))
+        train_sets.append(build_crop_set(d, crops, tr, cache=cache, progress=cfg.progress))
+        val_sets.append(build_crop_set(d, crops, va, cache=cache, progress=cfg.progress) if va else train_sets[-1])
+    train_set, val_set = concat_crop_sets(train_sets), concat_crop_sets(val_sets)
+    log.info("MEC-Net: %d training crops, %d held-out crops (%s)", len(train_set), len(val_set), ", ".join(parts))
     model = MECNet(net_cfg)
-    meta = {"kind": "mecnet", "part": part, "model_hash": model_hash, "arch": arch_dict(net_cfg)}
+    meta = {"kind": "mecnet", "part": part, "model_hash": model_hash, "parts": parts, "arch": arch_dict(net_cfg)}
+    if init is not None:
+        model.load_state_dict(initial_state(init, "mecnet", meta["arch"]))
+        meta["init"] = str(init)
     sample = _crop_sampler(train_set, cfg.batch, aug, net_cfg.crop)
 
     def loss_fn(out, t):

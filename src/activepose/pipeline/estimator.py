@@ -134,13 +134,15 @@ def load_part(model):
 def load_frontend(model, weights=None, config: PipelineConfig = PipelineConfig(), bank=None,
                   progress: bool = False) -> LearnedFrontEnd:
     """The learned front end of ``model``: ``weights`` (``None``: the shipped weights of the built-in part of
-    that name) at ``config``'s detector threshold and threads, and the part's cached template bank."""
+    that name, else the shipped generic ones) at ``config``'s detector threshold and threads, and the part's
+    cached template bank."""
     from activepose.match import TemplateBank
     from activepose.net import FramePredictor
+    from activepose.net.data import GENERIC_PART
 
     predictor = FramePredictor.load(weights, part=None if weights is not None else model.name,
                                     threshold=config.detector_threshold, threads=config.threads)
-    if weights is not None and predictor.part != model.name:
+    if weights is not None and predictor.part not in (model.name, GENERIC_PART):
         _LOG.warning("weights %s are for part %r, the model is %r", weights, predictor.part, model.name)
     bank = TemplateBank.cached(model, progress=progress) if bank is None else bank
     return LearnedFrontEnd(predictor, bank, config.frontend)

@@ -1,0 +1,157 @@
+"""Every part, learned measurements: the built-in parts and the CAD parts of ``../shared/models/`` (issue 7).
+
+    python benchmarks/bench_parts.py [--weights W.pt] [--scenes 4] [--parts zigzag,gear,...] [--name parts]
+
+For each part: held-out bins (10–20 parts, random material, seed 901: not a training seed) rendered
+from all 55 candidate views, every view run once through the learned front end and shared by:
+ADD* and (5 mm, 10°) at 4 and 8 fixed views (paper Tables 2–4) and NBV / Random (2 seeds) /
+Max-Distance at 2 initial + 2 chosen views (Table 6). ``--weights`` (default: what the pipeline loads
+for the part — its own shipped weights, else the shipped generic ones). The table says whether the
+weights were trained on the part ("seen") or not ("unseen": a new part without any training).
+
+Rows are kept per (part, weights) in ``<name>.json`` and the table is rewritten after each part, so
+an interrupted run keeps what it measured and a later run adds to it. Written atomically to
+``benchmarks/results/<name>.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import platform
+import time
+import warnings
+from pathlib import Path
+
+from rich.logging import RichHandler
+
+from activepose.cache import cache_dir
+from activepose.io import atomic_write_text
+from activepose.objects import BUILTIN_PARTS, ObjectModel, builtin_part
+from activepose.pipeline import EvaluationConfig, PipelineConfig, evaluate_dataset, load_frontend
+from activepose.synth import SynthConfig, generate_dataset
+
+ROOT = Path(__file__).resolve().parents[1]
+SHARED = ROOT.parent / "shared" / "models"
+log = logging.getLogger("bench_parts")
+
+
+def available_parts() -> dict[str, callable]:
+    """Part name -> loader: the built-in parts, then the shared CAD parts that are present."""
+    parts = {name: (lambda n=name: builtin_part(n)) for name in BUILTIN_PARTS}
+    names = json.loads((SHARED / "names.json").read_text()) if (SHARED / "names.json").exists() else {}
+    for ply in sorted(SHARED.glob("obj_*.ply")):
+        name = names.get(str(int(ply.stem.split("_")[1])), ply.stem)
+        parts[name] = lambda p=ply, n=name: ObjectModel.from_file(p, name=n)
+    return parts
+
+
+def measure_part(model, weights, scenes: int, seed: int, threads: int) -> dict:
+    from activepose.net.checkpoint import load_file
+
+    data = cache_dir("bench_parts") / f"{model.name}_{model.model_hash[:8]}_55_s{seed}_n{scenes}"
+    if not (data / "dataset_info.json").exists():
+        generate_dataset(model, data, SynthConfig(scenes=scenes, views=55, parts=(10, 20), seed=seed),
+                         workers=2, overwrite=True, progress=False)
+    pcfg = PipelineConfig(threads=threads)
+    t0 = time.perf_counter()
+    frontend = load_frontend(model, weights, pcfg)
+    frontend.warmup()
+    setup = time.perf_counter() - t0
+    cfg = EvaluationConfig(view_counts=(4, 8), policies=("nbv", "random", "max-distance"), init_views=2,
+                           max_views=4, seeds=2, measurements="learned")
+    t0 = time.perf_counter()
+    res = evaluate_dataset(data, model, cfg, frontend)
+    wall = time.perf_counter() - t0
+    wpath = weights
+    if wpath is None:
+        from activepose.net.checkpoint import shipped_weights
+        from activepose.net.data import GENERIC_PART
+
+        wpath = shipped_weights(model.name)
+        wpath = wpath if wpath.exists() else shipped_weights(GENERIC_PART)
+    trained_on = load_file(wpath).get("parts") or [load_file(wpath)["part"]]
+    row = {"part": model.name, "weights": Path(wpath).name, "seen": model.name in trained_on,
+           "scenes": scenes, "seed": seed, "setup_s": round(setup, 1), "wall_s": round(wall, 1),
+           "ms_per_view": 1000.0 * sum(v for k, v in res.timings.items() if k != "orientation")
+           / max(res.views_measured, 1)
+           + 1000.0 * sum(res.update_timings.values()) / max(res.views_updated, 1)}
+    for n in cfg.view_counts:
+        a, s, t = res.pooled("fixed", n)
+        row[f"add_{n}"], row[f"strict_{n}"], row[f"n_{n}"] = a, s, t
+    for p in cfg.policies:
+        a, s, _ = res.pooled(p, 4)
+        row[f"add_{p}"], row[f"strict_{p}"] = a, s
+    return row
+
+
+def _pct(v) -> str:
+    return "–" if v is None or v != v else f"{100 * v:.1f}"
+
+
+def table(rows: list[dict]) -> list[str]:
+    head = ("| part | weights | trained on it | trials (8 v) | ADD* 4 v | 5/10 4 v | ADD* 8 v | 5/10 8 v | "
+            "2+2 NBV ADD* / 5/10 | Random | Max-Distance | ms/view |")
+    out = [head, "|" + "---|" * (head.count("|") - 1)]
+    for r in rows:
+        out.append(
+            f"| {r['part']} | {r['weights']} | {'yes' if r['seen'] else 'no'} | {r['n_8']} | "
+            f"{_pct(r['add_4'])} | {_pct(r['strict_4'])} | {_pct(r['add_8'])} | {_pct(r['strict_8'])} | "
+            f"{_pct(r['add_nbv'])} / {_pct(r['strict_nbv'])} | {_pct(r['add_random'])} / {_pct(r['strict_random'])} | "
+            f"{_pct(r['add_max-distance'])} / {_pct(r['strict_max-distance'])} | {r['ms_per_view']:.0f} |")
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--scenes", type=int, default=4)
+    ap.add_argument("--seed", type=int, default=901)
+    ap.add_argument("--parts", help="comma-separated part names (default: all)")
+    ap.add_argument("--weights", help="weights file (default: what the pipeline loads for each part)")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--name", default="parts", help="result file stem")
+    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results"))
+    args = ap.parse_args()
+    logging.basicConfig(level=logging.INFO, format="%(message)s", handlers=[RichHandler(show_path=False)])
+    warnings.filterwarnings("ignore", category=UserWarning)
+
+    parts = available_parts()
+    chosen = list(parts) if not args.parts else [p.strip() for p in args.parts.split(",")]
+    unknown = [p for p in chosen if p not in parts]
+    if unknown:
+        raise SystemExit(f"unknown parts {unknown}; available: {', '.join(parts)}")
+    out = Path(args.out)
+    store = out / f"{args.name}.json"
+    rows = json.loads(store.read_text()) if store.exists() else []
+    for name in chosen:
+        t0 = time.perf_counter()
+        row = measure_part(parts[name](), args.weights, args.scenes, args.seed, args.threads)
+        rows = [r for r in rows if (r["part"], r["weights"]) != (row["part"], row["weights"])] + [row]
+        order = {n: i for i, n in enumerate(parts)}
+        rows.sort(key=lambda r: (r["weights"], order.get(r["part"], 99)))
+        atomic_write_text(store, json.dumps(rows, indent=1))
+        lines = [
+            "# Every part, learned measurements (`benchmarks/bench_parts.py`)",
+            "",
+            f"Last run: `python benchmarks/bench_parts.py --scenes {args.scenes} --seed {args.seed}"
+            f"{' --weights ' + args.weights if args.weights else ''}` on {platform.node() or 'this machine'} "
+            f"({os.cpu_count()} cores), {time.strftime('%Y-%m-%d %H:%M')}, {args.threads} torch threads.",
+            "",
+            f"Per part: {args.scenes} held-out bins of 10–20 parts (seed {args.seed}, not a training seed), 55 "
+            "candidate views each; trials are (view, part) pairs with the part visible > 75 % in that view. "
+            "Fixed views spread over the view list; 2 + 2: the first two views, then each policy's two "
+            "(Random: mean of 2 seeds). Accuracies in %; \"trained on it: no\" means the weights never saw the "
+            "part. ms/view: every stage (front end and estimator).",
+            "",
+            *table(rows),
+            "",
+        ]
+        atomic_write_text(out / f"{args.name}.md", "\n".join(lines))
+        log.info("%s: 8 views ADD* %.1f %%, (5 mm, 10°) %.1f %% (%.0f s)", name, 100 * row["add_8"],
+                 100 * row["strict_8"], time.perf_counter() - t0)
+
+
+if __name__ == "__main__":
+    main()
