@@ -21,6 +21,7 @@ import json
 import logging
 import os
 import platform
+import sys
 import time
 import warnings
 from pathlib import Path
@@ -128,6 +129,7 @@ def main() -> None:
     for name in chosen:
         t0 = time.perf_counter()
         row = measure_part(parts[name](), args.weights, args.scenes, args.seed, args.threads)
+        row["command"] = " ".join(["python benchmarks/bench_parts.py", *sys.argv[1:]])
         rows = [r for r in rows if (r["part"], r["weights"]) != (row["part"], row["weights"])] + [row]
         order = {n: i for i, n in enumerate(parts)}
         rows.sort(key=lambda r: (r["weights"], order.get(r["part"], 99)))
@@ -146,6 +148,10 @@ def main() -> None:
             "part. ms/view: every stage (front end and estimator).",
             "",
             *table(rows),
+            "",
+            "Runs that made these rows (weights paths as given):",
+            "",
+            *[f"- `{c}`" for c in dict.fromkeys(r.get("command", "?") for r in rows)],
             "",
         ]
         atomic_write_text(out / f"{args.name}.md", "\n".join(lines))
