@@ -50,7 +50,7 @@ def available_parts() -> dict[str, callable]:
 
 
 def measure_part(model, weights, scenes: int, seed: int, threads: int) -> dict:
-    from activepose.net.checkpoint import load_file
+    from activepose.net.checkpoint import default_weights, load_file
 
     data = cache_dir("bench_parts") / f"{model.name}_{model.model_hash[:8]}_55_s{seed}_n{scenes}"
     if not (data / "dataset_info.json").exists():
@@ -66,14 +66,9 @@ def measure_part(model, weights, scenes: int, seed: int, threads: int) -> dict:
     t0 = time.perf_counter()
     res = evaluate_dataset(data, model, cfg, frontend)
     wall = time.perf_counter() - t0
-    wpath = weights
-    if wpath is None:
-        from activepose.net.checkpoint import shipped_weights
-        from activepose.net.data import GENERIC_PART
-
-        wpath = shipped_weights(model.name)
-        wpath = wpath if wpath.exists() else shipped_weights(GENERIC_PART)
-    trained_on = load_file(wpath).get("parts") or [load_file(wpath)["part"]]
+    wpath = weights if weights is not None else default_weights(model.name)
+    w = load_file(wpath)
+    trained_on = w.get("parts") or [w["part"]]
     row = {"part": model.name, "weights": Path(wpath).name, "seen": model.name in trained_on,
            "scenes": scenes, "seed": seed, "setup_s": round(setup, 1), "wall_s": round(wall, 1),
            "ms_per_view": 1000.0 * sum(v for k, v in res.timings.items() if k != "orientation")

@@ -97,15 +97,15 @@ def test_a_view_without_detections_is_accepted(bin_dataset, frontend):
 
 
 def test_a_part_without_its_own_weights_gets_the_generic_ones(tmp_path, monkeypatch):
-    import activepose.net.predictor as predictor
+    import activepose.net.checkpoint as checkpoint
     from activepose.net import FramePredictor
     from activepose.net.data import GENERIC_PART
 
     assert FramePredictor.load(part="gear").part == GENERIC_PART
     assert FramePredictor.load(part="zigzag").part == "zigzag"
     with pytest.raises(ValueError, match="not 'gear'"):
-        FramePredictor.load(predictor.shipped_weights("zigzag"), part="gear")
+        FramePredictor.load(checkpoint.shipped_weights("zigzag"), part="gear")
     # Without shipped generic weights, a part without its own is a clear error.
-    monkeypatch.setattr(predictor, "shipped_weights", lambda part: tmp_path / f"{part}.pt")
+    monkeypatch.setattr(checkpoint, "shipped_weights", lambda part: tmp_path / f"{part}.pt")
     with pytest.raises(FileNotFoundError, match="no shipped weights for part 'gear'"):
         ActivePoseEstimator("gear")

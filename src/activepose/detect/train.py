@@ -9,7 +9,7 @@ import torch
 
 from ..data.bop import list_scenes
 from ..net.checkpoint import arch_dict, initial_state
-from ..net.data import training_part
+from ..net.data import as_datasets, training_part
 from ..net.train import TrainConfig, fit, split_scenes
 from .centernet import CenterNet, CenterNetConfig, centernet_loss
 from .data import FrameSet, build_frame_set, frame_sampler
@@ -26,7 +26,7 @@ def train_detector(dataset, checkpoint: str | os.PathLike, cfg: TrainConfig | No
     for MEC-Net). ``init``: a weights file or detector checkpoint to start from; ignored when resuming."""
     cfg = cfg or TrainConfig()
     net_cfg = net_cfg or CenterNetConfig()
-    datasets = [dataset] if isinstance(dataset, (str, os.PathLike)) else list(dataset)
+    datasets = as_datasets(dataset)
     part, model_hash, parts = training_part(datasets, part)
     sets = []
     for d in datasets:

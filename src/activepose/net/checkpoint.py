@@ -23,7 +23,7 @@ from .resnet import ResNetConfig
 
 __all__ = ["FORMAT", "atomic_save", "load_file", "mecnet_from_arch", "detector_from_arch", "export_weights",
            "build_network", "shipped_weights", "arch_dict",
-           "pack_state", "unpack_state", "initial_state"]
+           "pack_state", "unpack_state", "initial_state", "default_weights"]
 
 FORMAT = "activepose-net/1"
 
@@ -182,6 +182,15 @@ def unpack_state(state: dict) -> dict:
 def shipped_weights(part: str) -> Path:
     """Path of the weights shipped in the package for a built-in part (may not exist)."""
     return Path(__file__).parent / "weights" / f"{part}.pt"
+
+
+def default_weights(part: str) -> Path:
+    """The weights loaded for ``part`` when none are given: its shipped ones, else the shipped generic
+    ones (trained on several parts), else the path its own would have (which does not exist)."""
+    from .data import GENERIC_PART
+
+    own = shipped_weights(part)
+    return own if own.exists() or not shipped_weights(GENERIC_PART).exists() else shipped_weights(GENERIC_PART)
 
 
 def arch_dict(cfg) -> dict:

@@ -39,6 +39,7 @@ __all__ = [
     "augment_crops",
     "dataset_part",
     "training_part",
+    "as_datasets",
     "concat_crop_sets",
     "GENERIC_PART",
 ]
@@ -167,13 +168,18 @@ GENERIC_PART = "generic"
 """Part name of networks trained on several parts' datasets: loadable for any part."""
 
 
+def as_datasets(dataset) -> list:
+    """One dataset path or several, as a list."""
+    return [dataset] if isinstance(dataset, (str, os.PathLike)) else list(dataset)
+
+
 def training_part(datasets, part: str | None = None) -> tuple[str, str | None, list[str]]:
     """(part recorded in the checkpoint, model hash, parts trained on) for one dataset or several.
 
     One dataset: its recorded part (``part`` must agree with it). Several: :data:`GENERIC_PART` unless
     they all hold the same part; ValueError names a dataset whose part is unknown or disagrees.
     """
-    datasets = [datasets] if isinstance(datasets, (str, os.PathLike)) else list(datasets)
+    datasets = as_datasets(datasets)
     if not datasets:
         raise ValueError("no training dataset given")
     found = [dataset_part(d) for d in datasets]

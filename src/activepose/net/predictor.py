@@ -16,7 +16,7 @@ import torch.nn.functional as F
 
 from ..detect.centernet import CenterNetDetector
 from ..detect.protocol import Detector, check_image
-from .checkpoint import build_network, load_file, shipped_weights
+from .checkpoint import build_network, default_weights, load_file, shipped_weights
 from .data import GENERIC_PART, crop_tensor, crop_to_image, square_windows, to_input
 from .mecnet import MECNet
 from .voting import VoteConfig, vote
@@ -105,11 +105,10 @@ class FramePredictor:
         if threads:
             torch.set_num_threads(threads)
         if weights is None:
-            weights = shipped_weights(part or DEFAULT_PART)
-            if not weights.exists() and shipped_weights(GENERIC_PART).exists():
+            weights = default_weights(part or DEFAULT_PART)
+            if weights != shipped_weights(part or DEFAULT_PART):
                 log.info("no weights shipped for part %r: the generic weights (trained on several parts)",
                          part or DEFAULT_PART)
-                weights = shipped_weights(GENERIC_PART)
             if not weights.exists():
                 raise FileNotFoundError(f"no shipped weights for part {part or DEFAULT_PART!r} ({weights}); "
                                         "train them with `activepose train` and pass weights=PATH")

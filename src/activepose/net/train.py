@@ -24,6 +24,7 @@ from .data import (
     AugmentConfig,
     CropSet,
     CropSetConfig,
+    as_datasets,
     augment_crops,
     build_crop_set,
     concat_crop_sets,
@@ -239,7 +240,7 @@ def train_mecnet(dataset, checkpoint: str | os.PathLike, cfg: TrainConfig | None
 
     cfg, net_cfg = cfg or TrainConfig(), net_cfg or MECNetConfig()
     crops, aug = crops or CropSetConfig(crop=net_cfg.crop), aug or AugmentConfig()
-    datasets = [dataset] if isinstance(dataset, (str, os.PathLike)) else list(dataset)
+    datasets = as_datasets(dataset)
     part, model_hash, parts = training_part(datasets, part)
     if crops.crop != net_cfg.crop:
         raise ValueError(f"crop size of the data ({crops.crop}) and of the network ({net_cfg.crop}) differ")
