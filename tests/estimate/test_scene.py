@@ -327,3 +327,62 @@ def test_bad_view_leaves_the_state_unchanged():
     assert est.n_views == 0 and est.objects() == []
     est.add_view(Measurements(np.zeros((0, 2)), np.zeros((0, 2, 2))), T, K0)  # an empty view is fine
     assert est.n_views == 1
+
+
+def test_pose_refiner_picks_among_the_hypotheses_and_is_asked_again_only_on_change(caplog):
+    """Views 1 and 2 agree on a wrong orientation (the heaviest component); view 0 has the right one.
+    The refiner (here: the hypothesis nearest the truth, 2 mm off in translation) is given every
+    component and measurement with each view's edge map, camera and K."""
+    model = builtin_part("zigzag")
+    T_w_o, T_w_c, exact, _ = _noisy_single_part(0)
+    R_true = T_w_o[0, :3, :3]
+    wrong = so3.exp(np.array([0.0, 0.0, 0.8])) @ R_true
+    calls = []
+
+    def orient(view, det, t_c_o):
+        return T_w_c[view, :3, :3].T @ (R_true if view == 0 else wrong), 0.9
+
+    def edges(view, det):
+        return np.full((480, 640), view, np.float32)  # tells the refiner which view it is
+
+    def make(shift_m, fail=False):
+        def refiner(hyps, t_w_o, views):
+            calls.append((len(hyps), [int(e[0, 0]) for e, _, _ in views]))
+            assert all(e.shape == (480, 640) and T.shape == (4, 4) and Kv.shape == (3, 3) for e, T, Kv in views)
+            if fail:
+                raise RuntimeError("aligner crashed")
+            i = int(np.argmin(so3.angle_between(hyps, R_true[None])))
+            return hyps[i], t_w_o + [shift_m, 0.0, 0.0], 0.25
+        return refiner
+
+    def run(refiner, n_views=3):
+        est = SceneEstimator(model, CFG, pose_refiner=refiner)
+        for v in range(n_views):
+            est.add_view(Measurements(exact[v], np.eye(2)[None]), T_w_c[v], K0, orient=orient, edges=edges)
+        return est
+
+    plain = SceneEstimator(model, CFG)
+    for v in range(3):
+        plain.add_view(Measurements(exact[v], np.eye(2)[None]), T_w_c[v], K0, orient=orient)
+    (p,) = plain.objects()
+    assert so3.angle_between(p.R_w_o, wrong) < np.radians(1.0) and np.isnan(p.alignment_cost)
+
+    est = run(make(0.002))
+    (o,) = est.objects()
+    assert so3.angle_between(o.R_w_o, R_true) < np.radians(1.0)
+    assert o.alignment_cost == 0.25 and np.allclose(o.T_w_o[:3, :3], o.R_w_o)
+    assert np.linalg.norm(o.t_w_o - p.t_w_o - [0.002, 0, 0]) < 1e-9  # within refine_max_shift_mm: used
+    n_hyps, views = calls[-1]
+    assert views == [0, 1, 2] and n_hyps == len(o.components) + 3  # components + one measurement per view
+    n_calls = len(calls)
+    est.objects()
+    assert len(calls) == n_calls  # nothing changed: cached
+    est.add_view(Measurements(exact[3], np.eye(2)[None]), T_w_c[3], K0, orient=orient, edges=edges)
+    est.objects()
+    assert len(calls) == n_calls + 1 and calls[-1][1] == [0, 1, 2, 3]
+
+    (far,) = run(make(0.02)).objects()  # 20 mm: slid onto something else; its rotation is still used
+    assert np.linalg.norm(far.t_w_o - p.t_w_o) < 1e-9 and so3.angle_between(far.R_w_o, R_true) < np.radians(1.0)
+
+    (broken,) = run(make(0.0, fail=True)).objects()
+    assert so3.angle_between(broken.R_w_o, wrong) < np.radians(1.0) and "aligner crashed" in caplog.text

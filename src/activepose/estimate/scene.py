@@ -8,6 +8,12 @@ to the pool; unexplained detections of all views form a pool from which new obje
 objects explain are dissolved and their detections handed over; finally every new (object, view)
 pair contributes its orientation measurement to the object's mixture. All objects are handled together in batched calls.
 
+With a ``pose_refiner`` (the learned pipeline's multi-view edge alignment,
+:class:`~activepose.match.multiview.PoseAligner`) and per-view ``edges`` callbacks, the pose reported
+for an object is the best of its orientation hypotheses (mixture components and single-view
+measurements) after a joint refinement against the edges of every view that sees it; computed when
+:meth:`SceneEstimator.objects` is asked, and again only once the object's observations changed.
+
 State is structure-of-arrays: observation ``(object, view)`` cells for the centres, a
 :class:`~activepose.estimate.orientation.MixtureBank` whose slot is the view index for orientations.
 """
@@ -24,7 +30,7 @@ import numpy as np
 from activepose.geometry import camera, se3, so3
 
 from .association import AssociationConfig, Pool, associate, propose_objects
-from .orientation import Component, MixtureBank, mixture_entropy_upper_bound
+from .orientation import Component, MixtureBank, mixture_entropy_upper_bound, symmetric_angle
 from .translation import (
     CHI2_2DOF_99,
     cameras_from_poses,
@@ -40,6 +46,11 @@ __all__ = ["Measurements", "SceneConfig", "ObjectEstimate", "ViewReport", "Scene
 _LOG = logging.getLogger(__name__)
 
 OrientFn = Callable[[int, int, np.ndarray], "tuple[np.ndarray, float] | tuple[np.ndarray, float, np.ndarray] | None"]
+EdgesFn = Callable[[int, int], np.ndarray]
+"""``edges(view, det)`` -> ``(H, W)`` edge map of one detection."""
+PoseRefiner = Callable[[np.ndarray, np.ndarray, list], "tuple[np.ndarray, np.ndarray, float] | None"]
+"""``refine(R_w_o (H, 3, 3) hypotheses, t_w_o (3,), [(edge_map (H, W), T_w_c (4, 4), K (3, 3)), ...])``
+-> the best ``(R_w_o (3, 3), t_w_o (3,), cost)`` or ``None``."""
 
 
 @dataclass(frozen=True)
@@ -131,6 +142,11 @@ class SceneConfig:
     than this (mm) since the orientation was measured (the canonical re-crop's scale and the viewing
     ray come from the translation, and an object made from two views starts with the least accurate
     one); ``None``: each observation is asked once."""
+    refine_min_views: int = 2
+    """Views with edges an object needs before the ``pose_refiner`` is asked for its pose."""
+    refine_max_shift_mm: float = 5.0
+    """A refined translation further than this from the centres' fit is not used (the alignment slid onto
+    a neighbour's edges); the refined orientation still is."""
 
 
 @dataclass(frozen=True)
@@ -140,15 +156,17 @@ class ObjectEstimate:
     id: int
     """Stable identifier (creation order)."""
     T_w_o: np.ndarray
-    """``(4, 4)`` pose: best orientation component and the translation; identity rotation if no orientation yet."""
+    """``(4, 4)`` pose: ``R_w_o`` and ``t_w_o``."""
     t_w_o: np.ndarray
-    """``(3,)`` translation (m)."""
+    """``(3,)`` translation (m): the multi-view edge alignment's when a pose refiner is set and it succeeded,
+    else the fit of the centres."""
     cov_t: np.ndarray
     """``(3, 3)`` translation covariance (m²)."""
     R_w_o: np.ndarray | None
-    """``(3, 3)`` heaviest orientation component, ``None`` without orientation measurements."""
+    """``(3, 3)`` orientation: the pose refiner's best hypothesis when one is set, else the heaviest
+    component; ``None`` without orientation measurements."""
     cov_R: np.ndarray | None
-    """``(3, 3)`` its covariance (rad², world-frame tangent)."""
+    """``(3, 3)`` covariance (rad², world-frame tangent) of the component nearest to ``R_w_o``."""
     components: tuple[Component, ...]
     """Orientation mixture, heaviest first; ``Component.measurements`` are view indices."""
     entropy_t: float
@@ -165,6 +183,8 @@ class ObjectEstimate:
     """Views whose detection was taken out by the χ² gate."""
     misses: int
     """Views in which the object projects inside the image, in front of the camera, yet has no detection."""
+    alignment_cost: float = float("nan")
+    """The pose refiner's cost of the pose (mean truncated chamfer per view, 0 perfect); NaN if not refined."""
 
     @property
     def n_views(self) -> int:
@@ -212,9 +232,15 @@ class SceneEstimator:
     >>> [(o.T_w_o, o.cov_t, o.entropy_6d, o.views) for o in est.objects()]     # doctest: +SKIP
     """
 
-    def __init__(self, symmetries, config: SceneConfig = SceneConfig()):
-        """``symmetries``: the part's ``(S, 3, 3)`` symmetry rotations or its ``ObjectModel``."""
+    def __init__(self, symmetries, config: SceneConfig = SceneConfig(), pose_refiner: PoseRefiner | None = None):
+        """``symmetries``: the part's ``(S, 3, 3)`` symmetry rotations or its ``ObjectModel``;
+        ``pose_refiner``: see the module doc (``None``: poses from the mixture and the centres alone)."""
         self.config = config
+        self.pose_refiner = pose_refiner
+        self._edges: list[EdgesFn | None] = []
+        self._aligned: dict[int, tuple] = {}  # object -> (key, (R_w_o, t_w_o, cost) or None) of its last refinement
+        self.refine_seconds = 0.0
+        """Time spent in the pose refiner so far (it runs when :meth:`objects` is asked, not per view)."""
         self.bank = MixtureBank(symmetries, config.orientation_gate_deg, config.orientation_sigma_deg)
         self._T = np.zeros((0, 4, 4))
         self._R_c_w = np.zeros((0, 3, 3))
@@ -307,6 +333,7 @@ class SceneEstimator:
         T_w_c: np.ndarray,
         K: np.ndarray,
         orient: OrientFn | None = None,
+        edges: EdgesFn | None = None,
     ) -> ViewReport:
         """Take one view: detections ``measurements`` seen by a camera at ``T_w_c (4, 4)`` with intrinsics ``K (3, 3)``.
 
@@ -314,7 +341,8 @@ class SceneEstimator:
         measurements carry none (the canonical re-crop needs the translation first); it is kept and
         may be called later for this view's detections when they start a new object. It may return a
         refined centre ``u (2,)`` px as a third value: the observation then uses it, with
-        ``refined_center_sigma_px``, and the object's translation is fitted again.
+        ``refined_center_sigma_px``, and the object's translation is fitted again. ``edges(view, det)``
+        -> ``(H, W)`` edge map of a detection, for the pose refiner.
         Raises ``ValueError`` for invalid inputs; the state is unchanged then.
         """
         t_start = time.perf_counter()
@@ -341,6 +369,7 @@ class SceneEstimator:
         self._owner.append(np.full(D, -1, dtype=int))
         self._fresh.append(np.ones(D, dtype=bool))
         self._orient.append(orient)
+        self._edges.append(edges)
         self._det = np.concatenate([self._det, np.full((self.n_obj, 1), -1, dtype=int)], axis=1)
         self._u = np.concatenate([self._u, np.zeros((self.n_obj, 1, 2))], axis=1)
         self._cov = np.concatenate([self._cov, np.broadcast_to(np.eye(2), (self.n_obj, 1, 2, 2))], axis=1)
@@ -674,13 +703,19 @@ class SceneEstimator:
             comps = tuple(all_comps[i])
             R = comps[0].R_w_o if comps else None
             cov_R = comps[0].cov if comps else None
+            t, cost = self._t[o].copy(), float("nan")
+            got = self._aligned_pose(int(o), comps)
+            if got is not None:
+                R, t, cost = got
+                near = np.argmin(symmetric_angle(R, np.stack([c.R_w_o for c in comps]), self.bank.S))
+                cov_R = comps[int(near)].cov
             h_R = mixture_entropy_upper_bound(np.array([c.weight for c in comps]),
                                               np.array([c.cov for c in comps]).reshape(-1, 3, 3))
             views = np.flatnonzero(self._det[o] >= 0)
             out.append(ObjectEstimate(
                 id=int(o),
-                T_w_o=se3.make_T(np.eye(3) if R is None else R, self._t[o]),
-                t_w_o=self._t[o].copy(),
+                T_w_o=se3.make_T(np.eye(3) if R is None else R, t),
+                t_w_o=t,
                 cov_t=cov_t[i],
                 R_w_o=R,
                 cov_R=cov_R,
@@ -692,5 +727,38 @@ class SceneEstimator:
                 detections=tuple(int(self._det[o, w]) for w in views),
                 rejected_views=tuple(sorted(self._rejected[o])),
                 misses=int(misses[i]),
+                alignment_cost=cost,
             ))
         return out
+
+    def _aligned_pose(self, o: int, comps: tuple[Component, ...]):
+        """``(R_w_o, t_w_o, cost)`` of object ``o`` from the pose refiner, or ``None`` (no refiner, too few
+        views with edges, no orientation, or the refiner failed). Cached until the observations change."""
+        if self.pose_refiner is None or not comps:
+            return None
+        obs = [(int(w), int(self._det[o, w])) for w in np.flatnonzero(self._det[o] >= 0) if self._edges[w] is not None]
+        if len(obs) < self.config.refine_min_views:
+            return None
+        slots = np.flatnonzero(self.bank.assign[o, : self.bank.n_slots] >= 0)
+        key = (tuple(obs), tuple(int(x) for x in slots), tuple(np.round(self._t[o] * 1e5).astype(int)))
+        hit = self._aligned.get(o)
+        if hit is not None and hit[0] == key:
+            return hit[1]
+        hyps = np.concatenate([np.stack([c.R_w_o for c in comps]), self.bank.meas[o, slots]])
+        got = None
+        t0 = time.perf_counter()
+        try:  # the refiner is the caller's code: a failure costs this object's refinement, not the estimate
+            views = [(self._edges[w](w, d), self._T[w], self._K[w]) for w, d in obs]
+            res = self.pose_refiner(hyps, self._t[o].copy(), views)
+            if res is not None:
+                R = so3.check_rotation(np.asarray(res[0], float), "pose_refiner()[0]")
+                t = np.asarray(res[1], float).reshape(3)
+                shift = np.linalg.norm(t - self._t[o])
+                if not np.all(np.isfinite(t)) or shift > 1e-3 * self.config.refine_max_shift_mm:
+                    t = self._t[o].copy()
+                got = (R, t, float(res[2]))
+        except Exception as exc:
+            _LOG.warning("object %d: pose refinement failed, the mixture's pose is used: %s", o, exc)
+        self.refine_seconds += time.perf_counter() - t0
+        self._aligned[o] = (key, got)
+        return got

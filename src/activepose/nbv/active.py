@@ -85,11 +85,13 @@ class Acquired:
     (learned front end: the canonical re-crop needs the translation first)."""
     seconds: dict[str, float] | None = None
     """Front-end time per stage (e.g. ``detect``, ``mecnet``, ``orientation``), kept by reference."""
+    edges: Callable[[int], np.ndarray] | None = None
+    """``edges(detection)`` -> ``(H, W)`` edge map, for the estimator's multi-view pose refiner."""
 
     @classmethod
     def from_frame(cls, frame) -> Acquired:
         """From a :class:`~activepose.pipeline.FrameMeasurement` of the learned front end."""
-        return cls(frame.measurements, frame.intensity, frame.orient, frame.seconds)
+        return cls(frame.measurements, frame.intensity, frame.orient, frame.seconds, frame.edge_map)
 
 
 @dataclass(frozen=True)
@@ -189,6 +191,13 @@ def _orient_fn(got: Acquired):
     return lambda _view, det, t_c_o: fn(det, t_c_o)
 
 
+def _edges_fn(got: Acquired):
+    if got.edges is None:
+        return None
+    fn = got.edges
+    return lambda _view, det: fn(det)
+
+
 class ActiveSession:
     """The active loop's state: candidates, the estimator, the views used and the record.
 
@@ -198,11 +207,12 @@ class ActiveSession:
 
     def __init__(self, candidates: np.ndarray, K: np.ndarray, acquire: Callable[[int], Acquired | Measurements],
                  model, policy: Policy, edges: EdgePoints, config: ActiveConfig = ActiveConfig(),
-                 visibility=None, ground_truth: tuple[np.ndarray, np.ndarray] | None = None):
+                 visibility=None, ground_truth: tuple[np.ndarray, np.ndarray] | None = None, pose_refiner=None):
         """``candidates (N, 4, 4)`` camera poses, ``K (3, 3)`` or ``(N, 3, 3)``; ``acquire(index)`` moves
         the camera there and returns its measurements (a live camera, or a dataset); ``visibility``:
         a :class:`~activepose.nbv.visibility.VisibilityPredictor` for policies that need it;
-        ``ground_truth``: ``(T_w_o (G, 4, 4), visib (N, G))`` to record accuracy."""
+        ``ground_truth``: ``(T_w_o (G, 4, 4), visib (N, G))`` to record accuracy; ``pose_refiner``: the
+        estimator's multi-view pose refiner (:meth:`~activepose.pipeline.LearnedFrontEnd.pose_aligner`)."""
         self.candidates = se3.check_T(np.asarray(candidates, float).reshape(-1, 4, 4), "candidates")
         N = len(self.candidates)
         self.K = np.array(np.broadcast_to(np.asarray(K, float), (N, 3, 3)))
@@ -216,7 +226,7 @@ class ActiveSession:
         self.config = config
         self.visibility = visibility
         self.ground_truth = ground_truth
-        self.estimator = SceneEstimator(model, config.scene)
+        self.estimator = SceneEstimator(model, config.scene, pose_refiner)
         self.views: list[int] = []
         self._intensity: list[np.ndarray | None] = []
         self.reports: list = []
@@ -241,7 +251,7 @@ class ActiveSession:
             if scene.gt and scene.gt[0]:
                 gt = scene_ground_truth(scene)
             return cls(scene.T_w_c, scene.K, learned_acquire(scene, frontend), model, policy, edges, config,
-                       visibility, gt)
+                       visibility, gt, frontend.pose_aligner())
         T_w_o, visib = scene_ground_truth(scene)
         return cls.simulated(scene.T_w_c, scene.K, T_w_o, visib, model, policy, edges, config, noise, seed, visibility)
 
@@ -260,7 +270,8 @@ class ActiveSession:
         t0 = time.perf_counter()
         got = _acquired(self.acquire(int(v)))
         dt = time.perf_counter() - t0
-        report = self.estimator.add_view(got.measurements, self.candidates[v], self.K[v], _orient_fn(got))
+        report = self.estimator.add_view(got.measurements, self.candidates[v], self.K[v], _orient_fn(got),
+                                         _edges_fn(got))
         self.views.append(int(v))
         self._intensity.append(got.intensity)
         self.reports.append(report)
@@ -335,7 +346,7 @@ class ActiveSession:
         for i, v in enumerate(candidates):
             est = copy.deepcopy(self.estimator)
             got = _acquired(self.acquire(int(v)))
-            est.add_view(got.measurements, self.candidates[v], self.K[v], _orient_fn(got))
+            est.add_view(got.measurements, self.candidates[v], self.K[v], _orient_fn(got), _edges_fn(got))
             b = self.belief(est, self.views + [int(v)], self._intensity + [got.intensity])
             out[i] = self.objective(b, belief.ids)
         return out, belief.ids
@@ -343,7 +354,7 @@ class ActiveSession:
     def timings_ms(self) -> dict[str, float]:
         """Mean milliseconds per view of each stage: the front end's (``detect``, ``mecnet`` for learned
         measurements) and the estimator's (``associate``, ``translation``, ``create``, ``orientation``,
-        which holds LINE-2D for learned measurements)."""
+        which holds LINE-2D for learned measurements; ``align``: the multi-view pose refinement)."""
         tot: dict[str, float] = {}
         for got, rep in zip(self.acquired, self.reports, strict=True):
             for k, v in (got.seconds or {}).items():
@@ -351,6 +362,8 @@ class ActiveSession:
                     tot[k] = tot.get(k, 0.0) + v
             for k in ("associate", "translation", "create", "orientation"):
                 tot[k] = tot.get(k, 0.0) + rep.seconds.get(k, 0.0)
+        if self.estimator.pose_refiner is not None:
+            tot["align"] = self.estimator.refine_seconds
         n = max(len(self.reports), 1)
         return {k: 1000.0 * v / n for k, v in tot.items()}
 

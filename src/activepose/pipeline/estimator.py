@@ -171,7 +171,7 @@ class ActivePoseEstimator:
                                             config.frontend)
         self.bank = self.frontend.bank
         self.edges = EdgePoints.from_bank(self.bank, config.edge_points, self.model.symmetries)
-        self.estimator = SceneEstimator(self.model, config.scene_config())
+        self.estimator = SceneEstimator(self.model, config.scene_config(), self.frontend.pose_aligner())
         self.frames: list[FrameMeasurement] = []
         """What the front end made of each view added."""
         self.reports: list[ViewReport] = []
@@ -204,7 +204,8 @@ class ActivePoseEstimator:
         frame = self.frontend.measure(image, K, where)
         if len(frame) == 0:
             _LOG.info("%s: no detections", where)
-        report = self.estimator.add_view(frame.measurements, T_w_c, K, lambda _v, d, t: frame.orient(d, t))
+        report = self.estimator.add_view(frame.measurements, T_w_c, K, lambda _v, d, t: frame.orient(d, t),
+                                         lambda _v, d: frame.edge_map(d))
         self.frames.append(frame)
         self.reports.append(report)
         timing = dict(frame.seconds)

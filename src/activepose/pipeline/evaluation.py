@@ -74,7 +74,8 @@ class EvaluationResult:
     """Summed seconds per stage over every view measured (learned: detect, mecnet, orientation)."""
     views_measured: int = 0
     update_timings: dict[str, float] = field(default_factory=dict)
-    """Summed seconds per estimator stage (associate, translation, create, orientation incl. LINE-2D)."""
+    """Summed seconds per estimator stage (associate, translation, create, orientation incl. LINE-2D, align:
+    the multi-view pose refinement)."""
     views_updated: int = 0
     """Views added to an estimator, over every run."""
 
@@ -83,6 +84,8 @@ class EvaluationResult:
             self.views_updated += 1
             for k in ("associate", "translation", "create", "orientation"):
                 self.update_timings[k] = self.update_timings.get(k, 0.0) + rep.seconds.get(k, 0.0)
+        if session.estimator.pose_refiner is not None:
+            self.update_timings["align"] = self.update_timings.get("align", 0.0) + session.estimator.refine_seconds
 
     def pooled(self, mode: str, n: int) -> tuple[float, float, int]:
         """``(ADD*, (5 mm, 10°), trials)`` pooled over scenes (trial-weighted) for runs of ``mode`` at ``n`` views."""
@@ -150,9 +153,11 @@ def evaluate_dataset(dataset, model, config: EvaluationConfig = EvaluationConfig
     result = EvaluationResult(part=model.name, config=config)
     scene_cfg = (pipeline or PipelineConfig()).scene_config()
 
+    aligner = frontend.pose_aligner() if config.measurements == "learned" else None
+
     def session(scene, acquire, gt, init, max_views, policy):
         cfg = ActiveConfig(init_views=tuple(init), stop=StoppingRule(max_views), scene=scene_cfg)
-        return ActiveSession(scene.T_w_c, scene.K, acquire, model, policy, edges, cfg, None, gt)
+        return ActiveSession(scene.T_w_c, scene.K, acquire, model, policy, edges, cfg, None, gt, aligner)
 
     from rich.progress import Progress
 

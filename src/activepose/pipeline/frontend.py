@@ -17,6 +17,7 @@ import numpy as np
 
 from activepose.estimate import Measurements
 from activepose.geometry import camera
+from activepose.match.multiview import MultiViewParams, PoseAligner
 
 __all__ = ["FrontEndConfig", "FrameMeasurement", "LearnedFrontEnd", "check_frame", "ridges"]
 
@@ -44,6 +45,10 @@ class FrontEndConfig:
     uses it instead of the voted one: 0.36 px median error against 1.0 px)."""
     top_k: int = 5
     """Orientation hypotheses matched per detection (the best one, after re-ranking, is used)."""
+    multiview: MultiViewParams | None = field(default_factory=MultiViewParams)
+    """The multi-view pose refinement of the estimator (:mod:`activepose.match.multiview`): each part's
+    orientation hypotheses refined and scored on the edges of all its views at once; ``None``: off (the
+    mixture's heaviest component and the centres' translation)."""
 
 
 @dataclass
@@ -194,6 +199,10 @@ class LearnedFrontEnd:
         self.predictor = predictor
         self.bank = bank
         self.config = config
+
+    def pose_aligner(self) -> PoseAligner | None:
+        """The estimator's multi-view pose refiner for this part (``None`` when ``config.multiview`` is off)."""
+        return None if self.config.multiview is None else PoseAligner(self.bank, self.config.multiview)
 
     def warmup(self, K: np.ndarray | None = None, size: tuple[int, int] | None = None) -> float:
         """Run every stage once on a synthetic frame of ``size`` ``(W, H)`` (default: the network's input

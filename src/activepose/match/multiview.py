@@ -1,0 +1,284 @@
+"""One pose against every view's edges at once: multi-view chamfer verification and refinement.
+
+Per view, LINE-2D + the chamfer re-rank (:mod:`.refine`) sees one outline. On a part whose rotation
+about one axis shows in only a small feature (the eye bolt's ring about its ribbed shank, a connector's
+flange) one view often cannot tell 20–40° apart, and the max-mixture then keeps whichever
+hypothesis most views agreed on. Yet the views together see the feature from several sides: a pose
+that fits all of them at once is rarely wrong. This module scores world-frame pose hypotheses
+``(R_w_o, t_w_o)`` by the sum over the views of the truncated, two-way chamfer cost of
+:func:`.refine.chamfer_costs`, after refining each by Gauss-Newton on the summed model → image
+distance over the full pose (3 rotation + 3 translation: with several views the depth is observed too).
+
+Edge points are view-dependent (a silhouette moves with the viewing direction): for each view and
+hypothesis the template view of the bank nearest to the part's viewing direction in the object frame
+(over the part's symmetries) supplies them, as in :func:`.refine.rerank`; they are re-picked at each
+Gauss-Newton step since the rotation moves. :func:`align_poses_reference` is the slow, obviously
+correct version (one hypothesis, one view at a time, scipy's exact distance transform); tests
+compare the two.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..geometry import so3
+from .refine import RerankParams, _sample, chamfer_costs, project_edges, query_edges
+from .roi import canonical_side
+
+__all__ = ["MultiViewParams", "PoseAligner", "PoseView", "pose_view", "nearest_template_views", "align_poses",
+           "align_poses_reference", "multiview_costs"]
+
+
+@dataclass(frozen=True)
+class MultiViewParams:
+    """How pose hypotheses are refined and scored against several views' edge maps."""
+
+    iterations: int = 8
+    """Gauss-Newton steps on the full pose (0: score only). Held-out eye_bolt bins, 4 views, (5 mm, 10°)
+    of the matched parts: 29 % without the refinement, 49 % after 4 steps, 56 % after 8; tube_fitting
+    61 → 81 → 81 %. Spreading extra hypotheses (±20–30° about the axes, each view's top-5) did not help:
+    the cost then picks a wrong one as often as it finds a better one."""
+    truncate_px: float = 3.0
+    """Chamfer truncation (image px), as :attr:`.refine.RerankParams.truncate_px`."""
+    reverse_weight: float = 1.0
+    """Weight of the image → model term in the score (see :mod:`.refine`)."""
+    damping: float = 1e-2
+    """Levenberg-Marquardt damping, relative to the normal matrix's diagonal."""
+    max_step_deg: float = 5.0
+    """A step rotating more than this is scaled down (the template's edge points hold near its view)."""
+    max_step_mm: float = 3.0
+    """A step moving the translation more than this is scaled down."""
+    max_points: int = 96
+    """Edge points per view and hypothesis (evenly strided from the template's ~190): the cost is a mean,
+    96 points keep it within noise of all of them at half the time."""
+
+    def rerank(self) -> RerankParams:
+        """The :class:`~.refine.RerankParams` of the per-view crops and costs."""
+        return RerankParams(truncate_px=self.truncate_px, reverse_weight=self.reverse_weight,
+                            distance_cap=max(6.0, self.truncate_px + 3.0))
+
+
+@dataclass(frozen=True)
+class PoseView:
+    """One view of one part: its edges' distance transform and the camera."""
+
+    query: object
+    """:class:`~.refine.QueryEdges` of the part's crop in this view."""
+    T_c_w: np.ndarray
+    """``(4, 4)`` world → camera."""
+    K: np.ndarray
+    """``(3, 3)`` intrinsics."""
+
+
+def pose_view(edge_map: np.ndarray, T_w_c: np.ndarray, K: np.ndarray, t_w_o: np.ndarray, bank,
+              params: MultiViewParams = MultiViewParams()) -> PoseView | None:
+    """:class:`PoseView` of a part at ``t_w_o (3,)`` m seen in ``edge_map (H, W)`` by a camera ``T_w_c (4, 4)``
+    with ``K (3, 3)``: the crop spans the part's canonical RoI plus the truncation; ``None`` without edges
+    there or with the part behind the camera."""
+    T_c_w = np.linalg.inv(np.asarray(T_w_c, float))
+    t_c_o = T_c_w[:3, :3] @ np.asarray(t_w_o, float) + T_c_w[:3, 3]
+    if t_c_o[2] <= 1e-6:
+        return None
+    uv = K[:2, :2] @ (t_c_o[:2] / t_c_o[2]) + K[:2, 2]
+    side = canonical_side(t_c_o, K, bank.z_r, bank.roi_size, bank.focal).max()
+    rp = params.rerank()
+    q = query_edges(edge_map, uv, 0.5 * side + 2.0 * rp.truncate_px, rp, bank.line2d_params)
+    return None if q is None else PoseView(q, T_c_w, np.asarray(K, float))
+
+
+def _view_axes(bank) -> np.ndarray:
+    """``(V, 3)`` camera → part direction of each template view, in the object frame (cached on the bank)."""
+    got = getattr(bank, "_mv_axes", None)
+    if got is None:
+        got = np.zeros((len(bank.n_edge), 3))
+        first = np.unique(bank.view, return_index=True)
+        got[first[0]] = bank.R_c_o[first[1], 2, :]  # R_c_oᵀ e_z: the template camera's optical axis
+        bank._mv_axes = got
+    return got
+
+
+def nearest_template_views(bank, R_c_o: np.ndarray, t_c_o: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Template view and symmetry nearest to each hypothesis's viewing direction.
+
+    Args:
+        R_c_o: ``(H, 3, 3)``; t_c_o: ``(H, 3)`` (m).
+
+    Returns:
+        ``view (H,)`` template view indices and ``S (H, 3, 3)`` the symmetry with ``R_c_o · S`` seen from
+        that template view (the template's edge points, in the object frame, are then ``S · P``).
+    """
+    ray = t_c_o / np.linalg.norm(t_c_o, axis=-1, keepdims=True)
+    d_o = np.einsum("hji,hj->hi", R_c_o, ray)  # R_c_oᵀ · ray: the viewing direction in the object frame
+    syms = np.asarray(bank.symmetries, float)
+    # A part seen along d_o looks like the part rotated by S seen along Sᵀ d_o.
+    d_s = np.einsum("sji,hj->hsi", syms, d_o)  # (H, S, 3)
+    dots = np.einsum("hsi,vi->hsv", d_s, _view_axes(bank))
+    flat = dots.reshape(len(R_c_o), -1).argmax(axis=1)
+    s, v = np.divmod(flat, dots.shape[2])
+    return v, syms[s]
+
+
+def _edges_for(bank, R_c_o, t_c_o, max_points):
+    view, S = nearest_template_views(bank, R_c_o, t_c_o)
+    n = bank.n_edge[view]
+    P = bank.edge_points_o.shape[1]
+    step = max(1, int(np.ceil(P / max_points)))
+    pts = np.einsum("hij,hpj->hpi", S, bank.edge_points_o[view][:, ::step].astype(np.float64))
+    tan = np.einsum("hij,hpj->hpi", S, bank.edge_tangents_o[view][:, ::step].astype(np.float64))
+    valid = np.arange(0, P, step)[None, :] < n[:, None]
+    return pts, tan, valid
+
+
+def _in_camera(v: PoseView, R_w_o, t_w_o):
+    R = np.einsum("ij,hjk->hik", v.T_c_w[:3, :3], R_w_o)
+    t = t_w_o @ v.T_c_w[:3, :3].T + v.T_c_w[:3, 3]
+    return R, t
+
+
+def multiview_costs(views: list[PoseView], bank, R_w_o: np.ndarray, t_w_o: np.ndarray,
+                    params: MultiViewParams = MultiViewParams()) -> np.ndarray:
+    """``(H,)`` mean over ``views`` of the two-way truncated chamfer cost of hypotheses ``R_w_o (H, 3, 3)``,
+    ``t_w_o (H, 3)`` (in units of the truncation: 0 perfect, ~1 + reverse_weight nothing aligned)."""
+    R_w_o = np.asarray(R_w_o, float).reshape(-1, 3, 3)
+    t_w_o = np.asarray(t_w_o, float).reshape(-1, 3)
+    total = np.zeros(len(R_w_o))
+    rp = params.rerank()
+    for v in views:
+        R, t = _in_camera(v, R_w_o, t_w_o)
+        pts, tan, valid = _edges_for(bank, R, t, params.max_points)
+        uv, tan2d = project_edges(R, t, v.K, pts, tan)
+        total += chamfer_costs(v.query, uv, tan2d, valid, rp)
+    return total / max(len(views), 1)
+
+
+def align_poses(views: list[PoseView], bank, R_w_o: np.ndarray, t_w_o: np.ndarray,
+                params: MultiViewParams = MultiViewParams()) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Refine hypotheses ``R_w_o (H, 3, 3)``, ``t_w_o (H, 3)`` (m) on every view's edges at once, then score them.
+
+    Gauss-Newton on the summed truncated model → image distance over the views; unknowns per hypothesis a
+    world-frame rotation ``ω`` about the part's origin (``R_w_o ← exp(ω) R_w_o``) and ``t_w_o``. Points
+    beyond the truncation have no gradient (a robust step). Returns refined ``R_w_o``, ``t_w_o`` and
+    :func:`multiview_costs` of the refined poses ``(H,)``.
+    """
+    R_w_o = np.array(R_w_o, float).reshape(-1, 3, 3)
+    t_w_o = np.array(t_w_o, float).reshape(-1, 3)
+    H = len(R_w_o)
+    tau = params.truncate_px
+    lim_r, lim_t = np.radians(params.max_step_deg), 1e-3 * params.max_step_mm
+    for _ in range(params.iterations if views else 0):
+        A = np.zeros((H, 6, 6))
+        b = np.zeros((H, 6))
+        for v in views:
+            R, t = _in_camera(v, R_w_o, t_w_o)
+            pts, tan, valid = _edges_for(bank, R, t, params.max_points)
+            q_w = np.einsum("hij,hpj->hpi", R_w_o, pts)  # object points about the part's origin, world axes
+            p = np.einsum("ij,hpj->hpi", v.T_c_w[:3, :3], q_w) + t[:, None, :]
+            uv, _ = project_edges(R, t, v.K, pts, tan)
+            d, inside, g, _, _ = _sample(v.query, uv, tau)
+            wgt = (valid & inside & (d < tau)).astype(np.float64)
+            fx, fy, s = v.K[0, 0], v.K[1, 1], v.K[0, 1]
+            z = np.maximum(p[..., 2], 1e-6)
+            x, y = p[..., 0] / z, p[..., 1] / z
+            du = np.stack([fx / z, s / z, -(fx * x + s * y) / z], axis=-1)
+            dv = np.stack([np.zeros_like(z), fy / z, -fy * y / z], axis=-1)
+            g_c = g[0][..., None] * du + g[1][..., None] * dv  # d dist / d p_c
+            g_w = g_c @ v.T_c_w[:3, :3]  # d dist / d p_w  (p_c = R_c_w p_w + t_c_w)
+            # p_w = exp(ω) q_w + t_w_o: dp_w/dω = -[q_w]×, so d dist/dω = q_w × g_w; dp_w/dt = I.
+            J = np.concatenate([np.cross(q_w, g_w), g_w], axis=-1)  # (H, P, 6)
+            Jw = J * wgt[..., None]
+            A += np.einsum("hpi,hpj->hij", Jw, J)
+            b += np.einsum("hpi,hp->hi", Jw, d)
+        diag = np.einsum("hii->hi", A)
+        A = A + params.damping * (diag[:, None, :] + 1e-12) * np.eye(6)
+        ok = diag.sum(axis=1) > 1e-12  # a hypothesis with no point near an edge stays where it is
+        delta = np.zeros((H, 6))
+        if ok.any():
+            delta[ok] = -np.linalg.solve(A[ok], b[ok][..., None])[..., 0]
+        ang = np.linalg.norm(delta[:, :3], axis=1)
+        delta[:, :3] *= np.minimum(1.0, lim_r / np.maximum(ang, 1e-12))[:, None]
+        mov = np.linalg.norm(delta[:, 3:], axis=1)
+        delta[:, 3:] *= np.minimum(1.0, lim_t / np.maximum(mov, 1e-12))[:, None]
+        R_w_o = so3.exp(delta[:, :3]) @ R_w_o
+        t_w_o = t_w_o + delta[:, 3:]
+    return R_w_o, t_w_o, multiview_costs(views, bank, R_w_o, t_w_o, params)
+
+
+def align_poses_reference(views: list[PoseView], bank, R_w_o: np.ndarray, t_w_o: np.ndarray,
+                          params: MultiViewParams = MultiViewParams(), eps: float = 1e-7):
+    """:func:`align_poses` one hypothesis and one point at a time, the Jacobian of each point's image
+    position by central differences of the projection (the reference of the hand-derived chain rule),
+    times the distance map's sampled gradient; same arguments and returns."""
+    R_w_o = np.array(R_w_o, float).reshape(-1, 3, 3)
+    t_w_o = np.array(t_w_o, float).reshape(-1, 3)
+    tau = params.truncate_px
+    lim_r, lim_t = np.radians(params.max_step_deg), 1e-3 * params.max_step_mm
+    for h in range(len(R_w_o)):
+        R0, t0 = R_w_o[h], t_w_o[h]
+        for _ in range(params.iterations if views else 0):
+            A, b = np.zeros((6, 6)), np.zeros(6)
+            for v in views:
+                R, t = _in_camera(v, R0[None], t0[None])
+                pts, tan, valid = _edges_for(bank, R, t, params.max_points)
+
+                def image_points(x, v=v, pts=pts, tan=tan, R0=R0, t0=t0):
+                    Rc, tc = _in_camera(v, (so3.exp(x[:3]) @ R0)[None], (t0 + x[3:])[None])
+                    return project_edges(Rc, tc, v.K, pts, tan)[0][0]  # (P, 2)
+
+                uv = image_points(np.zeros(6))
+                d, inside, g, _, _ = _sample(v.query, uv[None], tau)
+                duv = np.stack([(image_points(e * eps) - image_points(-e * eps)) / (2 * eps) for e in np.eye(6)],
+                               axis=-1)  # (P, 2, 6)
+                for i in range(len(uv)):
+                    if not (valid[0, i] and inside[0, i] and d[0, i] < tau):
+                        continue
+                    J = g[0, 0, i] * duv[i, 0] + g[1, 0, i] * duv[i, 1]
+                    A += np.outer(J, J)
+                    b += J * d[0, i]
+            if np.trace(A) <= 1e-12:
+                break
+            delta = -np.linalg.solve(A + params.damping * (np.diag(np.diag(A)) + 1e-12 * np.eye(6)), b)
+            delta[:3] *= min(1.0, lim_r / max(np.linalg.norm(delta[:3]), 1e-12))
+            delta[3:] *= min(1.0, lim_t / max(np.linalg.norm(delta[3:]), 1e-12))
+            R0, t0 = so3.exp(delta[:3]) @ R0, t0 + delta[3:]
+        R_w_o[h], t_w_o[h] = R0, t0
+    return R_w_o, t_w_o, multiview_costs(views, bank, R_w_o, t_w_o, params)
+
+
+class PoseAligner:
+    """The multi-view pose refiner of a part (its template bank): the ``pose_refiner`` of a
+    :class:`~activepose.estimate.SceneEstimator`.
+
+    ``aligner(R_w_o (H, 3, 3), t_w_o (3,), [(edge_map (H, W), T_w_c (4, 4), K (3, 3)), ...])`` refines every
+    hypothesis on all the views (:func:`align_poses`) and returns the cheapest ``(R_w_o, t_w_o, cost)``,
+    or ``None`` when fewer than ``min_views`` views have edges around the part. ``seconds`` adds up its time.
+    """
+
+    def __init__(self, bank, params: MultiViewParams = MultiViewParams(), min_views: int = 2):
+        self.bank = bank
+        self.params = params
+        self.min_views = int(min_views)
+        self.seconds = 0.0
+        self.calls = 0
+
+    def __deepcopy__(self, memo):  # stateless apart from timings: copies of an estimator share it
+        return self
+
+    def __call__(self, R_w_o: np.ndarray, t_w_o: np.ndarray, views: list):
+        import time
+
+        t0 = time.perf_counter()
+        try:
+            R_w_o = np.asarray(R_w_o, float).reshape(-1, 3, 3)
+            t_w_o = np.asarray(t_w_o, float).reshape(3)
+            pvs = [pose_view(e, T, K, t_w_o, self.bank, self.params) for e, T, K in views]
+            pvs = [p for p in pvs if p is not None]
+            if len(pvs) < self.min_views or len(R_w_o) == 0:
+                return None
+            R, t, cost = align_poses(pvs, self.bank, R_w_o, np.repeat(t_w_o[None], len(R_w_o), 0), self.params)
+            i = int(np.argmin(cost))
+            return R[i], t[i], float(cost[i])
+        finally:
+            self.seconds += time.perf_counter() - t0
+            self.calls += 1

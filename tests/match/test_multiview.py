@@ -1,0 +1,142 @@
+"""Multi-view chamfer verification and refinement of poses, on edges of the real renderer."""
+
+import copy
+
+import numpy as np
+import pytest
+
+from activepose.geometry import so3
+from activepose.geometry.viewpoints import look_at
+from activepose.match import TemplateBank, TemplateConfig
+from activepose.match.multiview import (
+    MultiViewParams,
+    PoseAligner,
+    align_poses,
+    align_poses_reference,
+    multiview_costs,
+    nearest_template_views,
+    pose_view,
+)
+from activepose.objects import builtin_part
+from activepose.render import RenderItem, edge_maps, make_renderer
+from activepose.synth import default_K
+
+W, H = 640, 480
+K = default_K(W, H)
+
+
+@pytest.fixture(scope="module")
+def part():
+    return builtin_part("eye_bolt")
+
+
+@pytest.fixture(scope="module")
+def bank(part):
+    return TemplateBank.build(part, 0.6, 128, TemplateConfig(n_views=300, n_inplane=24))
+
+
+@pytest.fixture(scope="module")
+def scene(part):
+    """A part at a known world pose and the edge maps of three cameras around it."""
+    R_w_o = so3.exp(np.array([0.9, -0.4, 0.3]))
+    t_w_o = np.array([0.02, -0.01, 0.03])
+    eyes = np.array([[0.0, -0.35, 0.5], [0.35, 0.1, 0.45], [-0.3, 0.25, 0.5]])
+    T_w_c = look_at(eyes, t_w_o + [0.01, 0.0, 0.0])
+    r = make_renderer("auto", W, H, near=0.05, far=3.0)
+    try:
+        r.add_mesh("p", part.mesh)
+        maps = []
+        for T in T_w_c:
+            T_c_o = np.linalg.inv(T) @ _T(R_w_o, t_w_o)
+            out = r.render(K, [RenderItem("p", T_c_o, 1)])
+            maps.append(edge_maps(out.depth, out.normals, out.instance).astype(np.float32))
+    finally:
+        r.release()
+    return R_w_o, t_w_o, T_w_c, maps
+
+
+def _T(R, t):
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, t
+    return T
+
+
+def _err_deg(R, R_true, part):
+    return float(np.degrees(so3.angle_between(R[None], R_true[None] @ part.symmetries).min()))
+
+
+def _views(scene, bank, t_w_o, params=None):
+    _, _, T_w_c, maps = scene
+    params = params or MultiViewParams()
+    return [pose_view(e, T, K, t_w_o, bank, params) for e, T in zip(maps, T_w_c, strict=True)]
+
+
+def test_nearest_template_view_of_a_template_is_its_own(bank):
+    rng = np.random.default_rng(0)
+    k = rng.choice(len(bank.R_c_o), 40, replace=False)
+    t = np.tile([0.0, 0.0, bank.z_r], (len(k), 1))
+    view, S = nearest_template_views(bank, bank.R_c_o[k], t)
+    np.testing.assert_array_equal(view, bank.view[k])
+    # The part seen from R_c_o · S along the template's axis: the same direction (symmetry or not).
+    axes = np.einsum("hji,j->hi", bank.R_c_o[k] @ S, [0.0, 0.0, 1.0])
+    ref = np.einsum("hji,j->hi", bank.R_c_o[k], [0.0, 0.0, 1.0])
+    np.testing.assert_allclose(np.einsum("hi,hi->h", axes, ref), 1.0, atol=1e-9)
+
+
+def test_hand_derived_step_equals_the_finite_difference_reference(scene, bank):
+    R_w_o, t_w_o, _, _ = scene
+    views = _views(scene, bank, t_w_o)
+    R0 = np.stack([so3.exp(np.radians(4.0) * np.array([0.6, -0.8, 0.0])) @ R_w_o,
+                   so3.exp(np.radians(-3.0) * np.array([0.0, 0.0, 1.0])) @ R_w_o])
+    t0 = np.stack([t_w_o + [0.001, -0.0015, 0.0], t_w_o + [0.0, 0.0, 0.002]])
+    p = MultiViewParams(iterations=2)
+    fast = align_poses(views, bank, R0, t0, p)
+    ref = align_poses_reference(views, bank, R0, t0, p)
+    for a, b in zip(fast, ref, strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7)
+
+
+def test_alignment_pulls_perturbed_poses_onto_the_truth_and_the_cost_knows_which(scene, bank, part):
+    R_w_o, t_w_o, _, _ = scene
+    rng = np.random.default_rng(3)
+    R0, t0 = [], []
+    for _ in range(8):
+        ax = rng.normal(size=3)
+        R0.append(so3.exp(np.radians(7.0) * ax / np.linalg.norm(ax)) @ R_w_o)
+        d = rng.normal(size=3)
+        t0.append(t_w_o + 0.002 * d / np.linalg.norm(d))
+    R0, t0 = np.stack(R0), np.stack(t0)
+    views = _views(scene, bank, t0[0])
+    before = multiview_costs(views, bank, R0, t0)
+    R, t, cost = align_poses(views, bank, R0, t0)
+    assert (cost < before).all()
+    err = np.array([_err_deg(R[h], R_w_o, part) for h in range(8)])
+    good = err < 2.5
+    # Some start in the basin of a local minimum ~18° about the shank (ribs and the eye's facets in line).
+    assert good.sum() >= 3
+    assert np.all(np.linalg.norm(t[good] - t_w_o, axis=1) < 1e-3)
+    assert good[np.argmin(cost)] and cost[good].max() < cost[~good].min()
+
+
+def test_the_views_together_tell_a_turn_about_the_shank(scene, bank, part):
+    """The eye bolt's ribbed shank (its z axis) looks the same turned; the ring does not."""
+    R_w_o, t_w_o, _, _ = scene
+    views = _views(scene, bank, t_w_o)
+    turned = R_w_o @ so3.exp(np.radians(30.0) * np.array([0.0, 0.0, 1.0]))
+    hyps = np.stack([turned, R_w_o])
+    R, t, cost = align_poses(views, bank, hyps, np.repeat(t_w_o[None], 2, 0))
+    assert cost[1] < cost[0]
+    aligner = PoseAligner(bank)
+    best = aligner([e for e in hyps], t_w_o, [(e, T, K) for e, T in zip(scene[3], scene[2], strict=True)])
+    assert _err_deg(best[0], R_w_o, part) < 2.0 and best[2] == pytest.approx(cost.min(), rel=1e-9)
+    assert aligner.calls == 1 and aligner.seconds > 0
+
+
+def test_aligner_needs_two_views_with_edges_and_is_shared_by_copies(scene, bank):
+    R_w_o, t_w_o, T_w_c, maps = scene
+    aligner = PoseAligner(bank)
+    empty = np.zeros((H, W), np.float32)
+    assert aligner(R_w_o[None], t_w_o, [(maps[0], T_w_c[0], K), (empty, T_w_c[1], K)]) is None
+    behind = T_w_c[1] @ _T(so3.exp(np.array([0.0, np.pi, 0.0])), [0, 0, 0])  # looks away from the part
+    assert pose_view(maps[1], behind, K, t_w_o, bank) is None
+    assert copy.deepcopy({"a": aligner})["a"] is aligner
