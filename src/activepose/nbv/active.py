@@ -497,7 +497,7 @@ def write_results(result: ActiveResult, scene, scene_id: int, csv_path, json_pat
             "cov_t": o.cov_t.tolist(), "cov_R": None if o.cov_R is None else o.cov_R.tolist(),
             "entropy_t": o.entropy_t, "entropy_R": None if np.isnan(o.entropy_R) else o.entropy_R,
             "entropy_6d": o.entropy_6d, "views": [int(scene.im_ids[v]) for v in (result.views[k] for k in o.views)],
-            "support": o.support} for o in objs],
+            "support": o.support, "alignment_cost": _num(o.alignment_cost)} for o in objs],
         "nbv_entropy": {int(i): float(h) for i, h in zip(result.belief.ids, current_entropy(result.belief).h_6d[0],
                                                          strict=True)},
         "steps": [{"views": [int(scene.im_ids[v]) for v in r.views],

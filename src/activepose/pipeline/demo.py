@@ -146,9 +146,7 @@ def run_demo(out_dir, config: DemoConfig = DemoConfig(), progress: bool = True, 
         g = est_gt.get(i)
         ok = None if g is None else bool(within_5mm_10deg(o.T_w_o[:3, :3], o.t_w_o, T_gt[g, :3, :3], T_gt[g, :3, 3],
                                                           model))
-        pose = PartPose(o.id, o.T_w_o, o.cov_t, o.cov_R, o.entropy_t, o.entropy_R, o.entropy_6d, o.n_views,
-                        o.support)
-        parts.append(DemoPart(pose, ok, float("nan") if g is None else float(1000.0 * err[i, g])))
+        parts.append(DemoPart(PartPose.of(o), ok, float("nan") if g is None else float(1000.0 * err[i, g])))
 
     t0 = time.perf_counter()
     paths = {"dataset": data, "results": out / "results.csv", "json": out / "results.json"}

@@ -75,9 +75,11 @@ class PartPose:
     id: int
     """Stable identifier."""
     T_w_o: np.ndarray
-    """``(4, 4)`` pose (heaviest orientation component; identity rotation before any orientation)."""
+    """``(4, 4)`` pose: the orientation hypothesis that fits the edges of all its views best, after a joint
+    refinement (``PipelineConfig.frontend.multiview``; else the heaviest orientation component and the
+    centres' translation); identity rotation before any orientation."""
     cov_t: np.ndarray
-    """``(3, 3)`` translation covariance (m²)."""
+    """``(3, 3)`` translation covariance (m², from the centres)."""
     cov_R: np.ndarray | None
     """``(3, 3)`` orientation covariance (rad², world-frame tangent) or ``None``."""
     entropy_t: float
@@ -90,6 +92,15 @@ class PartPose:
     """Views whose detection is in the estimate."""
     support: float
     """``n_views / (n_views + views that should have seen it)``: a confidence for ranking picks."""
+    alignment_cost: float = float("nan")
+    """Mean truncated chamfer cost of the pose against its views' edges (0: every edge in place; NaN when
+    not refined): a second confidence, high for a wrong pairing of two parts ("ghost")."""
+
+    @classmethod
+    def of(cls, o) -> PartPose:
+        """From the estimator's :class:`~activepose.estimate.ObjectEstimate`."""
+        return cls(o.id, o.T_w_o, o.cov_t, o.cov_R, o.entropy_t, o.entropy_R, o.entropy_6d, o.n_views, o.support,
+                   o.alignment_cost)
 
     @property
     def sigma_t_mm(self) -> float:
@@ -222,8 +233,7 @@ class ActivePoseEstimator:
         on 8 held-out bins after 8 views, 17 of 124 estimates matched no part; ``min_support=0.5`` kept
         none of them and lowered ADD* from 97.7 % to 95.0 % (parts first seen in the last views go too).
         After 4 views only 3 of 107 were ghosts: filter little early on."""
-        return [PartPose(o.id, o.T_w_o, o.cov_t, o.cov_R, o.entropy_t, o.entropy_R, o.entropy_6d, o.n_views,
-                         o.support) for o in self.estimator.objects()
+        return [PartPose.of(o) for o in self.estimator.objects()
                 if o.support >= min_support and o.n_views >= min_views]
 
     def belief(self):
