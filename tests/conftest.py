@@ -22,3 +22,16 @@ def tiny_dataset(tmp_path_factory):
 @pytest.fixture(scope="session")
 def tiny_gear_dataset(tmp_path_factory):
     return _tiny(tmp_path_factory, "gear", 2, (4, 6), 4)
+
+
+@pytest.fixture(scope="session")
+def zigzag_only_weights(tmp_path_factory):
+    """The shipped networks in a weights file for one part (``zigzag``): what ``activepose train --export``
+    writes for a dataset of one part, and what must refuse any other part."""
+    from activepose.net.checkpoint import atomic_save, default_weights, load_file
+
+    w = load_file(default_weights("zigzag"))
+    w["part"], w["parts"] = "zigzag", ["zigzag"]
+    path = tmp_path_factory.mktemp("weights") / "zigzag.pt"
+    atomic_save(w, path, compress=True)
+    return path

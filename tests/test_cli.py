@@ -79,9 +79,9 @@ def test_train_on_several_datasets_from_shipped_weights(tiny_dataset, tiny_gear_
     assert main(["train", *data, "--out", str(tmp_path), "--init", "no_such_weights", "--quiet"]) == 2
     assert "no_such_weights" in caplog.text
     # The shipped weights by name, MEC-Net only (the shipped detector's input is 640×480, these are 160×128).
-    assert main(["train", *data, "--out", str(tmp_path), "--net", "mecnet", "--init", "zigzag",
+    assert main(["train", *data, "--out", str(tmp_path), "--net", "mecnet", "--init", "builtin",
                  "--max-steps", "1", "--mecnet-batch", "4", "--threads", "1", "--quiet"]) == 0
     ck = load_file(tmp_path / "mecnet.pt")
-    assert ck["part"] == GENERIC_PART and ck["init"] == str(shipped_weights("zigzag"))
+    assert ck["part"] == GENERIC_PART and ck["init"] == str(shipped_weights("builtin"))
     assert main(["train", *data, "--out", str(tmp_path), "--net", "calibrate", "--quiet"]) == 2
     assert "one --data" in caplog.text

@@ -338,7 +338,7 @@ def _cmd_demo(args) -> int:
     t = Table(box=box.SIMPLE_HEAD, pad_edge=False,
               title=f"{len(res.parts)} parts estimated ({res.n_gt} in the bin), world frame, after "
               f"{len(res.views)} views")
-    for col in ("id", "t_w_o mm", "rotvec °", "σt mm", "σR °", "views", "supp", "ADD* mm", "ok"):
+    for col in ("id", "t_w_o mm", "rotvec °", "σt mm", "σR °", "views", "supp", "fit", "ADD* mm", "ok"):
         t.add_column(col, justify="right", no_wrap=True)
     for p in sorted(res.parts, key=lambda p: p.pose.id):
         ok = ("[yellow]no GT[/yellow]" if p.correct is None
@@ -346,11 +346,13 @@ def _cmd_demo(args) -> int:
         q = p.pose
         t.add_row(str(q.id), " ".join(f"{x:.0f}" for x in p.t_w_o_mm), " ".join(f"{x:.0f}" for x in p.rotvec_deg),
                   f"{q.sigma_t_mm:.1f}", f"{q.sigma_R_deg:.1f}", str(q.n_views), f"{q.support:.2f}",
+                  "–" if q.alignment_cost != q.alignment_cost else f"{q.alignment_cost:.2f}",
                   "–" if p.add_mm != p.add_mm else f"{p.add_mm:.1f}", ok)
     console.print(t)
     console.print("σt, σR: 1-σ along the most uncertain axis. supp: views with the part / views that should have "
                   "seen it (below 0.5 often a wrong pairing of identical parts, 'no GT', or a part first seen in the "
                   "last views). ok: within 5mm/10° of the ground truth.")
+    console.print("fit: mean truncated chamfer cost of the pose on its views' edges (0 perfect, 2 nothing in place).")
     ms = " · ".join(f"{k} {v:.0f}" for k, v in res.timings.items())
     console.print(f"per view (ms): {ms}")
     console.print(f"time: {res.seconds['total']:.1f} s (bin {res.seconds['dataset']:.1f} s, networks and templates "
@@ -460,7 +462,7 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
     tr.add_argument("--seed", type=int, default=0)
     tr.add_argument("--resume", action="store_true", help="continue from the checkpoints in --out")
-    tr.add_argument("--init", metavar="PT", help="start from this weights file, or shipped weights by name (e.g. "
+    tr.add_argument("--init", metavar="PT", help="start from this weights file, or shipped weights by name (builtin, "
                                                "generic), instead of random: fine-tuning for a new part")
     tr.add_argument("--export", metavar="PT", help="write a weights file (both networks) for FramePredictor.load")
     tr.add_argument("--quiet", action="store_true", help="no progress bar")

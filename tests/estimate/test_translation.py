@@ -235,3 +235,26 @@ def test_every_view_behind_raises():
     # these two rays diverge: their closest points lie behind the cameras
     with pytest.raises(ValueError, match="front"):
         tr.estimate_translation(np.array([[320.0, 240.0], [300.0, 240.0]]), np.stack([np.eye(2)] * 2), T_away, K0)
+
+
+def test_gauss_newton_refuses_a_point_that_runs_off_to_infinity():
+    """Two cameras side by side whose centres' rays diverge slightly: from a start that the views fix
+    (0.5 m ahead) the fit slides out along the rays, where H vanishes. ``ok`` must say so and the
+    iteration must not fail on the singular H (seen on held-out bins with wrong pairings of parts)."""
+    T_w_c = np.stack([se3.make_T(np.eye(3), [x, 0.0, 0.0]) for x in (-0.1, 0.1)])
+    R_c_w, t_c_w = tr.cameras_from_poses(T_w_c)
+    K = np.broadcast_to(K0, (2, 3, 3))
+    W = np.broadcast_to(np.eye(2), (1, 2, 2, 2))
+    t0 = np.array([[0.0, 0.0, 0.5]])
+    valid = np.ones((1, 2), dtype=bool)
+
+    def fit(d_px, max_iter=50):
+        u = np.tile(K0[:2, 2], (1, 2, 1)) + [[[-d_px, 0.0], [d_px, 0.0]]]
+        return tr.gauss_newton(t0, u, W, valid, R_c_w, t_c_w, K, max_iter=max_iter)
+
+    for d_px in (0.3, 0.0):  # diverging, parallel
+        assert fit(d_px, max_iter=0)[4][0]  # the start is fixed by the views
+        t, H, _c, _it, ok = fit(d_px)
+        assert not ok[0] and t[0, 2] > 1e3
+    t, _H, _c, _it, ok = fit(-3.0)  # converging rays: a proper point, 0.1 m / (3 px / f) ahead
+    assert ok[0] and t[0, 2] == pytest.approx(0.1 * K0[0, 0] / 3.0, rel=1e-6)

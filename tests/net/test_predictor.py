@@ -6,10 +6,10 @@ import sys
 import numpy as np
 import pytest
 
-from activepose.net.checkpoint import shipped_weights
+from activepose.net.checkpoint import default_weights
 from activepose.objects import DEFAULT_PART
 
-HAVE_WEIGHTS = shipped_weights(DEFAULT_PART).exists()
+HAVE_WEIGHTS = default_weights(DEFAULT_PART).exists()
 needs_weights = pytest.mark.skipif(not HAVE_WEIGHTS, reason="shipped weights file absent")
 
 
@@ -59,7 +59,7 @@ def test_shipped_weights_find_parts_in_a_fresh_bin(predictor):
 
 
 @needs_weights
-def test_bad_input_is_a_clear_error_or_empty(predictor):
+def test_bad_input_is_a_clear_error_or_empty(predictor, zigzag_only_weights):
     with pytest.raises(ValueError, match="640×480"):
         predictor(np.zeros((240, 320, 3), np.uint8))
     with pytest.raises(ValueError, match="uint8"):
@@ -71,7 +71,7 @@ def test_bad_input_is_a_clear_error_or_empty(predictor):
     from activepose.net import FramePredictor
 
     with pytest.raises(ValueError, match="not 'gear'"):
-        FramePredictor.load(shipped_weights(DEFAULT_PART), part="gear")
+        FramePredictor.load(zigzag_only_weights, part="gear")
 
 
 @needs_weights

@@ -96,16 +96,26 @@ def test_a_view_without_detections_is_accepted(bin_dataset, frontend):
             scene.rgb(0), scene.T_w_c[0])
 
 
-def test_a_part_without_its_own_weights_gets_the_generic_ones(tmp_path, monkeypatch):
+def test_each_part_gets_the_shipped_weights_trained_on_it_else_the_generic_ones(tmp_path, monkeypatch,
+                                                                                 zigzag_only_weights):
     import activepose.net.checkpoint as checkpoint
     from activepose.net import FramePredictor
     from activepose.net.data import GENERIC_PART
+    from activepose.objects import BUILTIN_PARTS
 
+    for part in BUILTIN_PARTS:  # trained on all six: builtin.pt
+        assert checkpoint.default_weights(part).name == "builtin.pt"
+        assert part in checkpoint.load_file(checkpoint.default_weights(part))["parts"]
+    assert checkpoint.default_weights("hex_nut").name == "generic.pt"  # a part no shipped network saw
     assert FramePredictor.load(part="gear").part == GENERIC_PART
-    assert FramePredictor.load(part="zigzag").part == "zigzag"
     with pytest.raises(ValueError, match="not 'gear'"):
-        FramePredictor.load(checkpoint.shipped_weights("zigzag"), part="gear")
+        FramePredictor.load(zigzag_only_weights, part="gear")
+    # A part's own shipped weights come first.
+    monkeypatch.setattr(checkpoint, "shipped_weights", lambda part: zigzag_only_weights.parent / f"{part}.pt")
+    assert checkpoint.default_weights("zigzag") == zigzag_only_weights
+    assert FramePredictor.load(part="zigzag").part == "zigzag"
     # Without shipped generic weights, a part without its own is a clear error.
     monkeypatch.setattr(checkpoint, "shipped_weights", lambda part: tmp_path / f"{part}.pt")
+    monkeypatch.setattr(checkpoint, "_SHIPPED_PARTS", {})
     with pytest.raises(FileNotFoundError, match="no shipped weights for part 'gear'"):
         ActivePoseEstimator("gear")

@@ -288,6 +288,13 @@ def _quad_inv2(S: np.ndarray, e: np.ndarray) -> np.ndarray:
 # ---------------------------------------------------------------------------- Gauss-Newton
 
 
+def _fixed(H: np.ndarray) -> np.ndarray:
+    """``(M,)`` whether each information matrix ``H (M, 3, 3)`` is finite and not (numerically) singular."""
+    finite = np.isfinite(H).all(axis=(1, 2))
+    eig = np.linalg.eigvalsh(np.where(finite[:, None, None], H, np.eye(3)))
+    return finite & (eig[:, 0] > _DEGENERATE * np.maximum(eig[:, -1], 1e-300))
+
+
 def gauss_newton(
     t0: np.ndarray,
     u: np.ndarray,
@@ -338,9 +345,8 @@ def gauss_newton(
     ok = ~behind
     H, g = normal_equations(p_c, r)
     # Depth is unobserved where the views are fewer than two or their rays parallel: the
-    # information matrix is (numerically) singular. Checked once: steps do not change it much.
-    eig = np.linalg.eigvalsh(H)
-    ok &= eig[:, 0] > _DEGENERATE * np.maximum(eig[:, -1], 1e-300)
+    # information matrix is (numerically) singular.
+    ok &= _fixed(H)
     active = ok.copy()
     for _ in range(max_iter):
         if not np.any(active):
@@ -372,6 +378,11 @@ def gauss_newton(
         if not np.any(active):
             break  # H from before a step below tol (≤ 10 nm) is as good: one evaluation saved
         H, g = normal_equations(p_c, r)
+        # Rays that barely diverge pull the fit out towards infinity, where H vanishes: such a point
+        # is not fixed by its views (wrong pairings of identical parts do this).
+        fixed = _fixed(H)
+        ok &= fixed
+        active &= fixed
     return t, H, cost, iters, ok
 
 

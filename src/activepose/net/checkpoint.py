@@ -2,7 +2,8 @@
 
 A training checkpoint holds one network (``kind`` "mecnet" or "detector"), its architecture as a
 plain dict, the part it was trained for, optimiser state and progress. A *weights* file (what ships in
-``activepose/net/weights/<part>.pt``, ``generic.pt`` for networks trained on several parts) holds both
+``activepose/net/weights/``: ``<part>.pt`` for one part, or files trained on several parts: ``builtin.pt``,
+the six built-in parts, ``generic.pt``, for any other part; :func:`default_weights` picks) holds both
 networks packed (int8 convolutions, see :func:`pack_state`), gzipped, their architectures, the part(s)
 and the Σ_u calibration, and nothing to resume training with.
 """
@@ -184,13 +185,41 @@ def shipped_weights(part: str) -> Path:
     return Path(__file__).parent / "weights" / f"{part}.pt"
 
 
+def _shipped_parts() -> dict[Path, tuple[str, ...]]:
+    """Each shipped weights file but ``generic.pt`` and ``<part>.pt`` files -> the parts it was trained on."""
+    from .data import GENERIC_PART
+
+    out = {}
+    for path in sorted((Path(__file__).parent / "weights").glob("*.pt")):
+        if path.stem == GENERIC_PART:
+            continue
+        w = load_file(path)
+        if w.get("part") == GENERIC_PART:
+            out[path] = tuple(w.get("parts") or ())
+    return out
+
+
+_SHIPPED_PARTS: dict | None = None
+
+
 def default_weights(part: str) -> Path:
-    """The weights loaded for ``part`` when none are given: its shipped ones, else the shipped generic
-    ones (trained on several parts), else the path its own would have (which does not exist)."""
+    """The weights loaded for ``part`` when none are given: its own shipped ones (``<part>.pt``), else a
+    shipped file trained on several parts that include it (``builtin.pt``: the six built-in parts),
+    else the shipped generic ones (``generic.pt``: broader, for parts no network saw), else the path its
+    own would have (which does not exist)."""
+    global _SHIPPED_PARTS
     from .data import GENERIC_PART
 
     own = shipped_weights(part)
-    return own if own.exists() or not shipped_weights(GENERIC_PART).exists() else shipped_weights(GENERIC_PART)
+    if own.exists():
+        return own
+    if _SHIPPED_PARTS is None:
+        _SHIPPED_PARTS = _shipped_parts()
+    for path, parts in _SHIPPED_PARTS.items():
+        if part in parts and path.exists():
+            return path
+    generic = shipped_weights(GENERIC_PART)
+    return generic if generic.exists() else own
 
 
 def arch_dict(cfg) -> dict:

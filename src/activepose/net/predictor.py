@@ -106,9 +106,9 @@ class FramePredictor:
             torch.set_num_threads(threads)
         if weights is None:
             weights = default_weights(part or DEFAULT_PART)
-            if weights != shipped_weights(part or DEFAULT_PART):
-                log.info("no weights shipped for part %r: the generic weights (trained on several parts)",
-                         part or DEFAULT_PART)
+            if weights != shipped_weights(part or DEFAULT_PART) and weights.exists():
+                log.info("no weights shipped for part %r alone: %s (trained on several parts)",
+                         part or DEFAULT_PART, weights.name)
             if not weights.exists():
                 raise FileNotFoundError(f"no shipped weights for part {part or DEFAULT_PART!r} ({weights}); "
                                         "train them with `activepose train` and pass weights=PATH")
