@@ -143,10 +143,10 @@ def main() -> None:
     from rich.progress import track
 
     from activepose.net import FramePredictor
-    from activepose.net.checkpoint import load_file, shipped_weights
+    from activepose.net.checkpoint import default_weights, load_file
 
     torch.set_num_threads(args.threads)
-    weights = Path(args.weights) if args.weights else shipped_weights("zigzag")
+    weights = Path(args.weights) if args.weights else default_weights("zigzag")
     pred = FramePredictor.load(weights)
     info = load_file(weights)
     data = ensure_test_data(Path(args.data), args.scenes)

@@ -27,8 +27,8 @@ from ..geometry import so3
 from .refine import RerankParams, _sample, chamfer_costs, project_edges, query_edges
 from .roi import canonical_side
 
-__all__ = ["MultiViewParams", "PoseAligner", "PoseView", "pose_view", "nearest_template_views", "align_poses",
-           "align_poses_reference", "multiview_costs"]
+__all__ = ["MultiViewParams", "PoseAligner", "PoseView", "pose_view", "distinct_rotations", "nearest_template_views",
+           "align_poses", "align_poses_reference", "multiview_costs"]
 
 
 @dataclass(frozen=True)
@@ -50,6 +50,13 @@ class MultiViewParams:
     """A step rotating more than this is scaled down (the template's edge points hold near its view)."""
     max_step_mm: float = 3.0
     """A step moving the translation more than this is scaled down."""
+    tol_deg: float = 0.05
+    """A hypothesis whose step rotates less than this and moves less than ``tol_mm`` has converged."""
+    tol_mm: float = 0.02
+    """See ``tol_deg``."""
+    dedupe_deg: float = 2.0
+    """Hypotheses within this angle of a kept one (over the part's symmetries) are dropped before the
+    refinement: the components and per-view measurements of one mode are often near-copies."""
     max_points: int = 96
     """Edge points per view and hypothesis (evenly strided from the template's ~190): the cost is a mean,
     96 points keep it within noise of all of them at half the time."""
@@ -153,6 +160,12 @@ def multiview_costs(views: list[PoseView], bank, R_w_o: np.ndarray, t_w_o: np.nd
     return total / max(len(views), 1)
 
 
+def _moving(delta: np.ndarray, params: MultiViewParams) -> np.ndarray:
+    """``(H,)`` whether steps ``delta (H, 6)`` are above the convergence tolerances."""
+    return (np.linalg.norm(delta[:, :3], axis=1) > np.radians(params.tol_deg)) | \
+        (np.linalg.norm(delta[:, 3:], axis=1) > 1e-3 * params.tol_mm)
+
+
 def align_poses(views: list[PoseView], bank, R_w_o: np.ndarray, t_w_o: np.ndarray,
                 params: MultiViewParams = MultiViewParams()) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Refine hypotheses ``R_w_o (H, 3, 3)``, ``t_w_o (H, 3)`` (m) on every view's edges at once, then score them.
@@ -167,13 +180,18 @@ def align_poses(views: list[PoseView], bank, R_w_o: np.ndarray, t_w_o: np.ndarra
     H = len(R_w_o)
     tau = params.truncate_px
     lim_r, lim_t = np.radians(params.max_step_deg), 1e-3 * params.max_step_mm
+    active = np.ones(H, bool)
     for _ in range(params.iterations if views else 0):
-        A = np.zeros((H, 6, 6))
-        b = np.zeros((H, 6))
+        idx = np.flatnonzero(active)
+        if len(idx) == 0:
+            break
+        Ra, ta = R_w_o[idx], t_w_o[idx]
+        A = np.zeros((len(idx), 6, 6))
+        b = np.zeros((len(idx), 6))
         for v in views:
-            R, t = _in_camera(v, R_w_o, t_w_o)
+            R, t = _in_camera(v, Ra, ta)
             pts, tan, valid = _edges_for(bank, R, t, params.max_points)
-            q_w = np.einsum("hij,hpj->hpi", R_w_o, pts)  # object points about the part's origin, world axes
+            q_w = np.einsum("hij,hpj->hpi", Ra, pts)  # object points about the part's origin, world axes
             p = np.einsum("ij,hpj->hpi", v.T_c_w[:3, :3], q_w) + t[:, None, :]
             uv, _ = project_edges(R, t, v.K, pts, tan)
             d, inside, g, _, _ = _sample(v.query, uv, tau)
@@ -193,15 +211,16 @@ def align_poses(views: list[PoseView], bank, R_w_o: np.ndarray, t_w_o: np.ndarra
         diag = np.einsum("hii->hi", A)
         A = A + params.damping * (diag[:, None, :] + 1e-12) * np.eye(6)
         ok = diag.sum(axis=1) > 1e-12  # a hypothesis with no point near an edge stays where it is
-        delta = np.zeros((H, 6))
+        delta = np.zeros((len(idx), 6))
         if ok.any():
             delta[ok] = -np.linalg.solve(A[ok], b[ok][..., None])[..., 0]
         ang = np.linalg.norm(delta[:, :3], axis=1)
         delta[:, :3] *= np.minimum(1.0, lim_r / np.maximum(ang, 1e-12))[:, None]
         mov = np.linalg.norm(delta[:, 3:], axis=1)
         delta[:, 3:] *= np.minimum(1.0, lim_t / np.maximum(mov, 1e-12))[:, None]
-        R_w_o = so3.exp(delta[:, :3]) @ R_w_o
-        t_w_o = t_w_o + delta[:, 3:]
+        R_w_o[idx] = so3.exp(delta[:, :3]) @ Ra
+        t_w_o[idx] = ta + delta[:, 3:]
+        active[idx] = _moving(delta, params)
     return R_w_o, t_w_o, multiview_costs(views, bank, R_w_o, t_w_o, params)
 
 
@@ -242,8 +261,24 @@ def align_poses_reference(views: list[PoseView], bank, R_w_o: np.ndarray, t_w_o:
             delta[:3] *= min(1.0, lim_r / max(np.linalg.norm(delta[:3]), 1e-12))
             delta[3:] *= min(1.0, lim_t / max(np.linalg.norm(delta[3:]), 1e-12))
             R0, t0 = so3.exp(delta[:3]) @ R0, t0 + delta[3:]
+            if not _moving(delta[None], params)[0]:
+                break
         R_w_o[h], t_w_o[h] = R0, t0
     return R_w_o, t_w_o, multiview_costs(views, bank, R_w_o, t_w_o, params)
+
+
+def distinct_rotations(R: np.ndarray, symmetries: np.ndarray, min_deg: float) -> np.ndarray:
+    """The rotations of ``R (H, 3, 3)``, in order, that are at least ``min_deg`` from every earlier kept
+    one up to ``symmetries (S, 3, 3)``."""
+    keep: list[int] = []
+    S = np.asarray(symmetries, float)
+    for i in range(len(R)):
+        if keep:
+            ang = so3.angle_between(R[i][None, None], R[keep][:, None] @ S[None])
+            if np.degrees(ang.min()) < min_deg:
+                continue
+        keep.append(i)
+    return R[keep]
 
 
 class PoseAligner:
@@ -276,6 +311,7 @@ class PoseAligner:
             pvs = [p for p in pvs if p is not None]
             if len(pvs) < self.min_views or len(R_w_o) == 0:
                 return None
+            R_w_o = distinct_rotations(R_w_o, self.bank.symmetries, self.params.dedupe_deg)
             R, t, cost = align_poses(pvs, self.bank, R_w_o, np.repeat(t_w_o[None], len(R_w_o), 0), self.params)
             i = int(np.argmin(cost))
             return R[i], t[i], float(cost[i])
