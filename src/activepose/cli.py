@@ -325,7 +325,8 @@ def _cmd_demo(args) -> int:
     cfg = DemoConfig(part=args.part, parts=args.parts, init_views=args.init_views, max_views=args.max_views,
                      policy=args.policy, material=args.material, seed=args.seed, weights=args.weights,
                      threads=args.threads)
-    console = Console()
+    # A log or pipe gets rich's 80 columns, which truncates the table: give it room there.
+    console = Console(width=None if sys.stdout.isatty() else 120)
     console.print(f"[bold]activepose demo[/bold]: {cfg.parts} × {cfg.part} in a bin, 55 candidate views, "
                   f"{cfg.init_views} initial views, {cfg.policy} up to {cfg.max_views}")
 
