@@ -83,6 +83,24 @@ def test_nearest_template_view_of_a_template_is_its_own(bank):
     np.testing.assert_allclose(np.einsum("hi,hi->h", axes, ref), 1.0, atol=1e-9)
 
 
+def test_nearest_template_view_equals_a_brute_force_search_with_a_three_fold_axis():
+    from types import SimpleNamespace
+
+    rng = np.random.default_rng(5)
+    axes = rng.normal(size=(50, 3))
+    syms = so3.exp(np.array([[0, 0, 0], [0, 0, 2 * np.pi / 3], [0, 0, -2 * np.pi / 3]]))
+    bank = SimpleNamespace(symmetries=syms, _mv_axes=axes / np.linalg.norm(axes, axis=1, keepdims=True))
+    R = so3.random_rotation(rng, 30)
+    t = rng.normal(size=(30, 3)) * 0.05 + [0.0, 0.0, 0.6]
+    view, S = nearest_template_views(bank, R, t)
+    for h in range(30):
+        d_o = R[h].T @ (t[h] / np.linalg.norm(t[h]))
+        best = max(((float((s.T @ d_o) @ a), v, s) for s in syms for v, a in enumerate(bank._mv_axes)),
+                   key=lambda x: x[0])
+        assert view[h] == best[1]
+        np.testing.assert_allclose(S[h], best[2], atol=1e-12)
+
+
 def test_hand_derived_step_equals_the_finite_difference_reference(scene, bank):
     R_w_o, t_w_o, _, _ = scene
     views = _views(scene, bank, t_w_o)

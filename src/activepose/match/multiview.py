@@ -117,11 +117,11 @@ def nearest_template_views(bank, R_c_o: np.ndarray, t_c_o: np.ndarray) -> tuple[
         that template view (the template's edge points, in the object frame, are then ``S · P``).
     """
     ray = t_c_o / np.linalg.norm(t_c_o, axis=-1, keepdims=True)
-    d_o = np.einsum("hji,hj->hi", R_c_o, ray)  # R_c_oᵀ · ray: the viewing direction in the object frame
+    d_o = (np.swapaxes(R_c_o, -1, -2) @ ray[..., None])[..., 0]  # R_c_oᵀ ray: viewing direction, object frame
     syms = np.asarray(bank.symmetries, float)
     # A part seen along d_o looks like the part rotated by S seen along Sᵀ d_o.
-    d_s = np.einsum("sji,hj->hsi", syms, d_o)  # (H, S, 3)
-    dots = np.einsum("hsi,vi->hsv", d_s, _view_axes(bank))
+    d_s = d_o @ np.swapaxes(syms, -1, -2).reshape(-1, 3).T  # (H, S·3): block s of row h is S_sᵀ d_o
+    dots = d_s.reshape(len(R_c_o), -1, 3) @ _view_axes(bank).T  # (H, S, V)
     flat = dots.reshape(len(R_c_o), -1).argmax(axis=1)
     s, v = np.divmod(flat, dots.shape[2])
     return v, syms[s]
@@ -132,14 +132,14 @@ def _edges_for(bank, R_c_o, t_c_o, max_points):
     n = bank.n_edge[view]
     P = bank.edge_points_o.shape[1]
     step = max(1, int(np.ceil(P / max_points)))
-    pts = np.einsum("hij,hpj->hpi", S, bank.edge_points_o[view][:, ::step].astype(np.float64))
-    tan = np.einsum("hij,hpj->hpi", S, bank.edge_tangents_o[view][:, ::step].astype(np.float64))
+    pts = bank.edge_points_o[view][:, ::step].astype(np.float64) @ np.swapaxes(S, -1, -2)
+    tan = bank.edge_tangents_o[view][:, ::step].astype(np.float64) @ np.swapaxes(S, -1, -2)
     valid = np.arange(0, P, step)[None, :] < n[:, None]
     return pts, tan, valid
 
 
 def _in_camera(v: PoseView, R_w_o, t_w_o):
-    R = np.einsum("ij,hjk->hik", v.T_c_w[:3, :3], R_w_o)
+    R = v.T_c_w[:3, :3] @ R_w_o
     t = t_w_o @ v.T_c_w[:3, :3].T + v.T_c_w[:3, 3]
     return R, t
 
@@ -191,8 +191,8 @@ def align_poses(views: list[PoseView], bank, R_w_o: np.ndarray, t_w_o: np.ndarra
         for v in views:
             R, t = _in_camera(v, Ra, ta)
             pts, tan, valid = _edges_for(bank, R, t, params.max_points)
-            q_w = np.einsum("hij,hpj->hpi", Ra, pts)  # object points about the part's origin, world axes
-            p = np.einsum("ij,hpj->hpi", v.T_c_w[:3, :3], q_w) + t[:, None, :]
+            q_w = pts @ np.swapaxes(Ra, -1, -2)  # object points about the part's origin, world axes
+            p = q_w @ v.T_c_w[:3, :3].T + t[:, None, :]
             uv, _ = project_edges(R, t, v.K, pts, tan)
             d, inside, g, _, _ = _sample(v.query, uv, tau)
             wgt = (valid & inside & (d < tau)).astype(np.float64)
@@ -206,8 +206,8 @@ def align_poses(views: list[PoseView], bank, R_w_o: np.ndarray, t_w_o: np.ndarra
             # p_w = exp(ω) q_w + t_w_o: dp_w/dω = -[q_w]×, so d dist/dω = q_w × g_w; dp_w/dt = I.
             J = np.concatenate([np.cross(q_w, g_w), g_w], axis=-1)  # (H, P, 6)
             Jw = J * wgt[..., None]
-            A += np.einsum("hpi,hpj->hij", Jw, J)
-            b += np.einsum("hpi,hp->hi", Jw, d)
+            A += np.swapaxes(Jw, -1, -2) @ J
+            b += (np.swapaxes(Jw, -1, -2) @ d[..., None])[..., 0]
         diag = np.einsum("hii->hi", A)
         A = A + params.damping * (diag[:, None, :] + 1e-12) * np.eye(6)
         ok = diag.sum(axis=1) > 1e-12  # a hypothesis with no point near an edge stays where it is
