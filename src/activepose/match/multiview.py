@@ -19,6 +19,7 @@ compare the two.
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -196,6 +197,7 @@ def align_poses(views: list[PoseView], bank, R_w_o: np.ndarray, t_w_o: np.ndarra
             uv, _ = project_edges(R, t, v.K, pts, tan)
             d, inside, g, _, _ = _sample(v.query, uv, tau)
             wgt = (valid & inside & (d < tau)).astype(np.float64)
+            # d(u, v)/dp_c written out (camera.project_jacobian's formula): its einsum costs ~10 % of this loop
             fx, fy, s = v.K[0, 0], v.K[1, 1], v.K[0, 1]
             z = np.maximum(p[..., 2], 1e-6)
             x, y = p[..., 0] / z, p[..., 1] / z
@@ -301,8 +303,6 @@ class PoseAligner:
         return self
 
     def __call__(self, R_w_o: np.ndarray, t_w_o: np.ndarray, views: list):
-        import time
-
         t0 = time.perf_counter()
         try:
             R_w_o = np.asarray(R_w_o, float).reshape(-1, 3, 3)
