@@ -18,7 +18,8 @@ from activepose.match.multiview import (
     pose_view,
 )
 from activepose.objects import builtin_part
-from activepose.render import RenderItem, edge_maps, make_renderer
+from activepose.pipeline import FrontEndConfig, LearnedFrontEnd
+from activepose.render import RenderItem, edge_maps, make_renderer, outline_dense_edges
 from activepose.synth import default_K
 
 W, H = 640, 480
@@ -49,7 +50,9 @@ def scene(part):
         for T in T_w_c:
             T_c_o = np.linalg.inv(T) @ _T(R_w_o, t_w_o)
             out = r.render(K, [RenderItem("p", T_c_o, 1)])
-            maps.append(edge_maps(out.depth, out.normals, out.instance).astype(np.float32))
+            # The thread's creases fill the shank at this scale: outlined, as the front end does for this part.
+            e = outline_dense_edges(edge_maps(out.depth, out.normals, out.instance), FrontEndConfig().dense_radius_px)
+            maps.append(e.astype(np.float32))
     finally:
         r.release()
     return R_w_o, t_w_o, T_w_c, maps
@@ -69,6 +72,14 @@ def _views(scene, bank, t_w_o, params=None):
     _, _, T_w_c, maps = scene
     params = params or MultiViewParams()
     return [pose_view(e, T, K, t_w_o, bank, params) for e, T in zip(maps, T_w_c, strict=True)]
+
+
+def test_the_thread_is_outlined_in_the_templates(bank):
+    # Ribs 1 mm apart: dense at the templates' scale (TemplateConfig.dense_radius_mm); what the front end
+    # reads to outline MEC-Net's plateaus for this part (FrontEndConfig.dense_min_fraction).
+    assert bank.dense_fraction > 0.05
+    assert LearnedFrontEnd(None, bank).dense_radius_px == FrontEndConfig().dense_radius_px > 0
+    assert LearnedFrontEnd(None, bank, FrontEndConfig(dense_min_fraction=0.5)).dense_radius_px == 0
 
 
 def test_nearest_template_view_of_a_template_is_its_own(bank):
@@ -129,7 +140,8 @@ def test_alignment_pulls_perturbed_poses_onto_the_truth_and_the_cost_knows_which
     R, t, cost = align_poses(views, bank, R0, t0)
     assert (cost < before).all()
     err = np.array([_err_deg(R[h], R_w_o, part) for h in range(8)])
-    good = err < 2.5
+    # 1–3°: with the thread outlined the ribs no longer pin the shank's position along its axis to a rib
+    good = err < 5.0
     # Some start in the basin of a local minimum ~18° about the shank (ribs and the eye's facets in line).
     assert good.sum() >= 3
     assert np.all(np.linalg.norm(t[good] - t_w_o, axis=1) < 1e-3)
@@ -146,7 +158,8 @@ def test_the_views_together_tell_a_turn_about_the_shank(scene, bank, part):
     assert cost[1] < cost[0]
     aligner = PoseAligner(bank)
     best = aligner([e for e in hyps], t_w_o, [(e, T, K) for e, T in zip(scene[3], scene[2], strict=True)])
-    assert _err_deg(best[0], R_w_o, part) < 2.0 and best[2] == pytest.approx(cost.min(), rel=1e-9)
+    # within 2° with the raw rib lines, 3° with the thread outlined (test above)
+    assert _err_deg(best[0], R_w_o, part) < 4.0 and best[2] == pytest.approx(cost.min(), rel=1e-9)
     assert aligner.calls == 1 and aligner.seconds > 0
 
 

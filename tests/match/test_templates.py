@@ -84,6 +84,7 @@ def test_bank_layout_and_3d_points_reproject_onto_their_features(bank):
         assert np.abs(uv - off).max() <= 1.0
         # and lie on the part's surface (within the mesh's extent)
         assert np.all(np.abs(pts) <= np.abs(bank.meta["diameter"]))
+    assert bank.dense_fraction < 0.01  # the bracket's creases are all far apart
 
 
 def test_analytic_rolls_agree_with_rendered_rolls(bank, zigzag):

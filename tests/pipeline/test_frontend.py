@@ -73,3 +73,20 @@ def test_empty_image_gives_no_detections(frontend):
     K = np.array([[600.0, 0, 319.5], [0, 600.0, 239.5], [0, 0, 1]])
     f = frontend.measure(np.full((480, 640, 3), 90, np.uint8), K)
     assert len(f) == 0 and f.measurements.u.shape == (0, 2)
+
+
+def test_stored_edges_outline_a_plateau_and_keep_the_ridge_of_a_line():
+    from activepose.pipeline.frontend import _Edge
+
+    img = np.zeros((64, 64), np.float32)
+    img[40, 8:56] = 1.0
+    prob = ndimage.gaussian_filter(img, 1.2)
+    prob /= prob.max()
+    prob[8:28, 10:40] = 0.95  # a thread's creases, which MEC-Net predicts as a plateau
+    plain, _ = _Edge.of(prob, thin=True, threshold=0.3)
+    got, _ = _Edge.of(prob, thin=True, threshold=0.3, dense_radius_px=2.0)
+    full, full_plain = got.full(64, 64), plain.full(64, 64)
+    np.testing.assert_array_equal(full[34:], full_plain[34:])  # the line's ridge is untouched
+    assert full[40, 12:52].all()
+    assert not full[11:25, 13:37].any()  # nothing inside the plateau
+    assert full[8, 12:38].all() and full[27, 12:38].all()  # its outline

@@ -51,7 +51,7 @@ import numpy as np
 from ..geometry import so3
 from ..geometry.camera import back_project, intrinsics
 from ..geometry.viewpoints import view_sphere_rotations
-from ..render.edges import EdgeParams, edge_maps
+from ..render.edges import EdgeParams, edge_maps, outline_dense_edges
 from . import line2d
 
 __all__ = ["TemplateConfig", "MatchParams", "Match", "TemplateBank", "StaleTemplateBank", "FORMAT_VERSION",
@@ -59,8 +59,9 @@ __all__ = ["TemplateConfig", "MatchParams", "Match", "TemplateBank", "StaleTempl
 
 log = logging.getLogger(__name__)
 
-FORMAT_VERSION = 2
-"""Bumped whenever the file layout or the meaning of a stored array changes."""
+FORMAT_VERSION = 3
+"""Bumped whenever the file layout or the meaning of a stored array changes (3: dense edge regions
+outlined, ``meta["dense_fraction"]``)."""
 DEFAULT_Z_R = 0.6
 """Canonical distance (m): mid-range of the bin cameras (0.4-0.8 m), so the templates' perspective is
 close to the queries'; it gave more top-1 hits than 0.3 m (the RoI scale is set by ``fill``)."""
@@ -102,6 +103,12 @@ class TemplateConfig:
     """Keep only view directions in one symmetry domain (plus margin)."""
     edge: EdgeParams = field(default_factory=EdgeParams)
     """Edge definition of the rendered templates (the training targets' one)."""
+    dense_radius_mm: float = 2.2
+    """Regions of the template's edge map that a disk of this radius (m × 1e-3, at the part) fits in
+    are replaced by their outline (:func:`~activepose.render.edges.outline_dense_edges`): creases too close
+    for the query image to resolve (the eye bolt's ribs, 1 mm apart) merge into a plateau of MEC-Net's
+    edge probability, which the front end outlines the same way (``FrontEndConfig.dense_radius_px``, 2 px:
+    2.2 mm on the default 640×480, 60° camera at 0.6 m). 0: off."""
     line2d: line2d.Line2DParams = field(default_factory=line2d.Line2DParams)
     """Orientation extraction, shared by templates and queries."""
     renderer: str = "auto"
@@ -115,6 +122,8 @@ class TemplateConfig:
             raise ValueError(f"n_edge_points must be >= 1, got {self.n_edge_points}")
         if self.n_features > 255:
             raise ValueError(f"n_features must be <= 255 (stored as uint8 indices), got {self.n_features}")
+        if not self.dense_radius_mm >= 0:
+            raise ValueError(f"dense_radius_mm must be >= 0, got {self.dense_radius_mm}")
         if not 0.0 < self.fill <= 1.5:
             raise ValueError(f"fill must be in (0, 1.5], got {self.fill}")
 
@@ -216,12 +225,17 @@ def _prune_views(dirs: np.ndarray, symmetries: np.ndarray, margin: float) -> np.
 
 
 def _view_features(out, R: np.ndarray, z_r: float, K: np.ndarray, cfg: TemplateConfig):
-    """Features of one rendered view: offsets from the RoI centre (F, 2) float, angles (F,), 3D points (F, 3)."""
+    """Features of one rendered view: offsets from the RoI centre (F, 2) float, angles (F,), 3D points (F, 3),
+    the dense edge points and tangents, and (edge pixels, of them outlined away as dense)."""
     edges = edge_maps(out.depth, out.normals, out.instance, cfg.edge)
+    n_edge = int(edges.sum())
+    if cfg.dense_radius_mm > 0:
+        edges = outline_dense_edges(edges, 1e-3 * cfg.dense_radius_mm * K[0, 0] / z_r)
+    counts = (n_edge, n_edge - int(edges.sum()))
     labels, angle, coherence = line2d.edge_orientations(edges, cfg.line2d)
     xy = line2d.select_features(labels, coherence, cfg.n_features, cfg.line2d)
     if len(xy) == 0:
-        return np.zeros((0, 2)), np.zeros(0), np.zeros((0, 3))
+        return np.zeros((0, 2)), np.zeros(0), np.zeros((0, 3)), (np.zeros((0, 3)), np.zeros((0, 3))), counts
     x, y = xy[:, 0], xy[:, 1]
     depth = out.depth[y, x]
     if np.any(depth <= 0):  # edge pixels lie on the part by definition; guard against a backend bug
@@ -230,7 +244,7 @@ def _view_features(out, R: np.ndarray, z_r: float, K: np.ndarray, cfg: TemplateC
     p_o = (p_c - np.array([0.0, 0.0, z_r])) @ R  # Rᵀ (p_c - t), row vectors
     c = K[0, 2]
     dense = _dense_edge_points(out, labels, angle, R, z_r, K, cfg)
-    return xy.astype(float) - c, angle[y, x].astype(float), p_o, dense
+    return xy.astype(float) - c, angle[y, x].astype(float), p_o, dense, counts
 
 
 def _dense_edge_points(out, labels, angle, R: np.ndarray, z_r: float, K: np.ndarray,
@@ -333,6 +347,12 @@ class TemplateBank:
         return float(self.meta["z_r"])
 
     @property
+    def dense_fraction(self) -> float:
+        """Share of the templates' edge pixels that lay in dense regions (creases closer than
+        ``config.dense_radius_mm``, outlined): > 0 for a part with a thread or knurling."""
+        return float(self.meta.get("dense_fraction", 0.0))
+
+    @property
     def roi_size(self) -> int:
         """RoI side l_r (px)."""
         return int(self.meta["roi_size"])
@@ -427,7 +447,8 @@ class TemplateBank:
         edge_pts = np.zeros((len(views), P, 3), np.float32)
         edge_tan = np.zeros((len(views), P, 3), np.float32)
         n_edge = np.zeros(len(views), np.int32)
-        for vi, (bxy, bang, p_o, (e_p, e_t)) in enumerate(base):
+        counts = np.array([b[4] for b in base], float).reshape(-1, 2)
+        for vi, (bxy, bang, p_o, (e_p, e_t), _) in enumerate(base):
             points[vi, :len(p_o)] = p_o
             edge_pts[vi, :len(e_p)], edge_tan[vi, :len(e_t)], n_edge[vi] = e_p, e_t, len(e_p)
             for j in range(I):
@@ -460,6 +481,7 @@ class TemplateBank:
             "z_r": z_r, "roi_size": roi_size, "focal": float(focal), "config": config.key_dict(),
             "cache_key": cls.cache_key(model, z_r, roi_size, config), "diameter": float(model.diameter),
             "n_views_kept": int(len(views)), "build_s": time.perf_counter() - t0, "render_s": t_render,
+            "dense_fraction": float(counts[:, 1].sum() / max(counts[:, 0].sum(), 1.0)),
         }
         arrays = {
             "R_c_o": R_c_o, "offsets": np.stack(off), "labels": np.stack(lab), "n_valid": np.array(nv, np.int32),

@@ -24,6 +24,7 @@ import torch
 import torch.nn.functional as F
 
 from ..data.bop import list_scenes, load_scene
+from ..render.edges import outline_dense_edges
 
 __all__ = [
     "CropSetConfig",
@@ -64,6 +65,11 @@ class CropSetConfig:
     """Std of the box sides' offsets, as a share of the box size: detector-like errors."""
     seed: int = 0
     """Seed of the jitter."""
+    dense_radius_px: float = 2.0
+    """Edge targets with their dense regions outlined at image resolution
+    (:func:`~activepose.render.edges.outline_dense_edges`): a thread's creases, closer than the image
+    resolves, become the shank's outline instead of a filled region, which the network could only
+    learn as a plateau. 0: the raw edge definition."""
 
 
 @dataclass
@@ -261,7 +267,10 @@ def build_crop_set(dataset: str | os.PathLike, cfg: CropSetConfig = CropSetConfi
                 boxes += rng.normal(0, cfg.box_jitter, boxes.shape) * np.tile(size, 2)
                 win = square_windows(boxes, rng.uniform(*cfg.box_scale, len(gts)))
                 ms = torch.from_numpy(np.stack([sc.mask_visib(i, g["gt_id"]) for g in gts])[:, None]).float()
-                es = torch.from_numpy(np.stack([sc.edge(i, g["gt_id"]) for g in gts])[:, None]).float()
+                es = np.stack([sc.edge(i, g["gt_id"]) for g in gts])
+                if cfg.dense_radius_px > 0:
+                    es = np.stack([outline_dense_edges(e, cfg.dense_radius_px) for e in es])
+                es = torch.from_numpy(es[:, None]).float()
                 out["rgb"].append(crop_tensor(img, win, S).round().clamp(0, 255).to(torch.uint8)
                                   .permute(0, 2, 3, 1).numpy())
                 out["mask"].append((crop_tensor(ms, win, S)[:, 0] > 0.5).numpy())

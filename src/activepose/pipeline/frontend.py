@@ -18,6 +18,7 @@ import numpy as np
 from activepose.estimate import Measurements
 from activepose.geometry import camera
 from activepose.match.multiview import MultiViewParams, PoseAligner
+from activepose.render.edges import outline_dense_edges
 
 __all__ = ["FrontEndConfig", "FrameMeasurement", "LearnedFrontEnd", "check_frame", "ridges"]
 
@@ -40,6 +41,19 @@ class FrontEndConfig:
     translation: top-1 < 10° 77 % (probability), 83 % (threshold 0.5), 88 % (ridges above 0.3)."""
     ridge_threshold: float = 0.3
     """Edge probability a ridge pixel needs."""
+    dense_radius_px: float = 2.0
+    """For a part with creases closer than the image resolves (a thread; see ``dense_min_fraction``),
+    where MEC-Net's edge probability is above 0.5 over a region a disk of this radius (px) fits in —
+    the network can only predict such creases as a plateau, whose ridges are noise — the region's
+    outline replaces its ridges (:func:`~activepose.render.edges.outline_dense_edges`; the templates do
+    the same, ``TemplateConfig.dense_radius_mm``). Held-out eye_bolt bins, 4 views: (5 mm, 10°) 39 → 62 %
+    (ADD* 76 → 84 %). 0: off."""
+    dense_min_fraction: float = 0.02
+    """``dense_radius_px`` applies only to parts whose templates had at least this share of their edge
+    pixels in dense regions (:attr:`~activepose.match.TemplateBank.dense_fraction`: eye_bolt 0.12,
+    cycloidal_gear 0.10, the other parts ≤ 0.007). On the others a wide band of edge probability is
+    MEC-Net's uncertainty about one edge, not a thread, and outlining it as two edges costs accuracy
+    (dsub, 4 views: 90 → 50 % ADD*)."""
     refine_center: bool = True
     """Report the centre refined by the chamfer alignment with each orientation (the estimator then
     uses it instead of the voted one: 0.36 px median error against 1.0 px)."""
@@ -60,17 +74,23 @@ class _Edge:
     patch: np.ndarray
 
     @classmethod
-    def of(cls, edge: np.ndarray, thin: bool = False, threshold: float = 0.3, floor: float = 0.1
-           ) -> tuple[_Edge, float]:
+    def of(cls, edge: np.ndarray, thin: bool = False, threshold: float = 0.3, floor: float = 0.1,
+           dense_radius_px: float = 0.0) -> tuple[_Edge, float]:
         """The stored edge map of a full-image ``edge (H, W)`` and its intensity: the mean probability
-        of its pixels above ``floor`` (0 without any)."""
+        of its pixels above ``floor`` (0 without any). ``thin``: ridges above ``threshold``, with regions
+        denser than ``dense_radius_px`` outlined (see :class:`FrontEndConfig`); else the probability."""
         rows, cols = np.flatnonzero(edge.any(1)), np.flatnonzero(edge.any(0))
         if len(rows) == 0:
             return cls(0, 0, np.zeros((0, 0), np.float32)), 0.0
         patch = edge[rows[0]:rows[-1] + 1, cols[0]:cols[-1] + 1]
         on = patch[patch > floor]
         inten = float(on.mean()) if len(on) else 0.0
-        return cls(int(rows[0]), int(cols[0]), ridges(patch, threshold) if thin else patch.copy()), inten
+        if not thin:
+            return cls(int(rows[0]), int(cols[0]), patch.copy()), inten
+        out = ridges(patch, threshold)
+        if dense_radius_px > 0:
+            out = outline_dense_edges(patch, dense_radius_px, 0.5, out).astype(np.float32)
+        return cls(int(rows[0]), int(cols[0]), out), inten
 
     def full(self, H: int, W: int) -> np.ndarray:
         out = np.zeros((H, W), np.float32)
@@ -200,6 +220,13 @@ class LearnedFrontEnd:
         self.bank = bank
         self.config = config
 
+    @property
+    def dense_radius_px(self) -> float:
+        """The radius of :attr:`FrontEndConfig.dense_radius_px` in use for this part (0: its templates have
+        no dense edge regions)."""
+        frac = float(getattr(self.bank, "dense_fraction", 0.0))
+        return self.config.dense_radius_px if frac >= self.config.dense_min_fraction else 0.0
+
     def pose_aligner(self) -> PoseAligner | None:
         """The estimator's multi-view pose refiner for this part (``None`` when ``config.multiview`` is off)."""
         return None if self.config.multiview is None else PoseAligner(self.bank, self.config.multiview)
@@ -239,9 +266,10 @@ class LearnedFrontEnd:
         cov = np.array([d.cov for d in dets], float).reshape(D, 2, 2)
         cov = 0.5 * (cov + np.swapaxes(cov, -1, -2)) + self.config.min_sigma_px ** 2 * np.eye(2)
         edges, inten = [], np.ones(D)
+        dense_r = self.dense_radius_px
         for i, d in enumerate(dets):
             e, inten[i] = _Edge.of(np.asarray(d.edge, np.float32), self.config.thin, self.config.ridge_threshold,
-                                   self.config.edge_floor)
+                                   self.config.edge_floor, dense_r)
             edges.append(e)
         t3 = time.perf_counter()
         ok = np.all(np.isfinite(u), axis=1) & np.all(np.isfinite(cov), axis=(1, 2))

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import logging
 
-from .edges import EdgeParams, edge_map_reference, edge_maps
+from .edges import EdgeParams, edge_map_reference, edge_maps, outline_dense_edges
 from .overlay import STATUS_COLORS, draw_overlay, pose_contours, save_overlay_grid
 from .types import BACKGROUND_ID, Light, Material, RenderItem, RenderOutput
 
@@ -26,6 +26,7 @@ __all__ = [
     "edge_map_reference",
     "edge_maps",
     "make_renderer",
+    "outline_dense_edges",
 ]
 
 log = logging.getLogger(__name__)

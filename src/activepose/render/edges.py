@@ -10,13 +10,18 @@ A pixel of instance ``i`` is an edge pixel when, towards one of its 4-neighbours
 
 Both pixels of a crease are marked, which gives 2-px wide lines, about what a network can learn
 to predict and what the gradient of a rendered template shows.
+
+Creases closer together than the image resolves (a thread, knurling, ribs every millimetre) merge
+into a filled region in which no line can be told apart; MEC-Net then predicts a plateau of edge
+probability there, whose ridges are noise. :func:`outline_dense_edges` replaces every such region by
+its outline (the part's silhouette across the thread), for the network's maps and the templates alike.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["EdgeParams", "edge_maps", "edge_map_reference"]
+__all__ = ["EdgeParams", "edge_maps", "edge_map_reference", "outline_dense_edges"]
 
 from dataclasses import dataclass
 
@@ -106,3 +111,38 @@ def edge_map_reference(depth: np.ndarray, normals: np.ndarray, instance: np.ndar
                     out[y, x] = True
                     break
     return out
+
+
+def _disk(radius: float) -> np.ndarray:
+    r = int(np.floor(radius))
+    y, x = np.mgrid[-r:r + 1, -r:r + 1]
+    return x * x + y * y <= radius * radius + 1e-9
+
+
+def outline_dense_edges(edge: np.ndarray, radius_px: float, threshold: float = 0.5,
+                        lines: np.ndarray | None = None) -> np.ndarray:
+    """``(H, W)`` bool edges of ``edge (H, W)`` (a probability or a 0/1 map) with every dense region replaced
+    by its outline.
+
+    A dense region is the union of the disks of radius ``radius_px`` that fit inside the pixels above
+    ``threshold`` (a morphological opening): lines up to ``2 · radius_px`` px wide have none. Outside the
+    dense regions the result is ``lines`` (e.g. the ridges of a probability map; default: ``edge >
+    threshold``); inside, only the regions' border pixels. ``radius_px < 1`` returns ``lines`` unchanged.
+    """
+    from scipy import ndimage
+
+    edge = np.asarray(edge)
+    if edge.ndim != 2:
+        raise ValueError(f"outline_dense_edges: expected an (H, W) edge map, got shape {edge.shape}")
+    on = edge > threshold
+    lines = on if lines is None else np.asarray(lines) > 0
+    if lines.shape != edge.shape:
+        raise ValueError(f"outline_dense_edges: lines {lines.shape} and edge {edge.shape} differ")
+    if radius_px < 1 or not on.any():
+        return lines.copy()
+    disk = _disk(radius_px)
+    dense = ndimage.binary_dilation(ndimage.binary_erosion(on, disk), disk) & on
+    if not dense.any():
+        return lines.copy()
+    border = dense & ~ndimage.binary_erosion(dense, border_value=0)
+    return (lines & ~dense) | border
