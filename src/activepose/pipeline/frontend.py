@@ -53,7 +53,7 @@ class FrontEndConfig:
     pixels in dense regions (:attr:`~activepose.match.TemplateBank.dense_fraction`: eye_bolt 0.12,
     cycloidal_gear 0.10, the other parts ≤ 0.007). On the others a wide band of edge probability is
     MEC-Net's uncertainty about one edge, not a thread, and outlining it as two edges costs accuracy
-    (dsub, 4 views: 90 → 50 % ADD*)."""
+    (dsub, 4 views: 94.2 → 44.2 % ADD*)."""
     refine_center: bool = True
     """Report the centre refined by the chamfer alignment with each orientation (the estimator then
     uses it instead of the voted one: 0.36 px median error against 1.0 px)."""
