@@ -58,3 +58,18 @@ def test_a_few_detector_steps_reduce_the_loss(tiny_dataset, tmp_path):
     with torch.no_grad():
         after = float(centernet_loss(model.eval()(fixed[0]), fixed[1])[0])
     assert after < 0.8 * before
+
+
+def test_a_detector_fine_tunes_at_another_input_scale_but_not_another_architecture(tiny_dataset, tmp_path):
+    from dataclasses import replace
+
+    from activepose.detect.train import train_detector
+
+    cfg = TrainConfig(max_steps=2, progress=False, warmup_steps=1, threads=1, batch=2)
+    train_detector(tiny_dataset, tmp_path / "half.pt", cfg, TINY)
+    finer = replace(TINY, input_scale=0.75)
+    train_detector(tiny_dataset, tmp_path / "finer.pt", cfg, finer, init=tmp_path / "half.pt")
+    got = torch.load(tmp_path / "finer.pt", weights_only=False)
+    assert got["arch"]["input_scale"] == 0.75
+    with pytest.raises(ValueError, match="architecture"):
+        train_detector(tiny_dataset, tmp_path / "wide.pt", cfg, replace(TINY, head_width=16), init=tmp_path / "half.pt")

@@ -114,7 +114,11 @@ def initial_state(path: str | os.PathLike, kind: str, arch: dict) -> dict:
         net_arch, state = ck["arch"], ck["state"]
     else:
         raise ValueError(f"{path}: a {ck.get('kind')} checkpoint, not a {kind} network or weights file")
-    if net_arch != arch:
+    # The input scale resamples the images, not the weights: a detector may be fine-tuned at another one.
+    def weights_arch(a):
+        return {k: v for k, v in a.items() if k != "input_scale"}
+
+    if weights_arch(net_arch) != weights_arch(arch):
         raise ValueError(f"{path}: its {kind} architecture {net_arch} differs from the one trained {arch}")
     return state
 
