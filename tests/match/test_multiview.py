@@ -78,8 +78,15 @@ def test_the_thread_is_outlined_in_the_templates(bank):
     # Ribs 1 mm apart: dense at the templates' scale (TemplateConfig.dense_radius_mm); what the front end
     # reads to outline MEC-Net's plateaus for this part (FrontEndConfig.dense_min_fraction).
     assert bank.dense_fraction > 0.05
-    assert LearnedFrontEnd(None, bank).dense_radius_px == FrontEndConfig().dense_radius_px > 0
-    assert LearnedFrontEnd(None, bank, FrontEndConfig(dense_min_fraction=0.5)).dense_radius_px == 0
+    from activepose.net import FramePredictor
+    from activepose.net.checkpoint import shipped_weights
+
+    outlined = FramePredictor.load(part="eye_bolt")  # builtin.pt: MEC-Net learned outlined targets
+    assert outlined.edge_dense_radius_px > 0
+    assert LearnedFrontEnd(outlined, bank).dense_radius_px == FrontEndConfig().dense_radius_px > 0
+    assert LearnedFrontEnd(outlined, bank, FrontEndConfig(dense_min_fraction=0.5)).dense_radius_px == 0
+    raw = FramePredictor.load(shipped_weights("generic"))  # learned the raw edge definition
+    assert raw.edge_dense_radius_px == 0 and LearnedFrontEnd(raw, bank).dense_radius_px == 0
 
 
 def test_nearest_template_view_of_a_template_is_its_own(bank):

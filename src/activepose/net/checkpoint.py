@@ -137,7 +137,8 @@ def export_weights(detector_ckpt: str | os.PathLike, mecnet_ckpt: str | os.PathL
          "parts": det.get("parts", [det["part"]]),
          "detector": {"arch": det["arch"], "state": pack_state(det["state"])},
          "mecnet": {"arch": mec["arch"], "state": pack_state(mec["state"]),
-                    "cov_scale": float(mec.get("cov_scale", 1.0))},
+                    "cov_scale": float(mec.get("cov_scale", 1.0)),
+                    "edge_dense_radius_px": float(mec.get("edge_dense_radius_px", 0.0))},
          "train": {"detector": _summary(det), "mecnet": _summary(mec)}}
     atomic_save(w, out, compress=True)
     return w

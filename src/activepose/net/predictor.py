@@ -79,6 +79,9 @@ class FramePredictor:
         self.detector = detector
         self.mecnet = mecnet.eval()
         self.cov_scale = float(cov_scale)
+        self.edge_dense_radius_px = 0.0
+        """Dense-region outline of the edge targets MEC-Net was trained on (``CropSetConfig.dense_radius_px``;
+        0: the raw edge definition, or weights older than the record)."""
         self.part = part
         self.image_size = image_size
         self.vote_cfg = vote_cfg or VoteConfig()
@@ -128,8 +131,10 @@ class FramePredictor:
         if detector is not None and not isinstance(detector, Detector):
             raise ValueError(f"detector must have detect(image) -> (boxes, scores), got {type(detector).__name__}")
         # MEC-Net works on crops of any image size; only the built-in detector has a fixed input size.
-        return cls(detector or CenterNetDetector(det, threshold), mec, w["mecnet"].get("cov_scale", 1.0),
-                   part=w["part"], image_size=None if detector is not None else det.cfg.image_size)
+        out = cls(detector or CenterNetDetector(det, threshold), mec, w["mecnet"].get("cov_scale", 1.0),
+                  part=w["part"], image_size=None if detector is not None else det.cfg.image_size)
+        out.edge_dense_radius_px = float(w["mecnet"].get("edge_dense_radius_px", 0.0))
+        return out
 
     def __call__(self, image: np.ndarray) -> list[Detection]:
         """``image (H, W, 3) uint8`` -> detections sorted by score (empty list when nothing is found)."""

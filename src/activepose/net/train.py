@@ -252,7 +252,8 @@ def train_mecnet(dataset, checkpoint: str | os.PathLike, cfg: TrainConfig | None
     train_set, val_set = concat_crop_sets(train_sets), concat_crop_sets(val_sets)
     log.info("MEC-Net: %d training crops, %d held-out crops (%s)", len(train_set), len(val_set), ", ".join(parts))
     model = MECNet(net_cfg)
-    meta = {"kind": "mecnet", "part": part, "model_hash": model_hash, "parts": parts, "arch": arch_dict(net_cfg)}
+    meta = {"kind": "mecnet", "part": part, "model_hash": model_hash, "parts": parts, "arch": arch_dict(net_cfg),
+            "edge_dense_radius_px": float(crops.dense_radius_px)}
     if init is not None:
         model.load_state_dict(initial_state(init, "mecnet", meta["arch"]))
         meta["init"] = str(init)

@@ -222,10 +222,13 @@ class LearnedFrontEnd:
 
     @property
     def dense_radius_px(self) -> float:
-        """The radius of :attr:`FrontEndConfig.dense_radius_px` in use for this part (0: its templates have
-        no dense edge regions)."""
+        """The radius of :attr:`FrontEndConfig.dense_radius_px` in use for this part: 0 when its templates
+        have no dense edge regions, or when MEC-Net learned the raw edge definition (weights whose
+        ``edge_dense_radius_px`` is 0): on those weights the outline helped eye_bolt (4 views (5 mm,
+        10°) 39 → 62 %) but broke cycloidal_gear (shared5.pt: 56.6 → 25.2 %)."""
         frac = float(getattr(self.bank, "dense_fraction", 0.0))
-        return self.config.dense_radius_px if frac >= self.config.dense_min_fraction else 0.0
+        trained = float(getattr(self.predictor, "edge_dense_radius_px", 0.0)) > 0
+        return self.config.dense_radius_px if trained and frac >= self.config.dense_min_fraction else 0.0
 
     def pose_aligner(self) -> PoseAligner | None:
         """The estimator's multi-view pose refiner for this part (``None`` when ``config.multiview`` is off)."""
