@@ -42,12 +42,13 @@ class FrontEndConfig:
     ridge_threshold: float = 0.3
     """Edge probability a ridge pixel needs."""
     dense_radius_px: float = 2.0
-    """For a part with creases closer than the image resolves (a thread; see ``dense_min_fraction``),
+    """For a part with creases closer than the image resolves (a thread; see ``dense_min_fraction``) and
+    weights whose MEC-Net learned outlined targets (:attr:`LearnedFrontEnd.dense_radius_px`),
     where MEC-Net's edge probability is above 0.5 over a region a disk of this radius (px) fits in —
     the network can only predict such creases as a plateau, whose ridges are noise — the region's
     outline replaces its ridges (:func:`~activepose.render.edges.outline_dense_edges`; the templates do
-    the same, ``TemplateConfig.dense_radius_mm``). Held-out eye_bolt bins, 4 views: (5 mm, 10°) 39 → 62 %
-    (ADD* 76 → 84 %). 0: off."""
+    the same, ``TemplateConfig.dense_radius_mm``). builtin.pt, 2 held-out eye_bolt bins, 4 views: off / on
+    (5 mm, 10°) 59.2 / 81.7 %, ADD* 91.7 / 97.5 %. 0: off."""
     dense_min_fraction: float = 0.02
     """``dense_radius_px`` applies only to parts whose templates had at least this share of their edge
     pixels in dense regions (:attr:`~activepose.match.TemplateBank.dense_fraction`: eye_bolt 0.12,
