@@ -104,7 +104,7 @@ class TemplateConfig:
     edge: EdgeParams = field(default_factory=EdgeParams)
     """Edge definition of the rendered templates (the training targets' one)."""
     dense_radius_mm: float = 2.2
-    """Regions of the template's edge map that a disk of this radius (m × 1e-3, at the part) fits in
+    """Regions of the template's edge map that a disk of this radius (mm, on the part) fits in
     are replaced by their outline (:func:`~activepose.render.edges.outline_dense_edges`): creases too close
     for the query image to resolve (the eye bolt's ribs, 1 mm apart) merge into a plateau of MEC-Net's
     edge probability, which the front end outlines the same way (``FrontEndConfig.dense_radius_px``, 2 px:
