@@ -141,8 +141,16 @@ def outline_dense_edges(edge: np.ndarray, radius_px: float, threshold: float = 0
     if radius_px < 1 or not on.any():
         return lines.copy()
     disk = _disk(radius_px)
-    dense = ndimage.binary_dilation(ndimage.binary_erosion(on, disk), disk) & on
+    # Only the window around the pixels above threshold (plus the disk's reach) can change: a part's
+    # edges cover a few % of a full frame, which the training crops pass here one instance at a time.
+    m = int(np.floor(radius_px)) + 1
+    ys, xs = np.flatnonzero(on.any(1)), np.flatnonzero(on.any(0))
+    win = (slice(max(ys[0] - m, 0), ys[-1] + m + 1), slice(max(xs[0] - m, 0), xs[-1] + m + 1))
+    on_w = on[win]
+    dense = ndimage.binary_dilation(ndimage.binary_erosion(on_w, disk), disk) & on_w
+    out = lines.copy()
     if not dense.any():
-        return lines.copy()
+        return out
     border = dense & ~ndimage.binary_erosion(dense, border_value=0)
-    return (lines & ~dense) | border
+    out[win] = (out[win] & ~dense) | border
+    return out
