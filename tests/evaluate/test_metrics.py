@@ -191,6 +191,21 @@ def test_matching_is_one_to_one_and_global():
     assert np.isfinite(err).sum() >= 3
 
 
+def test_matching_does_not_move_a_right_match_to_a_neighbour():
+    """Ground truth 1 has no estimate of its own, only estimate 0 (ground truth 0's, exact) 8 mm away
+    and estimate 1 is 8 mm from ground truth 0 the other side: matching both ground truths would pair
+    each with a wrong estimate (16 mm in all) where leaving ground truth 1 unmatched keeps the right
+    pair (cap 10 mm)."""
+    R = np.stack([np.eye(3)] * 2)
+    t_gt = np.array([[0.0, 0, 0], [0.008, 0, 0]])
+    t_e = np.array([[0.0, 0, 0], [-0.008, 0, 0]])
+    match, err = match_estimates(R, t_e, R, t_gt, CROSS, I1, diameter=0.01)
+    assert match.tolist() == [0, -1]
+    ev = evaluate_scene(se3.make_T(R, t_e), se3.make_T(R, t_gt), CROSS, I1, 0.01)
+    assert ev.add_ok.tolist() == [True, False] and ev.n_false == 1
+
+
+
 @pytest.mark.parametrize(
     "args, message",
     [

@@ -190,9 +190,10 @@ class SceneEvaluation:
 
 def match_estimates(R_est, t_est, R_gt, t_gt, points, symmetries, diameter: float, offsets=None,
                     cap: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
-    """One-to-one matching of ``E`` estimates to ``G`` ground truths minimising the summed ADD*.
+    """One-to-one matching of ``E`` estimates to ``G`` ground truths minimising the summed ADD*, capped:
+    a ground truth left unmatched costs ``cap · diameter``, and pairs with ADD* above it are never matched.
 
-    ``R (E|G, 3, 3)``, ``t (E|G, 3)``. Pairs with ADD* above ``cap · diameter`` are never matched.
+    ``R (E|G, 3, 3)``, ``t (E|G, 3)``.
     Returns ``match (G,)`` (estimate index or -1) and the ADD* matrix ``(E, G)`` (``inf`` for pairs
     that cannot be within the cap).
     """
@@ -216,9 +217,12 @@ def match_estimates(R_est, t_est, R_gt, t_gt, points, symmetries, diameter: floa
     e, g = np.nonzero(lower <= limit)
     if len(e):
         err[e, g] = add_star(R_est[e], t_est[e], R_gt[g], t_gt[g], points, symmetries, offsets)
-    big = 1e6 * max(limit, 1.0)
-    rows, cols = linear_sum_assignment(np.where(err <= limit, err, big))
-    keep = err[rows, cols] <= limit
+    # Leaving a ground truth unmatched costs the cap, not a large constant: with a large constant
+    # the assignment gives every ground truth some estimate within the cap if it can, and shifts a
+    # chain of right matches onto neighbours to do so (a dense bin: three correct estimates of
+    # touching parts counted wrong so that a missed part got a neighbour's estimate 39 mm away).
+    rows, cols = linear_sum_assignment(np.minimum(err, limit))
+    keep = err[rows, cols] < limit
     match[cols[keep]] = rows[keep]
     return match, err
 
