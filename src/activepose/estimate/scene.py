@@ -46,11 +46,13 @@ __all__ = ["Measurements", "SceneConfig", "ObjectEstimate", "ViewReport", "Scene
 _LOG = logging.getLogger(__name__)
 
 OrientFn = Callable[[int, int, np.ndarray], "tuple[np.ndarray, float] | tuple[np.ndarray, float, np.ndarray] | None"]
-EdgesFn = Callable[[int, int], np.ndarray]
-"""``edges(view, det)`` -> ``(H, W)`` edge map of one detection."""
+EdgesFn = Callable[[int, int], "np.ndarray | tuple[np.ndarray, np.ndarray | None]"]
+"""``edges(view, det)`` -> ``(H, W)`` edge map of one detection, or ``(edge_map, mask)`` with its
+``(H, W)`` visible-mask probability (or ``None``)."""
 PoseRefiner = Callable[[np.ndarray, np.ndarray, list], "tuple[np.ndarray, np.ndarray, float] | None"]
-"""``refine(R_w_o (H, 3, 3) hypotheses, t_w_o (3,), [(edge_map (H, W), T_w_c (4, 4), K (3, 3)), ...])``
--> the best ``(R_w_o (3, 3), t_w_o (3,), cost)`` or ``None``."""
+"""``refine(R_w_o (H, 3, 3) hypotheses, t_w_o (3,), [(edge_map (H, W), T_w_c (4, 4), K (3, 3)[, mask]), ...])``
+-> the best ``(R_w_o (3, 3), t_w_o (3,), cost)`` or ``None``; ``mask``: the ``(H, W)`` visible-mask
+probability, in the views whose ``EdgesFn`` gave one."""
 
 
 @dataclass(frozen=True)
@@ -748,7 +750,11 @@ class SceneEstimator:
         got = None
         t0 = time.perf_counter()
         try:  # the refiner is the caller's code: a failure costs this object's refinement, not the estimate
-            views = [(self._edges[w](w, d), self._T[w], self._K[w]) for w, d in obs]
+            views = []
+            for w, d in obs:
+                got_w = self._edges[w](w, d)
+                edge, mask = got_w if isinstance(got_w, tuple) else (got_w, None)
+                views.append((edge, self._T[w], self._K[w]) + (() if mask is None else (mask,)))
             res = self.pose_refiner(hyps, self._t[o].copy(), views)
             if res is not None:
                 R = so3.check_rotation(np.asarray(res[0], float), "pose_refiner()[0]")

@@ -15,6 +15,10 @@ hypothesis the template view of the bank nearest to the part's viewing direction
 Gauss-Newton step since the rotation moves. :func:`align_poses_reference` is the slow, obviously
 correct version (one hypothesis, one view at a time, scipy's exact distance transform); tests
 compare the two.
+
+Edges alone barely separate some poses (the eye bolt's ring face-on and edge-on, or turned 15°
+about its shank, differ by ~2 % in chamfer cost): :class:`PoseAligner` chooses among the refined
+hypotheses with the silhouettes' agreement with MEC-Net's visible masks too (:func:`silhouette_iou`).
 """
 
 from __future__ import annotations
@@ -23,13 +27,14 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
+from scipy import ndimage
 
 from ..geometry import so3
 from .refine import RerankParams, _sample, chamfer_costs, project_edges, query_edges
 from .roi import canonical_side
 
 __all__ = ["MultiViewParams", "PoseAligner", "PoseView", "pose_view", "distinct_rotations", "nearest_template_views",
-           "align_poses", "align_poses_reference", "multiview_costs"]
+           "align_poses", "align_poses_reference", "multiview_costs", "silhouette_iou", "point_spacing"]
 
 
 @dataclass(frozen=True)
@@ -61,6 +66,16 @@ class MultiViewParams:
     max_points: int = 96
     """Edge points per view and hypothesis (evenly strided from the template's ~190): the cost is a mean,
     96 points keep it within noise of all of them at half the time."""
+    silhouette_weight: float = 4.0
+    """Weight of ``1 - IoU`` of each refined hypothesis's silhouette with the views' visible masks (mean
+    over the views) added to its chamfer cost when the best one is chosen (0: chamfer alone). Edges
+    barely tell the eye bolt's ring face-on from edge-on or turned 15° about the shank (chamfer costs
+    within 2 % of each other), its mask does. Tuning bins (seed 555, not the benchmark's), 4 views,
+    ADD* / (5 mm, 10°): eye_bolt 88.2 / 74.5 % (0) → 90.7 / 77.0 (1) → 93.2 / 81.4 (2, 4) → 93.2 / 83.2
+    (8); dsub 96.1 / 89.0 → 98.7 / 91.0 (2–8)."""
+    silhouette_top: int = 4
+    """Only the hypotheses with the lowest chamfer costs are scored by silhouette (top 3 chose as well
+    as all of them on the tuning bins; each costs a projection and a splat per view)."""
 
     def rerank(self) -> RerankParams:
         """The :class:`~.refine.RerankParams` of the per-view crops and costs."""
@@ -283,19 +298,75 @@ def distinct_rotations(R: np.ndarray, symmetries: np.ndarray, min_deg: float) ->
     return R[keep]
 
 
+def silhouette_iou(points_o: np.ndarray, R_w_o: np.ndarray, t_w_o: np.ndarray, mask: np.ndarray,
+                   T_w_c: np.ndarray, K: np.ndarray, spacing_m: float, threshold: float = 0.5) -> float:
+    """IoU of the silhouette of a part at ``R_w_o (3, 3)``, ``t_w_o (3,)`` (m) with a visible-mask
+    probability ``mask (H, W)`` (pixels above ``threshold``) of a camera ``T_w_c (4, 4)``, ``K (3, 3)``.
+
+    The silhouette is the splat of the part's surface points ``points_o (N, 3)`` (object frame, nearest
+    neighbours ``spacing_m`` apart: :func:`point_spacing`) on a grid of half pixels, closed over the
+    points' projected spacing. Against the rendered silhouette of the eye bolt it scores 0.85–0.95 at
+    0.4–0.8 m on the 640×480 camera (a splat on whole pixels: 0.77–0.91, its border pixels are only
+    partly covered). NaN when the mask is empty or the part is behind the camera.
+    """
+    T_c_w = np.linalg.inv(np.asarray(T_w_c, float))
+    X = (points_o @ (T_c_w[:3, :3] @ R_w_o).T) + (T_c_w[:3, :3] @ t_w_o + T_c_w[:3, 3])
+    on = np.asarray(mask) > threshold
+    if not on.any() or np.any(X[:, 2] <= 1e-6):
+        return float("nan")
+    uv = X[:, :2] / X[:, 2:] @ K[:2, :2].T + K[:2, 2]
+    H, W = on.shape
+    ys, xs = np.nonzero(on)
+    x0 = int(max(min(xs.min(), np.floor(uv[:, 0].min())) - 3, 0))
+    y0 = int(max(min(ys.min(), np.floor(uv[:, 1].min())) - 3, 0))
+    x1 = int(min(max(xs.max(), np.ceil(uv[:, 0].max())) + 4, W))
+    y1 = int(min(max(ys.max(), np.ceil(uv[:, 1].max())) + 4, H))
+    sub = 2
+    h, w = sub * (y1 - y0), sub * (x1 - x0)
+    sil = np.zeros((h, w), bool)
+    ij = np.floor((uv + 0.5 - [x0, y0]) * sub).astype(int)  # pixel centres are integer coordinates
+    inside = (ij[:, 0] >= 0) & (ij[:, 1] >= 0) & (ij[:, 0] < w) & (ij[:, 1] < h)
+    sil[ij[inside, 1], ij[inside, 0]] = True
+    # Gaps between projected points are ~2 nearest-neighbour spacings (fewer where front and back overlap).
+    gap = 2.0 * spacing_m * K[0, 0] / np.median(X[:, 2]) * sub
+    sil |= ndimage.binary_closing(sil, iterations=max(1, int(np.ceil(gap / 2))))
+    m = np.repeat(np.repeat(on[y0:y1, x0:x1], sub, axis=0), sub, axis=1)
+    union = (sil | m).sum()
+    return float((sil & m).sum() / union) if union else float("nan")
+
+
+def point_spacing(points_o: np.ndarray) -> float:
+    """Median distance (m) from each of ``points_o (N, 3)`` to its nearest neighbour."""
+    from scipy.spatial import cKDTree
+
+    d, _ = cKDTree(points_o).query(points_o, k=2)
+    return float(np.median(d[:, 1]))
+
+
 class PoseAligner:
     """The multi-view pose refiner of a part (its template bank): the ``pose_refiner`` of a
     :class:`~activepose.estimate.SceneEstimator`.
 
-    ``aligner(R_w_o (H, 3, 3), t_w_o (3,), [(edge_map (H, W), T_w_c (4, 4), K (3, 3)), ...])`` refines every
-    hypothesis on all the views (:func:`align_poses`) and returns the cheapest ``(R_w_o, t_w_o, cost)``,
-    or ``None`` when fewer than ``min_views`` views have edges around the part. ``seconds`` adds up its time.
+    ``aligner(R_w_o (H, 3, 3), t_w_o (3,), [(edge_map (H, W), T_w_c (4, 4), K (3, 3)[, mask (H, W)]), ...])``
+    refines every hypothesis on all the views (:func:`align_poses`) and returns the best
+    ``(R_w_o, t_w_o, cost)`` (``cost``: the chamfer cost), or ``None`` when fewer than ``min_views`` views
+    have edges around the part. The best is the cheapest by chamfer cost, plus
+    ``params.silhouette_weight · (1 - IoU)`` with the views' visible masks (:func:`silhouette_iou`)
+    when ``points_o (N, 3)`` (the part's surface points, object frame, m) are given and views carry a
+    mask. ``seconds`` adds up its time.
     """
 
-    def __init__(self, bank, params: MultiViewParams = MultiViewParams(), min_views: int = 2):
+    def __init__(self, bank, params: MultiViewParams = MultiViewParams(), min_views: int = 2,
+                 points_o: np.ndarray | None = None):
         self.bank = bank
         self.params = params
         self.min_views = int(min_views)
+        self.points_o = None
+        if points_o is not None:
+            self.points_o = np.asarray(points_o, float)
+            if self.points_o.ndim != 2 or self.points_o.shape[1] != 3 or len(self.points_o) < 2:
+                raise ValueError(f"points_o must have shape (N >= 2, 3), got {self.points_o.shape}")
+            self.spacing_m = point_spacing(self.points_o)
         self.seconds = 0.0
         self.calls = 0
 
@@ -307,14 +378,27 @@ class PoseAligner:
         try:
             R_w_o = np.asarray(R_w_o, float).reshape(-1, 3, 3)
             t_w_o = np.asarray(t_w_o, float).reshape(3)
-            pvs = [pose_view(e, T, K, t_w_o, self.bank, self.params) for e, T, K in views]
+            pvs = [pose_view(v[0], v[1], v[2], t_w_o, self.bank, self.params) for v in views]
             pvs = [p for p in pvs if p is not None]
             if len(pvs) < self.min_views or len(R_w_o) == 0:
                 return None
             R_w_o = distinct_rotations(R_w_o, self.bank.symmetries, self.params.dedupe_deg)
             R, t, cost = align_poses(pvs, self.bank, R_w_o, np.repeat(t_w_o[None], len(R_w_o), 0), self.params)
-            i = int(np.argmin(cost))
+            i = self._choose(R, t, cost, [v for v in views if len(v) > 3 and v[3] is not None])
             return R[i], t[i], float(cost[i])
         finally:
             self.seconds += time.perf_counter() - t0
             self.calls += 1
+
+    def _choose(self, R: np.ndarray, t: np.ndarray, cost: np.ndarray, masked: list) -> int:
+        """Index of the best of the refined hypotheses (see the class doc)."""
+        w = self.params.silhouette_weight
+        if self.points_o is None or w <= 0 or not masked or len(cost) < 2:
+            return int(np.argmin(cost))
+        top = np.argsort(cost)[: max(1, self.params.silhouette_top)]
+        miss = np.zeros(len(top))
+        for k, i in enumerate(top):
+            iou = [silhouette_iou(self.points_o, R[i], t[i], v[3], v[1], v[2], self.spacing_m) for v in masked]
+            iou = [x for x in iou if np.isfinite(x)]
+            miss[k] = 1.0 - np.mean(iou) if iou else 0.0
+        return int(top[np.argmin(cost[top] + w * miss)])

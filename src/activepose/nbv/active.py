@@ -85,13 +85,14 @@ class Acquired:
     (learned front end: the canonical re-crop needs the translation first)."""
     seconds: dict[str, float] | None = None
     """Front-end time per stage (e.g. ``detect``, ``mecnet``, ``orientation``), kept by reference."""
-    edges: Callable[[int], np.ndarray] | None = None
-    """``edges(detection)`` -> ``(H, W)`` edge map, for the estimator's multi-view pose refiner."""
+    edges: Callable[[int], np.ndarray | tuple[np.ndarray, np.ndarray | None]] | None = None
+    """``edges(detection)`` -> ``(H, W)`` edge map, or ``(edge_map, mask)`` with the visible-mask probability,
+    for the estimator's multi-view pose refiner."""
 
     @classmethod
     def from_frame(cls, frame) -> Acquired:
         """From a :class:`~activepose.pipeline.FrameMeasurement` of the learned front end."""
-        return cls(frame.measurements, frame.intensity, frame.orient, frame.seconds, frame.edge_map)
+        return cls(frame.measurements, frame.intensity, frame.orient, frame.seconds, frame.maps)
 
 
 @dataclass(frozen=True)
@@ -251,7 +252,7 @@ class ActiveSession:
             if scene.gt and scene.gt[0]:
                 gt = scene_ground_truth(scene)
             return cls(scene.T_w_c, scene.K, learned_acquire(scene, frontend), model, policy, edges, config,
-                       visibility, gt, frontend.pose_aligner())
+                       visibility, gt, frontend.pose_aligner(model))
         T_w_o, visib = scene_ground_truth(scene)
         return cls.simulated(scene.T_w_c, scene.K, T_w_o, visib, model, policy, edges, config, noise, seed, visibility)
 

@@ -182,7 +182,7 @@ class ActivePoseEstimator:
                                             config.frontend)
         self.bank = self.frontend.bank
         self.edges = EdgePoints.from_bank(self.bank, config.edge_points, self.model.symmetries)
-        self.estimator = SceneEstimator(self.model, config.scene_config(), self.frontend.pose_aligner())
+        self.estimator = SceneEstimator(self.model, config.scene_config(), self.frontend.pose_aligner(self.model))
         self.frames: list[FrameMeasurement] = []
         """What the front end made of each view added."""
         self.reports: list[ViewReport] = []
@@ -216,7 +216,7 @@ class ActivePoseEstimator:
         if len(frame) == 0:
             _LOG.info("%s: no detections", where)
         report = self.estimator.add_view(frame.measurements, T_w_c, K, lambda _v, d, t: frame.orient(d, t),
-                                         lambda _v, d: frame.edge_map(d))
+                                         lambda _v, d: frame.maps(d))
         self.frames.append(frame)
         self.reports.append(report)
         timing = dict(frame.seconds)

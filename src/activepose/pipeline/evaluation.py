@@ -153,7 +153,7 @@ def evaluate_dataset(dataset, model, config: EvaluationConfig = EvaluationConfig
     result = EvaluationResult(part=model.name, config=config)
     scene_cfg = (pipeline or PipelineConfig()).scene_config()
 
-    aligner = frontend.pose_aligner() if config.measurements == "learned" else None
+    aligner = frontend.pose_aligner(model) if config.measurements == "learned" else None
 
     def session(scene, acquire, gt, init, max_views, policy):
         cfg = ActiveConfig(init_views=tuple(init), stop=StoppingRule(max_views), scene=scene_cfg)

@@ -120,6 +120,7 @@ class FrameMeasurement:
     """``detect``, ``mecnet`` (MEC-Net + voting, both passes), ``edges`` (ridge extraction); ``orientation``
     grows as :meth:`orient` is called."""
     _edges: list[_Edge] = field(repr=False, default_factory=list)
+    _masks: list[_Edge] = field(repr=False, default_factory=list)
     _bank: object = field(repr=False, default=None)
     _config: FrontEndConfig = field(repr=False, default_factory=FrontEndConfig)
     orientations: dict[int, tuple[np.ndarray, float]] = field(default_factory=dict)
@@ -131,6 +132,14 @@ class FrameMeasurement:
     def edge_map(self, det: int) -> np.ndarray:
         """``(H, W)`` float32 edge probability of detection ``det``."""
         return self._edges[det].full(*self.image_size)
+
+    def mask_map(self, det: int) -> np.ndarray | None:
+        """``(H, W)`` float32 visible-mask probability of detection ``det`` (``None`` if not kept)."""
+        return self._masks[det].full(*self.image_size) if det < len(self._masks) else None
+
+    def maps(self, det: int) -> tuple[np.ndarray, np.ndarray | None]:
+        """``(edge_map, mask_map)`` of detection ``det``: what the multi-view pose refiner uses."""
+        return self.edge_map(det), self.mask_map(det)
 
     def orient(self, det: int, t_c_o: np.ndarray) -> tuple[np.ndarray, float, np.ndarray | None] | None:
         """``(R_c_o (3, 3), score, u (2,) or None)`` of detection ``det`` for a part at ``t_c_o (3,)`` m: the
@@ -157,6 +166,13 @@ class FrameMeasurement:
             return got
         finally:
             self.seconds["orientation"] = self.seconds.get("orientation", 0.0) + time.perf_counter() - t0
+
+
+def silhouette_points(model, n: int = 3000) -> np.ndarray:
+    """``(n, 3)`` surface points of ``model`` (object frame, m) whose splat is its silhouette."""
+    from activepose.objects.model import sample_surface_points
+
+    return sample_surface_points(model.mesh, n)
 
 
 def ridges(edge: np.ndarray, threshold: float = 0.3, sigma: float = 0.7) -> np.ndarray:
@@ -231,9 +247,14 @@ class LearnedFrontEnd:
         trained = float(getattr(self.predictor, "edge_dense_radius_px", 0.0)) > 0
         return self.config.dense_radius_px if trained and frac >= self.config.dense_min_fraction else 0.0
 
-    def pose_aligner(self) -> PoseAligner | None:
-        """The estimator's multi-view pose refiner for this part (``None`` when ``config.multiview`` is off)."""
-        return None if self.config.multiview is None else PoseAligner(self.bank, self.config.multiview)
+    def pose_aligner(self, model=None) -> PoseAligner | None:
+        """The estimator's multi-view pose refiner for this part (``None`` when ``config.multiview`` is off);
+        with the part's :class:`~activepose.objects.ObjectModel` it also weighs silhouettes against MEC-Net's
+        masks (:attr:`~activepose.match.multiview.MultiViewParams.silhouette_weight`)."""
+        if self.config.multiview is None:
+            return None
+        points = None if model is None else silhouette_points(model)
+        return PoseAligner(self.bank, self.config.multiview, points_o=points)
 
     def warmup(self, K: np.ndarray | None = None, size: tuple[int, int] | None = None) -> float:
         """Run every stage once on a synthetic frame of ``size`` ``(W, H)`` (default: the network's input
@@ -252,8 +273,8 @@ class LearnedFrontEnd:
         edge[cy - 20:cy + 20, cx - 30] = edge[cy - 20:cy + 20, cx + 30] = 1.0
         edge[cy - 20, cx - 30:cx + 30] = edge[cy + 20, cx - 30:cx + 30] = 1.0
         frame = FrameMeasurement(Measurements(np.zeros((1, 2)), np.eye(2)[None]), np.zeros((1, 4)), np.ones(1),
-                                 np.ones(1), (H, W), np.asarray(K, float), {}, [_Edge.of(edge)[0]], self.bank,
-                                 self.config)
+                                 np.ones(1), (H, W), np.asarray(K, float), {}, _edges=[_Edge.of(edge)[0]],
+                                 _bank=self.bank, _config=self.config)
         frame.orient(0, np.array([0.0, 0.0, float(self.bank.z_r)]))
         return time.perf_counter() - t0
 
@@ -269,12 +290,13 @@ class LearnedFrontEnd:
         u = np.array([d.center for d in dets], float).reshape(D, 2)
         cov = np.array([d.cov for d in dets], float).reshape(D, 2, 2)
         cov = 0.5 * (cov + np.swapaxes(cov, -1, -2)) + self.config.min_sigma_px ** 2 * np.eye(2)
-        edges, inten = [], np.ones(D)
+        edges, masks, inten = [], [], np.ones(D)
         dense_r = self.dense_radius_px
         for i, d in enumerate(dets):
             e, inten[i] = _Edge.of(np.asarray(d.edge, np.float32), self.config.thin, self.config.ridge_threshold,
                                    self.config.edge_floor, dense_r)
             edges.append(e)
+            masks.append(_Edge.of(np.asarray(d.mask, np.float32))[0])
         t3 = time.perf_counter()
         ok = np.all(np.isfinite(u), axis=1) & np.all(np.isfinite(cov), axis=(1, 2))
         if not ok.all():
@@ -289,6 +311,7 @@ class LearnedFrontEnd:
             K=K,
             seconds={"detect": t1 - t0, "mecnet": t2 - t1, "edges": t3 - t2},
             _edges=[edges[k] for k in keep],
+            _masks=[masks[k] for k in keep],
             _bank=self.bank,
             _config=self.config,
         )
