@@ -309,28 +309,45 @@ def silhouette_iou(points_o: np.ndarray, R_w_o: np.ndarray, t_w_o: np.ndarray, m
     0.4–0.8 m on the 640×480 camera (a splat on whole pixels: 0.77–0.91, its border pixels are only
     partly covered). NaN when the mask is empty or the part is behind the camera.
     """
+    win = _mask_window(mask, threshold)
+    return float("nan") if win is None else _window_iou(points_o, R_w_o, t_w_o, win, T_w_c, K, spacing_m)
+
+
+def _mask_window(mask: np.ndarray, threshold: float):
+    """``(on (h, w) bool, x0, y0)``: the bounding window of the mask's pixels above ``threshold``, or None."""
+    on = np.asarray(mask) > threshold
+    rows, cols = np.flatnonzero(on.any(1)), np.flatnonzero(on.any(0))
+    if len(rows) == 0:
+        return None
+    return on[rows[0]:rows[-1] + 1, cols[0]:cols[-1] + 1], int(cols[0]), int(rows[0])
+
+
+def _window_iou(points_o, R_w_o, t_w_o, win, T_w_c, K, spacing_m) -> float:
+    on, mx, my = win
     T_c_w = np.linalg.inv(np.asarray(T_w_c, float))
     X = (points_o @ (T_c_w[:3, :3] @ R_w_o).T) + (T_c_w[:3, :3] @ t_w_o + T_c_w[:3, 3])
-    on = np.asarray(mask) > threshold
-    if not on.any() or np.any(X[:, 2] <= 1e-6):
+    if np.any(X[:, 2] <= 1e-6):
         return float("nan")
     uv = X[:, :2] / X[:, 2:] @ K[:2, :2].T + K[:2, 2]
-    H, W = on.shape
-    ys, xs = np.nonzero(on)
-    x0 = int(max(min(xs.min(), np.floor(uv[:, 0].min())) - 3, 0))
-    y0 = int(max(min(ys.min(), np.floor(uv[:, 1].min())) - 3, 0))
-    x1 = int(min(max(xs.max(), np.ceil(uv[:, 0].max())) + 4, W))
-    y1 = int(min(max(ys.max(), np.ceil(uv[:, 1].max())) + 4, H))
+    mh, mw = on.shape
+    # The window spans the mask and the points (off the image too: the mask is 0 there).
+    x0 = int(min(mx, np.floor(uv[:, 0].min()))) - 3
+    y0 = int(min(my, np.floor(uv[:, 1].min()))) - 3
+    x1 = int(max(mx + mw, np.ceil(uv[:, 0].max()))) + 4
+    y1 = int(max(my + mh, np.ceil(uv[:, 1].max()))) + 4
+    if (x1 - x0) * (y1 - y0) > 16 * mh * mw + 10_000:  # projected far off the mask: no overlap worth a splat
+        return 0.0
     sub = 2
     h, w = sub * (y1 - y0), sub * (x1 - x0)
     sil = np.zeros((h, w), bool)
     ij = np.floor((uv + 0.5 - [x0, y0]) * sub).astype(int)  # pixel centres are integer coordinates
-    inside = (ij[:, 0] >= 0) & (ij[:, 1] >= 0) & (ij[:, 0] < w) & (ij[:, 1] < h)
-    sil[ij[inside, 1], ij[inside, 0]] = True
+    sil[ij[:, 1], ij[:, 0]] = True
     # Gaps between projected points are ~2 nearest-neighbour spacings (fewer where front and back overlap).
     gap = 2.0 * spacing_m * K[0, 0] / np.median(X[:, 2]) * sub
     sil |= ndimage.binary_closing(sil, iterations=max(1, int(np.ceil(gap / 2))))
-    m = np.repeat(np.repeat(on[y0:y1, x0:x1], sub, axis=0), sub, axis=1)
+    m = np.zeros((y1 - y0, x1 - x0), bool)
+    m[my - y0:my - y0 + mh, mx - x0:mx - x0 + mw] = on
+    m = np.repeat(np.repeat(m, sub, axis=0), sub, axis=1)
     union = (sil | m).sum()
     return float((sil & m).sum() / union) if union else float("nan")
 
@@ -396,9 +413,10 @@ class PoseAligner:
         if self.points_o is None or w <= 0 or not masked or len(cost) < 2:
             return int(np.argmin(cost))
         top = np.argsort(cost)[: max(1, self.params.silhouette_top)]
+        wins = [(win, v[1], v[2]) for v in masked if (win := _mask_window(v[3], 0.5)) is not None]
         miss = np.zeros(len(top))
         for k, i in enumerate(top):
-            iou = [silhouette_iou(self.points_o, R[i], t[i], v[3], v[1], v[2], self.spacing_m) for v in masked]
+            iou = [_window_iou(self.points_o, R[i], t[i], win, T, Kv, self.spacing_m) for win, T, Kv in wins]
             iou = [x for x in iou if np.isfinite(x)]
             miss[k] = 1.0 - np.mean(iou) if iou else 0.0
         return int(top[np.argmin(cost[top] + w * miss)])
