@@ -17,6 +17,7 @@ from activepose.match.multiview import (
     nearest_template_views,
     pose_view,
 )
+from activepose.net.data import CropSetConfig
 from activepose.objects import builtin_part
 from activepose.pipeline import FrontEndConfig, LearnedFrontEnd
 from activepose.render import RenderItem, edge_maps, make_renderer, outline_dense_edges
@@ -50,8 +51,8 @@ def scene(part):
         for T in T_w_c:
             T_c_o = np.linalg.inv(T) @ _T(R_w_o, t_w_o)
             out = r.render(K, [RenderItem("p", T_c_o, 1)])
-            # The thread's creases fill the shank at this scale: outlined, as the front end does for this part.
-            e = outline_dense_edges(edge_maps(out.depth, out.normals, out.instance), FrontEndConfig().dense_radius_px)
+            # The thread's creases fill the shank at this scale: outlined, as MEC-Net learned its targets.
+            e = outline_dense_edges(edge_maps(out.depth, out.normals, out.instance), CropSetConfig().dense_radius_px)
             maps.append(e.astype(np.float32))
     finally:
         r.release()
@@ -83,10 +84,13 @@ def test_the_thread_is_outlined_in_the_templates(bank):
 
     outlined = FramePredictor.load(part="eye_bolt")  # builtin.pt: MEC-Net learned outlined targets
     assert outlined.edge_dense_radius_px > 0
-    assert LearnedFrontEnd(outlined, bank).dense_radius_px == FrontEndConfig().dense_radius_px > 0
-    assert LearnedFrontEnd(outlined, bank, FrontEndConfig(dense_min_fraction=0.5)).dense_radius_px == 0
+    on = FrontEndConfig(dense_radius_px=2.0)
+    assert LearnedFrontEnd(outlined, bank).dense_radius_px == 0  # off by default
+    assert LearnedFrontEnd(outlined, bank, on).dense_radius_px == 2.0
+    strict = FrontEndConfig(dense_radius_px=2.0, dense_min_fraction=0.5)
+    assert LearnedFrontEnd(outlined, bank, strict).dense_radius_px == 0
     raw = FramePredictor.load(shipped_weights("generic"))  # learned the raw edge definition
-    assert raw.edge_dense_radius_px == 0 and LearnedFrontEnd(raw, bank).dense_radius_px == 0
+    assert raw.edge_dense_radius_px == 0 and LearnedFrontEnd(raw, bank, on).dense_radius_px == 0
 
 
 def test_nearest_template_view_of_a_template_is_its_own(bank):

@@ -41,14 +41,18 @@ class FrontEndConfig:
     translation: top-1 < 10° 77 % (probability), 83 % (threshold 0.5), 88 % (ridges above 0.3)."""
     ridge_threshold: float = 0.3
     """Edge probability a ridge pixel needs."""
-    dense_radius_px: float = 2.0
+    dense_radius_px: float = 0.0
     """For a part with creases closer than the image resolves (a thread; see ``dense_min_fraction``) and
     weights whose MEC-Net learned outlined targets (:attr:`LearnedFrontEnd.dense_radius_px`),
     where MEC-Net's edge probability is above 0.5 over a region a disk of this radius (px) fits in —
-    the network can only predict such creases as a plateau, whose ridges are noise — the region's
-    outline replaces its ridges (:func:`~activepose.render.edges.outline_dense_edges`; the templates do
-    the same, ``TemplateConfig.dense_radius_mm``). builtin.pt, 2 held-out eye_bolt bins, 4 views: off / on
-    (5 mm, 10°) 59.2 / 81.7 %, ADD* 91.7 / 97.5 %. 0: off."""
+    a network that learned raw targets predicts such creases as a plateau, whose ridges are noise —
+    the region's outline replaces its ridges (:func:`~activepose.render.edges.outline_dense_edges`; the
+    templates do the same, ``TemplateConfig.dense_radius_mm``). 0: off, the default: weights trained
+    on outlined targets (``CropSetConfig.dense_radius_px``) no longer need it, and it breaks the cycloidal
+    gear's teeth. Tuning bins (seed 555), 4 views, off / 2 px, ADD* / (5 mm, 10°): eye_bolt (builtin.pt)
+    96.3 / 77.6 against 93.2 / 79.5 %; cycloidal_gear (fine-tuned on outlined targets, 2 held-out bins)
+    73.6 / 72.5 against 35.2 / 30.8 %. (With the weights before builtin.pt, trained on raw targets, it
+    had taken eye_bolt from 59.2 to 81.7 % (5 mm, 10°).)"""
     dense_min_fraction: float = 0.02
     """``dense_radius_px`` applies only to parts whose templates had at least this share of their edge
     pixels in dense regions (:attr:`~activepose.match.TemplateBank.dense_fraction`: eye_bolt 0.12,
@@ -239,10 +243,9 @@ class LearnedFrontEnd:
 
     @property
     def dense_radius_px(self) -> float:
-        """The radius of :attr:`FrontEndConfig.dense_radius_px` in use for this part: 0 when its templates
-        have no dense edge regions, or when MEC-Net learned the raw edge definition (weights whose
-        ``edge_dense_radius_px`` is 0): on those weights the outline helped eye_bolt (4 views (5 mm,
-        10°) 39 → 62 %) but broke cycloidal_gear (shared5.pt: 56.6 → 25.2 %)."""
+        """The radius of :attr:`FrontEndConfig.dense_radius_px` in use for this part: 0 when it is off, when
+        the part's templates have no dense edge regions, or when MEC-Net learned the raw edge definition
+        (weights whose ``edge_dense_radius_px`` is 0)."""
         frac = float(getattr(self.bank, "dense_fraction", 0.0))
         trained = float(getattr(self.predictor, "edge_dense_radius_px", 0.0)) > 0
         return self.config.dense_radius_px if trained and frac >= self.config.dense_min_fraction else 0.0
