@@ -167,11 +167,14 @@ def test_the_views_together_tell_a_turn_about_the_shank(scene, bank, part):
     hyps = np.stack([turned, R_w_o])
     R, t, cost = align_poses(views, bank, hyps, np.repeat(t_w_o[None], 2, 0))
     assert cost[1] < cost[0]
-    aligner = PoseAligner(bank)
-    best = aligner([e for e in hyps], t_w_o, [(e, T, K) for e, T in zip(scene[3], scene[2], strict=True)])
+    pv = [(e, T, K) for e, T in zip(scene[3], scene[2], strict=True)]
+    aligner = PoseAligner(bank, MultiViewParams(polish_iterations=0))
+    best = aligner([e for e in hyps], t_w_o, pv)
     # within 2° with the raw rib lines, 3° with the thread outlined (test above)
     assert _err_deg(best[0], R_w_o, part) < 4.0 and best[2] == pytest.approx(cost.min(), rel=1e-9)
     assert aligner.calls == 1 and aligner.seconds > 0
+    polished = PoseAligner(bank)(hyps, t_w_o, pv)  # the chosen one refined further on all its edge points
+    assert _err_deg(polished[0], R_w_o, part) < 4.0 and np.isfinite(polished[2])
 
 
 def test_aligner_needs_two_views_with_edges_and_is_shared_by_copies(scene, bank):

@@ -24,7 +24,7 @@ hypotheses with the silhouettes' agreement with MEC-Net's visible masks too (:fu
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy import ndimage
@@ -73,6 +73,13 @@ class MultiViewParams:
     within 2 % of each other), its mask does. Tuning bins (seed 555, not the benchmark's), 4 views,
     ADD* / (5 mm, 10°): eye_bolt 88.2 / 74.5 % (0) → 90.7 / 77.0 (1) → 93.2 / 81.4 (2, 4) → 93.2 / 83.2
     (8); dsub 96.1 / 89.0 → 98.7 / 91.0 (2–8)."""
+    polish_iterations: int = 8
+    """Gauss-Newton steps more for the chosen hypothesis alone, on ``polish_points`` edge points per view
+    (0: none). Tuning bins (seed 555), 4 views, (5 mm, 10°): eye_bolt 77.6 → 81.4 % with all points for
+    every hypothesis, 83.9 % with 12 steps too, at 1.8× the alignment's time; polishing only the
+    chosen one costs a fraction of that."""
+    polish_points: int = 192
+    """Edge points per view of the polishing steps (the templates have ~190: all of them)."""
     silhouette_top: int = 4
     """Only the hypotheses with the lowest chamfer costs are scored by silhouette (top 3 chose as well
     as all of them on the tuning bins; each costs a projection and a splat per view)."""
@@ -402,6 +409,11 @@ class PoseAligner:
             R_w_o = distinct_rotations(R_w_o, self.bank.symmetries, self.params.dedupe_deg)
             R, t, cost = align_poses(pvs, self.bank, R_w_o, np.repeat(t_w_o[None], len(R_w_o), 0), self.params)
             i = self._choose(R, t, cost, [v for v in views if len(v) > 3 and v[3] is not None])
+            if self.params.polish_iterations > 0:
+                polish = replace(self.params, max_points=self.params.polish_points,
+                                 iterations=self.params.polish_iterations)
+                Rp, tp, cp = align_poses(pvs, self.bank, R[i:i + 1], t[i:i + 1], polish)
+                return Rp[0], tp[0], float(cp[0])
             return R[i], t[i], float(cost[i])
         finally:
             self.seconds += time.perf_counter() - t0
