@@ -76,8 +76,8 @@ class MultiViewParams:
     polish_iterations: int = 8
     """Gauss-Newton steps more for the chosen hypothesis alone, on ``polish_points`` edge points per view
     (0: none). Tuning bins (seed 555), 4 views, (5 mm, 10°): eye_bolt 77.6 → 81.4 % with all points for
-    every hypothesis, 83.9 % with 12 steps too, at 1.8× the alignment's time; polishing only the
-    chosen one costs a fraction of that."""
+    every hypothesis, 83.9 % with 12 steps too (1.8× the alignment's time); polishing the chosen one
+    alone 86.3 % (8 views: 88.8 → 93.2 %) for +32 % of the alignment's time (zigzag, 8 fixed views)."""
     polish_points: int = 192
     """Edge points per view of the polishing steps (the templates have ~190: all of them)."""
     silhouette_top: int = 4
