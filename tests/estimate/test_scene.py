@@ -1,6 +1,8 @@
 """SceneEstimator: a bin of identical touching parts from simulated views, incremental behaviour,
 gating of bad detections, the orientation callback, bad input."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -355,8 +357,8 @@ def test_pose_refiner_picks_among_the_hypotheses_and_is_asked_again_only_on_chan
             return hyps[i], t_w_o + [shift_m, 0.0, 0.0], 0.25
         return refiner
 
-    def run(refiner, n_views=3):
-        est = SceneEstimator(model, CFG, pose_refiner=refiner)
+    def run(refiner, n_views=3, cfg=CFG):
+        est = SceneEstimator(model, cfg, pose_refiner=refiner)
         for v in range(n_views):
             est.add_view(Measurements(exact[v], np.eye(2)[None]), T_w_c[v], K0, orient=orient, edges=edges)
         return est
@@ -371,7 +373,7 @@ def test_pose_refiner_picks_among_the_hypotheses_and_is_asked_again_only_on_chan
     (o,) = est.objects()
     assert so3.angle_between(o.R_w_o, R_true) < np.radians(1.0)
     assert o.alignment_cost == 0.25 and np.allclose(o.T_w_o[:3, :3], o.R_w_o)
-    assert np.linalg.norm(o.t_w_o - p.t_w_o - [0.002, 0, 0]) < 1e-9  # within refine_max_shift_mm: used
+    assert np.linalg.norm(o.t_w_o - p.t_w_o - [0.002, 0, 0]) < 1e-9  # within refine_max_shift: used
     n_hyps, views = calls[-1]
     assert views == [0, 1, 2] and n_hyps == len(o.components) + 3  # components + one measurement per view
     n_calls = len(calls)
@@ -383,6 +385,11 @@ def test_pose_refiner_picks_among_the_hypotheses_and_is_asked_again_only_on_chan
 
     (far,) = run(make(0.02)).objects()  # 20 mm: slid onto something else; its rotation is still used
     assert np.linalg.norm(far.t_w_o - p.t_w_o) < 1e-9 and so3.angle_between(far.R_w_o, R_true) < np.radians(1.0)
+    # The limit is a fraction of the part's diameter (zigzag 54.8 mm): 12 mm is within 0.3 d, beyond 0.2 d.
+    (mid,) = run(make(0.012)).objects()
+    assert np.linalg.norm(mid.t_w_o - p.t_w_o - [0.012, 0, 0]) < 1e-9
+    (mid,) = run(make(0.012), cfg=dataclasses.replace(CFG, refine_max_shift=0.2)).objects()
+    assert np.linalg.norm(mid.t_w_o - p.t_w_o) < 1e-9
 
     (broken,) = run(make(0.0, fail=True)).objects()
     assert so3.angle_between(broken.R_w_o, wrong) < np.radians(1.0) and "aligner crashed" in caplog.text

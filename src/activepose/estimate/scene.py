@@ -45,6 +45,9 @@ __all__ = ["Measurements", "SceneConfig", "ObjectEstimate", "ViewReport", "Scene
 
 _LOG = logging.getLogger(__name__)
 
+# The part size assumed when the estimator is given bare symmetry rotations (the built-in parts are 43–55 mm).
+_DEFAULT_DIAMETER_M = 0.05
+
 OrientFn = Callable[[int, int, np.ndarray], "tuple[np.ndarray, float] | tuple[np.ndarray, float, np.ndarray] | None"]
 EdgesFn = Callable[[int, int], "np.ndarray | tuple[np.ndarray, np.ndarray | None]"]
 """``edges(view, det)`` -> ``(H, W)`` edge map of one detection, or ``(edge_map, mask)`` with its
@@ -146,9 +149,12 @@ class SceneConfig:
     one); ``None``: each observation is asked once."""
     refine_min_views: int = 2
     """Views with edges an object needs before the ``pose_refiner`` is asked for its pose."""
-    refine_max_shift_mm: float = 5.0
-    """A refined translation further than this from the centres' fit is not used (the alignment slid onto
-    a neighbour's edges); the refined orientation still is."""
+    refine_max_shift: float = 0.3
+    """A refined translation further than this fraction of the part's diameter from the centres' fit is not
+    used (the alignment slid onto a neighbour's edges); the refined orientation still is. Relative, since
+    the centres' error grows with the part: voted centres are 0.7 px off (median) on the 52 mm eye bolt,
+    8 px on the 90 mm fandisk (tuning bins, 4 views, fandisk ADD* 39 % at a 5 mm limit, 47 % at 0.3 d;
+    no built-in part loses)."""
 
 
 @dataclass(frozen=True)
@@ -235,10 +241,12 @@ class SceneEstimator:
     """
 
     def __init__(self, symmetries, config: SceneConfig = SceneConfig(), pose_refiner: PoseRefiner | None = None):
-        """``symmetries``: the part's ``(S, 3, 3)`` symmetry rotations or its ``ObjectModel``;
-        ``pose_refiner``: see the module doc (``None``: poses from the mixture and the centres alone)."""
+        """``symmetries``: the part's ``(S, 3, 3)`` symmetry rotations or its ``ObjectModel`` (whose diameter
+        scales ``config.refine_max_shift``; 50 mm without one); ``pose_refiner``: see the module doc
+        (``None``: poses from the mixture and the centres alone)."""
         self.config = config
         self.pose_refiner = pose_refiner
+        self._diameter = float(getattr(symmetries, "diameter", _DEFAULT_DIAMETER_M))
         self._edges: list[EdgesFn | None] = []
         self._aligned: dict[int, tuple] = {}  # object -> (key, (R_w_o, t_w_o, cost) or None) of its last refinement
         self.refine_seconds = 0.0
@@ -760,7 +768,7 @@ class SceneEstimator:
                 R = so3.check_rotation(np.asarray(res[0], float), "pose_refiner()[0]")
                 t = np.asarray(res[1], float).reshape(3)
                 shift = np.linalg.norm(t - self._t[o])
-                if not np.all(np.isfinite(t)) or shift > 1e-3 * self.config.refine_max_shift_mm:
+                if not np.all(np.isfinite(t)) or shift > self.config.refine_max_shift * self._diameter:
                     t = self._t[o].copy()
                 got = (R, t, float(res[2]))
         except Exception as exc:

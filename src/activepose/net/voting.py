@@ -52,7 +52,6 @@ class VoteConfig:
     min_ray_px: float = 4.0
     """Rays from pixels closer to the centre than this count as if this far: the field is ill-defined
     there, and without it a handful of pixels next to the centre would carry all the weight."""
-    """Floor of the estimated angular residual σ̂_θ (a near-perfect field would claim zero error)."""
 
     def __post_init__(self):
         if self.max_pixels < 2 or self.hypotheses < 1 or not 0 < self.good_ratio <= 1:
