@@ -129,11 +129,27 @@ def test_hand_derived_step_equals_the_finite_difference_reference(scene, bank):
     R0 = np.stack([so3.exp(np.radians(4.0) * np.array([0.6, -0.8, 0.0])) @ R_w_o,
                    so3.exp(np.radians(-3.0) * np.array([0.0, 0.0, 1.0])) @ R_w_o])
     t0 = np.stack([t_w_o + [0.001, -0.0015, 0.0], t_w_o + [0.0, 0.0, 0.002]])
-    p = MultiViewParams(iterations=2)
-    fast = align_poses(views, bank, R0, t0, p)
-    ref = align_poses_reference(views, bank, R0, t0, p)
-    for a, b in zip(fast, ref, strict=True):
-        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7)
+    for backend in ("numba", "numpy"):
+        p = MultiViewParams(iterations=2, backend=backend)
+        fast = align_poses(views, bank, R0, t0, p)
+        ref = align_poses_reference(views, bank, R0, t0, p)
+        for a, b in zip(fast, ref, strict=True):
+            np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7)
+
+
+def test_compiled_normal_equations_equal_the_numpy_path(scene, bank):
+    R_w_o, t_w_o, _, _ = scene
+    views = _views(scene, bank, t_w_o)
+    rng = np.random.default_rng(3)
+    # Perturbed far enough that some points leave the truncation and some hypotheses stop early.
+    R0 = so3.exp(np.radians(6.0) * rng.normal(size=(6, 3))) @ R_w_o
+    t0 = t_w_o + 0.003 * rng.normal(size=(6, 3))
+    got = [align_poses(views, bank, R0, t0, MultiViewParams(iterations=6, backend=b)) for b in ("numba", "numpy")]
+    for a, b in zip(*got, strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12)
+    assert not np.allclose(got[0][0], R0)  # the hypotheses moved
+    with pytest.raises(ValueError, match="backend"):
+        MultiViewParams(backend="cuda")
 
 
 def test_alignment_pulls_perturbed_poses_onto_the_truth_and_the_cost_knows_which(scene, bank, part):

@@ -372,6 +372,54 @@ def refine_score(dist, gx, gy, nx, ny, ox, oy, Kf, R, t, pts, tan, nval, qpts, t
         out_cost[hh] = cost
 
 
+# Multi-view Gauss-Newton normal equations (multiview.align_poses' numpy path).
+
+@numba.njit(cache=True, nogil=True, boundscheck=False)
+def mv_normal(dist, gx, gy, ox, oy, Kf, R_cw, t_cw, Ra, ta, pts, valid, tau, A, b):  # pragma: no cover - compiled
+    """Adds each hypothesis's ``JᵀJ`` and ``Jᵀd`` of one view into ``A (H, 6, 6)``, ``b (H, 6)``."""
+    h, w = dist.shape
+    fx, fy, sk, cx, cy = Kf[0], Kf[1], Kf[2], Kf[3], Kf[4]
+    J = np.empty(6)
+    for hh in range(Ra.shape[0]):
+        # t_c_o = R_c_w t_w_o + t_c_w
+        tc0 = R_cw[0, 0] * ta[hh, 0] + R_cw[0, 1] * ta[hh, 1] + R_cw[0, 2] * ta[hh, 2] + t_cw[0]
+        tc1 = R_cw[1, 0] * ta[hh, 0] + R_cw[1, 1] * ta[hh, 1] + R_cw[1, 2] * ta[hh, 2] + t_cw[1]
+        tc2 = R_cw[2, 0] * ta[hh, 0] + R_cw[2, 1] * ta[hh, 1] + R_cw[2, 2] * ta[hh, 2] + t_cw[2]
+        for p in range(pts.shape[1]):
+            if not valid[hh, p]:
+                continue
+            q0 = Ra[hh, 0, 0] * pts[hh, p, 0] + Ra[hh, 0, 1] * pts[hh, p, 1] + Ra[hh, 0, 2] * pts[hh, p, 2]
+            q1 = Ra[hh, 1, 0] * pts[hh, p, 0] + Ra[hh, 1, 1] * pts[hh, p, 1] + Ra[hh, 1, 2] * pts[hh, p, 2]
+            q2 = Ra[hh, 2, 0] * pts[hh, p, 0] + Ra[hh, 2, 1] * pts[hh, p, 1] + Ra[hh, 2, 2] * pts[hh, p, 2]
+            p0 = R_cw[0, 0] * q0 + R_cw[0, 1] * q1 + R_cw[0, 2] * q2 + tc0
+            p1 = R_cw[1, 0] * q0 + R_cw[1, 1] * q1 + R_cw[1, 2] * q2 + tc1
+            p2 = R_cw[2, 0] * q0 + R_cw[2, 1] * q1 + R_cw[2, 2] * q2 + tc2
+            z = max(p2, 1e-6)
+            x, y = p0 / z, p1 / z
+            u = fx * x + sk * y + cx - ox
+            v = fy * y + cy - oy
+            if not (u >= 0.0 and u <= w - 1 and v >= 0.0 and v <= h - 1):
+                continue
+            d, g0, g1 = bil3(dist, gx, gy, u, v)
+            if not d < tau:
+                continue
+            # d dist / d p_c (the projection's Jacobian), then world axes: g_w = R_c_wᵀ g_c
+            gc0 = g0 * fx / z
+            gc1 = (g0 * sk + g1 * fy) / z
+            gc2 = -(g0 * (fx * x + sk * y) + g1 * fy * y) / z
+            gw0 = R_cw[0, 0] * gc0 + R_cw[1, 0] * gc1 + R_cw[2, 0] * gc2
+            gw1 = R_cw[0, 1] * gc0 + R_cw[1, 1] * gc1 + R_cw[2, 1] * gc2
+            gw2 = R_cw[0, 2] * gc0 + R_cw[1, 2] * gc1 + R_cw[2, 2] * gc2
+            J[0] = q1 * gw2 - q2 * gw1
+            J[1] = q2 * gw0 - q0 * gw2
+            J[2] = q0 * gw1 - q1 * gw0
+            J[3], J[4], J[5] = gw0, gw1, gw2
+            for i in range(6):
+                b[hh, i] += J[i] * d
+                for j in range(6):
+                    A[hh, i, j] += J[i] * J[j]
+
+
 # Canonical RoI warp (roi.crop_edge_roi).
 
 @numba.njit(cache=True, nogil=True)

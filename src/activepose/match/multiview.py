@@ -83,6 +83,13 @@ class MultiViewParams:
     silhouette_top: int = 4
     """Only the hypotheses with the lowest chamfer costs are scored by silhouette (top 3 chose as well
     as all of them on the tuning bins; each costs a projection and a splat per view)."""
+    backend: str = "numba"
+    """``numba``: the Gauss-Newton normal equations by one compiled kernel per view; ``numpy``: the batched
+    numpy path it is tested against (same arithmetic)."""
+
+    def __post_init__(self):
+        if self.backend not in ("numba", "numpy"):
+            raise ValueError(f"backend must be 'numba' or 'numpy', got {self.backend!r}")
 
     def rerank(self) -> RerankParams:
         """The :class:`~.refine.RerankParams` of the per-view crops and costs."""
@@ -189,6 +196,12 @@ def _moving(delta: np.ndarray, params: MultiViewParams) -> np.ndarray:
         (np.linalg.norm(delta[:, 3:], axis=1) > 1e-3 * params.tol_mm)
 
 
+def _normal_kernel():
+    from . import _compiled  # numba, imported on first use
+
+    return _compiled.mv_normal
+
+
 def align_poses(views: list[PoseView], bank, R_w_o: np.ndarray, t_w_o: np.ndarray,
                 params: MultiViewParams = MultiViewParams()) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Refine hypotheses ``R_w_o (H, 3, 3)``, ``t_w_o (H, 3)`` (m) on every view's edges at once, then score them.
@@ -204,6 +217,7 @@ def align_poses(views: list[PoseView], bank, R_w_o: np.ndarray, t_w_o: np.ndarra
     tau = params.truncate_px
     lim_r, lim_t = np.radians(params.max_step_deg), 1e-3 * params.max_step_mm
     active = np.ones(H, bool)
+    kernel = _normal_kernel() if params.backend == "numba" else None
     for _ in range(params.iterations if views else 0):
         idx = np.flatnonzero(active)
         if len(idx) == 0:
@@ -214,6 +228,13 @@ def align_poses(views: list[PoseView], bank, R_w_o: np.ndarray, t_w_o: np.ndarra
         for v in views:
             R, t = _in_camera(v, Ra, ta)
             pts, tan, valid = _edges_for(bank, R, t, params.max_points)
+            if kernel is not None:
+                q = v.query
+                kernel(q.dist, q.grad[0], q.grad[1], float(q.origin[0]), float(q.origin[1]),
+                       np.array([v.K[0, 0], v.K[1, 1], v.K[0, 1], v.K[0, 2], v.K[1, 2]]),
+                       np.ascontiguousarray(v.T_c_w[:3, :3]), np.ascontiguousarray(v.T_c_w[:3, 3]),
+                       np.ascontiguousarray(Ra), np.ascontiguousarray(ta), np.ascontiguousarray(pts), valid, tau, A, b)
+                continue
             q_w = pts @ np.swapaxes(Ra, -1, -2)  # object points about the part's origin, world axes
             p = q_w @ v.T_c_w[:3, :3].T + t[:, None, :]
             uv, _ = project_edges(R, t, v.K, pts, tan)
