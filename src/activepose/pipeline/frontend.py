@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -278,7 +278,12 @@ class LearnedFrontEnd:
         frame = FrameMeasurement(Measurements(np.zeros((1, 2)), np.eye(2)[None]), np.zeros((1, 4)), np.ones(1),
                                  np.ones(1), (H, W), np.asarray(K, float), {}, _edges=[_Edge.of(edge)[0]],
                                  _bank=self.bank, _config=self.config)
-        frame.orient(0, np.array([0.0, 0.0, float(self.bank.z_r)]))
+        t_c_o = np.array([0.0, 0.0, float(self.bank.z_r)])
+        frame.orient(0, t_c_o)
+        if self.config.multiview is not None:  # the multi-view alignment's kernel too
+            aligner = PoseAligner(self.bank, replace(self.config.multiview, iterations=1, polish_iterations=0),
+                                  min_views=1)
+            aligner(np.eye(3)[None], t_c_o, [(edge, np.eye(4), np.asarray(K, float))])
         return time.perf_counter() - t0
 
     def measure(self, image: np.ndarray, K: np.ndarray, where: str = "image") -> FrameMeasurement:
