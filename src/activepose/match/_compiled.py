@@ -235,6 +235,23 @@ def bil3(m, gx, gy, x, y):  # pragma: no cover - compiled; bil() of three maps, 
     return d, a, b
 
 @numba.njit(cache=True, nogil=True, boundscheck=False)
+def sample_point(dist, gx, gy, fx, fy, s, cx, cy, ox, oy, tau, p0, p1, p2):  # pragma: no cover - compiled
+    """A camera-frame point's truncated distance and its gradient d dist / d p_c: ``(ok, d, g_c (3))``;
+    ``ok`` False outside the crop or beyond ``tau`` (no gradient there)."""
+    h, w = dist.shape
+    z = max(p2, 1e-6)
+    x, y = p0 / z, p1 / z
+    u = fx * x + s * y + cx - ox
+    v = fy * y + cy - oy
+    if not (u >= 0.0 and u <= w - 1 and v >= 0.0 and v <= h - 1):
+        return False, 0.0, 0.0, 0.0, 0.0
+    d, g0, g1 = bil3(dist, gx, gy, u, v)
+    if not d < tau:
+        return False, 0.0, 0.0, 0.0, 0.0
+    # the projection's Jacobian applied to the image gradient
+    return True, d, g0 * fx / z, (g0 * s + g1 * fy) / z, -(g0 * (fx * x + s * y) + g1 * fy * y) / z
+
+@numba.njit(cache=True, nogil=True, boundscheck=False)
 def refine_score(dist, gx, gy, nx, ny, ox, oy, Kf, R, t, pts, tan, nval, qpts, tau, w_ori, w_rev, iters, damping,
            lim, out_cost):  # pragma: no cover - compiled
     h, w = dist.shape
@@ -253,18 +270,10 @@ def refine_score(dist, gx, gy, nx, ny, ox, oy, Kf, R, t, pts, tan, nval, qpts, t
                 q0 = R[hh, 0, 0] * pts[hh, p, 0] + R[hh, 0, 1] * pts[hh, p, 1] + R[hh, 0, 2] * pts[hh, p, 2]
                 q1 = R[hh, 1, 0] * pts[hh, p, 0] + R[hh, 1, 1] * pts[hh, p, 1] + R[hh, 1, 2] * pts[hh, p, 2]
                 q2 = R[hh, 2, 0] * pts[hh, p, 0] + R[hh, 2, 1] * pts[hh, p, 1] + R[hh, 2, 2] * pts[hh, p, 2]
-                z = max(q2 + t[hh, 2], 1e-6)
-                x, y = (q0 + t[hh, 0]) / z, (q1 + t[hh, 1]) / z
-                u = fx * x + s * y + cx - ox
-                v = fy * y + cy - oy
-                if not (u >= 0 and u <= w - 1 and v >= 0 and v <= h - 1):
+                ok, d, p0, p1, p2 = sample_point(dist, gx, gy, fx, fy, s, cx, cy, ox, oy, tau,
+                                                 q0 + t[hh, 0], q1 + t[hh, 1], q2 + t[hh, 2])
+                if not ok:
                     continue
-                d, g0, g1 = bil3(dist, gx, gy, u, v)
-                if not d < tau:
-                    continue
-                p0 = g0 * fx / z
-                p1 = g0 * s / z + g1 * fy / z
-                p2 = -g0 * (fx * x + s * y) / z - g1 * fy * y / z
                 J[0] = q1 * p2 - q2 * p1
                 J[1] = q2 * p0 - q0 * p2
                 J[2] = q0 * p1 - q1 * p0
@@ -377,11 +386,9 @@ def refine_score(dist, gx, gy, nx, ny, ox, oy, Kf, R, t, pts, tan, nval, qpts, t
 @numba.njit(cache=True, nogil=True, boundscheck=False)
 def mv_normal(dist, gx, gy, ox, oy, Kf, R_cw, t_cw, Ra, ta, pts, valid, tau, A, b):  # pragma: no cover - compiled
     """Adds each hypothesis's ``JᵀJ`` and ``Jᵀd`` of one view into ``A (H, 6, 6)``, ``b (H, 6)``."""
-    h, w = dist.shape
     fx, fy, sk, cx, cy = Kf[0], Kf[1], Kf[2], Kf[3], Kf[4]
     J = np.empty(6)
     for hh in range(Ra.shape[0]):
-        # t_c_o = R_c_w t_w_o + t_c_w
         tc0 = R_cw[0, 0] * ta[hh, 0] + R_cw[0, 1] * ta[hh, 1] + R_cw[0, 2] * ta[hh, 2] + t_cw[0]
         tc1 = R_cw[1, 0] * ta[hh, 0] + R_cw[1, 1] * ta[hh, 1] + R_cw[1, 2] * ta[hh, 2] + t_cw[1]
         tc2 = R_cw[2, 0] * ta[hh, 0] + R_cw[2, 1] * ta[hh, 1] + R_cw[2, 2] * ta[hh, 2] + t_cw[2]
@@ -394,19 +401,10 @@ def mv_normal(dist, gx, gy, ox, oy, Kf, R_cw, t_cw, Ra, ta, pts, valid, tau, A, 
             p0 = R_cw[0, 0] * q0 + R_cw[0, 1] * q1 + R_cw[0, 2] * q2 + tc0
             p1 = R_cw[1, 0] * q0 + R_cw[1, 1] * q1 + R_cw[1, 2] * q2 + tc1
             p2 = R_cw[2, 0] * q0 + R_cw[2, 1] * q1 + R_cw[2, 2] * q2 + tc2
-            z = max(p2, 1e-6)
-            x, y = p0 / z, p1 / z
-            u = fx * x + sk * y + cx - ox
-            v = fy * y + cy - oy
-            if not (u >= 0.0 and u <= w - 1 and v >= 0.0 and v <= h - 1):
+            ok, d, gc0, gc1, gc2 = sample_point(dist, gx, gy, fx, fy, sk, cx, cy, ox, oy, tau, p0, p1, p2)
+            if not ok:
                 continue
-            d, g0, g1 = bil3(dist, gx, gy, u, v)
-            if not d < tau:
-                continue
-            # d dist / d p_c (the projection's Jacobian), then world axes: g_w = R_c_wᵀ g_c
-            gc0 = g0 * fx / z
-            gc1 = (g0 * sk + g1 * fy) / z
-            gc2 = -(g0 * (fx * x + sk * y) + g1 * fy * y) / z
+            # the rotation is about the part's origin in world axes: g_w = R_c_wᵀ g_c
             gw0 = R_cw[0, 0] * gc0 + R_cw[1, 0] * gc1 + R_cw[2, 0] * gc2
             gw1 = R_cw[0, 1] * gc0 + R_cw[1, 1] * gc1 + R_cw[2, 1] * gc2
             gw2 = R_cw[0, 2] * gc0 + R_cw[1, 2] * gc1 + R_cw[2, 2] * gc2
