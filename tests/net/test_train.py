@@ -139,8 +139,14 @@ def test_datasets_of_several_parts_train_generic_weights(tiny_dataset, tiny_gear
     train_detector(both, tmp_path / "gd.pt", cfg, det_cfg, init=tmp_path / "zd.pt")
     w = export_weights(tmp_path / "gd.pt", tmp_path / "gm.pt", tmp_path / "generic.pt")
     assert w["part"] == GENERIC_PART and w["parts"] == ["gear", "zigzag"]
-    with pytest.raises(ValueError, match="different parts"):
+    with pytest.raises(ValueError, match="different parts"):  # the zigzag detector never saw the gear
         export_weights(tmp_path / "zd.pt", tmp_path / "gm.pt", tmp_path / "x.pt")
+    # A detector of several parts serves a MEC-Net trained on some of them: the file is MEC-Net's part's.
+    w = export_weights(tmp_path / "gd.pt", tmp_path / "zm.pt", tmp_path / "zigzag2.pt")
+    assert w["part"] == "zigzag" and w["parts"] == ["zigzag"]
+    assert FramePredictor.load(tmp_path / "zigzag2.pt", part="zigzag").part == "zigzag"
+    with pytest.raises(ValueError, match="not 'gear'"):
+        FramePredictor.load(tmp_path / "zigzag2.pt", part="gear")
 
     # Generic weights load for any part; a part's own weights refuse another part.
     assert FramePredictor.load(tmp_path / "generic.pt", part="dsub").part == GENERIC_PART

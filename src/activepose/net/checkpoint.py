@@ -124,17 +124,23 @@ def initial_state(path: str | os.PathLike, kind: str, arch: dict) -> dict:
 
 
 def export_weights(detector_ckpt: str | os.PathLike, mecnet_ckpt: str | os.PathLike, out: str | os.PathLike) -> dict:
-    """Write a shipped weights file from two training checkpoints of the same part(s) (packed, gzipped)."""
+    """Write a shipped weights file from two training checkpoints (packed, gzipped).
+
+    The detector must have been trained on every part MEC-Net was (the same ones, or more: a detector
+    of several parts serves a MEC-Net fine-tuned on some of them); the file is then for MEC-Net's part(s).
+    """
+    from .data import GENERIC_PART
+
     det, mec = load_file(detector_ckpt), load_file(mecnet_ckpt)
     if det.get("kind") != "detector" or mec.get("kind") != "mecnet":
         raise ValueError("export_weights needs a detector checkpoint and a mecnet checkpoint")
-    if det["part"] != mec["part"] or det.get("model_hash") != mec.get("model_hash"):
-        raise ValueError(f"checkpoints are of different parts: {det['part']} vs {mec['part']}")
-
-    if det.get("parts", [det["part"]]) != mec.get("parts", [mec["part"]]):
-        raise ValueError(f"checkpoints were trained on different parts: {det.get('parts')} vs {mec.get('parts')}")
-    w = {"format": FORMAT, "kind": "weights", "part": det["part"], "model_hash": det.get("model_hash"),
-         "parts": det.get("parts", [det["part"]]),
+    det_parts, mec_parts = det.get("parts", [det["part"]]), mec.get("parts", [mec["part"]])
+    same = det["part"] == mec["part"] and det.get("model_hash") == mec.get("model_hash") and det_parts == mec_parts
+    if not same and not (det["part"] == GENERIC_PART and set(mec_parts) <= set(det_parts)):
+        raise ValueError(f"checkpoints were trained on different parts: detector {det['part']} {det_parts}, "
+                         f"MEC-Net {mec['part']} {mec_parts} (the detector must have seen every part MEC-Net saw)")
+    w = {"format": FORMAT, "kind": "weights", "part": mec["part"], "model_hash": mec.get("model_hash"),
+         "parts": list(mec_parts),
          "detector": {"arch": det["arch"], "state": pack_state(det["state"])},
          "mecnet": {"arch": mec["arch"], "state": pack_state(mec["state"]),
                     "cov_scale": float(mec.get("cov_scale", 1.0)),
