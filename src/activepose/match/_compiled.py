@@ -386,7 +386,7 @@ def refine_score(dist, gx, gy, nx, ny, ox, oy, Kf, R, t, pts, tan, nval, qpts, t
 @numba.njit(cache=True, nogil=True, boundscheck=False)
 def mv_normal(dist, gx, gy, ox, oy, Kf, R_cw, t_cw, Ra, ta, pts, valid, tau, A, b):  # pragma: no cover - compiled
     """Adds each hypothesis's ``JᵀJ`` and ``Jᵀd`` of one view into ``A (H, 6, 6)``, ``b (H, 6)``."""
-    fx, fy, sk, cx, cy = Kf[0], Kf[1], Kf[2], Kf[3], Kf[4]
+    fx, sk, cx, fy, cy = Kf[0], Kf[1], Kf[2], Kf[3], Kf[4]  # refine.kernel_intrinsics
     J = np.empty(6)
     for hh in range(Ra.shape[0]):
         tc0 = R_cw[0, 0] * ta[hh, 0] + R_cw[0, 1] * ta[hh, 1] + R_cw[0, 2] * ta[hh, 2] + t_cw[0]

@@ -30,7 +30,7 @@ import numpy as np
 from scipy import ndimage
 
 from ..geometry import so3
-from .refine import RerankParams, _sample, chamfer_costs, project_edges, query_edges
+from .refine import RerankParams, _sample, chamfer_costs, kernel_intrinsics, project_edges, query_edges
 from .roi import canonical_side
 
 __all__ = ["MultiViewParams", "PoseAligner", "PoseView", "pose_view", "distinct_rotations", "nearest_template_views",
@@ -231,7 +231,7 @@ def align_poses(views: list[PoseView], bank, R_w_o: np.ndarray, t_w_o: np.ndarra
             if kernel is not None:
                 q = v.query
                 kernel(q.dist, q.grad[0], q.grad[1], float(q.origin[0]), float(q.origin[1]),
-                       np.array([v.K[0, 0], v.K[1, 1], v.K[0, 1], v.K[0, 2], v.K[1, 2]]),
+                       kernel_intrinsics(v.K),
                        np.ascontiguousarray(v.T_c_w[:3, :3]), np.ascontiguousarray(v.T_c_w[:3, 3]),
                        np.ascontiguousarray(Ra), np.ascontiguousarray(ta), np.ascontiguousarray(pts), valid, tau, A, b)
                 continue

@@ -187,6 +187,11 @@ def capped_distance(on: np.ndarray, cap: float, backend: str = "numba") -> tuple
     return dist, grad
 
 
+def kernel_intrinsics(K: np.ndarray) -> np.ndarray:
+    """``(5,)`` the compiled kernels' form of ``K (3, 3)``: ``fx, s, cx, fy, cy``."""
+    return np.array([K[0, 0], K[0, 1], K[0, 2], K[1, 1], K[1, 2]], np.float64)
+
+
 def project_edges(R: np.ndarray, t: np.ndarray, K: np.ndarray, pts_o: np.ndarray, tan_o: np.ndarray):
     """Project hypotheses' edge points: ``uv (k, P, 2)`` image px and unit image tangents ``(k, P, 2)``.
 
@@ -376,7 +381,7 @@ def refine_and_score(q: QueryEdges, R: np.ndarray, t: np.ndarray, K: np.ndarray,
     R = np.array(R, dtype=np.float64, order="C")
     t = np.array(t, dtype=np.float64, order="C")
     cost = np.empty(len(R))
-    Kf = np.array([K[0, 0], K[0, 1], K[0, 2], K[1, 1], K[1, 2]], np.float64)
+    Kf = kernel_intrinsics(K)
     w_ori = float(params.orientation_weight)
     if w_ori > 0 and q.normal is None:
         raise ValueError("the orientation term needs QueryEdges with normals (query_edges, orientation_weight > 0)")
