@@ -214,7 +214,7 @@ def test_refined_centres_from_the_callback_replace_the_voted_ones(seed):
     err_voted, o_voted = run(False)
     err_refined, o_refined = run(True)
     assert err_refined < 0.5e-3 < err_voted or err_refined < 0.2 * err_voted
-    assert np.trace(o_refined.cov_t) < 0.2 * np.trace(o_voted.cov_t)   # σ ≈ 0.6 px instead of 3 px
+    assert np.trace(o_refined.cov_t) < 0.2 * np.trace(o_voted.cov_t)  # σ ≈ 0.6 px instead of 3 px
     # a "refinement" 40 px away (σ 3 px: far outside the 99 % gate) is a wrong hypothesis: ignored
     err_far, _ = run(True, offset=40.0)
     assert err_far == pytest.approx(err_voted, abs=1e-9)
@@ -224,8 +224,6 @@ def test_a_refined_centre_is_trusted_relative_to_the_part_s_projected_size():
     """σ of a refined centre is ``refined_center_sigma`` of the part's projected diameter: a part twice as
     large gets σ twice as large, so every view refined, Σ_t four times as large; below the floor
     ``refined_center_sigma_min_px`` the size no longer matters."""
-    import dataclasses
-
     model = builtin_part("zigzag")
     T_w_o, T_w_c, exact, noisy = _noisy_single_part(0)
     cov = 9.0 * np.eye(2)[None]
@@ -249,6 +247,10 @@ def test_a_refined_centre_is_trusted_relative_to_the_part_s_projected_size():
     # far below the floor, a smaller part is trusted no more
     np.testing.assert_allclose(cov_t(0.1, CFG), cov_t(0.05, CFG), rtol=1e-9)
     assert np.trace(cov_t(0.1, CFG)) > 1.5 * np.trace(cov_t(0.1, no_floor))
+    for bad in ({"refined_center_sigma": -0.01}, {"refined_center_sigma": 0.0, "refined_center_sigma_min_px": 0.0},
+                {"refined_center_sigma_min_px": float("nan")}):
+        with pytest.raises(ValueError, match="refined_center_sigma"):
+            SceneConfig(**bad)
 
 
 def test_orientation_is_asked_again_when_the_translation_moves():

@@ -162,6 +162,12 @@ class SceneConfig:
     8 px on the 90 mm fandisk (tuning bins, 4 views, fandisk ADD* 39 % at a 5 mm limit, 47 % at 0.3 d;
     no built-in part loses)."""
 
+    def __post_init__(self):
+        sig, floor = self.refined_center_sigma, self.refined_center_sigma_min_px
+        if not (np.isfinite(sig) and np.isfinite(floor) and sig >= 0 and floor >= 0 and max(sig, floor) > 0):
+            raise ValueError("SceneConfig: refined_center_sigma and refined_center_sigma_min_px must be finite, "
+                             f">= 0 and not both 0, got {sig} and {floor}")
+
 
 @dataclass(frozen=True)
 class ObjectEstimate:
