@@ -220,9 +220,9 @@ def test_refined_centres_from_the_callback_replace_the_voted_ones(seed):
     assert err_far == pytest.approx(err_voted, abs=1e-9)
 
 
-def test_a_refined_centre_is_trusted_relative_to_the_part_s_projected_size():
-    """σ of a refined centre is ``refined_center_sigma`` of the part's projected diameter: a part twice as
-    large gets σ twice as large, so every view refined, Σ_t four times as large; below the floor
+def test_a_refined_centre_is_trusted_in_proportion_to_the_part_s_size():
+    """σ of a refined centre is ``refined_center_sigma_px_per_mm`` times the part's diameter: a part twice
+    as large gets σ twice as large, so every view refined, Σ_t four times as large; below the floor
     ``refined_center_sigma_min_px`` the size no longer matters."""
     model = builtin_part("zigzag")
     T_w_o, T_w_c, exact, noisy = _noisy_single_part(0)
@@ -241,14 +241,12 @@ def test_a_refined_centre_is_trusted_relative_to_the_part_s_projected_size():
     no_floor = dataclasses.replace(CFG, refined_center_sigma_min_px=0.0)
     small, large = cov_t(1.0, no_floor), cov_t(2.0, no_floor)
     np.testing.assert_allclose(large, 4 * small, rtol=1e-3, atol=1e-3 * np.abs(large).max())
-    z = float((se3.inv_T(T_w_c[0]) @ T_w_o[0])[2, 3])
-    sigma_px = CFG.refined_center_sigma * K0[0, 0] * model.diameter / z
-    assert 0.2 < sigma_px < 2.0  # a sub-pixel-to-pixel σ for a 55 mm part at this range
-    # far below the floor, a smaller part is trusted no more
-    np.testing.assert_allclose(cov_t(0.1, CFG), cov_t(0.05, CFG), rtol=1e-9)
-    assert np.trace(cov_t(0.1, CFG)) > 1.5 * np.trace(cov_t(0.1, no_floor))
-    for bad in ({"refined_center_sigma": -0.01}, {"refined_center_sigma": 0.0, "refined_center_sigma_min_px": 0.0},
-                {"refined_center_sigma_min_px": float("nan")}):
+    assert 0.5 < CFG.refined_center_sigma_px_per_mm * model.diameter * 1e3 < 1.0  # the 55 mm zigzag: ≈ 0.6 px
+    # below the floor, a smaller part is trusted no more
+    np.testing.assert_allclose(cov_t(0.5, CFG), cov_t(0.25, CFG), rtol=1e-9)
+    assert np.trace(cov_t(0.5, CFG)) > 1.5 * np.trace(cov_t(0.5, no_floor))
+    for bad in ({"refined_center_sigma_px_per_mm": -0.01}, {"refined_center_sigma_min_px": float("nan")},
+                {"refined_center_sigma_px_per_mm": 0.0, "refined_center_sigma_min_px": 0.0}):
         with pytest.raises(ValueError, match="refined_center_sigma"):
             SceneConfig(**bad)
 

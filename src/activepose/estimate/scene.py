@@ -130,13 +130,14 @@ class SceneConfig:
     """Weight of the orientation entropy in ``h_6D``."""
     max_iter: int = 10
     """Gauss-Newton iteration cap of a translation update."""
-    refined_center_sigma: float = 0.0115
-    """σ (per axis) of a centre refined by the orientation callback (its optional third return value,
-    e.g. the chamfer alignment of the template's edges at full resolution), as a fraction of the part's
-    projected diameter at its current depth, and no less than ``refined_center_sigma_min_px``. Relative,
-    since the alignment's error grows with the part's image: the refined centre's median error is
-    0.64 px on the 52 mm eye bolt and 3.9 px on the 90 mm fandisk (tuning bins); fandisk, 4 views,
-    ADD* 77.7 % at a fixed 0.6 px, 84.5 % at 1.0 px (what this gives), 87.3 at 1.2, 84.1 at 2."""
+    refined_center_sigma_px_per_mm: float = 0.0115
+    """σ (px, per axis) of a centre refined by the orientation callback (its optional third return value,
+    e.g. the chamfer alignment of the template's edges at full resolution) per mm of the part's diameter,
+    and no less than ``refined_center_sigma_min_px``: 0.6 px for the 52 mm eye bolt, 1.0 px for the 90 mm
+    fandisk. The alignment's error grows with the part: the refined centre's median error is 0.64 px on
+    the eye bolt and 3.9 px on the fandisk (tuning bins). Fandisk tuning bins (6), 4 views, ADD*: 77.7 %
+    at 0.6 px, 84.5 at 1.0, 87.3 at 1.2, 84.1 at 2; with σ a fraction of the *projected* diameter at the
+    object's depth instead (1.0 px at 0.55 m, 0.7–1.4 px over the views) 80.0."""
     refined_center_sigma_min_px: float = 0.6
     """Floor of that σ (px): the small parts' calibration (median error 0.36 px, p90 1.1 px on held-out
     bins, against 1.0 / 2.5 px for the voted centre; eye_bolt (5 mm, 10°) 88.8 % at 0.6 px, 82.0 at 2)."""
@@ -163,10 +164,10 @@ class SceneConfig:
     no built-in part loses)."""
 
     def __post_init__(self):
-        sig, floor = self.refined_center_sigma, self.refined_center_sigma_min_px
+        sig, floor = self.refined_center_sigma_px_per_mm, self.refined_center_sigma_min_px
         if not (np.isfinite(sig) and np.isfinite(floor) and sig >= 0 and floor >= 0 and max(sig, floor) > 0):
-            raise ValueError("SceneConfig: refined_center_sigma and refined_center_sigma_min_px must be finite, "
-                             f">= 0 and not both 0, got {sig} and {floor}")
+            raise ValueError("SceneConfig: refined_center_sigma_px_per_mm and refined_center_sigma_min_px must be "
+                             f"finite, >= 0 and not both 0, got {sig} and {floor}")
 
 
 @dataclass(frozen=True)
@@ -254,7 +255,7 @@ class SceneEstimator:
 
     def __init__(self, symmetries, config: SceneConfig = SceneConfig(), pose_refiner: PoseRefiner | None = None):
         """``symmetries``: the part's ``(S, 3, 3)`` symmetry rotations or its ``ObjectModel`` (whose diameter
-        scales ``config.refine_max_shift`` and ``config.refined_center_sigma``; 50 mm without one);
+        scales ``config.refine_max_shift`` and ``config.refined_center_sigma_px_per_mm``; 50 mm without one);
         ``pose_refiner``: see the module doc (``None``: poses from the mixture and the centres alone)."""
         self.config = config
         self.pose_refiner = pose_refiner
@@ -363,7 +364,7 @@ class SceneEstimator:
         measurements carry none (the canonical re-crop needs the translation first); it is kept and
         may be called later for this view's detections when they start a new object. It may return a
         refined centre ``u (2,)`` px as a third value: the observation then uses it, with
-        ``refined_center_sigma`` (at least ``refined_center_sigma_min_px``), and the object's translation
+        ``refined_center_sigma_px_per_mm`` (at least ``refined_center_sigma_min_px``), and the object's translation
         is fitted again. ``edges(view, det)``
         -> ``(H, W)`` edge map of a detection, for the pose refiner.
         Raises ``ValueError`` for invalid inputs; the state is unchanged then.
@@ -690,9 +691,7 @@ class SceneEstimator:
         e = u_new - m.u[d]
         if float(e @ np.linalg.solve(m.cov_u[d], e)) > self.config.refined_center_gate:
             return False
-        z = float(self._R_c_w[w, 2] @ self._t[o] + self._t_c_w[w, 2])
-        f = float(np.sqrt(self._K[w, 0, 0] * self._K[w, 1, 1]))
-        sigma = max(self.config.refined_center_sigma * f * self._diameter / max(z, 1e-3),
+        sigma = max(self.config.refined_center_sigma_px_per_mm * 1e3 * self._diameter,
                     self.config.refined_center_sigma_min_px)
         s2 = sigma ** 2
         self._u[o, w] = u_new
