@@ -260,6 +260,8 @@ class SceneEstimator:
         self.config = config
         self.pose_refiner = pose_refiner
         self._diameter = float(getattr(symmetries, "diameter", _DEFAULT_DIAMETER_M))
+        self._refined_sigma_px = max(config.refined_center_sigma_px_per_mm * 1e3 * self._diameter,
+                                     config.refined_center_sigma_min_px)
         self._edges: list[EdgesFn | None] = []
         self._aligned: dict[int, tuple] = {}  # object -> (key, (R_w_o, t_w_o, cost) or None) of its last refinement
         self.refine_seconds = 0.0
@@ -363,10 +365,10 @@ class SceneEstimator:
         ``orient(view, det, t_c_o)`` -> ``(R_c_o, score)`` or ``None`` supplies orientations when the
         measurements carry none (the canonical re-crop needs the translation first); it is kept and
         may be called later for this view's detections when they start a new object. It may return a
-        refined centre ``u (2,)`` px as a third value: the observation then uses it, with
-        ``refined_center_sigma_px_per_mm`` (at least ``refined_center_sigma_min_px``), and the object's translation
-        is fitted again. ``edges(view, det)``
-        -> ``(H, W)`` edge map of a detection, for the pose refiner.
+        refined centre ``u (2,)`` px as a third value: the observation then uses it, with σ from
+        ``refined_center_sigma_px_per_mm`` (at least ``refined_center_sigma_min_px``), and the object's
+        translation is fitted again. ``edges(view, det)`` -> ``(H, W)`` edge map of a detection, for the
+        pose refiner.
         Raises ``ValueError`` for invalid inputs; the state is unchanged then.
         """
         t_start = time.perf_counter()
@@ -691,9 +693,7 @@ class SceneEstimator:
         e = u_new - m.u[d]
         if float(e @ np.linalg.solve(m.cov_u[d], e)) > self.config.refined_center_gate:
             return False
-        sigma = max(self.config.refined_center_sigma_px_per_mm * 1e3 * self._diameter,
-                    self.config.refined_center_sigma_min_px)
-        s2 = sigma ** 2
+        s2 = self._refined_sigma_px ** 2
         self._u[o, w] = u_new
         self._cov[o, w] = s2 * np.eye(2)
         self._W[o, w] = np.eye(2) / s2
