@@ -80,8 +80,12 @@ def test_train_on_several_datasets_from_shipped_weights(tiny_dataset, tiny_gear_
     assert "no_such_weights" in caplog.text
     # The shipped weights by name, MEC-Net only (the shipped detector's input is 640×480, these are 160×128).
     assert main(["train", *data, "--out", str(tmp_path), "--net", "mecnet", "--init", "builtin",
-                 "--max-steps", "1", "--mecnet-batch", "4", "--threads", "1", "--quiet"]) == 0
+                 "--max-steps", "1", "--mecnet-batch", "4", "--threads", "1", "--mecnet-loss-weights", "1,1,3",
+                 "--quiet"]) == 0
     ck = load_file(tmp_path / "mecnet.pt")
     assert ck["part"] == GENERIC_PART and ck["init"] == str(shipped_weights("builtin"))
+    assert ck["loss_weights"] == [1.0, 1.0, 3.0]
+    with pytest.raises(SystemExit):  # argparse: "expected three comma-separated numbers"
+        main(["train", *data, "--out", str(tmp_path), "--mecnet-loss-weights", "1,3", "--quiet"])
     assert main(["train", *data, "--out", str(tmp_path), "--net", "calibrate", "--quiet"]) == 2
     assert "one --data" in caplog.text

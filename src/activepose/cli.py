@@ -177,7 +177,7 @@ def _cmd_train(args) -> int:
         cfg = TrainConfig(minutes=args.mecnet_minutes, batch=args.mecnet_batch, **common)
         net_cfg = MECNetConfig(encoder=ResNetConfig(width=args.width))
         p = train_mecnet(data, mec_ck, cfg, net_cfg, part=args.part, resume=args.resume,
-                         cache=out / "crop_cache", init=init)
+                         cache=out / "crop_cache", init=init, loss_weights=args.mecnet_loss_weights)
         log.info("MEC-Net: %d steps in %.1f min -> %s", p["steps"], p["elapsed_s"] / 60, mec_ck)
     if args.net == "calibrate":
         if len(args.data) > 1:
@@ -194,6 +194,16 @@ def _int_list(text: str) -> tuple[int, ...]:
         return tuple(int(x) for x in text.split(",") if x.strip())
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
+
+
+def _three_floats(text: str) -> tuple[float, float, float]:
+    try:
+        v = tuple(float(x) for x in text.split(","))
+    except ValueError:
+        v = ()
+    if len(v) != 3:
+        raise argparse.ArgumentTypeError(f"expected three comma-separated numbers, got {text!r}")
+    return v
 
 
 def _dataset_model(args, dataset: Path):
@@ -459,6 +469,8 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--detector-scale", type=float, default=0.5,
                     help="image scale the detector sees (default 0.5; its heatmap has one cell per 4 / scale px)")
     tr.add_argument("--mecnet-batch", type=int, default=32)
+    tr.add_argument("--mecnet-loss-weights", type=_three_floats, default=(1.0, 1.0, 1.0), metavar="MASK,EDGE,FIELD",
+                    help="weights of MEC-Net's mask, edge and vector-field losses (default 1,1,1)")
     tr.add_argument("--width", type=int, default=32, help="MEC-Net ResNet-18 width: 32 half (default), 64 full")
     tr.add_argument("--max-steps", type=int, default=None, help="stop after N steps (quick checks)")
     tr.add_argument("--device", choices=["cpu", "cuda"], default="cpu")

@@ -51,3 +51,15 @@ def test_loss_parts_and_mask_weighting():
     field2 = field.clone()
     field2[:, :, :5, :5] = 9.0
     assert mecnet_loss(out, mask, edge, field2)[1]["field"] == pytest.approx(parts["field"])
+
+
+def test_loss_weights_scale_each_term():
+    net = MECNet(TINY)
+    out = net(torch.randn(2, 3, 64, 64))
+    mask = torch.zeros(2, 64, 64)
+    mask[:, 10:30, 10:30] = 1
+    edge = torch.zeros(2, 64, 64)
+    edge[:, 10, 10:30] = 1
+    field = torch.randn(2, 2, 64, 64)
+    total, parts = mecnet_loss(out, mask, edge, field, weights=(0.5, 2.0, 7.0))
+    assert float(total) == pytest.approx(0.5 * parts["mask"] + 2.0 * parts["edge"] + 7.0 * parts["field"], rel=1e-5)

@@ -156,3 +156,13 @@ def test_datasets_of_several_parts_train_generic_weights(tiny_dataset, tiny_gear
         initial_state(tmp_path / "zigzag.pt", "mecnet", {**asdict(TINY), "decoder_width": 16})
     with pytest.raises(ValueError, match="not a detector"):
         initial_state(tmp_path / "zm.pt", "detector", asdict(det_cfg))
+
+
+def test_mecnet_loss_weights_are_used_recorded_and_checked(tiny_dataset, tmp_path):
+    cfg = TrainConfig(max_steps=2, batch=4, **QUIET)
+    train_mecnet(tiny_dataset, tmp_path / "m.pt", cfg, TINY, CropSetConfig(crop=64), loss_weights=(1.0, 0.5, 4.0))
+    assert load_file(tmp_path / "m.pt")["loss_weights"] == [1.0, 0.5, 4.0]
+    for bad in ((1.0, -1.0, 1.0), (0.0, 0.0, 0.0), (1.0, float("nan"), 1.0), (1.0, 1.0)):
+        with pytest.raises(ValueError, match="loss_weights"):
+            train_mecnet(tiny_dataset, tmp_path / "x.pt", cfg, TINY, CropSetConfig(crop=64), loss_weights=bad)
+    assert not (tmp_path / "x.pt").exists()

@@ -229,15 +229,21 @@ def train_mecnet(dataset, checkpoint: str | os.PathLike, cfg: TrainConfig | None
                  net_cfg: MECNetConfig | None = None, crops: CropSetConfig | None = None,
                  aug: AugmentConfig | None = None,
                  part: str | None = None, resume: bool = False, cache: str | os.PathLike | None = None,
-                 init: str | os.PathLike | None = None) -> dict:
+                 init: str | os.PathLike | None = None,
+                 loss_weights: tuple[float, float, float] = (1.0, 1.0, 1.0)) -> dict:
     """Train MEC-Net on the crops of one BOP dataset or several (10 % of each one's scenes held out);
     calibrate Σ_u on the held-out crops.
 
     Several datasets of different parts give a network for any part (``part`` "generic"). ``init``: a
     weights file or MEC-Net checkpoint to start from (fine-tuning); ignored when resuming.
+    ``loss_weights``: ``(mask, edge, field)`` weights of :func:`~.mecnet.mecnet_loss` (recorded in the
+    checkpoint); the field's term is the smallest (~0.01 against ~0.05 each) and alone sets the voted centre.
     """
     from ..data.bop import list_scenes
 
+    lw = tuple(float(x) for x in loss_weights)
+    if len(lw) != 3 or not all(np.isfinite(x) and x >= 0 for x in lw) or not any(lw):
+        raise ValueError(f"loss_weights must be three finite numbers >= 0, not all 0, got {loss_weights}")
     cfg, net_cfg = cfg or TrainConfig(), net_cfg or MECNetConfig()
     crops, aug = crops or CropSetConfig(crop=net_cfg.crop), aug or AugmentConfig()
     datasets = as_datasets(dataset)
@@ -253,14 +259,14 @@ def train_mecnet(dataset, checkpoint: str | os.PathLike, cfg: TrainConfig | None
     log.info("MEC-Net: %d training crops, %d held-out crops (%s)", len(train_set), len(val_set), ", ".join(parts))
     model = MECNet(net_cfg)
     meta = {"kind": "mecnet", "part": part, "model_hash": model_hash, "parts": parts, "arch": arch_dict(net_cfg),
-            "edge_dense_radius_px": float(crops.dense_radius_px)}
+            "edge_dense_radius_px": float(crops.dense_radius_px), "loss_weights": list(lw)}
     if init is not None:
         model.load_state_dict(initial_state(init, "mecnet", meta["arch"]))
         meta["init"] = str(init)
     sample = _crop_sampler(train_set, cfg.batch, aug, net_cfg.crop)
 
     def loss_fn(out, t):
-        return mecnet_loss(out, *t)
+        return mecnet_loss(out, *t, weights=lw)
 
     torch.manual_seed(cfg.seed)
     progress = fit(model, sample, loss_fn, cfg, checkpoint, meta, resume=resume)
