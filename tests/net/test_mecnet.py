@@ -37,14 +37,18 @@ def test_bad_crop_shape_is_a_clear_error():
         MECNetConfig(crop=100)
 
 
-def test_loss_parts_and_mask_weighting():
-    net = MECNet(TINY)
-    out = net(torch.randn(2, 3, 64, 64))
-    mask = torch.zeros(2, 64, 64)
+def _square_targets(n: int = 2, size: int = 64):
+    """A (20 px) square mask with one edge row, and a zero field: MEC-Net targets of ``n`` crops."""
+    mask = torch.zeros(n, size, size)
     mask[:, 20:40, 20:40] = 1
-    edge = torch.zeros(2, 64, 64)
+    edge = torch.zeros(n, size, size)
     edge[:, 20, 20:40] = 1
-    field = torch.zeros(2, 2, 64, 64)
+    return mask, edge, torch.zeros(n, 2, size, size)
+
+
+def test_loss_parts_and_mask_weighting():
+    out = MECNet(TINY)(torch.randn(2, 3, 64, 64))
+    mask, edge, field = _square_targets()
     total, parts = mecnet_loss(out, mask, edge, field)
     assert set(parts) == {"mask", "edge", "field"} and torch.isfinite(total)
     # The field loss ignores pixels off the mask.
@@ -54,12 +58,8 @@ def test_loss_parts_and_mask_weighting():
 
 
 def test_loss_weights_scale_each_term():
-    net = MECNet(TINY)
-    out = net(torch.randn(2, 3, 64, 64))
-    mask = torch.zeros(2, 64, 64)
-    mask[:, 10:30, 10:30] = 1
-    edge = torch.zeros(2, 64, 64)
-    edge[:, 10, 10:30] = 1
-    field = torch.randn(2, 2, 64, 64)
-    total, parts = mecnet_loss(out, mask, edge, field, weights=(0.5, 2.0, 7.0))
+    out = MECNet(TINY)(torch.randn(2, 3, 64, 64))
+    mask, edge, _ = _square_targets()
+    total, parts = mecnet_loss(out, mask, edge, torch.randn(2, 2, 64, 64), weights=(0.5, 2.0, 7.0))
+    assert parts["field"] > 0
     assert float(total) == pytest.approx(0.5 * parts["mask"] + 2.0 * parts["edge"] + 7.0 * parts["field"], rel=1e-5)

@@ -237,7 +237,7 @@ def train_mecnet(dataset, checkpoint: str | os.PathLike, cfg: TrainConfig | None
     Several datasets of different parts give a network for any part (``part`` "generic"). ``init``: a
     weights file or MEC-Net checkpoint to start from (fine-tuning); ignored when resuming.
     ``loss_weights``: ``(mask, edge, field)`` weights of :func:`~.mecnet.mecnet_loss` (recorded in the
-    checkpoint); the field's term is the smallest (~0.01 against ~0.05 each) and alone sets the voted centre.
+    checkpoint); the field's term is the smallest (~0.01 against ~0.05–0.1) and the voted centre rests on it.
     """
     from ..data.bop import list_scenes
 
