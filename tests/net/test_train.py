@@ -162,6 +162,12 @@ def test_mecnet_loss_weights_are_used_recorded_and_checked(tiny_dataset, tmp_pat
     cfg = TrainConfig(max_steps=2, batch=4, **QUIET)
     train_mecnet(tiny_dataset, tmp_path / "m.pt", cfg, TINY, CropSetConfig(crop=64), loss_weights=(1.0, 0.5, 4.0))
     assert load_file(tmp_path / "m.pt")["loss_weights"] == [1.0, 0.5, 4.0]
+    more = TrainConfig(max_steps=3, batch=4, **QUIET)
+    with pytest.raises(ValueError, match="loss_weights differs"):  # a resume is the same run, or an error
+        train_mecnet(tiny_dataset, tmp_path / "m.pt", more, TINY, CropSetConfig(crop=64), resume=True)
+    p = train_mecnet(tiny_dataset, tmp_path / "m.pt", more, TINY, CropSetConfig(crop=64), resume=True,
+                     loss_weights=(1.0, 0.5, 4.0))
+    assert p["steps"] == 3
     for bad in ((1.0, -1.0, 1.0), (0.0, 0.0, 0.0), (1.0, float("nan"), 1.0), (1.0, 1.0)):
         with pytest.raises(ValueError, match="loss_weights"):
             train_mecnet(tiny_dataset, tmp_path / "x.pt", cfg, TINY, CropSetConfig(crop=64), loss_weights=bad)

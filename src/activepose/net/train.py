@@ -88,12 +88,17 @@ def _lr_factor(cfg: TrainConfig, step: int, elapsed: float) -> float:
     return warm * (0.02 + 0.98 * 0.5 * (1 + math.cos(math.pi * min(frac, 1.0))))
 
 
+# What a checkpoint written before a key existed had for it (so such checkpoints still resume).
+_BEFORE_KEY = {"loss_weights": [1.0, 1.0, 1.0]}
+
+
 def fit(model: torch.nn.Module, sample: Callable[[torch.Generator], tuple], loss_fn: Callable, cfg: TrainConfig,
         checkpoint: str | os.PathLike, meta: dict, resume: bool = False) -> dict:
     """Train ``model`` on batches ``sample(gen) -> (inputs (B, 3, h, w) float, targets)``.
 
     ``loss_fn(model_output, targets) -> (loss, parts dict)``. ``meta`` (kind, part, arch, ...) goes
-    into the checkpoint; with ``resume`` an existing checkpoint of the same kind/part/arch continues.
+    into the checkpoint; with ``resume`` an existing checkpoint of the same kind/part/arch (and loss
+    weights, where ``meta`` has them) continues.
     Returns the progress dict (steps, elapsed_s, loss history).
     """
     torch.set_num_threads(cfg.threads)
@@ -105,8 +110,8 @@ def fit(model: torch.nn.Module, sample: Callable[[torch.Generator], tuple], loss
     progress = {"steps": 0, "elapsed_s": 0.0, "history": []}
     if resume and checkpoint.exists():
         ck = load_file(checkpoint)
-        for k in ("kind", "part", "arch"):
-            if ck.get(k) != meta.get(k):
+        for k in ("kind", "part", "arch", "loss_weights"):
+            if k in meta and ck.get(k, _BEFORE_KEY.get(k)) != meta.get(k):
                 raise ValueError(f"{checkpoint}: cannot resume, its {k} differs ({ck.get(k)} vs {meta.get(k)})")
         model.load_state_dict(ck["state"])
         opt.load_state_dict(ck["optimizer"])
