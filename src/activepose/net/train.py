@@ -111,8 +111,9 @@ def fit(model: torch.nn.Module, sample: Callable[[torch.Generator], tuple], loss
     if resume and checkpoint.exists():
         ck = load_file(checkpoint)
         for k in ("kind", "part", "arch", "loss_weights"):
-            if k in meta and ck.get(k, _BEFORE_KEY.get(k)) != meta.get(k):
-                raise ValueError(f"{checkpoint}: cannot resume, its {k} differs ({ck.get(k)} vs {meta.get(k)})")
+            have = ck.get(k, _BEFORE_KEY.get(k))
+            if k in meta and have != meta[k]:
+                raise ValueError(f"{checkpoint}: cannot resume, its {k} differs ({have} vs {meta[k]})")
         model.load_state_dict(ck["state"])
         opt.load_state_dict(ck["optimizer"])
         gen.set_state(ck["rng"])
