@@ -141,7 +141,8 @@ def _rank_check(data, model, frontend, pcfg, n_scenes, result) -> list[str]:
         scene = load_scene(path)
         cfg = ActiveConfig(init_views=(0, 1), stop=StoppingRule(8), scene=pcfg.scene_config())
         sess = ActiveSession(scene.T_w_c, scene.K, learned_acquire(scene, frontend), model,
-                             make_policy("nbv", edges), edges, cfg, None, scene_ground_truth(scene))
+                             make_policy("nbv", edges), edges, cfg, None, scene_ground_truth(scene),
+                             center_o=frontend.center_o)
         for v in cfg.init_views:
             sess._add(v)
         belief = sess.belief()

@@ -81,11 +81,13 @@ def test_train_on_several_datasets_from_shipped_weights(tiny_dataset, tiny_gear_
     # The shipped weights by name, MEC-Net only (the shipped detector's input is 640×480, these are 160×128).
     assert main(["train", *data, "--out", str(tmp_path), "--net", "mecnet", "--init", "builtin",
                  "--max-steps", "1", "--mecnet-batch", "4", "--threads", "1", "--mecnet-loss-weights", "1,1,3",
-                 "--quiet"]) == 0
+                 "--vote-point", "centroid", "--quiet"]) == 0
     ck = load_file(tmp_path / "mecnet.pt")
     assert ck["part"] == GENERIC_PART and ck["init"] == str(shipped_weights("builtin"))
-    assert ck["loss_weights"] == [1.0, 1.0, 3.0]
+    assert ck["loss_weights"] == [1.0, 1.0, 3.0] and ck["vote_point"] == "centroid"
     with pytest.raises(SystemExit):  # argparse: "expected three comma-separated numbers"
         main(["train", *data, "--out", str(tmp_path), "--mecnet-loss-weights", "1,3", "--quiet"])
+    with pytest.raises(SystemExit):
+        main(["train", *data, "--out", str(tmp_path), "--vote-point", "tip", "--quiet"])
     assert main(["train", *data, "--out", str(tmp_path), "--net", "calibrate", "--quiet"]) == 2
     assert "one --data" in caplog.text

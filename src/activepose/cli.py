@@ -68,6 +68,11 @@ def _cmd_model_inspect(args) -> int:
         con.print(f"  extents       {ext} mm")
         con.print(f"  mesh          {report['n_vertices']} vertices, {report['n_faces']} faces, "
                   f"{'watertight' if report['watertight'] else 'not watertight'}")
+        c = report["centroid_mm"]
+        off = float(sum(v * v for v in c) ** 0.5)
+        con.print(f"  centroid      {c[0]:.2f}, {c[1]:.2f}, {c[2]:.2f} mm ({off:.1f} mm from the origin)")
+        if off > 0.05 * report["diameter_mm"]:  # fandisk 8 %: its voted centres gained from the centroid
+            con.print("  vote point    --vote-point centroid advised for training")
         det = report["detected"]
         con.print(f"  symmetry      {det['summary']}  ({det['n_rotations']} rotations, detected from the mesh)")
         if report.get("declared") is not None and report.get("agrees") is not None:
@@ -177,7 +182,8 @@ def _cmd_train(args) -> int:
         cfg = TrainConfig(minutes=args.mecnet_minutes, batch=args.mecnet_batch, **common)
         net_cfg = MECNetConfig(encoder=ResNetConfig(width=args.width))
         p = train_mecnet(data, mec_ck, cfg, net_cfg, part=args.part, resume=args.resume,
-                         cache=out / "crop_cache", init=init, loss_weights=args.mecnet_loss_weights)
+                         cache=out / "crop_cache", init=init, loss_weights=args.mecnet_loss_weights,
+                         vote_point=args.vote_point)
         log.info("MEC-Net: %d steps in %.1f min -> %s", p["steps"], p["elapsed_s"] / 60, mec_ck)
     if args.net == "calibrate":
         if len(args.data) > 1:
@@ -391,6 +397,7 @@ def _add_learned_args(a) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from .objects.model import VOTE_POINTS
     from .synth.randomize import MATERIALS
 
     p = argparse.ArgumentParser(prog="activepose", description=__doc__.strip().split("\n")[0] + " "
@@ -469,6 +476,9 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--detector-scale", type=float, default=0.5,
                     help="image scale the detector sees (default 0.5; its heatmap has one cell per 4 / scale px)")
     tr.add_argument("--mecnet-batch", type=int, default=32)
+    tr.add_argument("--vote-point", choices=VOTE_POINTS, default="origin",
+                    help="the point of the part MEC-Net's vector field points at: origin (default) or centroid "
+                         "(the surface centroid: better for parts whose CAD origin is far from it)")
     tr.add_argument("--mecnet-loss-weights", type=_three_floats, default=(1.0, 1.0, 1.0), metavar="MASK,EDGE,FIELD",
                     help="weights of MEC-Net's mask, edge and vector-field losses (default 1,1,1)")
     tr.add_argument("--width", type=int, default=32, help="MEC-Net ResNet-18 width: 32 half (default), 64 full")

@@ -424,3 +424,43 @@ def test_pose_refiner_picks_among_the_hypotheses_and_is_asked_again_only_on_chan
 
     (broken,) = run(make(0.0, fail=True)).objects()
     assert so3.angle_between(broken.R_w_o, wrong) < np.radians(1.0) and "aligner crashed" in caplog.text
+
+
+def test_centres_of_another_point_of_the_part_give_the_origin_s_pose():
+    """Centres voted for a point ``c`` of the part (not its origin): the estimator fits that point's position
+    and reports the object frame's pose, ``t = q - R c``, once the orientation is known; a refiner is given
+    ``q`` and its answer is the object frame's pose."""
+    model = builtin_part("zigzag")
+    rng = np.random.default_rng(4)
+    T_w_o = dense_bin(rng, 3, 2, 0.045)
+    c = np.array([0.012, -0.008, 0.005])
+    T_w_q = T_w_o @ se3.make_T(np.eye(3), c)  # the vote point's frame: same rotation, origin at c
+    T_w_c = viewpoints.candidate_views(55, seed=9)[::9]
+    sims = simulate_views(T_w_q, T_w_c, K0, NoiseModel.constant(0.5, 2.0, 0.0), 4, None, model.symmetries)
+
+    def fit(center_o, refiner=None):
+        est = SceneEstimator(model, CFG, pose_refiner=refiner, center_o=center_o)
+        for v, s in enumerate(sims):
+            est.add_view(s.measurements, T_w_c[v], K0, edges=(lambda w, d: np.zeros((480, 640), np.float32)))
+        objs = est.objects()
+        ev = evaluate_scene(np.stack([o.T_w_o for o in objs]), T_w_o, model.points, model, model.diameter)
+        t_err = [np.linalg.norm(objs[j].t_w_o - T_w_o[g, :3, 3]) for g, j in enumerate(ev.match) if j >= 0]
+        return objs, ev, np.array(t_err)
+
+    objs, ev, err = fit(c)
+    assert np.all(ev.match >= 0) and np.max(err) < 0.003
+    _, _, err0 = fit(None)  # taken for the origin's centres, every part is off by about |c| = 15 mm
+    assert np.median(err0) > 0.01
+
+    asked = []
+
+    def refiner(hyps, t_w_o, views):
+        asked.append(t_w_o.copy())
+        return hyps[0], t_w_o - hyps[0] @ c, 0.1  # what a refiner that moves nothing answers
+
+    objs_r, ev_r, err_r = fit(c, refiner)
+    assert asked and np.all(ev_r.match >= 0) and np.max(err_r) < 0.003
+    q = np.array([o.t_w_o + o.R_w_o @ c for o in objs_r])  # the refiner was given the vote point's position
+    assert min(np.min(np.linalg.norm(q - a, axis=1)) for a in asked) < 1e-9
+    with pytest.raises(ValueError, match="center_o"):
+        SceneEstimator(model, CFG, center_o=[0.0, np.nan, 0.0])

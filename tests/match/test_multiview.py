@@ -191,6 +191,12 @@ def test_the_views_together_tell_a_turn_about_the_shank(scene, bank, part):
     assert aligner.calls == 1 and aligner.seconds > 0
     polished = PoseAligner(bank)(hyps, t_w_o, pv)  # the chosen one refined further on all its edge points
     assert _err_deg(polished[0], R_w_o, part) < 4.0 and np.isfinite(polished[2])
+    # Given the position of another point c of the part (the voted centres' point), it answers the origin's.
+    c = np.array([0.006, -0.004, 0.003])
+    off = PoseAligner(bank, MultiViewParams(polish_iterations=0), center_o=c)(hyps, t_w_o + R_w_o @ c, pv)
+    assert _err_deg(off[0], R_w_o, part) < 4.0 and np.linalg.norm(off[1] - best[1]) < 1e-6
+    with pytest.raises(ValueError, match="center_o"):
+        PoseAligner(bank, center_o=[np.inf, 0.0, 0.0])
 
 
 def test_aligner_needs_two_views_with_edges_and_is_shared_by_copies(scene, bank):

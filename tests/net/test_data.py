@@ -73,3 +73,35 @@ def test_augmentation_only_removes_target_pixels():
     r2, m2, e2 = augment_crops(rgb, mask, edge, (torch.rand(B, 3, S, S), d_mask), cfg, g)
     assert r2.shape == rgb.shape and float(r2.min()) >= 0 and float(r2.max()) <= 1
     assert (m2 <= mask).all() and (e2 <= edge).all() and m2.sum() < mask.sum()
+
+
+def test_crop_targets_point_at_the_chosen_point_of_the_part(tiny_dataset, tmp_path):
+    """``vote_point="centroid"``: each crop's target is the image of the part's surface centroid, not of its
+    origin (the zigzag's centroid is 1.7 mm from its origin); the crops themselves are the same."""
+    import trimesh
+
+    from activepose.net.data import dataset_vote_point
+
+    c = trimesh.load(tiny_dataset / "models" / "obj_000001.ply").centroid * 1e-3
+    np.testing.assert_allclose(dataset_vote_point(tiny_dataset, 1, "centroid"), c)
+    assert np.linalg.norm(c) > 1e-3
+    by = {p: build_crop_set(tiny_dataset, CropSetConfig(crop=64, vote_point=p), scenes=[0], progress=False)
+          for p in ("origin", "centroid")}
+    np.testing.assert_array_equal(by["origin"].rgb, by["centroid"].rgb)
+    sc = load_scene(list_scenes(tiny_dataset)[0])
+    T_c_o = [(sc.K[i], g["T_c_o"]) for i in range(len(sc.im_ids)) for g in sc.gt[i]]
+    images = {}  # every instance's image of the point, in every view of the scene
+    for p, q in (("origin", np.zeros(3)), ("centroid", c)):
+        x = np.array([K @ (T[:3, :3] @ q + T[:3, 3]) for K, T in T_c_o])
+        images[p] = x[:, :2] / x[:, 2:]
+    for p, cs in by.items():
+        got = crop_to_image(cs.center[:, None], cs.window, 64)[:, 0]
+        d = np.linalg.norm(got[:, None] - images[p][None], axis=-1).min(axis=1)
+        assert d.max() < 1e-2, p
+    moved = np.linalg.norm(by["centroid"].center - by["origin"].center, axis=1)
+    assert moved.min() > 0.05  # every crop's target moved
+    with pytest.raises(ValueError, match="vote_point"):
+        CropSetConfig(vote_point="tip")
+    with pytest.raises(FileNotFoundError, match="obj_000007.ply"):
+        dataset_vote_point(tiny_dataset, 7, "centroid")
+    assert CropSetConfig().vote_point == "origin"

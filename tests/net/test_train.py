@@ -172,3 +172,33 @@ def test_mecnet_loss_weights_are_used_recorded_and_checked(tiny_dataset, tmp_pat
         with pytest.raises(ValueError, match="loss_weights"):
             train_mecnet(tiny_dataset, tmp_path / "x.pt", cfg, TINY, CropSetConfig(crop=64), loss_weights=bad)
     assert not (tmp_path / "x.pt").exists()
+
+
+def test_the_vote_point_is_recorded_checked_on_resume_and_reaches_the_front_end(tiny_dataset, tmp_path):
+    import numpy as np
+
+    from activepose.detect.centernet import CenterNetConfig
+    from activepose.detect.train import train_detector
+    from activepose.net import FramePredictor
+    from activepose.objects import builtin_part
+    from activepose.pipeline import LearnedFrontEnd
+
+    cfg = TrainConfig(max_steps=2, batch=4, **QUIET)
+    train_mecnet(tiny_dataset, tmp_path / "m.pt", cfg, TINY, CropSetConfig(crop=64), vote_point="centroid")
+    assert load_file(tmp_path / "m.pt")["vote_point"] == "centroid"
+    more = TrainConfig(max_steps=3, batch=4, **QUIET)
+    with pytest.raises(ValueError, match="vote_point differs"):  # the crops' default is the origin
+        train_mecnet(tiny_dataset, tmp_path / "m.pt", more, TINY, CropSetConfig(crop=64), resume=True)
+    det_cfg = CenterNetConfig(encoder=ResNetConfig(width=8, layers=(1, 1, 1, 1)), head_width=8, image_size=(160, 128))
+    train_detector(tiny_dataset, tmp_path / "det.pt", TrainConfig(max_steps=1, batch=2, **QUIET), det_cfg)
+    export_weights(tmp_path / "det.pt", tmp_path / "m.pt", tmp_path / "w.pt")
+    pred = FramePredictor.load(tmp_path / "w.pt")
+    assert pred.vote_point == "centroid" and FramePredictor.load().vote_point == "origin"  # shipped: the origin
+    model = builtin_part("zigzag")
+    fe = LearnedFrontEnd(pred, None, model=model)
+    np.testing.assert_allclose(fe.center_o, model.mesh.centroid)
+    assert np.linalg.norm(fe.center_o) > 1e-3
+    with pytest.raises(ValueError, match="centroid"):
+        LearnedFrontEnd(pred, None)
+    with pytest.raises(ValueError, match="vote point"):
+        model.vote_point("tip")

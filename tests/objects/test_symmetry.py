@@ -151,6 +151,8 @@ def test_inspect_model(tmp_path):
     assert info["diameter_mm"] == pytest.approx(gear.diameter * 1000.0, rel=1e-6)
     assert info["detected"]["discrete"][0]["order"] == 12 and info["detected"]["n_rotations"] == 12
     assert info["declared"]["n_rotations"] == 12 and info["agrees"] is True
+    # The surface centroid lies on the 12-fold axis (z), below the origin (the hub is not centred in z).
+    assert info["centroid_mm"][:2] == pytest.approx([0.0, 0.0], abs=1e-3) and info["centroid_mm"][2] < -1.0
     json.dumps(info)  # plain JSON types only
 
 

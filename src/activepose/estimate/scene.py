@@ -14,6 +14,11 @@ for an object is the best of its orientation hypotheses (mixture components and 
 measurements) after a joint refinement against the edges of every view that sees it; computed when
 :meth:`SceneEstimator.objects` is asked, and again only once the object's observations changed.
 
+The centres are images of one point of the part, ``center_o`` (the networks' vote point,
+:func:`~activepose.objects.model.vote_point`; the origin by default), so the translation state is that
+point's world position ``q``; an object's pose is ``t_w_o = q - R_w_o · center_o`` once its
+orientation is known (and ``q`` before).
+
 State is structure-of-arrays: observation ``(object, view)`` cells for the centres, a
 :class:`~activepose.estimate.orientation.MixtureBank` whose slot is the view index for orientations.
 """
@@ -53,9 +58,10 @@ EdgesFn = Callable[[int, int], "np.ndarray | tuple[np.ndarray, np.ndarray | None
 """``edges(view, det)`` -> ``(H, W)`` edge map of one detection, or ``(edge_map, mask)`` with its
 ``(H, W)`` visible-mask probability (or ``None``)."""
 PoseRefiner = Callable[[np.ndarray, np.ndarray, list], "tuple[np.ndarray, np.ndarray, float] | None"]
-"""``refine(R_w_o (H, 3, 3) hypotheses, t_w_o (3,), [(edge_map (H, W), T_w_c (4, 4), K (3, 3)[, mask]), ...])``
--> the best ``(R_w_o (3, 3), t_w_o (3,), cost)`` or ``None``; ``mask``: the ``(H, W)`` visible-mask
-probability, in the views whose ``EdgesFn`` gave one."""
+"""``refine(R_w_o (H, 3, 3) hypotheses, q_w (3,), [(edge_map (H, W), T_w_c (4, 4), K (3, 3)[, mask]), ...])``
+-> the best ``(R_w_o (3, 3), t_w_o (3,), cost)`` or ``None``: given the vote point's position ``q_w``, the
+object frame's pose; ``mask``: the ``(H, W)`` visible-mask probability, in the views whose ``EdgesFn``
+gave one."""
 
 
 @dataclass(frozen=True)
@@ -180,9 +186,10 @@ class ObjectEstimate:
     """``(4, 4)`` pose: ``R_w_o`` and ``t_w_o``."""
     t_w_o: np.ndarray
     """``(3,)`` translation (m): the multi-view edge alignment's when a pose refiner is set and it succeeded,
-    else the fit of the centres."""
+    else the fit of the centres (less ``R_w_o · center_o``)."""
     cov_t: np.ndarray
-    """``(3, 3)`` translation covariance (m²)."""
+    """``(3, 3)`` covariance (m²) of the centres' fit: of the vote point's position (the origin's when
+    ``center_o`` is the origin), without the orientation's share."""
     R_w_o: np.ndarray | None
     """``(3, 3)`` orientation: the pose refiner's best hypothesis when one is set, else the heaviest
     component; ``None`` without orientation measurements."""
@@ -253,12 +260,18 @@ class SceneEstimator:
     >>> [(o.T_w_o, o.cov_t, o.entropy_6d, o.views) for o in est.objects()]     # doctest: +SKIP
     """
 
-    def __init__(self, symmetries, config: SceneConfig = SceneConfig(), pose_refiner: PoseRefiner | None = None):
+    def __init__(self, symmetries, config: SceneConfig = SceneConfig(), pose_refiner: PoseRefiner | None = None,
+                 center_o: np.ndarray | None = None):
         """``symmetries``: the part's ``(S, 3, 3)`` symmetry rotations or its ``ObjectModel`` (whose diameter
         scales ``config.refine_max_shift`` and ``config.refined_center_sigma_px_per_mm``; 50 mm without one);
-        ``pose_refiner``: see the module doc (``None``: poses from the mixture and the centres alone)."""
+        ``pose_refiner``: see the module doc (``None``: poses from the mixture and the centres alone); it is
+        given the vote point's position and must return the object frame's pose;
+        ``center_o (3,)``: the point (m, object frame) whose images the centres are (default: the origin)."""
         self.config = config
         self.pose_refiner = pose_refiner
+        self.center_o = np.zeros(3) if center_o is None else np.asarray(center_o, dtype=float).reshape(-1)
+        if self.center_o.shape != (3,) or not np.all(np.isfinite(self.center_o)):
+            raise ValueError(f"center_o must be 3 finite numbers (m), got {center_o!r}")
         self._diameter = float(getattr(symmetries, "diameter", _DEFAULT_DIAMETER_M))
         self._refined_sigma_px = max(config.refined_center_sigma_px_per_mm * 1e3 * self._diameter,
                                      config.refined_center_sigma_min_px)
@@ -363,9 +376,10 @@ class SceneEstimator:
         """Take one view: detections ``measurements`` seen by a camera at ``T_w_c (4, 4)`` with intrinsics ``K (3, 3)``.
 
         ``orient(view, det, t_c_o)`` -> ``(R_c_o, score)`` or ``None`` supplies orientations when the
-        measurements carry none (the canonical re-crop needs the translation first); it is kept and
-        may be called later for this view's detections when they start a new object. It may return a
-        refined centre ``u (2,)`` px as a third value: the observation then uses it, with σ from
+        measurements carry none (the canonical re-crop needs the translation first; ``t_c_o`` is the vote
+        point's position in the camera frame); it is kept and may be called later for this view's detections
+        when they start a new object. It may return a refined centre ``u (2,)`` px (the vote point's image)
+        as a third value: the observation then uses it, with σ from
         ``refined_center_sigma_px_per_mm`` (at least ``refined_center_sigma_min_px``), and the object's
         translation is fitted again. ``edges(view, det)`` -> ``(H, W)`` edge map of a detection, for the
         pose refiner.
@@ -729,7 +743,8 @@ class SceneEstimator:
             comps = tuple(all_comps[i])
             R = comps[0].R_w_o if comps else None
             cov_R = comps[0].cov if comps else None
-            t, cost = self._t[o].copy(), float("nan")
+            t = self._t[o] - (0.0 if R is None else R @ self.center_o)
+            cost = float("nan")
             got = self._aligned_pose(int(o), comps)
             if got is not None:
                 R, t, cost = got
@@ -783,9 +798,9 @@ class SceneEstimator:
             if res is not None:
                 R = so3.check_rotation(np.asarray(res[0], float), "pose_refiner()[0]")
                 t = np.asarray(res[1], float).reshape(3)
-                shift = np.linalg.norm(t - self._t[o])
+                shift = np.linalg.norm(t + R @ self.center_o - self._t[o])
                 if not np.all(np.isfinite(t)) or shift > self.config.refine_max_shift * self._diameter:
-                    t = self._t[o].copy()
+                    t = self._t[o] - R @ self.center_o
                 got = (R, t, float(res[2]))
         except Exception as exc:
             _LOG.warning("object %d: pose refinement failed, the mixture's pose is used: %s", o, exc)

@@ -399,13 +399,21 @@ class PoseAligner:
     ``params.silhouette_weight · (1 - IoU)`` with the views' visible masks (:func:`silhouette_iou`)
     when ``points_o (N, 3)`` (the part's surface points, object frame, m) are given and views carry a
     mask. ``seconds`` adds up its time.
+
+    ``center_o (3,)`` (m, object frame; default the origin): the point of the part whose world position
+    ``t_w_o`` is when the aligner is called (the voted centres' point,
+    :func:`~activepose.objects.model.vote_point`); each hypothesis starts at ``t_w_o - R_w_o · center_o``
+    and the result is the pose of the object frame.
     """
 
     def __init__(self, bank, params: MultiViewParams = MultiViewParams(), min_views: int = 2,
-                 points_o: np.ndarray | None = None):
+                 points_o: np.ndarray | None = None, center_o: np.ndarray | None = None):
         self.bank = bank
         self.params = params
         self.min_views = int(min_views)
+        self.center_o = np.zeros(3) if center_o is None else np.asarray(center_o, float).reshape(3)
+        if not np.all(np.isfinite(self.center_o)):
+            raise ValueError(f"center_o must be finite, got {self.center_o}")
         self.points_o = None
         if points_o is not None:
             self.points_o = np.asarray(points_o, float)
@@ -428,7 +436,7 @@ class PoseAligner:
             if len(pvs) < self.min_views or len(R_w_o) == 0:
                 return None
             R_w_o = distinct_rotations(R_w_o, self.bank.symmetries, self.params.dedupe_deg)
-            R, t, cost = align_poses(pvs, self.bank, R_w_o, np.repeat(t_w_o[None], len(R_w_o), 0), self.params)
+            R, t, cost = align_poses(pvs, self.bank, R_w_o, t_w_o - R_w_o @ self.center_o, self.params)
             i = self._choose(R, t, cost, [v for v in views if len(v) > 3 and v[3] is not None])
             if self.params.polish_iterations > 0:
                 polish = replace(self.params, max_points=self.params.polish_points,

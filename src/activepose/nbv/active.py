@@ -208,12 +208,15 @@ class ActiveSession:
 
     def __init__(self, candidates: np.ndarray, K: np.ndarray, acquire: Callable[[int], Acquired | Measurements],
                  model, policy: Policy, edges: EdgePoints, config: ActiveConfig = ActiveConfig(),
-                 visibility=None, ground_truth: tuple[np.ndarray, np.ndarray] | None = None, pose_refiner=None):
+                 visibility=None, ground_truth: tuple[np.ndarray, np.ndarray] | None = None, pose_refiner=None,
+                 center_o: np.ndarray | None = None):
         """``candidates (N, 4, 4)`` camera poses, ``K (3, 3)`` or ``(N, 3, 3)``; ``acquire(index)`` moves
         the camera there and returns its measurements (a live camera, or a dataset); ``visibility``:
         a :class:`~activepose.nbv.visibility.VisibilityPredictor` for policies that need it;
         ``ground_truth``: ``(T_w_o (G, 4, 4), visib (N, G))`` to record accuracy; ``pose_refiner``: the
-        estimator's multi-view pose refiner (:meth:`~activepose.pipeline.LearnedFrontEnd.pose_aligner`)."""
+        estimator's multi-view pose refiner (:meth:`~activepose.pipeline.LearnedFrontEnd.pose_aligner`);
+        ``center_o (3,)``: the point of the part whose images the centres are (the learned front end's
+        :attr:`~activepose.pipeline.LearnedFrontEnd.center_o`; default the origin)."""
         self.candidates = se3.check_T(np.asarray(candidates, float).reshape(-1, 4, 4), "candidates")
         N = len(self.candidates)
         self.K = np.array(np.broadcast_to(np.asarray(K, float), (N, 3, 3)))
@@ -227,7 +230,7 @@ class ActiveSession:
         self.config = config
         self.visibility = visibility
         self.ground_truth = ground_truth
-        self.estimator = SceneEstimator(model, config.scene, pose_refiner)
+        self.estimator = SceneEstimator(model, config.scene, pose_refiner, center_o=center_o)
         self.views: list[int] = []
         self._intensity: list[np.ndarray | None] = []
         self.reports: list = []
@@ -252,7 +255,7 @@ class ActiveSession:
             if scene.gt and scene.gt[0]:
                 gt = scene_ground_truth(scene)
             return cls(scene.T_w_c, scene.K, learned_acquire(scene, frontend), model, policy, edges, config,
-                       visibility, gt, frontend.pose_aligner(model))
+                       visibility, gt, frontend.pose_aligner(model), frontend.center_o)
         T_w_o, visib = scene_ground_truth(scene)
         return cls.simulated(scene.T_w_c, scene.K, T_w_o, visib, model, policy, edges, config, noise, seed, visibility)
 

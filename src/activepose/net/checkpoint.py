@@ -144,7 +144,8 @@ def export_weights(detector_ckpt: str | os.PathLike, mecnet_ckpt: str | os.PathL
          "detector": {"arch": det["arch"], "state": pack_state(det["state"])},
          "mecnet": {"arch": mec["arch"], "state": pack_state(mec["state"]),
                     "cov_scale": float(mec.get("cov_scale", 1.0)),
-                    "edge_dense_radius_px": float(mec.get("edge_dense_radius_px", 0.0))},
+                    "edge_dense_radius_px": float(mec.get("edge_dense_radius_px", 0.0)),
+                    "vote_point": str(mec.get("vote_point", "origin"))},
          "train": {"detector": _summary(det), "mecnet": _summary(mec)}}
     atomic_save(w, out, compress=True)
     return w

@@ -36,6 +36,7 @@ __all__ = [
     "image_to_crop",
     "to_input",
     "field_targets",
+    "dataset_vote_point",
     "build_crop_set",
     "augment_crops",
     "dataset_part",
@@ -70,6 +71,16 @@ class CropSetConfig:
     (:func:`~activepose.render.edges.outline_dense_edges`): a thread's creases, closer than the image
     resolves, become the shank's outline instead of a filled region, which the network could only
     learn as a plateau. 0: the raw edge definition."""
+    vote_point: str = "origin"
+    """The point of the part whose image the vector field points at
+    (:func:`~activepose.objects.model.vote_point`): ``"origin"`` or ``"centroid"`` (the surface
+    centroid of the dataset's ``models/obj_*.ply``)."""
+
+    def __post_init__(self):
+        from ..objects.model import VOTE_POINTS
+
+        if self.vote_point not in VOTE_POINTS:
+            raise ValueError(f"vote_point must be one of {VOTE_POINTS}, got {self.vote_point!r}")
 
 
 @dataclass
@@ -221,6 +232,21 @@ def concat_crop_sets(sets: list[CropSet]) -> CropSet:
                    scene=np.concatenate(scenes).astype(np.int32))
 
 
+def dataset_vote_point(dataset: str | os.PathLike, obj_id: int, mode: str) -> np.ndarray:
+    """``(3,)`` m: the vote point (:func:`~activepose.objects.model.vote_point`) of object ``obj_id`` of a
+    BOP dataset, from its ``models/obj_<id>.ply`` (mm); FileNotFoundError names the missing file."""
+    from ..objects.model import vote_point
+
+    if mode == "origin":
+        return np.zeros(3)
+    path = Path(dataset) / "models" / f"obj_{int(obj_id):06d}.ply"
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: the part's mesh is needed for vote point {mode!r}")
+    import trimesh
+
+    return vote_point(trimesh.load(path, force="mesh", process=False), mode) * 1e-3
+
+
 def _cache_key(dataset: Path, cfg: CropSetConfig, scenes: list[Path]) -> str:
     h = hashlib.sha1(json.dumps([str(dataset.resolve()), asdict(cfg), [s.name for s in scenes]]).encode())
     return h.hexdigest()[:16]
@@ -249,6 +275,7 @@ def build_crop_set(dataset: str | os.PathLike, cfg: CropSetConfig = CropSetConfi
     rng = np.random.default_rng(cfg.seed)
     S = cfg.crop
     out: dict[str, list] = {k: [] for k in ("rgb", "mask", "edge", "center", "window", "scene")}
+    points: dict[int, np.ndarray] = {}  # obj_id -> vote point (m)
     from rich.progress import Progress
 
     with Progress(disable=not progress, transient=True) as bar:
@@ -279,7 +306,11 @@ def build_crop_set(dataset: str | os.PathLike, cfg: CropSetConfig = CropSetConfi
                 if (win[:, 2] > S).any():
                     es_c = torch.maximum(es_c, crop_tensor(F.max_pool2d(es, 3, 1, 1), win, S)[:, 0] * 0.8)
                 out["edge"].append((es_c > 0.3).numpy())
-                c_img = np.array([sc.K[i][:2] @ g["T_c_o"][:3, 3] / g["T_c_o"][2, 3] for g in gts])
+                for g in gts:
+                    if g["obj_id"] not in points:
+                        points[g["obj_id"]] = dataset_vote_point(dataset, g["obj_id"], cfg.vote_point)
+                p_c = np.array([g["T_c_o"][:3, :3] @ points[g["obj_id"]] + g["T_c_o"][:3, 3] for g in gts])
+                c_img = (sc.K[i][:2] @ p_c.T).T / p_c[:, 2:3]
                 out["center"].append(image_to_crop(c_img, win, S).astype(np.float32))
                 out["window"].append(win)
                 out["scene"].append(np.full(len(gts), sid, np.int32))

@@ -82,6 +82,9 @@ class FramePredictor:
         self.edge_dense_radius_px = 0.0
         """Dense-region outline of the edge targets MEC-Net was trained on (``CropSetConfig.dense_radius_px``;
         0: the raw edge definition, or weights older than the record)."""
+        self.vote_point = "origin"
+        """The point of the part the voted centres are images of (:func:`~activepose.objects.model.vote_point`;
+        ``"origin"`` for weights older than the record)."""
         self.part = part
         self.image_size = image_size
         self.vote_cfg = vote_cfg or VoteConfig()
@@ -134,6 +137,7 @@ class FramePredictor:
         out = cls(detector or CenterNetDetector(det, threshold), mec, w["mecnet"].get("cov_scale", 1.0),
                   part=w["part"], image_size=None if detector is not None else det.cfg.image_size)
         out.edge_dense_radius_px = float(w["mecnet"].get("edge_dense_radius_px", 0.0))
+        out.vote_point = str(w["mecnet"].get("vote_point", "origin"))
         return out
 
     def __call__(self, image: np.ndarray) -> list[Detection]:

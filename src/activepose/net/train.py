@@ -13,7 +13,7 @@ import math
 import os
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -89,7 +89,7 @@ def _lr_factor(cfg: TrainConfig, step: int, elapsed: float) -> float:
 
 
 # What a checkpoint written before a key existed had for it (so such checkpoints still resume).
-_BEFORE_KEY = {"loss_weights": [1.0, 1.0, 1.0]}
+_BEFORE_KEY = {"loss_weights": [1.0, 1.0, 1.0], "vote_point": "origin"}
 
 
 def fit(model: torch.nn.Module, sample: Callable[[torch.Generator], tuple], loss_fn: Callable, cfg: TrainConfig,
@@ -98,7 +98,7 @@ def fit(model: torch.nn.Module, sample: Callable[[torch.Generator], tuple], loss
 
     ``loss_fn(model_output, targets) -> (loss, parts dict)``. ``meta`` (kind, part, arch, ...) goes
     into the checkpoint; with ``resume`` an existing checkpoint of the same kind/part/arch (and loss
-    weights, where ``meta`` has them) continues.
+    weights and vote point, where ``meta`` has them) continues.
     Returns the progress dict (steps, elapsed_s, loss history).
     """
     torch.set_num_threads(cfg.threads)
@@ -110,7 +110,7 @@ def fit(model: torch.nn.Module, sample: Callable[[torch.Generator], tuple], loss
     progress = {"steps": 0, "elapsed_s": 0.0, "history": []}
     if resume and checkpoint.exists():
         ck = load_file(checkpoint)
-        for k in ("kind", "part", "arch", "loss_weights"):
+        for k in ("kind", "part", "arch", "loss_weights", "vote_point"):
             have = ck.get(k, _BEFORE_KEY.get(k))
             if k in meta and have != meta[k]:
                 raise ValueError(f"{checkpoint}: cannot resume, its {k} differs ({have} vs {meta[k]})")
@@ -236,7 +236,7 @@ def train_mecnet(dataset, checkpoint: str | os.PathLike, cfg: TrainConfig | None
                  aug: AugmentConfig | None = None,
                  part: str | None = None, resume: bool = False, cache: str | os.PathLike | None = None,
                  init: str | os.PathLike | None = None,
-                 loss_weights: tuple[float, float, float] = (1.0, 1.0, 1.0)) -> dict:
+                 loss_weights: tuple[float, float, float] = (1.0, 1.0, 1.0), vote_point: str | None = None) -> dict:
     """Train MEC-Net on the crops of one BOP dataset or several (10 % of each one's scenes held out);
     calibrate Σ_u on the held-out crops.
 
@@ -244,6 +244,9 @@ def train_mecnet(dataset, checkpoint: str | os.PathLike, cfg: TrainConfig | None
     weights file or MEC-Net checkpoint to start from (fine-tuning); ignored when resuming.
     ``loss_weights``: ``(mask, edge, field)`` weights of :func:`~.mecnet.mecnet_loss` (recorded in the
     checkpoint); the field's term is the smallest (~0.01 against ~0.05–0.1) and the voted centre rests on it.
+    ``vote_point``: where the vector field points (``"origin"`` / ``"centroid"``, see
+    :func:`~activepose.objects.model.vote_point`; default ``crops.vote_point``), recorded in the checkpoint
+    and the weights so the estimator knows which point of the part the voted centres are images of.
     """
     from ..data.bop import list_scenes
 
@@ -252,6 +255,8 @@ def train_mecnet(dataset, checkpoint: str | os.PathLike, cfg: TrainConfig | None
         raise ValueError(f"loss_weights must be three finite numbers >= 0, not all 0, got {loss_weights}")
     cfg, net_cfg = cfg or TrainConfig(), net_cfg or MECNetConfig()
     crops, aug = crops or CropSetConfig(crop=net_cfg.crop), aug or AugmentConfig()
+    if vote_point is not None:
+        crops = replace(crops, vote_point=vote_point)
     datasets = as_datasets(dataset)
     part, model_hash, parts = training_part(datasets, part)
     if crops.crop != net_cfg.crop:
@@ -265,7 +270,8 @@ def train_mecnet(dataset, checkpoint: str | os.PathLike, cfg: TrainConfig | None
     log.info("MEC-Net: %d training crops, %d held-out crops (%s)", len(train_set), len(val_set), ", ".join(parts))
     model = MECNet(net_cfg)
     meta = {"kind": "mecnet", "part": part, "model_hash": model_hash, "parts": parts, "arch": arch_dict(net_cfg),
-            "edge_dense_radius_px": float(crops.dense_radius_px), "loss_weights": list(lw)}
+            "edge_dense_radius_px": float(crops.dense_radius_px), "loss_weights": list(lw),
+            "vote_point": crops.vote_point}
     if init is not None:
         model.load_state_dict(initial_state(init, "mecnet", meta["arch"]))
         meta["init"] = str(init)
@@ -303,7 +309,7 @@ def calibrate_checkpoint(dataset: str | os.PathLike, checkpoint: str | os.PathLi
         raise ValueError(f"{dataset} holds part {ds_part!r}, the checkpoint is for {ck['part']!r}")
     model = build_network("mecnet", ck["arch"], ck["state"], str(checkpoint))
     _, va = split_scenes(len(list_scenes(dataset)))
-    crops = CropSetConfig(crop=model.cfg.crop)
+    crops = CropSetConfig(crop=model.cfg.crop, vote_point=ck.get("vote_point", _BEFORE_KEY["vote_point"]))
     val = build_crop_set(dataset, crops, va or None, cache=cache, progress=progress)
     scale = calibrate_cov(model, val, vote_cfg)
     ck["cov_scale"] = scale

@@ -2,7 +2,7 @@
 numerical symmetry detection and BOP ``models_info.json`` I/O. Everything in metres."""
 
 from activepose.objects.builtin import BUILTIN_PARTS, DEFAULT_PART, builtin_part, describe_parts
-from activepose.objects.model import ObjectModel
+from activepose.objects.model import VOTE_POINTS, ObjectModel, vote_point
 from activepose.objects.symmetry import SymmetryReport, detect_symmetries, inspect_model, write_models_info
 
 __all__ = [
@@ -15,4 +15,6 @@ __all__ = [
     "SymmetryReport",
     "inspect_model",
     "write_models_info",
+    "VOTE_POINTS",
+    "vote_point",
 ]

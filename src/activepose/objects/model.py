@@ -42,6 +42,8 @@ __all__ = [
     "mesh_diameter",
     "sample_surface_points",
     "find_models_info_entry",
+    "VOTE_POINTS",
+    "vote_point",
 ]
 
 _LOG = logging.getLogger(__name__)
@@ -51,6 +53,9 @@ DEFAULT_N_POINTS = 1000
 _POINTS_SEED = 0
 _MM = 1e-3  # metres per millimetre
 _OBJ_ID_RE = re.compile(r"obj_(\d+)")
+VOTE_POINTS = ("origin", "centroid")
+"""Where MEC-Net's vector field points on a part (:func:`vote_point`): a choice recorded with the weights."""
+
 _ROT_ATOL = 1e-3  # printed files may carry only a few digits; mirrors and scales are far off
 
 Units = Literal["mm", "m", "auto"]
@@ -296,6 +301,10 @@ class ObjectModel:
         T[:, :3, 3] = self.symmetry_offsets
         return T
 
+    def vote_point(self, mode: str) -> np.ndarray:
+        """``(3,)`` m, object frame: the point whose projection MEC-Net votes for (:func:`vote_point`)."""
+        return vote_point(self.mesh, mode)
+
     def to_models_info_entry(self) -> dict[str, Any]:
         """BOP ``models_info.json`` entry in millimetres."""
         lo, size = self.bounds[0] / _MM, self.extents / _MM
@@ -331,6 +340,23 @@ class ObjectModel:
 
 
 # ---------------------------------------------------------------------- geometry helpers
+
+
+def vote_point(mesh: trimesh.Trimesh, mode: str) -> np.ndarray:
+    """``(3,)`` the point of the part (mesh units, object frame) whose image MEC-Net votes for.
+
+    ``"origin"``: the object frame's origin, the paper's choice and that of weights trained before the
+    option; ``"centroid"``: the area-weighted centroid of the surface. A CAD origin may sit anywhere
+    (a bounding-box centre in empty space, a corner); where it is far from the centroid its image
+    moves against the silhouette with the part's orientation, which the network must then read from
+    shading. The centroid's image stays near the silhouette's centre (fandisk: 2.6 against 5.4 px,
+    median over fully visible instances), and every symmetry of the part maps it onto itself.
+    """
+    if mode == "origin":
+        return np.zeros(3)
+    if mode == "centroid":
+        return np.asarray(mesh.centroid, dtype=float).copy()
+    raise ValueError(f"vote point must be one of {VOTE_POINTS}, got {mode!r}")
 
 
 def mesh_diameter(vertices: np.ndarray) -> float:

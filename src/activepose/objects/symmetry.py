@@ -915,8 +915,9 @@ def symmetry_errors(
 def inspect_model(path: str | Path, tol: float = DEFAULT_TOL, models_info: Any = None) -> dict[str, Any]:
     """Facts about a mesh file for humans and the ``activepose model`` command (millimetres).
 
-    Keys: ``path, name, obj_id, n_vertices, n_faces, watertight, diameter_mm, extents_mm,
-    declared`` (summary of the models_info symmetries, or None when there is no entry),
+    Keys: ``path, name, obj_id, n_vertices, n_faces, watertight, diameter_mm, extents_mm, centroid_mm``
+    (the surface centroid in the object frame: MEC-Net's vote point with ``--vote-point centroid``),
+    ``declared`` (summary of the models_info symmetries, or None when there is no entry),
     ``detected`` (summary, discrete ``[{axis, order}]``, continuous axes, n_rotations,
     ``models_info`` BOP keys, seconds) and ``agrees`` (detected group == declared, or None).
     """
@@ -945,6 +946,7 @@ def inspect_model(path: str | Path, tol: float = DEFAULT_TOL, models_info: Any =
         "watertight": bool(mesh.is_watertight),
         "diameter_mm": model.diameter * 1e3,
         "extents_mm": [float(v) * 1e3 for v in model.extents],
+        "centroid_mm": [float(v) * 1e3 for v in model.vote_point("centroid")],
         "declared": declared,
         "detected": {
             "summary": report.summary(),

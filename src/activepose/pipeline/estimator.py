@@ -156,7 +156,7 @@ def load_frontend(model, weights=None, config: PipelineConfig = PipelineConfig()
     if weights is not None and predictor.part not in (model.name, GENERIC_PART):
         _LOG.warning("weights %s are for part %r, the model is %r", weights, predictor.part, model.name)
     bank = TemplateBank.cached(model, progress=progress) if bank is None else bank
-    return LearnedFrontEnd(predictor, bank, config.frontend)
+    return LearnedFrontEnd(predictor, bank, config.frontend, model)
 
 
 class ActivePoseEstimator:
@@ -179,10 +179,11 @@ class ActivePoseEstimator:
             raise ValueError("give weights or a predictor, not both")
         else:
             self.frontend = LearnedFrontEnd(predictor, TemplateBank.cached(self.model) if bank is None else bank,
-                                            config.frontend)
+                                            config.frontend, self.model)
         self.bank = self.frontend.bank
         self.edges = EdgePoints.from_bank(self.bank, config.edge_points, self.model.symmetries)
-        self.estimator = SceneEstimator(self.model, config.scene_config(), self.frontend.pose_aligner(self.model))
+        self.estimator = SceneEstimator(self.model, config.scene_config(), self.frontend.pose_aligner(self.model),
+                                        center_o=self.frontend.center_o)
         self.frames: list[FrameMeasurement] = []
         """What the front end made of each view added."""
         self.reports: list[ViewReport] = []

@@ -154,10 +154,11 @@ def evaluate_dataset(dataset, model, config: EvaluationConfig = EvaluationConfig
     scene_cfg = (pipeline or PipelineConfig()).scene_config()
 
     aligner = frontend.pose_aligner(model) if config.measurements == "learned" else None
+    center_o = frontend.center_o if config.measurements == "learned" else None
 
     def session(scene, acquire, gt, init, max_views, policy):
         cfg = ActiveConfig(init_views=tuple(init), stop=StoppingRule(max_views), scene=scene_cfg)
-        return ActiveSession(scene.T_w_c, scene.K, acquire, model, policy, edges, cfg, None, gt, aligner)
+        return ActiveSession(scene.T_w_c, scene.K, acquire, model, policy, edges, cfg, None, gt, aligner, center_o)
 
     from rich.progress import Progress
 

@@ -127,6 +127,7 @@ class FrameMeasurement:
     _masks: list[_Edge] = field(repr=False, default_factory=list)
     _bank: object = field(repr=False, default=None)
     _config: FrontEndConfig = field(repr=False, default_factory=FrontEndConfig)
+    _center_o: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(3))
     orientations: dict[int, tuple[np.ndarray, float]] = field(default_factory=dict)
     """Detection → ``(R_c_o, score)`` of the orientations computed so far."""
 
@@ -146,9 +147,9 @@ class FrameMeasurement:
         return self.edge_map(det), self.mask_map(det)
 
     def orient(self, det: int, t_c_o: np.ndarray) -> tuple[np.ndarray, float, np.ndarray | None] | None:
-        """``(R_c_o (3, 3), score, u (2,) or None)`` of detection ``det`` for a part at ``t_c_o (3,)`` m: the
-        best orientation and the part's centre refined by aligning its template edges with the edge map
-        (chamfer, full resolution); ``None`` if no match."""
+        """``(R_c_o (3, 3), score, u (2,) or None)`` of detection ``det`` for a part whose vote point is at
+        ``t_c_o (3,)`` m (camera frame): the best orientation and the vote point's image refined by aligning
+        the template's edges with the edge map (chamfer, full resolution); ``None`` if no match."""
         from activepose.match import estimate_orientation
 
         t0 = time.perf_counter()
@@ -163,7 +164,7 @@ class FrameMeasurement:
             u = None
             t_ref = getattr(ms[0], "t_refined", None)
             if self._config.refine_center and t_ref is not None and t_ref[2] > 0:
-                p = self.K @ np.asarray(t_ref, float)
+                p = self.K @ (np.asarray(t_ref, float) + np.asarray(R, float) @ self._center_o)
                 u = p[:2] / p[2]
             got = (np.asarray(R, float), float(np.clip(score, 1e-3, 1.0)), u)
             self.orientations[int(det)] = got
@@ -234,12 +235,20 @@ class LearnedFrontEnd:
     >>> estimator.add_view(frame.measurements, T_w_c, K, orient=lambda v, d, t: frame.orient(d, t))  # doctest: +SKIP
     """
 
-    def __init__(self, predictor, bank, config: FrontEndConfig = FrontEndConfig()):
+    def __init__(self, predictor, bank, config: FrontEndConfig = FrontEndConfig(), model=None):
         """``predictor``: a :class:`~activepose.net.FramePredictor`; ``bank``: the part's
-        :class:`~activepose.match.TemplateBank`."""
+        :class:`~activepose.match.TemplateBank`; ``model``: the part's
+        :class:`~activepose.objects.ObjectModel`, needed when the weights vote for another point of the
+        part than its origin (``predictor.vote_point``)."""
         self.predictor = predictor
         self.bank = bank
         self.config = config
+        mode = getattr(predictor, "vote_point", "origin")
+        if model is None and mode != "origin":
+            raise ValueError(f"these weights vote for the part's {mode}: give the front end the part's model")
+        self.center_o = np.zeros(3) if model is None else model.vote_point(mode)
+        """``(3,)`` m, object frame: the point whose images the voted centres are (give it to the
+        :class:`~activepose.estimate.SceneEstimator`)."""
 
     @property
     def dense_radius_px(self) -> float:
@@ -257,7 +266,7 @@ class LearnedFrontEnd:
         if self.config.multiview is None:
             return None
         points = None if model is None else silhouette_points(model)
-        return PoseAligner(self.bank, self.config.multiview, points_o=points)
+        return PoseAligner(self.bank, self.config.multiview, points_o=points, center_o=self.center_o)
 
     def warmup(self, K: np.ndarray | None = None, size: tuple[int, int] | None = None) -> float:
         """Run every stage once on a synthetic frame of ``size`` ``(W, H)`` (default: the network's input
@@ -322,4 +331,5 @@ class LearnedFrontEnd:
             _masks=[masks[k] for k in keep],
             _bank=self.bank,
             _config=self.config,
+            _center_o=self.center_o,
         )
