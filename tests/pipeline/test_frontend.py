@@ -90,3 +90,42 @@ def test_stored_edges_outline_a_plateau_and_keep_the_ridge_of_a_line():
     assert full[40, 12:52].all()
     assert not full[11:25, 13:37].any()  # nothing inside the plateau
     assert full[8, 12:38].all() and full[27, 12:38].all()  # its outline
+
+
+def test_the_refined_centre_is_the_image_of_the_weights_vote_point(bin_dataset, frontend):
+    """Weights voting for the part's centroid (``vote_point``): the same match's refined centre is the image
+    of that point, ``R_c_o · c`` from the origin's, and the multi-view aligner is told the same point."""
+    import copy
+
+    from activepose.objects import builtin_part
+    from activepose.pipeline import LearnedFrontEnd
+
+    model = builtin_part("zigzag")
+    pred = copy.copy(frontend.predictor)
+    pred.vote_point = "centroid"
+    fe = LearnedFrontEnd(pred, frontend.bank, frontend.config, model)
+    c = model.mesh.centroid
+    np.testing.assert_allclose(fe.center_o, c)
+    np.testing.assert_allclose(fe.pose_aligner(model).center_o, c)
+    scene = load_scene(scene_dir(bin_dataset, 0))
+    T_w_o, visib = scene_ground_truth(scene)
+    T_c_o = se3.inv_T(scene.T_w_c[0]) @ T_w_o
+    a, b = frontend.measure(scene.rgb(0), scene.K[0]), fe.measure(scene.rgb(0), scene.K[0])
+    np.testing.assert_array_equal(a.measurements.u, b.measurements.u)
+    K = scene.K[0]
+    checked = 0
+    for g in np.flatnonzero(visib[0] > 0.9)[:4]:
+        t = T_c_o[g, :3, 3]
+        uv = K @ t
+        k = int(np.argmin(np.linalg.norm(a.measurements.u - uv[:2] / uv[2], axis=1)))
+        got_a, got_b = a.orient(k, t), b.orient(k, t)
+        if got_a is None or got_a[2] is None:
+            continue
+        np.testing.assert_allclose(got_b[0], got_a[0])
+        # the refined translation is within a few mm of t, where the projection is locally linear
+        p0, p1 = K @ t, K @ (t + got_a[0] @ c)
+        shift = p1[:2] / p1[2] - p0[:2] / p0[2]
+        assert np.linalg.norm(shift) > 0.5
+        np.testing.assert_allclose(got_b[2] - got_a[2], shift, atol=0.05)
+        checked += 1
+    assert checked >= 2
