@@ -202,3 +202,10 @@ def test_the_vote_point_is_recorded_checked_on_resume_and_reaches_the_front_end(
         LearnedFrontEnd(pred, None)
     with pytest.raises(ValueError, match="vote point"):
         model.vote_point("tip")
+    from activepose.net.checkpoint import atomic_save
+
+    w = load_file(tmp_path / "w.pt")
+    w["mecnet"]["vote_point"] = "tip"
+    atomic_save(w, tmp_path / "bad.pt")
+    with pytest.raises(ValueError, match=r"bad\.pt: MEC-Net votes for an unknown point 'tip'"):
+        FramePredictor.load(tmp_path / "bad.pt")

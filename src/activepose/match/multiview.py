@@ -400,10 +400,9 @@ class PoseAligner:
     when ``points_o (N, 3)`` (the part's surface points, object frame, m) are given and views carry a
     mask. ``seconds`` adds up its time.
 
-    ``center_o (3,)`` (m, object frame; default the origin): the point of the part whose world position
-    ``t_w_o`` is when the aligner is called (the voted centres' point,
-    :func:`~activepose.objects.model.vote_point`); each hypothesis starts at ``t_w_o - R_w_o · center_o``
-    and the result is the pose of the object frame.
+    ``center_o (3,)`` (m, object frame; default the origin): the ``t_w_o`` the aligner is given is the world
+    position of this point of the part (the voted centres' point, :func:`~activepose.objects.model.vote_point`);
+    each hypothesis starts at ``t_w_o - R_w_o · center_o`` and the result is the object frame's pose.
     """
 
     def __init__(self, bank, params: MultiViewParams = MultiViewParams(), min_views: int = 2,

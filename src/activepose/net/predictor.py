@@ -16,6 +16,7 @@ import torch.nn.functional as F
 
 from ..detect.centernet import CenterNetDetector
 from ..detect.protocol import Detector, check_image
+from ..objects.model import VOTE_POINTS
 from .checkpoint import build_network, default_weights, load_file, shipped_weights
 from .data import GENERIC_PART, crop_tensor, crop_to_image, square_windows, to_input
 from .mecnet import MECNet
@@ -138,6 +139,9 @@ class FramePredictor:
                   part=w["part"], image_size=None if detector is not None else det.cfg.image_size)
         out.edge_dense_radius_px = float(w["mecnet"].get("edge_dense_radius_px", 0.0))
         out.vote_point = str(w["mecnet"].get("vote_point", "origin"))
+        if out.vote_point not in VOTE_POINTS:
+            raise ValueError(f"{weights}: MEC-Net votes for an unknown point {out.vote_point!r} "
+                             f"(known: {', '.join(VOTE_POINTS)})")
         return out
 
     def __call__(self, image: np.ndarray) -> list[Detection]:
