@@ -269,9 +269,7 @@ class SceneEstimator:
         ``center_o (3,)``: the point (m, object frame) whose images the centres are (default: the origin)."""
         self.config = config
         self.pose_refiner = pose_refiner
-        self.center_o = np.zeros(3) if center_o is None else np.asarray(center_o, dtype=float).reshape(-1)
-        if self.center_o.shape != (3,) or not np.all(np.isfinite(self.center_o)):
-            raise ValueError(f"center_o must be 3 finite numbers (m), got {center_o!r}")
+        self.center_o = se3.check_point(center_o, "center_o")
         self._diameter = float(getattr(symmetries, "diameter", _DEFAULT_DIAMETER_M))
         self._refined_sigma_px = max(config.refined_center_sigma_px_per_mm * 1e3 * self._diameter,
                                      config.refined_center_sigma_min_px)

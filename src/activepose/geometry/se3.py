@@ -19,6 +19,7 @@ __all__ = [
     "inv_T",
     "transform_points",
     "check_T",
+    "check_point",
     "se3_exp",
     "se3_log",
     "pose_error",
@@ -87,6 +88,17 @@ def transform_points(T: np.ndarray, p: np.ndarray) -> np.ndarray:
         ) from None
     out = np.einsum("...ij,...nj->...ni", T[..., :3, :3], p) + T[..., None, :3, 3]
     return out[..., 0, :] if single else out
+
+
+def check_point(p, name: str = "p") -> np.ndarray:
+    """``p`` as a ``(3,)`` float array (``None``: the origin) after checking it is 3 finite numbers;
+    ``ValueError`` naming ``name`` otherwise."""
+    if p is None:
+        return np.zeros(3)
+    out = np.asarray(p, dtype=float).reshape(-1)
+    if out.shape != (3,) or not np.all(np.isfinite(out)):
+        raise ValueError(f"{name} must be 3 finite numbers, got {p!r}")
+    return out
 
 
 def check_T(T: np.ndarray, name: str = "T", atol: float = 1e-5) -> np.ndarray:

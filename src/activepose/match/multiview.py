@@ -29,7 +29,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 from scipy import ndimage
 
-from ..geometry import so3
+from ..geometry import se3, so3
 from .refine import RerankParams, _sample, chamfer_costs, kernel_intrinsics, project_edges, query_edges
 from .roi import canonical_side
 
@@ -410,9 +410,7 @@ class PoseAligner:
         self.bank = bank
         self.params = params
         self.min_views = int(min_views)
-        self.center_o = np.zeros(3) if center_o is None else np.asarray(center_o, float).reshape(3)
-        if not np.all(np.isfinite(self.center_o)):
-            raise ValueError(f"center_o must be finite, got {self.center_o}")
+        self.center_o = se3.check_point(center_o, "center_o")
         self.points_o = None
         if points_o is not None:
             self.points_o = np.asarray(points_o, float)
