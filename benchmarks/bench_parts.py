@@ -4,7 +4,7 @@
 
 For each part: held-out bins (10–20 parts, random material, seed 901: not a training seed) rendered
 from all 55 candidate views, every view run once through the learned front end and shared by:
-ADD* and (5 mm, 10°) at 4 and 8 fixed views (paper Tables 2–4) and NBV / Random (2 seeds) /
+ADD* and (5 mm, 10°) at 4 and 8 fixed views (paper Tables 2–4) and NBV / Random (2 draws per bin) /
 Max-Distance at 2 initial + 2 chosen views (Table 6). ``--weights`` (default: what the pipeline loads
 for the part — its own shipped weights, else the shipped generic ones). The table says whether the
 weights were trained on the part ("seen") or not ("unseen": a new part without any training).
@@ -139,7 +139,8 @@ def main() -> None:
             f"Per part: {args.scenes} held-out bins of 10–20 parts (seed {args.seed}, not a training seed), 55 "
             "candidate views each; trials are (view, part) pairs with the part visible > 75 % in that view. "
             "Fixed views spread over the view list; 2 + 2: the first two views, then each policy's two "
-            "(Random: mean of 2 seeds). Accuracies in %; \"trained on it: no\" means the weights never saw the "
+            "(Random: mean of 2 draws per bin, seeds 1000 · bin + s; rows measured before 2026-12-14 drew the "
+            "same two view pairs in every bin). Accuracies in %; \"trained on it: no\" means the weights never saw the "
             "part. ms/view: every stage (front end and estimator).",
             "",
             *table(rows),

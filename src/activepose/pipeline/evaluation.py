@@ -34,7 +34,10 @@ class EvaluationConfig:
     max_views: int = 8
     """View budget of the active runs (the curves go up to it)."""
     seeds: int = 1
-    """Random-policy seeds (the other policies are deterministic)."""
+    """Random-policy runs per scene (the other policies are deterministic). Run ``s`` of the ``k``-th scene
+    draws with seed ``1000 k + s``: the candidate sets of synthetic bins are alike, so one seed for every
+    scene would make "Random" the same few views in every bin (it did: 2 seeds, 8 fandisk bins, always
+    views 47, 35 or 27, 29)."""
     measurements: str = "learned"
     """``learned`` (front end) or ``simulated`` (ground truth + the view-dependent noise model)."""
 
@@ -164,7 +167,7 @@ def evaluate_dataset(dataset, model, config: EvaluationConfig = EvaluationConfig
 
     with Progress(disable=not progress, transient=True) as bar:
         task = bar.add_task(f"evaluating {model.name}", total=len(paths))
-        for path in paths:
+        for k, path in enumerate(paths):
             scene = loader(path)
             gt = scene_ground_truth(scene)
             V = len(scene.im_ids)
@@ -193,7 +196,7 @@ def evaluate_dataset(dataset, model, config: EvaluationConfig = EvaluationConfig
                     for seed in range(config.seeds if name == "random" else 1):
                         t0 = time.perf_counter()
                         s = session(scene, acquire, gt, init, min(config.max_views, V),
-                                    make_policy(name, edges, seed=seed))
+                                    make_policy(name, edges, seed=1000 * k + seed))
                         res = s.run()
                         result.add_updates(s)
                         mode = f"random#{seed}" if name == "random" else name
