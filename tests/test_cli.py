@@ -81,10 +81,13 @@ def test_train_on_several_datasets_from_shipped_weights(tiny_dataset, tiny_gear_
     # The shipped weights by name, MEC-Net only (the shipped detector's input is 640×480, these are 160×128).
     assert main(["train", *data, "--out", str(tmp_path), "--net", "mecnet", "--init", "builtin",
                  "--max-steps", "1", "--mecnet-batch", "4", "--threads", "1", "--mecnet-loss-weights", "1,1,3",
-                 "--vote-point", "centroid", "--quiet"]) == 0
+                 "--vote-point", "centroid", "--box-jitter", "0.15", "--quiet"]) == 0
     ck = load_file(tmp_path / "mecnet.pt")
     assert ck["part"] == GENERIC_PART and ck["init"] == str(shipped_weights("builtin"))
-    assert ck["loss_weights"] == [1.0, 1.0, 3.0] and ck["vote_point"] == "centroid"
+    assert ck["loss_weights"] == [1.0, 1.0, 3.0] and ck["vote_point"] == "centroid" and ck["box_jitter"] == 0.15
+    for bad in ("0.7", "-0.1", "wide"):  # argparse: "expected a share of the box size in [0, 0.5]"
+        with pytest.raises(SystemExit):
+            main(["train", *data, "--out", str(tmp_path), "--box-jitter", bad, "--quiet"])
     with pytest.raises(SystemExit):  # argparse: "expected three comma-separated numbers"
         main(["train", *data, "--out", str(tmp_path), "--mecnet-loss-weights", "1,3", "--quiet"])
     with pytest.raises(SystemExit):

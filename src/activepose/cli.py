@@ -6,6 +6,7 @@ import argparse
 import json
 import logging
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 __all__ = ["main"]
@@ -156,6 +157,7 @@ def _cmd_train(args) -> int:
     from .detect.centernet import CenterNetConfig
     from .detect.train import train_detector
     from .net.checkpoint import export_weights
+    from .net.data import CropSetConfig
     from .net.mecnet import MECNetConfig
     from .net.resnet import ResNetConfig
     from .net.train import TrainConfig, calibrate_checkpoint, train_mecnet
@@ -181,7 +183,10 @@ def _cmd_train(args) -> int:
     if args.net in ("mecnet", "both"):
         cfg = TrainConfig(minutes=args.mecnet_minutes, batch=args.mecnet_batch, **common)
         net_cfg = MECNetConfig(encoder=ResNetConfig(width=args.width))
-        p = train_mecnet(data, mec_ck, cfg, net_cfg, part=args.part, resume=args.resume,
+        crops = CropSetConfig(crop=net_cfg.crop)
+        if args.box_jitter is not None:
+            crops = replace(crops, box_jitter=args.box_jitter)
+        p = train_mecnet(data, mec_ck, cfg, net_cfg, crops=crops, part=args.part, resume=args.resume,
                          cache=out / "crop_cache", init=init, loss_weights=args.mecnet_loss_weights,
                          vote_point=args.vote_point)
         log.info("MEC-Net: %d steps in %.1f min -> %s", p["steps"], p["elapsed_s"] / 60, mec_ck)
@@ -200,6 +205,16 @@ def _int_list(text: str) -> tuple[int, ...]:
         return tuple(int(x) for x in text.split(",") if x.strip())
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
+
+
+def _box_jitter(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        v = float("nan")
+    if not 0.0 <= v <= 0.5:
+        raise argparse.ArgumentTypeError(f"expected a share of the box size in [0, 0.5], got {text!r}")
+    return v
 
 
 def _three_floats(text: str) -> tuple[float, float, float]:
@@ -481,6 +496,9 @@ def build_parser() -> argparse.ArgumentParser:
                          "(the surface centroid: better for parts whose CAD origin is far from it)")
     tr.add_argument("--mecnet-loss-weights", type=_three_floats, default=(1.0, 1.0, 1.0), metavar="MASK,EDGE,FIELD",
                     help="weights of MEC-Net's mask, edge and vector-field losses (default 1,1,1)")
+    tr.add_argument("--box-jitter", type=_box_jitter, default=None, metavar="F",
+                    help="std of the offsets of MEC-Net's training boxes' sides, as a share of the box size "
+                         "(default: CropSetConfig's, 0.06): how far off the detector's boxes it learns to read")
     tr.add_argument("--width", type=int, default=32, help="MEC-Net ResNet-18 width: 32 half (default), 64 full")
     tr.add_argument("--max-steps", type=int, default=None, help="stop after N steps (quick checks)")
     tr.add_argument("--device", choices=["cpu", "cuda"], default="cpu")

@@ -1,5 +1,7 @@
 """Crop windows and their pixel convention, targets, the crop set of a real synthetic dataset."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -105,3 +107,20 @@ def test_crop_targets_point_at_the_chosen_point_of_the_part(tiny_dataset, tmp_pa
     with pytest.raises(FileNotFoundError, match="obj_000007.ply"):
         dataset_vote_point(tiny_dataset, 7, "centroid")
     assert CropSetConfig().vote_point == "origin"
+
+
+def test_box_jitter_moves_the_crop_windows_off_the_visible_boxes(tiny_dataset):
+    """``box_jitter`` is the detector-like error of the training windows: 0 centres every window on its
+    instance's visible box; a larger share moves them farther, in proportion to the box size."""
+    sc = load_scene(list_scenes(tiny_dataset)[0])
+    cfg = CropSetConfig(crop=64, min_visib=0.3, box_scale=(1.2, 1.2))
+    boxes = np.array([b for i in range(len(sc.im_ids)) for g in sc.gt[i]
+                      if g["visib_fract"] >= cfg.min_visib and (b := g["bbox_visib"])[2] > 1 and b[3] > 1], float)
+    centre, size = boxes[:, :2] + boxes[:, 2:] / 2, boxes[:, 2:].max(axis=1)
+    off = {}
+    for j in (0.0, 0.05, 0.2):
+        cs = build_crop_set(tiny_dataset, replace(cfg, box_jitter=j), scenes=[0], progress=False)
+        assert len(cs.window) == len(boxes)
+        off[j] = np.median(np.linalg.norm(cs.window[:, :2] - centre, axis=1) / size)
+    assert off[0.0] < 1e-6
+    assert 0.01 < off[0.05] < off[0.2] and off[0.2] > 2.5 * off[0.05]

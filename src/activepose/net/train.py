@@ -247,6 +247,7 @@ def train_mecnet(dataset, checkpoint: str | os.PathLike, cfg: TrainConfig | None
     ``vote_point``: where the vector field points (``"origin"`` / ``"centroid"``, see
     :func:`~activepose.objects.model.vote_point`; default ``crops.vote_point``), recorded in the checkpoint
     and the weights so the estimator knows which point of the part the voted centres are images of.
+    ``crops.box_jitter`` (how far off the training boxes are) is recorded in the checkpoint too.
     """
     from ..data.bop import list_scenes
 
@@ -271,7 +272,7 @@ def train_mecnet(dataset, checkpoint: str | os.PathLike, cfg: TrainConfig | None
     model = MECNet(net_cfg)
     meta = {"kind": "mecnet", "part": part, "model_hash": model_hash, "parts": parts, "arch": arch_dict(net_cfg),
             "edge_dense_radius_px": float(crops.dense_radius_px), "loss_weights": list(lw),
-            "vote_point": crops.vote_point}
+            "vote_point": crops.vote_point, "box_jitter": float(crops.box_jitter)}
     if init is not None:
         model.load_state_dict(initial_state(init, "mecnet", meta["arch"]))
         meta["init"] = str(init)
