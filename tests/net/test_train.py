@@ -189,6 +189,9 @@ def test_the_vote_point_is_recorded_checked_on_resume_and_reaches_the_front_end(
     more = TrainConfig(max_steps=3, batch=4, **QUIET)
     with pytest.raises(ValueError, match="vote_point differs"):  # the crops' default is the origin
         train_mecnet(tiny_dataset, tmp_path / "m.pt", more, TINY, CropSetConfig(crop=64), resume=True)
+    with pytest.raises(ValueError, match="box_jitter differs"):  # other crops would be another run
+        train_mecnet(tiny_dataset, tmp_path / "m.pt", more, TINY, CropSetConfig(crop=64, box_jitter=0.15),
+                     resume=True, vote_point="centroid")
     det_cfg = CenterNetConfig(encoder=ResNetConfig(width=8, layers=(1, 1, 1, 1)), head_width=8, image_size=(160, 128))
     train_detector(tiny_dataset, tmp_path / "det.pt", TrainConfig(max_steps=1, batch=2, **QUIET), det_cfg)
     export_weights(tmp_path / "det.pt", tmp_path / "m.pt", tmp_path / "w.pt")

@@ -89,7 +89,7 @@ def _lr_factor(cfg: TrainConfig, step: int, elapsed: float) -> float:
 
 
 # What a checkpoint written before a key existed had for it (so such checkpoints still resume).
-_BEFORE_KEY = {"loss_weights": [1.0, 1.0, 1.0], "vote_point": "origin"}
+_BEFORE_KEY = {"loss_weights": [1.0, 1.0, 1.0], "vote_point": "origin", "box_jitter": 0.06}
 
 
 def fit(model: torch.nn.Module, sample: Callable[[torch.Generator], tuple], loss_fn: Callable, cfg: TrainConfig,
@@ -98,7 +98,7 @@ def fit(model: torch.nn.Module, sample: Callable[[torch.Generator], tuple], loss
 
     ``loss_fn(model_output, targets) -> (loss, parts dict)``. ``meta`` (kind, part, arch, ...) goes
     into the checkpoint; with ``resume`` an existing checkpoint of the same kind/part/arch (and loss
-    weights and vote point, where ``meta`` has them) continues.
+    weights, vote point and box jitter, where ``meta`` has them) continues.
     Returns the progress dict (steps, elapsed_s, loss history).
     """
     torch.set_num_threads(cfg.threads)
@@ -110,7 +110,7 @@ def fit(model: torch.nn.Module, sample: Callable[[torch.Generator], tuple], loss
     progress = {"steps": 0, "elapsed_s": 0.0, "history": []}
     if resume and checkpoint.exists():
         ck = load_file(checkpoint)
-        for k in ("kind", "part", "arch", "loss_weights", "vote_point"):
+        for k in ("kind", "part", "arch", "loss_weights", "vote_point", "box_jitter"):
             have = ck.get(k, _BEFORE_KEY.get(k))
             if k in meta and have != meta[k]:
                 raise ValueError(f"{checkpoint}: cannot resume, its {k} differs ({have} vs {meta[k]})")
@@ -310,7 +310,8 @@ def calibrate_checkpoint(dataset: str | os.PathLike, checkpoint: str | os.PathLi
         raise ValueError(f"{dataset} holds part {ds_part!r}, the checkpoint is for {ck['part']!r}")
     model = build_network("mecnet", ck["arch"], ck["state"], str(checkpoint))
     _, va = split_scenes(len(list_scenes(dataset)))
-    crops = CropSetConfig(crop=model.cfg.crop, vote_point=ck.get("vote_point", _BEFORE_KEY["vote_point"]))
+    crops = CropSetConfig(crop=model.cfg.crop, vote_point=ck.get("vote_point", _BEFORE_KEY["vote_point"]),
+                          box_jitter=ck.get("box_jitter", _BEFORE_KEY["box_jitter"]))
     val = build_crop_set(dataset, crops, va or None, cache=cache, progress=progress)
     scale = calibrate_cov(model, val, vote_cfg)
     ck["cov_scale"] = scale
