@@ -49,7 +49,8 @@ def available_parts() -> dict[str, callable]:
     return parts
 
 
-def measure_part(model, weights, scenes: int, seed: int, threads: int) -> dict:
+def measure_part(model, weights, scenes: int, seed: int, threads: int,
+                 policies=("nbv", "random", "max-distance")) -> dict:
     from activepose.net.checkpoint import default_weights, load_file
 
     data = cache_dir("bench_parts") / f"{model.name}_{model.model_hash[:8]}_55_s{seed}_n{scenes}"
@@ -61,7 +62,7 @@ def measure_part(model, weights, scenes: int, seed: int, threads: int) -> dict:
     frontend = load_frontend(model, weights, pcfg)
     frontend.warmup()
     setup = time.perf_counter() - t0
-    cfg = EvaluationConfig(view_counts=(4, 8), policies=("nbv", "random", "max-distance"), init_views=2,
+    cfg = EvaluationConfig(view_counts=(4, 8), policies=tuple(policies), init_views=2,
                            max_views=4, seeds=2, measurements="learned")
     t0 = time.perf_counter()
     res = evaluate_dataset(data, model, cfg, frontend)
@@ -88,15 +89,18 @@ def _pct(v) -> str:
 
 
 def table(rows: list[dict]) -> list[str]:
+    pols = [("nbv", "2+2 NBV ADD* / 5/10"), ("nbv-occlusion", "NBV occlusion-aware"), ("random", "Random"),
+            ("max-distance", "Max-Distance")]
+    pols = [(p, h) for p, h in pols if p != "nbv-occlusion" or any(f"add_{p}" in r for r in rows)]
     head = ("| part | weights | trained on it | trials (8 v) | ADD* 4 v | 5/10 4 v | ADD* 8 v | 5/10 8 v | "
-            "2+2 NBV ADD* / 5/10 | Random | Max-Distance | ms/view |")
+            + " | ".join(h for _, h in pols) + " | ms/view |")
     out = [head, "|" + "---|" * (head.count("|") - 1)]
     for r in rows:
+        cells = " | ".join(f"{_pct(r.get(f'add_{p}'))} / {_pct(r.get(f'strict_{p}'))}" for p, _ in pols)
         out.append(
             f"| {r['part']} | {r['weights']} | {'yes' if r['seen'] else 'no'} | {r['n_8']} | "
             f"{_pct(r['add_4'])} | {_pct(r['strict_4'])} | {_pct(r['add_8'])} | {_pct(r['strict_8'])} | "
-            f"{_pct(r['add_nbv'])} / {_pct(r['strict_nbv'])} | {_pct(r['add_random'])} / {_pct(r['strict_random'])} | "
-            f"{_pct(r['add_max-distance'])} / {_pct(r['strict_max-distance'])} | {r['ms_per_view']:.0f} |")
+            f"{cells} | {r['ms_per_view']:.0f} |")
     return out
 
 
@@ -108,6 +112,8 @@ def main() -> None:
     ap.add_argument("--weights", help="weights file (default: what the pipeline loads for each part)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--name", default="parts", help="result file stem")
+    ap.add_argument("--policies", default="nbv,random,max-distance",
+                    help="2 + 2 policies (default nbv,random,max-distance; also nbv-occlusion, max-angle)")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results"))
     args = ap.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(message)s", handlers=[RichHandler(show_path=False)])
@@ -123,7 +129,8 @@ def main() -> None:
     rows = json.loads(store.read_text()) if store.exists() else []
     for name in chosen:
         t0 = time.perf_counter()
-        row = measure_part(parts[name](), args.weights, args.scenes, args.seed, args.threads)
+        row = measure_part(parts[name](), args.weights, args.scenes, args.seed, args.threads,
+                           [p for p in args.policies.split(",") if p])
         row["command"] = " ".join(["python benchmarks/bench_parts.py", *sys.argv[1:]])
         rows = [r for r in rows if (r["part"], r["weights"]) != (row["part"], row["weights"])] + [row]
         order = {n: i for i, n in enumerate(parts)}

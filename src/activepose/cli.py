@@ -13,6 +13,9 @@ __all__ = ["main"]
 
 log = logging.getLogger("activepose")
 
+# activepose.nbv.POLICIES (a test keeps them equal): importing the package would cost `--help` 0.5 s.
+POLICIES = ("nbv", "nbv-occlusion", "random", "max-distance", "max-angle")
+
 
 def _parts_range(text: str) -> tuple[int, int]:
     try:
@@ -274,7 +277,7 @@ def _run_session(args, views_init, max_views, policy_name) -> int:
     policy = make_policy(policy_name, edges, NBVConfig(target=getattr(args, "target", None), occlusion_aware=occl),
                          seed=args.seed)
     visibility = None
-    if occl and policy_name == "nbv":
+    if policy.needs_visibility:
         from .nbv import VisibilityPredictor
 
         visibility = VisibilityPredictor(model)
@@ -518,8 +521,9 @@ def build_parser() -> argparse.ArgumentParser:
     ainit.add_argument("--init-views", type=int, default=2, help="start from the first N views (default 2)")
     ainit.add_argument("--init", type=_int_list, help="start from these view indices instead, e.g. 3,17")
     a.add_argument("--max-views", type=int, default=6, help="view budget, initial views included (default 6)")
-    a.add_argument("--policy", choices=["nbv", "random", "max-distance", "max-angle"], default="nbv",
-                   help="max-distance: farthest camera centre; max-angle: farthest viewing direction")
+    a.add_argument("--policy", choices=list(POLICIES), default="nbv",
+                   help="nbv-occlusion: nbv weighted by the visibility rendered from the current estimate (as "
+                   "--occlusion-aware); max-distance: farthest camera centre; max-angle: farthest viewing direction")
     _add_learned_args(a)
     a.add_argument("--occlusion-aware", action="store_true",
                    help="nbv: weight predicted information by visibility rendered from the current estimate")
@@ -557,7 +561,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--view-counts", type=_int_list, default=(4, 8), help="fixed view counts (default 4,8)")
     ev.add_argument("--policies", type=lambda t: [x for x in t.split(",") if x],
                     default=["nbv", "random", "max-distance"], help="policies compared (default nbv,random,"
-                    "max-distance; empty: none)")
+                    f"max-distance; empty: none; known: {','.join(POLICIES)})")
     ev.add_argument("--init-views", type=int, default=2, help="initial views of the active runs (default 2)")
     ev.add_argument("--max-views", type=int, default=8, help="view budget of the active runs (default 8)")
     ev.add_argument("--seeds", type=int, default=1, help="seeds of the random policy (default 1)")

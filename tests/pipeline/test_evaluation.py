@@ -1,6 +1,6 @@
 """evaluate_dataset's active comparison: what the Random policy draws."""
 
-from activepose.data import list_scenes
+from activepose.data import list_scenes, load_scene
 
 
 def test_random_policy_draws_anew_in_every_scene_and_reproducibly(bin_dataset):
@@ -23,3 +23,52 @@ def test_random_policy_draws_anew_in_every_scene_and_reproducibly(bin_dataset):
     assert all(v[:2] == (0, 1) and len(set(v)) == 5 for _, v in got)
     assert [v for _, v in got[:2]] != [v for _, v in got[2:]]  # the second scene draws other views
     assert views() == got
+
+
+def test_occlusion_aware_policy_gets_the_rendered_visibility(bin_dataset, monkeypatch, tmp_path):
+    """``nbv-occlusion`` in the active comparison: its session renders the estimated bin (the dataset's
+    recorded bin as occluder) at every choice; the other policies never do."""
+    from activepose.nbv import VisibilityPredictor
+    from activepose.objects import builtin_part
+    from activepose.pipeline import EvaluationConfig, evaluate_dataset, write_report
+
+    calls = []
+    real = VisibilityPredictor.predict
+
+    def spy(self, T_w_o, T_w_c, K):
+        out = real(self, T_w_o, T_w_c, K)
+        calls.append((self._bin is not None, out.shape))
+        return out
+
+    monkeypatch.setattr(VisibilityPredictor, "predict", spy)
+    model = builtin_part("zigzag")
+    path = list_scenes(bin_dataset)[0]
+    cfg = EvaluationConfig(view_counts=(), policies=("nbv", "random"), init_views=2, max_views=4,
+                           measurements="simulated")
+    evaluate_dataset(bin_dataset, model, cfg, scenes=[path], progress=False)
+    assert calls == []
+    cfg = EvaluationConfig(view_counts=(), policies=("nbv-occlusion",), init_views=2, max_views=4,
+                           measurements="simulated")
+    res = evaluate_dataset(bin_dataset, model, cfg, scenes=[path], progress=False)
+    assert [r.mode for r in res.records] == ["nbv-occlusion"] and len(res.records[0].views) == 4
+    V = len(load_scene(path).im_ids)
+    assert [shape[0] for _, shape in calls] == [V - 2, V - 3]  # the remaining candidates of both choices
+    assert all(has_bin for has_bin, _ in calls)
+    assert "ADD* (nbv-occlusion)" in write_report(res, tmp_path)["report"].read_text()
+
+
+def test_policy_names_are_checked_and_the_cli_knows_them_all():
+    import pytest
+
+    from activepose.cli import POLICIES as CLI_POLICIES
+    from activepose.nbv import POLICIES, make_policy
+    from activepose.nbv.information import EdgePoints
+    from activepose.objects import builtin_part
+    from activepose.pipeline import EvaluationConfig
+
+    assert CLI_POLICIES == POLICIES
+    with pytest.raises(ValueError, match="unknown.*nbv-occlusion"):
+        EvaluationConfig(policies=("nbv", "nvb"))
+    edges = EdgePoints.from_model(builtin_part("zigzag"), 8)
+    assert make_policy("nbv-occlusion", edges).needs_visibility
+    assert not make_policy("nbv", edges).needs_visibility

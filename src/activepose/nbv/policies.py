@@ -12,7 +12,7 @@ with the reason; candidates that see no part (all scores equal) fall back to Max
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -23,7 +23,7 @@ __all__ = ["Decision", "Choice", "Policy", "NBVConfig", "NBVPolicy", "RandomPoli
 
 _LOG = logging.getLogger(__name__)
 
-POLICIES = ("nbv", "random", "max-distance", "max-angle")
+POLICIES = ("nbv", "nbv-occlusion", "random", "max-distance", "max-angle")
 """Names accepted by :func:`make_policy` (and ``activepose active --policy``)."""
 
 
@@ -218,11 +218,12 @@ class StoppingRule:
 
 def make_policy(name: str, edges: EdgePoints | None = None, config: NBVConfig = NBVConfig(),
                 seed: int | None = 0) -> Policy:
-    """``nbv`` (needs ``edges``), ``random`` or ``max-distance``."""
-    if name == "nbv":
+    """``nbv`` (needs ``edges``), ``nbv-occlusion`` (``nbv`` with ``config.occlusion_aware``: it asks the
+    session for the predicted visibility of the parts), ``random``, ``max-distance`` or ``max-angle``."""
+    if name in ("nbv", "nbv-occlusion"):
         if edges is None:
-            raise ValueError("the nbv policy needs the part's edge points (EdgePoints.from_bank or from_model)")
-        return NBVPolicy(edges, config)
+            raise ValueError(f"the {name} policy needs the part's edge points (EdgePoints.from_bank or from_model)")
+        return NBVPolicy(edges, replace(config, occlusion_aware=True) if name == "nbv-occlusion" else config)
     if name == "random":
         return RandomPolicy(seed)
     if name == "max-distance":

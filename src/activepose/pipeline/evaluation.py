@@ -7,6 +7,7 @@ every view count and every policy, so the comparison between policies is on the 
 
 from __future__ import annotations
 
+import json
 import logging
 import time
 from collections.abc import Callable
@@ -40,6 +41,13 @@ class EvaluationConfig:
     views 47, 35 or 27, 29)."""
     measurements: str = "learned"
     """``learned`` (front end) or ``simulated`` (ground truth + the view-dependent noise model)."""
+
+    def __post_init__(self):
+        from activepose.nbv import POLICIES
+
+        unknown = [p for p in self.policies if p not in POLICIES]
+        if unknown:
+            raise ValueError(f"EvaluationConfig.policies: unknown {unknown}; choose from {', '.join(POLICIES)}")
 
 
 @dataclass(frozen=True)
@@ -120,6 +128,20 @@ def fixed_views(n_available: int, n: int) -> list[int]:
     return sorted({int(round(x)) for x in np.linspace(0, n_available - 1, n)})
 
 
+def _synthetic_bin(dataset):
+    """The ``BinSpec`` recorded by ``activepose synth`` in ``dataset/dataset_info.json``, else ``False``."""
+    from activepose.synth import BinSpec
+
+    info = Path(dataset) / "dataset_info.json" if dataset is not None else None
+    try:
+        meta = json.loads(info.read_text()) if info is not None and info.exists() else {}
+        if meta.get("generator") == "activepose synth" and isinstance(meta.get("config", {}).get("bin"), dict):
+            return BinSpec(**meta["config"]["bin"])
+    except (OSError, ValueError, TypeError) as exc:
+        _LOG.warning("%s: unreadable (%s); the visibility prediction renders no bin", info, exc)
+    return False
+
+
 def evaluate_dataset(dataset, model, config: EvaluationConfig = EvaluationConfig(), frontend=None,
                      scenes: list | None = None, loader: Callable | None = None,
                      progress: bool = True, pipeline=None) -> EvaluationResult:
@@ -159,9 +181,25 @@ def evaluate_dataset(dataset, model, config: EvaluationConfig = EvaluationConfig
     aligner = frontend.pose_aligner(model) if config.measurements == "learned" else None
     center_o = frontend.center_o if config.measurements == "learned" else None
 
+    renderers: dict[tuple[int, int], object] = {}
+    bin_spec = _synthetic_bin(dataset)
+
+    def visibility(scene, policy):
+        """The occlusion-aware policy's renderer of the estimated bin, one per image size (a GL context)."""
+        if not policy.needs_visibility:
+            return None
+        from activepose.nbv import VisibilityConfig, VisibilityPredictor
+
+        H, W = scene.rgb(0).shape[:2]
+        if (W, H) not in renderers:
+            # The bin is an occluder only where it is known: the datasets of `activepose synth` record it.
+            renderers[(W, H)] = VisibilityPredictor(model, VisibilityConfig(width=W, height=H, bin=bin_spec))
+        return renderers[(W, H)]
+
     def session(scene, acquire, gt, init, max_views, policy):
         cfg = ActiveConfig(init_views=tuple(init), stop=StoppingRule(max_views), scene=scene_cfg)
-        return ActiveSession(scene.T_w_c, scene.K, acquire, model, policy, edges, cfg, None, gt, aligner, center_o)
+        return ActiveSession(scene.T_w_c, scene.K, acquire, model, policy, edges, cfg, visibility(scene, policy), gt,
+                             aligner, center_o)
 
     from rich.progress import Progress
 
@@ -218,6 +256,8 @@ def evaluate_dataset(dataset, model, config: EvaluationConfig = EvaluationConfig
                     for k, x in (got.seconds or {}).items():
                         result.timings[k] = result.timings.get(k, 0.0) + x
             bar.advance(task)
+    for r in renderers.values():
+        r.release()
     return result
 
 
