@@ -146,8 +146,9 @@ def main() -> None:
             f"Per part: {args.scenes} held-out bins of 10–20 parts (seed {args.seed}, not a training seed), 55 "
             "candidate views each; trials are (view, part) pairs with the part visible > 75 % in that view. "
             "Fixed views spread over the view list; 2 + 2: the first two views, then each policy's two "
-            "(Random: mean of 2 draws per bin, seeds 1000 · bin + s; rows measured before 2026-12-14 drew the "
-            "same two view pairs in every bin). Accuracies in %; \"trained on it: no\" means the weights never saw the "
+            "(Random: mean of 2 draws per bin, seeds 1000 · bin + s; rows measured before 2026-12-14 03:00 "
+            "drew the same two view pairs in every bin; NBV occlusion-aware: rows of runs with it in `--policies`). "
+            "Accuracies in %; \"trained on it: no\" means the weights never saw the "
             "part. ms/view: every stage (front end and estimator).",
             "",
             *table(rows),
