@@ -576,7 +576,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--parts", type=int, default=16, help="parts in the bin (default 16)")
     d.add_argument("--init-views", type=int, default=2, help="initial views (default 2)")
     d.add_argument("--max-views", type=int, default=6, help="view budget (default 6)")
-    d.add_argument("--policy", choices=["nbv", "random", "max-distance", "max-angle"], default="nbv")
+    d.add_argument("--policy", choices=list(POLICIES), default="nbv")
     d.add_argument("--material", choices=list(MATERIALS), default="random", help="part material (default random)")
     d.add_argument("--seed", type=int, default=7, help="seed of the bin (default 7)")
     d.add_argument("--weights", help="weights file (default: the part's shipped ones)")

@@ -65,6 +65,21 @@ def test_next_best_view_ranks_candidates(live):
         est.next_best_view(np.eye(4))
 
 
+def test_occlusion_aware_next_view_weighs_information_by_rendered_visibility(live):
+    """Visible fractions in [0, 1] scale each part's predicted information down: every candidate's predicted
+    entropy is at least plain NBV's, and above it where parts hide (or leave the frame)."""
+    est, _ = live
+    cands = candidate_views(55)
+    plain = est.next_best_view(cands)
+    occl = est.next_best_view(cands, policy="nbv-occlusion")
+    assert occl.index is not None and np.isfinite(occl.predicted_entropy).all()
+    assert np.all(occl.predicted_entropy >= plain.predicted_entropy - 1e-9)
+    assert np.any(occl.predicted_entropy > plain.predicted_entropy + 1e-3)
+    renderer = est._vis
+    est.next_best_view(cands[:5], policy="nbv-occlusion")
+    assert est._vis is renderer  # made once
+
+
 def test_bad_views_are_refused_and_leave_the_state_alone(live, bin_dataset):
     est, scene = live
     n = est.estimator.n_views

@@ -38,7 +38,7 @@ class DemoConfig:
     max_views: int = 6
     """View budget, initial views included."""
     policy: str = "nbv"
-    """nbv, random, max-distance or max-angle."""
+    """nbv, nbv-occlusion, random, max-distance or max-angle."""
     material: str = "random"
     """matte, metal, transparent or random (one draw per bin)."""
     seed: int = 7
@@ -118,9 +118,9 @@ def run_demo(out_dir, config: DemoConfig = DemoConfig(), progress: bool = True, 
 
     t0 = time.perf_counter()
     data = out / "dataset"
-    generate_dataset(model, data, SynthConfig(scenes=1, views=55, parts=(config.parts, config.parts),
-                                              material=config.material, seed=config.seed),
-                     overwrite=True, progress=progress)
+    synth = SynthConfig(scenes=1, views=55, parts=(config.parts, config.parts), material=config.material,
+                        seed=config.seed)
+    generate_dataset(model, data, synth, overwrite=True, progress=progress)
     scene = load_scene(scene_dir(data, 0))
     seconds["dataset"] = time.perf_counter() - t0
 
@@ -129,8 +129,19 @@ def run_demo(out_dir, config: DemoConfig = DemoConfig(), progress: bool = True, 
     policy = make_policy(config.policy, edges, seed=config.seed)
     acfg = ActiveConfig(init_views=tuple(range(config.init_views)), stop=StoppingRule(config.max_views),
                         scene=pcfg.scene_config())
-    session = ActiveSession.from_scene(scene, model, policy, edges, acfg, "learned", frontend=frontend)
-    res = session.run(log_step)
+    visibility = None
+    if policy.needs_visibility:
+        from activepose.nbv import VisibilityConfig, VisibilityPredictor
+
+        H, W = scene.rgb(0).shape[:2]
+        visibility = VisibilityPredictor(model, VisibilityConfig(width=W, height=H, bin=synth.bin))
+    session = ActiveSession.from_scene(scene, model, policy, edges, acfg, "learned", frontend=frontend,
+                                       visibility=visibility)
+    try:
+        res = session.run(log_step)
+    finally:
+        if visibility is not None:
+            visibility.release()
     seconds["active"] = time.perf_counter() - t0
     timings = session.timings_ms()
 

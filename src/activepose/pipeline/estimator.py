@@ -57,6 +57,10 @@ class PipelineConfig:
     check_pair_orientation: bool = False
     """Dissolve two-view objects whose orientations disagree and forbid that pairing (see
     :class:`~activepose.estimate.SceneConfig`)."""
+    occluder_bin: object | None = None
+    """``BinSpec`` of your bin (world frame as :class:`~activepose.synth.BinSpec`), rendered as an occluder by
+    the ``nbv-occlusion`` policy of :meth:`ActivePoseEstimator.next_best_view`; ``None``: only the estimated
+    parts occlude each other."""
     edge_points: int = 32
     """Template edge points per part and view for the orientation Fisher information."""
     threads: int | None = None
@@ -188,6 +192,7 @@ class ActivePoseEstimator:
         """What the front end made of each view added."""
         self.reports: list[ViewReport] = []
         """What the estimator did with each view."""
+        self._vis = None  # the nbv-occlusion policy's renderer, made on first use
         self.timings: list[dict[str, float]] = []
         """Seconds per stage of each view: detect, mecnet, associate, translation, create, orientation, total."""
 
@@ -244,11 +249,28 @@ class ActivePoseEstimator:
         return pack_belief(self.estimator.objects(), self.T_w_c, self.estimator.K, [f.intensity for f in self.frames],
                            self.edges)
 
+    def _visibility(self, cands: np.ndarray, K: np.ndarray) -> np.ndarray:
+        """``(N, M)`` visible fraction of every estimated part (in :meth:`belief`'s order) from each candidate,
+        rendered from the current estimate at the last image's size (one renderer, made on first use)."""
+        from activepose.nbv import VisibilityConfig, VisibilityPredictor
+
+        H, W = self.frames[-1].image_size
+        if self._vis is None or (self._vis.config.width, self._vis.config.height) != (W, H):
+            if self._vis is not None:
+                self._vis.release()
+            occ = self.config.occluder_bin
+            self._vis = VisibilityPredictor(self.model, VisibilityConfig(width=W, height=H,
+                                                                         bin=False if occ is None else occ))
+        T_w_o = np.stack([o.T_w_o for o in self.estimator.objects()])
+        return self._vis.predict(T_w_o, cands, K)
+
     def next_best_view(self, candidate_T_w_c: np.ndarray, K: np.ndarray | None = None, policy: str = "nbv",
                        target: int | None = None, seed: int | None = 0) -> NextView:
         """Rank candidate camera poses ``(N, 4, 4)`` by predicted scene entropy and return the best.
 
-        ``policy``: ``nbv`` (least predicted entropy), ``random``, ``max-distance``, ``max-angle``;
+        ``policy``: ``nbv`` (least predicted entropy), ``nbv-occlusion`` (the same, each part's information
+        weighted by its visible fraction rendered from the current estimate, ``PipelineConfig.occluder_bin``
+        included), ``random``, ``max-distance``, ``max-angle``;
         ``target``: a part id to reduce the entropy of, instead of the whole bin. Never raises for
         candidates that see nothing (it falls back to the farthest candidate and says so)."""
         from activepose.nbv import Decision, NBVConfig, make_policy
@@ -263,7 +285,9 @@ class ActivePoseEstimator:
         Kc = np.array(np.broadcast_to(self._K(K), (N, 3, 3)))
         pol = make_policy(policy, self.edges, NBVConfig(target=target), seed=seed)
         visited = self.T_w_c if self.estimator.n_views else np.zeros((0, 4, 4))
-        choice = pol.choose(Decision(self.belief(), cands, Kc, np.arange(N), visited))
+        belief = self.belief()
+        visib = self._visibility(cands, Kc) if pol.needs_visibility and len(belief) else None
+        choice = pol.choose(Decision(belief, cands, Kc, np.arange(N), visited, visib))
         scores = np.asarray(choice.scores, float)
         fin = np.flatnonzero(np.isfinite(scores))
         ranking = fin[np.argsort(scores[fin], kind="stable")]
