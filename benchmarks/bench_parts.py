@@ -90,8 +90,9 @@ def _pct(v) -> str:
 
 def table(rows: list[dict]) -> list[str]:
     pols = [("nbv", "2+2 NBV ADD* / 5/10"), ("nbv-occlusion", "NBV occlusion-aware"), ("random", "Random"),
-            ("max-distance", "Max-Distance")]
-    pols = [(p, h) for p, h in pols if p != "nbv-occlusion" or any(f"add_{p}" in r for r in rows)]
+            ("max-distance", "Max-Distance"), ("max-angle", "Max-Angle")]
+    optional = ("nbv-occlusion", "max-angle")
+    pols = [(p, h) for p, h in pols if p not in optional or any(f"add_{p}" in r for r in rows)]
     head = ("| part | weights | trained on it | trials (8 v) | ADD* 4 v | 5/10 4 v | ADD* 8 v | 5/10 8 v | "
             + " | ".join(h for _, h in pols) + " | ms/view |")
     out = [head, "|" + "---|" * (head.count("|") - 1)]
@@ -147,7 +148,8 @@ def main() -> None:
             "candidate views each; trials are (view, part) pairs with the part visible > 75 % in that view. "
             "Fixed views spread over the view list; 2 + 2: the first two views, then each policy's two "
             "(Random: mean of 2 draws per bin, seeds 1000 · bin + s; rows measured before 2026-12-14 03:00 "
-            "drew the same two view pairs in every bin; NBV occlusion-aware: rows of runs with it in `--policies`). "
+            "drew the same two view pairs in every bin; NBV occlusion-aware, Max-Angle: rows of runs with them in "
+            "`--policies`). "
             "Accuracies in %; \"trained on it: no\" means the weights never saw the "
             "part. ms/view: every stage (front end and estimator).",
             "",
