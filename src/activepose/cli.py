@@ -278,9 +278,13 @@ def _run_session(args, views_init, max_views, policy_name) -> int:
                          seed=args.seed)
     visibility = None
     if policy.needs_visibility:
-        from .nbv import VisibilityPredictor
+        from .nbv import VisibilityConfig, VisibilityPredictor
+        from .nbv.visibility import scene_image_size
+        from .synth import recorded_bin
 
-        visibility = VisibilityPredictor(model)
+        W, H = scene_image_size(scene)
+        visibility = VisibilityPredictor(model, VisibilityConfig(width=W, height=H,
+                                                                 bin=recorded_bin(dataset) or False))
     config = ActiveConfig(init_views=tuple(views_init),
                           stop=StoppingRule(max_views, getattr(args, "entropy_threshold", None)),
                           scene=PipelineConfig().scene_config())

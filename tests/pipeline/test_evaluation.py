@@ -72,3 +72,15 @@ def test_policy_names_are_checked_and_the_cli_knows_them_all():
     edges = EdgePoints.from_model(builtin_part("zigzag"), 8)
     assert make_policy("nbv-occlusion", edges).needs_visibility
     assert not make_policy("nbv", edges).needs_visibility
+
+
+def test_recorded_bin_reads_what_synth_wrote_and_nothing_else(bin_dataset, tmp_path, caplog):
+    from activepose.synth import BinSpec, SynthConfig, recorded_bin
+
+    assert recorded_bin(bin_dataset) == SynthConfig().bin == BinSpec()
+    assert recorded_bin(tmp_path) is None  # not a synth dataset
+    (tmp_path / "dataset_info.json").write_text('{"generator": "activepose synth", "config": {"bin": {"size_x": ')
+    assert recorded_bin(tmp_path) is None and "unreadable" in caplog.text
+    (tmp_path / "dataset_info.json").write_text('{"generator": "activepose synth", "config": {"bin": '
+                                                '{"size_x": 0.5, "size_y": 0.4, "height": 0.2, "wall": 0.01}}}')
+    assert recorded_bin(tmp_path) == BinSpec(0.5, 0.4, 0.2, 0.01)

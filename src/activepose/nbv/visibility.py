@@ -16,7 +16,7 @@ import numpy as np
 
 from activepose.geometry import camera
 
-__all__ = ["VisibilityConfig", "VisibilityPredictor"]
+__all__ = ["VisibilityConfig", "VisibilityPredictor", "scene_image_size"]
 
 _LOG = logging.getLogger(__name__)
 _BIN_ID = 65535
@@ -89,3 +89,14 @@ class VisibilityPredictor:
 
     def release(self) -> None:
         self.renderer.release()
+
+
+def scene_image_size(scene) -> tuple[int, int]:
+    """``(W, H)`` of a dataset scene's images, for :class:`VisibilityConfig`: the first image's, else (a
+    scene stored without images, for simulated measurements) twice the principal point plus one."""
+    try:
+        H, W = scene.rgb(0).shape[:2]
+    except (FileNotFoundError, OSError):
+        K = np.asarray(scene.K, float).reshape(-1, 3, 3)[0]
+        W, H = int(round(2 * K[0, 2] + 1)), int(round(2 * K[1, 2] + 1))
+    return W, H

@@ -7,7 +7,6 @@ every view count and every policy, so the comparison between policies is on the 
 
 from __future__ import annotations
 
-import json
 import logging
 import time
 from collections.abc import Callable
@@ -128,20 +127,6 @@ def fixed_views(n_available: int, n: int) -> list[int]:
     return sorted({int(round(x)) for x in np.linspace(0, n_available - 1, n)})
 
 
-def _synthetic_bin(dataset):
-    """The ``BinSpec`` recorded by ``activepose synth`` in ``dataset/dataset_info.json``, else ``False``."""
-    from activepose.synth import BinSpec
-
-    info = Path(dataset) / "dataset_info.json" if dataset is not None else None
-    try:
-        meta = json.loads(info.read_text()) if info is not None and info.exists() else {}
-        if meta.get("generator") == "activepose synth" and isinstance(meta.get("config", {}).get("bin"), dict):
-            return BinSpec(**meta["config"]["bin"])
-    except (OSError, ValueError, TypeError) as exc:
-        _LOG.warning("%s: unreadable (%s); the visibility prediction renders no bin", info, exc)
-    return False
-
-
 def evaluate_dataset(dataset, model, config: EvaluationConfig = EvaluationConfig(), frontend=None,
                      scenes: list | None = None, loader: Callable | None = None,
                      progress: bool = True, pipeline=None) -> EvaluationResult:
@@ -164,6 +149,7 @@ def evaluate_dataset(dataset, model, config: EvaluationConfig = EvaluationConfig
         scene_ground_truth,
         simulated_acquisitions,
     )
+    from activepose.synth import recorded_bin
 
     from .estimator import PipelineConfig
 
@@ -182,15 +168,16 @@ def evaluate_dataset(dataset, model, config: EvaluationConfig = EvaluationConfig
     center_o = frontend.center_o if config.measurements == "learned" else None
 
     renderers: dict[tuple[int, int], object] = {}
-    bin_spec = _synthetic_bin(dataset)
+    bin_spec = (recorded_bin(dataset) if dataset is not None else None) or False
 
     def visibility(scene, policy):
         """The occlusion-aware policy's renderer of the estimated bin, one per image size (a GL context)."""
         if not policy.needs_visibility:
             return None
         from activepose.nbv import VisibilityConfig, VisibilityPredictor
+        from activepose.nbv.visibility import scene_image_size
 
-        H, W = scene.rgb(0).shape[:2]
+        W, H = scene_image_size(scene)
         if (W, H) not in renderers:
             # The bin is an occluder only where it is known: the datasets of `activepose synth` record it.
             renderers[(W, H)] = VisibilityPredictor(model, VisibilityConfig(width=W, height=H, bin=bin_spec))

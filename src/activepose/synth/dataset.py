@@ -7,6 +7,7 @@ end: an interrupted run never leaves a half-written dataset under the requested 
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import shutil
@@ -33,12 +34,25 @@ from .randomize import (
     random_sensor,
 )
 
-__all__ = ["SynthConfig", "default_K", "generate_dataset", "render_scene", "scene_geometry"]
+__all__ = ["SynthConfig", "default_K", "generate_dataset", "recorded_bin", "render_scene", "scene_geometry"]
 
 log = logging.getLogger(__name__)
 
 _BIN_ID = 60000  # instance id of the bin in the render; reported as background
 DEPTH_SCALE_MM = 0.1  # depth PNG unit: 0.1 mm, so uint16 reaches 6.5 m
+
+
+def recorded_bin(dataset) -> BinSpec | None:
+    """The ``BinSpec`` that :func:`generate_dataset` recorded in ``dataset/dataset_info.json``; ``None`` for
+    a dataset it did not write (or an unreadable record, logged)."""
+    info = Path(dataset) / "dataset_info.json"
+    try:
+        meta = json.loads(info.read_text()) if info.exists() else {}
+        spec = meta.get("config", {}).get("bin") if meta.get("generator") == "activepose synth" else None
+        return BinSpec(**spec) if isinstance(spec, dict) else None
+    except (OSError, ValueError, TypeError) as exc:
+        log.warning("%s: unreadable (%s); no bin recorded", info, exc)
+        return None
 
 
 def default_K(width: int, height: int) -> np.ndarray:
