@@ -30,6 +30,7 @@ from rich.logging import RichHandler
 
 from activepose.cache import cache_dir
 from activepose.io import atomic_write_text
+from activepose.nbv import InformationConfig, NBVConfig
 from activepose.objects import BUILTIN_PARTS, ObjectModel, builtin_part
 from activepose.pipeline import EvaluationConfig, PipelineConfig, evaluate_dataset, load_frontend
 from activepose.synth import SynthConfig, generate_dataset
@@ -50,7 +51,7 @@ def available_parts() -> dict[str, callable]:
 
 
 def measure_part(model, weights, scenes: int, seed: int, threads: int,
-                 policies=("nbv", "random", "max-distance")) -> dict:
+                 policies=("nbv", "random", "max-distance"), reference_depth: float | None = None) -> dict:
     from activepose.net.checkpoint import default_weights, load_file
 
     data = cache_dir("bench_parts") / f"{model.name}_{model.model_hash[:8]}_55_s{seed}_n{scenes}"
@@ -62,7 +63,8 @@ def measure_part(model, weights, scenes: int, seed: int, threads: int,
     frontend = load_frontend(model, weights, pcfg)
     frontend.warmup()
     setup = time.perf_counter() - t0
-    cfg = EvaluationConfig(view_counts=(4, 8), policies=tuple(policies), init_views=2,
+    nbv = NBVConfig(information=InformationConfig(reference_depth_m=reference_depth))
+    cfg = EvaluationConfig(view_counts=(4, 8), policies=tuple(policies), init_views=2, nbv=nbv,
                            max_views=4, seeds=2, measurements="learned")
     t0 = time.perf_counter()
     res = evaluate_dataset(data, model, cfg, frontend)
@@ -70,8 +72,9 @@ def measure_part(model, weights, scenes: int, seed: int, threads: int,
     wpath = weights if weights is not None else default_weights(model.name)
     w = load_file(wpath)
     trained_on = w.get("parts") or [w["part"]]
-    row = {"part": model.name, "weights": Path(wpath).name, "seen": model.name in trained_on,
-           "scenes": scenes, "seed": seed, "setup_s": round(setup, 1), "wall_s": round(wall, 1),
+    row = {"part": model.name, "reference_depth_m": reference_depth, "weights": Path(wpath).name,
+           "seen": model.name in trained_on, "scenes": scenes, "seed": seed, "setup_s": round(setup, 1),
+           "wall_s": round(wall, 1),
            "ms_per_view": 1000.0 * sum(v for k, v in res.timings.items() if k != "orientation")
            / max(res.views_measured, 1)
            + 1000.0 * sum(res.update_timings.values()) / max(res.views_updated, 1)}
@@ -113,6 +116,8 @@ def main() -> None:
     ap.add_argument("--weights", help="weights file (default: what the pipeline loads for each part)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--name", default="parts", help="result file stem")
+    ap.add_argument("--reference-depth", type=float,
+                    help="NBV's σ scales as REF / depth (InformationConfig.reference_depth_m; default: constant)")
     ap.add_argument("--policies", default="nbv,random,max-distance",
                     help="2 + 2 policies (default nbv,random,max-distance; also nbv-occlusion, max-angle)")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results"))
@@ -131,7 +136,7 @@ def main() -> None:
     for name in chosen:
         t0 = time.perf_counter()
         row = measure_part(parts[name](), args.weights, args.scenes, args.seed, args.threads,
-                           [p for p in args.policies.split(",") if p])
+                           [p for p in args.policies.split(",") if p], args.reference_depth)
         row["command"] = " ".join(["python benchmarks/bench_parts.py", *sys.argv[1:]])
         rows = [r for r in rows if (r["part"], r["weights"]) != (row["part"], row["weights"])] + [row]
         order = {n: i for i, n in enumerate(parts)}
@@ -141,7 +146,9 @@ def main() -> None:
             "# Every part, learned measurements (`benchmarks/bench_parts.py`)",
             "",
             f"Last run: `python benchmarks/bench_parts.py --scenes {args.scenes} --seed {args.seed}"
-            f"{' --weights ' + args.weights if args.weights else ''}` on {platform.node() or 'this machine'} "
+            f"{' --weights ' + args.weights if args.weights else ''}"
+            f"{f' --reference-depth {args.reference_depth}' if args.reference_depth else ''}` on "
+            f"{platform.node() or 'this machine'} "
             f"({os.cpu_count()} cores), {time.strftime('%Y-%m-%d %H:%M')}, {args.threads} torch threads.",
             "",
             f"Per part: {args.scenes} held-out bins of 10–20 parts (seed {args.seed}, not a training seed), 55 "

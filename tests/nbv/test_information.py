@@ -190,3 +190,47 @@ def test_edge_points_from_a_bank_follow_the_view():
     np.testing.assert_allclose(e.select(np.array([[0, 0, 3.0], [0.1, 0, -1]]))[:, 0, 0], [2.0, 1.0])
     with pytest.raises(ValueError):
         EdgePoints(np.zeros((2, 3)) + 1, np.zeros((3, 4, 3)))
+
+
+@settings(max_examples=15, deadline=None)
+@given(seeds)
+def test_a_reference_depth_makes_a_view_worth_the_same_near_or_far(seed):
+    """σ ∝ z_ref / z: moving a camera along its ray to the part leaves the centre's information exactly the
+    same (its Jacobian is ∝ 1/z on the axis) and the edge points' nearly (perspective across a 4 cm part);
+    with constant σ (paper) the nearer camera is worth more. At z = z_ref both models agree."""
+    rng = np.random.default_rng(seed)
+    b, edges = _belief(rng, M=1), _edges(rng)
+    d = rng.normal(size=3)
+    d[2] = abs(d[2]) + 0.5
+    d /= np.linalg.norm(d)
+    t = b.t[0]
+    T = np.stack([look_at(t + r * d, t) for r in (0.4, 0.6, 0.8)])
+    cfg = InformationConfig(reference_depth_m=0.6)
+    ref = predict_entropy(b, T, K, edges, cfg)
+    np.testing.assert_allclose(ref.h_t[0], ref.h_t[2], atol=1e-6)
+    np.testing.assert_allclose(ref.h_phi[0], ref.h_phi[2], atol=0.05)
+    paper = predict_entropy(b, T, K, edges)
+    assert paper.h_t[0, 0] < paper.h_t[1, 0] < paper.h_t[2, 0]
+    np.testing.assert_allclose(ref.h_6d[1], paper.h_6d[1])
+    with pytest.raises(ValueError, match="reference_depth_m"):
+        InformationConfig(reference_depth_m=0.0)
+
+
+def test_a_reference_depth_weighs_past_views_alike():
+    """The belief's orientation information from a past view at depth z scales by (z / z_ref)² — the same
+    model as the predictions, so a past and a predicted view from one place count the same."""
+    from activepose.estimate import Component, ObjectEstimate
+
+    rng = np.random.default_rng(3)
+    comp = Component(np.eye(3), 1.0, np.eye(3) * 0.01, 1.0, (0,))
+    obj = ObjectEstimate(0, np.eye(4), np.zeros(3), np.eye(3) * 1e-6, np.eye(3), np.eye(3), (comp,), 0.0, 0.0,
+                         0.0, (0,), (0,), (), 0)
+    edges = _edges(rng)
+    for r in (0.4, 0.9):
+        T = look_at(np.array([0.1, 0.0, r]), np.zeros(3))[None]
+        z = np.linalg.norm([0.1, 0.0, r])
+        cfg = InformationConfig(reference_depth_m=0.6)
+        paper, ref = build_belief([obj], T, K, edges), build_belief([obj], T, K, edges, cfg)
+        np.testing.assert_allclose(ref.info_R - cfg.prior_R, (z / 0.6) ** 2 * (paper.info_R - cfg.prior_R),
+                                   rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(ref.info_t, paper.info_t)  # the estimator's own covariance, untouched

@@ -58,6 +58,14 @@ class InformationConfig:
     """Weight of the translation entropy in ``h_6D``."""
     g_phi: float = 1.0
     """Weight of the orientation entropy in ``h_6D``."""
+    reference_depth_m: float | None = None
+    """``None``: σ (px) of centres and edge points the same at every depth (paper), so a view's information
+    grows as ``1/z²`` and the nearest candidates win. A depth ``z_ref`` (m): σ scales as ``z_ref / z``, as the
+    learned front end's errors do — it measures in crops resized to one size (MEC-Net) and matches at a
+    canonical scale (LINE-2D). Voted centres of parts > 90 % visible, camera 0.35–0.5 m against 0.7–0.85 m
+    from the bin (`benchmarks/bench_parts.py` bins): zigzag 1.06 / 0.66 px (0.84 / 0.89 mm at the part),
+    eye_bolt 0.67 / 0.46 px, fandisk 5.9 / 2.9 px (4.2 / 3.8 mm; > 8 px off 33 / 10 %). A view's information
+    then depends on its direction and on what it sees, not on its distance."""
     prior_sigma_t: float = 0.05
     """σ (m) of a weak isotropic prior added to every translation information: a part seen in one
     view, or a degenerate covariance, keeps a finite entropy instead of crashing the loop."""
@@ -68,6 +76,8 @@ class InformationConfig:
         for name in ("sigma_px", "edge_sigma_px", "prior_sigma_t", "prior_sigma_rot_deg"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"InformationConfig.{name} must be > 0, got {getattr(self, name)}")
+        if self.reference_depth_m is not None and not self.reference_depth_m > 0:
+            raise ValueError(f"InformationConfig.reference_depth_m must be > 0 or None, got {self.reference_depth_m}")
         if not 0 <= self.min_intensity < 1:
             raise ValueError(f"InformationConfig.min_intensity must be in [0, 1), got {self.min_intensity}")
 
@@ -350,6 +360,10 @@ def build_belief(objects, T_w_c: np.ndarray, K: np.ndarray, edges: EdgePoints,
                 if 0 <= v < V:
                     slot_views[i, c, v] = 1.0 if intensity is None else float(intensity(o.id, int(v)))
     slot_views = np.where(slot_views >= config.min_intensity, slot_views, 0.0)
+    if config.reference_depth_m is not None:  # the predictions' depth model, for past views alike
+        R_c_w, t_c_w = _cams(T_w_c)
+        z = ((R_c_w[None] @ t[:, None, :, None])[..., 0] + t_c_w[None])[..., 2]            # (M, V)
+        slot_views = slot_views * (np.maximum(z, _Z_MIN) / config.reference_depth_m)[:, None] ** 2
     # every (part, component, past view) at once; the zero weights cost little at these sizes
     d = _dirs_to_cameras(R[:, :, None], t[:, None, None], T_w_c[None, None])          # (M, C, V, 3)
     pts = edges.select(d)                                                              # (M, C, V, P, 3)
@@ -405,6 +419,8 @@ def predict_entropy(belief: SceneBelief, T_w_c: np.ndarray, K: np.ndarray, edges
     size = 2.0 * K[:, None, :2, 2] + 1.0
     seen = (z > _Z_MIN) & np.all((uv >= -0.5) & (uv <= size - 0.5), axis=-1)
     wgt = seen.astype(float)
+    if config.reference_depth_m is not None:
+        wgt = wgt * (np.maximum(z, _Z_MIN) / config.reference_depth_m) ** 2
     if visib is not None:
         wgt = wgt * np.where(visib >= config.min_intensity, np.clip(visib, 0.0, 1.0), 0.0)
 

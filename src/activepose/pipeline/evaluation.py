@@ -12,13 +12,23 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from activepose.nbv import NBVConfig
 
 __all__ = ["EvaluationConfig", "SceneRecord", "EvaluationResult", "fixed_views", "evaluate_dataset",
            "write_report"]
 
 _LOG = logging.getLogger(__name__)
+
+
+def _nbv_config():
+    from activepose.nbv import NBVConfig  # not at import: activepose.nbv costs 0.5 s
+
+    return NBVConfig()
 
 
 @dataclass(frozen=True)
@@ -40,6 +50,8 @@ class EvaluationConfig:
     views 47, 35 or 27, 29)."""
     measurements: str = "learned"
     """``learned`` (front end) or ``simulated`` (ground truth + the view-dependent noise model)."""
+    nbv: NBVConfig = field(default_factory=lambda: _nbv_config())
+    """Settings of the ``nbv`` and ``nbv-occlusion`` policies (their measurement model)."""
 
     def __post_init__(self):
         from activepose.nbv import POLICIES
@@ -221,7 +233,7 @@ def evaluate_dataset(dataset, model, config: EvaluationConfig = EvaluationConfig
                     for seed in range(config.seeds if name == "random" else 1):
                         t0 = time.perf_counter()
                         s = session(scene, acquire, gt, init, min(config.max_views, V),
-                                    make_policy(name, edges, seed=1000 * k + seed))
+                                    make_policy(name, edges, config.nbv, seed=1000 * k + seed))
                         res = s.run()
                         result.add_updates(s)
                         mode = f"random#{seed}" if name == "random" else name
