@@ -257,7 +257,16 @@ def _run_session(args, views_init, max_views, policy_name) -> int:
 
     from .data.bop import load_scene, scene_dir
     from .match import TemplateBank
-    from .nbv import ActiveConfig, ActiveSession, EdgePoints, NBVConfig, StoppingRule, make_policy, write_results
+    from .nbv import (
+        ActiveConfig,
+        ActiveSession,
+        EdgePoints,
+        InformationConfig,
+        NBVConfig,
+        StoppingRule,
+        make_policy,
+        write_results,
+    )
     from .pipeline import PipelineConfig
 
     dataset = Path(args.dataset)
@@ -274,7 +283,9 @@ def _run_session(args, views_init, max_views, policy_name) -> int:
         bank = frontend.bank if frontend is not None else TemplateBank.cached(model)
         edges = EdgePoints.from_bank(bank, args.edge_points, model.symmetries)
     occl = getattr(args, "occlusion_aware", False)
-    policy = make_policy(policy_name, edges, NBVConfig(target=getattr(args, "target", None), occlusion_aware=occl),
+    info = InformationConfig(reference_depth_m=getattr(args, "reference_depth", None))
+    policy = make_policy(policy_name, edges, NBVConfig(information=info, target=getattr(args, "target", None),
+                                                       occlusion_aware=occl),
                          seed=args.seed)
     visibility = None
     if policy.needs_visibility:
@@ -343,8 +354,11 @@ def _cmd_evaluate(args) -> int:
     if args.scenes:
         paths = paths[: args.scenes]
     frontend = _frontend(args, model) if args.measurements == "learned" else None
+    from .nbv import InformationConfig, NBVConfig
+
+    nbv = NBVConfig(information=InformationConfig(reference_depth_m=args.reference_depth))
     cfg = EvaluationConfig(view_counts=args.view_counts, policies=tuple(args.policies), init_views=args.init_views,
-                           max_views=args.max_views, seeds=args.seeds, measurements=args.measurements)
+                           max_views=args.max_views, seeds=args.seeds, measurements=args.measurements, nbv=nbv)
     result = evaluate_dataset(dataset, model, cfg, frontend, scenes=paths, loader=loader)
     written = write_report(result, args.out)
     console = Console()
@@ -532,6 +546,9 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--occlusion-aware", action="store_true",
                    help="nbv: weight predicted information by visibility rendered from the current estimate")
     a.add_argument("--target", type=int, help="nbv: reduce the entropy of this object id only")
+    a.add_argument("--reference-depth", type=float, metavar="REF",
+                   help="nbv: σ of the predicted measurements as REF / depth (m), as the learned front end's errors "
+                   "scale (default: constant over depth, the paper's)")
     a.add_argument("--entropy-threshold", type=float, help="stop once the summed entropy (nats) is below this")
     a.add_argument("--edge-points", type=int, default=32, help="template edge points per part and view (default 32)")
     a.add_argument("--no-templates", action="store_true",
@@ -569,6 +586,9 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--init-views", type=int, default=2, help="initial views of the active runs (default 2)")
     ev.add_argument("--max-views", type=int, default=8, help="view budget of the active runs (default 8)")
     ev.add_argument("--seeds", type=int, default=1, help="seeds of the random policy (default 1)")
+    ev.add_argument("--reference-depth", type=float, metavar="REF",
+                    help="nbv: σ of the predicted measurements as REF / depth (m), as the learned front end's errors "
+                    "scale (default: constant over depth, the paper's)")
     _add_learned_args(ev)
     _add_part_args(ev)
     ev.add_argument("--out", required=True, help="output folder (report.md, CSVs, PNGs)")

@@ -108,12 +108,12 @@ def test_learned_measurements_need_a_front_end(model, dataset):
                       ActiveConfig(init_views=(0, 99)))
 
 
-@pytest.mark.parametrize("policy", ["max-distance", "nbv-occlusion"])
+@pytest.mark.parametrize("policy", [["max-distance"], ["nbv-occlusion", "--reference-depth", "0.6"]])
 def test_cli_active_writes_bop_csv_and_json(dataset, tmp_path, policy):
     root = dataset[0]
     out = tmp_path / "res.csv"
     rc = main(["active", "--dataset", str(root), "--scene", "0", "--init", "2,5", "--max-views", "4",
-               "--policy", policy, "--measurements", "simulated", "--part", "zigzag", "--no-templates",
+               "--policy", *policy, "--measurements", "simulated", "--part", "zigzag", "--no-templates",
                "--out", str(out)])
     assert rc == 0
     rows = list(csv.DictReader(out.open()))

@@ -89,3 +89,20 @@ def test_demo_runs_and_writes_pictures(tmp_path, capsys):
     assert green.sum() > 200  # correct estimates are outlined in green
     doc = json.loads((out / "results.json").read_text())
     assert len(doc["views_chosen"]) == 3 and doc["policy"] == "nbv"
+
+
+def test_evaluate_reference_depth_reaches_the_nbv_policies(bin_dataset, tmp_path, monkeypatch):
+    from activepose.nbv import policies
+
+    seen = []
+    real = policies.NBVPolicy.__init__
+
+    def spy(self, edges, config):
+        seen.append((config.information.reference_depth_m, config.occlusion_aware))
+        real(self, edges, config)
+
+    monkeypatch.setattr(policies.NBVPolicy, "__init__", spy)
+    rc = main(["evaluate", "--dataset", str(bin_dataset), "--measurements", "simulated", "--view-counts", "",
+               "--policies", "nbv,nbv-occlusion,random", "--max-views", "3", "--reference-depth", "0.6",
+               "--out", str(tmp_path / "eval")])
+    assert rc == 0 and seen == [(0.6, False), (0.6, True)]
