@@ -106,3 +106,4 @@ def test_evaluate_reference_depth_reaches_the_nbv_policies(bin_dataset, tmp_path
                "--policies", "nbv,nbv-occlusion,random", "--max-views", "3", "--reference-depth", "0.6",
                "--out", str(tmp_path / "eval")])
     assert rc == 0 and seen == [(0.6, False), (0.6, True)]
+    assert "0.6 m / depth" in (tmp_path / "eval" / "report.md").read_text()

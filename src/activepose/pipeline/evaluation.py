@@ -50,7 +50,7 @@ class EvaluationConfig:
     views 47, 35 or 27, 29)."""
     measurements: str = "learned"
     """``learned`` (front end) or ``simulated`` (ground truth + the view-dependent noise model)."""
-    nbv: NBVConfig = field(default_factory=lambda: _nbv_config())
+    nbv: NBVConfig = field(default_factory=_nbv_config)
     """Settings of the ``nbv`` and ``nbv-occlusion`` policies (their measurement model)."""
 
     def __post_init__(self):
@@ -295,6 +295,9 @@ def write_report(result: EvaluationResult, out_dir) -> dict[str, Path]:
     if acc_rows:
         text += ["## Accuracy at fixed view counts (paper Tables 2–4)\n", accuracy_table(acc_rows), ""]
         paths["accuracy_csv"] = write_csv(out / "accuracy.csv", acc_rows)
+    z_ref = cfg.nbv.information.reference_depth_m
+    if z_ref is not None and any(p.startswith("nbv") for p in cfg.policies):
+        text += [f"NBV's measurement σ scales as {z_ref:g} m / depth (`reference_depth_m`; paper: constant).\n"]
     if pol_rows:
         text += [f"## {cfg.init_views} initial + 2 chosen views (paper Table 6)\n", policy_table(pol_rows), ""]
         paths["policies_csv"] = write_csv(out / "policies.csv", pol_rows)
