@@ -15,6 +15,8 @@ log = logging.getLogger("activepose")
 
 # activepose.nbv.POLICIES (a test keeps them equal): importing the package would cost `--help` 0.5 s.
 POLICIES = ("nbv", "nbv-occlusion", "random", "max-distance", "max-angle")
+_REFERENCE_DEPTH_HELP = ("nbv: σ of the predicted measurements as REF / depth (m), as the learned front end's errors "
+                         "scale (default: constant over depth, the paper's)")
 
 
 def _parts_range(text: str) -> tuple[int, int]:
@@ -546,9 +548,7 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--occlusion-aware", action="store_true",
                    help="nbv: weight predicted information by visibility rendered from the current estimate")
     a.add_argument("--target", type=int, help="nbv: reduce the entropy of this object id only")
-    a.add_argument("--reference-depth", type=float, metavar="REF",
-                   help="nbv: σ of the predicted measurements as REF / depth (m), as the learned front end's errors "
-                   "scale (default: constant over depth, the paper's)")
+    a.add_argument("--reference-depth", type=float, metavar="REF", help=_REFERENCE_DEPTH_HELP)
     a.add_argument("--entropy-threshold", type=float, help="stop once the summed entropy (nats) is below this")
     a.add_argument("--edge-points", type=int, default=32, help="template edge points per part and view (default 32)")
     a.add_argument("--no-templates", action="store_true",
@@ -586,9 +586,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--init-views", type=int, default=2, help="initial views of the active runs (default 2)")
     ev.add_argument("--max-views", type=int, default=8, help="view budget of the active runs (default 8)")
     ev.add_argument("--seeds", type=int, default=1, help="seeds of the random policy (default 1)")
-    ev.add_argument("--reference-depth", type=float, metavar="REF",
-                    help="nbv: σ of the predicted measurements as REF / depth (m), as the learned front end's errors "
-                    "scale (default: constant over depth, the paper's)")
+    ev.add_argument("--reference-depth", type=float, metavar="REF", help=_REFERENCE_DEPTH_HELP)
     _add_learned_args(ev)
     _add_part_args(ev)
     ev.add_argument("--out", required=True, help="output folder (report.md, CSVs, PNGs)")

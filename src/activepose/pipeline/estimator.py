@@ -242,15 +242,16 @@ class ActivePoseEstimator:
         return [PartPose.of(o) for o in self.estimator.objects()
                 if o.support >= min_support and o.n_views >= min_views]
 
-    def belief(self):
-        """The estimate packed for NBV scoring (:class:`~activepose.nbv.SceneBelief`)."""
+    def belief(self, objects=None):
+        """The estimate packed for NBV scoring (:class:`~activepose.nbv.SceneBelief`); ``objects``: the
+        estimator's :meth:`~activepose.estimate.SceneEstimator.objects`, if already at hand."""
         from activepose.nbv import pack_belief
 
-        return pack_belief(self.estimator.objects(), self.T_w_c, self.estimator.K, [f.intensity for f in self.frames],
-                           self.edges)
+        objects = self.estimator.objects() if objects is None else objects
+        return pack_belief(objects, self.T_w_c, self.estimator.K, [f.intensity for f in self.frames], self.edges)
 
-    def _visibility(self, cands: np.ndarray, K: np.ndarray) -> np.ndarray:
-        """``(N, M)`` visible fraction of every estimated part (in :meth:`belief`'s order) from each candidate,
+    def _visibility(self, objects, cands: np.ndarray, K: np.ndarray) -> np.ndarray:
+        """``(N, M)`` visible fraction of each of ``objects`` (the belief's parts, in order) from each candidate,
         rendered from the current estimate at the last image's size (one renderer, made on first use)."""
         from activepose.nbv import VisibilityConfig, VisibilityPredictor
 
@@ -261,8 +262,7 @@ class ActivePoseEstimator:
             occ = self.config.occluder_bin
             self._vis = VisibilityPredictor(self.model, VisibilityConfig(width=W, height=H,
                                                                          bin=False if occ is None else occ))
-        T_w_o = np.stack([o.T_w_o for o in self.estimator.objects()])
-        return self._vis.predict(T_w_o, cands, K)
+        return self._vis.predict(np.stack([o.T_w_o for o in objects]), cands, K)
 
     def next_best_view(self, candidate_T_w_c: np.ndarray, K: np.ndarray | None = None, policy: str = "nbv",
                        target: int | None = None, seed: int | None = 0) -> NextView:
@@ -285,8 +285,9 @@ class ActivePoseEstimator:
         Kc = np.array(np.broadcast_to(self._K(K), (N, 3, 3)))
         pol = make_policy(policy, self.edges, NBVConfig(target=target), seed=seed)
         visited = self.T_w_c if self.estimator.n_views else np.zeros((0, 4, 4))
-        belief = self.belief()
-        visib = self._visibility(cands, Kc) if pol.needs_visibility and len(belief) else None
+        objects = self.estimator.objects()
+        belief = self.belief(objects)
+        visib = self._visibility(objects, cands, Kc) if pol.needs_visibility and len(belief) else None
         choice = pol.choose(Decision(belief, cands, Kc, np.arange(N), visited, visib))
         scores = np.asarray(choice.scores, float)
         fin = np.flatnonzero(np.isfinite(scores))
