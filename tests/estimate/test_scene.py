@@ -14,6 +14,7 @@ from activepose.estimate import (
     SceneEstimator,
     simulate_views,
 )
+from activepose.estimate.association import fundamental_matrix
 from activepose.estimate.simulate import confusion_axes
 from activepose.evaluate import evaluate_scene, within_5mm_10deg
 from activepose.geometry import camera, se3, so3, viewpoints
@@ -159,6 +160,44 @@ def test_wrong_depth_pairing_is_repaired():
     assert len(objs) == 1
     assert 1 not in objs[0].views and len(objs[0].views) >= 3
     assert np.linalg.norm(objs[0].t_w_o - t) < 1e-3
+
+
+def _grow_by_a_bad_detection(seed, delta_px, growth_gate):
+    """One part; views 0 and 1 see it (voted σ 2.5 px, the orientation callback refines the centre to its
+    exact image), view 2 misses it and view 3's detection is ``delta_px`` off along view 0's epipolar line
+    with a confident σ of 1.5 px: the association gate rejects it, yet it fits views 0 and 1 jointly."""
+    model = builtin_part("zigzag")
+    T_w_o = se3.make_T(so3.exp(np.array([0.3, 0.2, 0.1]))[None], np.array([[0.01, -0.02, 0.02]]))
+    T_w_c = viewpoints.candidate_views(55, seed=seed)[np.random.default_rng(seed).choice(55, 4, replace=False)]
+    exact = [camera.project(K0, se3.transform_points(se3.inv_T(T_w_c[v]), T_w_o[:, :3, 3]))[0] for v in range(4)]
+    F = fundamental_matrix(T_w_c[0], K0, T_w_c[3], K0)
+    line = F @ np.r_[exact[0], 1.0]
+    along = np.array([line[1], -line[0]]) / np.hypot(line[0], line[1])
+    est = SceneEstimator(model, dataclasses.replace(CFG, growth_gate=growth_gate))
+    for v in range(4):
+        if v == 2:
+            est.add_view(Measurements(np.zeros((0, 2)), np.zeros((0, 2, 2))), T_w_c[v], K0)
+            continue
+        u, sigma = (exact[v] + delta_px * along, 1.5) if v == 3 else (exact[v], 2.5)
+
+        def orient(view, det, t_c_o, v=v):
+            return (se3.inv_T(T_w_c[v]) @ T_w_o[0])[:3, :3], 1.0, exact[v]
+
+        est.add_view(Measurements(u[None], sigma**2 * np.eye(2)[None]), T_w_c[v], K0, orient=orient)
+    return est.objects(), T_w_o[0, :3, 3]
+
+
+@pytest.mark.parametrize(("seed", "delta_px"), [(1, 8.0), (6, 6.0), (16, 8.0)])
+def test_a_young_object_is_not_grown_by_a_detection_its_gate_rejects(seed, delta_px):
+    """Proposing new objects judges a three-view hypothesis by its own fit of the voted centres, which
+    a confident detection a few px off can pass; taking the right two-view object's detections, it
+    then drifts tens of mm and its refined centres drop the good view. With the growth gate the
+    object stays right; without it (the regression this guards) it does not."""
+    (o,), t = _grow_by_a_bad_detection(seed, delta_px, growth_gate=True)
+    assert o.views == (0, 1)
+    assert np.linalg.norm(o.t_w_o - t) < 1e-3
+    (bad,), _ = _grow_by_a_bad_detection(seed, delta_px, growth_gate=False)
+    assert 3 in bad.views and np.linalg.norm(bad.t_w_o - t) > 5e-3
 
 
 def test_orientation_callback_is_used_for_every_view_of_a_new_object():

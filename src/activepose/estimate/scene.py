@@ -160,6 +160,9 @@ class SceneConfig:
     than this (mm) since the orientation was measured (the canonical re-crop's scale and the viewing
     ray come from the translation, and an object made from two views starts with the least accurate
     one); ``None``: each observation is asked once."""
+    growth_gate: bool = True
+    """A new-object hypothesis that holds both detections of a young (two-view) object plus others is
+    accepted only if the object's χ²(2) association gate passes those others (see ``_bad_growth``)."""
     refine_min_views: int = 2
     """Views with edges an object needs before the ``pose_refiner`` is asked for its pose."""
     refine_max_shift: float = 0.3
@@ -539,6 +542,8 @@ class SceneEstimator:
                     continue  # an earlier hypothesis of this round changed what it was built on
                 if is_dup and self._duplicates([h], exclude=h.steals)[0]:  # recheck: objects may have gone
                     continue
+                if self.config.growth_gate and self._bad_growth(h):
+                    continue
                 for o in h.steals:
                     self._dissolve(o)
                     dissolved.append(o)
@@ -557,6 +562,31 @@ class SceneEstimator:
         created_live = [o for o in created if o not in gone]
         dissolved = [o for o in dissolved if o not in set(created)]
         return created_live, dissolved
+
+    def _bad_growth(self, h) -> bool:
+        """Whether ``h`` holds every detection of a young object it steals plus one that object's gate rejects.
+
+        Such a hypothesis is that object grown, not a better pairing: its extra detections are
+        associations, and association has the χ²(2) gate against the object's prediction. Judged only by
+        its own consistency (χ²(2n-3)), a detection the gate rejects joins as long as the fit can spread
+        its error — dragging a right two-view object tens of mm off.
+        """
+        hv = dict(zip(h.views.tolist(), h.dets.tolist(), strict=True))
+        gate = self.config.association.gate
+        for o in h.steals:
+            ws = np.flatnonzero(self._det[o] >= 0)
+            if not all(hv.get(int(w)) == int(self._det[o, w]) for w in ws):
+                continue
+            cov_t = np.linalg.inv(self._H[o])[None]
+            for w, d in hv.items():
+                if self._det[o, w] >= 0:
+                    continue
+                m = self._meas[w]
+                d2 = innovation_chi2(self._t[o][None], cov_t, m.u[d : d + 1], m.cov_u[d : d + 1], self._R_c_w[w],
+                                     self._t_c_w[w], self._K[w])[0, 0]
+                if not d2 < gate:
+                    return True
+        return False
 
     def _reclaim(self, rejected: list[tuple[int, int]]) -> list[tuple[int, tuple[int, ...]]]:
         """Dissolve objects whose every detection another object explains; hand the detections over.
