@@ -187,17 +187,45 @@ def _grow_by_a_bad_detection(seed, delta_px, growth_gate):
     return est.objects(), T_w_o[0, :3, 3]
 
 
-@pytest.mark.parametrize(("seed", "delta_px"), [(1, 8.0), (6, 6.0), (16, 8.0)])
+@pytest.mark.parametrize(("seed", "delta_px"), [(4, 8.0), (6, 6.0), (16, 8.0)])
 def test_a_young_object_is_not_grown_by_a_detection_its_gate_rejects(seed, delta_px):
     """Proposing new objects judges a three-view hypothesis by its own fit of the voted centres, which
     a confident detection a few px off can pass; taking the right two-view object's detections, it
-    then drifts tens of mm and its refined centres drop the good view. With the growth gate the
+    then drifts several mm and its refined centres drop the good view. With the growth gate the
     object stays right; without it (the regression this guards) it does not."""
     (o,), t = _grow_by_a_bad_detection(seed, delta_px, growth_gate=True)
     assert o.views == (0, 1)
     assert np.linalg.norm(o.t_w_o - t) < 1e-3
     (bad,), _ = _grow_by_a_bad_detection(seed, delta_px, growth_gate=False)
     assert 3 in bad.views and np.linalg.norm(bad.t_w_o - t) > 5e-3
+
+
+@pytest.mark.parametrize(("seed", "shift_px"), [(2, 3.0), (5, 4.0)])
+def test_a_young_object_with_wrong_refined_centres_is_still_grown(seed, shift_px):
+    """Views 0 and 1 detect the part exactly, but view 1's refined centre (as from a wrong orientation)
+    sits a few px off along the epipolar line, which moves the two-view object by tens of mm; view 2's
+    exact detection then fails the object's gate. It fits the object's voted centres, so the grown
+    hypothesis is taken and the estimate is right."""
+    model = builtin_part("zigzag")
+    T_w_o = se3.make_T(so3.exp(np.array([0.3, 0.2, 0.1]))[None], np.array([[0.01, -0.02, 0.02]]))
+    T_w_c = viewpoints.candidate_views(55, seed=seed)[np.random.default_rng(seed).choice(55, 3, replace=False)]
+    exact = [camera.project(K0, se3.transform_points(se3.inv_T(T_w_c[v]), T_w_o[:, :3, 3]))[0] for v in range(3)]
+    line = fundamental_matrix(T_w_c[0], K0, T_w_c[1], K0) @ np.r_[exact[0], 1.0]
+    along = np.array([line[1], -line[0]]) / np.hypot(line[0], line[1])
+    est = SceneEstimator(model, CFG)
+    for v in range(3):
+        refined = exact[v] + (shift_px * along if v == 1 else 0.0)
+
+        def orient(view, det, t_c_o, v=v, refined=refined):
+            return (se3.inv_T(T_w_c[v]) @ T_w_o[0])[:3, :3], 1.0, refined
+
+        est.add_view(Measurements(exact[v][None], 1.5**2 * np.eye(2)[None]), T_w_c[v], K0, orient=orient)
+        if v == 1:
+            (young,) = est.objects()
+            assert np.linalg.norm(young.t_w_o - T_w_o[0, :3, 3]) > 0.01  # the premise: refined centres moved it
+    (o,) = est.objects()
+    assert 2 in o.views
+    assert np.linalg.norm(o.t_w_o - T_w_o[0, :3, 3]) < 1e-3
 
 
 def test_orientation_callback_is_used_for_every_view_of_a_new_object():

@@ -52,6 +52,7 @@ _LOG = logging.getLogger(__name__)
 
 # The part size assumed when the estimator is given bare symmetry rotations (the built-in parts are 43–55 mm).
 _DEFAULT_DIAMETER_M = 0.05
+CHI2_2DOF_95 = 5.991464547107979  # scipy.stats.chi2.ppf(0.95, 2)
 
 OrientFn = Callable[[int, int, np.ndarray], "tuple[np.ndarray, float] | tuple[np.ndarray, float, np.ndarray] | None"]
 EdgesFn = Callable[[int, int], "np.ndarray | tuple[np.ndarray, np.ndarray | None]"]
@@ -162,7 +163,9 @@ class SceneConfig:
     one); ``None``: each observation is asked once."""
     growth_gate: bool = True
     """A new-object hypothesis that holds both detections of a young (two-view) object plus others is
-    accepted only if the object's χ²(2) association gate passes those others (see ``_bad_growth``)."""
+    refused when the object's association would refuse those others (``SceneEstimator._bad_growth``).
+    Tuning bins (6 per part, seed 555, 8 views, one front-end pass), ADD* 4 v ; 8 v without → with:
+    see the README ("The growth gate")."""
     refine_min_views: int = 2
     """Views with edges an object needs before the ``pose_refiner`` is asked for its pose."""
     refine_max_shift: float = 0.3
@@ -564,29 +567,47 @@ class SceneEstimator:
         return created_live, dissolved
 
     def _bad_growth(self, h) -> bool:
-        """Whether ``h`` holds every detection of a young object it steals plus one that object's gate rejects.
+        """Whether ``h`` grows a young object it steals by a detection that object's association refuses.
 
-        Such a hypothesis is that object grown, not a better pairing: its extra detections are
-        associations, and association has the χ²(2) gate against the object's prediction. Judged only by
-        its own consistency (χ²(2n-3)), a detection the gate rejects joins as long as the fit can spread
-        its error — dragging a right two-view object tens of mm off.
+        A hypothesis that holds every detection of a young (two-view) object plus others is that object
+        grown, not a better pairing: its extra detections are associations. Judged by its own
+        consistency (χ²(2n-3) of the voted centres) alone, a confident detection a few px off joins as
+        long as the fit can spread its error, dragging a right object tens of mm off (zigzag tuning bins).
+        It is refused when an extra detection fails the χ²(2) gate against the object as it stands
+        (its refined centres) *and* the stricter 95 % gate against the object refitted on its voted
+        centres, as the hypothesis is built: a two-view object's refined centres can be those of a wrong
+        orientation, which moves it as far, and then the grown hypothesis is the right one (gear).
         """
         hv = dict(zip(h.views.tolist(), h.dets.tolist(), strict=True))
-        gate = self.config.association.gate
         for o in h.steals:
             ws = np.flatnonzero(self._det[o] >= 0)
             if not all(hv.get(int(w)) == int(self._det[o, w]) for w in ws):
                 continue
-            cov_t = np.linalg.inv(self._H[o])[None]
-            for w, d in hv.items():
-                if self._det[o, w] >= 0:
-                    continue
-                m = self._meas[w]
-                d2 = innovation_chi2(self._t[o][None], cov_t, m.u[d : d + 1], m.cov_u[d : d + 1], self._R_c_w[w],
-                                     self._t_c_w[w], self._K[w])[0, 0]
-                if not d2 < gate:
-                    return True
+            extra = [(w, d) for w, d in hv.items() if self._det[o, w] < 0]
+            if not extra:
+                continue
+            if not np.any(self._extra_chi2(self._t[o], self._H[o], extra) >= self.config.association.gate):
+                continue
+            V = self.n_views
+            u, W, valid = np.zeros((1, V, 2)), np.tile(np.eye(2), (1, V, 1, 1)), np.zeros((1, V), dtype=bool)
+            for w in ws:
+                d = self._det[o, w]
+                u[0, w], W[0, w], valid[0, w] = self._meas[w].u[d], np.linalg.inv(self._meas[w].cov_u[d]), True
+            t, H, _cost, _it, ok = gauss_newton(self._t[o][None], u, W, valid, self._R_c_w, self._t_c_w, self._K,
+                                                self.config.max_iter)
+            if not ok[0] or np.any(self._extra_chi2(t[0], H[0], extra) >= CHI2_2DOF_95):
+                return True
         return False
+
+    def _extra_chi2(self, t: np.ndarray, H: np.ndarray, extra: list[tuple[int, int]]) -> np.ndarray:
+        """χ²(2) innovation of detections ``extra`` ((view, det) pairs) against a point ``t (3,)`` of information ``H``."""
+        cov_t = np.linalg.inv(H)[None]
+        out = []
+        for w, d in extra:
+            m = self._meas[w]
+            out.append(innovation_chi2(t[None], cov_t, m.u[d : d + 1], m.cov_u[d : d + 1], self._R_c_w[w],
+                                       self._t_c_w[w], self._K[w])[0, 0])
+        return np.array(out)
 
     def _reclaim(self, rejected: list[tuple[int, int]]) -> list[tuple[int, tuple[int, ...]]]:
         """Dissolve objects whose every detection another object explains; hand the detections over.
