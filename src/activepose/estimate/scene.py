@@ -600,7 +600,7 @@ class SceneEstimator:
         return False
 
     def _extra_chi2(self, t: np.ndarray, H: np.ndarray, extra: list[tuple[int, int]]) -> np.ndarray:
-        """χ²(2) innovation of detections ``extra`` ((view, det) pairs) against a point ``t (3,)`` of information ``H``."""
+        """χ²(2) innovation of detections ``extra`` ((view, det) pairs) against ``t (3,)`` of information ``H``."""
         cov_t = np.linalg.inv(H)[None]
         out = []
         for w, d in extra:
