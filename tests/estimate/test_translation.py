@@ -258,3 +258,11 @@ def test_gauss_newton_refuses_a_point_that_runs_off_to_infinity():
         assert not ok[0] and t[0, 2] > 1e3
     t, _H, _c, _it, ok = fit(-3.0)  # converging rays: a proper point, 0.1 m / (3 px / f) ahead
     assert ok[0] and t[0, 2] == pytest.approx(0.1 * K0[0, 0] / 3.0, rel=1e-6)
+
+
+def test_chi2_constants_are_scipy_s_quantiles():
+    from scipy.stats import chi2
+
+    assert tr.CHI2_2DOF_99 == pytest.approx(chi2.ppf(0.99, 2), rel=1e-12)
+    assert tr.CHI2_1DOF_99 == pytest.approx(chi2.ppf(0.99, 1), rel=1e-12)
+    assert tr.CHI2_2DOF_95 == pytest.approx(chi2.ppf(0.95, 2), rel=1e-12)

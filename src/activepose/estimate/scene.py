@@ -37,6 +37,7 @@ from activepose.geometry import camera, se3, so3
 from .association import AssociationConfig, Pool, associate, propose_objects
 from .orientation import Component, MixtureBank, mixture_entropy_upper_bound, symmetric_angle
 from .translation import (
+    CHI2_2DOF_95,
     CHI2_2DOF_99,
     cameras_from_poses,
     check_covariances,
@@ -52,7 +53,6 @@ _LOG = logging.getLogger(__name__)
 
 # The part size assumed when the estimator is given bare symmetry rotations (the built-in parts are 43–55 mm).
 _DEFAULT_DIAMETER_M = 0.05
-CHI2_2DOF_95 = 5.991464547107979  # scipy.stats.chi2.ppf(0.95, 2)
 
 OrientFn = Callable[[int, int, np.ndarray], "tuple[np.ndarray, float] | tuple[np.ndarray, float, np.ndarray] | None"]
 EdgesFn = Callable[[int, int], "np.ndarray | tuple[np.ndarray, np.ndarray | None]"]
@@ -163,9 +163,9 @@ class SceneConfig:
     one); ``None``: each observation is asked once."""
     growth_gate: bool = True
     """A new-object hypothesis that holds both detections of a young (two-view) object plus others is
-    refused when the object's association would refuse those others (``SceneEstimator._bad_growth``).
-    Tuning bins (6 per part, seed 555, 8 views, one front-end pass), ADD* 4 v ; 8 v without → with:
-    see the README ("The growth gate")."""
+    refused when one of those others fails the object's χ²(2) association gate and, against the object
+    refitted on its voted centres, the 95 % gate (``SceneEstimator._bad_growth``). Built-in parts'
+    tuning bins: neutral (mean ADD* 4 v ; 8 v 96.8 ; 98.7 → 96.8 ; 98.9 %); README "The growth gate"."""
     refine_min_views: int = 2
     """Views with edges an object needs before the ``pose_refiner`` is asked for its pose."""
     refine_max_shift: float = 0.3

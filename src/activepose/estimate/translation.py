@@ -32,6 +32,7 @@ from activepose.geometry import camera, se3
 __all__ = [
     "CHI2_2DOF_99",
     "CHI2_1DOF_99",
+    "CHI2_2DOF_95",
     "chi2_quantile_99",
     "TranslationResult",
     "estimate_translation",
@@ -54,6 +55,7 @@ _LOG = logging.getLogger(__name__)
 
 CHI2_2DOF_99 = 9.210340371976182  # scipy.stats.chi2.ppf(0.99, 2)
 CHI2_1DOF_99 = 6.634896601021214  # scipy.stats.chi2.ppf(0.99, 1)
+CHI2_2DOF_95 = 5.991464547107979  # scipy.stats.chi2.ppf(0.95, 2)
 
 _Z_MIN = 1e-6  # metres: a point closer to the image plane than this counts as behind the camera
 _DEGENERATE = 1e-12  # eigenvalue ratio of an information matrix below which depth is unobserved
