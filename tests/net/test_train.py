@@ -13,7 +13,15 @@ from activepose.net.checkpoint import (
 from activepose.net.data import AugmentConfig, CropSetConfig, build_crop_set
 from activepose.net.mecnet import MECNet, MECNetConfig, mecnet_loss
 from activepose.net.resnet import ResNetConfig
-from activepose.net.train import TrainConfig, _crop_sampler, calibrate_checkpoint, calibrate_cov, fit, train_mecnet
+from activepose.net.train import (
+    TrainConfig,
+    _crop_sampler,
+    bf16_is_native,
+    calibrate_checkpoint,
+    calibrate_cov,
+    fit,
+    train_mecnet,
+)
 
 TINY = MECNetConfig(encoder=ResNetConfig(width=8, layers=(1, 1, 1, 1)), decoder_width=8, crop=64)
 QUIET = dict(progress=False, threads=1, warmup_steps=2)
@@ -212,3 +220,25 @@ def test_the_vote_point_is_recorded_checked_on_resume_and_reaches_the_front_end(
     atomic_save(w, tmp_path / "bad.pt")
     with pytest.raises(ValueError, match=r"bad\.pt: MEC-Net votes for an unknown point 'tip'"):
         FramePredictor.load(tmp_path / "bad.pt")
+
+
+def test_bf16_autocast_only_where_the_cpu_computes_it(monkeypatch, caplog, tmp_path):
+    """Emulated bf16 (an AVX2-only CPU) made training steps 12× slower than fp32; the default asks the CPU."""
+    assert TrainConfig().bf16 is None
+    monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: False)
+    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: False)
+    assert bf16_is_native("cpu") is False
+    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: True)
+    assert bf16_is_native("cpu") is True
+    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: False)
+    model = MECNet(TINY)
+    x = torch.randn(2, 3, 64, 64)
+    seen = []
+
+    def loss_fn(out, _):
+        seen.append(out.mask.dtype)
+        return out.mask.float().pow(2).mean(), {}
+
+    with caplog.at_level("INFO", logger="activepose.net.train"):
+        fit(model, lambda g: (x, None), loss_fn, TrainConfig(max_steps=1, **QUIET), tmp_path / "ck.pt", {"kind": "t"})
+    assert seen == [torch.float32] and "fp32" in caplog.text

@@ -1,8 +1,9 @@
 """Training loop shared by MEC-Net and the detector: time budget, cosine LR, checkpoints, resume.
 
-CPU-first: ``torch.set_num_threads``, bf16 autocast and channels_last (2–3× faster than fp32 on
-this CPU). The learning rate follows a cosine over the *wall-time* budget (or over ``max_steps``
-when given), so a run of N minutes ends annealed whatever the machine's speed; resuming carries the
+CPU-first: ``torch.set_num_threads``, channels_last and, where the CPU computes bf16 natively
+(AVX512-BF16 or AMX), bf16 autocast (2–3× faster than fp32 there; on an AVX2-only CPU it is emulated
+and 12× *slower*: a MEC-Net step of 16 crops 5.1–6.5 s against 0.44–0.64 s in fp32, 2026-12-16).
+The learning rate follows a cosine over the *wall-time* budget (or over ``max_steps`` when given), so a run of N minutes ends annealed whatever the machine's speed; resuming carries the
 elapsed time and step in the checkpoint.
 """
 
@@ -36,8 +37,8 @@ from .data import (
 from .mecnet import MECNet, MECNetConfig, mecnet_loss
 from .voting import VoteConfig, vote
 
-__all__ = ["TrainConfig", "fit", "train_mecnet", "calibrate_cov", "calibrate_checkpoint", "split_scenes",
-           "evaluate_crops"]
+__all__ = ["TrainConfig", "bf16_is_native", "fit", "train_mecnet", "calibrate_cov", "calibrate_checkpoint",
+           "split_scenes", "evaluate_crops"]
 
 log = logging.getLogger(__name__)
 
@@ -64,8 +65,8 @@ class TrainConfig:
     """cpu or cuda."""
     threads: int = 2
     """torch CPU threads (the machine is shared)."""
-    bf16: bool = True
-    """bf16 autocast (CPU and CUDA)."""
+    bf16: bool | None = None
+    """bf16 autocast; ``None``: where it is fast (:func:`bf16_is_native`)."""
     checkpoint_every_s: float = 120.0
     """Seconds between checkpoints (also written at the end)."""
     seed: int = 0
@@ -80,6 +81,15 @@ class TrainConfig:
             raise ValueError("device cuda requested but this torch build has no CUDA device")
         if self.batch < 1 or self.minutes <= 0:
             raise ValueError("batch must be >= 1 and minutes > 0")
+
+
+def bf16_is_native(device: str) -> bool:
+    """Whether bf16 autocast speeds training on ``device``: a CUDA device that supports bf16, or a CPU with
+    AVX512-BF16 or AMX (elsewhere torch emulates bf16, far slower than fp32)."""
+    if device == "cuda":
+        return bool(torch.cuda.is_available() and torch.cuda.is_bf16_supported())
+    probes = ("_is_avx512_bf16_supported", "_is_amx_tile_supported")
+    return any(bool(getattr(torch.cpu, name, lambda: False)()) for name in probes)
 
 
 def _lr_factor(cfg: TrainConfig, step: int, elapsed: float) -> float:
@@ -103,6 +113,8 @@ def fit(model: torch.nn.Module, sample: Callable[[torch.Generator], tuple], loss
     """
     torch.set_num_threads(cfg.threads)
     dev = torch.device(cfg.device)
+    bf16 = bf16_is_native(cfg.device) if cfg.bf16 is None else cfg.bf16
+    log.info("training on %s in %s", cfg.device, "bf16 autocast" if bf16 else "fp32")
     checkpoint = Path(checkpoint)
     model.to(dev).to(memory_format=torch.channels_last)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
@@ -141,7 +153,7 @@ def fit(model: torch.nn.Module, sample: Callable[[torch.Generator], tuple], loss
             x = x.to(dev).contiguous(memory_format=torch.channels_last)
             for g in opt.param_groups:
                 g["lr"] = cfg.lr * _lr_factor(cfg, progress["steps"], progress["elapsed_s"])
-            with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=cfg.bf16):
+            with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=bf16):
                 out = model(x)
             loss, parts = loss_fn(out, targets)
             if not torch.isfinite(loss):
