@@ -3,8 +3,9 @@
 CPU-first: ``torch.set_num_threads``, channels_last and, where the CPU computes bf16 natively
 (AVX512-BF16 or AMX), bf16 autocast (2–3× faster than fp32 there; on an AVX2-only CPU it is emulated
 and 12× *slower*: a MEC-Net step of 16 crops 5.1–6.5 s against 0.44–0.64 s in fp32, 2026-12-16).
-The learning rate follows a cosine over the *wall-time* budget (or over ``max_steps`` when given), so a run of N minutes ends annealed whatever the machine's speed; resuming carries the
-elapsed time and step in the checkpoint.
+The learning rate follows a cosine over the *wall-time* budget (or over ``max_steps`` when given),
+so a run of N minutes ends annealed whatever the machine's speed; resuming carries the elapsed time
+and step in the checkpoint.
 """
 
 from __future__ import annotations
