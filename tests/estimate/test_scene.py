@@ -162,17 +162,28 @@ def test_wrong_depth_pairing_is_repaired():
     assert np.linalg.norm(objs[0].t_w_o - t) < 1e-3
 
 
+def _one_part_seen_exactly(seed, n_views):
+    """A zigzag, ``n_views`` random candidate cameras and the exact image of its origin in each."""
+    model = builtin_part("zigzag")
+    T_w_o = se3.make_T(so3.exp(np.array([0.3, 0.2, 0.1]))[None], np.array([[0.01, -0.02, 0.02]]))
+    T_w_c = viewpoints.candidate_views(55, seed=seed)[np.random.default_rng(seed).choice(55, n_views, replace=False)]
+    exact = [camera.project(K0, se3.transform_points(se3.inv_T(T_w_c[v]), T_w_o[:, :3, 3]))[0]
+             for v in range(n_views)]
+    return model, T_w_o, T_w_c, exact
+
+
+def _along_epipolar_line(T_w_c, exact, a, b):
+    """Unit direction, in view ``b``, of the epipolar line of view ``a``'s point."""
+    line = fundamental_matrix(T_w_c[a], K0, T_w_c[b], K0) @ np.r_[exact[a], 1.0]
+    return np.array([line[1], -line[0]]) / np.hypot(line[0], line[1])
+
+
 def _grow_by_a_bad_detection(seed, delta_px, growth_gate):
     """One part; views 0 and 1 see it (voted σ 2.5 px, the orientation callback refines the centre to its
     exact image), view 2 misses it and view 3's detection is ``delta_px`` off along view 0's epipolar line
     with a confident σ of 1.5 px: the association gate rejects it, yet it fits views 0 and 1 jointly."""
-    model = builtin_part("zigzag")
-    T_w_o = se3.make_T(so3.exp(np.array([0.3, 0.2, 0.1]))[None], np.array([[0.01, -0.02, 0.02]]))
-    T_w_c = viewpoints.candidate_views(55, seed=seed)[np.random.default_rng(seed).choice(55, 4, replace=False)]
-    exact = [camera.project(K0, se3.transform_points(se3.inv_T(T_w_c[v]), T_w_o[:, :3, 3]))[0] for v in range(4)]
-    F = fundamental_matrix(T_w_c[0], K0, T_w_c[3], K0)
-    line = F @ np.r_[exact[0], 1.0]
-    along = np.array([line[1], -line[0]]) / np.hypot(line[0], line[1])
+    model, T_w_o, T_w_c, exact = _one_part_seen_exactly(seed, 4)
+    along = _along_epipolar_line(T_w_c, exact, 0, 3)
     est = SceneEstimator(model, dataclasses.replace(CFG, growth_gate=growth_gate))
     for v in range(4):
         if v == 2:
@@ -206,12 +217,8 @@ def test_a_young_object_with_wrong_refined_centres_is_still_grown(seed, shift_px
     sits a few px off along the epipolar line, which moves the two-view object by tens of mm; view 2's
     exact detection then fails the object's gate. It fits the object's voted centres, so the grown
     hypothesis is taken and the estimate is right."""
-    model = builtin_part("zigzag")
-    T_w_o = se3.make_T(so3.exp(np.array([0.3, 0.2, 0.1]))[None], np.array([[0.01, -0.02, 0.02]]))
-    T_w_c = viewpoints.candidate_views(55, seed=seed)[np.random.default_rng(seed).choice(55, 3, replace=False)]
-    exact = [camera.project(K0, se3.transform_points(se3.inv_T(T_w_c[v]), T_w_o[:, :3, 3]))[0] for v in range(3)]
-    line = fundamental_matrix(T_w_c[0], K0, T_w_c[1], K0) @ np.r_[exact[0], 1.0]
-    along = np.array([line[1], -line[0]]) / np.hypot(line[0], line[1])
+    model, T_w_o, T_w_c, exact = _one_part_seen_exactly(seed, 3)
+    along = _along_epipolar_line(T_w_c, exact, 0, 1)
     est = SceneEstimator(model, CFG)
     for v in range(3):
         refined = exact[v] + (shift_px * along if v == 1 else 0.0)

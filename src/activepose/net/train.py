@@ -21,6 +21,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from activepose.estimate.translation import CHI2_2DOF_95  # the 95 % ellipse
+
 from .checkpoint import FORMAT, arch_dict, atomic_save, initial_state, load_file
 from .data import (
     AugmentConfig,
@@ -43,7 +45,6 @@ __all__ = ["TrainConfig", "bf16_is_native", "fit", "train_mecnet", "calibrate_co
 
 log = logging.getLogger(__name__)
 
-CHI2_2_95 = 5.991464547107979  # 95 % quantile of χ²(2): the 95 % ellipse
 
 
 @dataclass(frozen=True)
@@ -232,7 +233,7 @@ def calibrate_cov(model: MECNet, val: CropSet, vote_cfg: VoteConfig | None = Non
         return 1.0
     e = (res.center.numpy() - val.center)[ok]
     d2 = np.einsum("ni,nij,nj->n", e, np.linalg.inv(res.cov.numpy()[ok].astype(np.float64)), e)
-    return float(np.quantile(d2, 0.95) / CHI2_2_95)
+    return float(np.quantile(d2, 0.95) / CHI2_2DOF_95)
 
 
 def evaluate_crops(model: MECNet, cs: CropSet) -> dict:
