@@ -111,7 +111,7 @@ def ensure_test_data(path: Path, scenes: int) -> Path:
 
 
 def crop_timing(pred, n: int = 32, repeats: int = 5) -> float:
-    """ms per 128² crop for MEC-Net + voting on a batch of ``n`` (no pasting back)."""
+    """ms per 128² crop for MEC-Net + voting on a batch of ``n`` (no pasting back), in the predictor's precision."""
     import torch
 
     from activepose.net.voting import vote
@@ -122,7 +122,7 @@ def crop_timing(pred, n: int = 32, repeats: int = 5) -> float:
     with torch.no_grad():
         for _ in range(repeats + 1):
             t0 = time.perf_counter()
-            with torch.autocast("cpu", dtype=torch.bfloat16):
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=pred.bf16):
                 o = pred.mecnet(x)
             vote(torch.sigmoid(o.mask), o.field, pred.vote_cfg)
             ts.append(time.perf_counter() - t0)
@@ -231,7 +231,7 @@ def main() -> None:
         "## Speed (CPU)", "",
         "| what | ms |", "|---|---|",
         f"| detector, per 640×480 frame (median of {len(t_det)}) | {1000 * np.median(t_det):.1f} |",
-        f"| MEC-Net + voting, per 128² crop, batch of 32 | {ms_crop:.2f} |",
+        f"| MEC-Net + voting, per 128² crop, batch of 32 ({'bf16' if pred.bf16 else 'fp32'}) | {ms_crop:.2f} |",
         f"| FramePredictor per detection: 2 MEC-Net passes (refinement), voting, pasting back (median) | "
         f"{1000 * np.median(t_crop) if t_crop else float('nan'):.2f} |",
         "", "## Training (from the weights file)", "",

@@ -121,3 +121,33 @@ def test_mask_boxes_and_nms():
     assert np.isnan(FramePredictor._mask_boxes(None, torch.zeros(1, 128, 128), win)).all()
     boxes = np.array([[0, 0, 10, 10], [1, 0, 11, 10], [20, 20, 30, 30]], float)
     assert _nms(boxes, np.array([0.5, 0.9, 0.4]), np.arange(3), 0.7).tolist() == [1, 2]
+
+
+@needs_weights
+def test_mec_net_runs_in_fp32_where_the_cpu_would_emulate_bf16(monkeypatch):
+    """Emulated bf16 (an AVX2-only CPU) made MEC-Net inference 7× slower than fp32; a CPU with AMX keeps it."""
+    import torch
+
+    from activepose.net import FramePredictor
+    from activepose.objects import builtin_part
+    from activepose.synth import SynthConfig, render_scene
+
+    r = render_scene(builtin_part(DEFAULT_PART), SynthConfig(views=1, parts=(4, 4), seed=91), 0, None)
+    image = r["arrays"][0]["rgb"]
+    boxes = np.array([[x, y, x + w, y + h] for x, y, w, h in
+                      (g["bbox_visib"] for g in r["info"]["0"] if g["visib_fract"] > 0.75)], float)
+    monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: False)
+    centers = {}
+    for amx in (False, True):
+        monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda amx=amx: amx)
+        p = FramePredictor.load()
+        assert p.bf16 is amx
+        conv = next(m for m in p.mecnet.modules() if isinstance(m, torch.nn.Conv2d))
+        seen = []
+        hook = conv.register_forward_hook(lambda mod, inp, out, seen=seen: seen.append(out.dtype))
+        dets = p.predict_boxes(image, boxes, refine=False)
+        hook.remove()
+        assert set(seen) == {torch.bfloat16 if amx else torch.float32}
+        centers[amx] = np.array([d.center for d in dets])
+    assert len(centers[False]) == len(boxes) > 0
+    np.testing.assert_allclose(centers[False], centers[True], atol=1.5)

@@ -16,6 +16,8 @@ from activepose.net.resnet import ResNetConfig
 from activepose.net.train import (
     TrainConfig,
     _crop_sampler,
+    _run_crops,
+    _to_device,
     bf16_is_native,
     calibrate_checkpoint,
     calibrate_cov,
@@ -242,3 +244,29 @@ def test_bf16_autocast_only_where_the_cpu_computes_it(monkeypatch, caplog, tmp_p
     with caplog.at_level("INFO", logger="activepose.net.train"):
         fit(model, lambda g: (x, None), loss_fn, TrainConfig(max_steps=1, **QUIET), tmp_path / "ck.pt", {"kind": "t"})
     assert seen == [torch.float32] and "fp32" in caplog.text
+
+
+def test_calibration_runs_in_the_precision_inference_uses(crops, monkeypatch):
+    """Σ_u is calibrated on crops run as the predictor runs them: bf16 only where the CPU computes it."""
+    model = MECNet(TINY)
+    conv = next(m for m in model.modules() if isinstance(m, torch.nn.Conv2d))
+    seen = []
+    conv.register_forward_hook(lambda mod, inp, out: seen.append(out.dtype))
+    monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: False)
+    for amx, dtype in ((False, torch.float32), (True, torch.bfloat16)):
+        monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda amx=amx: amx)
+        seen.clear()
+        prob, edge, fld = _run_crops(model, crops, batch=16)
+        assert set(seen) == {dtype}
+        assert prob.dtype == edge.dtype == fld.dtype == torch.float32 and prob.device.type == "cpu"
+        assert prob.shape == (len(crops), 64, 64) and fld.shape == (len(crops), 2, 64, 64)
+
+
+def test_targets_travel_with_the_batch():
+    """A batch's targets (nested tuples / lists / dicts of tensors) go to the training device with its inputs."""
+    t = (torch.zeros(2), [torch.ones(1), 3], {"reg": torch.ones(2, dtype=torch.bool)}, "name")
+    got = _to_device(t, torch.device("cpu"))
+    assert isinstance(got, tuple) and isinstance(got[1], list) and got[1][1] == 3 and got[3] == "name"
+    assert torch.equal(got[0], t[0]) and got[2]["reg"].dtype == torch.bool
+    if torch.cuda.is_available():  # on a GPU machine: they really move
+        assert _to_device(t, torch.device("cuda"))[0].device.type == "cuda"

@@ -20,6 +20,7 @@ from ..objects.model import VOTE_POINTS
 from .checkpoint import build_network, default_weights, load_file, shipped_weights
 from .data import GENERIC_PART, crop_tensor, crop_to_image, square_windows, to_input
 from .mecnet import MECNet
+from .precision import bf16_is_native
 from .voting import VoteConfig, vote
 
 __all__ = ["Detection", "FramePredictor", "paste_crops"]
@@ -76,7 +77,7 @@ class FramePredictor:
 
     def __init__(self, detector: Detector, mecnet: MECNet, cov_scale: float = 1.0, part: str | None = None,
                  image_size: tuple[int, int] | None = None, vote_cfg: VoteConfig | None = None, batch: int = 64,
-                 seed: int = 0, refine: bool = True, nms_iou: float = 0.7):
+                 seed: int = 0, refine: bool = True, nms_iou: float = 0.7, bf16: bool | None = None):
         self.detector = detector
         self.mecnet = mecnet.eval()
         self.cov_scale = float(cov_scale)
@@ -93,6 +94,9 @@ class FramePredictor:
         self.seed = seed
         self.refine = refine
         self.nms_iou = nms_iou
+        self.bf16 = bf16_is_native("cpu") if bf16 is None else bool(bf16)
+        """MEC-Net under bf16 autocast; default only where the CPU computes bf16 natively
+        (:func:`~activepose.net.precision.bf16_is_native`): emulated, it is 7× slower than fp32."""
 
     @classmethod
     def load(cls, weights: str | os.PathLike | None = None, part: str | None = None, threshold: float = 0.4,
@@ -197,7 +201,7 @@ class FramePredictor:
         with torch.no_grad():
             for i in range(0, len(win), self.batch):
                 x = to_input(crop_tensor(img_t, win[i:i + self.batch], S)).contiguous(memory_format=torch.channels_last)
-                with torch.autocast("cpu", dtype=torch.bfloat16):
+                with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.bf16):
                     o = self.mecnet(x)
                 p, e = torch.sigmoid(o.mask), torch.sigmoid(o.edge)
                 v = vote(p, o.field, self.vote_cfg, generator=gen)

@@ -38,6 +38,7 @@ from .data import (
     training_part,
 )
 from .mecnet import MECNet, MECNetConfig, mecnet_loss
+from .precision import bf16_is_native
 from .voting import VoteConfig, vote
 
 __all__ = ["TrainConfig", "bf16_is_native", "fit", "train_mecnet", "calibrate_cov", "calibrate_checkpoint",
@@ -83,15 +84,6 @@ class TrainConfig:
             raise ValueError("device cuda requested but this torch build has no CUDA device")
         if self.batch < 1 or self.minutes <= 0:
             raise ValueError("batch must be >= 1 and minutes > 0")
-
-
-def bf16_is_native(device: str) -> bool:
-    """Whether bf16 autocast speeds training on ``device``: a CUDA device that supports bf16, or a CPU with
-    AVX512-BF16 or AMX (elsewhere torch emulates bf16, far slower than fp32)."""
-    if device == "cuda":
-        return bool(torch.cuda.is_available() and torch.cuda.is_bf16_supported())
-    probes = ("_is_avx512_bf16_supported", "_is_amx_tile_supported")
-    return any(bool(getattr(torch.cpu, name, lambda: False)()) for name in probes)
 
 
 def _lr_factor(cfg: TrainConfig, step: int, elapsed: float) -> float:
@@ -153,6 +145,7 @@ def fit(model: torch.nn.Module, sample: Callable[[torch.Generator], tuple], loss
             t0 = time.perf_counter()
             x, targets = sample(gen)
             x = x.to(dev).contiguous(memory_format=torch.channels_last)
+            targets = _to_device(targets, dev)
             for g in opt.param_groups:
                 g["lr"] = cfg.lr * _lr_factor(cfg, progress["steps"], progress["elapsed_s"])
             with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=bf16):
@@ -183,6 +176,17 @@ def fit(model: torch.nn.Module, sample: Callable[[torch.Generator], tuple], loss
     return progress
 
 
+def _to_device(obj, device: torch.device):
+    """``obj`` with every tensor in it (nested tuples, lists, dicts) moved to ``device``; others unchanged."""
+    if isinstance(obj, torch.Tensor):
+        return obj.to(device, non_blocking=True)
+    if isinstance(obj, (tuple, list)):
+        return type(obj)(_to_device(o, device) for o in obj)
+    if isinstance(obj, dict):
+        return {k: _to_device(v, device) for k, v in obj.items()}
+    return obj
+
+
 def split_scenes(n: int, val_share: float = 0.1) -> tuple[list[int], list[int]]:
     """Held-out split by scene (instances of one bin never straddle train and val): last share is val."""
     n_val = max(1, int(round(n * val_share))) if n > 1 else 0
@@ -208,14 +212,18 @@ def _crop_sampler(cs: CropSet, batch: int, aug: AugmentConfig, S: int):
 
 
 def _run_crops(model: MECNet, cs: CropSet, batch: int = 64):
-    """Network outputs (sigmoid mask, sigmoid edge, field) over a crop set, eval mode."""
+    """Network outputs (sigmoid mask, sigmoid edge, field) over a crop set, eval mode, as float32 CPU tensors.
+
+    Runs where the model is (training on CUDA leaves it there), in bf16 only where that device computes
+    it natively, as :class:`~activepose.net.predictor.FramePredictor` does."""
     model.eval()
+    dev = next(model.parameters()).device
     outs = []
-    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+    with torch.no_grad(), torch.autocast(dev.type, dtype=torch.bfloat16, enabled=bf16_is_native(dev.type)):
         for i in range(0, len(cs), batch):
-            x = to_input(torch.from_numpy(cs.rgb[i:i + batch])).contiguous(memory_format=torch.channels_last)
+            x = to_input(torch.from_numpy(cs.rgb[i:i + batch])).to(dev).contiguous(memory_format=torch.channels_last)
             o = model(x)
-            outs.append((torch.sigmoid(o.mask), torch.sigmoid(o.edge), o.field))
+            outs.append(tuple(t.float().cpu() for t in (torch.sigmoid(o.mask), torch.sigmoid(o.edge), o.field)))
     return [torch.cat(t) for t in zip(*outs, strict=True)]
 
 
