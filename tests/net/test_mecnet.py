@@ -62,4 +62,5 @@ def test_loss_weights_scale_each_term():
     mask, edge, _ = _square_targets()
     total, parts = mecnet_loss(out, mask, edge, torch.randn(2, 2, 64, 64), weights=(0.5, 2.0, 7.0))
     assert parts["field"] > 0
-    assert float(total.detach()) == pytest.approx(0.5 * parts["mask"] + 2.0 * parts["edge"] + 7.0 * parts["field"], rel=1e-5)
+    expected = 0.5 * parts["mask"] + 2.0 * parts["edge"] + 7.0 * parts["field"]
+    assert float(total.detach()) == pytest.approx(expected, rel=1e-5)
