@@ -270,3 +270,17 @@ def test_targets_travel_with_the_batch():
     assert torch.equal(got[0], t[0]) and got[2]["reg"].dtype == torch.bool
     if torch.cuda.is_available():  # on a GPU machine: they really move
         assert _to_device(t, torch.device("cuda"))[0].device.type == "cuda"
+
+
+def test_zero_steps_keep_the_initial_weights(tmp_path):
+    """``max_steps=0`` once meant "no limit" (0 is falsy) and trained for the whole time budget."""
+    model = MECNet(TINY)
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    x = torch.randn(2, 3, 64, 64)
+    prog = fit(model, lambda g: (x, None), lambda out, _: (out.mask.float().pow(2).mean(), {}),
+               TrainConfig(max_steps=0, minutes=0.05, **QUIET), tmp_path / "ck.pt", {"kind": "t"})
+    assert prog["steps"] == 0
+    state = load_file(tmp_path / "ck.pt")["state"]
+    assert all(torch.equal(state[k], before[k]) for k in before)
+    with pytest.raises(ValueError, match="max_steps"):
+        TrainConfig(max_steps=-1)

@@ -55,7 +55,8 @@ class TrainConfig:
     minutes: float = 30.0
     """Wall-time budget of the run (LR schedule and stop), resumes included."""
     max_steps: int | None = None
-    """Stop after this many steps instead (the LR schedule then follows steps); for tests."""
+    """Stop after this many steps instead (the LR schedule then follows steps); for tests. 0: no step, the
+    checkpoint holds the initial weights (e.g. to export a shipped network beside a newly trained one)."""
     batch: int = 32
     """Samples per step."""
     lr: float = 2e-3
@@ -84,11 +85,14 @@ class TrainConfig:
             raise ValueError("device cuda requested but this torch build has no CUDA device")
         if self.batch < 1 or self.minutes <= 0:
             raise ValueError("batch must be >= 1 and minutes > 0")
+        if self.max_steps is not None and self.max_steps < 0:
+            raise ValueError(f"max_steps must be >= 0 or None, got {self.max_steps}")
 
 
 def _lr_factor(cfg: TrainConfig, step: int, elapsed: float) -> float:
     warm = min(1.0, (step + 1) / max(cfg.warmup_steps, 1))
-    frac = step / cfg.max_steps if cfg.max_steps else elapsed / (60.0 * cfg.minutes)
+    by_steps = cfg.max_steps is not None
+    frac = step / max(cfg.max_steps, 1) if by_steps else elapsed / (60.0 * cfg.minutes)
     return warm * (0.02 + 0.98 * 0.5 * (1 + math.cos(math.pi * min(frac, 1.0))))
 
 
@@ -133,8 +137,9 @@ def fit(model: torch.nn.Module, sample: Callable[[torch.Generator], tuple], loss
     from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
     budget = 60.0 * cfg.minutes
-    total = cfg.max_steps if cfg.max_steps else budget
-    done = lambda: progress["steps"] >= cfg.max_steps if cfg.max_steps else progress["elapsed_s"] >= budget  # noqa: E731
+    by_steps = cfg.max_steps is not None  # 0 is a budget too: no step at all
+    total = cfg.max_steps if by_steps else budget
+    done = lambda: progress["steps"] >= cfg.max_steps if by_steps else progress["elapsed_s"] >= budget  # noqa: E731
     t_last_ck = time.perf_counter()
     run_avg = None
     model.train()
@@ -163,7 +168,7 @@ def fit(model: torch.nn.Module, sample: Callable[[torch.Generator], tuple], loss
             if progress["steps"] % 10 == 0 or progress["steps"] <= 2:
                 progress["history"].append({"step": progress["steps"], "elapsed_s": progress["elapsed_s"],
                                             "loss": lv, **parts})
-            bar.update(task, completed=progress["steps"] if cfg.max_steps else progress["elapsed_s"],
+            bar.update(task, completed=progress["steps"] if by_steps else progress["elapsed_s"],
                        info=f"step {progress['steps']} loss {run_avg:.3f}")
             if progress["steps"] % 100 == 0:
                 log.info("step %d  %.1f min  loss %.4f  %s", progress["steps"], progress["elapsed_s"] / 60, run_avg,
