@@ -72,7 +72,7 @@ def test_model_preview_writes_png(tmp_path, name):
 
 
 def test_train_on_several_datasets_from_shipped_weights(tiny_dataset, tiny_gear_dataset, tmp_path, caplog):
-    from activepose.net.checkpoint import load_file, shipped_weights
+    from activepose.net.checkpoint import atomic_save, load_file, shipped_weights
     from activepose.net.data import GENERIC_PART
 
     data = ["--data", str(tiny_dataset), str(tiny_gear_dataset)]
@@ -92,5 +92,8 @@ def test_train_on_several_datasets_from_shipped_weights(tiny_dataset, tiny_gear_
         main(["train", *data, "--out", str(tmp_path), "--mecnet-loss-weights", "1,3", "--quiet"])
     with pytest.raises(SystemExit):
         main(["train", *data, "--out", str(tmp_path), "--vote-point", "tip", "--quiet"])
-    assert main(["train", *data, "--out", str(tmp_path), "--net", "calibrate", "--quiet"]) == 2
-    assert "one --data" in caplog.text
+    # Σ_u refitted on the held-out scenes of both parts (a run stopped before calibrating is mended so).
+    del ck["cov_scale"]
+    atomic_save(ck, tmp_path / "mecnet.pt")
+    assert main(["train", *data, "--out", str(tmp_path), "--net", "calibrate", "--quiet"]) == 0
+    assert load_file(tmp_path / "mecnet.pt")["cov_scale"] > 0

@@ -196,9 +196,7 @@ def _cmd_train(args) -> int:
                          vote_point=args.vote_point)
         log.info("MEC-Net: %d steps in %.1f min -> %s", p["steps"], p["elapsed_s"] / 60, mec_ck)
     if args.net == "calibrate":
-        if len(args.data) > 1:
-            raise ValueError("--net calibrate refits Σ_u on one dataset: give one --data")
-        calibrate_checkpoint(args.data[0], mec_ck, cache=out / "crop_cache", progress=not args.quiet)
+        calibrate_checkpoint(args.data, mec_ck, cache=out / "crop_cache", progress=not args.quiet)
     if args.export:
         export_weights(det_ck, mec_ck, args.export)
         log.info("wrote weights %s (%.1f MB)", args.export, Path(args.export).stat().st_size / 1e6)
@@ -507,7 +505,8 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--out", required=True, help="folder for checkpoints (detector.pt, mecnet.pt) and caches")
     tr.add_argument("--part", help="part name (default: the one recorded in the dataset)")
     tr.add_argument("--net", choices=["both", "detector", "mecnet", "calibrate"], default="both",
-                    help="what to train; calibrate: only refit Σ_u of the MEC-Net checkpoint in --out")
+                    help="what to train; calibrate: only refit Σ_u of the MEC-Net checkpoint in --out, on the "
+                         "held-out scenes of every --data")
     tr.add_argument("--detector-minutes", type=float, default=20.0, help="detector wall-time budget (default 20)")
     tr.add_argument("--mecnet-minutes", type=float, default=35.0, help="MEC-Net wall-time budget (default 35)")
     tr.add_argument("--detector-batch", type=int, default=16)

@@ -168,6 +168,44 @@ def test_datasets_of_several_parts_train_generic_weights(tiny_dataset, tiny_gear
         initial_state(tmp_path / "zm.pt", "detector", asdict(det_cfg))
 
 
+def test_calibration_of_several_parts_goes_in_chunks_and_export_needs_it(tiny_dataset, tiny_gear_dataset, crops,
+                                                                           tmp_path):
+    from activepose.detect.centernet import CenterNetConfig
+    from activepose.detect.train import train_detector
+    from activepose.net.checkpoint import atomic_save
+    from activepose.net.train import evaluate_crops
+
+    torch.manual_seed(0)
+    model = MECNet(TINY).eval()
+    # No randomness in the held-out IoU: chunks must give exactly what one pass gives.
+    assert evaluate_crops(model, crops, chunk=3)["mask_iou"] == pytest.approx(
+        evaluate_crops(model, crops, chunk=len(crops))["mask_iou"], abs=1e-12)
+    assert 0 < calibrate_cov(model, crops, chunk=3) < float("inf")
+
+    both = [tiny_dataset, tiny_gear_dataset]
+    cfg = TrainConfig(max_steps=1, batch=4, **QUIET)
+    train_mecnet(both, tmp_path / "gm.pt", cfg, TINY, CropSetConfig(crop=64))
+    assert calibrate_checkpoint(both, tmp_path / "gm.pt", progress=False) > 0  # both parts' held-out scenes
+    train_mecnet(tiny_dataset, tmp_path / "zm.pt", cfg, TINY, CropSetConfig(crop=64))
+    with pytest.raises(ValueError, match="holds part 'gear'"):
+        calibrate_checkpoint(both, tmp_path / "zm.pt", progress=False)
+
+    # A run stopped between its last step and the calibration leaves a checkpoint without Σ_u's scale:
+    # exporting it would ship Σ_u ~100x too small, so it is refused until calibrated.
+    det_cfg = CenterNetConfig(encoder=ResNetConfig(width=8, layers=(1, 1, 1, 1)), head_width=8, image_size=(160, 128))
+    train_detector(tiny_dataset, tmp_path / "zd.pt", cfg, det_cfg)
+    ck = load_file(tmp_path / "zm.pt")
+    del ck["cov_scale"], ck["progress"]["held_out"]
+    atomic_save(ck, tmp_path / "zm.pt")
+    with pytest.raises(ValueError, match="zm.pt: MEC-Net checkpoint without a Σ_u calibration"):
+        export_weights(tmp_path / "zd.pt", tmp_path / "zm.pt", tmp_path / "zigzag.pt")
+    scale = calibrate_checkpoint(tiny_dataset, tmp_path / "zm.pt", progress=False)
+    ck = load_file(tmp_path / "zm.pt")
+    assert ck["cov_scale"] == scale and 0 <= ck["progress"]["held_out"]["mask_iou"] <= 1
+    w = export_weights(tmp_path / "zd.pt", tmp_path / "zm.pt", tmp_path / "zigzag.pt")
+    assert w["mecnet"]["cov_scale"] == scale
+
+
 def test_mecnet_loss_weights_are_used_recorded_and_checked(tiny_dataset, tmp_path):
     cfg = TrainConfig(max_steps=2, batch=4, **QUIET)
     train_mecnet(tiny_dataset, tmp_path / "m.pt", cfg, TINY, CropSetConfig(crop=64), loss_weights=(1.0, 0.5, 4.0))

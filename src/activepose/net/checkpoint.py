@@ -139,11 +139,15 @@ def export_weights(detector_ckpt: str | os.PathLike, mecnet_ckpt: str | os.PathL
     if not same and not (det["part"] == GENERIC_PART and set(mec_parts) <= set(det_parts)):
         raise ValueError(f"checkpoints were trained on different parts: detector {det['part']} {det_parts}, "
                          f"MEC-Net {mec['part']} {mec_parts} (the detector must have seen every part MEC-Net saw)")
+    if "cov_scale" not in mec:  # exported as 1.0 it would make every Σ_u ~100x over-confident
+        raise ValueError(f"{mecnet_ckpt}: MEC-Net checkpoint without a Σ_u calibration (its training stopped "
+                         "before calibrating): run `activepose train --net calibrate` with the same --data "
+                         "and --out first")
     w = {"format": FORMAT, "kind": "weights", "part": mec["part"], "model_hash": mec.get("model_hash"),
          "parts": list(mec_parts),
          "detector": {"arch": det["arch"], "state": pack_state(det["state"])},
          "mecnet": {"arch": mec["arch"], "state": pack_state(mec["state"]),
-                    "cov_scale": float(mec.get("cov_scale", 1.0)),
+                    "cov_scale": float(mec["cov_scale"]),
                     "edge_dense_radius_px": float(mec.get("edge_dense_radius_px", 0.0)),
                     "vote_point": str(mec.get("vote_point", "origin"))},
          "train": {"detector": _summary(det), "mecnet": _summary(mec)}}

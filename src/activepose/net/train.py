@@ -232,30 +232,50 @@ def _run_crops(model: MECNet, cs: CropSet, batch: int = 64):
     return [torch.cat(t) for t in zip(*outs, strict=True)]
 
 
-def calibrate_cov(model: MECNet, val: CropSet, vote_cfg: VoteConfig | None = None, seed: int = 0) -> float:
+CALIBRATION_CHUNK = 256
+"""Crops per pass of the network and the voting when calibrating or evaluating: voting holds
+(crops, hypotheses, pixels) arrays (about 2 MB per crop), so the held-out crops of several parts
+(6638 crops: over 20 GB at once) go through in chunks."""
+
+
+def _chunks(cs: CropSet, chunk: int):
+    for i in range(0, len(cs), chunk):
+        yield cs.subset(slice(i, i + chunk))
+
+
+def calibrate_cov(model: MECNet, val: CropSet, vote_cfg: VoteConfig | None = None, seed: int = 0,
+                  chunk: int = CALIBRATION_CHUNK) -> float:
     """Scale of Σ_u that puts 95 % of the held-out centre errors inside the 95 % ellipse.
 
     The hypotheses' spread measures the field's consistency, not the error's size; one scalar
     fitted on held-out scenes maps it to a calibrated covariance (checked on other scenes by the benchmark).
+    ``chunk`` crops at a time (memory; the result does not depend on it beyond the voting's random draws).
     """
-    prob, _, fld = _run_crops(model, val)
-    res = vote(prob, fld, vote_cfg or VoteConfig(), generator=torch.Generator().manual_seed(seed))
-    ok = res.valid.numpy()
-    if ok.sum() < 10:
-        log.warning("too few valid held-out crops (%d) to calibrate Σ_u; scale 1", ok.sum())
+    vote_cfg = vote_cfg or VoteConfig()
+    gen = torch.Generator().manual_seed(seed)
+    d2 = []
+    for part in _chunks(val, chunk):
+        prob, _, fld = _run_crops(model, part)
+        res = vote(prob, fld, vote_cfg, generator=gen)
+        ok = res.valid.numpy()
+        e = (res.center.numpy() - part.center)[ok]
+        d2.append(np.einsum("ni,nij,nj->n", e, np.linalg.inv(res.cov.numpy()[ok].astype(np.float64)), e))
+    d2 = np.concatenate(d2) if d2 else np.zeros(0)
+    if len(d2) < 10:
+        log.warning("too few valid held-out crops (%d) to calibrate Σ_u; scale 1", len(d2))
         return 1.0
-    e = (res.center.numpy() - val.center)[ok]
-    d2 = np.einsum("ni,nij,nj->n", e, np.linalg.inv(res.cov.numpy()[ok].astype(np.float64)), e)
     return float(np.quantile(d2, 0.95) / CHI2_2DOF_95)
 
 
-def evaluate_crops(model: MECNet, cs: CropSet) -> dict:
+def evaluate_crops(model: MECNet, cs: CropSet, chunk: int = CALIBRATION_CHUNK) -> dict:
     """Mean mask IoU and loss-free summary of a crop set (used for held-out logging)."""
-    prob, _, _ = _run_crops(model, cs)
-    pm = prob.numpy() > 0.5
-    inter = (pm & cs.mask).sum((1, 2))
-    union = (pm | cs.mask).sum((1, 2))
-    return {"mask_iou": float(np.mean(inter / np.maximum(union, 1)))}
+    iou = []
+    for part in _chunks(cs, chunk):
+        pm = _run_crops(model, part)[0].numpy() > 0.5
+        inter = (pm & part.mask).sum((1, 2))
+        union = (pm | part.mask).sum((1, 2))
+        iou.append(inter / np.maximum(union, 1))
+    return {"mask_iou": float(np.mean(np.concatenate(iou)))}
 
 
 def train_mecnet(dataset, checkpoint: str | os.PathLike, cfg: TrainConfig | None = None,
@@ -321,27 +341,39 @@ def train_mecnet(dataset, checkpoint: str | os.PathLike, cfg: TrainConfig | None
     return progress
 
 
-def calibrate_checkpoint(dataset: str | os.PathLike, checkpoint: str | os.PathLike,
+def calibrate_checkpoint(dataset, checkpoint: str | os.PathLike,
                          vote_cfg: VoteConfig | None = None, cache: str | os.PathLike | None = None,
                          progress: bool = True) -> float:
-    """Refit the Σ_u scale of a MEC-Net checkpoint on its dataset's held-out scenes (e.g. after the
-    voting changed) and store it in the checkpoint. Returns the scale."""
+    """Refit the Σ_u scale of a MEC-Net checkpoint on the held-out scenes of its dataset, or of the
+    several datasets it was trained on (e.g. after the voting changed, or when training stopped before
+    calibrating), and store it in the checkpoint. Returns the scale."""
     from ..data.bop import list_scenes
     from .checkpoint import build_network
 
     ck = load_file(checkpoint)
     if ck.get("kind") != "mecnet":
         raise ValueError(f"{checkpoint}: not a MEC-Net checkpoint")
-    ds_part, _ = dataset_part(dataset)
-    if ds_part is not None and ds_part != ck["part"]:
-        raise ValueError(f"{dataset} holds part {ds_part!r}, the checkpoint is for {ck['part']!r}")
+    trained_on = ck.get("parts") or [ck["part"]]
+    datasets = as_datasets(dataset)
+    if not datasets:
+        raise ValueError("no dataset given to calibrate on")
+    for d in datasets:
+        ds_part, _ = dataset_part(d)
+        if ds_part is not None and ds_part not in trained_on:
+            raise ValueError(f"{d} holds part {ds_part!r}, the checkpoint {checkpoint} was trained on "
+                             f"{', '.join(trained_on)}")
     model = build_network("mecnet", ck["arch"], ck["state"], str(checkpoint))
-    _, va = split_scenes(len(list_scenes(dataset)))
     crops = CropSetConfig(crop=model.cfg.crop, vote_point=ck.get("vote_point", _BEFORE_KEY["vote_point"]),
                           box_jitter=ck.get("box_jitter", _BEFORE_KEY["box_jitter"]))
-    val = build_crop_set(dataset, crops, va or None, cache=cache, progress=progress)
+    vals = []
+    for d in datasets:
+        _, va = split_scenes(len(list_scenes(d)))
+        vals.append(build_crop_set(d, crops, va or None, cache=cache, progress=progress))
+    val = concat_crop_sets(vals)
     scale = calibrate_cov(model, val, vote_cfg)
     ck["cov_scale"] = scale
+    if isinstance(ck.get("progress"), dict) and "held_out" not in ck["progress"]:
+        ck["progress"]["held_out"] = evaluate_crops(model, val)  # a run stopped before its summary
     atomic_save(ck, checkpoint)
     log.info("Σ_u scale %.3f from %d held-out crops -> %s", scale, len(val), checkpoint)
     return scale
