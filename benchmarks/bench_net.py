@@ -129,6 +129,14 @@ def crop_timing(pred, n: int = 32, repeats: int = 5) -> float:
     return 1000 * float(np.median(ts[1:])) / n
 
 
+def _lineage(tr: dict) -> str:
+    """The weights file keeps only each network's last training run: say what that run started from."""
+    inits = {k: v["init"] for k, v in tr.items() if isinstance(v, dict) and v.get("init")}
+    if not inits:
+        return ""
+    return "; these are the last runs only: " + ", ".join(f"{k} from {v}" for k, v in inits.items())
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--weights", default=None, help="weights file (default: the shipped zigzag weights)")
@@ -238,7 +246,8 @@ def main() -> None:
         f"detector {tr.get('detector', {}).get('steps', 0)} steps in "
         f"{tr.get('detector', {}).get('elapsed_s', 0) / 60:.1f} min, MEC-Net {tr.get('mecnet', {}).get('steps', 0)} "
         f"steps in {tr.get('mecnet', {}).get('elapsed_s', 0) / 60:.1f} min: {t_train / 60:.1f} min of optimisation "
-        "(2 threads; data building and calibration excluded, see README for the full command's wall time).", "",
+        "(2 threads; data building and calibration excluded, see README for the full command's wall time)"
+        + _lineage(tr) + ".", "",
     ]
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
