@@ -243,6 +243,32 @@ def _chunks(cs: CropSet, chunk: int):
         yield cs.subset(slice(i, i + chunk))
 
 
+def _held_out_pass(model: MECNet, cs: CropSet, vote_cfg: VoteConfig | None, seed: int, chunk: int,
+                   vote_too: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """One pass of the network over ``cs``, ``chunk`` crops at a time: (Mahalanobis² of the voted centres'
+    errors under Σ_u, valid crops only; mask IoU per crop)."""
+    vote_cfg = vote_cfg or VoteConfig()
+    gen = torch.Generator().manual_seed(seed)
+    d2, iou = [np.zeros(0)], [np.zeros(0)]
+    for part in _chunks(cs, chunk):
+        prob, _, fld = _run_crops(model, part)
+        pm = prob.numpy() > 0.5
+        iou.append((pm & part.mask).sum((1, 2)) / np.maximum((pm | part.mask).sum((1, 2)), 1))
+        if vote_too:
+            res = vote(prob, fld, vote_cfg, generator=gen)
+            ok = res.valid.numpy()
+            e = (res.center.numpy() - part.center)[ok]
+            d2.append(np.einsum("ni,nij,nj->n", e, np.linalg.inv(res.cov.numpy()[ok].astype(np.float64)), e))
+    return np.concatenate(d2), np.concatenate(iou)
+
+
+def _cov_scale(d2: np.ndarray) -> float:
+    if len(d2) < 10:
+        log.warning("too few valid held-out crops (%d) to calibrate Σ_u; scale 1", len(d2))
+        return 1.0
+    return float(np.quantile(d2, 0.95) / CHI2_2DOF_95)
+
+
 def calibrate_cov(model: MECNet, val: CropSet, vote_cfg: VoteConfig | None = None, seed: int = 0,
                   chunk: int = CALIBRATION_CHUNK) -> float:
     """Scale of Σ_u that puts 95 % of the held-out centre errors inside the 95 % ellipse.
@@ -251,31 +277,18 @@ def calibrate_cov(model: MECNet, val: CropSet, vote_cfg: VoteConfig | None = Non
     fitted on held-out scenes maps it to a calibrated covariance (checked on other scenes by the benchmark).
     ``chunk`` crops at a time (memory; the result does not depend on it beyond the voting's random draws).
     """
-    vote_cfg = vote_cfg or VoteConfig()
-    gen = torch.Generator().manual_seed(seed)
-    d2 = []
-    for part in _chunks(val, chunk):
-        prob, _, fld = _run_crops(model, part)
-        res = vote(prob, fld, vote_cfg, generator=gen)
-        ok = res.valid.numpy()
-        e = (res.center.numpy() - part.center)[ok]
-        d2.append(np.einsum("ni,nij,nj->n", e, np.linalg.inv(res.cov.numpy()[ok].astype(np.float64)), e))
-    d2 = np.concatenate(d2) if d2 else np.zeros(0)
-    if len(d2) < 10:
-        log.warning("too few valid held-out crops (%d) to calibrate Σ_u; scale 1", len(d2))
-        return 1.0
-    return float(np.quantile(d2, 0.95) / CHI2_2DOF_95)
+    return _cov_scale(_held_out_pass(model, val, vote_cfg, seed, chunk)[0])
 
 
 def evaluate_crops(model: MECNet, cs: CropSet, chunk: int = CALIBRATION_CHUNK) -> dict:
     """Mean mask IoU and loss-free summary of a crop set (used for held-out logging)."""
-    iou = []
-    for part in _chunks(cs, chunk):
-        pm = _run_crops(model, part)[0].numpy() > 0.5
-        inter = (pm & part.mask).sum((1, 2))
-        union = (pm | part.mask).sum((1, 2))
-        iou.append(inter / np.maximum(union, 1))
-    return {"mask_iou": float(np.mean(np.concatenate(iou)))}
+    return {"mask_iou": float(np.mean(_held_out_pass(model, cs, None, 0, chunk, vote_too=False)[1]))}
+
+
+def _calibrate_and_evaluate(model: MECNet, val: CropSet, vote_cfg: VoteConfig | None = None) -> tuple[float, dict]:
+    """:func:`calibrate_cov` and :func:`evaluate_crops` from one pass of the network over the held-out crops."""
+    d2, iou = _held_out_pass(model, val, vote_cfg, 0, CALIBRATION_CHUNK)
+    return _cov_scale(d2), {"mask_iou": float(np.mean(iou))}
 
 
 def train_mecnet(dataset, checkpoint: str | os.PathLike, cfg: TrainConfig | None = None,
@@ -330,8 +343,7 @@ def train_mecnet(dataset, checkpoint: str | os.PathLike, cfg: TrainConfig | None
 
     torch.manual_seed(cfg.seed)
     progress = fit(model, sample, loss_fn, cfg, checkpoint, meta, resume=resume)
-    scale = calibrate_cov(model, val_set)
-    held = evaluate_crops(model, val_set)
+    scale, held = _calibrate_and_evaluate(model, val_set)
     progress["held_out"] = held
     log.info("MEC-Net held-out mask IoU %.3f, Σ_u scale %.2f", held["mask_iou"], scale)
     ck = load_file(checkpoint)
@@ -370,10 +382,10 @@ def calibrate_checkpoint(dataset, checkpoint: str | os.PathLike,
         _, va = split_scenes(len(list_scenes(d)))
         vals.append(build_crop_set(d, crops, va or None, cache=cache, progress=progress))
     val = concat_crop_sets(vals)
-    scale = calibrate_cov(model, val, vote_cfg)
+    scale, held = _calibrate_and_evaluate(model, val, vote_cfg)
     ck["cov_scale"] = scale
     if isinstance(ck.get("progress"), dict) and "held_out" not in ck["progress"]:
-        ck["progress"]["held_out"] = evaluate_crops(model, val)  # a run stopped before its summary
+        ck["progress"]["held_out"] = held  # a run stopped before its summary
     atomic_save(ck, checkpoint)
     log.info("Σ_u scale %.3f from %d held-out crops -> %s", scale, len(val), checkpoint)
     return scale
