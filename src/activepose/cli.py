@@ -183,7 +183,7 @@ def _cmd_train(args) -> int:
     if args.net in ("detector", "both"):
         cfg = TrainConfig(minutes=args.detector_minutes, batch=args.detector_batch, **common)
         p = train_detector(data, det_ck, cfg, CenterNetConfig(input_scale=args.detector_scale), part=args.part,
-                           resume=args.resume, init=init)
+                           resume=args.resume, init=init, crop=args.detector_crop)
         log.info("detector: %d steps in %.1f min -> %s", p["steps"], p["elapsed_s"] / 60, det_ck)
     if args.net in ("mecnet", "both"):
         cfg = TrainConfig(minutes=args.mecnet_minutes, batch=args.mecnet_batch, **common)
@@ -510,6 +510,9 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--detector-minutes", type=float, default=20.0, help="detector wall-time budget (default 20)")
     tr.add_argument("--mecnet-minutes", type=float, default=35.0, help="MEC-Net wall-time budget (default 35)")
     tr.add_argument("--detector-batch", type=int, default=16)
+    tr.add_argument("--detector-crop", type=int, default=None,
+                    help="train the detector on random square windows of this many network-input px (a multiple "
+                         "of 32) instead of whole frames: cheaper steps (default: whole frames)")
     tr.add_argument("--detector-scale", type=float, default=0.5,
                     help="image scale the detector sees (default 0.5; its heatmap has one cell per 4 / scale px)")
     tr.add_argument("--mecnet-batch", type=int, default=32)

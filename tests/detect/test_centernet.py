@@ -13,7 +13,7 @@ from activepose.detect.centernet import (
     centernet_targets,
     decode_centernet,
 )
-from activepose.detect.data import build_frame_set, frame_sampler
+from activepose.detect.data import FrameSet, build_frame_set, frame_sampler
 from activepose.net.resnet import ResNetConfig
 from activepose.net.train import TrainConfig, fit
 
@@ -58,6 +58,48 @@ def test_a_few_detector_steps_reduce_the_loss(tiny_dataset, tmp_path):
     with torch.no_grad():
         after = float(centernet_loss(model.eval()(fixed[0]), fixed[1])[0])
     assert after < 0.8 * before
+
+
+def test_crop_sampler_puts_every_target_on_its_part():
+    """Random windows (and their flips) move the targets with the pixels: each supervised centre lies on
+    a bright square of the window, with the square's size, and every square wholly inside has one."""
+    from scipy import ndimage
+
+    W, H = TINY.input_size  # 96 × 64, of which 80 × 64 is image
+    img = torch.zeros(1, 3, H, W, dtype=torch.uint8)
+    boxes = np.array([[4.0, 4.0, 12.0, 12.0], [30.0, 20.0, 38.0, 28.0], [60.0, 44.0, 68.0, 52.0],
+                      [70.0, 8.0, 78.0, 16.0]])
+    for x0, y0, x1, y1 in boxes.astype(int):
+        img[0, :, y0:y1, x0:x1] = 255
+    frames = FrameSet(img, [boxes])
+    x, (hm, wh, off, reg) = frame_sampler(frames, 32, TINY, color=0.0, crop=32)(torch.Generator().manual_seed(3))
+    assert x.shape == (32, 3, 32, 32) and hm.shape == reg.shape == (32, 1, 8, 8)
+    n_pos = n_whole = 0
+    for k in range(len(x)):
+        lab, n = ndimage.label((x[k, 0] > 1.0).numpy())
+        hit = set()
+        for cy, cx in torch.nonzero(reg[k, 0]).tolist():
+            u = (cx + 0.5 + off[k, 0, cy, cx].item()) * 4
+            v = (cy + 0.5 + off[k, 1, cy, cx].item()) * 4
+            assert lab[int(v), int(u)] > 0, (k, u, v)
+            assert np.allclose(wh[k, :, cy, cx].exp().numpy(), 8.0, atol=1e-4)
+            hit.add(lab[int(v), int(u)])
+            n_pos += 1
+        whole = {i for i in range(1, n + 1) if (lab == i).sum() == 64}
+        assert whole <= hit, k
+        n_whole += len(whole)
+    assert n_whole > 0 and n_pos < 32 * len(boxes)
+    full = frame_sampler(frames, 2, TINY, color=0.0)(torch.Generator().manual_seed(3))
+    assert full[0].shape == (2, 3, H, W) and int(full[1][3].sum()) == 2 * len(boxes)
+    with pytest.raises(ValueError, match="multiple of 32"):
+        frame_sampler(frames, 2, TINY, crop=48)
+
+
+def test_train_detector_refuses_a_bad_crop_before_it_reads_the_data(tmp_path):
+    from activepose.detect.train import train_detector
+
+    with pytest.raises(ValueError, match="multiple of 32.*got 100"):
+        train_detector(tmp_path / "no_such_dataset", tmp_path / "det.pt", crop=100)
 
 
 def test_a_detector_fine_tunes_at_another_input_scale_but_not_another_architecture(tiny_dataset, tmp_path):

@@ -76,13 +76,14 @@ def prepare_frames(images: np.ndarray, cfg: CenterNetConfig) -> torch.Tensor:
     return t.round().clamp(0, 255).to(torch.uint8)
 
 
-def centernet_targets(boxes: list[np.ndarray], cfg: CenterNetConfig):
+def centernet_targets(boxes: list[np.ndarray], cfg: CenterNetConfig, size: tuple[int, int] | None = None):
     """Targets for boxes ``(N_b, 4)`` xyxy in *network input* pixels, per image of a batch.
 
+    ``size``: (W, H) of the inputs when they are crops (default ``cfg.input_size``).
     Returns heatmap (B, 1, h, w), size (B, 2, h, w) log px, offset (B, 2, h, w), and a (B, 1, h, w)
     mask of the centre cells where size and offset are supervised.
     """
-    W, H = cfg.input_size
+    W, H = cfg.input_size if size is None else size
     w, h = W // STRIDE, H // STRIDE
     B = len(boxes)
     hm = np.zeros((B, 1, h, w), np.float32)

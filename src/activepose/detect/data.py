@@ -54,25 +54,48 @@ def build_frame_set(dataset: str | os.PathLike, cfg: CenterNetConfig, scenes: li
     return FrameSet(torch.stack(imgs), boxes)
 
 
-def frame_sampler(fs: FrameSet, batch: int, cfg: CenterNetConfig, color: float = 0.2):
-    """Batches (normalised inputs, CenterNet targets) with horizontal flips and colour jitter."""
-    from .centernet import centernet_targets
+def frame_sampler(fs: FrameSet, batch: int, cfg: CenterNetConfig, color: float = 0.2, crop: int | None = None):
+    """Batches (normalised inputs, CenterNet targets) with horizontal flips and colour jitter.
 
+    ``crop``: train on random ``crop × crop`` windows (network-input pixels, a multiple of 32) of the
+    frames instead of whole frames. The detector is fully convolutional, so a window teaches it what
+    the whole frame does around each part, at a fraction of the cost of a step; a window holds the
+    parts whose box centre falls inside it (their boxes unclipped: the size target is the part's).
+    """
+    from .centernet import STRIDE, centernet_targets
+
+    W, H = cfg.input_size
     w_valid = round(cfg.image_size[0] * cfg.input_scale)
+    h_valid = round(cfg.image_size[1] * cfg.input_scale)
+    if crop is not None:
+        if crop < 32 or crop % 32:
+            raise ValueError(f"crop must be a positive multiple of 32 (the encoder's stride), got {crop}")
+        cw, ch = min(crop, W), min(crop, H)
+        # Offsets on the heatmap's cell grid, within the unpadded image where it is larger than the window.
+        nx = max(w_valid - cw, 0) // STRIDE + 1
+        ny = max(h_valid - ch, 0) // STRIDE + 1
 
     def sample(gen: torch.Generator):
         idx = torch.randint(len(fs.boxes), (batch,), generator=gen).tolist()
         x = fs.images[idx].float() / 255.0
+        bxs = [fs.boxes[i].copy() for i in idx]
+        wf = w_valid  # width mirrored by a flip
+        if crop is not None:
+            ox = (torch.randint(nx, (batch,), generator=gen) * STRIDE).tolist()
+            oy = (torch.randint(ny, (batch,), generator=gen) * STRIDE).tolist()
+            x = torch.stack([x[k, :, y0:y0 + ch, x0:x0 + cw] for k, (x0, y0) in enumerate(zip(ox, oy, strict=True))])
+            for k, (x0, y0) in enumerate(zip(ox, oy, strict=True)):
+                b = bxs[k] - np.array([x0, y0, x0, y0], float)
+                c = 0.5 * (b[:, :2] + b[:, 2:])
+                bxs[k] = b[(c[:, 0] >= 0) & (c[:, 0] < cw) & (c[:, 1] >= 0) & (c[:, 1] < ch)]
+            wf = cw
         flip = (torch.rand(batch, generator=gen) < 0.5).tolist()
-        bxs = []
-        for k, (i, f) in enumerate(zip(idx, flip, strict=True)):
-            b = fs.boxes[i].copy()
+        for k, f in enumerate(flip):
             if f:  # mirror the valid (unpadded) width only, so the padding stays on the same side
-                x[k, :, :, :w_valid] = x[k, :, :, :w_valid].flip(-1)
-                b[:, [0, 2]] = w_valid - b[:, [2, 0]]
-            bxs.append(b)
+                x[k, :, :, :wf] = x[k, :, :, :wf].flip(-1)
+                bxs[k][:, [0, 2]] = wf - bxs[k][:, [2, 0]]
         gain = 1 + color * (2 * torch.rand(batch, 3, 1, 1, generator=gen) - 1)
         x = (x * gain).clamp(0, 1)
-        return (x - 0.5) / 0.25, centernet_targets(bxs, cfg)
+        return (x - 0.5) / 0.25, centernet_targets(bxs, cfg, (x.shape[-1], x.shape[-2]))
 
     return sample

@@ -21,9 +21,13 @@ log = logging.getLogger(__name__)
 
 def train_detector(dataset, checkpoint: str | os.PathLike, cfg: TrainConfig | None = None,
                    net_cfg: CenterNetConfig | None = None, part: str | None = None,
-                   resume: bool = False, init: str | os.PathLike | None = None) -> dict:
+                   resume: bool = False, init: str | os.PathLike | None = None, crop: int | None = None) -> dict:
     """Train the detector on one BOP dataset or several (the last 10 % of each one's scenes held out, as
-    for MEC-Net). ``init``: a weights file or detector checkpoint to start from; ignored when resuming."""
+    for MEC-Net). ``init``: a weights file or detector checkpoint to start from; ignored when resuming.
+    ``crop``: train on random windows of this size (network-input px, a multiple of 32) instead of
+    whole frames (:func:`~activepose.detect.data.frame_sampler`)."""
+    if crop is not None and (crop < 32 or crop % 32):  # before the minutes spent loading the frames
+        raise ValueError(f"detector crop must be a positive multiple of 32 (the encoder's stride), got {crop}")
     cfg = cfg or TrainConfig()
     net_cfg = net_cfg or CenterNetConfig()
     datasets = as_datasets(dataset)
@@ -34,9 +38,11 @@ def train_detector(dataset, checkpoint: str | os.PathLike, cfg: TrainConfig | No
         sets.append(build_frame_set(d, net_cfg, tr, progress=cfg.progress))
     frames = FrameSet(torch.cat([f.images for f in sets]), [b for f in sets for b in f.boxes])
     model = CenterNet(net_cfg)
-    meta = {"kind": "detector", "part": part, "model_hash": model_hash, "parts": parts, "arch": arch_dict(net_cfg)}
+    meta = {"kind": "detector", "part": part, "model_hash": model_hash, "parts": parts, "arch": arch_dict(net_cfg),
+            "crop": crop}
     if init is not None:
         model.load_state_dict(initial_state(init, "detector", meta["arch"]))
         meta["init"] = str(init)
     torch.manual_seed(cfg.seed)
-    return fit(model, frame_sampler(frames, cfg.batch, net_cfg), centernet_loss, cfg, checkpoint, meta, resume=resume)
+    sampler = frame_sampler(frames, cfg.batch, net_cfg, crop=crop)
+    return fit(model, sampler, centernet_loss, cfg, checkpoint, meta, resume=resume)
