@@ -221,7 +221,7 @@ def main() -> None:
     ]
     for name, label in (("raw", "detector boxes"), ("refined", "boxes refined from the MEC-Net mask")):
         c = counts[name]
-        lines.append(f"| synthetic zigzag, {label} | " + " | ".join(
+        lines.append(f"| synthetic `{data.name}`, {label} | " + " | ".join(
             f"{100 * c[f'hit{t}'] / max(n_targets, 1):.1f} | {100 * c[f'false{t}'] / max(c['dets'], 1):.1f}"
             for t in thrs) + " |")
     lines += [
