@@ -54,6 +54,12 @@ def build_frame_set(dataset: str | os.PathLike, cfg: CenterNetConfig, scenes: li
     return FrameSet(torch.stack(imgs), boxes)
 
 
+def check_crop(crop: int | None) -> None:
+    """Raise if ``crop`` (a training window's side, network-input px) is not a positive multiple of 32."""
+    if crop is not None and (crop < 32 or crop % 32):
+        raise ValueError(f"detector crop must be a positive multiple of 32 (the encoder's stride), got {crop}")
+
+
 def frame_sampler(fs: FrameSet, batch: int, cfg: CenterNetConfig, color: float = 0.2, crop: int | None = None):
     """Batches (normalised inputs, CenterNet targets) with horizontal flips and colour jitter.
 
@@ -67,9 +73,8 @@ def frame_sampler(fs: FrameSet, batch: int, cfg: CenterNetConfig, color: float =
     W, H = cfg.input_size
     w_valid = round(cfg.image_size[0] * cfg.input_scale)
     h_valid = round(cfg.image_size[1] * cfg.input_scale)
+    check_crop(crop)
     if crop is not None:
-        if crop < 32 or crop % 32:
-            raise ValueError(f"crop must be a positive multiple of 32 (the encoder's stride), got {crop}")
         cw, ch = min(crop, W), min(crop, H)
         # Offsets on the heatmap's cell grid, within the unpadded image where it is larger than the window.
         nx = max(w_valid - cw, 0) // STRIDE + 1
@@ -77,18 +82,22 @@ def frame_sampler(fs: FrameSet, batch: int, cfg: CenterNetConfig, color: float =
 
     def sample(gen: torch.Generator):
         idx = torch.randint(len(fs.boxes), (batch,), generator=gen).tolist()
-        x = fs.images[idx].float() / 255.0
         bxs = [fs.boxes[i].copy() for i in idx]
         wf = w_valid  # width mirrored by a flip
-        if crop is not None:
+        if crop is None:
+            x = fs.images[idx]
+        else:  # windows cut from the stored uint8 frames: no copy or conversion of whole frames
             ox = (torch.randint(nx, (batch,), generator=gen) * STRIDE).tolist()
             oy = (torch.randint(ny, (batch,), generator=gen) * STRIDE).tolist()
-            x = torch.stack([x[k, :, y0:y0 + ch, x0:x0 + cw] for k, (x0, y0) in enumerate(zip(ox, oy, strict=True))])
-            for k, (x0, y0) in enumerate(zip(ox, oy, strict=True)):
+            wins = []
+            for k, (i, x0, y0) in enumerate(zip(idx, ox, oy, strict=True)):
+                wins.append(fs.images[i, :, y0:y0 + ch, x0:x0 + cw])
                 b = bxs[k] - np.array([x0, y0, x0, y0], float)
                 c = 0.5 * (b[:, :2] + b[:, 2:])
                 bxs[k] = b[(c[:, 0] >= 0) & (c[:, 0] < cw) & (c[:, 1] >= 0) & (c[:, 1] < ch)]
+            x = torch.stack(wins)
             wf = cw
+        x = x.float() / 255.0
         flip = (torch.rand(batch, generator=gen) < 0.5).tolist()
         for k, f in enumerate(flip):
             if f:  # mirror the valid (unpadded) width only, so the padding stays on the same side

@@ -12,7 +12,7 @@ from ..net.checkpoint import arch_dict, initial_state
 from ..net.data import as_datasets, training_part
 from ..net.train import TrainConfig, fit, split_scenes
 from .centernet import CenterNet, CenterNetConfig, centernet_loss
-from .data import FrameSet, build_frame_set, frame_sampler
+from .data import FrameSet, build_frame_set, check_crop, frame_sampler
 
 __all__ = ["train_detector"]
 
@@ -26,8 +26,7 @@ def train_detector(dataset, checkpoint: str | os.PathLike, cfg: TrainConfig | No
     for MEC-Net). ``init``: a weights file or detector checkpoint to start from; ignored when resuming.
     ``crop``: train on random windows of this size (network-input px, a multiple of 32) instead of
     whole frames (:func:`~activepose.detect.data.frame_sampler`)."""
-    if crop is not None and (crop < 32 or crop % 32):  # before the minutes spent loading the frames
-        raise ValueError(f"detector crop must be a positive multiple of 32 (the encoder's stride), got {crop}")
+    check_crop(crop)  # before the minutes spent loading the frames
     cfg = cfg or TrainConfig()
     net_cfg = net_cfg or CenterNetConfig()
     datasets = as_datasets(dataset)
