@@ -143,6 +143,7 @@ def main() -> None:
     ap.add_argument("--data", default=str(cache_dir("net") / "zigzag_test"))
     ap.add_argument("--scenes", type=int, default=20, help="scenes used (and generated when --data is absent)")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--flip", action="store_true", help="detector averaged with its mirror image (test-time flip)")
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "net.md"))
     args = ap.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(message)s")
@@ -155,7 +156,7 @@ def main() -> None:
 
     torch.set_num_threads(args.threads)
     weights = Path(args.weights) if args.weights else default_weights("zigzag")
-    pred = FramePredictor.load(weights)
+    pred = FramePredictor.load(weights, flip=args.flip)
     info = load_file(weights)
     data = ensure_test_data(Path(args.data), args.scenes)
     scenes = list_scenes(data)[: args.scenes]
@@ -212,7 +213,8 @@ def main() -> None:
     lines = [
         f"# Learned per-frame measurements ({platform.processor() or platform.machine()}, "
         f"{args.threads} threads, {time.strftime('%Y-%m-%d')})", "",
-        f"`python benchmarks/bench_net.py --data {args.data} --scenes {args.scenes}` — weights `{weights.name}` "
+        f"`python benchmarks/bench_net.py --data {args.data} --scenes {args.scenes}"
+        f"{' --flip' if args.flip else ''}` — weights `{weights.name}` "
         f"(part {info['part']}), {len(scenes)} held-out scenes × 8 views, {n_targets} target instances "
         f"(visib_fract > 0.75), {counts['raw']['dets']} detections (score ≥ {pred.detector.threshold}).", "",
         "## Detection (paper Table 1 format)", "",

@@ -51,14 +51,15 @@ def available_parts() -> dict[str, callable]:
 
 
 def measure_part(model, weights, scenes: int, seed: int, threads: int,
-                 policies=("nbv", "random", "max-distance"), reference_depth: float | None = None) -> dict:
+                 policies=("nbv", "random", "max-distance"), reference_depth: float | None = None,
+                 flip: bool = False) -> dict:
     from activepose.net.checkpoint import default_weights, load_file
 
     data = cache_dir("bench_parts") / f"{model.name}_{model.model_hash[:8]}_55_s{seed}_n{scenes}"
     if not (data / "dataset_info.json").exists():
         generate_dataset(model, data, SynthConfig(scenes=scenes, views=55, parts=(10, 20), seed=seed),
                          workers=2, overwrite=True, progress=False)
-    pcfg = PipelineConfig(threads=threads)
+    pcfg = PipelineConfig(threads=threads, detector_flip=flip)
     t0 = time.perf_counter()
     frontend = load_frontend(model, weights, pcfg)
     frontend.warmup()
@@ -72,7 +73,8 @@ def measure_part(model, weights, scenes: int, seed: int, threads: int,
     wpath = weights if weights is not None else default_weights(model.name)
     w = load_file(wpath)
     trained_on = w.get("parts") or [w["part"]]
-    row = {"part": model.name, "reference_depth_m": reference_depth, "weights": Path(wpath).name,
+    label = Path(wpath).name + (" +flip" if flip else "")
+    row = {"part": model.name, "reference_depth_m": reference_depth, "weights": label,
            "seen": model.name in trained_on, "scenes": scenes, "seed": seed, "setup_s": round(setup, 1),
            "wall_s": round(wall, 1),
            "ms_per_view": 1000.0 * sum(v for k, v in res.timings.items() if k != "orientation")
@@ -120,6 +122,8 @@ def main() -> None:
                     help="NBV's σ scales as REF / depth (InformationConfig.reference_depth_m; default: constant)")
     ap.add_argument("--policies", default="nbv,random,max-distance",
                     help="2 + 2 policies (default nbv,random,max-distance; also nbv-occlusion, max-angle)")
+    ap.add_argument("--flip", action="store_true",
+                    help="the detector also reads each frame mirrored (PipelineConfig.detector_flip)")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results"))
     args = ap.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(message)s", handlers=[RichHandler(show_path=False)])
@@ -136,7 +140,7 @@ def main() -> None:
     for name in chosen:
         t0 = time.perf_counter()
         row = measure_part(parts[name](), args.weights, args.scenes, args.seed, args.threads,
-                           [p for p in args.policies.split(",") if p], args.reference_depth)
+                           [p for p in args.policies.split(",") if p], args.reference_depth, args.flip)
         row["command"] = " ".join(["python benchmarks/bench_parts.py", *sys.argv[1:]])
         rows = [r for r in rows if (r["part"], r["weights"]) != (row["part"], row["weights"])] + [row]
         order = {n: i for i, n in enumerate(parts)}
@@ -146,7 +150,7 @@ def main() -> None:
             "# Every part, learned measurements (`benchmarks/bench_parts.py`)",
             "",
             f"Last run: `python benchmarks/bench_parts.py --scenes {args.scenes} --seed {args.seed}"
-            f"{' --weights ' + args.weights if args.weights else ''}"
+            f"{' --weights ' + args.weights if args.weights else ''}{' --flip' if args.flip else ''}"
             f"{f' --reference-depth {args.reference_depth}' if args.reference_depth else ''}` on "
             f"{platform.node() or 'this machine'} "
             f"({os.cpu_count()} cores), {time.strftime('%Y-%m-%d %H:%M')}, {args.threads} torch threads.",

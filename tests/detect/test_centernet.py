@@ -12,6 +12,7 @@ from activepose.detect.centernet import (
     centernet_loss,
     centernet_targets,
     decode_centernet,
+    flip_average,
 )
 from activepose.detect.data import FrameSet, build_frame_set, frame_sampler
 from activepose.net.resnet import ResNetConfig
@@ -29,6 +30,25 @@ def test_targets_decode_round_trip():
     order = np.argsort(got[:, 0])
     np.testing.assert_allclose(got[order], boxes[0], atol=1e-4)
     assert (scores > 0.99).all()
+
+
+def test_flip_average_mirrors_the_detections_of_a_mirrored_frame():
+    torch.manual_seed(0)
+    net = CenterNet(TINY).eval()
+    x = torch.randn(1, 3, *TINY.input_size[::-1])
+    with torch.no_grad():
+        a, b = net(x), net(x.flip(-1))
+    every = TINY.input_size[0] * TINY.input_size[1] // 16  # all peaks, so no top-k tie decides
+    boxes, scores = decode_centernet(flip_average(a, b), threshold=0.0, top_k=every)[0]
+    boxes_m, scores_m = decode_centernet(flip_average(b, a), threshold=0.0, top_k=every)[0]
+    W = TINY.input_size[0]
+    boxes_m = np.stack([W - boxes_m[:, 2], boxes_m[:, 1], W - boxes_m[:, 0], boxes_m[:, 3]], 1)
+    assert len(boxes) == len(boxes_m) > 5
+    key = lambda b: np.lexsort(np.round(b, 3).T[::-1])  # noqa: E731
+    np.testing.assert_allclose(boxes[key(boxes)], boxes_m[key(boxes_m)], atol=1e-4)
+    np.testing.assert_allclose(np.sort(scores), np.sort(scores_m), atol=1e-6)
+    # the average is neither pass alone
+    assert not any(torch.allclose(flip_average(a, b)[i], a[i], atol=1e-3) for i in range(3))
 
 
 def test_detector_protocol_and_bad_input():

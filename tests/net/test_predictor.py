@@ -59,6 +59,30 @@ def test_shipped_weights_find_parts_in_a_fresh_bin(predictor):
 
 
 @needs_weights
+def test_flipped_detector_finds_the_same_parts(predictor):
+    from activepose.detect.centernet import CenterNetDetector
+    from activepose.objects import builtin_part
+    from activepose.synth import SynthConfig, render_scene
+
+    r = render_scene(builtin_part(DEFAULT_PART), SynthConfig(views=1, parts=(12, 16), seed=4243), 0, None)
+    image = r["arrays"][0]["rgb"]
+    plain = predictor.detector
+    flipped = CenterNetDetector(plain.net, plain.threshold, flip=True)
+    gts = [g["bbox_visib"] for g in r["info"]["0"] if g["visib_fract"] > 0.75]
+    gts = [np.array([x, y, x + w, y + h], float) for x, y, w, h in gts]
+    found = {}
+    for name, det in (("plain", plain), ("flip", flipped)):
+        boxes, scores = det.detect(image)
+        found[name] = sum(max((_iou(b, g) for b in boxes), default=0) > 0.7 for g in gts)
+    assert found["flip"] >= 0.7 * len(gts) and found["flip"] >= found["plain"] - 1
+    # the mirrored pass runs on the mirror image: it finds the mirrored parts
+    boxes_m, _ = flipped.detect(np.ascontiguousarray(image[:, ::-1]))
+    W = image.shape[1]
+    boxes_m = np.stack([W - boxes_m[:, 2], boxes_m[:, 1], W - boxes_m[:, 0], boxes_m[:, 3]], 1)
+    assert sum(max((_iou(b, g) for b in boxes_m), default=0) > 0.7 for g in gts) == found["flip"]
+
+
+@needs_weights
 def test_bad_input_is_a_clear_error_or_empty(predictor, zigzag_only_weights):
     with pytest.raises(ValueError, match="640×480"):
         predictor(np.zeros((240, 320, 3), np.uint8))

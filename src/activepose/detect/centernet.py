@@ -20,7 +20,7 @@ from ..net.resnet import ResNetConfig, ResNetEncoder
 from .protocol import check_image
 
 __all__ = ["CenterNetConfig", "CenterNet", "CenterNetDetector", "centernet_targets", "centernet_loss",
-           "decode_centernet", "prepare_frames"]
+           "decode_centernet", "flip_average", "prepare_frames"]
 
 STRIDE = 4
 
@@ -143,13 +143,33 @@ def decode_centernet(out, threshold: float = 0.3, top_k: int = 100) -> list[tupl
     return res
 
 
-class CenterNetDetector:
-    """:class:`~activepose.detect.Detector` over a trained :class:`CenterNet` (eval mode, CPU)."""
+def flip_average(out, out_flipped):
+    """Average the outputs of a frame and of its mirror image (test-time flip augmentation).
 
-    def __init__(self, net: CenterNet, threshold: float = 0.3):
+    ``out_flipped`` is the network's output on ``x.flip(-1)`` of the whole padded input: mirroring the
+    padded width (a multiple of 32) keeps the heatmap cells aligned (cell ``i`` <-> ``w - 1 - i``) whatever
+    the input scale. The heatmap is averaged as a probability, the log size as is, and the x offset of a
+    mirrored cell changes sign (offsets are measured from the cell centre).
+    """
+    hm, wh, off = out
+    hm_f, wh_f, off_f = (t.flip(-1) for t in out_flipped)
+    p = 0.5 * (torch.sigmoid(hm) + torch.sigmoid(hm_f))
+    off_f = torch.cat([-off_f[:, :1], off_f[:, 1:]], 1)
+    return torch.logit(p.clamp(1e-6, 1 - 1e-6)), 0.5 * (wh + wh_f), 0.5 * (off + off_f)
+
+
+class CenterNetDetector:
+    """:class:`~activepose.detect.Detector` over a trained :class:`CenterNet` (eval mode, CPU).
+
+    ``flip``: also run the network on each frame's mirror image and average the two outputs
+    (:func:`flip_average`; twice the detector time).
+    """
+
+    def __init__(self, net: CenterNet, threshold: float = 0.3, flip: bool = False):
         self.net = net.eval()
         self.cfg = net.cfg
         self.threshold = threshold
+        self.flip = bool(flip)
 
     def detect_batch(self, images: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
         """``images (B, H, W, 3) uint8`` -> per image (boxes (N, 4) xyxy image px, scores (N,))."""
@@ -162,6 +182,8 @@ class CenterNetDetector:
         x = ((x - 0.5) / 0.25).contiguous(memory_format=torch.channels_last)
         with torch.no_grad():
             out = self.net(x)
+            if self.flip:
+                out = flip_average(out, self.net(x.flip(-1).contiguous(memory_format=torch.channels_last)))
         W, H = self.cfg.image_size
         res = []
         for boxes, scores in decode_centernet(out, self.threshold):

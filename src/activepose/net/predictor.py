@@ -100,7 +100,7 @@ class FramePredictor:
 
     @classmethod
     def load(cls, weights: str | os.PathLike | None = None, part: str | None = None, threshold: float = 0.4,
-             threads: int | None = None, detector: Detector | None = None) -> FramePredictor:
+             threads: int | None = None, detector: Detector | None = None, flip: bool = False) -> FramePredictor:
         """Load a weights file (None: the weights shipped for ``part``, default the built-in default part;
         the shipped generic weights for a part without its own).
 
@@ -110,6 +110,8 @@ class FramePredictor:
         ``part``, when given, must match the file's part, or the file must be generic (trained on several
         parts, :data:`~activepose.net.data.GENERIC_PART`). ``threshold``: detector score cut (0.4: chosen on
         the training set's held-out scenes, about 72 % of the well-visible parts at IoU > 0.7 for 20 % false).
+        ``flip``: the file's detector also reads each frame mirrored and averages the two
+        (:func:`~activepose.detect.centernet.flip_average`).
         """
         from ..objects import DEFAULT_PART
 
@@ -139,7 +141,7 @@ class FramePredictor:
         if detector is not None and not isinstance(detector, Detector):
             raise ValueError(f"detector must have detect(image) -> (boxes, scores), got {type(detector).__name__}")
         # MEC-Net works on crops of any image size; only the built-in detector has a fixed input size.
-        out = cls(detector or CenterNetDetector(det, threshold), mec, w["mecnet"].get("cov_scale", 1.0),
+        out = cls(detector or CenterNetDetector(det, threshold, flip), mec, w["mecnet"].get("cov_scale", 1.0),
                   part=w["part"], image_size=None if detector is not None else det.cfg.image_size)
         out.edge_dense_radius_px = float(w["mecnet"].get("edge_dense_radius_px", 0.0))
         out.vote_point = str(w["mecnet"].get("vote_point", "origin"))

@@ -41,6 +41,9 @@ class PipelineConfig:
     """Detector score cut. Lower than the single-image optimum (0.4): the multi-view estimator rejects
     false detections that do not triangulate, while a missed part cannot be recovered (held-out bins:
     (5 mm, 10°) at 4 views 74 % at 0.4, 81 % at 0.25)."""
+    detector_flip: bool = False
+    """The built-in detector also reads each frame mirrored and averages the two outputs (test-time flip,
+    :func:`~activepose.detect.centernet.flip_average`): twice the detector's time per frame."""
     workspace: tuple[tuple[float, float, float], tuple[float, float, float]] | None = DEFAULT_WORKSPACE
     """World-frame box ``(min xyz, max xyz)`` (m) where parts may be created; ``None``: anywhere in front
     of the cameras. The default is the synthetic bin; set your bin's."""
@@ -156,7 +159,8 @@ def load_frontend(model, weights=None, config: PipelineConfig = PipelineConfig()
     from activepose.net.data import GENERIC_PART
 
     predictor = FramePredictor.load(weights, part=None if weights is not None else model.name,
-                                    threshold=config.detector_threshold, threads=config.threads)
+                                    threshold=config.detector_threshold, threads=config.threads,
+                                    flip=config.detector_flip)
     if weights is not None and predictor.part not in (model.name, GENERIC_PART):
         _LOG.warning("weights %s are for part %r, the model is %r", weights, predictor.part, model.name)
     bank = TemplateBank.cached(model, progress=progress) if bank is None else bank
