@@ -249,7 +249,8 @@ def _dataset_model(args, dataset: Path):
 def _frontend(args, model):
     from .pipeline import PipelineConfig, load_frontend
 
-    return load_frontend(model, args.weights, PipelineConfig(threads=args.threads), progress=True)
+    cfg = PipelineConfig(threads=args.threads, detector_flip=getattr(args, "detector_flip", False))
+    return load_frontend(model, args.weights, cfg, progress=True)
 
 
 def _run_session(args, views_init, max_views, policy_name) -> int:
@@ -429,6 +430,8 @@ def _add_learned_args(a) -> None:
                    help="learned: detector + MEC-Net + LINE-2D (default); simulated: from ground truth with the "
                    "view-dependent noise model")
     a.add_argument("--weights", help="weights from `activepose train --export` (default: the part's shipped ones)")
+    a.add_argument("--detector-flip", action="store_true",
+                   help="the detector also reads each frame mirrored and averages the two (twice its time)")
     a.add_argument("--threads", type=int, help="torch CPU threads")
 
 
