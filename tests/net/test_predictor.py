@@ -60,14 +60,14 @@ def test_shipped_weights_find_parts_in_a_fresh_bin(predictor):
 
 @needs_weights
 def test_flipped_detector_finds_the_same_parts(predictor):
-    from activepose.detect.centernet import CenterNetDetector
+    from activepose.net import FramePredictor
     from activepose.objects import builtin_part
     from activepose.synth import SynthConfig, render_scene
 
     r = render_scene(builtin_part(DEFAULT_PART), SynthConfig(views=1, parts=(12, 16), seed=4243), 0, None)
     image = r["arrays"][0]["rgb"]
-    plain = predictor.detector
-    flipped = CenterNetDetector(plain.net, plain.threshold, flip=True)
+    plain, flipped = predictor.detector, FramePredictor.load(flip=True).detector
+    assert flipped.flip and not plain.flip
     gts = [g["bbox_visib"] for g in r["info"]["0"] if g["visib_fract"] > 0.75]
     gts = [np.array([x, y, x + w, y + h], float) for x, y, w, h in gts]
     found = {}
