@@ -73,8 +73,9 @@ def edge_f(pred: np.ndarray, gt: np.ndarray, tol: float = 2.0) -> float:
     return 0.0 if p + r == 0 else 2 * p * r / (p + r)
 
 
-def measure(det, gt: dict, sc, i: int) -> dict:
-    """Per-instance figures of one detection against one ground-truth instance."""
+def measure(det, gt: dict, sc, i: int, point_o: np.ndarray) -> dict:
+    """Per-instance figures of one detection against one ground-truth instance; the centre error is
+    against the image of ``point_o (3,)`` m (object frame), the point the weights' MEC-Net votes for."""
     gid = gt["gt_id"]
     x0, y0, w, h = gt["bbox_visib"]
     pad = 8
@@ -84,7 +85,8 @@ def measure(det, gt: dict, sc, i: int) -> dict:
     iou = float((pm & m_gt).sum() / max((pm | m_gt).sum(), 1))
     f = edge_f((det.edge > 0.5)[sl], sc.edge(i, gid)[sl])
     T = gt["T_c_o"]
-    c = sc.K[i][:2] @ T[:3, 3] / T[2, 3]
+    p_c = T[:3, :3] @ point_o + T[:3, 3]
+    c = sc.K[i][:2] @ p_c / p_c[2]
     e = det.center - c
     d2 = float(e @ np.linalg.solve(det.cov, e))
     return {"mask_iou": iou, "edge_f": f, "err": float(np.linalg.norm(e)), "d2": d2,
@@ -153,6 +155,7 @@ def main() -> None:
 
     from activepose.net import FramePredictor
     from activepose.net.checkpoint import default_weights, load_file
+    from activepose.net.data import dataset_vote_point
 
     torch.set_num_threads(args.threads)
     weights = Path(args.weights) if args.weights else default_weights("zigzag")
@@ -160,6 +163,13 @@ def main() -> None:
     info = load_file(weights)
     data = ensure_test_data(Path(args.data), args.scenes)
     scenes = list_scenes(data)[: args.scenes]
+    points: dict[int, np.ndarray] = {}  # obj_id -> vote point (m), read once per part
+
+    def point(gt: dict) -> np.ndarray:
+        k = int(gt["obj_id"])
+        if k not in points:
+            points[k] = dataset_vote_point(data, k, pred.vote_point)
+        return points[k]
 
     thrs = (0.7, 0.8)
     n_targets = 0
@@ -193,7 +203,7 @@ def main() -> None:
             # Per-instance figures: final detections matched to targets at IoU > 0.5.
             for d, g in greedy_match(iou_matrix(dboxes, gbox), 0.5).items():
                 if target[g]:
-                    rows_pipe.append(measure(dets[d], gts[g], sc, i))
+                    rows_pipe.append(measure(dets[d], gts[g], sc, i, point(gts[g])))
             # MEC-Net alone, on ground-truth boxes of the targets (no refinement).
             tidx = np.flatnonzero(target)
             gdets = pred.predict_boxes(im, gbox[tidx], refine=False)
@@ -201,7 +211,7 @@ def main() -> None:
             for g in tidx:
                 d = by_box.get(tuple(gbox[g]))
                 if d is not None:
-                    rows_gt.append(measure(d, gts[g], sc, i))
+                    rows_gt.append(measure(d, gts[g], sc, i, point(gts[g])))
     sp, sg = summarise(rows_pipe), summarise(rows_gt)
     ms_crop = crop_timing(pred)
     tr = info.get("train", {})
@@ -215,7 +225,8 @@ def main() -> None:
         f"{args.threads} threads, {time.strftime('%Y-%m-%d')})", "",
         f"`python benchmarks/bench_net.py --data {args.data} --scenes {args.scenes}"
         f"{' --flip' if args.flip else ''}` — weights `{weights.name}` "
-        f"(part {info['part']}), {len(scenes)} held-out scenes × 8 views, {n_targets} target instances "
+        f"(part {info['part']}; centre errors against the image of its vote point, the {pred.vote_point}), "
+        f"{len(scenes)} held-out scenes × 8 views, {n_targets} target instances "
         f"(visib_fract > 0.75), {counts['raw']['dets']} detections (score ≥ {pred.detector.threshold}).", "",
         "## Detection (paper Table 1 format)", "",
         "| Dataset | Detection (%) IoU > 0.7 | False (%) IoU > 0.7 | Detection (%) IoU > 0.8 | False (%) IoU > 0.8 |",
