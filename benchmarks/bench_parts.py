@@ -24,6 +24,7 @@ import platform
 import sys
 import time
 import warnings
+from dataclasses import replace
 from pathlib import Path
 
 from rich.logging import RichHandler
@@ -52,7 +53,7 @@ def available_parts() -> dict[str, callable]:
 
 def measure_part(model, weights, scenes: int, seed: int, threads: int,
                  policies=("nbv", "random", "max-distance"), reference_depth: float | None = None,
-                 flip: bool = False) -> dict:
+                 flip: bool = False, threshold: float | None = None) -> dict:
     from activepose.net.checkpoint import default_weights, load_file
 
     data = cache_dir("bench_parts") / f"{model.name}_{model.model_hash[:8]}_55_s{seed}_n{scenes}"
@@ -60,6 +61,8 @@ def measure_part(model, weights, scenes: int, seed: int, threads: int,
         generate_dataset(model, data, SynthConfig(scenes=scenes, views=55, parts=(10, 20), seed=seed),
                          workers=2, overwrite=True, progress=False)
     pcfg = PipelineConfig(threads=threads, detector_flip=flip)
+    if threshold is not None:
+        pcfg = replace(pcfg, detector_threshold=threshold)
     t0 = time.perf_counter()
     frontend = load_frontend(model, weights, pcfg)
     frontend.warmup()
@@ -73,7 +76,7 @@ def measure_part(model, weights, scenes: int, seed: int, threads: int,
     wpath = weights if weights is not None else default_weights(model.name)
     w = load_file(wpath)
     trained_on = w.get("parts") or [w["part"]]
-    label = Path(wpath).name + (" +flip" if flip else "")
+    label = Path(wpath).name + (" +flip" if flip else "") + (f" @{threshold:g}" if threshold is not None else "")
     row = {"part": model.name, "reference_depth_m": reference_depth, "weights": label,
            "seen": model.name in trained_on, "scenes": scenes, "seed": seed, "setup_s": round(setup, 1),
            "wall_s": round(wall, 1),
@@ -122,6 +125,8 @@ def main() -> None:
                     help="NBV's σ scales as REF / depth (InformationConfig.reference_depth_m; default: constant)")
     ap.add_argument("--policies", default="nbv,random,max-distance",
                     help="2 + 2 policies (default nbv,random,max-distance; also nbv-occlusion, max-angle)")
+    ap.add_argument("--detector-threshold", type=float,
+                    help="detector score cut (default PipelineConfig.detector_threshold)")
     ap.add_argument("--flip", action="store_true",
                     help="the detector also reads each frame mirrored (PipelineConfig.detector_flip)")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results"))
@@ -140,7 +145,8 @@ def main() -> None:
     for name in chosen:
         t0 = time.perf_counter()
         row = measure_part(parts[name](), args.weights, args.scenes, args.seed, args.threads,
-                           [p for p in args.policies.split(",") if p], args.reference_depth, args.flip)
+                           [p for p in args.policies.split(",") if p], args.reference_depth, args.flip,
+                           args.detector_threshold)
         row["command"] = " ".join(["python benchmarks/bench_parts.py", *sys.argv[1:]])
         rows = [r for r in rows if (r["part"], r["weights"]) != (row["part"], row["weights"])] + [row]
         order = {n: i for i, n in enumerate(parts)}
@@ -151,6 +157,7 @@ def main() -> None:
             "",
             f"Last run: `python benchmarks/bench_parts.py --scenes {args.scenes} --seed {args.seed}"
             f"{' --weights ' + args.weights if args.weights else ''}{' --flip' if args.flip else ''}"
+            f"{f' --detector-threshold {args.detector_threshold:g}' if args.detector_threshold else ''}"
             f"{f' --reference-depth {args.reference_depth}' if args.reference_depth else ''}` on "
             f"{platform.node() or 'this machine'} "
             f"({os.cpu_count()} cores), {time.strftime('%Y-%m-%d %H:%M')}, {args.threads} torch threads.",
