@@ -61,7 +61,7 @@ def measure_part(model, weights, scenes: int, seed: int, threads: int,
         generate_dataset(model, data, SynthConfig(scenes=scenes, views=55, parts=(10, 20), seed=seed),
                          workers=2, overwrite=True, progress=False)
     pcfg = PipelineConfig(threads=threads, detector_flip=flip)
-    if threshold is not None:
+    if threshold is not None:  # else the config's own default
         pcfg = replace(pcfg, detector_threshold=threshold)
     t0 = time.perf_counter()
     frontend = load_frontend(model, weights, pcfg)
