@@ -53,14 +53,14 @@ def available_parts() -> dict[str, callable]:
 
 def measure_part(model, weights, scenes: int, seed: int, threads: int,
                  policies=("nbv", "random", "max-distance"), reference_depth: float | None = None,
-                 flip: bool = False, threshold: float | None = None) -> dict:
+                 flip: bool = False, threshold: float | None = None, probe: bool = False) -> dict:
     from activepose.net.checkpoint import default_weights, load_file
 
     data = cache_dir("bench_parts") / f"{model.name}_{model.model_hash[:8]}_55_s{seed}_n{scenes}"
     if not (data / "dataset_info.json").exists():
         generate_dataset(model, data, SynthConfig(scenes=scenes, views=55, parts=(10, 20), seed=seed),
                          workers=2, overwrite=True, progress=False)
-    pcfg = PipelineConfig(threads=threads, detector_flip=flip)
+    pcfg = PipelineConfig(threads=threads, detector_flip=flip, probe_misses=probe)
     if threshold is not None:  # else the config's own default
         pcfg = replace(pcfg, detector_threshold=threshold)
     t0 = time.perf_counter()
@@ -71,12 +71,13 @@ def measure_part(model, weights, scenes: int, seed: int, threads: int,
     cfg = EvaluationConfig(view_counts=(4, 8), policies=tuple(policies), init_views=2, nbv=nbv,
                            max_views=4, seeds=2, measurements="learned")
     t0 = time.perf_counter()
-    res = evaluate_dataset(data, model, cfg, frontend)
+    res = evaluate_dataset(data, model, cfg, frontend, pipeline=pcfg)
     wall = time.perf_counter() - t0
     wpath = weights if weights is not None else default_weights(model.name)
     w = load_file(wpath)
     trained_on = w.get("parts") or [w["part"]]
-    label = Path(wpath).name + (" +flip" if flip else "") + (f" @{threshold:g}" if threshold is not None else "")
+    label = (Path(wpath).name + (" +flip" if flip else "") + (" +probe" if probe else "")
+             + (f" @{threshold:g}" if threshold is not None else ""))
     row = {"part": model.name, "reference_depth_m": reference_depth, "weights": label,
            "seen": model.name in trained_on, "scenes": scenes, "seed": seed, "setup_s": round(setup, 1),
            "wall_s": round(wall, 1),
@@ -129,6 +130,9 @@ def main() -> None:
                     help="detector score cut (default PipelineConfig.detector_threshold)")
     ap.add_argument("--flip", action="store_true",
                     help="the detector also reads each frame mirrored (PipelineConfig.detector_flip)")
+    ap.add_argument("--probe", action="store_true",
+                    help="measure parts where the estimate says they are in views without their detection "
+                    "(PipelineConfig.probe_misses)")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results"))
     args = ap.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(message)s", handlers=[RichHandler(show_path=False)])
@@ -146,7 +150,7 @@ def main() -> None:
         t0 = time.perf_counter()
         row = measure_part(parts[name](), args.weights, args.scenes, args.seed, args.threads,
                            [p for p in args.policies.split(",") if p], args.reference_depth, args.flip,
-                           args.detector_threshold)
+                           args.detector_threshold, args.probe)
         row["command"] = " ".join(["python benchmarks/bench_parts.py", *sys.argv[1:]])
         rows = [r for r in rows if (r["part"], r["weights"]) != (row["part"], row["weights"])] + [row]
         order = {n: i for i, n in enumerate(parts)}
@@ -157,6 +161,7 @@ def main() -> None:
             "",
             f"Last run: `python benchmarks/bench_parts.py --scenes {args.scenes} --seed {args.seed}"
             f"{' --weights ' + args.weights if args.weights else ''}{' --flip' if args.flip else ''}"
+            f"{' --probe' if args.probe else ''}"
             f"{f' --detector-threshold {args.detector_threshold:g}' if args.detector_threshold else ''}"
             f"{f' --reference-depth {args.reference_depth}' if args.reference_depth else ''}` on "
             f"{platform.node() or 'this machine'} "

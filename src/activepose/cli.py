@@ -246,11 +246,17 @@ def _dataset_model(args, dataset: Path):
     return _load_model(args)
 
 
-def _frontend(args, model):
-    from .pipeline import PipelineConfig, load_frontend
+def _pipeline_config(args):
+    from .pipeline import PipelineConfig
 
-    cfg = PipelineConfig(threads=args.threads, detector_flip=getattr(args, "detector_flip", False))
-    return load_frontend(model, args.weights, cfg, progress=True)
+    return PipelineConfig(threads=getattr(args, "threads", None), detector_flip=getattr(args, "detector_flip", False),
+                          probe_misses=getattr(args, "probe_misses", False))
+
+
+def _frontend(args, model):
+    from .pipeline import load_frontend
+
+    return load_frontend(model, args.weights, _pipeline_config(args), progress=True)
 
 
 def _run_session(args, views_init, max_views, policy_name) -> int:
@@ -268,7 +274,6 @@ def _run_session(args, views_init, max_views, policy_name) -> int:
         make_policy,
         write_results,
     )
-    from .pipeline import PipelineConfig
 
     dataset = Path(args.dataset)
     model = _dataset_model(args, dataset)
@@ -299,7 +304,7 @@ def _run_session(args, views_init, max_views, policy_name) -> int:
                                                                  bin=recorded_bin(dataset) or False))
     config = ActiveConfig(init_views=tuple(views_init),
                           stop=StoppingRule(max_views, getattr(args, "entropy_threshold", None)),
-                          scene=PipelineConfig().scene_config())
+                          scene=_pipeline_config(args).scene_config())
     session = ActiveSession.from_scene(scene, model, policy, edges, config, args.measurements, seed=args.seed,
                                        visibility=visibility, frontend=frontend)
     failed = getattr(session.acquire, "failed", {})
@@ -360,7 +365,8 @@ def _cmd_evaluate(args) -> int:
     nbv = NBVConfig(information=InformationConfig(reference_depth_m=args.reference_depth))
     cfg = EvaluationConfig(view_counts=args.view_counts, policies=tuple(args.policies), init_views=args.init_views,
                            max_views=args.max_views, seeds=args.seeds, measurements=args.measurements, nbv=nbv)
-    result = evaluate_dataset(dataset, model, cfg, frontend, scenes=paths, loader=loader)
+    result = evaluate_dataset(dataset, model, cfg, frontend, scenes=paths, loader=loader,
+                              pipeline=_pipeline_config(args))
     written = write_report(result, args.out)
     console = Console()
     console.print(Path(written["report"]).read_text())
@@ -432,6 +438,8 @@ def _add_learned_args(a) -> None:
     a.add_argument("--weights", help="weights from `activepose train --export` (default: the part's shipped ones)")
     a.add_argument("--detector-flip", action="store_true",
                    help="the detector also reads each frame mirrored and averages the two (twice its time)")
+    a.add_argument("--probe-misses", action="store_true",
+                   help="measure a part with MEC-Net where the estimate puts it, in views whose detector missed it")
     a.add_argument("--threads", type=int, help="torch CPU threads")
 
 

@@ -107,3 +107,21 @@ def test_evaluate_reference_depth_reaches_the_nbv_policies(bin_dataset, tmp_path
                "--out", str(tmp_path / "eval")])
     assert rc == 0 and seen == [(0.6, False), (0.6, True)]
     assert "0.6 m / depth" in (tmp_path / "eval" / "report.md").read_text()
+
+
+def test_evaluate_probe_misses_reaches_the_estimator(bin_dataset, tmp_path, monkeypatch):
+    from activepose.estimate import scene
+
+    seen = []
+    real = scene.SceneEstimator.__init__
+
+    def spy(self, symmetries, config=scene.SceneConfig(), *a, **k):
+        seen.append(config.probe_misses)
+        real(self, symmetries, config, *a, **k)
+
+    monkeypatch.setattr(scene.SceneEstimator, "__init__", spy)
+    rc = main(["evaluate", "--dataset", str(bin_dataset), "--view-counts", "4", "--policies", "", "--probe-misses",
+               "--out", str(tmp_path / "eval")])
+    assert rc == 0 and seen == [True]
+    acc = list(csv.DictReader((tmp_path / "eval" / "accuracy.csv").open()))
+    assert float(acc[0]["add"]) >= 0.5

@@ -5,7 +5,7 @@ import pytest
 
 from activepose.data.bop import load_scene, scene_dir
 from activepose.evaluate import EvalConfig, evaluate_scene
-from activepose.geometry import candidate_views
+from activepose.geometry import candidate_views, se3
 from activepose.nbv import scene_ground_truth
 from activepose.objects import builtin_part
 from activepose.pipeline import ActivePoseEstimator
@@ -134,3 +134,60 @@ def test_each_part_gets_the_shipped_weights_trained_on_it_else_the_generic_ones(
     monkeypatch.setattr(checkpoint, "_SHIPPED_PARTS", {})
     with pytest.raises(FileNotFoundError, match="no shipped weights for part 'gear'"):
         ActivePoseEstimator("gear")
+
+
+def _drop_nearest(frame, uv):
+    """``frame`` without its detection nearest ``uv (2,)`` px: the detector missed that part."""
+    import dataclasses
+
+    from activepose.estimate import Measurements
+
+    k = int(np.argmin(np.linalg.norm(frame.measurements.u - uv, axis=1)))
+    keep = [i for i in range(len(frame)) if i != k]
+    m = frame.measurements
+    return dataclasses.replace(frame, measurements=Measurements(m.u[keep], m.cov_u[keep]), boxes=frame.boxes[keep],
+                               scores=frame.scores[keep], intensity=frame.intensity[keep],
+                               _edges=[frame._edges[i] for i in keep], _masks=[frame._masks[i] for i in keep])
+
+
+@pytest.mark.parametrize("probe", [False, True])
+def test_a_part_the_detector_missed_is_probed_where_the_estimate_puts_it(bin_dataset, frontend, probe):
+    """Views 2 and 3 lose their detection of one fully visible part. Without probing its estimate has
+    views 0 and 1 only; with ``probe_misses`` MEC-Net measures it at its projection in views 2 and 3."""
+    from activepose.pipeline import PipelineConfig
+
+    scene = load_scene(scene_dir(bin_dataset, 0))
+    T_gt, visib = scene_ground_truth(scene)
+
+    def image_of(v, g):
+        p = (se3.inv_T(scene.T_w_c[v]) @ T_gt[g])[:3, 3]
+        return (scene.K[v] @ p)[:2] / p[2]
+
+    # The part: fully visible in the four views, detected within 1.5 px in views 0 and 1 (a part whose
+    # two first detections disagree is taken apart by any third view, probed or not).
+    first = [frontend.measure(scene.rgb(v), scene.K[v]).measurements.u for v in range(2)]
+    err = np.array([[np.linalg.norm(first[v] - image_of(v, g), axis=1).min() for v in range(2)]
+                    for g in range(len(T_gt))]).max(axis=1)
+    err[visib[:4].min(axis=0) < 0.9] = np.inf
+    g = int(np.argmin(err))
+    assert err[g] < 1.5
+    est = ActivePoseEstimator("zigzag", scene.K[0], bank=frontend.bank, predictor=frontend.predictor,
+                              config=PipelineConfig(probe_misses=probe))
+    measure = est.frontend.measure
+
+    def missing_g(image, K, where):
+        f = measure(image, K, where)
+        v = int(where.split()[-1])
+        return _drop_nearest(f, image_of(v, g)) if v >= 2 else f
+
+    est.frontend.measure = missing_g
+    for v in range(4):
+        est.add_view(scene.rgb(v), scene.T_w_c[v])
+    near = [p for p in est.poses() if np.linalg.norm(p.T_w_o[:3, 3] - T_gt[g, :3, 3]) < 0.005]
+    assert len(near) == 1
+    probed = {(o, w) for r in est.reports for o, w in r.probed}
+    if probe:
+        assert near[0].n_views == 4 and probed == {(near[0].id, 2), (near[0].id, 3)}
+        assert "probe" in est.timings[-1]
+    else:
+        assert near[0].n_views == 2 and probed == set()

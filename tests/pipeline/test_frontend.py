@@ -129,3 +129,31 @@ def test_the_refined_centre_is_the_image_of_the_weights_vote_point(bin_dataset, 
         np.testing.assert_allclose(got_b[2] - got_a[2], shift, atol=0.05)
         checked += 1
     assert checked >= 2
+
+
+def test_a_probe_at_a_part_s_image_measures_that_part(bin_dataset, frontend):
+    """MEC-Net on a box at a part's image (≤ 6 px off, as the estimate puts it), without the detector:
+    the voted centre is that part's, and the measurement has its orientation and edges."""
+    from activepose.objects import builtin_part
+
+    scene = load_scene(scene_dir(bin_dataset, 0))
+    T_w_o, visib = scene_ground_truth(scene)
+    diameter = builtin_part("zigzag").diameter
+    rng = np.random.default_rng(3)
+    f = frontend.measure(scene.rgb(0), scene.K[0])
+    T_c_o = se3.inv_T(scene.T_w_c[0]) @ T_w_o
+    errs = []
+    for g in np.flatnonzero(visib[0] > 0.9):
+        p = T_c_o[g, :3, 3]
+        uv = (scene.K[0] @ p)[:2] / p[2]
+        pr = f.probe(uv + rng.uniform(-6, 6, 2), scene.K[0][0, 0] * 0.5 * diameter / p[2])
+        assert pr is not None
+        errs.append(np.linalg.norm(pr.u - uv))
+        assert pr.cov_u.shape == (2, 2) and np.all(np.linalg.eigvalsh(pr.cov_u) > 0)
+    assert len(errs) >= 5 and np.median(errs) < 2.0
+    got = pr.orient(p)
+    assert got is not None and got[0].shape == (3, 3)
+    edge, mask = pr.edges()
+    assert edge.shape == mask.shape == scene.rgb(0).shape[:2] and edge.max() > 0
+    assert f.seconds["probe"] > 0
+    assert len(f) == len(f.measurements)  # probing leaves the frame's own detections as they were

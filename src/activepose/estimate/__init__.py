@@ -5,7 +5,7 @@ Paper §3.1–3.3; the DESIGN §5 contract is :func:`estimate_translation` and :
 
 from .association import AssociationConfig, associate, epipolar_chi2, fundamental_matrix, propose_objects
 from .orientation import Component, MixtureBank, OrientationMixture, mixture_entropy_upper_bound
-from .scene import Measurements, ObjectEstimate, SceneConfig, SceneEstimator, ViewReport
+from .scene import Measurements, ObjectEstimate, Probe, SceneConfig, SceneEstimator, ViewReport
 from .simulate import NoiseModel, SimulatedView, simulate_view, simulate_views
 from .translation import (
     CHI2_2DOF_99,
@@ -33,6 +33,7 @@ __all__ = [
     "fundamental_matrix",
     "propose_objects",
     "Measurements",
+    "Probe",
     "SceneConfig",
     "SceneEstimator",
     "ObjectEstimate",

@@ -47,7 +47,7 @@ from .translation import (
     innovation_chi2,
 )
 
-__all__ = ["Measurements", "SceneConfig", "ObjectEstimate", "ViewReport", "SceneEstimator"]
+__all__ = ["Measurements", "Probe", "SceneConfig", "ObjectEstimate", "ViewReport", "SceneEstimator"]
 
 _LOG = logging.getLogger(__name__)
 
@@ -58,6 +58,10 @@ OrientFn = Callable[[int, int, np.ndarray], "tuple[np.ndarray, float] | tuple[np
 EdgesFn = Callable[[int, int], "np.ndarray | tuple[np.ndarray, np.ndarray | None]"]
 """``edges(view, det)`` -> ``(H, W)`` edge map of one detection, or ``(edge_map, mask)`` with its
 ``(H, W)`` visible-mask probability (or ``None``)."""
+ProbeFn = Callable[[int, np.ndarray, float], "Probe | None"]
+"""``probe(view, u (2,) px, radius_px)`` -> a :class:`Probe`, or ``None``: measure the part whose vote point
+projects at ``u`` (image radius of the part ``radius_px``) without a detector box, e.g. MEC-Net on a crop
+there (:meth:`activepose.pipeline.FrameMeasurement.probe`)."""
 PoseRefiner = Callable[[np.ndarray, np.ndarray, list], "tuple[np.ndarray, np.ndarray, float] | None"]
 """``refine(R_w_o (H, 3, 3) hypotheses, q_w (3,), [(edge_map (H, W), T_w_c (4, 4), K (3, 3)[, mask]), ...])``
 -> the best ``(R_w_o (3, 3), t_w_o (3,), cost)`` or ``None``: given the vote point's position ``q_w``, the
@@ -119,6 +123,20 @@ class Measurements:
 
 
 @dataclass(frozen=True)
+class Probe:
+    """What a :data:`ProbeFn` measured: one centre, and the callbacks of that one measurement."""
+
+    u: np.ndarray
+    """``(2,)`` the voted centre (px)."""
+    cov_u: np.ndarray
+    """``(2, 2)`` its covariance (px²)."""
+    orient: Callable[[np.ndarray], object] | None = None
+    """``orient(t_c_o (3,))``: as an :data:`OrientFn` for this measurement (``None``: no orientation)."""
+    edges: Callable[[], object] | None = None
+    """``edges()``: as an :data:`EdgesFn` for this measurement (``None``: no edges)."""
+
+
+@dataclass(frozen=True)
 class SceneConfig:
     """Settings of a :class:`SceneEstimator`."""
 
@@ -174,12 +192,26 @@ class SceneConfig:
     the centres' error grows with the part: voted centres are 0.7 px off (median) on the 52 mm eye bolt,
     8 px on the 90 mm fandisk (tuning bins, 4 views, fandisk ADD* 39 % at a 5 mm limit, 47 % at 0.3 d;
     no built-in part loses)."""
+    probe_misses: bool = False
+    """Where an object seen in ``probe_min_views`` views or more projects inside a view without a detection
+    of it (a miss: the detector merged it with a neighbour, or its box held the neighbour), ask that view's
+    ``probe`` callback to measure it there (MEC-Net on a crop at the projection) and take the centre as the
+    object's detection in that view if it passes the association gate and is not another object's
+    detection of that view. Each (object, view) is probed again only once the object moved more than
+    ``probe_move_mm``."""
+    probe_min_views: int = 2
+    """Views an object needs before its misses are probed."""
+    probe_move_mm: float = 3.0
+    """Translation change (mm) after which a miss already probed is probed again."""
 
     def __post_init__(self):
         sig, floor = self.refined_center_sigma_px_per_mm, self.refined_center_sigma_min_px
         if not (np.isfinite(sig) and np.isfinite(floor) and sig >= 0 and floor >= 0 and max(sig, floor) > 0):
             raise ValueError("SceneConfig: refined_center_sigma_px_per_mm and refined_center_sigma_min_px must be "
                              f"finite, >= 0 and not both 0, got {sig} and {floor}")
+        if self.probe_min_views < 1 or not (np.isfinite(self.probe_move_mm) and self.probe_move_mm >= 0):
+            raise ValueError("SceneConfig: probe_min_views must be >= 1 and probe_move_mm finite and >= 0, got "
+                             f"{self.probe_min_views} and {self.probe_move_mm}")
 
 
 @dataclass(frozen=True)
@@ -254,7 +286,9 @@ class ViewReport:
     """(object, view) observations this update added: the matched detections kept, plus every
     observation of each object created (the unit of the per-update timings)."""
     seconds: dict[str, float]
-    """Time per stage: ``associate``, ``translation``, ``create``, ``orientation``, ``total``."""
+    """Time per stage: ``associate``, ``translation``, ``create``, ``probe``, ``orientation``, ``total``."""
+    probed: tuple[tuple[int, int], ...] = ()
+    """``(object id, view)`` observations the ``probe`` callbacks added (``SceneConfig.probe_misses``)."""
 
 
 class SceneEstimator:
@@ -303,6 +337,9 @@ class SceneEstimator:
         self._tried = np.zeros((0, 0), dtype=bool)   # (M, V) orientation of that cell already asked for
         self._t_asked = np.zeros((0, 0, 3))           # (M, V, 3) translation the callback was given there
         self._forbidden: set[tuple[int, int, int, int]] = set()  # detection pairs that may not start an object
+        self._probe: list[ProbeFn | None] = []
+        self._probes: list[dict[int, Probe]] = []  # per view: detection index -> the probe that made it
+        self._probed_at: dict[tuple[int, int], np.ndarray] = {}  # (object, view) -> its position when probed
         self._rejected: list[set[int]] = []
 
     # -- properties ----------------------------------------------------------
@@ -376,6 +413,7 @@ class SceneEstimator:
         K: np.ndarray,
         orient: OrientFn | None = None,
         edges: EdgesFn | None = None,
+        probe: ProbeFn | None = None,
     ) -> ViewReport:
         """Take one view: detections ``measurements`` seen by a camera at ``T_w_c (4, 4)`` with intrinsics ``K (3, 3)``.
 
@@ -386,7 +424,8 @@ class SceneEstimator:
         as a third value: the observation then uses it, with σ from
         ``refined_center_sigma_px_per_mm`` (at least ``refined_center_sigma_min_px``), and the object's
         translation is fitted again. ``edges(view, det)`` -> ``(H, W)`` edge map of a detection, for the
-        pose refiner.
+        pose refiner. ``probe(view, u, radius_px)`` measures a part at a given place of this view without a
+        detection (see ``SceneConfig.probe_misses``); kept, and called for this view in later updates too.
         Raises ``ValueError`` for invalid inputs; the state is unchanged then.
         """
         t_start = time.perf_counter()
@@ -414,6 +453,8 @@ class SceneEstimator:
         self._fresh.append(np.ones(D, dtype=bool))
         self._orient.append(orient)
         self._edges.append(edges)
+        self._probe.append(probe)
+        self._probes.append({})
         self._det = np.concatenate([self._det, np.full((self.n_obj, 1), -1, dtype=int)], axis=1)
         self._u = np.concatenate([self._u, np.zeros((self.n_obj, 1, 2))], axis=1)
         self._cov = np.concatenate([self._cov, np.broadcast_to(np.eye(2), (self.n_obj, 1, 2, 2))], axis=1)
@@ -450,7 +491,15 @@ class SceneEstimator:
         created = [o for o in created if self._alive[o]]
         seconds["create"] = time.perf_counter() - t0
 
-        # 4. an orientation measurement for every observation that has not had its chance yet
+        # 4. objects missing in views where they should appear: measured there, at their projection
+        t0 = time.perf_counter()
+        probed: list[tuple[int, int]] = []
+        if self.config.probe_misses:
+            probed, more = self._probe_misses()
+            rejected += more
+        seconds["probe"] = time.perf_counter() - t0
+
+        # 5. an orientation measurement for every observation that has not had its chance yet
         t0 = time.perf_counter()
         if self.config.reorient_mm is not None:
             self._forget_stale_orientations()
@@ -472,6 +521,7 @@ class SceneEstimator:
             unexplained=tuple(int(d) for d in np.flatnonzero(self._owner[v] < 0)),
             observations=len(matched) + int((self._det[created] >= 0).sum()),
             seconds=seconds,
+            probed=tuple(probed),
         )
 
     def _refine(self, objs: np.ndarray) -> list[tuple[int, int]]:
@@ -688,7 +738,7 @@ class SceneEstimator:
         """Callback orientations measured at a translation now more than ``reorient_mm`` away: taken out
         of the mixture and marked to be asked again."""
         asked = self._alive[:, None] & (self._det >= 0) & self._tried
-        asked &= np.array([[self._orient[w] is not None and self._meas[w].R_c_o is None
+        asked &= np.array([[(self._orient[w] is not None or bool(self._probes[w])) and self._meas[w].R_c_o is None
                             for w in range(self.n_views)]]) if self.n_views else asked
         moved = np.linalg.norm(self._t[:, None, :] - self._t_asked, axis=-1) > 1e-3 * self.config.reorient_mm
         cells = np.argwhere(asked & moved)
@@ -718,14 +768,15 @@ class SceneEstimator:
                 Ms.append(self._T[w, :3, :3] @ meas.R_c_o[dets])
                 scores.append(np.ones(len(sel)) if meas.score is None else meas.score[dets])
                 continue
-            if self._orient[w] is None:
-                continue
             for o, d in zip(sel, dets, strict=True):
+                fn = self._orient_fn(int(w), int(d))
+                if fn is None:
+                    continue
                 t_c_o = self._R_c_w[w] @ self._t[o] + self._t_c_w[w]
                 # The callback is the caller's code (re-crop + template matching): whatever it does
                 # wrong costs this one measurement, not the update half-applied.
                 try:
-                    got = self._orient[w](int(w), int(d), t_c_o)
+                    got = fn(t_c_o)
                     if got is None:
                         continue
                     R_c_o = so3.check_rotation(np.asarray(got[0], dtype=float), "orient()[0]")
@@ -746,6 +797,81 @@ class SceneEstimator:
         if refined:
             # Views failing the deletion test now go back to the pool (for the next views' new objects).
             self._refine(np.unique(refined))
+
+    def _orient_fn(self, w: int, d: int) -> Callable[[np.ndarray], object] | None:
+        """``orient(t_c_o)`` of detection ``d`` of view ``w``: its probe's, else the view's callback."""
+        pr = self._probes[w].get(d)
+        if pr is not None:
+            return pr.orient
+        fn = self._orient[w]
+        return None if fn is None else (lambda t_c_o: fn(w, d, t_c_o))
+
+    def _edges_fn(self, w: int, d: int) -> Callable[[], object] | None:
+        """``edges()`` of detection ``d`` of view ``w``: its probe's, else the view's callback."""
+        pr = self._probes[w].get(d)
+        if pr is not None:
+            return pr.edges
+        fn = self._edges[w]
+        return None if fn is None else (lambda: fn(w, d))
+
+    def _probe_misses(self) -> tuple[list[tuple[int, int]], list[tuple[int, int]]]:
+        """Probe every (object, view) miss that has not been probed near the object's current position;
+        attach the centres that gate. Returns ``(probed (object, view) pairs attached, rejected)``."""
+        cfg = self.config
+        alive = np.flatnonzero(self._alive)
+        alive = alive[(self._det[alive] >= 0).sum(axis=1) >= cfg.probe_min_views]
+        if len(alive) == 0:
+            return [], []
+        p_c = (self._R_c_w @ self._t[alive][:, None, :, None])[..., 0] + self._t_c_w      # (m, V, 3)
+        z = p_c[..., 2]
+        zs = np.where(z > 1e-6, z, 1.0)
+        uv = (self._K[:, :2, :] @ p_c[..., None])[..., 0] / zs[..., None]
+        size = 2.0 * self._K[:, :2, 2] + 1.0
+        inside = (z > 1e-6) & np.all((uv >= 0) & (uv <= size - 1), axis=-1)
+        cells = np.argwhere(inside & (self._det[alive] < 0))
+        cov_t = np.linalg.inv(self._H[alive])
+        gained: list[tuple[int, int]] = []
+        for i, w in cells:
+            o, w = int(alive[i]), int(w)
+            if self._probe[w] is None or w in self._rejected[o] or self._meas[w].R_c_o is not None:
+                continue
+            last = self._probed_at.get((o, w))
+            if last is not None and np.linalg.norm(self._t[o] - last) <= 1e-3 * cfg.probe_move_mm:
+                continue
+            self._probed_at[(o, w)] = self._t[o].copy()
+            radius = float(self._K[w, 0, 0] * 0.5 * self._diameter / z[i, w])
+            try:  # the probe is the caller's code: a failure costs this one measurement
+                pr = self._probe[w](w, uv[i, w].copy(), radius)
+                if pr is None:
+                    continue
+                u = np.asarray(pr.u, float).reshape(2)
+                cov = check_covariances(np.asarray(pr.cov_u, float).reshape(1, 2, 2), "probe().cov_u")[0]
+                if not np.all(np.isfinite(u)):
+                    continue
+            except Exception as exc:
+                _LOG.warning("view %d: probing object %d failed, skipped: %s", w, o, exc)
+                continue
+            d2 = innovation_chi2(self._t[o][None], cov_t[i][None], u[None], cov[None], self._R_c_w[w],
+                                 self._t_c_w[w], self._K[w])[0, 0]
+            if not d2 < cfg.association.gate:
+                continue
+            m = self._meas[w]
+            mine = np.flatnonzero(self._owner[w] >= 0)
+            if len(mine):  # the crop found a part another object holds in this view: a neighbour
+                e = m.u[mine] - u
+                c = m.cov_u[mine] + cov
+                if np.any(np.einsum("ni,ni->n", e, np.linalg.solve(c, e[..., None])[..., 0]) < cfg.association.gate):
+                    continue
+            d = len(m)
+            self._meas[w] = Measurements(np.concatenate([m.u, u[None]]), np.concatenate([m.cov_u, cov[None]]),
+                                         None, None if m.score is None else np.r_[m.score, 1.0])
+            self._owner[w] = np.r_[self._owner[w], -1]
+            self._fresh[w] = np.r_[self._fresh[w], False]
+            self._probes[w][d] = pr
+            self._attach(o, w, d)
+            gained.append((o, w))
+        rejected = self._refine(np.unique([o for o, _ in gained])) if gained else []
+        return [g for g in gained if self._det[g[0], g[1]] >= 0], rejected
 
     def _use_refined(self, o: int, w: int, d: int, u_new) -> bool:
         """Use the refined centre ``u_new (2,)`` for observation ``(o, w)`` (detection ``d``) if it passes the gate."""
@@ -826,7 +952,8 @@ class SceneEstimator:
         views with edges, no orientation, or the refiner failed). Cached until the observations change."""
         if self.pose_refiner is None or not comps:
             return None
-        obs = [(int(w), int(self._det[o, w])) for w in np.flatnonzero(self._det[o] >= 0) if self._edges[w] is not None]
+        obs = [(int(w), int(self._det[o, w])) for w in np.flatnonzero(self._det[o] >= 0)
+               if self._edges_fn(int(w), int(self._det[o, w])) is not None]
         if len(obs) < self.config.refine_min_views:
             return None
         slots = np.flatnonzero(self.bank.assign[o, : self.bank.n_slots] >= 0)
@@ -840,7 +967,7 @@ class SceneEstimator:
         try:  # the refiner is the caller's code: a failure costs this object's refinement, not the estimate
             views = []
             for w, d in obs:
-                got_w = self._edges[w](w, d)
+                got_w = self._edges_fn(w, d)()
                 edge, mask = got_w if isinstance(got_w, tuple) else (got_w, None)
                 views.append((edge, self._T[w], self._K[w]) + (() if mask is None else (mask,)))
             res = self.pose_refiner(hyps, self._t[o].copy(), views)

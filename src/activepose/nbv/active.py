@@ -88,11 +88,14 @@ class Acquired:
     edges: Callable[[int], np.ndarray | tuple[np.ndarray, np.ndarray | None]] | None = None
     """``edges(detection)`` -> ``(H, W)`` edge map, or ``(edge_map, mask)`` with the visible-mask probability,
     for the estimator's multi-view pose refiner."""
+    probe: Callable[[np.ndarray, float], object] | None = None
+    """``probe(u (2,), radius_px)`` -> :class:`~activepose.estimate.Probe` or ``None``: measure a part at a given
+    place of this view (``SceneConfig.probe_misses``)."""
 
     @classmethod
     def from_frame(cls, frame) -> Acquired:
         """From a :class:`~activepose.pipeline.FrameMeasurement` of the learned front end."""
-        return cls(frame.measurements, frame.intensity, frame.orient, frame.seconds, frame.maps)
+        return cls(frame.measurements, frame.intensity, frame.orient, frame.seconds, frame.maps, frame.probe)
 
 
 @dataclass(frozen=True)
@@ -170,7 +173,8 @@ def pack_belief(objs, T_w_c: np.ndarray, K: np.ndarray, intensity: list, edges: 
     def intensity_of(obj: int, k: int) -> float:
         a = intensity[k]
         d = det[obj].get(k)
-        return 1.0 if a is None or d is None else float(a[d])
+        # Detections the estimator added by probing (SceneConfig.probe_misses) are past the front end's list.
+        return 1.0 if a is None or d is None or d >= len(a) else float(a[d])
 
     return build_belief(objs, T_w_c, K, edges, config or InformationConfig(), intensity_of)
 
@@ -197,6 +201,13 @@ def _edges_fn(got: Acquired):
         return None
     fn = got.edges
     return lambda _view, det: fn(det)
+
+
+def _probe_fn(got: Acquired):
+    if got.probe is None:
+        return None
+    fn = got.probe
+    return lambda _view, u, radius_px: fn(u, radius_px)
 
 
 class ActiveSession:
@@ -275,7 +286,7 @@ class ActiveSession:
         got = _acquired(self.acquire(int(v)))
         dt = time.perf_counter() - t0
         report = self.estimator.add_view(got.measurements, self.candidates[v], self.K[v], _orient_fn(got),
-                                         _edges_fn(got))
+                                         _edges_fn(got), _probe_fn(got))
         self.views.append(int(v))
         self._intensity.append(got.intensity)
         self.reports.append(report)

@@ -57,6 +57,9 @@ class PipelineConfig:
     reorient_mm: float | None = 2.0
     """Match a detection's orientation again once its part's translation moved more than this (mm) since
     (the canonical re-crop's scale and the viewing ray depend on it)."""
+    probe_misses: bool = False
+    """Measure a part where the estimate says it is in views whose detector missed it (MEC-Net on a crop at
+    its projection; :attr:`~activepose.estimate.SceneConfig.probe_misses`)."""
     check_pair_orientation: bool = False
     """Dissolve two-view objects whose orientations disagree and forbid that pairing (see
     :class:`~activepose.estimate.SceneConfig`)."""
@@ -72,7 +75,7 @@ class PipelineConfig:
     def scene_config(self) -> SceneConfig:
         return SceneConfig(association=AssociationConfig(workspace=self.workspace),
                            orientation_sigma_deg=self.orientation_sigma_deg, reorient_mm=self.reorient_mm,
-                           check_pair_orientation=self.check_pair_orientation)
+                           check_pair_orientation=self.check_pair_orientation, probe_misses=self.probe_misses)
 
 
 @dataclass(frozen=True)
@@ -226,7 +229,7 @@ class ActivePoseEstimator:
         if len(frame) == 0:
             _LOG.info("%s: no detections", where)
         report = self.estimator.add_view(frame.measurements, T_w_c, K, lambda _v, d, t: frame.orient(d, t),
-                                         lambda _v, d: frame.maps(d))
+                                         lambda _v, d: frame.maps(d), lambda _v, u, r: frame.probe(u, r))
         self.frames.append(frame)
         self.reports.append(report)
         timing = dict(frame.seconds)

@@ -64,6 +64,10 @@ class FrontEndConfig:
     uses it instead of the voted one: 0.36 px median error against 1.0 px)."""
     top_k: int = 5
     """Orientation hypotheses matched per detection (the best one, after re-ranking, is used)."""
+    probe_box_scale: float = 0.7
+    """Half the side of a probe's square box (:meth:`FrameMeasurement.probe`) as a fraction of the part's
+    image radius: a part's visible box is smaller than the circle of its diameter; the mask refinement
+    of the second MEC-Net pass then fits the box to the part found."""
     multiview: MultiViewParams | None = field(default_factory=MultiViewParams)
     """The multi-view pose refinement of the estimator (:mod:`activepose.match.multiview`): each part's
     orientation hypotheses refined and scored on the edges of all its views at once; ``None``: off (the
@@ -128,6 +132,8 @@ class FrameMeasurement:
     _bank: object = field(repr=False, default=None)
     _config: FrontEndConfig = field(repr=False, default_factory=FrontEndConfig)
     _center_o: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(3))
+    _image: np.ndarray | None = field(repr=False, default=None)
+    _frontend: LearnedFrontEnd | None = field(repr=False, default=None)
     orientations: dict[int, tuple[np.ndarray, float]] = field(default_factory=dict)
     """Detection → ``(R_c_o, score)`` of the orientations computed so far."""
 
@@ -171,6 +177,32 @@ class FrameMeasurement:
             return got
         finally:
             self.seconds["orientation"] = self.seconds.get("orientation", 0.0) + time.perf_counter() - t0
+
+
+    def probe(self, u: np.ndarray, radius_px: float):
+        """MEC-Net on a square box centred at ``u (2,)`` px, of half side ``FrontEndConfig.probe_box_scale``
+        × ``radius_px`` (the part's image radius): the measurement of a part that the detector missed or
+        boxed badly, where the estimate says it is. Returns an :class:`~activepose.estimate.Probe`, or
+        ``None`` when MEC-Net votes no centre there (the estimator's ``ProbeFn``)."""
+        from activepose.estimate import Probe
+
+        if self._image is None or self._frontend is None:
+            return None
+        t0 = time.perf_counter()
+        try:
+            u = np.asarray(u, float).reshape(2)
+            h = float(self._config.probe_box_scale * radius_px)
+            H, W = self.image_size
+            if not (np.all(np.isfinite(u)) and np.isfinite(h) and h >= 2):
+                return None
+            box = np.array([[max(u[0] - h, 0.0), max(u[1] - h, 0.0), min(u[0] + h, W), min(u[1] + h, H)]])
+            sub = self._frontend.measure_boxes(self._image, self.K, box, np.ones(1), keep_image=False)
+        finally:
+            self.seconds["probe"] = self.seconds.get("probe", 0.0) + time.perf_counter() - t0
+        if len(sub) == 0:
+            return None
+        return Probe(sub.measurements.u[0], sub.measurements.cov_u[0], lambda t_c_o: sub.orient(0, t_c_o),
+                     lambda: sub.maps(0))
 
 
 def silhouette_points(model, n: int = 3000) -> np.ndarray:
@@ -300,6 +332,18 @@ class LearnedFrontEnd:
         image, K = check_frame(image, K, where)
         t0 = time.perf_counter()
         boxes, scores = self.predictor.detector.detect(image)
+        t_detect = time.perf_counter() - t0
+        frame = self.measure_boxes(image, K, boxes, scores, where)
+        frame.seconds["detect"] = t_detect
+        return frame
+
+    def measure_boxes(self, image: np.ndarray, K: np.ndarray, boxes: np.ndarray, scores: np.ndarray | None = None,
+                      where: str = "image", keep_image: bool = True) -> FrameMeasurement:
+        """MEC-Net on given ``boxes (N, 4)`` xyxy px of one ``image (H, W, 3) uint8`` instead of the detector's
+        (``scores (N,)``, default 1); ``keep_image``: keep a reference to the image, for
+        :meth:`FrameMeasurement.probe`."""
+        image, K = check_frame(image, K, where)
+        boxes = np.asarray(boxes, float).reshape(-1, 4)
         t1 = time.perf_counter()
         dets = self.predictor.predict_boxes(image, boxes, scores) if len(boxes) else []
         t2 = time.perf_counter()
@@ -326,10 +370,12 @@ class LearnedFrontEnd:
             intensity=inten[keep],
             image_size=image.shape[:2],
             K=K,
-            seconds={"detect": t1 - t0, "mecnet": t2 - t1, "edges": t3 - t2},
+            seconds={"detect": 0.0, "mecnet": t2 - t1, "edges": t3 - t2},
             _edges=[edges[k] for k in keep],
             _masks=[masks[k] for k in keep],
             _bank=self.bank,
             _config=self.config,
             _center_o=self.center_o,
+            _image=image if keep_image else None,
+            _frontend=self if keep_image else None,
         )

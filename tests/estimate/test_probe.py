@@ -1,0 +1,120 @@
+"""SceneEstimator with ``probe_misses``: a part the detector missed in some views is measured where the
+estimate says it is, and the measurement is kept only when it is that part's."""
+
+import dataclasses
+import logging
+
+import numpy as np
+import pytest
+
+from activepose.estimate import AssociationConfig, Measurements, Probe, SceneConfig, SceneEstimator
+from activepose.geometry import camera, se3, so3, viewpoints
+from activepose.objects import builtin_part
+
+K0 = camera.intrinsics(554.3, 554.3, 319.5, 239.5)
+BIN = ((-0.18, -0.14, -0.02), (0.18, 0.14, 0.12))
+CFG = SceneConfig(association=AssociationConfig(workspace=BIN))
+SIGMA = 1.5
+
+
+def _two_parts():
+    """Parts A and B 45 mm apart, 4 cameras, and the exact image of each origin in each view."""
+    T_w_o = se3.make_T(so3.exp(np.array([[0.3, 0.2, 0.1], [-0.2, 0.4, 1.0]])),
+                       np.array([[0.01, -0.02, 0.02], [0.055, -0.02, 0.02]]))
+    T_w_c = viewpoints.candidate_views(55, seed=15)[::14]
+    exact = np.array([camera.project(K0, se3.transform_points(se3.inv_T(T), T_w_o[:, :3, 3])) for T in T_w_c])
+    return T_w_o, T_w_c, exact                                                            # exact (V, 2, 2)
+
+
+def _orient(T_w_c, T_w_o, v, g):
+    return lambda t_c_o: ((se3.inv_T(T_w_c[v]) @ T_w_o[g])[:3, :3], 0.9)
+
+
+def _run(probe_misses, finds=None, fail=False, gate=None):
+    """Views 0 and 1 detect both parts, views 2 and 3 only B. The probe returns the exact image of the part
+    ``finds(view, u)`` picks (default: the one nearest ``u``, as MEC-Net follows the part its crop holds)."""
+    model = builtin_part("zigzag")
+    T_w_o, T_w_c, exact = _two_parts()
+    calls = []
+
+    def probe_for(v):
+        def probe(view, u, radius_px):
+            calls.append((view, np.array(u), radius_px))
+            if fail:
+                raise RuntimeError("camera unplugged")
+            if finds is not None:
+                got = finds(view, u)
+                if got is None:
+                    return None
+                g, uu = got
+            else:
+                g = int(np.argmin(np.linalg.norm(exact[view] - u, axis=1)))
+                uu = exact[view, g]
+            return Probe(uu, SIGMA**2 * np.eye(2), _orient(T_w_c, T_w_o, view, g))
+        return probe
+
+    cfg = dataclasses.replace(CFG, probe_misses=probe_misses)
+    if gate is not None:
+        cfg = dataclasses.replace(cfg, gate=gate, association=dataclasses.replace(cfg.association, gate=gate))
+    est = SceneEstimator(model, cfg)
+    reports = []
+    for v in range(4):
+        seen = [0, 1] if v < 2 else [1]
+        meas = Measurements(exact[v, seen], np.tile(SIGMA**2 * np.eye(2), (len(seen), 1, 1)))
+        reports.append(est.add_view(meas, T_w_c[v], K0, lambda view, d, t, seen=seen: _orient(
+            T_w_c, T_w_o, view, seen[d])(t), probe=probe_for(v)))
+    objs = sorted(est.objects(), key=lambda o: o.t_w_o[0])
+    return objs, T_w_o, T_w_c, calls, reports
+
+
+def test_a_missed_part_is_measured_where_the_estimate_puts_it():
+    (a0, b0), T_w_o, T_w_c, calls0, _ = _run(False)
+    assert a0.views == (0, 1) and b0.views == (0, 1, 2, 3)
+    assert calls0 == []
+    (a, b), _, _, calls, reports = _run(True)
+    assert a.views == (0, 1, 2, 3) and b.views == (0, 1, 2, 3)
+    assert np.linalg.norm(a.t_w_o - T_w_o[0, :3, 3]) < 1e-3
+    # only A's misses were probed, each once (A does not move once right), at A's image, with its size
+    assert [c[0] for c in calls] == [2, 3]
+    for view, u, radius in calls:
+        p_c = se3.transform_points(se3.inv_T(T_w_c[view]), T_w_o[:1, :3, 3])[0]
+        assert np.linalg.norm(u - camera.project(K0, p_c[None])[0]) < 0.5
+        assert radius == pytest.approx(K0[0, 0] * 0.5 * builtin_part("zigzag").diameter / p_c[2], rel=0.02)
+    assert reports[2].probed == ((a.id, 2),) and reports[3].probed == ((a.id, 3),)
+    # the probes' orientation callbacks measured A in those views
+    slots = {int(m) for c in a.components for m in c.measurements}
+    assert {2, 3} <= slots
+    assert so3.angle_between(a.R_w_o, T_w_o[0, :3, :3]) < np.radians(1.0)
+
+
+@pytest.mark.parametrize("gate", [None, 1e4])
+def test_a_probe_that_finds_the_neighbour_is_not_taken(gate):
+    """The crop at A's image holds B (already B's detection in that view): A stays at two views, even
+    with association and deletion gates wide enough to take it."""
+    _, _, exact = _two_parts()
+    (a, b), _, _, calls, reports = _run(True, finds=lambda view, u: (1, exact[view, 1]), gate=gate)
+    assert len(calls) == 2
+    assert a.views == (0, 1) and b.views == (0, 1, 2, 3)
+    assert all(r.probed == () for r in reports)
+
+
+def test_a_probe_far_from_the_prediction_is_not_taken():
+    _, _, exact = _two_parts()
+    (a, b), *_ = _run(True, finds=lambda view, u: (0, np.asarray(u) + np.array([40.0, 0.0])))
+    assert a.views == (0, 1)
+    (a, b), *_ = _run(True, finds=lambda view, u: None)  # MEC-Net voted no centre
+    assert a.views == (0, 1)
+
+
+def test_a_failing_probe_is_logged_and_skipped(caplog):
+    with caplog.at_level(logging.WARNING, logger="activepose.estimate.scene"):
+        (a, b), *_ = _run(True, fail=True)
+    assert a.views == (0, 1) and b.views == (0, 1, 2, 3)
+    assert "probing object" in caplog.text and "camera unplugged" in caplog.text
+
+
+def test_probe_settings_are_checked():
+    with pytest.raises(ValueError, match="probe_min_views"):
+        SceneConfig(probe_min_views=0)
+    with pytest.raises(ValueError, match="probe_move_mm"):
+        SceneConfig(probe_move_mm=float("nan"))
