@@ -30,7 +30,7 @@ def _orient(T_w_c, T_w_o, v, g):
     return lambda t_c_o: ((se3.inv_T(T_w_c[v]) @ T_w_o[g])[:3, :3], 0.9)
 
 
-def _run(probe_misses, finds=None, fail=False, gate=None):
+def _run(probe_misses, finds=None, fail=False, gate=None, max_views=2):
     """Views 0 and 1 detect both parts, views 2 and 3 only B. The probe returns the exact image of the part
     ``finds(view, u)`` picks (default: the one nearest ``u``, as MEC-Net follows the part its crop holds)."""
     model = builtin_part("zigzag")
@@ -53,7 +53,7 @@ def _run(probe_misses, finds=None, fail=False, gate=None):
             return Probe(uu, SIGMA**2 * np.eye(2), _orient(T_w_c, T_w_o, view, g))
         return probe
 
-    cfg = dataclasses.replace(CFG, probe_misses=probe_misses)
+    cfg = dataclasses.replace(CFG, probe_misses=probe_misses, probe_max_views=max_views)
     if gate is not None:
         cfg = dataclasses.replace(cfg, gate=gate, association=dataclasses.replace(cfg.association, gate=gate))
     est = SceneEstimator(model, cfg)
@@ -71,10 +71,15 @@ def test_a_missed_part_is_measured_where_the_estimate_puts_it():
     (a0, b0), T_w_o, T_w_c, calls0, _ = _run(False)
     assert a0.views == (0, 1) and b0.views == (0, 1, 2, 3)
     assert calls0 == []
+    # by default only two-view objects are probed: A gains view 2, then has three
     (a, b), _, _, calls, reports = _run(True)
+    assert a.views == (0, 1, 2) and b.views == (0, 1, 2, 3)
+    assert [c[0] for c in calls] == [2] and reports[2].probed == ((a.id, 2),) and reports[3].probed == ()
+    assert np.linalg.norm(a.t_w_o - T_w_o[0, :3, 3]) < 1e-3
+    # up to three views: A's two misses probed, each once (A does not move once right), at A's image, with its size
+    (a, b), _, _, calls, reports = _run(True, max_views=3)
     assert a.views == (0, 1, 2, 3) and b.views == (0, 1, 2, 3)
     assert np.linalg.norm(a.t_w_o - T_w_o[0, :3, 3]) < 1e-3
-    # only A's misses were probed, each once (A does not move once right), at A's image, with its size
     assert [c[0] for c in calls] == [2, 3]
     for view, u, radius in calls:
         p_c = se3.transform_points(se3.inv_T(T_w_c[view]), T_w_o[:1, :3, 3])[0]
@@ -93,7 +98,7 @@ def test_a_probe_that_finds_the_neighbour_is_not_taken(gate):
     with association and deletion gates wide enough to take it."""
     _, _, exact = _two_parts()
     (a, b), _, _, calls, reports = _run(True, finds=lambda view, u: (1, exact[view, 1]), gate=gate)
-    assert len(calls) == 2
+    assert [c[0] for c in calls] == [2, 3]
     assert a.views == (0, 1) and b.views == (0, 1, 2, 3)
     assert all(r.probed == () for r in reports)
 
@@ -116,5 +121,7 @@ def test_a_failing_probe_is_logged_and_skipped(caplog):
 def test_probe_settings_are_checked():
     with pytest.raises(ValueError, match="probe_min_views"):
         SceneConfig(probe_min_views=0)
+    with pytest.raises(ValueError, match="probe_max_views"):
+        SceneConfig(probe_min_views=3, probe_max_views=2)
     with pytest.raises(ValueError, match="probe_move_mm"):
         SceneConfig(probe_move_mm=float("nan"))

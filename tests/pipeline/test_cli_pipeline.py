@@ -115,7 +115,7 @@ def test_evaluate_probe_misses_reaches_the_estimator(bin_dataset, tmp_path, monk
     seen = []
     real = scene.SceneEstimator.__init__
 
-    def spy(self, symmetries, config=scene.SceneConfig(), *a, **k):
+    def spy(self, symmetries, config, *a, **k):
         seen.append(config.probe_misses)
         real(self, symmetries, config, *a, **k)
 

@@ -153,7 +153,8 @@ def _drop_nearest(frame, uv):
 @pytest.mark.parametrize("probe", [False, True])
 def test_a_part_the_detector_missed_is_probed_where_the_estimate_puts_it(bin_dataset, frontend, probe):
     """Views 2 and 3 lose their detection of one fully visible part. Without probing its estimate has
-    views 0 and 1 only; with ``probe_misses`` MEC-Net measures it at its projection in views 2 and 3."""
+    views 0 and 1 only; with ``probe_misses`` MEC-Net measures it at its projection in view 2 (a
+    three-view object is not probed further by default)."""
     from activepose.pipeline import PipelineConfig
 
     scene = load_scene(scene_dir(bin_dataset, 0))
@@ -187,7 +188,7 @@ def test_a_part_the_detector_missed_is_probed_where_the_estimate_puts_it(bin_dat
     assert len(near) == 1
     probed = {(o, w) for r in est.reports for o, w in r.probed}
     if probe:
-        assert near[0].n_views == 4 and probed == {(near[0].id, 2), (near[0].id, 3)}
+        assert near[0].n_views == 3 and probed == {(near[0].id, 2)}
         assert "probe" in est.timings[-1]
     else:
         assert near[0].n_views == 2 and probed == set()

@@ -201,6 +201,10 @@ class SceneConfig:
     ``probe_move_mm``."""
     probe_min_views: int = 2
     """Views an object needs before its misses are probed."""
+    probe_max_views: int = 2
+    """Objects seen in more views than this are not probed: a two-view object is the one a third view
+    settles (its depth rests on two rays), while the misses of an object seen three or more times are
+    mostly occlusions, where MEC-Net's crop measures the occluder or a biased centre."""
     probe_move_mm: float = 3.0
     """Translation change (mm) after which a miss already probed is probed again."""
 
@@ -209,9 +213,10 @@ class SceneConfig:
         if not (np.isfinite(sig) and np.isfinite(floor) and sig >= 0 and floor >= 0 and max(sig, floor) > 0):
             raise ValueError("SceneConfig: refined_center_sigma_px_per_mm and refined_center_sigma_min_px must be "
                              f"finite, >= 0 and not both 0, got {sig} and {floor}")
-        if self.probe_min_views < 1 or not (np.isfinite(self.probe_move_mm) and self.probe_move_mm >= 0):
-            raise ValueError("SceneConfig: probe_min_views must be >= 1 and probe_move_mm finite and >= 0, got "
-                             f"{self.probe_min_views} and {self.probe_move_mm}")
+        if not 1 <= self.probe_min_views <= self.probe_max_views or not (np.isfinite(self.probe_move_mm)
+                                                                         and self.probe_move_mm >= 0):
+            raise ValueError("SceneConfig: need 1 <= probe_min_views <= probe_max_views and probe_move_mm finite "
+                             f"and >= 0, got {self.probe_min_views}, {self.probe_max_views} and {self.probe_move_mm}")
 
 
 @dataclass(frozen=True)
@@ -819,7 +824,8 @@ class SceneEstimator:
         attach the centres that gate. Returns ``(probed (object, view) pairs attached, rejected)``."""
         cfg = self.config
         alive = np.flatnonzero(self._alive)
-        alive = alive[(self._det[alive] >= 0).sum(axis=1) >= cfg.probe_min_views]
+        n_views = (self._det[alive] >= 0).sum(axis=1)
+        alive = alive[(n_views >= cfg.probe_min_views) & (n_views <= cfg.probe_max_views)]
         if len(alive) == 0:
             return [], []
         p_c = (self._R_c_w @ self._t[alive][:, None, :, None])[..., 0] + self._t_c_w      # (m, V, 3)
