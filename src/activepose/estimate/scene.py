@@ -5,8 +5,10 @@ each object seen again is refined by Gauss-Newton from its previous estimate ove
 view that then fails the 99 % χ² deletion test is taken out of the object and its detection returned
 to the pool; unexplained detections of all views form a pool from which new objects are triangulated
 (:func:`association.propose_objects`); weakly supported objects whose every detection other
-objects explain are dissolved and their detections handed over; finally every new (object, view)
-pair contributes its orientation measurement to the object's mixture. All objects are handled together in batched calls.
+objects explain are dissolved and their detections handed over; optionally, objects seen in only two
+views are measured by a ``probe`` callback in the views that lack them (``SceneConfig.probe_misses``);
+finally every new (object, view) pair contributes its orientation measurement to the object's mixture.
+All objects are handled together in batched calls.
 
 With a ``pose_refiner`` (the learned pipeline's multi-view edge alignment,
 :class:`~activepose.match.multiview.PoseAligner`) and per-view ``edges`` callbacks, the pose reported
@@ -193,8 +195,8 @@ class SceneConfig:
     8 px on the 90 mm fandisk (tuning bins, 4 views, fandisk ADD* 39 % at a 5 mm limit, 47 % at 0.3 d;
     no built-in part loses)."""
     probe_misses: bool = False
-    """Where an object seen in ``probe_min_views`` views or more projects inside a view without a detection
-    of it (a miss: the detector merged it with a neighbour, or its box held the neighbour), ask that view's
+    """Where an object seen in ``probe_min_views`` to ``probe_max_views`` views projects inside a view without a
+    detection of it (a miss: the detector merged it with a neighbour, or its box held the neighbour), ask that view's
     ``probe`` callback to measure it there (MEC-Net on a crop at the projection) and take the centre as the
     object's detection in that view if it passes the association gate and is not another object's
     detection of that view. Each (object, view) is probed again only once the object moved more than
@@ -839,6 +841,7 @@ class SceneEstimator:
         gained: list[tuple[int, int]] = []
         for i, w in cells:
             o, w = int(alive[i]), int(w)
+            # A view the deletion test took out stays out: probing it again cost fandisk 1 point at 8 views.
             if self._probe[w] is None or w in self._rejected[o] or self._meas[w].R_c_o is not None:
                 continue
             last = self._probed_at.get((o, w))
