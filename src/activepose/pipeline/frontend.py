@@ -178,7 +178,6 @@ class FrameMeasurement:
         finally:
             self.seconds["orientation"] = self.seconds.get("orientation", 0.0) + time.perf_counter() - t0
 
-
     def probe(self, u: np.ndarray, radius_px: float):
         """MEC-Net on a square box centred at ``u (2,)`` px, of half side ``FrontEndConfig.probe_box_scale``
         × ``radius_px`` (the part's image radius): the measurement of a part that the detector missed or
