@@ -830,10 +830,7 @@ class SceneEstimator:
         alive = alive[(n_views >= cfg.probe_min_views) & (n_views <= cfg.probe_max_views)]
         if len(alive) == 0:
             return [], []
-        p_c = (self._R_c_w @ self._t[alive][:, None, :, None])[..., 0] + self._t_c_w      # (m, V, 3)
-        z = p_c[..., 2]
-        zs = np.where(z > 1e-6, z, 1.0)
-        uv = (self._K[:, :2, :] @ p_c[..., None])[..., 0] / zs[..., None]
+        z, uv = self._project(alive)
         size = 2.0 * self._K[:, :2, 2] + 1.0
         inside = (z > 1e-6) & np.all((uv >= 0) & (uv <= size - 1), axis=-1)
         cells = np.argwhere(inside & (self._det[alive] < 0))
@@ -899,15 +896,20 @@ class SceneEstimator:
 
     # -- queries ----------------------------------------------------------
 
+    def _project(self, objs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Depth ``z (m, V)`` and image ``uv (m, V, 2)`` of objects' vote points in every view (``uv`` is
+        meaningless where ``z <= 1e-6``: behind the camera)."""
+        p_c = (self._R_c_w @ self._t[objs][:, None, :, None])[..., 0] + self._t_c_w
+        z = p_c[..., 2]
+        zs = np.where(z > 1e-6, z, 1.0)
+        return z, (self._K[:, :2, :] @ p_c[..., None])[..., 0] / zs[..., None]
+
     def _misses(self, objs: np.ndarray) -> np.ndarray:
         """Per object, the views where it projects inside the image (``2·(cx, cy) + 1`` wide, the
         centred-principal-point convention) in front of the camera, without a detection."""
         if self.n_views == 0 or len(objs) == 0:
             return np.zeros(len(objs), dtype=int)
-        p_c = (self._R_c_w @ self._t[objs][:, None, :, None])[..., 0] + self._t_c_w
-        z = p_c[..., 2]
-        zs = np.where(z > 1e-6, z, 1.0)
-        uv = (self._K[:, :2, :] @ p_c[..., None])[..., 0] / zs[..., None]
+        z, uv = self._project(objs)
         size = 2.0 * self._K[:, :2, 2] + 1.0
         inside = (z > 1e-6) & np.all((uv >= -0.5) & (uv <= size - 0.5), axis=-1)
         return (inside & (self._det[objs] < 0)).sum(axis=1)
