@@ -294,6 +294,35 @@ def test_refined_centres_from_the_callback_replace_the_voted_ones(seed):
     assert err_far == pytest.approx(err_voted, abs=1e-9)
 
 
+@pytest.mark.parametrize("seed", range(3))
+def test_a_view_whose_refined_centre_fails_falls_back_to_its_voted_centre(seed):
+    """View 2's refined centre sits 6 px off (as from a wrong orientation hypothesis; inside the refined
+    gate of its 3 px Σ_u, far outside its own 0.6 px σ), the other views' are exact. The deletion test
+    then fails that view; with ``refined_fallback`` it keeps the view on its voted centre, without it
+    (the regression this guards) the part loses the view."""
+    model = builtin_part("zigzag")
+    T_w_o, T_w_c, exact, noisy = _noisy_single_part(seed)
+    cov = 9.0 * np.eye(2)[None]
+
+    def run(fallback: bool):
+        est = SceneEstimator(model, dataclasses.replace(CFG, refined_fallback=fallback))
+        for v in range(4):
+            def orient(view, det, t_c_o, v=v):
+                R = (se3.inv_T(T_w_c[view]) @ T_w_o[0])[:3, :3]
+                return R, 0.9, exact[view][det] + (np.array([6.0, 0.0]) if view == 2 else 0.0)
+            est.add_view(Measurements(noisy[v], cov), T_w_c[v], K0, orient=orient)
+        (o,) = est.objects()
+        return o, est
+
+    o, est = run(True)
+    assert o.views == (0, 1, 2, 3) and o.rejected_views == ()
+    np.testing.assert_allclose(est._u[o.id, 2], noisy[2][0])  # view 2 on its voted centre, the others refined
+    assert all(np.linalg.norm(est._u[o.id, v] - exact[v][0]) < 1e-9 for v in (0, 1, 3))
+    assert np.linalg.norm(o.t_w_o - T_w_o[0, :3, 3]) < 1e-3
+    lost, _ = run(False)
+    assert 2 in lost.rejected_views and 2 not in lost.views
+
+
 def test_a_refined_centre_is_trusted_in_proportion_to_the_part_s_size():
     """σ of a refined centre is ``refined_center_sigma_px_per_mm`` times the part's diameter: a part twice
     as large gets σ twice as large, so every view refined, Σ_t four times as large; below the floor

@@ -157,3 +157,35 @@ def test_a_probe_at_a_part_s_image_measures_that_part(bin_dataset, frontend):
     assert edge.shape == mask.shape == scene.rgb(0).shape[:2] and edge.max() > 0
     assert f.seconds["probe"] > 0
     assert len(f) == len(f.measurements)  # probing leaves the frame's own detections as they were
+
+
+def test_orientation_is_found_from_a_translation_several_px_off(bin_dataset, frontend):
+    """LINE-2D screened at the projection alone (``screen_radius`` 0) loses a part whose translation estimate
+    projects 10 RoI px off its image (early estimates do); searching ±16 px around it finds it again."""
+    from dataclasses import replace
+
+    from activepose.match.roi import canonical_side
+    from activepose.pipeline import LearnedFrontEnd
+
+    narrow = LearnedFrontEnd(frontend.predictor, frontend.bank, replace(frontend.config, screen_radius=0))
+    assert frontend.config.screen_radius == 16
+    scene = load_scene(scene_dir(bin_dataset, 0))
+    T_w_o, visib = scene_ground_truth(scene)
+    K = scene.K[0]
+    T_c_o = se3.inv_T(scene.T_w_c[0]) @ T_w_o
+    wide_f, narrow_f = frontend.measure(scene.rgb(0), K), narrow.measure(scene.rgb(0), K)
+    good = {"wide": 0, "narrow": 0}
+    n = 0
+    for g in np.flatnonzero(visib[0] > 0.9):
+        t = T_c_o[g, :3, 3]
+        uv = K @ t
+        k = int(np.argmin(np.linalg.norm(wide_f.measurements.u - uv[:2] / uv[2], axis=1)))
+        step_px = canonical_side(t, K, frontend.bank.z_r, frontend.bank.roi_size, frontend.bank.focal)[0] / 128
+        t_off = t + np.array([10.0 * step_px * t[2] / K[0, 0], 0.0, 0.0])  # 10 RoI px to the right
+        n += 1
+        for name, f in (("wide", wide_f), ("narrow", narrow_f)):
+            got = f.orient(k, t_off)
+            if got is not None and np.degrees(np.linalg.norm(so3.log(got[0].T @ T_c_o[g, :3, :3]))) < 10:
+                good[name] += 1
+    assert n >= 4
+    assert good["wide"] >= 0.5 * n and good["wide"] >= good["narrow"] + 3, good

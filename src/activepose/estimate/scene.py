@@ -194,6 +194,11 @@ class SceneConfig:
     the centres' error grows with the part: voted centres are 0.7 px off (median) on the 52 mm eye bolt,
     8 px on the 90 mm fandisk (tuning bins, 4 views, fandisk ADD* 39 % at a 5 mm limit, 47 % at 0.3 d;
     no built-in part loses)."""
+    refined_fallback: bool = True
+    """A view failing the deletion test whose observation holds a refined centre gets its voted centre back
+    and is judged again; only a voted centre that fails is taken out. The refined centre is the alignment of
+    one orientation hypothesis: mostly within 1 px, but a wrong hypothesis puts it 10–20 px off (fandisk), and
+    the detection itself is still that part's."""
     probe_misses: bool = False
     """Where an object seen in ``probe_min_views`` to ``probe_max_views`` views projects inside a view without a
     detection of it (a miss: the detector merged it with a neighbour, or its box held the neighbour), ask that view's
@@ -535,7 +540,7 @@ class SceneEstimator:
         """Gauss-Newton on ``objs`` from their current estimates; iteratively reject the worst failing view."""
         rejected: list[tuple[int, int]] = []
         todo = objs
-        for _ in range(self.n_views):
+        for _ in range(2 * self.n_views):  # each view may fall back to its voted centre once, then go
             u, W, cov, valid = self._obs(todo)
             t, H, _cost, _it, ok = gauss_newton(self._t[todo], u, W, valid, self._R_c_w, self._t_c_w, self._K,
                                                 self.config.max_iter)
@@ -548,11 +553,19 @@ class SceneEstimator:
             if not fail.any():
                 break
             for o, w in zip(todo[fail], worst[fail], strict=True):
-                self._release(int(o), int(w))
-                self._rejected[o].add(int(w))
-                rejected.append((int(o), int(w)))
+                o, w = int(o), int(w)
+                if self.config.refined_fallback and self._uses_refined(o, w):
+                    self._attach(o, w, self._det[o, w])  # back to the voted centre, then judged again
+                    continue
+                self._release(o, w)
+                self._rejected[o].add(w)
+                rejected.append((o, w))
             todo = todo[fail]
         return rejected
+
+    def _uses_refined(self, o: int, w: int) -> bool:
+        """Whether observation ``(o, w)`` holds a refined centre rather than its detection's voted one."""
+        return bool(np.any(self._u[o, w] != self._meas[w].u[self._det[o, w]]))
 
     def _release(self, o: int, w: int) -> None:
         """Take view ``w`` out of object ``o``; its detection goes back to the pool."""

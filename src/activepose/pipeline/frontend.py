@@ -64,6 +64,16 @@ class FrontEndConfig:
     uses it instead of the voted one: 0.36 px median error against 1.0 px)."""
     top_k: int = 5
     """Orientation hypotheses matched per detection (the best one, after re-ranking, is used)."""
+    screen_radius: int | None = 16
+    """Shifts (RoI px, about 0.9 image px for the fandisk at 0.55 m) that LINE-2D's screening pass searches
+    around the projection of the part's translation estimate (:attr:`~activepose.match.MatchParams.screen_radius`;
+    ``None``: the bank's own, 0). Early translations are 5–15 px off in a view (voted centres 4.8 px
+    off, median, on the fandisk, and an object made from two views rests on the worse one); screened at the
+    projection alone, LINE-2D then matches the wrong template, whose refined centre holds the
+    translation where it is. At the true translation the best template is within 3° in most failing views.
+    Benchmark bins, 4 views, ADD* / (5 mm, 10°), 0 → 16: fandisk 16 bins 82.7 / 80.0 → 90.7 / 88.9 %,
+    dsub 94.2 / 90.8 → 98.1 / 94.7, tube_fitting 96.9 / 88.2 → 99.0 / 92.3 (4 bins); LINE-2D's time per view
+    5–8× (fandisk 0.2 → 1.5 s)."""
     probe_box_scale: float = 0.7
     """Half the side of a probe's square box (:meth:`FrameMeasurement.probe`) as a fraction of the part's
     image radius: a part's visible box is smaller than the circle of its diameter; the mask refinement
@@ -72,6 +82,10 @@ class FrontEndConfig:
     """The multi-view pose refinement of the estimator (:mod:`activepose.match.multiview`): each part's
     orientation hypotheses refined and scored on the edges of all its views at once; ``None``: off (the
     mixture's heaviest component and the centres' translation)."""
+
+    def __post_init__(self):
+        if self.screen_radius is not None and not (isinstance(self.screen_radius, int) and self.screen_radius >= 0):
+            raise ValueError(f"FrontEndConfig: screen_radius must be an int >= 0 or None, got {self.screen_radius!r}")
 
 
 @dataclass
@@ -163,7 +177,10 @@ class FrameMeasurement:
             t_c_o = np.asarray(t_c_o, float).reshape(3)
             if not np.all(np.isfinite(t_c_o)) or t_c_o[2] <= 0:
                 return None
-            ms = estimate_orientation(self.edge_map(det), t_c_o, self.K, self._bank, top_k=self._config.top_k)
+            bank = self._bank
+            if self._config.screen_radius is not None and bank.match_params.screen_radius != self._config.screen_radius:
+                bank = bank.with_params(screen_radius=int(self._config.screen_radius))
+            ms = estimate_orientation(self.edge_map(det), t_c_o, self.K, bank, top_k=self._config.top_k)
             if not ms:
                 return None
             R, score = ms[0]
