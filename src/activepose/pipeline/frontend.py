@@ -71,9 +71,9 @@ class FrontEndConfig:
     off, median, on the fandisk, and an object made from two views rests on the worse one); screened at the
     projection alone, LINE-2D then matches the wrong template, whose refined centre holds the
     translation where it is. At the true translation the best template is within 3° in most failing views.
-    Benchmark bins, 4 views, ADD* / (5 mm, 10°), 0 → 16: fandisk 16 bins 82.7 / 80.0 → 90.7 / 88.9 %,
-    dsub 94.2 / 90.8 → 98.1 / 94.7, tube_fitting 96.9 / 88.2 → 99.0 / 92.3 (4 bins); LINE-2D's time per view
-    5–8× (fandisk 0.2 → 1.5 s)."""
+    Benchmark bins, 4 views, ADD* / (5 mm, 10°), 0 → 16 (with ``SceneConfig.refined_fallback``; probing on):
+    fandisk 16 bins 82.7 → 90.7 % ADD*, dsub 94.2 / 90.8 → 98.1 / 94.7, tube_fitting 96.9 / 88.2 → 99.0 /
+    92.3 (4 bins); LINE-2D's time per view 3–8× (fandisk 0.2 → 1.5 s, zigzag 0.1 → 0.8 s)."""
     probe_box_scale: float = 0.7
     """Half the side of a probe's square box (:meth:`FrameMeasurement.probe`) as a fraction of the part's
     image radius: a part's visible box is smaller than the circle of its diameter; the mask refinement
