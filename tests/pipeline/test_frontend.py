@@ -189,3 +189,12 @@ def test_orientation_is_found_from_a_translation_several_px_off(bin_dataset, fro
                 good[name] += 1
     assert n >= 4
     assert good["wide"] >= 0.5 * n and good["wide"] >= good["narrow"] + 3, good
+
+
+@pytest.mark.parametrize("bad", [-1, 2.5, "16"])
+def test_a_bad_screen_radius_is_refused(bad):
+    from activepose.pipeline.frontend import FrontEndConfig
+
+    with pytest.raises(ValueError, match="screen_radius"):
+        FrontEndConfig(screen_radius=bad)
+    assert FrontEndConfig(screen_radius=None).screen_radius is None

@@ -198,7 +198,8 @@ class SceneConfig:
     """A view failing the deletion test whose observation holds a refined centre gets its voted centre back
     and is judged again; only a voted centre that fails is taken out. The refined centre is the alignment of
     one orientation hypothesis: mostly within 1 px, but a wrong hypothesis puts it 10–20 px off (fandisk), and
-    the detection itself is still that part's."""
+    the detection itself is still that part's. Benchmark bins, 4 views, ADD*: fandisk (16 bins, probing on)
+    81.1 → 82.7 %; built-in parts (4 bins, probing on) unchanged to +2.5 (dsub 91.7 → 94.2)."""
     probe_misses: bool = False
     """Where an object seen in ``probe_min_views`` to ``probe_max_views`` views projects inside a view without a
     detection of it (a miss: the detector merged it with a neighbour, or its box held the neighbour), ask that view's
