@@ -180,7 +180,8 @@ def test_orientation_is_found_from_a_translation_several_px_off(bin_dataset, fro
         t = T_c_o[g, :3, 3]
         uv = K @ t
         k = int(np.argmin(np.linalg.norm(wide_f.measurements.u - uv[:2] / uv[2], axis=1)))
-        step_px = canonical_side(t, K, frontend.bank.z_r, frontend.bank.roi_size, frontend.bank.focal)[0] / 128
+        b = frontend.bank
+        step_px = canonical_side(t, K, b.z_r, b.roi_size, b.focal)[0] / b.roi_size
         t_off = t + np.array([10.0 * step_px * t[2] / K[0, 0], 0.0, 0.0])  # 10 RoI px to the right
         n += 1
         for name, f in (("wide", wide_f), ("narrow", narrow_f)):

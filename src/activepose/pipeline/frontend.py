@@ -177,10 +177,7 @@ class FrameMeasurement:
             t_c_o = np.asarray(t_c_o, float).reshape(3)
             if not np.all(np.isfinite(t_c_o)) or t_c_o[2] <= 0:
                 return None
-            bank = self._bank
-            if self._config.screen_radius is not None and bank.match_params.screen_radius != self._config.screen_radius:
-                bank = bank.with_params(screen_radius=int(self._config.screen_radius))
-            ms = estimate_orientation(self.edge_map(det), t_c_o, self.K, bank, top_k=self._config.top_k)
+            ms = estimate_orientation(self.edge_map(det), t_c_o, self.K, self._bank, top_k=self._config.top_k)
             if not ms:
                 return None
             R, score = ms[0]
@@ -298,6 +295,17 @@ class LearnedFrontEnd:
         """``(3,)`` m, object frame: the point whose images the voted centres are (give it to the
         :class:`~activepose.estimate.SceneEstimator`)."""
 
+    def _match_bank(self):
+        """The bank the frames' ``orient`` matches with: :attr:`bank` screened over ``config.screen_radius``
+        (one copy sharing the arrays, made again only when :attr:`bank` is replaced)."""
+        r = self.config.screen_radius
+        if r is None or self.bank.match_params.screen_radius == r:
+            return self.bank
+        got = getattr(self, "_screened", None)
+        if got is None or got[0] is not self.bank:
+            got = self._screened = (self.bank, self.bank.with_params(screen_radius=r))
+        return got[1]
+
     @property
     def dense_radius_px(self) -> float:
         """The radius of :attr:`FrontEndConfig.dense_radius_px` in use for this part: 0 when it is off, when
@@ -334,7 +342,7 @@ class LearnedFrontEnd:
         edge[cy - 20, cx - 30:cx + 30] = edge[cy + 20, cx - 30:cx + 30] = 1.0
         frame = FrameMeasurement(Measurements(np.zeros((1, 2)), np.eye(2)[None]), np.zeros((1, 4)), np.ones(1),
                                  np.ones(1), (H, W), np.asarray(K, float), {}, _edges=[_Edge.of(edge)[0]],
-                                 _bank=self.bank, _config=self.config)
+                                 _bank=self._match_bank(), _config=self.config)
         t_c_o = np.array([0.0, 0.0, float(self.bank.z_r)])
         frame.orient(0, t_c_o)
         if self.config.multiview is not None:  # the multi-view alignment's kernel too
@@ -389,7 +397,7 @@ class LearnedFrontEnd:
             seconds={"detect": 0.0, "mecnet": t2 - t1, "edges": t3 - t2},
             _edges=[edges[k] for k in keep],
             _masks=[masks[k] for k in keep],
-            _bank=self.bank,
+            _bank=self._match_bank(),
             _config=self.config,
             _center_o=self.center_o,
             _image=image if keep_image else None,
