@@ -53,14 +53,16 @@ def available_parts() -> dict[str, callable]:
 
 def measure_part(model, weights, scenes: int, seed: int, threads: int,
                  policies=("nbv", "random", "max-distance"), reference_depth: float | None = None,
-                 flip: bool = False, threshold: float | None = None, probe: bool = False) -> dict:
+                 flip: bool = False, threshold: float | None = None, probe: bool = False,
+                 score_knee: float = 0.0) -> dict:
     from activepose.net.checkpoint import default_weights, load_file
 
     data = cache_dir("bench_parts") / f"{model.name}_{model.model_hash[:8]}_55_s{seed}_n{scenes}"
     if not (data / "dataset_info.json").exists():
         generate_dataset(model, data, SynthConfig(scenes=scenes, views=55, parts=(10, 20), seed=seed),
                          workers=2, overwrite=True, progress=False)
-    pcfg = PipelineConfig(threads=threads, detector_flip=flip, probe_misses=probe)
+    pcfg = PipelineConfig(threads=threads, detector_flip=flip, probe_misses=probe,
+                          refined_center_score_knee=score_knee)
     if threshold is not None:  # else the config's own default
         pcfg = replace(pcfg, detector_threshold=threshold)
     t0 = time.perf_counter()
@@ -77,6 +79,7 @@ def measure_part(model, weights, scenes: int, seed: int, threads: int,
     w = load_file(wpath)
     trained_on = w.get("parts") or [w["part"]]
     label = (Path(wpath).name + (" +flip" if flip else "") + (" +probe" if probe else "")
+             + (f" +knee {score_knee}" if score_knee else "")
              + (f" @{threshold:g}" if threshold is not None else ""))
     row = {"part": model.name, "reference_depth_m": reference_depth, "weights": label,
            "seen": model.name in trained_on, "scenes": scenes, "seed": seed, "setup_s": round(setup, 1),
@@ -133,6 +136,8 @@ def main() -> None:
     ap.add_argument("--probe", action="store_true",
                     help="measure parts where the estimate says they are in views without their detection "
                     "(PipelineConfig.probe_misses)")
+    ap.add_argument("--score-knee", type=float, default=0.0,
+                    help="PipelineConfig.refined_center_score_knee (0: off)")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results"))
     args = ap.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(message)s", handlers=[RichHandler(show_path=False)])
@@ -150,7 +155,7 @@ def main() -> None:
         t0 = time.perf_counter()
         row = measure_part(parts[name](), args.weights, args.scenes, args.seed, args.threads,
                            [p for p in args.policies.split(",") if p], args.reference_depth, args.flip,
-                           args.detector_threshold, args.probe)
+                           args.detector_threshold, args.probe, args.score_knee)
         row["command"] = " ".join(["python benchmarks/bench_parts.py", *sys.argv[1:]])
         rows = [r for r in rows if (r["part"], r["weights"]) != (row["part"], row["weights"])] + [row]
         order = {n: i for i, n in enumerate(parts)}
@@ -161,7 +166,7 @@ def main() -> None:
             "",
             f"Last run: `python benchmarks/bench_parts.py --scenes {args.scenes} --seed {args.seed}"
             f"{' --weights ' + args.weights if args.weights else ''}{' --flip' if args.flip else ''}"
-            f"{' --probe' if args.probe else ''}"
+            f"{' --probe' if args.probe else ''}{f' --score-knee {args.score_knee:g}' if args.score_knee else ''}"
             f"{f' --detector-threshold {args.detector_threshold:g}' if args.detector_threshold else ''}"
             f"{f' --reference-depth {args.reference_depth}' if args.reference_depth else ''}` on "
             f"{platform.node() or 'this machine'} "

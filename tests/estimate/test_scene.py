@@ -354,6 +354,42 @@ def test_a_refined_centre_is_trusted_in_proportion_to_the_part_s_size():
             SceneConfig(**bad)
 
 
+@pytest.mark.parametrize("seed", range(2))
+def test_a_refined_centre_with_a_low_match_score_is_trusted_less(seed):
+    """With ``refined_center_score_knee`` k, a refined centre whose orientation scored s < k gets
+    σ · (k / s)²; at s ≥ k, or with the knee off (0), σ. So a poorly matched view's refined centre, 1.5 px
+    off here, pulls the translation less than the well-matched views' exact ones."""
+    model = builtin_part("zigzag")
+    T_w_o, T_w_c, exact, noisy = _noisy_single_part(seed)
+    cov = 9.0 * np.eye(2)[None]
+
+    def run(knee: float, low: float):
+        est = SceneEstimator(model, dataclasses.replace(CFG, refined_center_score_knee=knee))
+        for v in range(4):
+            def orient(view, det, t_c_o):
+                R = (se3.inv_T(T_w_c[view]) @ T_w_o[0])[:3, :3]
+                return R, (low if view == 1 else 0.9), exact[view][det] + (np.array([0.0, 1.5]) if view == 1 else 0.0)
+            est.add_view(Measurements(noisy[v], cov), T_w_c[v], K0, orient=orient)
+        (o,) = est.objects()
+        assert o.views == (0, 1, 2, 3)
+        return est, o
+
+    sigma = max(CFG.refined_center_sigma_px_per_mm * 1e3 * model.diameter, CFG.refined_center_sigma_min_px)
+    est, o = run(0.7, 0.35)
+    np.testing.assert_allclose(est._cov[o.id, 1], (sigma * 4.0) ** 2 * np.eye(2))  # (0.7 / 0.35)² = 4
+    for v in (0, 2, 3):
+        np.testing.assert_allclose(est._cov[o.id, v], sigma ** 2 * np.eye(2))
+    err_knee = np.linalg.norm(o.t_w_o - T_w_o[0, :3, 3])
+    est_off, o_off = run(0.0, 0.35)
+    np.testing.assert_allclose(est_off._cov[o_off.id, 1], sigma ** 2 * np.eye(2))
+    assert err_knee < 0.5 * np.linalg.norm(o_off.t_w_o - T_w_o[0, :3, 3])
+    est_hi, o_hi = run(0.7, 0.7)  # at the knee: not inflated
+    np.testing.assert_allclose(est_hi._cov[o_hi.id, 1], sigma ** 2 * np.eye(2))
+    for bad in (-0.1, 1.5, float("nan")):
+        with pytest.raises(ValueError, match="refined_center_score_knee"):
+            SceneConfig(refined_center_score_knee=bad)
+
+
 def test_orientation_is_asked_again_when_the_translation_moves():
     model = builtin_part("zigzag")
     T_w_o, T_w_c, exact, noisy = _noisy_single_part(0, sigma_px=4.0)

@@ -171,6 +171,13 @@ class SceneConfig:
     refined_center_gate: float = CHI2_2DOF_99
     """χ²(2) gate of a refined centre against the detection's own centre and Σ_u: a refinement that
     moved further belongs to a wrong orientation hypothesis and is ignored."""
+    refined_center_score_knee: float = 0.0
+    """Orientation score (in (0, 1]) below which a refined centre is trusted less: its σ is multiplied by
+    ``(knee / score)²``; 0: off. The alignment of a poorly matched template is where the refined centre's
+    gross errors are. Fandisk (shared28, 4 views, 16 bins): median error 0.3–0.5 px at every score, but
+    more than 3 px off in 48 % of the centres scored below 0.5, 15 % at 0.5–0.6, 7 % at 0.6–0.7 and ≤ 2 %
+    above. Scores are not comparable across parts (dsub's median is 0.77, the fandisk's 0.67), hence off
+    by default; see the README's measurements before turning it on."""
     check_pair_orientation: bool = False
     """Dissolve an object seen in two views whose two orientation measurements disagree (fall in different
     mixture components), and never pair those two detections again: among identical parts a wrong
@@ -221,6 +228,9 @@ class SceneConfig:
         if not (np.isfinite(sig) and np.isfinite(floor) and sig >= 0 and floor >= 0 and max(sig, floor) > 0):
             raise ValueError("SceneConfig: refined_center_sigma_px_per_mm and refined_center_sigma_min_px must be "
                              f"finite, >= 0 and not both 0, got {sig} and {floor}")
+        if not 0.0 <= self.refined_center_score_knee <= 1.0:  # also refuses NaN
+            raise ValueError("SceneConfig: refined_center_score_knee must be in [0, 1], got "
+                             f"{self.refined_center_score_knee}")
         if not 1 <= self.probe_min_views <= self.probe_max_views or not (np.isfinite(self.probe_move_mm)
                                                                          and self.probe_move_mm >= 0):
             raise ValueError("SceneConfig: need 1 <= probe_min_views <= probe_max_views and probe_move_mm finite "
@@ -804,7 +814,7 @@ class SceneEstimator:
                     score = float(got[1])
                     if R_c_o.shape != (3, 3) or not (np.isfinite(score) and score > 0):
                         raise ValueError(f"need a (3, 3) rotation and a score > 0, got {R_c_o.shape} and {score}")
-                    if len(got) > 2 and got[2] is not None and self._use_refined(int(o), int(w), int(d), got[2]):
+                    if len(got) > 2 and got[2] is not None and self._use_refined(int(o), int(w), int(d), got[2], score):
                         refined.append(int(o))
                 except Exception as exc:  # any failure of user code is logged and skipped
                     _LOG.warning("view %d detection %d: orientation callback failed, skipped: %s", w, d, exc)
@@ -893,7 +903,7 @@ class SceneEstimator:
         rejected = self._refine(np.unique([o for o, _ in gained])) if gained else []
         return [g for g in gained if self._det[g[0], g[1]] >= 0], rejected
 
-    def _use_refined(self, o: int, w: int, d: int, u_new) -> bool:
+    def _use_refined(self, o: int, w: int, d: int, u_new, score: float = 1.0) -> bool:
         """Use the refined centre ``u_new (2,)`` for observation ``(o, w)`` (detection ``d``) if it passes the gate."""
         u_new = np.asarray(u_new, dtype=float).reshape(-1)
         if u_new.shape != (2,) or not np.all(np.isfinite(u_new)):
@@ -902,7 +912,8 @@ class SceneEstimator:
         e = u_new - m.u[d]
         if float(e @ np.linalg.solve(m.cov_u[d], e)) > self.config.refined_center_gate:
             return False
-        s2 = self._refined_sigma_px ** 2
+        knee = self.config.refined_center_score_knee
+        s2 = (self._refined_sigma_px * max(1.0, knee / score) ** 2) ** 2
         self._u[o, w] = u_new
         self._cov[o, w] = s2 * np.eye(2)
         self._W[o, w] = np.eye(2) / s2

@@ -60,6 +60,10 @@ class PipelineConfig:
     probe_misses: bool = False
     """Measure a part where the estimate says it is in views whose detector missed it (MEC-Net on a crop at
     its projection; :attr:`~activepose.estimate.SceneConfig.probe_misses`)."""
+    refined_center_score_knee: float = 0.0
+    """Trust a refined centre less when its orientation's LINE-2D score is below this (σ × (knee / score)²;
+    0: off; :attr:`~activepose.estimate.SceneConfig.refined_center_score_knee`). For large parts, whose
+    poorly matched templates align 5–15 px off: fandisk 0.7."""
     check_pair_orientation: bool = False
     """Dissolve two-view objects whose orientations disagree and forbid that pairing (see
     :class:`~activepose.estimate.SceneConfig`)."""
@@ -75,7 +79,8 @@ class PipelineConfig:
     def scene_config(self) -> SceneConfig:
         return SceneConfig(association=AssociationConfig(workspace=self.workspace),
                            orientation_sigma_deg=self.orientation_sigma_deg, reorient_mm=self.reorient_mm,
-                           check_pair_orientation=self.check_pair_orientation, probe_misses=self.probe_misses)
+                           check_pair_orientation=self.check_pair_orientation, probe_misses=self.probe_misses,
+                           refined_center_score_knee=self.refined_center_score_knee)
 
 
 @dataclass(frozen=True)
