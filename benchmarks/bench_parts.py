@@ -54,7 +54,7 @@ def available_parts() -> dict[str, callable]:
 def measure_part(model, weights, scenes: int, seed: int, threads: int,
                  policies=("nbv", "random", "max-distance"), reference_depth: float | None = None,
                  flip: bool = False, threshold: float | None = None, probe: bool = False,
-                 score_knee: float = 0.0) -> dict:
+                 score_knee: float = 0.0, screen_sigmas: float | None = None) -> dict:
     from activepose.net.checkpoint import default_weights, load_file
 
     data = cache_dir("bench_parts") / f"{model.name}_{model.model_hash[:8]}_55_s{seed}_n{scenes}"
@@ -63,6 +63,8 @@ def measure_part(model, weights, scenes: int, seed: int, threads: int,
                          workers=2, overwrite=True, progress=False)
     pcfg = PipelineConfig(threads=threads, detector_flip=flip, probe_misses=probe,
                           refined_center_score_knee=score_knee)
+    if screen_sigmas is not None:
+        pcfg = replace(pcfg, frontend=replace(pcfg.frontend, screen_sigmas=screen_sigmas or None))
     if threshold is not None:  # else the config's own default
         pcfg = replace(pcfg, detector_threshold=threshold)
     t0 = time.perf_counter()
@@ -80,13 +82,15 @@ def measure_part(model, weights, scenes: int, seed: int, threads: int,
     trained_on = w.get("parts") or [w["part"]]
     label = (Path(wpath).name + (" +flip" if flip else "") + (" +probe" if probe else "")
              + (f" +knee {score_knee}" if score_knee else "")
+             + (f" +screen {screen_sigmas:g}σ" if screen_sigmas else "")
              + (f" @{threshold:g}" if threshold is not None else ""))
     row = {"part": model.name, "reference_depth_m": reference_depth, "weights": label,
            "seen": model.name in trained_on, "scenes": scenes, "seed": seed, "setup_s": round(setup, 1),
            "wall_s": round(wall, 1),
            "ms_per_view": 1000.0 * sum(v for k, v in res.timings.items() if k != "orientation")
            / max(res.views_measured, 1)
-           + 1000.0 * sum(res.update_timings.values()) / max(res.views_updated, 1)}
+           + 1000.0 * sum(res.update_timings.values()) / max(res.views_updated, 1),
+           "orientation_ms_per_view": 1000.0 * res.update_timings.get("orientation", 0.0) / max(res.views_updated, 1)}
     for n in cfg.view_counts:
         a, s, t = res.pooled("fixed", n)
         row[f"add_{n}"], row[f"strict_{n}"], row[f"n_{n}"] = a, s, t
@@ -138,6 +142,9 @@ def main() -> None:
                     "(PipelineConfig.probe_misses)")
     ap.add_argument("--score-knee", type=float, default=0.0,
                     help="PipelineConfig.refined_center_score_knee (0: off)")
+    ap.add_argument("--screen-sigmas", type=float,
+                    help="FrontEndConfig.screen_sigmas: LINE-2D's screening search over this many σ of the projected "
+                    "translation (0: always the full radius; default: the config's)")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results"))
     args = ap.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(message)s", handlers=[RichHandler(show_path=False)])
@@ -155,7 +162,7 @@ def main() -> None:
         t0 = time.perf_counter()
         row = measure_part(parts[name](), args.weights, args.scenes, args.seed, args.threads,
                            [p for p in args.policies.split(",") if p], args.reference_depth, args.flip,
-                           args.detector_threshold, args.probe, args.score_knee)
+                           args.detector_threshold, args.probe, args.score_knee, args.screen_sigmas)
         row["command"] = " ".join(["python benchmarks/bench_parts.py", *sys.argv[1:]])
         rows = [r for r in rows if (r["part"], r["weights"]) != (row["part"], row["weights"])] + [row]
         order = {n: i for i, n in enumerate(parts)}
@@ -167,6 +174,7 @@ def main() -> None:
             f"Last run: `python benchmarks/bench_parts.py --scenes {args.scenes} --seed {args.seed}"
             f"{' --weights ' + args.weights if args.weights else ''}{' --flip' if args.flip else ''}"
             f"{' --probe' if args.probe else ''}{f' --score-knee {args.score_knee:g}' if args.score_knee else ''}"
+            f"{f' --screen-sigmas {args.screen_sigmas:g}' if args.screen_sigmas is not None else ''}"
             f"{f' --detector-threshold {args.detector_threshold:g}' if args.detector_threshold else ''}"
             f"{f' --reference-depth {args.reference_depth}' if args.reference_depth else ''}` on "
             f"{platform.node() or 'this machine'} "

@@ -247,11 +247,17 @@ def _dataset_model(args, dataset: Path):
 
 
 def _pipeline_config(args):
+    from dataclasses import replace
+
     from .pipeline import PipelineConfig
 
-    return PipelineConfig(threads=getattr(args, "threads", None), detector_flip=getattr(args, "detector_flip", False),
-                          probe_misses=getattr(args, "probe_misses", False),
-                          refined_center_score_knee=getattr(args, "score_knee", 0.0))
+    cfg = PipelineConfig(threads=getattr(args, "threads", None), detector_flip=getattr(args, "detector_flip", False),
+                         probe_misses=getattr(args, "probe_misses", False),
+                         refined_center_score_knee=getattr(args, "score_knee", 0.0))
+    sigmas = getattr(args, "screen_sigmas", None)
+    if sigmas is not None:  # 0: the full radius always
+        cfg = replace(cfg, frontend=replace(cfg.frontend, screen_sigmas=sigmas or None))
+    return cfg
 
 
 def _frontend(args, model):
@@ -444,6 +450,9 @@ def _add_learned_args(a) -> None:
     a.add_argument("--score-knee", type=float, default=0.0, metavar="S",
                    help="trust a refined centre less when its LINE-2D score is below S (0: off; large parts, "
                    "e.g. 0.7 for a 90 mm part; PipelineConfig.refined_center_score_knee)")
+    a.add_argument("--screen-sigmas", type=float, metavar="N",
+                   help="LINE-2D's screening search covers N σ of the translation estimate's image, at most ±16 px "
+                   "(0: always ±16 px; default: FrontEndConfig.screen_sigmas)")
     a.add_argument("--threads", type=int, help="torch CPU threads")
 
 

@@ -259,6 +259,38 @@ def test_orientation_callback_is_used_for_every_view_of_a_new_object():
     assert o.components[0].score == pytest.approx(3.2)
 
 
+def test_an_orient_callback_with_cov_t_c_gets_the_translation_covariance_in_its_camera_frame():
+    """Callbacks that name ``cov_t_c`` get the object's translation covariance rotated into the view's camera
+    frame (what the front end narrows its search with); the others are called as before."""
+    model = builtin_part("zigzag")
+    T_w_o = se3.make_T(so3.exp(np.array([0.3, 0.2, 0.1]))[None], np.array([[0.0, 0.0, 0.02]]))
+    T_w_c = viewpoints.candidate_views(55, seed=15)[::14]
+    got, plain = {}, []
+
+    def with_cov(view, det, t_c_o, cov_t_c=None):
+        got[view] = cov_t_c
+        T_c_o = se3.inv_T(T_w_c[view]) @ T_w_o[0]
+        return T_c_o[:3, :3], 0.8
+
+    def without(view, det, t_c_o):
+        plain.append(view)
+        return (se3.inv_T(T_w_c[view]) @ T_w_o[0])[:3, :3], 0.8
+
+    est = SceneEstimator(model, CFG)
+    rng = np.random.default_rng(3)
+    for v in range(4):
+        u = camera.project(K0, se3.transform_points(se3.inv_T(T_w_c[v]), T_w_o[:, :3, 3]))
+        est.add_view(Measurements(u + rng.normal(scale=1.0, size=u.shape), 4.0 * np.eye(2)[None]), T_w_c[v], K0,
+                     orient=with_cov if v % 2 else without)
+    assert plain == [0, 2] and sorted(got) == [1, 3]
+    for cov in got.values():
+        assert cov.shape == (3, 3) and np.allclose(cov, cov.T) and np.all(np.linalg.eigvalsh(cov) > 0)
+    assert np.trace(got[1]) > 1.5 * np.trace(got[3])  # two views' worth against four
+    (o,) = est.objects()
+    R_w_c = T_w_c[3][:3, :3]  # the last call came after the last update: the object's own, in camera 3
+    assert np.allclose(R_w_c @ got[3] @ R_w_c.T, o.cov_t, rtol=1e-6, atol=1e-12)
+
+
 def _noisy_single_part(seed, sigma_px=3.0):
     """One part, 4 views, voted centres σ px off (a coarse Σ_u), and its exact projections."""
     rng = np.random.default_rng(seed)

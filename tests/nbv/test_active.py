@@ -147,3 +147,36 @@ def test_write_results_is_atomic_and_standalone(model, dataset, tmp_path):
     write_results(res, scene, 0, tmp_path / "a" / "r.csv", tmp_path / "a" / "r_info.json", policy="random")
     assert (tmp_path / "a" / "r_info.json").exists()
     assert not list((tmp_path / "a").glob(".*tmp"))
+
+
+def test_an_acquired_orient_that_takes_cov_t_c_is_given_the_translation_covariance(model, dataset):
+    """The session passes the estimator's translation covariance on to a view's ``orient`` that names
+    ``cov_t_c`` (the learned front end narrows its LINE-2D search with it), and calls one without as before."""
+    from activepose.estimate import Measurements, simulate_view
+    from activepose.nbv import Acquired
+
+    scene = load_scene(dataset[0] / "test" / "000000")
+    T_w_o = dataset[1]
+    covs, plain = [], []
+
+    def acquire(v):
+        sim = simulate_view(T_w_o, scene.T_w_c[v], K, NoiseModel(), 10 + v)
+        m = sim.measurements
+        T_c_o = se3.inv_T(scene.T_w_c[v]) @ T_w_o[sim.gt_index]
+
+        def with_cov(det, t_c_o, cov_t_c=None):
+            covs.append(cov_t_c)
+            return T_c_o[det, :3, :3], 0.9
+
+        def without(det, t_c_o):
+            plain.append(det)
+            return T_c_o[det, :3, :3], 0.9
+
+        return Acquired(Measurements(m.u, m.cov_u), orient=with_cov if v % 2 else without)
+
+    edges = EdgePoints.from_model(model, 24)
+    s = ActiveSession(scene.T_w_c, K, acquire, model, make_policy("random", edges, seed=0), edges,
+                      ActiveConfig(init_views=(0, 1, 2, 3), stop=StoppingRule(4)))
+    s.run()
+    assert plain and covs
+    assert all(c.shape == (3, 3) and np.all(np.linalg.eigvalsh(c) > 0) for c in covs)

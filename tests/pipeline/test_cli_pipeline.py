@@ -4,6 +4,7 @@ import csv
 import json
 
 import numpy as np
+import pytest
 from PIL import Image
 
 from activepose.cli import main
@@ -125,3 +126,18 @@ def test_evaluate_probe_misses_reaches_the_estimator(bin_dataset, tmp_path, monk
     assert rc == 0 and seen == [True]
     acc = list(csv.DictReader((tmp_path / "eval" / "accuracy.csv").open()))
     assert float(acc[0]["add"]) >= 0.5
+
+
+def test_screen_sigmas_from_the_command_line():
+    import argparse
+
+    from activepose.cli import _pipeline_config, build_parser
+
+    assert _pipeline_config(argparse.Namespace(screen_sigmas=2.5)).frontend.screen_sigmas == 2.5
+    assert _pipeline_config(argparse.Namespace(screen_sigmas=0.0)).frontend.screen_sigmas is None
+    default = _pipeline_config(argparse.Namespace()).frontend.screen_sigmas
+    assert default == _pipeline_config(argparse.Namespace(screen_sigmas=None)).frontend.screen_sigmas
+    with pytest.raises(ValueError, match="screen_sigmas"):
+        _pipeline_config(argparse.Namespace(screen_sigmas=-1.0))
+    args = build_parser().parse_args(["evaluate", "--dataset", "d", "--out", "o", "--screen-sigmas", "3"])
+    assert _pipeline_config(args).frontend.screen_sigmas == 3.0

@@ -199,3 +199,73 @@ def test_a_bad_screen_radius_is_refused(bad):
     with pytest.raises(ValueError, match="screen_radius"):
         FrontEndConfig(screen_radius=bad)
     assert FrontEndConfig(screen_radius=None).screen_radius is None
+
+
+def test_screen_radius_follows_the_projected_translation_uncertainty(frontend):
+    """The screening radius covers ``sigmas`` σ of the translation's image (σ from a finite-difference
+    projection, not the code's Jacobian), less the spread's ±4 px, in steps of 4, capped at the maximum."""
+    from activepose.geometry import camera
+    from activepose.match.roi import canonical_side
+    from activepose.pipeline.frontend import screen_radius_for
+
+    bank = frontend.bank
+    K = np.array([[600.0, 0, 319.5], [0, 610.0, 239.5], [0, 0, 1]])
+    t = np.array([0.03, -0.02, 0.55])
+    rng = np.random.default_rng(0)
+    A = rng.normal(size=(3, 3))
+    shape = A @ A.T + 0.1 * np.eye(3)
+    shape /= np.linalg.eigvalsh(shape)[-1]
+    eps = 1e-7
+    J = np.stack([(camera.project(K, (t + eps * e)[None]) - camera.project(K, (t - eps * e)[None]))[0] / (2 * eps)
+                  for e in np.eye(3)], axis=1)
+    px_per_roi = canonical_side(t, K, bank.z_r, bank.roi_size, bank.focal).min() / bank.roi_size
+    last = -1
+    for s_mm in (0.001, 0.1, 0.3, 0.5, 1.0, 2.0, 4.0, 8.0, 50.0):
+        cov = (s_mm * 1e-3) ** 2 * shape
+        r = screen_radius_for(t, cov, K, bank, 3.0, 16)
+        sigma_px = np.sqrt(np.linalg.eigvalsh(J @ cov @ J.T)[-1])
+        need = 3.0 * sigma_px / px_per_roi - 4
+        want = 0 if need <= 0 else min(16, 4 * int(np.ceil(need / 4 - 1e-9)))
+        assert r == want and r % 4 == 0 and r >= last, (s_mm, r, want)
+        last = r
+    assert screen_radius_for(t, 1e-12 * shape, K, bank, 3.0, 16) == 0
+    assert screen_radius_for(t, 1e-2 * shape, K, bank, 3.0, 16) == 16
+
+
+def test_a_confident_translation_is_matched_on_the_narrow_search(bin_dataset, frontend):
+    """With ``screen_sigmas``, ``orient`` given a tight covariance matches as the narrow search does and
+    a loose one as the wide search does: the same orientations and scores."""
+    from dataclasses import replace
+
+    from activepose.pipeline import LearnedFrontEnd
+
+    adaptive = LearnedFrontEnd(frontend.predictor, frontend.bank, replace(frontend.config, screen_sigmas=3.0))
+    narrow = LearnedFrontEnd(frontend.predictor, frontend.bank, replace(frontend.config, screen_radius=0))
+    scene = load_scene(scene_dir(bin_dataset, 0))
+    T_w_o, visib = scene_ground_truth(scene)
+    K = scene.K[0]
+    T_c_o = se3.inv_T(scene.T_w_c[0]) @ T_w_o
+    fa, fn, fw = (fe.measure(scene.rgb(0), K) for fe in (adaptive, narrow, frontend))
+    n, differ = 0, 0
+    for g in np.flatnonzero(visib[0] > 0.9)[:6]:
+        t = T_c_o[g, :3, 3] + np.array([0.002, -0.001, 0.0])  # a little off: the searches differ
+        uv = K @ t
+        k = int(np.argmin(np.linalg.norm(fa.measurements.u - uv[:2] / uv[2], axis=1)))
+        tight, loose = 1e-12 * np.eye(3), 1e-4 * np.eye(3)
+        for cov, ref in ((tight, fn), (loose, fw), (None, fw)):
+            got, want = fa.orient(k, t, cov), ref.orient(k, t)
+            assert (got is None) == (want is None)
+            if got is not None:
+                assert np.allclose(got[0], want[0]) and got[1] == pytest.approx(want[1])
+                n += 1
+        a, b = fn.orient(k, t), fw.orient(k, t)
+        differ += a is not None and b is not None and (a[1] != pytest.approx(b[1]) or not np.allclose(a[0], b[0]))
+    assert n >= 9 and differ >= 1, (n, differ)  # else this test could not tell the two searches apart
+
+
+def test_a_bad_screen_sigmas_is_refused():
+    from activepose.pipeline.frontend import FrontEndConfig
+
+    for bad in (0.0, -1.0, float("nan")):
+        with pytest.raises(ValueError, match="screen_sigmas"):
+            FrontEndConfig(screen_sigmas=bad)

@@ -27,6 +27,7 @@ State is structure-of-arrays: observation ``(object, view)`` cells for the centr
 
 from __future__ import annotations
 
+import inspect
 import logging
 import time
 from collections.abc import Callable
@@ -53,10 +54,24 @@ __all__ = ["Measurements", "Probe", "SceneConfig", "ObjectEstimate", "ViewReport
 
 _LOG = logging.getLogger(__name__)
 
+def takes_translation_covariance(fn: Callable) -> bool:
+    """Whether an orientation callback ``fn`` takes the keyword argument ``cov_t_c`` (or any keyword): the
+    estimator then gives it the translation's covariance (see :data:`OrientFn`)."""
+    try:
+        params = inspect.signature(fn).parameters
+    except (TypeError, ValueError):  # builtins without a signature: call them as documented
+        return False
+    return "cov_t_c" in params or any(p.kind is p.VAR_KEYWORD for p in params.values())
+
+
 # The part size assumed when the estimator is given bare symmetry rotations (the built-in parts are 43–55 mm).
 _DEFAULT_DIAMETER_M = 0.05
 
-OrientFn = Callable[[int, int, np.ndarray], "tuple[np.ndarray, float] | tuple[np.ndarray, float, np.ndarray] | None"]
+OrientFn = Callable[..., "tuple[np.ndarray, float] | tuple[np.ndarray, float, np.ndarray] | None"]
+"""``orient(view, det, t_c_o (3,) m[, cov_t_c=(3, 3) m²])`` -> ``(R_c_o, score[, u_refined (2,) px])`` or ``None``:
+the orientation of detection ``det`` for a part whose vote point is at ``t_c_o`` (camera frame). A callback with a
+keyword parameter ``cov_t_c`` is also given the translation's covariance in the camera frame (how far the
+projection of ``t_c_o`` may be off: e.g. for the search radius of the matching)."""
 EdgesFn = Callable[[int, int], "np.ndarray | tuple[np.ndarray, np.ndarray | None]"]
 """``edges(view, det)`` -> ``(H, W)`` edge map of one detection, or ``(edge_map, mask)`` with its
 ``(H, W)`` visible-mask probability (or ``None``)."""
@@ -132,8 +147,9 @@ class Probe:
     """``(2,)`` the voted centre (px)."""
     cov_u: np.ndarray
     """``(2, 2)`` its covariance (px²)."""
-    orient: Callable[[np.ndarray], object] | None = None
-    """``orient(t_c_o (3,))``: as an :data:`OrientFn` for this measurement (``None``: no orientation)."""
+    orient: Callable[..., object] | None = None
+    """``orient(t_c_o (3,)[, cov_t_c=(3, 3)])``: as an :data:`OrientFn` for this measurement (``None``: no
+    orientation)."""
     edges: Callable[[], object] | None = None
     """``edges()``: as an :data:`EdgesFn` for this measurement (``None``: no edges)."""
 
@@ -349,6 +365,7 @@ class SceneEstimator:
         self._owner: list[np.ndarray] = []   # per view (D,): object id or -1
         self._fresh: list[np.ndarray] = []   # per view (D,): not yet tried for new objects
         self._orient: list[OrientFn | None] = []
+        self._orient_cov: list[bool] = []  # per view: its orient callback takes the covariance too
         self.n_obj = 0
         self._alive = np.zeros(0, dtype=bool)
         self._t = np.zeros((0, 3))
@@ -446,9 +463,11 @@ class SceneEstimator:
         when they start a new object. It may return a refined centre ``u (2,)`` px (the vote point's image)
         as a third value: the observation then uses it, with σ from
         ``refined_center_sigma_px_per_mm`` (at least ``refined_center_sigma_min_px``), and the object's
-        translation is fitted again. ``edges(view, det)`` -> ``(H, W)`` edge map of a detection, for the
-        pose refiner. ``probe(view, u, radius_px)`` measures a part at a given place of this view without a
-        detection (see ``SceneConfig.probe_misses``); kept, and called for this view in later updates too.
+        translation is fitted again. A callback with a keyword parameter ``cov_t_c`` is also given the
+        translation's ``(3, 3)`` covariance (m², camera frame). ``edges(view, det)`` -> ``(H, W)`` edge map of
+        a detection, for the pose refiner. ``probe(view, u, radius_px)`` measures a part at a given place of
+        this view without a detection (see ``SceneConfig.probe_misses``); kept, and called for this view in
+        later updates too.
         Raises ``ValueError`` for invalid inputs; the state is unchanged then.
         """
         t_start = time.perf_counter()
@@ -475,6 +494,7 @@ class SceneEstimator:
         self._owner.append(np.full(D, -1, dtype=int))
         self._fresh.append(np.ones(D, dtype=bool))
         self._orient.append(orient)
+        self._orient_cov.append(orient is not None and takes_translation_covariance(orient))
         self._edges.append(edges)
         self._probe.append(probe)
         self._probes.append({})
@@ -804,10 +824,11 @@ class SceneEstimator:
                 if fn is None:
                     continue
                 t_c_o = self._R_c_w[w] @ self._t[o] + self._t_c_w[w]
+                cov_t_c = self._R_c_w[w] @ np.linalg.inv(self._H[o]) @ self._R_c_w[w].T
                 # The callback is the caller's code (re-crop + template matching): whatever it does
                 # wrong costs this one measurement, not the update half-applied.
                 try:
-                    got = fn(t_c_o)
+                    got = fn(t_c_o, cov_t_c)
                     if got is None:
                         continue
                     R_c_o = so3.check_rotation(np.asarray(got[0], dtype=float), "orient()[0]")
@@ -829,13 +850,20 @@ class SceneEstimator:
             # Views failing the deletion test now go back to the pool (for the next views' new objects).
             self._refine(np.unique(refined))
 
-    def _orient_fn(self, w: int, d: int) -> Callable[[np.ndarray], object] | None:
-        """``orient(t_c_o)`` of detection ``d`` of view ``w``: its probe's, else the view's callback."""
+    def _orient_fn(self, w: int, d: int) -> Callable[[np.ndarray, np.ndarray], object] | None:
+        """``orient(t_c_o, cov_t_c)`` of detection ``d`` of view ``w``: its probe's, else the view's callback
+        (given the covariance only if it takes one)."""
         pr = self._probes[w].get(d)
+        fn = self._orient[w] if pr is None else pr.orient
+        if fn is None:
+            return None
         if pr is not None:
-            return pr.orient
-        fn = self._orient[w]
-        return None if fn is None else (lambda t_c_o: fn(w, d, t_c_o))
+            if takes_translation_covariance(fn):
+                return lambda t_c_o, cov: fn(t_c_o, cov_t_c=cov)
+            return lambda t_c_o, _cov: fn(t_c_o)
+        if self._orient_cov[w]:
+            return lambda t_c_o, cov: fn(w, d, t_c_o, cov_t_c=cov)
+        return lambda t_c_o, _cov: fn(w, d, t_c_o)
 
     def _edges_fn(self, w: int, d: int) -> Callable[[], object] | None:
         """``edges()`` of detection ``d`` of view ``w``: its probe's, else the view's callback."""

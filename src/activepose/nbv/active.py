@@ -25,6 +25,7 @@ import numpy as np
 
 from activepose.estimate import Measurements, NoiseModel, SceneConfig, SceneEstimator, simulate_view
 from activepose.estimate.association import AssociationConfig
+from activepose.estimate.scene import takes_translation_covariance
 from activepose.estimate.simulate import confusion_axes
 from activepose.evaluate import EvalConfig, evaluate_scene
 from activepose.geometry import se3
@@ -80,9 +81,10 @@ class Acquired:
     """What the front end reports."""
     intensity: np.ndarray | None = None
     """``(D,)`` edge-map intensity of each detection in [0, 1] (``Σ_m`` of past views); ``None``: 1."""
-    orient: Callable[[int, np.ndarray], tuple[np.ndarray, float] | None] | None = None
-    """``orient(detection, t_c_o (3,))`` -> ``(R_c_o, score)`` when the measurements carry no orientations
-    (learned front end: the canonical re-crop needs the translation first)."""
+    orient: Callable[..., tuple[np.ndarray, float] | None] | None = None
+    """``orient(detection, t_c_o (3,)[, cov_t_c=(3, 3)])`` -> ``(R_c_o, score)`` when the measurements carry no
+    orientations (learned front end: the canonical re-crop needs the translation first); one with a keyword
+    ``cov_t_c`` is also given the translation's covariance (camera frame, m²)."""
     seconds: dict[str, float] | None = None
     """Front-end time per stage (e.g. ``detect``, ``mecnet``, ``orientation``), kept by reference."""
     edges: Callable[[int], np.ndarray | tuple[np.ndarray, np.ndarray | None]] | None = None
@@ -193,6 +195,8 @@ def _orient_fn(got: Acquired):
     if got.orient is None:
         return None
     fn = got.orient
+    if takes_translation_covariance(fn):  # the learned front end narrows its search with it
+        return lambda _view, det, t_c_o, cov_t_c=None: fn(det, t_c_o, cov_t_c=cov_t_c)
     return lambda _view, det, t_c_o: fn(det, t_c_o)
 
 

@@ -233,7 +233,8 @@ class ActivePoseEstimator:
         frame = self.frontend.measure(image, K, where)
         if len(frame) == 0:
             _LOG.info("%s: no detections", where)
-        report = self.estimator.add_view(frame.measurements, T_w_c, K, lambda _v, d, t: frame.orient(d, t),
+        report = self.estimator.add_view(frame.measurements, T_w_c, K,
+                                         lambda _v, d, t, cov_t_c=None: frame.orient(d, t, cov_t_c),
                                          lambda _v, d: frame.maps(d), lambda _v, u, r: frame.probe(u, r))
         self.frames.append(frame)
         self.reports.append(report)

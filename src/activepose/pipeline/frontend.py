@@ -74,6 +74,16 @@ class FrontEndConfig:
     Benchmark bins, 4 views, ADD* / (5 mm, 10°), 0 → 16 (with ``SceneConfig.refined_fallback``; probing on):
     fandisk 16 bins 82.7 → 90.7 % ADD*, dsub 94.2 / 90.8 → 98.1 / 94.7, tube_fitting 96.9 / 88.2 → 99.0 /
     92.3 (4 bins); LINE-2D's time per view 3–8× (fandisk 0.2 → 1.5 s, zigzag 0.1 → 0.8 s)."""
+    screen_sigmas: float | None = None
+    """Narrow the screening search to this many σ of the projected translation uncertainty (the estimator's
+    covariance, given to :meth:`FrameMeasurement.orient`), in steps of the bank's ``screen_step``, less the
+    ±``screen_spread // 2`` px the screening spread absorbs, and never beyond ``screen_radius``; ``None``:
+    always ``screen_radius``. The wide search is for translations made from few views; an object seen in
+    many views projects within a pixel or two, where the ±16 px search only costs time. Benchmark bins
+    (one run, one machine; README "LINE-2D's search from the translation's covariance"), ``None`` → 3:
+    built-in parts (4 bins each, mean of six) ADD* 4 v 97.6 → 98.2 %, 8 v 99.4 → 99.0 %, ms per view 1039 →
+    528 (LINE-2D and the mixture 743 → 239); fandisk (16 bins, probing) 4 v 95.5 → 95.4 %, 8 v 95.7 → 94.7 %,
+    2327 → 1192 ms per view. Twice as fast, but off by default: it takes the fandisk's 8 views under 95 %."""
     probe_box_scale: float = 0.7
     """Half the side of a probe's square box (:meth:`FrameMeasurement.probe`) as a fraction of the part's
     image radius: a part's visible box is smaller than the circle of its diameter; the mask refinement
@@ -86,6 +96,8 @@ class FrontEndConfig:
     def __post_init__(self):
         if self.screen_radius is not None and not (isinstance(self.screen_radius, int) and self.screen_radius >= 0):
             raise ValueError(f"FrontEndConfig: screen_radius must be an int >= 0 or None, got {self.screen_radius!r}")
+        if self.screen_sigmas is not None and not (np.isfinite(self.screen_sigmas) and self.screen_sigmas > 0):
+            raise ValueError(f"FrontEndConfig: screen_sigmas must be > 0 or None, got {self.screen_sigmas!r}")
 
 
 @dataclass
@@ -166,10 +178,13 @@ class FrameMeasurement:
         """``(edge_map, mask_map)`` of detection ``det``: what the multi-view pose refiner uses."""
         return self.edge_map(det), self.mask_map(det)
 
-    def orient(self, det: int, t_c_o: np.ndarray) -> tuple[np.ndarray, float, np.ndarray | None] | None:
+    def orient(self, det: int, t_c_o: np.ndarray, cov_t_c: np.ndarray | None = None
+               ) -> tuple[np.ndarray, float, np.ndarray | None] | None:
         """``(R_c_o (3, 3), score, u (2,) or None)`` of detection ``det`` for a part whose vote point is at
         ``t_c_o (3,)`` m (camera frame): the best orientation and the vote point's image refined by aligning
-        the template's edges with the edge map (chamfer, full resolution); ``None`` if no match."""
+        the template's edges with the edge map (chamfer, full resolution); ``None`` if no match.
+        ``cov_t_c (3, 3)`` m²: the translation's covariance, which narrows the screening search
+        (``FrontEndConfig.screen_sigmas``)."""
         from activepose.match import estimate_orientation
 
         t0 = time.perf_counter()
@@ -177,7 +192,8 @@ class FrameMeasurement:
             t_c_o = np.asarray(t_c_o, float).reshape(3)
             if not np.all(np.isfinite(t_c_o)) or t_c_o[2] <= 0:
                 return None
-            ms = estimate_orientation(self.edge_map(det), t_c_o, self.K, self._bank, top_k=self._config.top_k)
+            bank = self._screened_bank(t_c_o, cov_t_c)
+            ms = estimate_orientation(self.edge_map(det), t_c_o, self.K, bank, top_k=self._config.top_k)
             if not ms:
                 return None
             R, score = ms[0]
@@ -191,6 +207,20 @@ class FrameMeasurement:
             return got
         finally:
             self.seconds["orientation"] = self.seconds.get("orientation", 0.0) + time.perf_counter() - t0
+
+    def _screened_bank(self, t_c_o: np.ndarray, cov_t_c: np.ndarray | None):
+        """The bank to match with: screened over ``screen_radius``, or less where ``cov_t_c`` says the
+        projection of ``t_c_o`` is good to a few pixels (``FrontEndConfig.screen_sigmas``)."""
+        cfg, bank = self._config, self._bank
+        if cfg.screen_sigmas is None or cov_t_c is None or bank is None:
+            return bank
+        cov = np.asarray(cov_t_c, float)
+        if cov.shape != (3, 3) or not np.all(np.isfinite(cov)):
+            return bank
+        r = screen_radius_for(t_c_o, cov, self.K, bank, cfg.screen_sigmas, bank.match_params.screen_radius)
+        if r == bank.match_params.screen_radius:
+            return bank
+        return self._frontend._match_bank(r) if self._frontend is not None else bank.with_params(screen_radius=r)
 
     def probe(self, u: np.ndarray, radius_px: float):
         """MEC-Net on a square box centred at ``u (2,)`` px, of half side ``FrontEndConfig.probe_box_scale``
@@ -214,8 +244,25 @@ class FrameMeasurement:
             self.seconds["probe"] = self.seconds.get("probe", 0.0) + time.perf_counter() - t0
         if len(sub) == 0:
             return None
-        return Probe(sub.measurements.u[0], sub.measurements.cov_u[0], lambda t_c_o: sub.orient(0, t_c_o),
-                     lambda: sub.maps(0))
+        return Probe(sub.measurements.u[0], sub.measurements.cov_u[0],
+                     lambda t_c_o, cov_t_c=None: sub.orient(0, t_c_o, cov_t_c), lambda: sub.maps(0))
+
+
+def screen_radius_for(t_c_o: np.ndarray, cov_t_c: np.ndarray, K: np.ndarray, bank, sigmas: float,
+                      max_radius: int) -> int:
+    """LINE-2D screening radius (RoI px, a multiple of ``bank.match_params.screen_step``, in ``[0, max_radius]``)
+    that covers ``sigmas`` σ of the image of ``t_c_o (3,)`` m with covariance ``cov_t_c (3, 3)`` m² (camera
+    frame) at the bank's canonical scale, less what the screening spread absorbs (``screen_spread // 2``)."""
+    from activepose.match.roi import canonical_side
+
+    J = camera.project_jacobian(K, t_c_o[None], check=False)[0]
+    sigma_px = float(np.sqrt(max(np.linalg.eigvalsh(J @ cov_t_c @ J.T)[-1], 0.0)))
+    px_per_roi = float(canonical_side(t_c_o, K, bank.z_r, bank.roi_size, bank.focal).min()) / bank.roi_size
+    p = bank.match_params
+    need = sigmas * sigma_px / px_per_roi - p.screen_spread // 2
+    if need <= 0:
+        return 0
+    return int(min(max_radius, p.screen_step * np.ceil(need / p.screen_step)))
 
 
 def silhouette_points(model, n: int = 3000) -> np.ndarray:
@@ -295,16 +342,19 @@ class LearnedFrontEnd:
         """``(3,)`` m, object frame: the point whose images the voted centres are (give it to the
         :class:`~activepose.estimate.SceneEstimator`)."""
 
-    def _match_bank(self):
-        """The bank the frames' ``orient`` matches with: :attr:`bank` screened over ``config.screen_radius``
-        (one copy sharing the arrays, made again only when :attr:`bank` is replaced)."""
-        r = self.config.screen_radius
+    def _match_bank(self, radius: int | None = None):
+        """The bank the frames' ``orient`` matches with: :attr:`bank` screened over ``radius`` (default
+        ``config.screen_radius``); one copy per radius sharing the arrays, made again only when :attr:`bank`
+        is replaced."""
+        r = self.config.screen_radius if radius is None else radius
         if r is None or self.bank.match_params.screen_radius == r:
             return self.bank
         got = getattr(self, "_screened", None)
         if got is None or got[0] is not self.bank:
-            got = self._screened = (self.bank, self.bank.with_params(screen_radius=r))
-        return got[1]
+            got = self._screened = (self.bank, {})
+        if r not in got[1]:
+            got[1][r] = self.bank.with_params(screen_radius=r)
+        return got[1][r]
 
     @property
     def dense_radius_px(self) -> float:
