@@ -54,16 +54,6 @@ __all__ = ["Measurements", "Probe", "SceneConfig", "ObjectEstimate", "ViewReport
 
 _LOG = logging.getLogger(__name__)
 
-def takes_translation_covariance(fn: Callable) -> bool:
-    """Whether an orientation callback ``fn`` takes the keyword argument ``cov_t_c`` (or any keyword): the
-    estimator then gives it the translation's covariance (see :data:`OrientFn`)."""
-    try:
-        params = inspect.signature(fn).parameters
-    except (TypeError, ValueError):  # builtins without a signature: call them as documented
-        return False
-    return "cov_t_c" in params or any(p.kind is p.VAR_KEYWORD for p in params.values())
-
-
 # The part size assumed when the estimator is given bare symmetry rotations (the built-in parts are 43–55 mm).
 _DEFAULT_DIAMETER_M = 0.05
 
@@ -84,6 +74,16 @@ PoseRefiner = Callable[[np.ndarray, np.ndarray, list], "tuple[np.ndarray, np.nda
 -> the best ``(R_w_o (3, 3), t_w_o (3,), cost)`` or ``None``: given the vote point's position ``q_w``, the
 object frame's pose; ``mask``: the ``(H, W)`` visible-mask probability, in the views whose ``EdgesFn``
 gave one."""
+
+
+def takes_translation_covariance(fn: Callable) -> bool:
+    """Whether an orientation callback ``fn`` takes the keyword argument ``cov_t_c`` (or any keyword): the
+    estimator then gives it the translation's covariance (see :data:`OrientFn`)."""
+    try:
+        params = inspect.signature(fn).parameters
+    except (TypeError, ValueError):  # builtins without a signature: call them as documented
+        return False
+    return "cov_t_c" in params or any(p.kind is p.VAR_KEYWORD for p in params.values())
 
 
 @dataclass(frozen=True)
