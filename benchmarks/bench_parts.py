@@ -51,16 +51,23 @@ def available_parts() -> dict[str, callable]:
     return parts
 
 
-def measure_part(model, weights, scenes: int, seed: int, threads: int,
-                 policies=("nbv", "random", "max-distance"), reference_depth: float | None = None,
-                 flip: bool = False, threshold: float | None = None, probe: bool = False,
-                 score_knee: float = 0.0, screen_sigmas: float | None = None) -> dict:
-    from activepose.net.checkpoint import default_weights, load_file
-
+def bench_dataset(model, scenes: int, seed: int) -> Path:
+    """The held-out bins of ``model`` (cached; generated on first use): ``scenes`` bins, 55 views, seed ``seed``."""
     data = cache_dir("bench_parts") / f"{model.name}_{model.model_hash[:8]}_55_s{seed}_n{scenes}"
     if not (data / "dataset_info.json").exists():
         generate_dataset(model, data, SynthConfig(scenes=scenes, views=55, parts=(10, 20), seed=seed),
                          workers=2, overwrite=True, progress=False)
+    return data
+
+
+def measure_part(model, weights, scenes: int, seed: int, threads: int,
+                 policies=("nbv", "random", "max-distance"), reference_depth: float | None = None,
+                 flip: bool = False, threshold: float | None = None, probe: bool = False,
+                 score_knee: float = 0.0, screen_sigmas: float | None = None,
+                 resolution_px: float | None = None) -> dict:
+    from activepose.net.checkpoint import default_weights, load_file
+
+    data = bench_dataset(model, scenes, seed)
     pcfg = PipelineConfig(threads=threads, detector_flip=flip, probe_misses=probe,
                           refined_center_score_knee=score_knee)
     if screen_sigmas is not None:
@@ -71,7 +78,7 @@ def measure_part(model, weights, scenes: int, seed: int, threads: int,
     frontend = load_frontend(model, weights, pcfg)
     frontend.warmup()
     setup = time.perf_counter() - t0
-    nbv = NBVConfig(information=InformationConfig(reference_depth_m=reference_depth))
+    nbv = NBVConfig(information=InformationConfig(reference_depth_m=reference_depth, resolution_px=resolution_px))
     cfg = EvaluationConfig(view_counts=(4, 8), policies=tuple(policies), init_views=2, nbv=nbv,
                            max_views=4, seeds=2, measurements="learned")
     t0 = time.perf_counter()
@@ -83,8 +90,10 @@ def measure_part(model, weights, scenes: int, seed: int, threads: int,
     label = (Path(wpath).name + (" +flip" if flip else "") + (" +probe" if probe else "")
              + (f" +knee {score_knee}" if score_knee else "")
              + (f" +screen {screen_sigmas:g}σ" if screen_sigmas else "")
+             + (f" +res {resolution_px:g}px" if resolution_px else "")
+             + (f" +zref {reference_depth:g}" if reference_depth else "")
              + (f" @{threshold:g}" if threshold is not None else ""))
-    row = {"part": model.name, "reference_depth_m": reference_depth, "weights": label,
+    row = {"part": model.name, "reference_depth_m": reference_depth, "resolution_px": resolution_px, "weights": label,
            "seen": model.name in trained_on, "scenes": scenes, "seed": seed, "setup_s": round(setup, 1),
            "wall_s": round(wall, 1),
            "ms_per_view": 1000.0 * sum(v for k, v in res.timings.items() if k != "orientation")
@@ -131,6 +140,8 @@ def main() -> None:
     ap.add_argument("--name", default="parts", help="result file stem")
     ap.add_argument("--reference-depth", type=float,
                     help="NBV's σ scales as REF / depth (InformationConfig.reference_depth_m; default: constant)")
+    ap.add_argument("--resolution-px", type=float,
+                    help="NBV's σ grows with a part's image size above PX (InformationConfig.resolution_px)")
     ap.add_argument("--policies", default="nbv,random,max-distance",
                     help="2 + 2 policies (default nbv,random,max-distance; also nbv-occlusion, max-angle)")
     ap.add_argument("--detector-threshold", type=float,
@@ -162,7 +173,8 @@ def main() -> None:
         t0 = time.perf_counter()
         row = measure_part(parts[name](), args.weights, args.scenes, args.seed, args.threads,
                            [p for p in args.policies.split(",") if p], args.reference_depth, args.flip,
-                           args.detector_threshold, args.probe, args.score_knee, args.screen_sigmas)
+                           args.detector_threshold, args.probe, args.score_knee, args.screen_sigmas,
+                           args.resolution_px)
         row["command"] = " ".join(["python benchmarks/bench_parts.py", *sys.argv[1:]])
         rows = [r for r in rows if (r["part"], r["weights"]) != (row["part"], row["weights"])] + [row]
         order = {n: i for i, n in enumerate(parts)}
@@ -176,7 +188,8 @@ def main() -> None:
             f"{' --probe' if args.probe else ''}{f' --score-knee {args.score_knee:g}' if args.score_knee else ''}"
             f"{f' --screen-sigmas {args.screen_sigmas:g}' if args.screen_sigmas is not None else ''}"
             f"{f' --detector-threshold {args.detector_threshold:g}' if args.detector_threshold else ''}"
-            f"{f' --reference-depth {args.reference_depth}' if args.reference_depth else ''}` on "
+            f"{f' --reference-depth {args.reference_depth}' if args.reference_depth else ''}"
+            f"{f' --resolution-px {args.resolution_px:g}' if args.resolution_px else ''}` on "
             f"{platform.node() or 'this machine'} "
             f"({os.cpu_count()} cores), {time.strftime('%Y-%m-%d %H:%M')}, {args.threads} torch threads.",
             "",

@@ -17,6 +17,8 @@ log = logging.getLogger("activepose")
 POLICIES = ("nbv", "nbv-occlusion", "random", "max-distance", "max-angle")
 _REFERENCE_DEPTH_HELP = ("nbv: σ of the predicted measurements as REF / depth (m), as the learned front end's errors "
                          "scale (default: constant over depth, the paper's)")
+_RESOLUTION_HELP = ("nbv: σ of the predicted measurements grows with a part's image size above PX (the front end's "
+                    "crop resolution: 104 for MEC-Net's 128 px crop of 1.225 × the box; default: off)")
 
 
 def _parts_range(text: str) -> tuple[int, int]:
@@ -296,7 +298,8 @@ def _run_session(args, views_init, max_views, policy_name) -> int:
         bank = frontend.bank if frontend is not None else TemplateBank.cached(model)
         edges = EdgePoints.from_bank(bank, args.edge_points, model.symmetries)
     occl = getattr(args, "occlusion_aware", False)
-    info = InformationConfig(reference_depth_m=getattr(args, "reference_depth", None))
+    info = InformationConfig(reference_depth_m=getattr(args, "reference_depth", None),
+                             resolution_px=getattr(args, "resolution_px", None))
     policy = make_policy(policy_name, edges, NBVConfig(information=info, target=getattr(args, "target", None),
                                                        occlusion_aware=occl),
                          seed=args.seed)
@@ -369,7 +372,8 @@ def _cmd_evaluate(args) -> int:
     frontend = _frontend(args, model) if args.measurements == "learned" else None
     from .nbv import InformationConfig, NBVConfig
 
-    nbv = NBVConfig(information=InformationConfig(reference_depth_m=args.reference_depth))
+    nbv = NBVConfig(information=InformationConfig(reference_depth_m=args.reference_depth,
+                                                  resolution_px=args.resolution_px))
     cfg = EvaluationConfig(view_counts=args.view_counts, policies=tuple(args.policies), init_views=args.init_views,
                            max_views=args.max_views, seeds=args.seeds, measurements=args.measurements, nbv=nbv)
     result = evaluate_dataset(dataset, model, cfg, frontend, scenes=paths, loader=loader,
@@ -575,6 +579,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="nbv: weight predicted information by visibility rendered from the current estimate")
     a.add_argument("--target", type=int, help="nbv: reduce the entropy of this object id only")
     a.add_argument("--reference-depth", type=float, metavar="REF", help=_REFERENCE_DEPTH_HELP)
+    a.add_argument("--resolution-px", type=float, metavar="PX", help=_RESOLUTION_HELP)
     a.add_argument("--entropy-threshold", type=float, help="stop once the summed entropy (nats) is below this")
     a.add_argument("--edge-points", type=int, default=32, help="template edge points per part and view (default 32)")
     a.add_argument("--no-templates", action="store_true",
@@ -613,6 +618,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--max-views", type=int, default=8, help="view budget of the active runs (default 8)")
     ev.add_argument("--seeds", type=int, default=1, help="seeds of the random policy (default 1)")
     ev.add_argument("--reference-depth", type=float, metavar="REF", help=_REFERENCE_DEPTH_HELP)
+    ev.add_argument("--resolution-px", type=float, metavar="PX", help=_RESOLUTION_HELP)
     _add_learned_args(ev)
     _add_part_args(ev)
     ev.add_argument("--out", required=True, help="output folder (report.md, CSVs, PNGs)")

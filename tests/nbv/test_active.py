@@ -98,6 +98,24 @@ def test_outcomes_rank_like_the_prediction(model, dataset):
     assert spearmanr(pred, got).statistic > 0.3
 
 
+def test_estimator_with_a_candidate_leaves_the_session_as_it_was(model, dataset):
+    scene = load_scene(dataset[0] / "test" / "000000")
+    s = _session(model, scene, "nbv")
+    for v in (0, 1):
+        s._add(v)
+    before = [(o.id, o.t_w_o.copy()) for o in s.estimator.objects()]
+    acc = s.evaluation()
+    est, got = s.estimator_with(5)
+    assert est.n_views == 3 and s.estimator.n_views == 2 and s.views == [0, 1]
+    assert [(o.id, o.t_w_o.tolist()) for o in s.estimator.objects()] == [(i, t.tolist()) for i, t in before]
+    # the copy is what the loop makes of the same view
+    s._add(5)
+    assert [o.t_w_o.tolist() for o in est.objects()] == [o.t_w_o.tolist() for o in s.estimator.objects()]
+    ev = s.evaluation_of(est, [0, 1, 5])
+    assert ev.n_trials == s.evaluation().n_trials > acc.n_trials
+    assert ev.add_rate == s.evaluation().add_rate
+
+
 def test_learned_measurements_need_a_front_end(model, dataset):
     scene = load_scene(dataset[0] / "test" / "000000")
     edges = EdgePoints.from_model(model, 8)

@@ -15,9 +15,11 @@ from activepose.nbv import (
     current_entropy,
     entropy_from_information,
     gmm_entropy_upper_bound,
+    image_extent_px,
     orientation_information,
     pose_entropy,
     predict_entropy,
+    resolution_weight,
     rotation_jacobian,
     translation_information,
     translation_jacobian,
@@ -234,3 +236,39 @@ def test_a_reference_depth_weighs_past_views_alike():
         np.testing.assert_allclose(ref.info_R - cfg.prior_R, (z / 0.6) ** 2 * (paper.info_R - cfg.prior_R),
                                    rtol=1e-9, atol=1e-9)
         np.testing.assert_allclose(ref.info_t, paper.info_t)  # the estimator's own covariance, untouched
+
+
+@settings(max_examples=30, deadline=None)
+@given(seeds)
+def test_image_extent_is_the_larger_side_of_the_projected_points(seed):
+    rng = np.random.default_rng(seed)
+    R, t = so3.random_rotation(rng, 1)[0], rng.uniform(-0.05, 0.05, 3)
+    pts = rng.uniform(-0.03, 0.03, size=(16, 3))
+    T = _cam(rng)
+    T_c_w = np.linalg.inv(T)
+    uv = np.array([camera.project(K, T_c_w[:3, :3] @ (R @ x + t) + T_c_w[:3, 3]) for x in pts])  # one point at a time
+    want = max(np.ptp(uv[:, 0]), np.ptp(uv[:, 1]))
+    np.testing.assert_allclose(image_extent_px(R, t, pts, T, K), want, rtol=1e-9)
+    behind = look_at(t - 0.5 * T[:3, 2], t - 1.0 * T[:3, 2])  # looking away from the part
+    assert image_extent_px(R, t, pts, behind, K) == 0.0
+
+
+def test_the_resolution_model_leaves_small_images_alone_and_weighs_large_ones_down():
+    """σ ∝ image size above ``resolution_px``: a part imaged larger than that from a near camera is worth
+    what it is worth at the distance where it is imaged exactly that large, and never more; below it the
+    paper's model holds unchanged."""
+    np.testing.assert_allclose(resolution_weight(np.array([50.0, 100.0, 200.0]), 100.0), [1.0, 1.0, 0.25])
+    np.testing.assert_allclose(resolution_weight(np.array([500.0]), None), [1.0])
+    rng = np.random.default_rng(5)
+    b, edges = _belief(rng, M=1), _edges(rng)
+    t = b.t[0]
+    T = np.stack([look_at(t + np.array([0.0, 0.0, r]), t) for r in (0.2, 0.5, 1.0)])
+    ext = image_extent_px(b.R[0, 0], t, edges.points[0], T, K)
+    assert ext[0] > 80.0 > ext[1] > ext[2]  # 4 cm of part: ~110 px at 0.2 m, ~44 px at 0.5 m
+    cfg = InformationConfig(resolution_px=80.0)
+    paper, res = predict_entropy(b, T, K, edges), predict_entropy(b, T, K, edges, cfg)
+    np.testing.assert_allclose(res.h_6d[1:], paper.h_6d[1:])      # small images: unchanged
+    assert res.h_t[0, 0] > paper.h_t[0, 0] and res.h_phi[0, 0] > paper.h_phi[0, 0]  # the near view is worth less
+    assert res.h_6d[0, 0] < current_entropy(b).h_6d[0, 0]          # ... yet still something
+    with pytest.raises(ValueError, match="resolution_px"):
+        InformationConfig(resolution_px=-1.0)

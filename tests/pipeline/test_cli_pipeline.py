@@ -99,15 +99,16 @@ def test_evaluate_reference_depth_reaches_the_nbv_policies(bin_dataset, tmp_path
     real = policies.NBVPolicy.__init__
 
     def spy(self, edges, config):
-        seen.append((config.information.reference_depth_m, config.occlusion_aware))
+        seen.append((config.information.reference_depth_m, config.information.resolution_px, config.occlusion_aware))
         real(self, edges, config)
 
     monkeypatch.setattr(policies.NBVPolicy, "__init__", spy)
     rc = main(["evaluate", "--dataset", str(bin_dataset), "--measurements", "simulated", "--view-counts", "",
                "--policies", "nbv,nbv-occlusion,random", "--max-views", "3", "--reference-depth", "0.6",
-               "--out", str(tmp_path / "eval")])
-    assert rc == 0 and seen == [(0.6, False), (0.6, True)]
-    assert "0.6 m / depth" in (tmp_path / "eval" / "report.md").read_text()
+               "--resolution-px", "104", "--out", str(tmp_path / "eval")])
+    assert rc == 0 and seen == [(0.6, 104.0, False), (0.6, 104.0, True)]
+    report = (tmp_path / "eval" / "report.md").read_text()
+    assert "0.6 m / depth" in report and "above 104 px" in report
 
 
 def test_evaluate_probe_misses_reaches_the_estimator(bin_dataset, tmp_path, monkeypatch):

@@ -317,13 +317,7 @@ class ActiveSession:
     def evaluation(self):
         """:class:`~activepose.evaluate.SceneEvaluation` of the current estimate over the ground truth
         visible > 75 % in the views used (``None`` without ground truth)."""
-        if self.ground_truth is None:
-            return None
-        T_gt, visib = self.ground_truth
-        objs = self.estimator.objects()
-        T = np.stack([o.T_w_o for o in objs]) if objs else np.zeros((0, 4, 4))
-        return evaluate_scene(T, T_gt, self.model.points, self.model, self.model.diameter, visib[self.views],
-                              config=EvalConfig())
+        return self.evaluation_of(self.estimator, self.views)
 
     def accuracy(self) -> tuple[float, float]:
         """ADD* and (5 mm, 10°) rates over the ground truth visible > 75 % in the views used."""
@@ -363,12 +357,30 @@ class ActiveSession:
             candidates = np.setdiff1d(np.arange(len(self.candidates)), self.views)
         out = np.full(len(candidates), np.nan)
         for i, v in enumerate(candidates):
-            est = copy.deepcopy(self.estimator)
-            got = _acquired(self.acquire(int(v)))
-            est.add_view(got.measurements, self.candidates[v], self.K[v], _orient_fn(got), _edges_fn(got))
+            est, got = self.estimator_with(int(v))
             b = self.belief(est, self.views + [int(v)], self._intensity + [got.intensity])
             out[i] = self.objective(b, belief.ids)
         return out, belief.ids
+
+    def estimator_with(self, v: int) -> tuple[SceneEstimator, Acquired]:
+        """A copy of the estimator updated with candidate ``v`` as the loop would (probing included), and what
+        was acquired there; the session itself is unchanged. For evaluating choices (``outcomes``, the NBV
+        oracle benchmark), not for the loop."""
+        est = copy.deepcopy(self.estimator)
+        got = _acquired(self.acquire(int(v)))
+        est.add_view(got.measurements, self.candidates[v], self.K[v], _orient_fn(got), _edges_fn(got), _probe_fn(got))
+        return est, got
+
+    def evaluation_of(self, estimator: SceneEstimator, views: list[int]):
+        """:class:`~activepose.evaluate.SceneEvaluation` of ``estimator``'s objects over the ground truth visible
+        > 75 % in ``views`` (candidate indices), as :meth:`evaluation` (``None`` without ground truth)."""
+        if self.ground_truth is None:
+            return None
+        T_gt, visib = self.ground_truth
+        objs = estimator.objects()
+        T = np.stack([o.T_w_o for o in objs]) if objs else np.zeros((0, 4, 4))
+        return evaluate_scene(T, T_gt, self.model.points, self.model, self.model.diameter, visib[list(views)],
+                              config=EvalConfig())
 
     def timings_ms(self) -> dict[str, float]:
         """Mean milliseconds per view of each stage: the front end's (``detect``, ``mecnet`` for learned

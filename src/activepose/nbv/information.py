@@ -32,6 +32,8 @@ __all__ = [
     "translation_information",
     "rotation_jacobian",
     "orientation_information",
+    "image_extent_px",
+    "resolution_weight",
     "entropy_from_information",
     "gmm_entropy_upper_bound",
     "pose_entropy",
@@ -66,6 +68,12 @@ class InformationConfig:
     from the bin (`benchmarks/bench_parts.py` bins): zigzag 1.06 / 0.66 px (0.84 / 0.89 mm at the part),
     eye_bolt 0.67 / 0.46 px, fandisk 5.9 / 2.9 px (4.2 / 3.8 mm; > 8 px off 33 / 10 %). A view's information
     then depends on its direction and on what it sees, not on its distance."""
+    resolution_px: float | None = None
+    """``None``: σ as above. A size (px): where a part's image (the larger side of its edge points' projected
+    extent) is larger than this, σ grows in proportion to it: the front end measures in a window of
+    ``box_scale`` × the box resized to the crop (MEC-Net: 1.225 × box into 128 px, so 104 px), and what the
+    image holds beyond that resolution is thrown away. Only large parts seen from near are affected (the
+    90 mm fandisk nearer than 0.48 m at f = 554 px; no built-in part at 0.4 m or farther)."""
     prior_sigma_t: float = 0.05
     """σ (m) of a weak isotropic prior added to every translation information: a part seen in one
     view, or a degenerate covariance, keeps a finite entropy instead of crashing the loop."""
@@ -76,6 +84,8 @@ class InformationConfig:
         for name in ("sigma_px", "edge_sigma_px", "prior_sigma_t", "prior_sigma_rot_deg"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"InformationConfig.{name} must be > 0, got {getattr(self, name)}")
+        if self.resolution_px is not None and not self.resolution_px > 0:
+            raise ValueError(f"InformationConfig.resolution_px must be > 0 or None, got {self.resolution_px}")
         if self.reference_depth_m is not None and not self.reference_depth_m > 0:
             raise ValueError(f"InformationConfig.reference_depth_m must be > 0 or None, got {self.reference_depth_m}")
         if not 0 <= self.min_intensity < 1:
@@ -202,6 +212,29 @@ def orientation_information(R_w_o, t_w_o, points_o, T_w_c, K, weight=None, edge_
     info_c = np.stack([np.stack([s00, s01, s02], -1), np.stack([s01, s11, s12], -1),
                        np.stack([s02, s12, s22], -1)], -2)
     return np.swapaxes(R_c_w, -1, -2) @ info_c @ R_c_w
+
+
+def image_extent_px(R_w_o, t_w_o, points_o, T_w_c, K) -> np.ndarray:
+    """Larger side (px) of the box of ``points_o (..., P, 3)`` projected at pose ``(R_w_o, t_w_o)`` into
+    ``(T_w_c, K)`` (shapes as :func:`orientation_information`); 0 where a point is behind the camera."""
+    R_c_w, t_c_w = _cams(np.asarray(T_w_c, float))
+    A = R_c_w @ np.asarray(R_w_o, float)
+    c = (R_c_w @ np.asarray(t_w_o, float)[..., None])[..., 0] + t_c_w
+    p = np.asarray(points_o, float) @ np.swapaxes(A, -1, -2) + c[..., None, :]
+    z = p[..., 2]
+    ok = np.all(z > _Z_MIN, axis=-1)
+    uv = (np.asarray(K, float)[..., None, :2, :] @ p[..., None])[..., 0] / np.where(z > _Z_MIN, z, 1.0)[..., None]
+    ext = (uv.max(axis=-2) - uv.min(axis=-2)).max(axis=-1)
+    return np.where(ok, ext, 0.0)
+
+
+def resolution_weight(extent_px: np.ndarray, resolution_px: float | None) -> np.ndarray:
+    """Information weight ``min(1, (resolution / extent)²)`` of a part imaged ``extent_px`` wide (σ ∝ extent
+    above the resolution); 1 everywhere for ``None``."""
+    extent_px = np.asarray(extent_px, float)
+    if resolution_px is None:
+        return np.ones_like(extent_px)
+    return np.minimum(1.0, (resolution_px / np.maximum(extent_px, 1e-9)) ** 2)
 
 
 # ---------------------------------------------------------------------------- entropies
@@ -367,6 +400,9 @@ def build_belief(objects, T_w_c: np.ndarray, K: np.ndarray, edges: EdgePoints,
     # every (part, component, past view) at once; the zero weights cost little at these sizes
     d = _dirs_to_cameras(R[:, :, None], t[:, None, None], T_w_c[None, None])          # (M, C, V, 3)
     pts = edges.select(d)                                                              # (M, C, V, P, 3)
+    if config.resolution_px is not None:  # the predictions' resolution model, for past views alike
+        ext = image_extent_px(R[:, :, None], t[:, None, None], pts, T_w_c[None, None], K[None, None])
+        slot_views = slot_views * resolution_weight(ext, config.resolution_px)
     info = orientation_information(R[:, :, None], t[:, None, None], pts, T_w_c[None, None], K[None, None],
                                    slot_views, config.edge_sigma_px)
     info_R = info.sum(axis=2) + config.prior_R
@@ -424,16 +460,24 @@ def predict_entropy(belief: SceneBelief, T_w_c: np.ndarray, K: np.ndarray, edges
     if visib is not None:
         wgt = wgt * np.where(visib >= config.min_intensity, np.clip(visib, 0.0, 1.0), 0.0)
 
+    d = _dirs_to_cameras(belief.R[None], belief.t[None, :, None], T_w_c[:, None, None])   # (N, M, C, 3)
+    pts = edges.select(d)                                                                  # (N, M, C, P, 3)
+    wgt_c = np.broadcast_to(wgt[..., None], d.shape[:-1])                                  # (N, M, C)
+    if config.resolution_px is not None:
+        res = resolution_weight(image_extent_px(belief.R[None], belief.t[None, :, None], pts, T_w_c[:, None, None],
+                                                K[:, None, None]), config.resolution_px)
+        wgt_c = wgt_c * res
+        # the centre: at the components' weighted image size
+        wsum = np.maximum(belief.w.sum(axis=-1), 1e-12)
+        wgt = wgt * (res * belief.w[None]).sum(axis=-1) / wsum[None]
+
     Jp, front = project_jacobian_batch(K[:, None], p_c)
     Jt = Jp @ R_c_w[:, None]
     I_t = np.swapaxes(Jt, -1, -2) @ Jt * (wgt * front / config.sigma_px**2)[..., None, None]
     h_t = entropy_from_information(belief.info_t[None] + I_t)
 
-    d = _dirs_to_cameras(belief.R[None], belief.t[None, :, None], T_w_c[:, None, None])   # (N, M, C, 3)
-    pts = edges.select(d)                                                                  # (N, M, C, P, 3)
     I_R = orientation_information(belief.R[None], belief.t[None, :, None], pts, T_w_c[:, None, None],
-                                  K[:, None, None], np.broadcast_to(wgt[..., None], d.shape[:-1]),
-                                  config.edge_sigma_px)
+                                  K[:, None, None], wgt_c, config.edge_sigma_px)
     h_c = entropy_from_information(belief.info_R[None] + I_R)
     h_phi = gmm_entropy_upper_bound(np.broadcast_to(belief.w, h_c.shape), h_c)
     return PredictedEntropy(h_t, h_phi, pose_entropy(h_t, h_phi, config.g_t, config.g_phi))

@@ -298,6 +298,9 @@ def write_report(result: EvaluationResult, out_dir) -> dict[str, Path]:
     z_ref = cfg.nbv.information.reference_depth_m
     if z_ref is not None and any(p.startswith("nbv") for p in cfg.policies):
         text += [f"NBV's measurement σ scales as {z_ref:g} m / depth (`reference_depth_m`; paper: constant).\n"]
+    res_px = cfg.nbv.information.resolution_px
+    if res_px is not None and any(p.startswith("nbv") for p in cfg.policies):
+        text += [f"NBV's measurement σ grows with a part's image size above {res_px:g} px (`resolution_px`).\n"]
     if pol_rows:
         text += [f"## {cfg.init_views} initial + 2 chosen views (paper Table 6)\n", policy_table(pol_rows), ""]
         paths["policies_csv"] = write_csv(out / "policies.csv", pol_rows)
