@@ -64,7 +64,7 @@ def measure_part(model, weights, scenes: int, seed: int, threads: int,
                  policies=("nbv", "random", "max-distance"), reference_depth: float | None = None,
                  flip: bool = False, threshold: float | None = None, probe: bool = False,
                  score_knee: float = 0.0, screen_sigmas: float | None = None,
-                 resolution_px: float | None = None) -> dict:
+                 resolution_px: float | None = None, view_counts: tuple[int, ...] = (4, 8)) -> dict:
     from activepose.net.checkpoint import default_weights, load_file
 
     data = bench_dataset(model, scenes, seed)
@@ -79,7 +79,7 @@ def measure_part(model, weights, scenes: int, seed: int, threads: int,
     frontend.warmup()
     setup = time.perf_counter() - t0
     nbv = NBVConfig(information=InformationConfig(reference_depth_m=reference_depth, resolution_px=resolution_px))
-    cfg = EvaluationConfig(view_counts=(4, 8), policies=tuple(policies), init_views=2, nbv=nbv,
+    cfg = EvaluationConfig(view_counts=tuple(view_counts), policies=tuple(policies), init_views=2, nbv=nbv,
                            max_views=4, seeds=2, measurements="learned")
     t0 = time.perf_counter()
     res = evaluate_dataset(data, model, cfg, frontend, pipeline=pcfg)
@@ -124,8 +124,9 @@ def table(rows: list[dict]) -> list[str]:
     for r in rows:
         cells = " | ".join(f"{_pct(r.get(f'add_{p}'))} / {_pct(r.get(f'strict_{p}'))}" for p, _ in pols)
         out.append(
-            f"| {r['part']} | {r['weights']} | {'yes' if r['seen'] else 'no'} | {r['n_8']} | "
-            f"{_pct(r['add_4'])} | {_pct(r['strict_4'])} | {_pct(r['add_8'])} | {_pct(r['strict_8'])} | "
+            f"| {r['part']} | {r['weights']} | {'yes' if r['seen'] else 'no'} | {r.get('n_8', '–')} | "
+            f"{_pct(r.get('add_4'))} | {_pct(r.get('strict_4'))} | "
+            f"{_pct(r.get('add_8'))} | {_pct(r.get('strict_8'))} | "
             f"{cells} | {r['ms_per_view']:.0f} |")
     return out
 
@@ -142,6 +143,7 @@ def main() -> None:
                     help="NBV's σ scales as REF / depth (InformationConfig.reference_depth_m; default: constant)")
     ap.add_argument("--resolution-px", type=float,
                     help="NBV's σ grows with a part's image size above PX (InformationConfig.resolution_px)")
+    ap.add_argument("--view-counts", default="4,8", help="fixed view counts (comma-separated; empty: none)")
     ap.add_argument("--policies", default="nbv,random,max-distance",
                     help="2 + 2 policies (default nbv,random,max-distance; also nbv-occlusion, max-angle)")
     ap.add_argument("--detector-threshold", type=float,
@@ -174,7 +176,7 @@ def main() -> None:
         row = measure_part(parts[name](), args.weights, args.scenes, args.seed, args.threads,
                            [p for p in args.policies.split(",") if p], args.reference_depth, args.flip,
                            args.detector_threshold, args.probe, args.score_knee, args.screen_sigmas,
-                           args.resolution_px)
+                           args.resolution_px, tuple(int(n) for n in args.view_counts.split(",") if n))
         row["command"] = " ".join(["python benchmarks/bench_parts.py", *sys.argv[1:]])
         rows = [r for r in rows if (r["part"], r["weights"]) != (row["part"], row["weights"])] + [row]
         order = {n: i for i, n in enumerate(parts)}
@@ -210,8 +212,8 @@ def main() -> None:
             "",
         ]
         atomic_write_text(out / f"{args.name}.md", "\n".join(lines))
-        log.info("%s: 8 views ADD* %.1f %%, (5 mm, 10°) %.1f %% (%.0f s)", name, 100 * row["add_8"],
-                 100 * row["strict_8"], time.perf_counter() - t0)
+        log.info("%s: 8 views ADD* %s %%, 2 + 2 NBV %s %% (%.0f s)", name, _pct(row.get("add_8")),
+                 _pct(row.get("add_nbv")), time.perf_counter() - t0)
 
 
 if __name__ == "__main__":
