@@ -84,6 +84,15 @@ def oracle_bin(session: ActiveSession, visib: np.ndarray, T_w_c: np.ndarray, edg
     return rows
 
 
+def _pooled(picks: list[dict], rho: float) -> dict:
+    """The figures of one candidate picked per bin, pooled over the bins' trials."""
+    return {"rho": rho,
+            "add": sum(r["c_init"] + r["c_new"] for r in picks) / sum(r["n_init"] + r["n_new"] for r in picks),
+            "init_gain": sum(r["c_init"] - r["c_init_before"] for r in picks),
+            "new_add": sum(r["c_new"] for r in picks) / max(sum(r["n_new"] for r in picks), 1),
+            "depth_m": float(np.mean([r["depth_m"] for r in picks]))}
+
+
 def summarise(rows: list[dict]) -> dict:
     acc = lambda r: (r["c_init"] + r["c_new"]) / max(r["n_init"] + r["n_new"], 1)  # noqa: E731
     out = {}
@@ -97,11 +106,7 @@ def summarise(rows: list[dict]) -> dict:
             picks.append(rb[int(np.nanargmin(s))])
             if np.nanstd(s) > 0 and np.std(a) > 0:
                 rhos.append(-spearmanr(s, a, nan_policy="omit").statistic)  # lower score = better choice
-        out[name] = {"rho": float(np.mean(rhos)) if rhos else float("nan"),
-                     "add": sum(r["c_init"] + r["c_new"] for r in picks) / sum(r["n_init"] + r["n_new"] for r in picks),
-                     "init_gain": sum(r["c_init"] - r["c_init_before"] for r in picks),
-                     "new_add": sum(r["c_new"] for r in picks) / max(sum(r["n_new"] for r in picks), 1),
-                     "depth_m": float(np.mean([r["depth_m"] for r in picks]))}
+        out[name] = _pooled(picks, float(np.mean(rhos)) if rhos else float("nan"))
     per_bin = [[r for r in rows if r["bin"] == b] for b in bins]
     out["random (expected)"] = {"rho": 0.0, "add": float(np.mean([np.mean([acc(r) for r in rb]) for rb in per_bin])),
                                 "init_gain": float(np.sum([np.mean([r["c_init"] - r["c_init_before"] for r in rb])
@@ -109,11 +114,7 @@ def summarise(rows: list[dict]) -> dict:
                                 "new_add": sum(r["c_new"] for r in rows) / max(sum(r["n_new"] for r in rows), 1),
                                 "depth_m": float(np.mean([r["depth_m"] for r in rows]))}
     best = [max(rb, key=acc) for rb in per_bin]
-    out["oracle (best third view)"] = {
-        "rho": 1.0, "add": sum(r["c_init"] + r["c_new"] for r in best) / sum(r["n_init"] + r["n_new"] for r in best),
-        "init_gain": sum(r["c_init"] - r["c_init_before"] for r in best),
-        "new_add": sum(r["c_new"] for r in best) / max(sum(r["n_new"] for r in best), 1),
-        "depth_m": float(np.mean([r["depth_m"] for r in best]))}
+    out["oracle (best third view)"] = _pooled(best, 1.0)
     return out
 
 
