@@ -60,14 +60,16 @@ SCORES = {  # name -> (policy, reference depth of its σ)
 }
 
 
-def oracle_bin(session: ActiveSession, visib: np.ndarray, T_w_c: np.ndarray, edges) -> list[dict]:
-    """Every remaining candidate of a session holding its two initial views: real outcome and scores."""
-    belief = session.belief()
-    dec, _ = session.decision(belief)
+def oracle_bin(session: ActiveSession, visib: np.ndarray, T_w_c: np.ndarray, edges, frontend) -> list[dict]:
+    """Every remaining candidate of a session holding its two initial views: real outcome and scores (each
+    NBV variant with the front end's resolution, as the library's defaults have it)."""
+    dec, _ = session.decision(session.belief())
     scores = {}
     for name, (pol, zref) in SCORES.items():
-        cfg = NBVConfig(information=InformationConfig(reference_depth_m=zref))
-        scores[name] = make_policy(pol, edges, cfg).choose(dec).scores
+        cfg = NBVConfig(information=frontend.information(InformationConfig(reference_depth_m=zref)))
+        # the past views weighed as the predictions are (before 2026-12-20 21:00 they were not)
+        d = replace(dec, belief=session.belief(information=cfg.information))
+        scores[name] = make_policy(pol, edges, cfg).choose(d).scores
     init = list(session.views)
     ok0 = visib[init] > 0.75
     ev0 = session.evaluation()
@@ -154,7 +156,7 @@ def main() -> None:
             s = ActiveSession(scene.T_w_c, scene.K, learned_acquire(scene, frontend), model,
                               make_policy("nbv-occlusion", edges), edges, cfg, vis, gt, aligner, frontend.center_o)
             s.run()
-            rows += [{"bin": k, **r} for r in oracle_bin(s, gt[1], scene.T_w_c, edges)]
+            rows += [{"bin": k, **r} for r in oracle_bin(s, gt[1], scene.T_w_c, edges, frontend)]
             vis.release()
             log.info("%s: bin %d done (%.0f s)", name, k, time.perf_counter() - t0)
         results[name] = {"summary": summarise(rows), "rows": rows, "seconds": time.perf_counter() - t0}

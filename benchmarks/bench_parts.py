@@ -74,16 +74,20 @@ def measure_part(model, weights, scenes: int, seed: int, threads: int,
         pcfg = replace(pcfg, frontend=replace(pcfg.frontend, screen_sigmas=screen_sigmas or None))
     if threshold is not None:  # else the config's own default
         pcfg = replace(pcfg, detector_threshold=threshold)
+    if resolution_px == 0:  # NBV without the front end's resolution (the paper's)
+        pcfg = replace(pcfg, frontend=replace(pcfg.frontend, nbv_resolution=False))
     t0 = time.perf_counter()
     frontend = load_frontend(model, weights, pcfg)
     frontend.warmup()
     setup = time.perf_counter() - t0
-    nbv = NBVConfig(information=InformationConfig(reference_depth_m=reference_depth, resolution_px=resolution_px))
+    nbv = NBVConfig(information=InformationConfig(reference_depth_m=reference_depth,
+                                                  resolution_px=resolution_px or None))
     cfg = EvaluationConfig(view_counts=tuple(view_counts), policies=tuple(policies), init_views=2, nbv=nbv,
                            max_views=4, seeds=2, measurements="learned")
     t0 = time.perf_counter()
     res = evaluate_dataset(data, model, cfg, frontend, pipeline=pcfg)
     wall = time.perf_counter() - t0
+    resolution_px = res.config.nbv.information.resolution_px  # the one in use (default: the front end's)
     wpath = weights if weights is not None else default_weights(model.name)
     w = load_file(wpath)
     trained_on = w.get("parts") or [w["part"]]
@@ -142,7 +146,8 @@ def main() -> None:
     ap.add_argument("--reference-depth", type=float,
                     help="NBV's σ scales as REF / depth (InformationConfig.reference_depth_m; default: constant)")
     ap.add_argument("--resolution-px", type=float,
-                    help="NBV's σ grows with a part's image size above PX (InformationConfig.resolution_px)")
+                    help="NBV's σ grows with a part's image size above PX (InformationConfig.resolution_px; "
+                    "default: the front end's, FrontEndConfig.nbv_resolution; 0: off)")
     ap.add_argument("--view-counts", default="4,8", help="fixed view counts (comma-separated; empty: none)")
     ap.add_argument("--policies", default="nbv,random,max-distance",
                     help="2 + 2 policies (default nbv,random,max-distance; also nbv-occlusion, max-angle)")
@@ -191,7 +196,7 @@ def main() -> None:
             f"{f' --screen-sigmas {args.screen_sigmas:g}' if args.screen_sigmas is not None else ''}"
             f"{f' --detector-threshold {args.detector_threshold:g}' if args.detector_threshold else ''}"
             f"{f' --reference-depth {args.reference_depth}' if args.reference_depth else ''}"
-            f"{f' --resolution-px {args.resolution_px:g}' if args.resolution_px else ''}` on "
+            f"{f' --resolution-px {args.resolution_px:g}' if args.resolution_px is not None else ''}` on "
             f"{platform.node() or 'this machine'} "
             f"({os.cpu_count()} cores), {time.strftime('%Y-%m-%d %H:%M')}, {args.threads} torch threads.",
             "",

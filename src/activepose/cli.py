@@ -17,8 +17,9 @@ log = logging.getLogger("activepose")
 POLICIES = ("nbv", "nbv-occlusion", "random", "max-distance", "max-angle")
 _REFERENCE_DEPTH_HELP = ("nbv: σ of the predicted measurements as REF / depth (m), as the learned front end's errors "
                          "scale (default: constant over depth, the paper's)")
-_RESOLUTION_HELP = ("nbv: σ of the predicted measurements grows with a part's image size above PX (the front end's "
-                    "crop resolution: 104 for MEC-Net's 128 px crop of 1.225 × the box; default: off)")
+_RESOLUTION_HELP = ("nbv: σ of the predicted measurements grows with a part's image size above PX (default, learned "
+                    "measurements: the front end's crop resolution, 105 px for MEC-Net's 128 px crop of 1.22 × the "
+                    "box; 0: off, the paper's)")
 
 
 def _parts_range(text: str) -> tuple[int, int]:
@@ -259,7 +260,18 @@ def _pipeline_config(args):
     sigmas = getattr(args, "screen_sigmas", None)
     if sigmas is not None:  # 0: the full radius always
         cfg = replace(cfg, frontend=replace(cfg.frontend, screen_sigmas=sigmas or None))
+    if getattr(args, "resolution_px", None) == 0:  # NBV without the front end's resolution
+        cfg = replace(cfg, frontend=replace(cfg.frontend, nbv_resolution=False))
     return cfg
+
+
+def _information(args, frontend):
+    """NBV's measurement model: ``--reference-depth``, ``--resolution-px`` (0: off; unset: the front end's)."""
+    from .nbv import InformationConfig
+
+    info = InformationConfig(reference_depth_m=getattr(args, "reference_depth", None),
+                             resolution_px=getattr(args, "resolution_px", None) or None)
+    return info if frontend is None else frontend.information(info)
 
 
 def _frontend(args, model):
@@ -277,7 +289,6 @@ def _run_session(args, views_init, max_views, policy_name) -> int:
         ActiveConfig,
         ActiveSession,
         EdgePoints,
-        InformationConfig,
         NBVConfig,
         StoppingRule,
         make_policy,
@@ -298,8 +309,7 @@ def _run_session(args, views_init, max_views, policy_name) -> int:
         bank = frontend.bank if frontend is not None else TemplateBank.cached(model)
         edges = EdgePoints.from_bank(bank, args.edge_points, model.symmetries)
     occl = getattr(args, "occlusion_aware", False)
-    info = InformationConfig(reference_depth_m=getattr(args, "reference_depth", None),
-                             resolution_px=getattr(args, "resolution_px", None))
+    info = _information(args, frontend)
     policy = make_policy(policy_name, edges, NBVConfig(information=info, target=getattr(args, "target", None),
                                                        occlusion_aware=occl),
                          seed=args.seed)
@@ -314,7 +324,7 @@ def _run_session(args, views_init, max_views, policy_name) -> int:
                                                                  bin=recorded_bin(dataset) or False))
     config = ActiveConfig(init_views=tuple(views_init),
                           stop=StoppingRule(max_views, getattr(args, "entropy_threshold", None)),
-                          scene=_pipeline_config(args).scene_config())
+                          information=info, scene=_pipeline_config(args).scene_config())
     session = ActiveSession.from_scene(scene, model, policy, edges, config, args.measurements, seed=args.seed,
                                        visibility=visibility, frontend=frontend)
     failed = getattr(session.acquire, "failed", {})
@@ -370,10 +380,9 @@ def _cmd_evaluate(args) -> int:
     if args.scenes:
         paths = paths[: args.scenes]
     frontend = _frontend(args, model) if args.measurements == "learned" else None
-    from .nbv import InformationConfig, NBVConfig
+    from .nbv import NBVConfig
 
-    nbv = NBVConfig(information=InformationConfig(reference_depth_m=args.reference_depth,
-                                                  resolution_px=args.resolution_px))
+    nbv = NBVConfig(information=_information(args, frontend))
     cfg = EvaluationConfig(view_counts=args.view_counts, policies=tuple(args.policies), init_views=args.init_views,
                            max_views=args.max_views, seeds=args.seeds, measurements=args.measurements, nbv=nbv)
     result = evaluate_dataset(dataset, model, cfg, frontend, scenes=paths, loader=loader,
@@ -571,8 +580,8 @@ def build_parser() -> argparse.ArgumentParser:
     ainit.add_argument("--init-views", type=int, default=2, help="start from the first N views (default 2)")
     ainit.add_argument("--init", type=_int_list, help="start from these view indices instead, e.g. 3,17")
     a.add_argument("--max-views", type=int, default=6, help="view budget, initial views included (default 6)")
-    a.add_argument("--policy", choices=list(POLICIES), default="nbv",
-                   help="nbv-occlusion: nbv weighted by the visibility rendered from the current estimate (as "
+    a.add_argument("--policy", choices=list(POLICIES), default="nbv-occlusion",
+                   help="default nbv-occlusion: nbv weighted by the visibility rendered from the current estimate (as "
                    "--occlusion-aware); max-distance: farthest camera centre; max-angle: farthest viewing direction")
     _add_learned_args(a)
     a.add_argument("--occlusion-aware", action="store_true",
@@ -612,8 +621,9 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--scenes", type=int, help="evaluate only the first N scenes")
     ev.add_argument("--view-counts", type=_int_list, default=(4, 8), help="fixed view counts (default 4,8)")
     ev.add_argument("--policies", type=lambda t: [x for x in t.split(",") if x],
-                    default=["nbv", "random", "max-distance"], help="policies compared (default nbv,random,"
-                    f"max-distance; empty: none; known: {','.join(POLICIES)})")
+                    default=["nbv-occlusion", "nbv", "random", "max-distance"],
+                    help="policies compared (default nbv-occlusion,nbv,random,max-distance; empty: none; known: "
+                    f"{','.join(POLICIES)})")
     ev.add_argument("--init-views", type=int, default=2, help="initial views of the active runs (default 2)")
     ev.add_argument("--max-views", type=int, default=8, help="view budget of the active runs (default 8)")
     ev.add_argument("--seeds", type=int, default=1, help="seeds of the random policy (default 1)")
@@ -630,7 +640,8 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--parts", type=int, default=16, help="parts in the bin (default 16)")
     d.add_argument("--init-views", type=int, default=2, help="initial views (default 2)")
     d.add_argument("--max-views", type=int, default=6, help="view budget (default 6)")
-    d.add_argument("--policy", choices=list(POLICIES), default="nbv")
+    d.add_argument("--policy", choices=list(POLICIES), default="nbv-occlusion",
+                   help="view policy (default nbv-occlusion)")
     d.add_argument("--material", choices=list(MATERIALS), default="random", help="part material (default random)")
     d.add_argument("--seed", type=int, default=7, help="seed of the bin (default 7)")
     d.add_argument("--weights", help="weights file (default: the part's shipped ones)")

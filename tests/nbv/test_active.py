@@ -116,6 +116,36 @@ def test_estimator_with_a_candidate_leaves_the_session_as_it_was(model, dataset)
     assert ev.add_rate == s.evaluation().add_rate
 
 
+def test_the_belief_has_the_nbv_policy_s_measurement_model(model, dataset):
+    """The past views an NBV policy scores against are weighed as its predictions are (here a resolution small
+    enough to weigh every view down); a model given to the session wins; other policies get the defaults."""
+    from activepose.nbv import InformationConfig, NBVConfig
+
+    scene = load_scene(dataset[0] / "test" / "000000")
+    edges = EdgePoints.from_model(model, 24)
+    coarse = InformationConfig(resolution_px=10.0)
+
+    def session(policy, information=None):
+        cfg = ActiveConfig(init_views=(0, 1), stop=StoppingRule(4), information=information)
+        s = ActiveSession.from_scene(scene, model, policy, edges, cfg, noise=NoiseModel(outlier_rate=0.0), seed=3)
+        for v in (0, 1):
+            s._add(v)
+        return s
+
+    nbv = make_policy("nbv", edges, NBVConfig(information=coarse))
+    own = session(nbv)
+    assert own.information is coarse
+    told = session(nbv, InformationConfig())
+    assert told.information == InformationConfig()
+    assert session(make_policy("random")).information == InformationConfig()
+    a, b = own.belief(), told.belief()
+    assert len(a) == len(b) > 0
+    # orientation information of the same parts from the same views: less where the views count for less
+    assert np.all(np.trace(a.info_R, axis1=-2, axis2=-1) < np.trace(b.info_R, axis1=-2, axis2=-1) + 1e-9)
+    assert np.any(np.trace(a.info_R, axis1=-2, axis2=-1) < 0.9 * np.trace(b.info_R, axis1=-2, axis2=-1))
+    np.testing.assert_allclose(own.belief(information=InformationConfig()).info_R, b.info_R)  # on request
+
+
 def test_learned_measurements_need_a_front_end(model, dataset):
     scene = load_scene(dataset[0] / "test" / "000000")
     edges = EdgePoints.from_model(model, 8)

@@ -69,10 +69,12 @@ def test_evaluate_writes_tables_and_curves(bin_dataset, tmp_path):
 
 def test_evaluate_learned_reports_front_end_time(bin_dataset, tmp_path):
     out = tmp_path / "eval"
-    rc = main(["evaluate", "--dataset", str(bin_dataset), "--view-counts", "4", "--policies", "", "--out", str(out)])
+    rc = main(["evaluate", "--dataset", str(bin_dataset), "--view-counts", "4", "--policies", "nbv", "--max-views", "3",
+               "--out", str(out)])
     assert rc == 0
     report = (out / "report.md").read_text()
     assert "learned measurements" in report and "| mecnet |" in report
+    assert "image size above 104.9" in report  # NBV's model has the front end's resolution by default
     acc = list(csv.DictReader((out / "accuracy.csv").open()))
     assert float(acc[0]["add"]) >= 0.5
 
@@ -89,7 +91,7 @@ def test_demo_runs_and_writes_pictures(tmp_path, capsys):
     green = (img[..., 1] > 180) & (img[..., 0] < 100) & (img[..., 2] < 100)
     assert green.sum() > 200  # correct estimates are outlined in green
     doc = json.loads((out / "results.json").read_text())
-    assert len(doc["views_chosen"]) == 3 and doc["policy"] == "nbv"
+    assert len(doc["views_chosen"]) == 3 and doc["policy"] == "nbv-occlusion"
 
 
 def test_evaluate_reference_depth_reaches_the_nbv_policies(bin_dataset, tmp_path, monkeypatch):
@@ -142,3 +144,18 @@ def test_screen_sigmas_from_the_command_line():
         _pipeline_config(argparse.Namespace(screen_sigmas=-1.0))
     args = build_parser().parse_args(["evaluate", "--dataset", "d", "--out", "o", "--screen-sigmas", "3"])
     assert _pipeline_config(args).frontend.screen_sigmas == 3.0
+
+
+def test_resolution_px_zero_turns_the_front_end_s_resolution_off(frontend):
+    from argparse import Namespace
+
+    from activepose.cli import _information, _pipeline_config
+    from activepose.pipeline import LearnedFrontEnd
+
+    assert _pipeline_config(Namespace()).frontend.nbv_resolution
+    off = _pipeline_config(Namespace(resolution_px=0.0))
+    assert not off.frontend.nbv_resolution
+    fe = LearnedFrontEnd(frontend.predictor, frontend.bank, off.frontend)
+    assert _information(Namespace(resolution_px=0.0), fe).resolution_px is None
+    assert _information(Namespace(resolution_px=80.0), frontend).resolution_px == 80.0
+    assert _information(Namespace(), frontend).resolution_px == frontend.resolution_px

@@ -70,8 +70,9 @@ def test_occlusion_aware_next_view_weighs_information_by_rendered_visibility(liv
     entropy is at least plain NBV's, and above it where parts hide (or leave the frame)."""
     est, _ = live
     cands = candidate_views(55)
-    plain = est.next_best_view(cands)
-    occl = est.next_best_view(cands, policy="nbv-occlusion")
+    plain = est.next_best_view(cands, policy="nbv")
+    occl = est.next_best_view(cands)  # the default
+    assert est.information.resolution_px == pytest.approx(est.frontend.resolution_px)
     assert occl.index is not None and np.isfinite(occl.predicted_entropy).all()
     assert np.all(occl.predicted_entropy >= plain.predicted_entropy - 1e-9)
     assert np.any(occl.predicted_entropy > plain.predicted_entropy + 1e-3)

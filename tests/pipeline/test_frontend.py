@@ -269,3 +269,20 @@ def test_a_bad_screen_sigmas_is_refused():
     for bad in (0.0, -1.0, float("nan")):
         with pytest.raises(ValueError, match="screen_sigmas"):
             FrontEndConfig(screen_sigmas=bad)
+
+
+def test_nbv_takes_the_front_end_s_resolution_unless_told_otherwise(frontend):
+    """MEC-Net measures in a crop of 1.22 × the box resized to its input: that size, in image pixels, is the
+    resolution NBV's measurement model uses by default; an explicit value wins, and the switch turns it off."""
+    from dataclasses import replace
+
+    from activepose.nbv import InformationConfig
+    from activepose.net.predictor import INFERENCE_BOX_SCALE
+    from activepose.pipeline import LearnedFrontEnd
+
+    crop = frontend.predictor.mecnet.cfg.crop
+    assert frontend.resolution_px == pytest.approx(crop / INFERENCE_BOX_SCALE)
+    assert frontend.information(InformationConfig()).resolution_px == pytest.approx(crop / INFERENCE_BOX_SCALE)
+    assert frontend.information(InformationConfig(resolution_px=60.0)).resolution_px == 60.0
+    off = LearnedFrontEnd(frontend.predictor, frontend.bank, replace(frontend.config, nbv_resolution=False))
+    assert off.information(InformationConfig()).resolution_px is None

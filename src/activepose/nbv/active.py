@@ -60,8 +60,9 @@ class ActiveConfig:
     """Candidate indices acquired first, the same for every policy."""
     stop: StoppingRule = field(default_factory=StoppingRule)
     """View budget and entropy threshold."""
-    information: InformationConfig = field(default_factory=InformationConfig)
-    """Measurement models of the entropies recorded (and of NBV unless its own config differs)."""
+    information: InformationConfig | None = None
+    """Measurement models of the belief and of the entropies recorded; ``None``: the NBV policy's own (so that
+    the past views it scores against are weighed as its predictions are), else the defaults."""
     scene: SceneConfig = field(default_factory=lambda: SceneConfig(association=AssociationConfig(
         workspace=_BIN_WORKSPACE)))
     """The estimator's settings."""
@@ -243,6 +244,9 @@ class ActiveSession:
         self.policy = policy
         self.edges = edges
         self.config = config
+        self.information = config.information or getattr(getattr(policy, "config", None), "information", None) \
+            or InformationConfig()
+        """The measurement models in use (see :attr:`ActiveConfig.information`)."""
         self.visibility = visibility
         self.ground_truth = ground_truth
         self.estimator = SceneEstimator(model, config.scene, pose_refiner, center_o=center_o)
@@ -298,18 +302,19 @@ class ActiveSession:
         return dt
 
     def belief(self, estimator: SceneEstimator | None = None, views: list[int] | None = None,
-               intensity: list | None = None) -> SceneBelief:
-        """The current estimate packed for scoring (estimator view ``k`` is candidate ``views[k]``)."""
+               intensity: list | None = None, information: InformationConfig | None = None) -> SceneBelief:
+        """The current estimate packed for scoring (estimator view ``k`` is candidate ``views[k]``), its past
+        views weighed by ``information`` (default: :attr:`information`)."""
         est = self.estimator if estimator is None else estimator
         views = self.views if views is None else views
         inten = self._intensity if intensity is None else intensity
         return pack_belief(est.objects(), self.candidates[views], self.K[views], inten, self.edges,
-                           self.config.information)
+                           information or self.information)
 
     def objective(self, belief: SceneBelief, ids: np.ndarray | None = None) -> float:
         """The policy's objective (summed ``h_6D``, or its target part's) of ``belief``, over the parts
         with ``ids`` if given (to compare beliefs that know different parts)."""
-        h = current_entropy(belief, self.config.information).h_6d[0]
+        h = current_entropy(belief, self.information).h_6d[0]
         keep = np.ones(len(belief), bool) if ids is None else np.isin(belief.ids, ids)
         target = getattr(getattr(self.policy, "config", None), "target", None)
         return float(scene_objective(h[keep], belief.ids[keep], target))
@@ -344,7 +349,7 @@ class ActiveSession:
     def predicted(self, belief: SceneBelief, v: int, visib=None) -> float:
         """Objective predicted after candidate ``v`` (constant measurement quality, or with ``visib (M,)``)."""
         pe = predict_entropy(belief, self.candidates[v : v + 1], self.K[v : v + 1], self.edges,
-                             self.config.information, None if visib is None else visib[None])
+                             self.information, None if visib is None else visib[None])
         target = getattr(getattr(self.policy, "config", None), "target", None)
         return float(scene_objective(pe.h_6d, belief.ids, target)[0])
 

@@ -37,8 +37,9 @@ class DemoConfig:
     """Initial views (the first ones of the candidate list)."""
     max_views: int = 6
     """View budget, initial views included."""
-    policy: str = "nbv"
-    """nbv, nbv-occlusion, random, max-distance or max-angle."""
+    policy: str = "nbv-occlusion"
+    """nbv-occlusion (NBV weighted by the visibility rendered from the estimate, the bin included), nbv (the
+    paper's), random, max-distance or max-angle."""
     material: str = "random"
     """matte, metal, transparent or random (one draw per bin)."""
     seed: int = 7
@@ -93,6 +94,8 @@ def run_demo(out_dir, config: DemoConfig = DemoConfig(), progress: bool = True, 
         ActiveConfig,
         ActiveSession,
         EdgePoints,
+        InformationConfig,
+        NBVConfig,
         StoppingRule,
         make_policy,
         scene_ground_truth,
@@ -126,9 +129,10 @@ def run_demo(out_dir, config: DemoConfig = DemoConfig(), progress: bool = True, 
 
     t0 = time.perf_counter()
     edges = EdgePoints.from_bank(bank, pcfg.edge_points, model.symmetries)
-    policy = make_policy(config.policy, edges, seed=config.seed)
+    info = frontend.information(InformationConfig())
+    policy = make_policy(config.policy, edges, NBVConfig(information=info), seed=config.seed)
     acfg = ActiveConfig(init_views=tuple(range(config.init_views)), stop=StoppingRule(config.max_views),
-                        scene=pcfg.scene_config())
+                        information=info, scene=pcfg.scene_config())
     visibility = None
     if policy.needs_visibility:
         from activepose.nbv import VisibilityConfig, VisibilityPredictor

@@ -255,13 +255,22 @@ class ActivePoseEstimator:
         return [PartPose.of(o) for o in self.estimator.objects()
                 if o.support >= min_support and o.n_views >= min_views]
 
+    @property
+    def information(self):
+        """NBV's measurement model (:class:`~activepose.nbv.InformationConfig`): the defaults with the front end's
+        resolution (:meth:`~activepose.pipeline.LearnedFrontEnd.information`)."""
+        from activepose.nbv import InformationConfig
+
+        return self.frontend.information(InformationConfig())
+
     def belief(self, objects=None):
         """The estimate packed for NBV scoring (:class:`~activepose.nbv.SceneBelief`); ``objects``: the
         estimator's :meth:`~activepose.estimate.SceneEstimator.objects`, if already at hand."""
         from activepose.nbv import pack_belief
 
         objects = self.estimator.objects() if objects is None else objects
-        return pack_belief(objects, self.T_w_c, self.estimator.K, [f.intensity for f in self.frames], self.edges)
+        return pack_belief(objects, self.T_w_c, self.estimator.K, [f.intensity for f in self.frames], self.edges,
+                           self.information)
 
     def _visibility(self, objects, cands: np.ndarray, K: np.ndarray) -> np.ndarray:
         """``(N, M)`` visible fraction of each of ``objects`` (the belief's parts, in order) from each candidate,
@@ -277,13 +286,15 @@ class ActivePoseEstimator:
                                                                          bin=False if occ is None else occ))
         return self._vis.predict(np.stack([o.T_w_o for o in objects]), cands, K)
 
-    def next_best_view(self, candidate_T_w_c: np.ndarray, K: np.ndarray | None = None, policy: str = "nbv",
+    def next_best_view(self, candidate_T_w_c: np.ndarray, K: np.ndarray | None = None,
+                       policy: str = "nbv-occlusion",
                        target: int | None = None, seed: int | None = 0) -> NextView:
         """Rank candidate camera poses ``(N, 4, 4)`` by predicted scene entropy and return the best.
 
-        ``policy``: ``nbv`` (least predicted entropy), ``nbv-occlusion`` (the same, each part's information
-        weighted by its visible fraction rendered from the current estimate, ``PipelineConfig.occluder_bin``
-        included), ``random``, ``max-distance``, ``max-angle``;
+        ``policy``: ``nbv-occlusion`` (the default: least predicted entropy, each part's information weighted
+        by its visible fraction rendered from the current estimate, ``PipelineConfig.occluder_bin`` included;
+        it led or tied every other policy on every part measured, README "The third view"), ``nbv`` (the
+        paper's: every part seen in full from everywhere), ``random``, ``max-distance``, ``max-angle``;
         ``target``: a part id to reduce the entropy of, instead of the whole bin. Never raises for
         candidates that see nothing (it falls back to the farthest candidate and says so)."""
         from activepose.nbv import Decision, NBVConfig, make_policy
@@ -296,7 +307,7 @@ class ActivePoseEstimator:
             return NextView(None, None, np.zeros(0), np.zeros(0, int), "no candidates")
         se3.check_T(cands, "candidate_T_w_c")
         Kc = np.array(np.broadcast_to(self._K(K), (N, 3, 3)))
-        pol = make_policy(policy, self.edges, NBVConfig(target=target), seed=seed)
+        pol = make_policy(policy, self.edges, NBVConfig(information=self.information, target=target), seed=seed)
         visited = self.T_w_c if self.estimator.n_views else np.zeros((0, 4, 4))
         objects = self.estimator.objects()
         belief = self.belief(objects)

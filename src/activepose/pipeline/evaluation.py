@@ -10,7 +10,7 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -37,8 +37,9 @@ class EvaluationConfig:
 
     view_counts: tuple[int, ...] = (4, 8)
     """Fixed view counts of the accuracy table (views spread evenly over the scene's view list)."""
-    policies: tuple[str, ...] = ("nbv", "random", "max-distance")
-    """Policies of the active comparison (empty: no active runs)."""
+    policies: tuple[str, ...] = ("nbv-occlusion", "nbv", "random", "max-distance")
+    """Policies of the active comparison (empty: no active runs): ours (occlusion-aware), the paper's NBV
+    and its two baselines."""
     init_views: int = 2
     """Initial views of the active runs (the scene's first ones, the same for every policy)."""
     max_views: int = 8
@@ -167,6 +168,8 @@ def evaluate_dataset(dataset, model, config: EvaluationConfig = EvaluationConfig
 
     if config.measurements == "learned" and frontend is None:
         raise ValueError("learned measurements need a frontend (LearnedFrontEnd)")
+    if config.measurements == "learned":  # NBV's measurement model: the front end's resolution
+        config = replace(config, nbv=replace(config.nbv, information=frontend.information(config.nbv.information)))
     loader = loader or load_scene
     paths = list(scenes) if scenes is not None else list_scenes(dataset)
     if not paths:
@@ -196,7 +199,9 @@ def evaluate_dataset(dataset, model, config: EvaluationConfig = EvaluationConfig
         return renderers[(W, H)]
 
     def session(scene, acquire, gt, init, max_views, policy):
-        cfg = ActiveConfig(init_views=tuple(init), stop=StoppingRule(max_views), scene=scene_cfg)
+        # every policy's belief and entropies with NBV's measurement model, so that the curves compare
+        cfg = ActiveConfig(init_views=tuple(init), stop=StoppingRule(max_views), information=config.nbv.information,
+                           scene=scene_cfg)
         return ActiveSession(scene.T_w_c, scene.K, acquire, model, policy, edges, cfg, visibility(scene, policy), gt,
                              aligner, center_o)
 

@@ -92,6 +92,13 @@ class FrontEndConfig:
     """The multi-view pose refinement of the estimator (:mod:`activepose.match.multiview`): each part's
     orientation hypotheses refined and scored on the edges of all its views at once; ``None``: off (the
     mixture's heaviest component and the centres' translation)."""
+    nbv_resolution: bool = True
+    """NBV's measurement model takes this front end's resolution (:attr:`LearnedFrontEnd.resolution_px`)
+    where its own :attr:`~activepose.nbv.InformationConfig.resolution_px` is unset: a part imaged larger than
+    MEC-Net's crop holds is measured no better for it. ``False``: σ (px) the same at every image size (paper).
+    Fandisk, 2 + 2 occlusion-aware NBV, ADD* / (5 mm, 10°), off → on: seed 555 bins (tuning) 83.8 / 82.4 →
+    86.5 / 85.4 (Random 84.5 / 83.6); seed 901 (benchmark) 91.3 / 90.6 → 93.1 / 92.6; no built-in part
+    changes (README "The third view")."""
 
     def __post_init__(self):
         if self.screen_radius is not None and not (isinstance(self.screen_radius, int) and self.screen_radius >= 0):
@@ -364,6 +371,24 @@ class LearnedFrontEnd:
         frac = float(getattr(self.bank, "dense_fraction", 0.0))
         trained = float(getattr(self.predictor, "edge_dense_radius_px", 0.0)) > 0
         return self.config.dense_radius_px if trained and frac >= self.config.dense_min_fraction else 0.0
+
+    @property
+    def resolution_px(self) -> float | None:
+        """Image size (px) of a part that fills MEC-Net's crop: the crop's side over the window's scale of the
+        box (128 / 1.22 = 105 px); ``None`` for a predictor that does not say."""
+        crop = getattr(getattr(getattr(self.predictor, "mecnet", None), "cfg", None), "crop", None)
+        if crop is None:
+            return None
+        from activepose.net.predictor import INFERENCE_BOX_SCALE
+
+        return float(crop) / INFERENCE_BOX_SCALE
+
+    def information(self, info):
+        """``info`` (an :class:`~activepose.nbv.InformationConfig`) with this front end's
+        :attr:`resolution_px` where it has none and :attr:`FrontEndConfig.nbv_resolution` is on."""
+        if info.resolution_px is not None or not self.config.nbv_resolution or self.resolution_px is None:
+            return info
+        return replace(info, resolution_px=self.resolution_px)
 
     def pose_aligner(self, model=None) -> PoseAligner | None:
         """The estimator's multi-view pose refiner for this part (``None`` when ``config.multiview`` is off);
