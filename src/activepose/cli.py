@@ -573,7 +573,8 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--quiet", action="store_true", help="no progress bar")
     tr.set_defaults(func=_cmd_train)
 
-    a = sub.add_parser("active", help="active pose estimation on a dataset scene: nbv, random or max-distance views")
+    a = sub.add_parser("active", help="active pose estimation on a dataset scene: views chosen by nbv-occlusion "
+                       "(default), nbv, random or max-distance")
     a.add_argument("--dataset", required=True, help="BOP-layout dataset folder (activepose synth --views 55)")
     a.add_argument("--scene", type=int, required=True, help="scene id; its views are the candidate set")
     ainit = a.add_mutually_exclusive_group()
