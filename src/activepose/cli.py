@@ -382,7 +382,7 @@ def _cmd_evaluate(args) -> int:
     frontend = _frontend(args, model) if args.measurements == "learned" else None
     from .nbv import NBVConfig
 
-    nbv = NBVConfig(information=_information(args, frontend))
+    nbv = NBVConfig(information=_information(args, None))  # evaluate_dataset adds the front end's resolution
     cfg = EvaluationConfig(view_counts=args.view_counts, policies=tuple(args.policies), init_views=args.init_views,
                            max_views=args.max_views, seeds=args.seeds, measurements=args.measurements, nbv=nbv)
     result = evaluate_dataset(dataset, model, cfg, frontend, scenes=paths, loader=loader,

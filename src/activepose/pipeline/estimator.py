@@ -293,7 +293,7 @@ class ActivePoseEstimator:
 
         ``policy``: ``nbv-occlusion`` (the default: least predicted entropy, each part's information weighted
         by its visible fraction rendered from the current estimate, ``PipelineConfig.occluder_bin`` included;
-        it led or tied every other policy on every part measured, README "The third view"), ``nbv`` (the
+        it led or tied every other policy on every part measured, README "The defaults"), ``nbv`` (the
         paper's: every part seen in full from everywhere), ``random``, ``max-distance``, ``max-angle``;
         ``target``: a part id to reduce the entropy of, instead of the whole bin. Never raises for
         candidates that see nothing (it falls back to the farthest candidate and says so)."""

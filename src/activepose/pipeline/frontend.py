@@ -98,7 +98,7 @@ class FrontEndConfig:
     MEC-Net's crop holds is measured no better for it. ``False``: σ (px) the same at every image size (paper).
     Fandisk, 2 + 2 occlusion-aware NBV, ADD* / (5 mm, 10°), off → on: seed 555 bins (tuning) 83.8 / 82.4 →
     86.5 / 85.4 (Random 84.5 / 83.6); seed 901 (benchmark) 91.3 / 90.6 → 93.1 / 92.6; no built-in part
-    changes (README "The third view")."""
+    changes (README "The defaults: occlusion-aware NBV ...")."""
 
     def __post_init__(self):
         if self.screen_radius is not None and not (isinstance(self.screen_radius, int) and self.screen_radius >= 0):
