@@ -107,6 +107,8 @@ def measure_part(model, weights, scenes: int, seed: int, threads: int,
     for n in cfg.view_counts:
         a, s, t = res.pooled("fixed", n)
         row[f"add_{n}"], row[f"strict_{n}"], row[f"n_{n}"] = a, s, t
+        row[f"false_{n}"], row[f"false_confident_{n}"], row[f"estimates_{n}"], row[f"confident_{n}"] = \
+            res.false_share("fixed", n)
     for p in cfg.policies:
         a, s, _ = res.pooled(p, 4)
         row[f"add_{p}"], row[f"strict_{p}"] = a, s
@@ -117,13 +119,23 @@ def _pct(v) -> str:
     return "–" if v is None or v != v else f"{100 * v:.1f}"
 
 
+def _false(r: dict) -> str:
+    """False estimates (matched to no part) as a share of all, 4 and 8 views, and of the confident ones."""
+    if "false_4" not in r:
+        return "–"
+    return (f"{_pct(r.get('false_4'))} / {_pct(r.get('false_8'))} "
+            f"({_pct(r.get('false_confident_4'))} / {_pct(r.get('false_confident_8'))})")
+
+
 def table(rows: list[dict]) -> list[str]:
     pols = [("nbv", "2+2 NBV ADD* / 5/10"), ("nbv-occlusion", "NBV occlusion-aware"), ("random", "Random"),
             ("max-distance", "Max-Distance"), ("max-angle", "Max-Angle")]
     optional = ("nbv-occlusion", "max-angle")
     pols = [(p, h) for p, h in pols if p not in optional or any(f"add_{p}" in r for r in rows)]
+    false = any("false_4" in r for r in rows)
     head = ("| part | weights | trained on it | trials (8 v) | ADD* 4 v | 5/10 4 v | ADD* 8 v | 5/10 8 v | "
-            + " | ".join(h for _, h in pols) + " | ms/view |")
+            + " | ".join(h for _, h in pols) + (" | false est. 4 v / 8 v (confident)" if false else "")
+            + " | ms/view |")
     out = [head, "|" + "---|" * (head.count("|") - 1)]
     for r in rows:
         cells = " | ".join(f"{_pct(r.get(f'add_{p}'))} / {_pct(r.get(f'strict_{p}'))}" for p, _ in pols)
@@ -131,7 +143,7 @@ def table(rows: list[dict]) -> list[str]:
             f"| {r['part']} | {r['weights']} | {'yes' if r['seen'] else 'no'} | {r.get('n_8', '–')} | "
             f"{_pct(r.get('add_4'))} | {_pct(r.get('strict_4'))} | "
             f"{_pct(r.get('add_8'))} | {_pct(r.get('strict_8'))} | "
-            f"{cells} | {r['ms_per_view']:.0f} |")
+            f"{cells} | " + (f"{_false(r)} | " if false else "") + f"{r['ms_per_view']:.0f} |")
     return out
 
 
@@ -207,7 +219,10 @@ def main() -> None:
             "drew the same two view pairs in every bin; NBV occlusion-aware, Max-Angle: rows of runs with them in "
             "`--policies`). "
             "Accuracies in %; \"trained on it: no\" means the weights never saw the "
-            "part. ms/view: every stage (front end and estimator).",
+            "part. False est.: estimates matched to no part of the bin, % of all estimates (in brackets: of those "
+            "`activepose.estimate.confident` keeps: support ≥ 0.5 and fit ≤ 1.3 × the bin's median, the live API's "
+            "`poses(confident=True)`); rows before 2026-12-20 22:00 lack it. "
+            "ms/view: every stage (front end and estimator).",
             "",
             *table(rows),
             "",

@@ -166,6 +166,7 @@ def test_evaluate_scene_matching_visibility_and_rates():
     assert ev.match.tolist() == [0, 1, 2, -1]
     assert ev.gt_counted.tolist() == [2, 1, 2, 0]
     assert ev.n_trials == 5 and ev.n_false == 2 and ev.n_estimates == 5
+    assert ev.false_est.tolist() == [False, False, False, True, True]  # which two: the copy and the stray
     assert ev.add_ok[:3].all() and ev.strict_ok.tolist() == [True, False, True, False]
     assert ev.add_rate == 1.0
     assert ev.strict_rate == pytest.approx(4 / 5)
@@ -202,7 +203,7 @@ def test_matching_does_not_move_a_right_match_to_a_neighbour():
     match, err = match_estimates(R, t_e, R, t_gt, CROSS, I1, diameter=0.01)
     assert match.tolist() == [0, -1]
     ev = evaluate_scene(se3.make_T(R, t_e), se3.make_T(R, t_gt), CROSS, I1, 0.01)
-    assert ev.add_ok.tolist() == [True, False] and ev.n_false == 1
+    assert ev.add_ok.tolist() == [True, False] and ev.n_false == 1 and ev.false_est.tolist() == [False, True]
 
 
 

@@ -228,3 +228,26 @@ def test_an_acquired_orient_that_takes_cov_t_c_is_given_the_translation_covarian
     s.run()
     assert plain and covs
     assert all(c.shape == (3, 3) and np.all(np.linalg.eigvalsh(c) > 0) for c in covs)
+
+
+def test_steps_count_the_false_estimates_that_clutter_makes(model, dataset):
+    """With detections of nothing in every view, some estimates match no part: each step records as many
+    as the metric finds on the session's estimates, and how many of them pass the support filter."""
+    from activepose.estimate import confident
+    from activepose.evaluate import evaluate_scene
+
+    scene = load_scene(dataset[0] / "test" / "000000")
+    edges = EdgePoints.from_model(model, 24)
+    cfg = ActiveConfig(init_views=tuple(range(8)), stop=StoppingRule(10))
+    found = 0
+    for seed in range(3):
+        s = ActiveSession.from_scene(scene, model, make_policy("random", seed=seed), edges, cfg,
+                                     noise=NoiseModel(false_detections=6.0, outlier_rate=0.5), seed=seed)
+        last = s.run().steps[-1]
+        objs = s.estimator.objects()
+        ev = evaluate_scene(np.stack([o.T_w_o for o in objs]), dataset[1], model.points, model, model.diameter)
+        keep = confident(objs)
+        assert (last.n_objects, last.n_false) == (len(objs), ev.n_false)
+        assert (last.n_confident, last.n_false_confident) == (keep.sum(), (ev.false_est & keep).sum())
+        found += last.n_false
+    assert found > 0  # the clutter made some: the counts above are not all zeros

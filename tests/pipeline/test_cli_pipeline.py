@@ -60,8 +60,10 @@ def test_evaluate_writes_tables_and_curves(bin_dataset, tmp_path):
     report = (out / "report.md").read_text()
     assert "ADD* (2 views)" in report and "ADD* (4 views)" in report and "| zigzag |" in report
     assert "nbv" in report and "max-distance" in report
+    assert "## False estimates" in report and "| 2 + 2, max-distance |" in report
     rows = list(csv.DictReader((out / "accuracy.csv").open()))
     assert [int(r["views"]) for r in rows] == [2, 4]
+    assert all(0 <= float(r["false_share"]) <= 1 and int(r["estimates"]) > 0 for r in rows)
     assert all(0 <= float(r["strict"]) <= 1 for r in rows)
     for png in ("accuracy_vs_views.png", "add_vs_views.png"):
         assert Image.open(out / png).size[0] > 100
@@ -84,7 +86,7 @@ def test_demo_runs_and_writes_pictures(tmp_path, capsys):
     rc = main(["demo", "--out", str(out), "--parts", "8", "--max-views", "3", "--quiet"])
     assert rc == 0
     text = capsys.readouterr().out
-    assert "parts estimated" in text and "within 5mm/10°" in text and "ADD* mm" in text
+    assert "parts estimated" in text and "within 5mm/10°" in text and "ADD* mm" in text and "pick" in text
     for name in ("overlays.png", "accuracy_entropy.png", "results.csv", "results.json"):
         assert (out / name).exists()
     img = np.asarray(Image.open(out / "overlays.png").convert("RGB")).astype(int)

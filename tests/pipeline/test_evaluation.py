@@ -84,3 +84,61 @@ def test_recorded_bin_reads_what_synth_wrote_and_nothing_else(bin_dataset, tmp_p
     (tmp_path / "dataset_info.json").write_text('{"generator": "activepose synth", "config": {"bin": '
                                                 '{"size_x": 0.5, "size_y": 0.4, "height": 0.2, "wall": 0.01}}}')
     assert recorded_bin(tmp_path) == BinSpec(0.5, 0.4, 0.2, 0.01)
+
+
+def test_false_estimates_are_counted_per_run_and_pooled(bin_dataset, tmp_path):
+    """Each record holds, per view count, the estimates and the false ones (matched to no part), as the
+    metric gives them for the same session; ``false_share`` pools them; the report has their table."""
+    import csv
+
+    import numpy as np
+
+    from activepose.estimate import confident
+    from activepose.evaluate import evaluate_scene
+    from activepose.match import TemplateBank
+    from activepose.nbv import ActiveConfig, ActiveSession, EdgePoints, StoppingRule, make_policy, scene_ground_truth
+    from activepose.objects import builtin_part
+    from activepose.pipeline import (
+        EvaluationConfig,
+        EvaluationResult,
+        PipelineConfig,
+        SceneRecord,
+        evaluate_dataset,
+        write_report,
+    )
+    from activepose.pipeline.evaluation import fixed_views
+
+    model = builtin_part("zigzag")
+    path = list_scenes(bin_dataset)[0]
+    cfg = EvaluationConfig(view_counts=(3,), policies=("random",), init_views=2, max_views=4, measurements="simulated")
+    res = evaluate_dataset(bin_dataset, model, cfg, scenes=[path], progress=False)
+    fixed = [r for r in res.records if r.mode == "fixed"][0]
+    # the same session by hand
+    scene = load_scene(path)
+    gt = scene_ground_truth(scene)
+    views = fixed_views(len(scene.im_ids), 3)
+    edges = EdgePoints.from_bank(TemplateBank.cached(model), 32, model.symmetries)
+    acfg = ActiveConfig(init_views=tuple(views), stop=StoppingRule(3), information=cfg.nbv.information,
+                        scene=PipelineConfig().scene_config())
+    s = ActiveSession.simulated(scene.T_w_c, scene.K, gt[0], gt[1], model, make_policy("random"), edges, acfg)
+    s.run()
+    objs = s.estimator.objects()
+    ev = evaluate_scene(np.stack([o.T_w_o for o in objs]), gt[0], model.points, model, model.diameter)
+    keep = confident(objs)
+    assert fixed.estimates == (len(objs),) and fixed.false == (ev.n_false,)
+    assert fixed.confident == (int(keep.sum()),)
+    assert fixed.false_confident == (int((ev.false_est & keep).sum()),)
+    rand = [r for r in res.records if r.mode == "random#0"][0]
+    assert len(rand.estimates) == len(rand.n_views) == 3
+    assert all(f <= e for f, e in zip(rand.false, rand.estimates, strict=True))
+    # pooling, by hand
+    pooled = EvaluationResult("p", cfg, [SceneRecord("a", "fixed", (4,), (1.0,), (1.0,), (5,), estimates=(10,),
+                                                     false=(2,), confident=(8,), false_confident=(1,)),
+                                         SceneRecord("b", "fixed", (4,), (1.0,), (1.0,), (5,), estimates=(5,),
+                                                     false=(1,), confident=(0,), false_confident=(0,))])
+    assert pooled.false_share("fixed", 4) == (3 / 15, 1 / 8, 15, 8)
+    assert np.isnan(pooled.false_share("fixed", 8)[0])
+    out = write_report(res, tmp_path)
+    assert "## False estimates" in out["report"].read_text() and "| 3 fixed views |" in out["report"].read_text()
+    row = next(csv.DictReader(out["accuracy_csv"].open()))
+    assert int(row["estimates"]) == len(objs)

@@ -4,6 +4,7 @@ Paper §3.1–3.3; the DESIGN §5 contract is :func:`estimate_translation` and :
 """
 
 from .association import AssociationConfig, associate, epipolar_chi2, fundamental_matrix, propose_objects
+from .confidence import MAX_FIT_RATIO, MIN_SUPPORT, confident
 from .orientation import Component, MixtureBank, OrientationMixture, mixture_entropy_upper_bound
 from .scene import Measurements, ObjectEstimate, Probe, SceneConfig, SceneEstimator, ViewReport
 from .simulate import NoiseModel, SimulatedView, simulate_view, simulate_views
@@ -38,6 +39,9 @@ __all__ = [
     "SceneEstimator",
     "ObjectEstimate",
     "ViewReport",
+    "confident",
+    "MIN_SUPPORT",
+    "MAX_FIT_RATIO",
     "NoiseModel",
     "SimulatedView",
     "simulate_view",

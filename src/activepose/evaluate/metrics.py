@@ -16,7 +16,7 @@ counts only ground-truth instances whose visible fraction exceeds 0.75 in the vi
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
@@ -163,6 +163,9 @@ class SceneEvaluation:
     """Number of estimates."""
     n_false: int
     """Estimates matched to no ground truth at all (visible enough or not)."""
+    false_est: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
+    """``(E,)`` which estimates are false: matched to no ground truth within the cap (a wrong pairing of
+    identical parts, a second estimate of one part, or a detection of nothing)."""
 
     @property
     def n_trials(self) -> int:
@@ -266,4 +269,5 @@ def evaluate_scene(T_est, T_gt, points, symmetries, diameter: float, visib=None,
         strict_ok=strict,
         n_estimates=len(T_est),
         n_false=int(len(T_est) - has.sum()),
+        false_est=~np.isin(np.arange(len(T_est)), match[has]),
     )

@@ -25,6 +25,7 @@ import numpy as np
 
 from activepose.estimate import Measurements, NoiseModel, SceneConfig, SceneEstimator, simulate_view
 from activepose.estimate.association import AssociationConfig
+from activepose.estimate.confidence import confident as estimate_confident
 from activepose.estimate.scene import takes_translation_covariance
 from activepose.estimate.simulate import confusion_axes
 from activepose.evaluate import EvalConfig, evaluate_scene
@@ -125,6 +126,13 @@ class StepRecord:
     """The policy's reason."""
     seconds: dict[str, float]
     """``belief``, ``visibility``, ``choose``, ``acquire``, ``update`` of this step."""
+    n_false: int = 0
+    """Estimates matched to no part of the bin (within ADD* of one diameter, one to one; 0 without ground truth):
+    wrong pairings of identical parts ("ghosts"), second estimates of a part, detections of nothing."""
+    n_confident: int = 0
+    """Estimates that :func:`~activepose.estimate.confident` keeps (support and fit; what to pick from)."""
+    n_false_confident: int = 0
+    """False estimates among those."""
 
 
 @dataclass(frozen=True)
@@ -406,9 +414,14 @@ class ActiveSession:
     # -- the loop ------------------------------------------------------------------
 
     def _record(self, chosen, predicted, entropy_same, reason, seconds, belief) -> StepRecord:
-        add, strict = self.accuracy()
+        ev = self.evaluation()
+        if ev is None:
+            return StepRecord(tuple(self.views), chosen, predicted, self.objective(belief), entropy_same,
+                              len(belief), float("nan"), float("nan"), reason, seconds)
+        confident = estimate_confident(self.estimator.objects())
         return StepRecord(tuple(self.views), chosen, predicted, self.objective(belief), entropy_same, len(belief),
-                          add, strict, reason, seconds)
+                          ev.add_rate, ev.strict_rate, reason, seconds, ev.n_false, int(confident.sum()),
+                          int((ev.false_est & confident).sum()))
 
     def run(self, progress: Callable[[StepRecord], None] | None = None) -> ActiveResult:
         """Initial views, then policy-chosen views until the stopping rule; never raises on bad candidates."""

@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from activepose.estimate import SceneConfig, SceneEstimator, ViewReport
+from activepose.estimate import confident as keep_confident
 from activepose.estimate.association import AssociationConfig
 from activepose.geometry import camera, se3
 
@@ -246,14 +247,17 @@ class ActivePoseEstimator:
         self.timings.append(timing)
         return report
 
-    def poses(self, min_support: float = 0.0, min_views: int = 2) -> list[PartPose]:
+    def poses(self, min_support: float = 0.0, min_views: int = 2, confident: bool = False) -> list[PartPose]:
         """The parts estimated so far (world frame, metres), those seen in at least ``min_views`` views
         with ``support >= min_support``. Wrong pairings of identical parts ("ghosts") have low support:
         on 8 held-out bins after 8 views, 17 of 124 estimates matched no part; ``min_support=0.5`` kept
         none of them and lowered ADD* from 97.7 % to 95.0 % (parts first seen in the last views go too).
-        After 4 views only 3 of 107 were ghosts: filter little early on."""
-        return [PartPose.of(o) for o in self.estimator.objects()
-                if o.support >= min_support and o.n_views >= min_views]
+        ``confident=True``: only what :func:`~activepose.estimate.confident` keeps (support >= 0.5 and an
+        edge fit at most 1.3 × the bin's median): what to pick from; README "False estimates" has its rates."""
+        objs = self.estimator.objects()
+        keep = keep_confident(objs) if confident else np.ones(len(objs), dtype=bool)
+        return [PartPose.of(o) for o, k in zip(objs, keep, strict=True)
+                if k and o.support >= min_support and o.n_views >= min_views]
 
     @property
     def information(self):

@@ -84,6 +84,23 @@ class SceneRecord:
     """Views used, in order (indices into the scene's view list)."""
     seconds: float = 0.0
     """Wall time of the run (front-end time of views measured for the first time included)."""
+    estimates: tuple[int, ...] = ()
+    """Estimates after each count."""
+    false: tuple[int, ...] = ()
+    """False estimates after each count: matched to no part of the bin (ghosts, doubles, detections of nothing)."""
+    confident: tuple[int, ...] = ()
+    """Estimates :func:`~activepose.estimate.confident` keeps after each count (support >= 0.5, fit <= 1.3 ×
+    the bin's median)."""
+    false_confident: tuple[int, ...] = ()
+    """False estimates among those."""
+
+    @classmethod
+    def of_steps(cls, scene: str, mode: str, steps, trials, seconds: float, entropy=(), views=()) -> SceneRecord:
+        """From an active run's :class:`~activepose.nbv.StepRecord` list, ``trials`` counted at each step."""
+        return cls(scene, mode, tuple(len(r.views) for r in steps), tuple(r.add_rate for r in steps),
+                   tuple(r.strict_rate for r in steps), tuple(trials), tuple(entropy), tuple(views), seconds,
+                   tuple(r.n_objects for r in steps), tuple(r.n_false for r in steps),
+                   tuple(r.n_confident for r in steps), tuple(r.n_false_confident for r in steps))
 
 
 @dataclass
@@ -123,6 +140,17 @@ class EvaluationResult:
             s += r.strict[k] * r.trials[k]
             t += r.trials[k]
         return (a / t, s / t, int(t)) if t else (float("nan"), float("nan"), 0)
+
+    def false_share(self, mode: str, n: int) -> tuple[float, float, int, int]:
+        """``(false share of all estimates, false share of the confident ones, estimates, confident estimates)``
+        pooled over scenes for runs of ``mode`` at ``n`` views (NaN where there are none)."""
+        e = f = c = fc = 0
+        for r in self.records:
+            if r.mode.split("#")[0] != mode or n not in r.n_views or not r.estimates:
+                continue
+            k = r.n_views.index(n)
+            e, f, c, fc = e + r.estimates[k], f + r.false[k], c + r.confident[k], fc + r.false_confident[k]
+        return (f / e if e else float("nan"), fc / c if c else float("nan"), e, c)
 
     def curve(self, mode: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``n_views (n,)`` and per-scene ``strict``, ``add`` ``(runs, n)`` curves of ``mode``."""
@@ -225,13 +253,10 @@ def evaluate_dataset(dataset, model, config: EvaluationConfig = EvaluationConfig
                 views = fixed_views(V, n)
                 t0 = time.perf_counter()
                 s = session(scene, acquire, gt, views, len(views), make_policy("random"))
-                s.run()
+                last = s.run().steps[-1]
                 result.add_updates(s)
-                ev = s.evaluation()
-                add, strict, trials = ev.add_rate, ev.strict_rate, ev.n_trials
-                result.records.append(SceneRecord(Path(path).name, "fixed", (len(views),), (add,), (strict,),
-                                                  (trials,), views=tuple(views),
-                                                  seconds=time.perf_counter() - t0))
+                result.records.append(SceneRecord.of_steps(Path(path).name, "fixed", [last], (s.evaluation().n_trials,),
+                                                           time.perf_counter() - t0, views=tuple(views)))
             if config.policies and V > config.init_views:
                 init = list(range(config.init_views))
                 for name in config.policies:
@@ -247,11 +272,9 @@ def evaluate_dataset(dataset, model, config: EvaluationConfig = EvaluationConfig
                         for r in res.steps:
                             visib = gt[1][list(r.views)]
                             trials.append(int((visib > 0.75).sum()))
-                        result.records.append(SceneRecord(
-                            Path(path).name, mode, tuple(len(r.views) for r in res.steps),
-                            tuple(r.add_rate for r in res.steps), tuple(r.strict_rate for r in res.steps),
-                            tuple(trials), tuple(r.entropy for r in res.steps), res.views,
-                            time.perf_counter() - t0))
+                        result.records.append(SceneRecord.of_steps(
+                            Path(path).name, mode, res.steps, trials, time.perf_counter() - t0,
+                            tuple(r.entropy for r in res.steps), res.views))
             if config.measurements == "learned":
                 for got in acquire.cache.values():
                     if got.seconds is None:  # a view that could not be read
@@ -263,6 +286,15 @@ def evaluate_dataset(dataset, model, config: EvaluationConfig = EvaluationConfig
     for r in renderers.values():
         r.release()
     return result
+
+
+def _false_columns(result: EvaluationResult, mode: str, n: int) -> dict:
+    f, fc, e, c = result.false_share(mode, n)
+    return {"estimates": e, "false_share": f, "confident": c, "false_share_confident": fc}
+
+
+def _share(x: float) -> str:
+    return "–" if x != x else f"{100 * x:.1f} %"
 
 
 def write_report(result: EvaluationResult, out_dir) -> dict[str, Path]:
@@ -283,13 +315,15 @@ def write_report(result: EvaluationResult, out_dir) -> dict[str, Path]:
     for n in cfg.view_counts:
         a, s, t = result.pooled("fixed", n)
         if t:
-            acc_rows.append({"part": result.part, "views": n, "add": a, "strict": s, "n": t})
+            acc_rows.append({"part": result.part, "views": n, "add": a, "strict": s, "n": t,
+                             **_false_columns(result, "fixed", n)})
     pol_rows, curves_strict, curves_add = [], {}, {}
     n_pol = cfg.init_views + 2
     for name in cfg.policies:
         a, s, t = result.pooled(name, n_pol)
         if t:
-            pol_rows.append({"part": result.part, "policy": name, "add": a, "strict": s, "n": t})
+            pol_rows.append({"part": result.part, "policy": name, "add": a, "strict": s, "n": t,
+                             **_false_columns(result, name, n_pol)})
         nv, strict, add = result.curve(name)
         if len(nv):
             curves_strict[name] = (nv, strict)
@@ -309,6 +343,18 @@ def write_report(result: EvaluationResult, out_dir) -> dict[str, Path]:
     if pol_rows:
         text += [f"## {cfg.init_views} initial + 2 chosen views (paper Table 6)\n", policy_table(pol_rows), ""]
         paths["policies_csv"] = write_csv(out / "policies.csv", pol_rows)
+    false_rows = [(f"{r['views']} fixed views", r) for r in acc_rows] + \
+        [(f"{cfg.init_views} + 2, {r['policy']}", r) for r in pol_rows]
+    if any(r["estimates"] for _, r in false_rows):
+        text += ["## False estimates\n",
+                 "Estimates matched to no part of the bin (ADD* within one diameter, one to one): wrong pairings "
+                 "of identical parts, second estimates of a part, detections of nothing. What a robot picking "
+                 "from the list would reach for in vain. Confident: what `activepose.estimate.confident` keeps "
+                 "(support ≥ 0.5 and fit ≤ 1.3 × the bin's median; the live API's `poses(confident=True)`).\n",
+                 "| run | estimates | false | confident | false among them |", "|---|---|---|---|---|"]
+        text += [f"| {label} | {r['estimates']} | {_share(r['false_share'])} | {r['confident']} | "
+                 f"{_share(r['false_share_confident'])} |" for label, r in false_rows]
+        text.append("")
     if curves_strict:
         paths["curve_strict"] = plot_curves(curves_strict, out / "accuracy_vs_views.png",
                                             title=f"{result.part}: (5 mm, 10°) against views")
@@ -327,7 +373,8 @@ def write_report(result: EvaluationResult, out_dir) -> dict[str, Path]:
         text.append("")
     rec_rows = [{"scene": r.scene, "mode": r.mode, "n_views": " ".join(map(str, r.n_views)),
                  "add": " ".join(f"{x:.4f}" for x in r.add), "strict": " ".join(f"{x:.4f}" for x in r.strict),
-                 "trials": " ".join(map(str, r.trials)), "views": " ".join(map(str, r.views)),
+                 "trials": " ".join(map(str, r.trials)), "estimates": " ".join(map(str, r.estimates)),
+                 "false": " ".join(map(str, r.false)), "views": " ".join(map(str, r.views)),
                  "seconds": f"{r.seconds:.2f}"} for r in result.records]
     paths["records_csv"] = write_csv(out / "records.csv", rec_rows)
     paths["report"] = write_markdown(out / "report.md", "\n".join(text) + "\n")

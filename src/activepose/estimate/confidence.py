@@ -1,0 +1,41 @@
+"""Which estimates to trust: a filter against false estimates (wrong pairings of identical parts, "ghosts").
+
+Two signals an estimate carries. *Support*, views with the part over views that should have seen it: a wrong
+pairing is seen only where it was made. *Fit*, the multi-view edge alignment's cost, relative to the bin's
+other estimates: a wrong pairing's pose fits its views' edges worse than the bin's typical part. The cost's
+scale differs between parts (correct poses: median 0.5 on the built-in parts, 0.9 on the fandisk), the ratio
+to the bin's median much less. Measured on held-out bins in README "False estimates".
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["MIN_SUPPORT", "MAX_FIT_RATIO", "confident"]
+
+MIN_SUPPORT = 0.5
+"""Support below which an estimate is most often a wrong pairing (README "Python")."""
+MAX_FIT_RATIO = 1.3
+"""Alignment cost, over the median of the bin's estimates, above which an estimate is most often false."""
+
+
+def confident(objects, min_support: float | None = MIN_SUPPORT, max_fit_ratio: float | None = MAX_FIT_RATIO
+              ) -> np.ndarray:
+    """``(E,)`` bool for ``objects`` (:class:`~activepose.estimate.ObjectEstimate` or anything with ``support``
+    and ``alignment_cost``): ``support >= min_support`` and ``alignment_cost <= max_fit_ratio ×`` the median
+    cost of ``objects``. ``None`` turns a test off; estimates without a cost (not refined) pass the fit test,
+    and so does every estimate when fewer than three have a cost (no median to speak of)."""
+    if min_support is not None and not 0.0 <= min_support <= 1.0:  # also refuses NaN
+        raise ValueError(f"min_support must be in [0, 1], got {min_support}")
+    if max_fit_ratio is not None and not max_fit_ratio > 0.0:
+        raise ValueError(f"max_fit_ratio must be > 0, got {max_fit_ratio}")
+    objects = list(objects)
+    keep = np.ones(len(objects), dtype=bool)
+    if min_support is not None:
+        keep &= np.array([o.support >= min_support for o in objects], dtype=bool)
+    if max_fit_ratio is not None:
+        cost = np.array([o.alignment_cost for o in objects], dtype=float)
+        has = np.isfinite(cost)
+        if has.sum() >= 3:
+            keep &= ~has | (cost <= max_fit_ratio * np.median(cost[has]))
+    return keep
