@@ -126,6 +126,9 @@ class StepRecord:
     """The policy's reason."""
     seconds: dict[str, float]
     """``belief``, ``visibility``, ``choose``, ``acquire``, ``update`` of this step."""
+    n_trials: int = 0
+    """Trials the rates count: (view used, part) pairs with the part visible > 75 % there (0 without ground
+    truth)."""
     n_false: int = 0
     """Estimates matched to no part of the bin (within ADD* of one diameter, one to one; 0 without ground truth):
     wrong pairings of identical parts ("ghosts"), second estimates of a part, detections of nothing."""
@@ -387,10 +390,10 @@ class ActiveSession:
     def evaluation_of(self, estimator: SceneEstimator, views: list[int]):
         """:class:`~activepose.evaluate.SceneEvaluation` of ``estimator``'s objects over the ground truth visible
         > 75 % in ``views`` (candidate indices), as :meth:`evaluation` (``None`` without ground truth)."""
-        if self.ground_truth is None:
-            return None
+        return None if self.ground_truth is None else self._evaluate(estimator.objects(), views)
+
+    def _evaluate(self, objs, views: list[int]):
         T_gt, visib = self.ground_truth
-        objs = estimator.objects()
         T = np.stack([o.T_w_o for o in objs]) if objs else np.zeros((0, 4, 4))
         return evaluate_scene(T, T_gt, self.model.points, self.model, self.model.diameter, visib[list(views)],
                               config=EvalConfig())
@@ -414,14 +417,15 @@ class ActiveSession:
     # -- the loop ------------------------------------------------------------------
 
     def _record(self, chosen, predicted, entropy_same, reason, seconds, belief) -> StepRecord:
-        ev = self.evaluation()
-        if ev is None:
+        if self.ground_truth is None:
             return StepRecord(tuple(self.views), chosen, predicted, self.objective(belief), entropy_same,
                               len(belief), float("nan"), float("nan"), reason, seconds)
-        confident = estimate_confident(self.estimator.objects())
+        objs = self.estimator.objects()
+        ev = self._evaluate(objs, self.views)
+        confident = estimate_confident(objs)
         return StepRecord(tuple(self.views), chosen, predicted, self.objective(belief), entropy_same, len(belief),
-                          ev.add_rate, ev.strict_rate, reason, seconds, ev.n_false, int(confident.sum()),
-                          int((ev.false_est & confident).sum()))
+                          ev.add_rate, ev.strict_rate, reason, seconds, ev.n_trials, ev.n_false,
+                          int(confident.sum()), int((ev.false_est & confident).sum()))
 
     def run(self, progress: Callable[[StepRecord], None] | None = None) -> ActiveResult:
         """Initial views, then policy-chosen views until the stopping rule; never raises on bad candidates."""

@@ -95,10 +95,11 @@ class SceneRecord:
     """False estimates among those."""
 
     @classmethod
-    def of_steps(cls, scene: str, mode: str, steps, trials, seconds: float, entropy=(), views=()) -> SceneRecord:
-        """From an active run's :class:`~activepose.nbv.StepRecord` list, ``trials`` counted at each step."""
+    def of_steps(cls, scene: str, mode: str, steps, seconds: float, entropy=(), views=()) -> SceneRecord:
+        """From an active run's :class:`~activepose.nbv.StepRecord` list."""
         return cls(scene, mode, tuple(len(r.views) for r in steps), tuple(r.add_rate for r in steps),
-                   tuple(r.strict_rate for r in steps), tuple(trials), tuple(entropy), tuple(views), seconds,
+                   tuple(r.strict_rate for r in steps), tuple(r.n_trials for r in steps), tuple(entropy),
+                   tuple(views), seconds,
                    tuple(r.n_objects for r in steps), tuple(r.n_false for r in steps),
                    tuple(r.n_confident for r in steps), tuple(r.n_false_confident for r in steps))
 
@@ -255,8 +256,8 @@ def evaluate_dataset(dataset, model, config: EvaluationConfig = EvaluationConfig
                 s = session(scene, acquire, gt, views, len(views), make_policy("random"))
                 last = s.run().steps[-1]
                 result.add_updates(s)
-                result.records.append(SceneRecord.of_steps(Path(path).name, "fixed", [last], (s.evaluation().n_trials,),
-                                                           time.perf_counter() - t0, views=tuple(views)))
+                result.records.append(SceneRecord.of_steps(Path(path).name, "fixed", [last], time.perf_counter() - t0,
+                                                           views=tuple(views)))
             if config.policies and V > config.init_views:
                 init = list(range(config.init_views))
                 for name in config.policies:
@@ -267,13 +268,8 @@ def evaluate_dataset(dataset, model, config: EvaluationConfig = EvaluationConfig
                         res = s.run()
                         result.add_updates(s)
                         mode = f"random#{seed}" if name == "random" else name
-                        # Trials at each step: the views used so far (ground truth visible > 75 % there).
-                        trials = []
-                        for r in res.steps:
-                            visib = gt[1][list(r.views)]
-                            trials.append(int((visib > 0.75).sum()))
                         result.records.append(SceneRecord.of_steps(
-                            Path(path).name, mode, res.steps, trials, time.perf_counter() - t0,
+                            Path(path).name, mode, res.steps, time.perf_counter() - t0,
                             tuple(r.entropy for r in res.steps), res.views))
             if config.measurements == "learned":
                 for got in acquire.cache.values():
