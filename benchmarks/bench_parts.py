@@ -64,7 +64,8 @@ def measure_part(model, weights, scenes: int, seed: int, threads: int,
                  policies=("nbv", "random", "max-distance"), reference_depth: float | None = None,
                  flip: bool = False, threshold: float | None = None, probe: bool = False,
                  score_knee: float = 0.0, screen_sigmas: float | None = None,
-                 resolution_px: float | None = None, view_counts: tuple[int, ...] = (4, 8)) -> dict:
+                 resolution_px: float | None = None, view_counts: tuple[int, ...] = (4, 8),
+                 occluded_sigma_power: float = 0.0) -> dict:
     from activepose.net.checkpoint import default_weights, load_file
 
     data = bench_dataset(model, scenes, seed)
@@ -74,6 +75,8 @@ def measure_part(model, weights, scenes: int, seed: int, threads: int,
         pcfg = replace(pcfg, frontend=replace(pcfg.frontend, screen_sigmas=screen_sigmas or None))
     if threshold is not None:  # else the config's own default
         pcfg = replace(pcfg, detector_threshold=threshold)
+    if occluded_sigma_power:
+        pcfg = replace(pcfg, frontend=replace(pcfg.frontend, occluded_sigma_power=occluded_sigma_power))
     if resolution_px == 0:  # NBV without the front end's resolution (the paper's)
         pcfg = replace(pcfg, frontend=replace(pcfg.frontend, nbv_resolution=False))
     t0 = time.perf_counter()
@@ -94,6 +97,7 @@ def measure_part(model, weights, scenes: int, seed: int, threads: int,
     label = (Path(wpath).name + (" +flip" if flip else "") + (" +probe" if probe else "")
              + (f" +knee {score_knee}" if score_knee else "")
              + (f" +screen {screen_sigmas:g}σ" if screen_sigmas else "")
+             + (f" +occl {occluded_sigma_power:g}" if occluded_sigma_power else "")
              + (f" +res {resolution_px:g}px" if resolution_px else "")
              + (f" +zref {reference_depth:g}" if reference_depth else "")
              + (f" @{threshold:g}" if threshold is not None else ""))
@@ -175,6 +179,9 @@ def main() -> None:
     ap.add_argument("--screen-sigmas", type=float,
                     help="FrontEndConfig.screen_sigmas: LINE-2D's screening search over this many σ of the projected "
                     "translation (0: always the full radius; default: the config's)")
+    ap.add_argument("--occluded-sigma-power", type=float, default=0.0,
+                    help="FrontEndConfig.occluded_sigma_power: Σ_u of a partly hidden detection grown by "
+                    "(reference area / mask area) ** P (0: off)")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results"))
     args = ap.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(message)s", handlers=[RichHandler(show_path=False)])
@@ -193,7 +200,8 @@ def main() -> None:
         row = measure_part(parts[name](), args.weights, args.scenes, args.seed, args.threads,
                            [p for p in args.policies.split(",") if p], args.reference_depth, args.flip,
                            args.detector_threshold, args.probe, args.score_knee, args.screen_sigmas,
-                           args.resolution_px, tuple(int(n) for n in args.view_counts.split(",") if n))
+                           args.resolution_px, tuple(int(n) for n in args.view_counts.split(",") if n),
+                           args.occluded_sigma_power)
         row["command"] = " ".join(["python benchmarks/bench_parts.py", *sys.argv[1:]])
         rows = [r for r in rows if (r["part"], r["weights"]) != (row["part"], row["weights"])] + [row]
         order = {n: i for i, n in enumerate(parts)}
@@ -206,6 +214,7 @@ def main() -> None:
             f"{' --weights ' + args.weights if args.weights else ''}{' --flip' if args.flip else ''}"
             f"{' --probe' if args.probe else ''}{f' --score-knee {args.score_knee:g}' if args.score_knee else ''}"
             f"{f' --screen-sigmas {args.screen_sigmas:g}' if args.screen_sigmas is not None else ''}"
+            f"{f' --occluded-sigma-power {args.occluded_sigma_power:g}' if args.occluded_sigma_power else ''}"
             f"{f' --detector-threshold {args.detector_threshold:g}' if args.detector_threshold else ''}"
             f"{f' --reference-depth {args.reference_depth}' if args.reference_depth else ''}"
             f"{f' --resolution-px {args.resolution_px:g}' if args.resolution_px is not None else ''}` on "

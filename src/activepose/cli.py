@@ -260,6 +260,9 @@ def _pipeline_config(args):
     sigmas = getattr(args, "screen_sigmas", None)
     if sigmas is not None:  # 0: the full radius always
         cfg = replace(cfg, frontend=replace(cfg.frontend, screen_sigmas=sigmas or None))
+    power = getattr(args, "occluded_sigma_power", None)
+    if power is not None:
+        cfg = replace(cfg, frontend=replace(cfg.frontend, occluded_sigma_power=power))
     if getattr(args, "resolution_px", None) == 0:  # NBV without the front end's resolution
         cfg = replace(cfg, frontend=replace(cfg.frontend, nbv_resolution=False))
     return cfg
@@ -471,6 +474,10 @@ def _add_learned_args(a) -> None:
     a.add_argument("--screen-sigmas", type=float, metavar="N",
                    help="LINE-2D's screening search covers N σ of the translation estimate's image, at most ±16 px "
                    "(0: always ±16 px; default: FrontEndConfig.screen_sigmas)")
+    a.add_argument("--occluded-sigma-power", type=float, metavar="P",
+                   help="grow Σ_u of partly hidden detections by (frame's reference mask area / own) ** P: fewer "
+                   "false estimates, some 4-view accuracy lost (0: off, the default; "
+                   "FrontEndConfig.occluded_sigma_power)")
     a.add_argument("--threads", type=int, help="torch CPU threads")
 
 

@@ -148,6 +148,20 @@ def test_screen_sigmas_from_the_command_line():
     assert _pipeline_config(args).frontend.screen_sigmas == 3.0
 
 
+def test_occluded_sigma_power_from_the_command_line():
+    import argparse
+
+    from activepose.cli import _pipeline_config, build_parser
+
+    assert _pipeline_config(argparse.Namespace()).frontend.occluded_sigma_power == 0.0  # off by default
+    with pytest.raises(ValueError, match="occluded_sigma_power"):
+        _pipeline_config(argparse.Namespace(occluded_sigma_power=-1.0))
+    for cmd in (["evaluate", "--dataset", "d", "--out", "o"],
+                ["estimate", "--dataset", "d", "--scene", "0", "--views", "0,1", "--out", "o"]):
+        args = build_parser().parse_args([*cmd, "--occluded-sigma-power", "1.3"])
+        assert _pipeline_config(args).frontend.occluded_sigma_power == 1.3
+
+
 def test_resolution_px_zero_turns_the_front_end_s_resolution_off(frontend):
     from argparse import Namespace
 

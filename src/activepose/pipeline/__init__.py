@@ -10,7 +10,15 @@
 from .demo import DemoConfig, DemoPart, DemoResult, run_demo
 from .estimator import ActivePoseEstimator, NextView, PartPose, PipelineConfig, load_frontend, load_part
 from .evaluation import EvaluationConfig, EvaluationResult, SceneRecord, evaluate_dataset, fixed_views, write_report
-from .frontend import FrameMeasurement, FrontEndConfig, LearnedFrontEnd, check_frame, ridges
+from .frontend import (
+    FrameMeasurement,
+    FrontEndConfig,
+    LearnedFrontEnd,
+    check_frame,
+    occlusion_sigma_factor,
+    reference_area,
+    ridges,
+)
 
 __all__ = [
     "LearnedFrontEnd",
@@ -18,6 +26,8 @@ __all__ = [
     "FrameMeasurement",
     "check_frame",
     "ridges",
+    "occlusion_sigma_factor",
+    "reference_area",
     "ActivePoseEstimator",
     "PipelineConfig",
     "PartPose",

@@ -20,7 +20,8 @@ from activepose.geometry import camera
 from activepose.match.multiview import MultiViewParams, PoseAligner
 from activepose.render.edges import outline_dense_edges
 
-__all__ = ["FrontEndConfig", "FrameMeasurement", "LearnedFrontEnd", "check_frame", "ridges"]
+__all__ = ["OCCLUSION_MIN_DETECTIONS", "OCCLUSION_REFERENCE_QUANTILE", "FrontEndConfig", "FrameMeasurement",
+           "LearnedFrontEnd", "check_frame", "occlusion_sigma_factor", "reference_area", "ridges"]
 
 _LOG = logging.getLogger(__name__)
 
@@ -84,6 +85,22 @@ class FrontEndConfig:
     built-in parts (4 bins each, mean of six) ADD* 4 v 97.6 → 98.2 %, 8 v 99.4 → 99.0 %, ms per view 1039 →
     528 (LINE-2D and the mixture 743 → 239); fandisk (16 bins, probing) 4 v 95.5 → 95.4 %, 8 v 95.7 → 94.7 %,
     2327 → 1192 ms per view. Twice as fast, but off by default: it takes the fandisk's 8 views under 95 %."""
+    occluded_sigma_power: float = 0.0
+    """Σ_u of a detection whose visible mask is smaller than its frame's reference area (the 90th percentile of
+    the frame's mask areas, :data:`OCCLUSION_REFERENCE_QUANTILE`) is multiplied by ``(reference / area) ** power``
+    (:func:`occlusion_sigma_factor`); 0: off, the default. The voted centre of a part that is partly hidden is
+    pulled towards what is seen while the votes still agree, so its Σ_u is over-confident: fandisk bins (seed 555,
+    6 bins, every ninth view), share of centres with d² > 9.21 (1 % if calibrated) 62 % below 0.4 of the reference
+    area, 12 % above 0.8, 25 % in all; with power 1.3, 9 %, 12 % and 11 %. Benchmark bins, fixed views (seed 901,
+    ``screen_sigmas`` 3, probing; ``benchmarks/results/precision.md``), 0 → 1.3, ADD* 4 v / 8 v and false estimates
+    at 8 views (among the confident ones): fandisk (16 bins) 95.4 / 94.7 → 93.5 / 95.9 %, 37.6 (21.3) → 26.9 (12.4) %;
+    cycloidal_gear 98.7 / 99.1 → 98.9 / 99.3 %; eye_bolt (4 bins) 98.5 / 98.5 → 93.0 / 96.5 %, 21.4 (0) →
+    24.7 (9.8) %; dsub and din_clip 3–4 points down at 4 views. A part's mask also shrinks when it is seen
+    edge-on, which this cannot tell from hiding: it helps large parts at 8 views and hurts the eye bolt, hence
+    off (README "False estimates")."""
+    occluded_min_fraction: float = 0.15
+    """Area fraction below which ``occluded_sigma_power`` stops growing Σ_u (a sliver of mask says little more
+    when it is smaller still)."""
     probe_box_scale: float = 0.7
     """Half the side of a probe's square box (:meth:`FrameMeasurement.probe`) as a fraction of the part's
     image radius: a part's visible box is smaller than the circle of its diameter; the mask refinement
@@ -105,6 +122,11 @@ class FrontEndConfig:
             raise ValueError(f"FrontEndConfig: screen_radius must be an int >= 0 or None, got {self.screen_radius!r}")
         if self.screen_sigmas is not None and not (np.isfinite(self.screen_sigmas) and self.screen_sigmas > 0):
             raise ValueError(f"FrontEndConfig: screen_sigmas must be > 0 or None, got {self.screen_sigmas!r}")
+        if not (np.isfinite(self.occluded_sigma_power) and self.occluded_sigma_power >= 0):
+            raise ValueError(f"FrontEndConfig: occluded_sigma_power must be >= 0, got {self.occluded_sigma_power!r}")
+        if not 0 < self.occluded_min_fraction <= 1:  # also refuses NaN
+            raise ValueError("FrontEndConfig: occluded_min_fraction must be in (0, 1], "
+                             f"got {self.occluded_min_fraction!r}")
 
 
 @dataclass
@@ -160,6 +182,12 @@ class FrameMeasurement:
     seconds: dict[str, float]
     """``detect``, ``mecnet`` (MEC-Net + voting, both passes), ``edges`` (ridge extraction); ``orientation``
     grows as :meth:`orient` is called."""
+    mask_area_px: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    """``(D,)`` pixels of each detection's visible mask (probability > 0.5)."""
+    reference_area_px: float = float("nan")
+    """The frame's reference mask area (:func:`reference_area`; NaN with fewer than
+    :data:`OCCLUSION_MIN_DETECTIONS` detections): what ``FrontEndConfig.occluded_sigma_power`` and the frame's
+    probes compare masks with."""
     _edges: list[_Edge] = field(repr=False, default_factory=list)
     _masks: list[_Edge] = field(repr=False, default_factory=list)
     _bank: object = field(repr=False, default=None)
@@ -246,13 +274,48 @@ class FrameMeasurement:
             if not (np.all(np.isfinite(u)) and np.isfinite(h) and h >= 2):
                 return None
             box = np.array([[max(u[0] - h, 0.0), max(u[1] - h, 0.0), min(u[0] + h, W), min(u[1] + h, H)]])
-            sub = self._frontend.measure_boxes(self._image, self.K, box, np.ones(1), keep_image=False)
+            sub = self._frontend.measure_boxes(self._image, self.K, box, np.ones(1), keep_image=False,
+                                               reference_area_px=self.reference_area_px)
         finally:
             self.seconds["probe"] = self.seconds.get("probe", 0.0) + time.perf_counter() - t0
         if len(sub) == 0:
             return None
         return Probe(sub.measurements.u[0], sub.measurements.cov_u[0],
                      lambda t_c_o, cov_t_c=None: sub.orient(0, t_c_o, cov_t_c), lambda: sub.maps(0))
+
+
+OCCLUSION_REFERENCE_QUANTILE = 90.0
+"""Percentile of a frame's mask areas that :func:`reference_area` takes for a whole part's: in a bin most parts
+are partly hidden, and the best-seen few are nearly whole."""
+OCCLUSION_MIN_DETECTIONS = 4
+"""Detections a frame needs for a reference area (fewer say too little about how large a whole part looks)."""
+
+
+def reference_area(area_px: np.ndarray) -> float:
+    """A frame's reference mask area (px) from its detections' ``area_px (D,)``: their
+    :data:`OCCLUSION_REFERENCE_QUANTILE` percentile, NaN with fewer than :data:`OCCLUSION_MIN_DETECTIONS`."""
+    a = np.asarray(area_px, float).reshape(-1)
+    if len(a) < OCCLUSION_MIN_DETECTIONS:
+        return float("nan")
+    return float(np.percentile(a, OCCLUSION_REFERENCE_QUANTILE))
+
+
+def occlusion_sigma_factor(area_px: np.ndarray, reference_px: float, power: float, min_fraction: float = 0.15
+                           ) -> np.ndarray:
+    """Σ_u factor ``(D,)`` (≥ 1) of detections with visible masks of ``area_px (D,)`` px in a frame whose
+    reference area is ``reference_px``: ``(reference / area) ** power``, the fraction clipped to
+    ``[min_fraction, 1]``; 1 where the reference is not finite or not positive
+    (``FrontEndConfig.occluded_sigma_power``)."""
+    a = np.asarray(area_px, float).reshape(-1)
+    if not (np.isfinite(power) and power >= 0) or not 0 < min_fraction <= 1:
+        raise ValueError(f"occlusion_sigma_factor: power must be >= 0 and min_fraction in (0, 1], "
+                         f"got {power!r} and {min_fraction!r}")
+    if not np.all(np.isfinite(a) & (a >= 0)):
+        raise ValueError(f"occlusion_sigma_factor: area_px must be finite and >= 0, got {a}")
+    if power == 0 or not (np.isfinite(reference_px) and reference_px > 0):
+        return np.ones(len(a))
+    frac = np.clip(a / reference_px, min_fraction, 1.0)
+    return frac ** -float(power)
 
 
 def screen_radius_for(t_c_o: np.ndarray, cov_t_c: np.ndarray, K: np.ndarray, bank, sigmas: float,
@@ -437,10 +500,12 @@ class LearnedFrontEnd:
         return frame
 
     def measure_boxes(self, image: np.ndarray, K: np.ndarray, boxes: np.ndarray, scores: np.ndarray | None = None,
-                      where: str = "image", keep_image: bool = True) -> FrameMeasurement:
+                      where: str = "image", keep_image: bool = True,
+                      reference_area_px: float | None = None) -> FrameMeasurement:
         """MEC-Net on given ``boxes (N, 4)`` xyxy px of one ``image (H, W, 3) uint8`` instead of the detector's
         (``scores (N,)``, default 1); ``keep_image``: keep a reference to the image, for
-        :meth:`FrameMeasurement.probe`."""
+        :meth:`FrameMeasurement.probe`; ``reference_area_px``: the mask area of a whole part in this image
+        (:attr:`FrameMeasurement.reference_area_px`; default: from these detections, :func:`reference_area`)."""
         image, K = check_frame(image, K, where)
         boxes = np.asarray(boxes, float).reshape(-1, 4)
         t1 = time.perf_counter()
@@ -457,6 +522,11 @@ class LearnedFrontEnd:
                                    self.config.edge_floor, dense_r)
             edges.append(e)
             masks.append(_Edge.of(np.asarray(d.mask, np.float32))[0])
+        area = np.array([float((mk.patch > 0.5).sum()) for mk in masks]).reshape(D)
+        ref = reference_area(area) if reference_area_px is None else float(reference_area_px)
+        if self.config.occluded_sigma_power:
+            cov = cov * occlusion_sigma_factor(area, ref, self.config.occluded_sigma_power,
+                                               self.config.occluded_min_fraction)[:, None, None]
         t3 = time.perf_counter()
         ok = np.all(np.isfinite(u), axis=1) & np.all(np.isfinite(cov), axis=(1, 2))
         if not ok.all():
@@ -470,6 +540,8 @@ class LearnedFrontEnd:
             image_size=image.shape[:2],
             K=K,
             seconds={"detect": 0.0, "mecnet": t2 - t1, "edges": t3 - t2},
+            mask_area_px=area[keep],
+            reference_area_px=ref,
             _edges=[edges[k] for k in keep],
             _masks=[masks[k] for k in keep],
             _bank=self._match_bank(),
