@@ -402,7 +402,6 @@ def _cmd_demo(args) -> int:
     from rich.console import Console
     from rich.table import Table
 
-    from .estimate import confident
     from .pipeline import DemoConfig, run_demo
 
     cfg = DemoConfig(part=args.part, parts=args.parts, init_views=args.init_views, max_views=args.max_views,
@@ -424,7 +423,6 @@ def _cmd_demo(args) -> int:
               f"{len(res.views)} views")
     for col in ("id", "t_w_o mm", "rotvec °", "σt mm", "σR °", "views", "supp", "fit", "pick", "ADD* mm", "ok"):
         t.add_column(col, justify="right", no_wrap=True)
-    pick = dict(zip((p.pose.id for p in res.parts), confident([p.pose for p in res.parts]), strict=True))
     for p in sorted(res.parts, key=lambda p: p.pose.id):
         ok = ("[yellow]no GT[/yellow]" if p.correct is None
               else "[green]yes[/green]" if p.correct else "[red]no[/red]")
@@ -432,15 +430,15 @@ def _cmd_demo(args) -> int:
         t.add_row(str(q.id), " ".join(f"{x:.0f}" for x in p.t_w_o_mm), " ".join(f"{x:.0f}" for x in p.rotvec_deg),
                   f"{q.sigma_t_mm:.1f}", f"{q.sigma_R_deg:.1f}", str(q.n_views), f"{q.support:.2f}",
                   "–" if q.alignment_cost != q.alignment_cost else f"{q.alignment_cost:.2f}",
-                  "yes" if pick[q.id] else "[yellow]no[/yellow]", "–" if p.add_mm != p.add_mm else f"{p.add_mm:.1f}",
+                  "yes" if p.pick else "[yellow]no[/yellow]", "–" if p.add_mm != p.add_mm else f"{p.add_mm:.1f}",
                   ok)
     console.print(t)
     console.print("σt, σR: 1-σ along the most uncertain axis. supp: views with the part / views that should have "
                   "seen it (below 0.5 often a wrong pairing of identical parts, 'no GT', or a part first seen in the "
                   "last views). ok: within 5mm/10° of the ground truth.")
     console.print("fit: mean truncated chamfer cost of the pose on its views' edges (0 perfect, 2 nothing in place). "
-                  "pick: support >= 0.5 and fit <= 1.3 x the bin's median (activepose.estimate.confident, "
-                  "poses(confident=True)): what to pick from.")
+                  "pick: support >= 0.5, fit <= 1.3 x the bin's median and no more than 5 % of its volume inside a "
+                  "better-fitting estimate (activepose.estimate.confident, poses(confident=True)): what to pick from.")
     ms = " · ".join(f"{k} {v:.0f}" for k, v in res.timings.items())
     console.print(f"per view (ms): {ms}")
     console.print(f"time: {res.seconds['total']:.1f} s (bin {res.seconds['dataset']:.1f} s, networks and templates "

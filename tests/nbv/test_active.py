@@ -232,8 +232,9 @@ def test_an_acquired_orient_that_takes_cov_t_c_is_given_the_translation_covarian
 
 def test_steps_count_the_false_estimates_that_clutter_makes(model, dataset):
     """With detections of nothing in every view, some estimates match no part: each step records as many
-    as the metric finds on the session's estimates, and how many of them pass the support filter."""
-    from activepose.estimate import confident
+    as the metric finds on the session's estimates, and how many of them pass the confidence filter with the
+    part's volume."""
+    from activepose.estimate import confident, part_volume
     from activepose.evaluate import evaluate_scene
 
     scene = load_scene(dataset[0] / "test" / "000000")
@@ -246,7 +247,7 @@ def test_steps_count_the_false_estimates_that_clutter_makes(model, dataset):
         last = s.run().steps[-1]
         objs = s.estimator.objects()
         ev = evaluate_scene(np.stack([o.T_w_o for o in objs]), dataset[1], model.points, model, model.diameter)
-        keep = confident(objs)
+        keep = confident(objs, volume=part_volume(model))
         assert (last.n_objects, last.n_false) == (len(objs), ev.n_false)
         assert (last.n_confident, last.n_false_confident) == (keep.sum(), (ev.false_est & keep).sum())
         found += last.n_false

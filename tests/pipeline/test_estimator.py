@@ -196,11 +196,12 @@ def test_a_part_the_detector_missed_is_probed_where_the_estimate_puts_it(bin_dat
 
 
 def test_poses_confident_keeps_what_the_confidence_filter_keeps(live):
-    from activepose.estimate import confident
+    from activepose.estimate import PartVolume, confident
 
     est, _ = live
+    assert isinstance(est.volume, PartVolume)
     objs = est.estimator.objects()
-    keep = confident(objs)
+    keep = confident(objs, volume=est.volume)
     got = est.poses(min_views=1, confident=True)
     assert [p.id for p in got] == [o.id for o, k in zip(objs, keep, strict=True) if k]
     assert all(p.support >= 0.5 for p in got)

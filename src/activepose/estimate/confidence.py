@@ -1,15 +1,19 @@
 """Which estimates to trust: a filter against false estimates (wrong pairings of identical parts, "ghosts").
 
-Two signals an estimate carries. *Support*, views with the part over views that should have seen it: a wrong
+Three signals an estimate carries. *Support*, views with the part over views that should have seen it: a wrong
 pairing is seen only where it was made. *Fit*, the multi-view edge alignment's cost, relative to the bin's
 other estimates: a wrong pairing's pose fits its views' edges worse than the bin's typical part. The cost's
 scale differs between parts (correct poses: median 0.5 on the built-in parts, 0.9 on the fandisk), the ratio
-to the bin's median much less. Measured on held-out bins in README "False estimates".
+to the bin's median much less. *Room*, given the part's volume: a ghost is placed where real parts are, so
+it shares space with a better-fitting estimate (:mod:`~activepose.estimate.collision`). Measured on held-out
+bins in README "False estimates".
 """
 
 from __future__ import annotations
 
 import numpy as np
+
+from .collision import MAX_OVERLAP, PartVolume, suppress_interpenetrating
 
 __all__ = ["MIN_SUPPORT", "MAX_FIT_RATIO", "confident"]
 
@@ -19,16 +23,23 @@ MAX_FIT_RATIO = 1.3
 """Alignment cost, over the median of the bin's estimates, above which an estimate is most often false."""
 
 
-def confident(objects, min_support: float | None = MIN_SUPPORT, max_fit_ratio: float | None = MAX_FIT_RATIO
-              ) -> np.ndarray:
+def confident(objects, min_support: float | None = MIN_SUPPORT, max_fit_ratio: float | None = MAX_FIT_RATIO,
+              volume: PartVolume | None = None, max_overlap: float = MAX_OVERLAP) -> np.ndarray:
     """``(E,)`` bool for ``objects`` (:class:`~activepose.estimate.ObjectEstimate` or anything with ``support``
-    and ``alignment_cost``): ``support >= min_support`` and ``alignment_cost <= max_fit_ratio ×`` the median
-    cost of ``objects``. ``None`` turns a test off; estimates without a cost (not refined) pass the fit test,
-    and so does every estimate when fewer than three have a cost (no median to speak of)."""
+    and ``alignment_cost``, and ``T_w_o`` when ``volume`` is given): ``support >= min_support`` and
+    ``alignment_cost <= max_fit_ratio ×`` the median cost of ``objects``. ``None`` turns a test off; estimates
+    without a cost (not refined) pass the fit test, and so does every estimate when fewer than three have a
+    cost (no median to speak of).
+
+    With the part's ``volume``, also no more than ``max_overlap`` of the volume shared with an estimate that
+    fits better (lower cost; no cost ranks last; then higher support): :func:`~activepose.estimate.collision.
+    suppress_interpenetrating` over all ``objects``, confident or not, as each takes up room."""
     if min_support is not None and not 0.0 <= min_support <= 1.0:  # also refuses NaN
         raise ValueError(f"min_support must be in [0, 1], got {min_support}")
     if max_fit_ratio is not None and not max_fit_ratio > 0.0:
         raise ValueError(f"max_fit_ratio must be > 0, got {max_fit_ratio}")
+    if not 0.0 <= max_overlap <= 1.0:
+        raise ValueError(f"max_overlap must be in [0, 1], got {max_overlap}")
     objects = list(objects)
     keep = np.ones(len(objects), dtype=bool)
     if min_support is not None:
@@ -38,4 +49,11 @@ def confident(objects, min_support: float | None = MIN_SUPPORT, max_fit_ratio: f
         has = np.isfinite(cost)
         if has.sum() >= 3:
             keep &= ~has | (cost <= max_fit_ratio * np.median(cost[has]))
+    if volume is not None and len(objects) > 1:
+        cost = np.array([o.alignment_cost for o in objects], dtype=float)
+        support = np.array([o.support for o in objects], dtype=float)
+        order = np.lexsort((-support, np.where(np.isfinite(cost), cost, np.inf)))
+        rank = np.empty(len(objects))
+        rank[order] = np.arange(len(objects))
+        keep &= suppress_interpenetrating(np.stack([o.T_w_o for o in objects]), rank, volume, max_overlap)
     return keep

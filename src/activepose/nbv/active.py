@@ -25,6 +25,7 @@ import numpy as np
 
 from activepose.estimate import Measurements, NoiseModel, SceneConfig, SceneEstimator, simulate_view
 from activepose.estimate.association import AssociationConfig
+from activepose.estimate.collision import part_volume
 from activepose.estimate.confidence import confident as estimate_confident
 from activepose.estimate.scene import takes_translation_covariance
 from activepose.estimate.simulate import confusion_axes
@@ -133,7 +134,8 @@ class StepRecord:
     """Estimates matched to no part of the bin (within ADD* of one diameter, one to one; 0 without ground truth):
     wrong pairings of identical parts ("ghosts"), second estimates of a part, detections of nothing."""
     n_confident: int = 0
-    """Estimates that :func:`~activepose.estimate.confident` keeps (support and fit; what to pick from)."""
+    """Estimates that :func:`~activepose.estimate.confident` keeps (support, fit and room, with the session's
+    part volume; what to pick from)."""
     n_false_confident: int = 0
     """False estimates among those."""
 
@@ -261,6 +263,9 @@ class ActiveSession:
         self.visibility = visibility
         self.ground_truth = ground_truth
         self.estimator = SceneEstimator(model, config.scene, pose_refiner, center_o=center_o)
+        self.volume = part_volume(model)
+        """The part's inside, for :func:`~activepose.estimate.confident`'s interpenetration test (``None`` without
+        a closed mesh)."""
         self.views: list[int] = []
         self._intensity: list[np.ndarray | None] = []
         self.reports: list = []
@@ -422,7 +427,7 @@ class ActiveSession:
                               len(belief), float("nan"), float("nan"), reason, seconds)
         objs = self.estimator.objects()
         ev = self._evaluate(objs, self.views)
-        confident = estimate_confident(objs)
+        confident = estimate_confident(objs, volume=self.volume)
         return StepRecord(tuple(self.views), chosen, predicted, self.objective(belief), entropy_same, len(belief),
                           ev.add_rate, ev.strict_rate, reason, seconds, ev.n_trials, ev.n_false,
                           int(confident.sum()), int((ev.false_est & confident).sum()))

@@ -60,6 +60,8 @@ class DemoPart:
     """Within (5 mm, 10°) of its matched ground truth; ``None`` when it matches none (a false positive)."""
     add_mm: float
     """ADD* to the matched ground truth (mm; NaN without a match)."""
+    pick: bool = True
+    """What :func:`~activepose.estimate.confident` keeps, with the part's volume: what to pick from."""
 
     @property
     def t_w_o_mm(self) -> np.ndarray:
@@ -89,6 +91,7 @@ class DemoResult:
 def run_demo(out_dir, config: DemoConfig = DemoConfig(), progress: bool = True, log_step=None) -> DemoResult:
     """Make a bin, estimate it actively, write results and pictures under ``out_dir``."""
     from activepose.data.bop import load_scene, scene_dir
+    from activepose.estimate import confident
     from activepose.evaluate import match_estimates, within_5mm_10deg
     from activepose.nbv import (
         ActiveConfig,
@@ -156,12 +159,14 @@ def run_demo(out_dir, config: DemoConfig = DemoConfig(), progress: bool = True, 
     match, err = match_estimates(T_est[:, :3, :3], T_est[:, :3, 3], T_gt[:, :3, :3], T_gt[:, :3, 3], model.points,
                                  model, model.diameter)
     est_gt = {int(e): g for g, e in enumerate(match) if e >= 0}
+    pick = confident(objs, volume=session.volume)
     parts = []
     for i, o in enumerate(objs):
         g = est_gt.get(i)
         ok = None if g is None else bool(within_5mm_10deg(o.T_w_o[:3, :3], o.t_w_o, T_gt[g, :3, :3], T_gt[g, :3, 3],
                                                           model))
-        parts.append(DemoPart(PartPose.of(o), ok, float("nan") if g is None else float(1000.0 * err[i, g])))
+        parts.append(DemoPart(PartPose.of(o), ok, float("nan") if g is None else float(1000.0 * err[i, g]),
+                              bool(pick[i])))
 
     t0 = time.perf_counter()
     paths = {"dataset": data, "results": out / "results.csv", "json": out / "results.json"}

@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from activepose.estimate import SceneConfig, SceneEstimator, ViewReport
+from activepose.estimate import SceneConfig, SceneEstimator, ViewReport, part_volume
 from activepose.estimate import confident as keep_confident
 from activepose.estimate.association import AssociationConfig
 from activepose.geometry import camera, se3
@@ -201,6 +201,9 @@ class ActivePoseEstimator:
         self.edges = EdgePoints.from_bank(self.bank, config.edge_points, self.model.symmetries)
         self.estimator = SceneEstimator(self.model, config.scene_config(), self.frontend.pose_aligner(self.model),
                                         center_o=self.frontend.center_o)
+        self.volume = part_volume(self.model)
+        """The part's inside (:class:`~activepose.estimate.PartVolume`; ``None`` for an open mesh): what
+        ``poses(confident=True)`` checks interpenetration with."""
         self.frames: list[FrameMeasurement] = []
         """What the front end made of each view added."""
         self.reports: list[ViewReport] = []
@@ -252,10 +255,11 @@ class ActivePoseEstimator:
         with ``support >= min_support``. Wrong pairings of identical parts ("ghosts") have low support:
         on 8 held-out bins after 8 views, 17 of 124 estimates matched no part; ``min_support=0.5`` kept
         none of them and lowered ADD* from 97.7 % to 95.0 % (parts first seen in the last views go too).
-        ``confident=True``: only what :func:`~activepose.estimate.confident` keeps (support >= 0.5 and an
-        edge fit at most 1.3 × the bin's median): what to pick from; README "False estimates" has its rates."""
+        ``confident=True``: only what :func:`~activepose.estimate.confident` keeps (support >= 0.5, an edge fit
+        at most 1.3 × the bin's median, and no more than 5 % of the volume inside a better-fitting estimate):
+        what to pick from; README "False estimates" has its rates."""
         objs = self.estimator.objects()
-        keep = keep_confident(objs) if confident else np.ones(len(objs), dtype=bool)
+        keep = keep_confident(objs, volume=self.volume) if confident else np.ones(len(objs), dtype=bool)
         return [PartPose.of(o) for o, k in zip(objs, keep, strict=True)
                 if k and o.support >= min_support and o.n_views >= min_views]
 
