@@ -113,6 +113,7 @@ def measure_part(model, weights, scenes: int, seed: int, threads: int,
         row[f"add_{n}"], row[f"strict_{n}"], row[f"n_{n}"] = a, s, t
         row[f"false_{n}"], row[f"false_confident_{n}"], row[f"estimates_{n}"], row[f"confident_{n}"] = \
             res.false_share("fixed", n)
+        row[f"correct_confident_{n}"] = res.correct_share_confident("fixed", n)
     for p in cfg.policies:
         a, s, _ = res.pooled(p, 4)
         row[f"add_{p}"], row[f"strict_{p}"] = a, s
@@ -131,15 +132,21 @@ def _false(r: dict) -> str:
             f"({_pct(r.get('false_confident_4'))} / {_pct(r.get('false_confident_8'))})")
 
 
+def _correct(r: dict) -> str:
+    """Confident estimates with ADD* correct, as a share of the confident ones, 4 and 8 views."""
+    return f"{_pct(r.get('correct_confident_4'))} / {_pct(r.get('correct_confident_8'))}"
+
+
 def table(rows: list[dict]) -> list[str]:
     pols = [("nbv", "2+2 NBV ADD* / 5/10"), ("nbv-occlusion", "NBV occlusion-aware"), ("random", "Random"),
             ("max-distance", "Max-Distance"), ("max-angle", "Max-Angle")]
     optional = ("nbv-occlusion", "max-angle")
     pols = [(p, h) for p, h in pols if p not in optional or any(f"add_{p}" in r for r in rows)]
     false = any("false_4" in r for r in rows)
+    correct = any("correct_confident_4" in r for r in rows)
     head = ("| part | weights | trained on it | trials (8 v) | ADD* 4 v | 5/10 4 v | ADD* 8 v | 5/10 8 v | "
             + " | ".join(h for _, h in pols) + (" | false est. 4 v / 8 v (confident)" if false else "")
-            + " | ms/view |")
+            + (" | confident with ADD* correct 4 v / 8 v" if correct else "") + " | ms/view |")
     out = [head, "|" + "---|" * (head.count("|") - 1)]
     for r in rows:
         cells = " | ".join(f"{_pct(r.get(f'add_{p}'))} / {_pct(r.get(f'strict_{p}'))}" for p, _ in pols)
@@ -147,7 +154,8 @@ def table(rows: list[dict]) -> list[str]:
             f"| {r['part']} | {r['weights']} | {'yes' if r['seen'] else 'no'} | {r.get('n_8', '–')} | "
             f"{_pct(r.get('add_4'))} | {_pct(r.get('strict_4'))} | "
             f"{_pct(r.get('add_8'))} | {_pct(r.get('strict_8'))} | "
-            f"{cells} | " + (f"{_false(r)} | " if false else "") + f"{r['ms_per_view']:.0f} |")
+            f"{cells} | " + (f"{_false(r)} | " if false else "") + (f"{_correct(r)} | " if correct else "")
+            + f"{r['ms_per_view']:.0f} |")
     return out
 
 
@@ -231,7 +239,9 @@ def main() -> None:
             "part. False est.: estimates matched to no part of the bin, % of all estimates (in brackets: of those "
             "`activepose.estimate.confident` keeps: support ≥ 0.5, fit ≤ 1.3 × the bin's median and, in rows "
             "measured from 2026-12-21 01:00, no more than 5 % of the volume inside a better-fitting estimate; the "
-            "live API's `poses(confident=True)`); rows before 2026-12-20 22:00 lack it. "
+            "live API's `poses(confident=True)`); rows before 2026-12-20 22:00 lack it. Confident with ADD* "
+            "correct: the share of the confident estimates matched to a part with ADD* below 10 % of its diameter, "
+            "the picks that would find their part where the estimate says (rows from 2026-12-21 01:00). "
             "ms/view: every stage (front end and estimator).",
             "",
             *table(rows),

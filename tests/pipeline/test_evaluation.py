@@ -93,7 +93,7 @@ def test_false_estimates_are_counted_per_run_and_pooled(bin_dataset, tmp_path):
 
     import numpy as np
 
-    from activepose.estimate import confident
+    from activepose.estimate import confident, part_volume
     from activepose.evaluate import evaluate_scene
     from activepose.match import TemplateBank
     from activepose.nbv import ActiveConfig, ActiveSession, EdgePoints, StoppingRule, make_policy, scene_ground_truth
@@ -124,21 +124,28 @@ def test_false_estimates_are_counted_per_run_and_pooled(bin_dataset, tmp_path):
     s.run()
     objs = s.estimator.objects()
     ev = evaluate_scene(np.stack([o.T_w_o for o in objs]), gt[0], model.points, model, model.diameter)
-    keep = confident(objs)
+    keep = confident(objs, volume=part_volume(model))
+    correct = np.isin(np.arange(len(objs)), ev.match[(ev.match >= 0) & ev.add_ok])
     assert fixed.estimates == (len(objs),) and fixed.false == (ev.n_false,)
     assert fixed.confident == (int(keep.sum()),)
     assert fixed.false_confident == (int((ev.false_est & keep).sum()),)
+    assert fixed.correct_confident == (int((correct & keep).sum()),) and fixed.correct_confident[0] > 0
     rand = [r for r in res.records if r.mode == "random#0"][0]
     assert len(rand.estimates) == len(rand.n_views) == 3
     assert all(f <= e for f, e in zip(rand.false, rand.estimates, strict=True))
     # pooling, by hand
     pooled = EvaluationResult("p", cfg, [SceneRecord("a", "fixed", (4,), (1.0,), (1.0,), (5,), estimates=(10,),
-                                                     false=(2,), confident=(8,), false_confident=(1,)),
+                                                     false=(2,), confident=(8,), false_confident=(1,),
+                                                     correct_confident=(6,)),
                                          SceneRecord("b", "fixed", (4,), (1.0,), (1.0,), (5,), estimates=(5,),
-                                                     false=(1,), confident=(0,), false_confident=(0,))])
-    assert pooled.false_share("fixed", 4) == (3 / 15, 1 / 8, 15, 8)
-    assert np.isnan(pooled.false_share("fixed", 8)[0])
+                                                     false=(1,), confident=(2,), false_confident=(0,),
+                                                     correct_confident=(1,))])
+    assert pooled.false_share("fixed", 4) == (3 / 15, 1 / 10, 15, 10)
+    assert pooled.correct_share_confident("fixed", 4) == 7 / 10
+    assert np.isnan(pooled.false_share("fixed", 8)[0]) and np.isnan(pooled.correct_share_confident("fixed", 8))
     out = write_report(res, tmp_path)
     assert "## False estimates" in out["report"].read_text() and "| 3 fixed views |" in out["report"].read_text()
     row = next(csv.DictReader(out["accuracy_csv"].open()))
     assert int(row["estimates"]) == len(objs)
+    share = fixed.correct_confident[0] / fixed.confident[0]
+    assert abs(float(row["correct_share_confident"]) - share) < 1e-3

@@ -138,6 +138,9 @@ class StepRecord:
     part volume; what to pick from)."""
     n_false_confident: int = 0
     """False estimates among those."""
+    n_correct_confident: int = 0
+    """Confident estimates matched to a part with ADD* correct: the picks that would find their part where the
+    estimate says."""
 
 
 @dataclass(frozen=True)
@@ -428,9 +431,11 @@ class ActiveSession:
         objs = self.estimator.objects()
         ev = self._evaluate(objs, self.views)
         confident = estimate_confident(objs, volume=self.volume)
+        correct = np.zeros(len(objs), dtype=bool)
+        correct[ev.match[(ev.match >= 0) & ev.add_ok]] = True
         return StepRecord(tuple(self.views), chosen, predicted, self.objective(belief), entropy_same, len(belief),
                           ev.add_rate, ev.strict_rate, reason, seconds, ev.n_trials, ev.n_false,
-                          int(confident.sum()), int((ev.false_est & confident).sum()))
+                          int(confident.sum()), int((ev.false_est & confident).sum()), int((correct & confident).sum()))
 
     def run(self, progress: Callable[[StepRecord], None] | None = None) -> ActiveResult:
         """Initial views, then policy-chosen views until the stopping rule; never raises on bad candidates."""

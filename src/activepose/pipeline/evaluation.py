@@ -90,9 +90,11 @@ class SceneRecord:
     """False estimates after each count: matched to no part of the bin (ghosts, doubles, detections of nothing)."""
     confident: tuple[int, ...] = ()
     """Estimates :func:`~activepose.estimate.confident` keeps after each count (support >= 0.5, fit <= 1.3 ×
-    the bin's median)."""
+    the bin's median, no more than 5 % of the volume inside a better-fitting estimate)."""
     false_confident: tuple[int, ...] = ()
     """False estimates among those."""
+    correct_confident: tuple[int, ...] = ()
+    """Confident estimates with ADD* correct (matched to a part within 10 % of its diameter)."""
 
     @classmethod
     def of_steps(cls, scene: str, mode: str, steps, seconds: float, entropy=(), views=()) -> SceneRecord:
@@ -101,7 +103,8 @@ class SceneRecord:
                    tuple(r.strict_rate for r in steps), tuple(r.n_trials for r in steps), tuple(entropy),
                    tuple(views), seconds,
                    tuple(r.n_objects for r in steps), tuple(r.n_false for r in steps),
-                   tuple(r.n_confident for r in steps), tuple(r.n_false_confident for r in steps))
+                   tuple(r.n_confident for r in steps), tuple(r.n_false_confident for r in steps),
+                   tuple(r.n_correct_confident for r in steps))
 
 
 @dataclass
@@ -152,6 +155,17 @@ class EvaluationResult:
             k = r.n_views.index(n)
             e, f, c, fc = e + r.estimates[k], f + r.false[k], c + r.confident[k], fc + r.false_confident[k]
         return (f / e if e else float("nan"), fc / c if c else float("nan"), e, c)
+
+    def correct_share_confident(self, mode: str, n: int) -> float:
+        """Share of the confident estimates with ADD* correct, pooled over scenes for runs of ``mode`` at ``n``
+        views: of the parts a robot would pick, those it would find where the estimate says (NaN if none)."""
+        c = ok = 0
+        for r in self.records:
+            if r.mode.split("#")[0] != mode or n not in r.n_views or not r.correct_confident:
+                continue
+            k = r.n_views.index(n)
+            c, ok = c + r.confident[k], ok + r.correct_confident[k]
+        return ok / c if c else float("nan")
 
     def curve(self, mode: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``n_views (n,)`` and per-scene ``strict``, ``add`` ``(runs, n)`` curves of ``mode``."""
@@ -286,7 +300,8 @@ def evaluate_dataset(dataset, model, config: EvaluationConfig = EvaluationConfig
 
 def _false_columns(result: EvaluationResult, mode: str, n: int) -> dict:
     f, fc, e, c = result.false_share(mode, n)
-    return {"estimates": e, "false_share": f, "confident": c, "false_share_confident": fc}
+    return {"estimates": e, "false_share": f, "confident": c, "false_share_confident": fc,
+            "correct_share_confident": result.correct_share_confident(mode, n)}
 
 
 def _share(x: float) -> str:
@@ -346,10 +361,14 @@ def write_report(result: EvaluationResult, out_dir) -> dict[str, Path]:
                  "Estimates matched to no part of the bin (ADD* within one diameter, one to one): wrong pairings "
                  "of identical parts, second estimates of a part, detections of nothing. What a robot picking "
                  "from the list would reach for in vain. Confident: what `activepose.estimate.confident` keeps "
-                 "(support ≥ 0.5 and fit ≤ 1.3 × the bin's median; the live API's `poses(confident=True)`).\n",
-                 "| run | estimates | false | confident | false among them |", "|---|---|---|---|---|"]
+                 "(support ≥ 0.5, fit ≤ 1.3 × the bin's median, no more than 5 % of the volume inside a "
+                 "better-fitting estimate; the live API's `poses(confident=True)`). Correct: ADD* below 10 % of "
+                 "the diameter.\n",
+                 "| run | estimates | false | confident | false among them | correct among them |",
+                 "|---|---|---|---|---|---|"]
         text += [f"| {label} | {r['estimates']} | {_share(r['false_share'])} | {r['confident']} | "
-                 f"{_share(r['false_share_confident'])} |" for label, r in false_rows]
+                 f"{_share(r['false_share_confident'])} | {_share(r['correct_share_confident'])} |"
+                 for label, r in false_rows]
         text.append("")
     if curves_strict:
         paths["curve_strict"] = plot_curves(curves_strict, out / "accuracy_vs_views.png",
