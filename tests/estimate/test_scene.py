@@ -75,6 +75,30 @@ def test_dense_bin_of_identical_touching_parts():
 
 
 
+def test_an_object_inside_a_better_one_is_dissolved_from_the_third_view():
+    """One part detected twice, 4 mm apart, in every view (a split detection): two objects that share most of
+    their volume. With ``dissolve_interpenetrating`` one goes at the third view, and none is left inside
+    another after any later view."""
+    from activepose.estimate import confident, part_volume
+
+    model = builtin_part("zigzag")
+    R = so3.random_rotation(np.random.default_rng(1))
+    T_w_o = np.stack([se3.make_T(R, np.r_[0.0, 0.0, 0.02]), se3.make_T(R, np.r_[0.004, 0.0, 0.02])])
+    T_w_c = viewpoints.candidate_views(55, seed=5)[[0, 12, 24, 36, 48]]
+    vol = part_volume(model)
+    for on in (False, True):
+        est, _, reports = run_scene(model, T_w_o, T_w_c, NoiseModel.constant(0.3, 1.0, 0.0), 0,
+                                    config=dataclasses.replace(CFG, dissolve_interpenetrating=on))
+        objs = est.objects()
+        clash = ~confident(objs, None, None, volume=vol)
+        if on:
+            assert len(objs) == 1 and objs[0].n_views == 5 and not clash.any()
+            assert not reports[1].dissolved and reports[2].dissolved
+            assert "room" in reports[2].seconds and "room" not in reports[1].seconds
+        else:
+            assert len(objs) == 2 and clash.sum() == 1 and all(o.n_views == 5 for o in objs)
+
+
 def test_physics_bin_of_24_parts():
     pytest.importorskip("pybullet")
     from activepose.synth import drop_parts

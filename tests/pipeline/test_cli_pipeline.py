@@ -162,6 +162,18 @@ def test_occluded_sigma_power_from_the_command_line():
         assert _pipeline_config(args).frontend.occluded_sigma_power == 1.3
 
 
+def test_dissolve_interpenetrating_from_the_command_line():
+    import argparse
+
+    from activepose.cli import _pipeline_config, build_parser
+
+    assert not _pipeline_config(argparse.Namespace()).scene_config().dissolve_interpenetrating  # off by default
+    for cmd in (["evaluate", "--dataset", "d", "--out", "o"],
+                ["active", "--dataset", "d", "--scene", "0", "--out", "o"]):
+        args = build_parser().parse_args([*cmd, "--dissolve-interpenetrating"])
+        assert _pipeline_config(args).scene_config().dissolve_interpenetrating
+
+
 def test_resolution_px_zero_turns_the_front_end_s_resolution_off(frontend):
     from argparse import Namespace
 

@@ -23,6 +23,7 @@ import trimesh
 __all__ = [
     "MAX_OVERLAP",
     "PartVolume",
+    "fit_rank",
     "overlap_matrix",
     "overlap_matrix_reference",
     "part_volume",
@@ -181,6 +182,17 @@ def overlap_matrix_reference(T_w_o: np.ndarray, mesh: trimesh.Trimesh, samples_o
                 p_b = (p_w - T[b, :3, 3]) @ T[b, :3, :3]
                 out[a, b] = mesh.contains(p_b).mean()
     return out
+
+
+def fit_rank(cost: np.ndarray, support: np.ndarray) -> np.ndarray:
+    """``(E,)`` ranks (0 best) for :func:`suppress_interpenetrating`: lower alignment ``cost (E,)`` first, no
+    cost (NaN) last, then higher ``support (E,)``. Of a ghost and the part it sits in, the part fits its views'
+    edges better; support ranks worse (README "Room")."""
+    cost = np.asarray(cost, dtype=float)
+    order = np.lexsort((-np.asarray(support, dtype=float), np.where(np.isfinite(cost), cost, np.inf)))
+    rank = np.empty(len(cost))
+    rank[order] = np.arange(len(cost))
+    return rank
 
 
 def suppress_interpenetrating(T_w_o: np.ndarray, rank: np.ndarray, volume: PartVolume,

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .collision import MAX_OVERLAP, PartVolume, suppress_interpenetrating
+from .collision import MAX_OVERLAP, PartVolume, fit_rank, suppress_interpenetrating
 
 __all__ = ["MIN_SUPPORT", "MAX_FIT_RATIO", "confident"]
 
@@ -50,10 +50,6 @@ def confident(objects, min_support: float | None = MIN_SUPPORT, max_fit_ratio: f
         if has.sum() >= 3:
             keep &= ~has | (cost <= max_fit_ratio * np.median(cost[has]))
     if volume is not None and len(objects) > 1:
-        cost = np.array([o.alignment_cost for o in objects], dtype=float)
-        support = np.array([o.support for o in objects], dtype=float)
-        order = np.lexsort((-support, np.where(np.isfinite(cost), cost, np.inf)))
-        rank = np.empty(len(objects))
-        rank[order] = np.arange(len(objects))
+        rank = fit_rank([o.alignment_cost for o in objects], [o.support for o in objects])
         keep &= suppress_interpenetrating(np.stack([o.T_w_o for o in objects]), rank, volume, max_overlap)
     return keep

@@ -38,6 +38,7 @@ import numpy as np
 from activepose.geometry import camera, se3, so3
 
 from .association import AssociationConfig, Pool, associate, propose_objects
+from .collision import fit_rank, part_volume, suppress_interpenetrating
 from .orientation import Component, MixtureBank, mixture_entropy_upper_bound, symmetric_angle
 from .translation import (
     CHI2_2DOF_95,
@@ -194,6 +195,15 @@ class SceneConfig:
     more than 3 px off in 48 % of the centres scored below 0.5, 15 % at 0.5–0.6, 7 % at 0.6–0.7 and ≤ 2 %
     above. Scores are not comparable across parts (dsub's median is 0.77, the fandisk's 0.67), hence off
     by default; see the README's measurements before turning it on."""
+    dissolve_interpenetrating: bool = False
+    """After each update from the third view on, dissolve every object that shares more than 5 % of its volume
+    with one that fits better (:func:`~activepose.estimate.collision.suppress_interpenetrating` over
+    :meth:`SceneEstimator.objects`, ranked by the pose refiner's cost); its detections go back to the pool,
+    and no two of them start an object again.
+    Two parts cannot share space, and a wrong pairing of identical parts is placed where real parts are.
+    Needs the part's ``ObjectModel`` (its mesh); without one it does nothing. Fandisk (16 bins, seed 901):
+    false estimates at 8 views 138 → 45 of 367 → 270, ADD* 94.7 → 93.9 % at 8 views and unchanged at 4;
+    eye bolt, zigzag, dsub unchanged in ADD* (README "Room")."""
     check_pair_orientation: bool = False
     """Dissolve an object seen in two views whose two orientation measurements disagree (fall in different
     mixture components), and never pair those two detections again: among identical parts a wrong
@@ -325,7 +335,8 @@ class ViewReport:
     """(object, view) observations this update added: the matched detections kept, plus every
     observation of each object created (the unit of the per-update timings)."""
     seconds: dict[str, float]
-    """Time per stage: ``associate``, ``translation``, ``create``, ``probe``, ``orientation``, ``total``."""
+    """Time per stage: ``associate``, ``translation``, ``create``, ``probe``, ``orientation``, ``room`` (with
+    ``SceneConfig.dissolve_interpenetrating``), ``total``."""
     probed: tuple[tuple[int, int], ...] = ()
     """``(object id, view)`` observations the ``probe`` callbacks added (``SceneConfig.probe_misses``)."""
 
@@ -357,6 +368,7 @@ class SceneEstimator:
         self.refine_seconds = 0.0
         """Time spent in the pose refiner so far (it runs when :meth:`objects` is asked, not per view)."""
         self.bank = MixtureBank(symmetries, config.orientation_gate_deg, config.orientation_sigma_deg)
+        self._volume = part_volume(symmetries) if config.dissolve_interpenetrating else None
         self._T = np.zeros((0, 4, 4))
         self._R_c_w = np.zeros((0, 3, 3))
         self._t_c_w = np.zeros((0, 3))
@@ -552,6 +564,14 @@ class SceneEstimator:
                 dissolved.append(o)
                 created = [c for c in created if c != o]
         seconds["orientation"] = time.perf_counter() - t0
+
+        # 6. objects sharing space with one that fits better (SceneConfig.dissolve_interpenetrating)
+        if self._volume is not None and self.n_views >= 3:
+            t0 = time.perf_counter()
+            gone = self._dissolve_interpenetrating()
+            dissolved += gone
+            created = [c for c in created if c not in gone]
+            seconds["room"] = time.perf_counter() - t0
         seconds["total"] = time.perf_counter() - t_start
         matched = {d: o for d, o in matched.items() if self._owner[v][d] == o}
         return ViewReport(
@@ -756,6 +776,23 @@ class SceneEstimator:
                 rejected += self._refine(receivers)
                 out.append((int(g), tuple(int(o) for o in receivers)))
         return out
+
+    def _dissolve_interpenetrating(self) -> list[int]:
+        """Dissolve the objects :func:`~activepose.estimate.collision.suppress_interpenetrating` drops."""
+        objs = self.objects()
+        if len(objs) < 2:
+            return []
+        rank = fit_rank([o.alignment_cost for o in objs], [o.support for o in objs])
+        keep = suppress_interpenetrating(np.stack([o.T_w_o for o in objs]), rank, self._volume)
+        gone = [o.id for o, k in zip(objs, keep, strict=True) if not k]
+        for o in gone:
+            # its detections may start other objects, not this one again (it would be made and dissolved anew)
+            views = np.flatnonzero(self._det[o] >= 0)
+            for i, wa in enumerate(views):
+                for wb in views[i + 1:]:
+                    self._forbidden.add((int(wa), int(self._det[o, wa]), int(wb), int(self._det[o, wb])))
+            self._dissolve(o)
+        return gone
 
     def _duplicates(self, hyps, exclude=()) -> np.ndarray:
         """Per hypothesis, whether it lies within the duplicate gate (χ²(3)) of a live object."""

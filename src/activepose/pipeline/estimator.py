@@ -68,6 +68,9 @@ class PipelineConfig:
     check_pair_orientation: bool = False
     """Dissolve two-view objects whose orientations disagree and forbid that pairing (see
     :class:`~activepose.estimate.SceneConfig`)."""
+    dissolve_interpenetrating: bool = False
+    """Dissolve, after each view from the third on, an estimate sharing more than 5 % of its volume with one that
+    fits better (:attr:`~activepose.estimate.SceneConfig.dissolve_interpenetrating`; README "Room")."""
     occluder_bin: object | None = None
     """``BinSpec`` of your bin (world frame as :class:`~activepose.synth.BinSpec`), rendered as an occluder by
     the ``nbv-occlusion`` policy of :meth:`ActivePoseEstimator.next_best_view`; ``None``: only the estimated
@@ -81,7 +84,8 @@ class PipelineConfig:
         return SceneConfig(association=AssociationConfig(workspace=self.workspace),
                            orientation_sigma_deg=self.orientation_sigma_deg, reorient_mm=self.reorient_mm,
                            check_pair_orientation=self.check_pair_orientation, probe_misses=self.probe_misses,
-                           refined_center_score_knee=self.refined_center_score_knee)
+                           refined_center_score_knee=self.refined_center_score_knee,
+                           dissolve_interpenetrating=self.dissolve_interpenetrating)
 
 
 @dataclass(frozen=True)
