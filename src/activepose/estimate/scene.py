@@ -38,7 +38,8 @@ import numpy as np
 from activepose.geometry import camera, se3, so3
 
 from .association import AssociationConfig, Pool, associate, propose_objects
-from .collision import fit_rank, part_volume, suppress_interpenetrating
+from .collision import part_volume
+from .confidence import confident
 from .orientation import Component, MixtureBank, mixture_entropy_upper_bound, symmetric_angle
 from .translation import (
     CHI2_2DOF_95,
@@ -201,9 +202,10 @@ class SceneConfig:
     :meth:`SceneEstimator.objects`, ranked by the pose refiner's cost); its detections go back to the pool,
     and no two of them start an object again.
     Two parts cannot share space, and a wrong pairing of identical parts is placed where real parts are.
-    Needs the part's ``ObjectModel`` (its mesh); without one it does nothing. Fandisk (16 bins, seed 901):
-    false estimates at 8 views 138 → 45 of 367 → 270, ADD* 94.7 → 93.9 % at 8 views and unchanged at 4;
-    eye bolt, zigzag, dsub unchanged in ADD* (README "Room")."""
+    Needs the part's ``ObjectModel`` (its mesh); without one it does nothing. Fandisk (16 bins, 8 views):
+    false estimates 37.6 → 18.1 % (seed 901) and 41.8 → 19.7 % (seed 555), ADD* 94.7 → 94.4 % and
+    90.2 → 92.2 %, unchanged at 4 views; built-in parts: ADD* unchanged but one din_clip trial, false
+    estimates 14–100 % fewer at 8 views (README "Room")."""
     check_pair_orientation: bool = False
     """Dissolve an object seen in two views whose two orientation measurements disagree (fall in different
     mixture components), and never pair those two detections again: among identical parts a wrong
@@ -778,12 +780,9 @@ class SceneEstimator:
         return out
 
     def _dissolve_interpenetrating(self) -> list[int]:
-        """Dissolve the objects :func:`~activepose.estimate.collision.suppress_interpenetrating` drops."""
+        """Dissolve the objects :func:`~activepose.estimate.confident`'s room test drops."""
         objs = self.objects()
-        if len(objs) < 2:
-            return []
-        rank = fit_rank([o.alignment_cost for o in objs], [o.support for o in objs])
-        keep = suppress_interpenetrating(np.stack([o.T_w_o for o in objs]), rank, self._volume)
+        keep = confident(objs, None, None, volume=self._volume)  # the room test alone
         gone = [o.id for o, k in zip(objs, keep, strict=True) if not k]
         for o in gone:
             # its detections may start other objects, not this one again (it would be made and dissolved anew)

@@ -268,7 +268,7 @@ class ActiveSession:
         self.estimator = SceneEstimator(model, config.scene, pose_refiner, center_o=center_o)
         self.volume = part_volume(model)
         """The part's inside, for :func:`~activepose.estimate.confident`'s interpenetration test (``None`` without
-        a closed mesh)."""
+        a usable mesh)."""
         self.views: list[int] = []
         self._intensity: list[np.ndarray | None] = []
         self.reports: list = []
