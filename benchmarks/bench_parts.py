@@ -243,8 +243,9 @@ def main() -> None:
             "Accuracies in %; \"trained on it: no\" means the weights never saw the "
             "part. False est.: estimates matched to no part of the bin, % of all estimates (in brackets: of those "
             "`activepose.estimate.confident` keeps: support ≥ 0.5, fit ≤ 1.3 × the bin's median and, in rows "
-            "measured from 2026-12-21 01:00, no more than 5 % of the volume inside a better-fitting estimate; the "
-            "live API's `poses(confident=True)`); rows before 2026-12-20 22:00 lack it. Confident with ADD* "
+            "measured from 2026-12-21 01:00, no more than 5 % of the volume inside a better-fitting estimate and, "
+            "from 2026-12-21 03:30, a translation σ ≤ 2 × the bin's median; the live API's `poses(confident=True)`); "
+            "rows before 2026-12-20 22:00 lack it. Confident with ADD* "
             "correct: the share of the confident estimates matched to a part with ADD* below 10 % of its diameter, "
             "the picks that would find their part where the estimate says (rows from 2026-12-21 01:00). "
             "ms/view: every stage (front end and estimator).",

@@ -438,8 +438,9 @@ def _cmd_demo(args) -> int:
                   "seen it (below 0.5 often a wrong pairing of identical parts, 'no GT', or a part first seen in the "
                   "last views). ok: within 5mm/10° of the ground truth.")
     console.print("fit: mean truncated chamfer cost of the pose on its views' edges (0 perfect, 2 nothing in place). "
-                  "pick: support >= 0.5, fit <= 1.3 x the bin's median and no more than 5 % of its volume inside a "
-                  "better-fitting estimate (activepose.estimate.confident, poses(confident=True)): what to pick from.")
+                  "pick: support >= 0.5, fit <= 1.3 x and σt <= 2 x the bin's median, and no more than 5 % of its "
+                  "volume inside a better-fitting estimate (activepose.estimate.confident, poses(confident=True)): "
+                  "what to pick from.")
     ms = " · ".join(f"{k} {v:.0f}" for k, v in res.timings.items())
     console.print(f"per view (ms): {ms}")
     console.print(f"time: {res.seconds['total']:.1f} s (bin {res.seconds['dataset']:.1f} s, networks and templates "

@@ -1,4 +1,5 @@
-"""The confidence filter: support, and the alignment cost relative to the bin's median."""
+"""The confidence filter: support, the alignment cost and the translation's σ relative to the bin's median,
+and room."""
 
 from types import SimpleNamespace
 
@@ -11,8 +12,10 @@ from hypothesis import strategies as st
 from activepose.estimate import PartVolume, confident
 
 
-def _objs(supports, costs):
-    return [SimpleNamespace(support=s, alignment_cost=c) for s, c in zip(supports, costs, strict=True)]
+def _objs(supports, costs, sigmas_mm=None):
+    sigmas_mm = np.ones(len(supports)) if sigmas_mm is None else sigmas_mm
+    return [SimpleNamespace(support=s, alignment_cost=c, cov_t=np.diag([0.1, 1.0, 0.3]) * (1e-3 * g) ** 2)
+            for s, c, g in zip(supports, costs, sigmas_mm, strict=True)]
 
 
 def test_support_and_fit_ratio_each_drop_an_estimate():
@@ -22,6 +25,17 @@ def test_support_and_fit_ratio_each_drop_an_estimate():
     assert confident(objs, max_fit_ratio=1.5).tolist() == [True, True, False, True, True]
     assert confident(objs, min_support=None).tolist() == [True, True, True, False, True]
     assert confident(objs, None, None).all()
+
+
+def test_the_spread_test_drops_a_translation_far_less_certain_than_the_bins():
+    objs = _objs([1.0] * 6, [0.5] * 6, [1.0, 1.2, 0.9, 2.6, 2.05, 1.1])  # median σ 1.15 mm: 2.6 is 2.26 × it
+    assert confident(objs).tolist() == [True, True, True, False, True, True]
+    assert confident(objs, max_sigma_ratio=2.5).all()
+    assert confident(objs, max_sigma_ratio=None).all()
+    # a covariance that is not finite (no fit yet) passes, as does everything with fewer than three to compare
+    objs[0].cov_t = np.full((3, 3), np.nan)  # median now 1.2 mm: 2.6 is 2.17 × it
+    assert confident(objs).tolist() == [True, True, True, False, True, True]
+    assert confident(objs[3:]).all()
 
 
 def test_too_few_costs_for_a_median_leave_the_fit_test_out():
@@ -35,17 +49,19 @@ def test_of_two_estimates_sharing_space_the_better_fitting_stays():
     vol = PartVolume.from_mesh(trimesh.creation.box(extents=(0.04, 0.02, 0.01)))
     T = np.tile(np.eye(4), (5, 1, 1))
     T[:, :3, 3] = [[0, 0, 0], [0.02, 0, 0], [0.5, 0, 0], [0.51, 0, 0], [1.0, 0, 0]]
-    objs = [SimpleNamespace(support=s, alignment_cost=c, T_w_o=t)
-            for s, c, t in zip([0.8, 1.0, 1.0, 1.0, 1.0], [0.5, 0.6, float("nan"), 0.55, 0.5], T, strict=True)]
+    objs = _objs([0.8, 1.0, 1.0, 1.0, 1.0], [0.5, 0.6, float("nan"), 0.55, 0.5])
+    for o, t in zip(objs, T, strict=True):
+        o.T_w_o = t
     assert confident(objs).tolist() == [True, True, True, True, True]
     assert confident(objs, volume=vol).tolist() == [True, False, False, True, True]
     assert confident(objs, volume=vol, max_overlap=0.8).all()  # they share half the volume
 
 
 @pytest.mark.parametrize("kw", [{"min_support": 1.5}, {"min_support": float("nan")}, {"max_fit_ratio": 0.0},
-                                {"max_fit_ratio": float("nan")}, {"max_overlap": 1.5}])
+                                {"max_fit_ratio": float("nan")}, {"max_overlap": 1.5},
+                                {"max_sigma_ratio": 0.0}, {"max_sigma_ratio": float("nan")}])
 def test_bad_thresholds_are_refused(kw):
-    with pytest.raises(ValueError, match="min_support|max_fit_ratio|max_overlap"):
+    with pytest.raises(ValueError, match="min_support|max_fit_ratio|max_overlap|max_sigma_ratio"):
         confident(_objs([1.0], [0.5]), **kw)
 
 
@@ -57,3 +73,14 @@ def test_the_fit_test_is_scale_free_and_keeps_the_median(pairs, ratio):
     b = confident(_objs(s, 8.0 * c), None, ratio)  # a power of two: the same comparisons, exactly
     assert (a == b).all()
     assert a[np.argsort(c)[(len(c) - 1) // 2]]
+
+
+@given(st.lists(st.floats(0.05, 20.0), min_size=3, max_size=30), st.floats(1.0, 3.0))
+def test_the_spread_test_is_scale_free_and_keeps_the_median(sigmas_mm, ratio):
+    """A larger part's or a farther bin's σ (all scaled) give the same verdicts; the median always passes."""
+    g = np.array(sigmas_mm)
+    n = len(g)
+    a = confident(_objs(np.ones(n), np.ones(n), g), None, None, max_sigma_ratio=ratio)
+    b = confident(_objs(np.ones(n), np.ones(n), 4.0 * g), None, None, max_sigma_ratio=ratio)
+    assert (a == b).all()
+    assert a[np.argsort(g)[(n - 1) // 2]]

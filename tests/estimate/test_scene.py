@@ -90,7 +90,7 @@ def test_an_object_inside_a_better_one_is_dissolved_from_the_third_view():
         est, _, reports = run_scene(model, T_w_o, T_w_c, NoiseModel.constant(0.3, 1.0, 0.0), 0,
                                     config=dataclasses.replace(CFG, dissolve_interpenetrating=on))
         objs = est.objects()
-        clash = ~confident(objs, None, None, volume=vol)
+        clash = ~confident(objs, None, None, volume=vol, max_sigma_ratio=None)
         if on:
             assert len(objs) == 1 and objs[0].n_views == 5 and not clash.any()
             assert not reports[1].dissolved and reports[2].dissolved

@@ -5,7 +5,7 @@ Paper §3.1–3.3; the DESIGN §5 contract is :func:`estimate_translation` and :
 
 from .association import AssociationConfig, associate, epipolar_chi2, fundamental_matrix, propose_objects
 from .collision import MAX_OVERLAP, PartVolume, fit_rank, overlap_matrix, part_volume, suppress_interpenetrating
-from .confidence import MAX_FIT_RATIO, MIN_SUPPORT, confident
+from .confidence import MAX_FIT_RATIO, MAX_SIGMA_RATIO, MIN_SUPPORT, confident
 from .orientation import Component, MixtureBank, OrientationMixture, mixture_entropy_upper_bound
 from .scene import Measurements, ObjectEstimate, Probe, SceneConfig, SceneEstimator, ViewReport
 from .simulate import NoiseModel, SimulatedView, simulate_view, simulate_views
@@ -43,6 +43,7 @@ __all__ = [
     "confident",
     "MIN_SUPPORT",
     "MAX_FIT_RATIO",
+    "MAX_SIGMA_RATIO",
     "MAX_OVERLAP",
     "PartVolume",
     "part_volume",

@@ -782,7 +782,7 @@ class SceneEstimator:
     def _dissolve_interpenetrating(self) -> list[int]:
         """Dissolve the objects :func:`~activepose.estimate.confident`'s room test drops."""
         objs = self.objects()
-        keep = confident(objs, None, None, volume=self._volume)  # the room test alone
+        keep = confident(objs, None, None, volume=self._volume, max_sigma_ratio=None)  # the room test alone
         gone = [o.id for o, k in zip(objs, keep, strict=True) if not k]
         for o in gone:
             # its detections may start other objects, not this one again (it would be made and dissolved anew)

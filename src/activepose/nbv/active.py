@@ -134,7 +134,7 @@ class StepRecord:
     """Estimates matched to no part of the bin (within ADD* of one diameter, one to one; 0 without ground truth):
     wrong pairings of identical parts ("ghosts"), second estimates of a part, detections of nothing."""
     n_confident: int = 0
-    """Estimates that :func:`~activepose.estimate.confident` keeps (support, fit and room, with the session's
+    """Estimates that :func:`~activepose.estimate.confident` keeps (support, fit, spread and room, with the session's
     part volume; what to pick from)."""
     n_false_confident: int = 0
     """False estimates among those."""

@@ -260,7 +260,8 @@ class ActivePoseEstimator:
         on 8 held-out bins after 8 views, 17 of 124 estimates matched no part; ``min_support=0.5`` kept
         none of them and lowered ADD* from 97.7 % to 95.0 % (parts first seen in the last views go too).
         ``confident=True``: only what :func:`~activepose.estimate.confident` keeps (support >= 0.5, an edge fit
-        at most 1.3 × the bin's median, and no more than 5 % of the volume inside a better-fitting estimate):
+        and a translation σ at most 1.3 × and 2 × the bin's median, and no more than 5 % of the volume inside a
+        better-fitting estimate):
         what to pick from; README "False estimates" has its rates."""
         objs = self.estimator.objects()
         keep = keep_confident(objs, volume=self.volume) if confident else np.ones(len(objs), dtype=bool)

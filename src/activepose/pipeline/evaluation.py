@@ -90,7 +90,8 @@ class SceneRecord:
     """False estimates after each count: matched to no part of the bin (ghosts, doubles, detections of nothing)."""
     confident: tuple[int, ...] = ()
     """Estimates :func:`~activepose.estimate.confident` keeps after each count (support >= 0.5, fit <= 1.3 ×
-    the bin's median, no more than 5 % of the volume inside a better-fitting estimate)."""
+    the bin's median, translation σ <= 2 × the bin's median, no more than 5 % of the volume inside a
+    better-fitting estimate)."""
     false_confident: tuple[int, ...] = ()
     """False estimates among those."""
     correct_confident: tuple[int, ...] = ()
@@ -361,9 +362,9 @@ def write_report(result: EvaluationResult, out_dir) -> dict[str, Path]:
                  "Estimates matched to no part of the bin (ADD* within one diameter, one to one): wrong pairings "
                  "of identical parts, second estimates of a part, detections of nothing. What a robot picking "
                  "from the list would reach for in vain. Confident: what `activepose.estimate.confident` keeps "
-                 "(support ≥ 0.5, fit ≤ 1.3 × the bin's median, no more than 5 % of the volume inside a "
-                 "better-fitting estimate; the live API's `poses(confident=True)`). Correct: ADD* below 10 % of "
-                 "the diameter.\n",
+                 "(support ≥ 0.5, fit ≤ 1.3 × and translation σ ≤ 2 × the bin's median, no more than 5 % of "
+                 "the volume inside a better-fitting estimate; the live API's `poses(confident=True)`). "
+                 "Correct: ADD* below 10 % of the diameter.\n",
                  "| run | estimates | false | confident | false among them | correct among them |",
                  "|---|---|---|---|---|---|"]
         text += [f"| {label} | {r['estimates']} | {_share(r['false_share'])} | {r['confident']} | "
