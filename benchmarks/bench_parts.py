@@ -65,12 +65,14 @@ def measure_part(model, weights, scenes: int, seed: int, threads: int,
                  flip: bool = False, threshold: float | None = None, probe: bool = False,
                  score_knee: float = 0.0, screen_sigmas: float | None = None,
                  resolution_px: float | None = None, view_counts: tuple[int, ...] = (4, 8),
-                 occluded_sigma_power: float = 0.0, dissolve: bool = False) -> dict:
+                 occluded_sigma_power: float = 0.0, dissolve: bool = False,
+                 rescue: float | None = None) -> dict:
     from activepose.net.checkpoint import default_weights, load_file
 
     data = bench_dataset(model, scenes, seed)
     pcfg = PipelineConfig(threads=threads, detector_flip=flip, probe_misses=probe,
-                          refined_center_score_knee=score_knee, dissolve_interpenetrating=dissolve)
+                          refined_center_score_knee=score_knee, dissolve_interpenetrating=dissolve,
+                          rescue_fit_ratio=rescue)
     if screen_sigmas is not None:
         pcfg = replace(pcfg, frontend=replace(pcfg.frontend, screen_sigmas=screen_sigmas or None))
     if threshold is not None:  # else the config's own default
@@ -99,6 +101,7 @@ def measure_part(model, weights, scenes: int, seed: int, threads: int,
              + (f" +screen {screen_sigmas:g}σ" if screen_sigmas else "")
              + (f" +occl {occluded_sigma_power:g}" if occluded_sigma_power else "")
              + (" +room" if dissolve else "")
+             + (f" +rescue {rescue:g}" if rescue else "")
              + (f" +res {resolution_px:g}px" if resolution_px else "")
              + (f" +zref {reference_depth:g}" if reference_depth else "")
              + (f" @{threshold:g}" if threshold is not None else ""))
@@ -194,6 +197,9 @@ def main() -> None:
     ap.add_argument("--dissolve-interpenetrating", action="store_true",
                     help="PipelineConfig.dissolve_interpenetrating: dissolve estimates sharing space with a "
                     "better-fitting one after each view")
+    ap.add_argument("--rescue-fit-ratio", type=float,
+                    help="PipelineConfig.rescue_fit_ratio: refine again, from translations around it, a pose whose "
+                    "edge fit is worse than R × the bin's median (default: off)")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results"))
     args = ap.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(message)s", handlers=[RichHandler(show_path=False)])
@@ -213,7 +219,7 @@ def main() -> None:
                            [p for p in args.policies.split(",") if p], args.reference_depth, args.flip,
                            args.detector_threshold, args.probe, args.score_knee, args.screen_sigmas,
                            args.resolution_px, tuple(int(n) for n in args.view_counts.split(",") if n),
-                           args.occluded_sigma_power, args.dissolve_interpenetrating)
+                           args.occluded_sigma_power, args.dissolve_interpenetrating, args.rescue_fit_ratio)
         row["command"] = " ".join(["python benchmarks/bench_parts.py", *sys.argv[1:]])
         rows = [r for r in rows if (r["part"], r["weights"]) != (row["part"], row["weights"])] + [row]
         order = {n: i for i, n in enumerate(parts)}
@@ -228,6 +234,7 @@ def main() -> None:
             f"{f' --screen-sigmas {args.screen_sigmas:g}' if args.screen_sigmas is not None else ''}"
             f"{f' --occluded-sigma-power {args.occluded_sigma_power:g}' if args.occluded_sigma_power else ''}"
             f"{' --dissolve-interpenetrating' if args.dissolve_interpenetrating else ''}"
+            f"{f' --rescue-fit-ratio {args.rescue_fit_ratio:g}' if args.rescue_fit_ratio else ''}"
             f"{f' --detector-threshold {args.detector_threshold:g}' if args.detector_threshold else ''}"
             f"{f' --reference-depth {args.reference_depth}' if args.reference_depth else ''}"
             f"{f' --resolution-px {args.resolution_px:g}' if args.resolution_px is not None else ''}` on "

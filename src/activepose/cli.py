@@ -257,7 +257,8 @@ def _pipeline_config(args):
     cfg = PipelineConfig(threads=getattr(args, "threads", None), detector_flip=getattr(args, "detector_flip", False),
                          probe_misses=getattr(args, "probe_misses", False),
                          refined_center_score_knee=getattr(args, "score_knee", 0.0),
-                         dissolve_interpenetrating=getattr(args, "dissolve_interpenetrating", False))
+                         dissolve_interpenetrating=getattr(args, "dissolve_interpenetrating", False),
+                         rescue_fit_ratio=getattr(args, "rescue_fit_ratio", None))
     sigmas = getattr(args, "screen_sigmas", None)
     if sigmas is not None:  # 0: the full radius always
         cfg = replace(cfg, frontend=replace(cfg.frontend, screen_sigmas=sigmas or None))
@@ -471,6 +472,9 @@ def _add_learned_args(a) -> None:
     a.add_argument("--dissolve-interpenetrating", action="store_true",
                    help="after each view from the third on, dissolve an estimate that shares more than 5 %% of its "
                    "volume with one that fits better (fewer false estimates; README 'Room')")
+    a.add_argument("--rescue-fit-ratio", type=float, metavar="R",
+                   help="refine a pose again from translations around it, with orientations measured there, when "
+                   "its edge fit is worse than R x the bin's median (README 'Rescue'; off by default)")
     a.add_argument("--score-knee", type=float, default=0.0, metavar="S",
                    help="trust a refined centre less when its LINE-2D score is below S (0: off; large parts, "
                    "e.g. 0.7 for a 90 mm part; PipelineConfig.refined_center_score_knee)")

@@ -659,3 +659,55 @@ def test_centres_of_another_point_of_the_part_give_the_origin_s_pose():
     assert min(np.min(np.linalg.norm(q - a, axis=1)) for a in asked) < 1e-9
     with pytest.raises(ValueError, match="center_o"):
         SceneEstimator(model, CFG, center_o=[0.0, np.nan, 0.0])
+
+
+def test_a_pose_that_fits_far_worse_than_the_bin_s_is_refined_again_from_around_it():
+    """Part 0's centres are all 20 mm off (a wrong crop in every view) while its edges are where it is: the
+    refiner, started at the centres' fit, stays there and fits badly. With ``rescue_fit_ratio`` that pose is
+    refined again from starts around it, one of which is within the refiner's reach of the part: the part's
+    true pose is reported, the other parts' poses do not change, and the rescue is cached like the alignment."""
+    model = builtin_part("zigzag")
+    rng = np.random.default_rng(11)
+    T_w_o = dense_bin(rng, 3, 2, 0.06)[:6]  # one layer, parts apart
+    T_w_q = T_w_o.copy()
+    T_w_q[0, :3, 3] += [0.02, 0.0, 0.0]
+    T_w_c = viewpoints.candidate_views(55, seed=9)[::9]
+    sims = simulate_views(T_w_q, T_w_c, K0, NoiseModel.constant(0.3, 1.0, 0.0), 5, None, model.symmetries)
+    calls = []
+
+    def refiner(hyps, t_w_o, views):
+        calls.append(t_w_o.copy())
+        d = np.linalg.norm(T_w_o[:, :3, 3] - t_w_o, axis=1)
+        g = int(np.argmin(d))
+        if d[g] < 0.010:  # within reach of a part's edges: its pose, a good fit
+            return T_w_o[g, :3, :3], T_w_o[g, :3, 3], 0.5
+        return hyps[0], t_w_o, 1.5  # nothing to align to: it stays, a poor fit
+
+    def run(ratio):
+        cfg = dataclasses.replace(CFG, rescue_fit_ratio=ratio)
+        est = SceneEstimator(model, cfg, pose_refiner=refiner)
+        for v, s in enumerate(sims):
+            est.add_view(s.measurements, T_w_c[v], K0, edges=(lambda w, d: np.zeros((480, 640), np.float32)))
+        return est
+
+    def error_mm(objs):
+        return np.array([1e3 * np.min(np.linalg.norm(T_w_o[:, :3, 3] - o.t_w_o, axis=1)) for o in objs])
+
+    plain = run(None).objects()
+    assert len(plain) == 6 and sorted(o.alignment_cost for o in plain) == [0.5] * 5 + [1.5]
+    assert np.sum(error_mm(plain) > 15.0) == 1
+    est = run(1.1)
+    n0 = len(calls)
+    objs = est.objects()
+    assert len(calls) > n0 + 6  # the refinement of every part, then the rescue's starts for one
+    assert [o.alignment_cost for o in objs] == [0.5] * 6 and np.max(error_mm(objs)) < 1e-6
+    n1 = len(calls)
+    est.objects()
+    assert len(calls) == n1  # nothing changed: cached
+
+
+@pytest.mark.parametrize("kw", [{"rescue_fit_ratio": 0.0}, {"rescue_fit_ratio": float("nan")},
+                                {"rescue_offsets": (0.1, -0.2)}, {"rescue_offsets": (float("inf"),)}])
+def test_bad_rescue_settings_are_refused(kw):
+    with pytest.raises(ValueError, match="rescue_"):
+        SceneConfig(**kw)

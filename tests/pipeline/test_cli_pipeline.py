@@ -172,6 +172,9 @@ def test_dissolve_interpenetrating_from_the_command_line():
                 ["active", "--dataset", "d", "--scene", "0", "--out", "o"]):
         args = build_parser().parse_args([*cmd, "--dissolve-interpenetrating"])
         assert _pipeline_config(args).scene_config().dissolve_interpenetrating
+        assert _pipeline_config(args).scene_config().rescue_fit_ratio is None  # off by default
+        args = build_parser().parse_args([*cmd, "--rescue-fit-ratio", "1.1"])
+        assert _pipeline_config(args).scene_config().rescue_fit_ratio == 1.1
 
 
 def test_resolution_px_zero_turns_the_front_end_s_resolution_off(frontend):

@@ -229,6 +229,19 @@ class SceneConfig:
     the centres' error grows with the part: voted centres are 0.7 px off (median) on the 52 mm eye bolt,
     8 px on the 90 mm fandisk (tuning bins, 4 views, fandisk ADD* 39 % at a 5 mm limit, 47 % at 0.3 d;
     no built-in part loses)."""
+    rescue_fit_ratio: float | None = None
+    """An object whose refined pose fits its views' edges worse than this many times the median of the bin's
+    objects is refined again from translations ``rescue_offsets`` away from its centres' fit, with
+    orientations measured anew there; the pose that fits best is kept. ``None``: off. A translation 15–35 mm
+    off (a crop re-cut in the wrong place, a voted centre 10–20 px off) gives wrong orientations, and the
+    refiner, started there, stays in that basin, while its cost at the true pose is lower in 2 of 3 such
+    cases (fandisk, seed 555, 4 views). README "Rescue"."""
+    rescue_offsets: tuple[float, ...] = (0.13, 0.27)
+    """Offsets of those starts along each world axis, both ways, as fractions of the part's diameter (12 mm
+    and 24 mm for the fandisk); a second round starts around the best one when it improved."""
+    rescue_orientations: bool = True
+    """Measure orientations anew at each of those starts (the ``orient`` callback of each view: LINE-2D for
+    the learned front end, most of the rescue's time); ``False``: the object's own hypotheses only."""
     refined_fallback: bool = True
     """A view failing the deletion test whose observation holds a refined centre gets its voted centre back
     and is judged again; only a voted centre that fails is taken out. The refined centre is the alignment of
@@ -263,6 +276,10 @@ class SceneConfig:
                                                                          and self.probe_move_mm >= 0):
             raise ValueError("SceneConfig: need 1 <= probe_min_views <= probe_max_views and probe_move_mm finite "
                              f"and >= 0, got {self.probe_min_views}, {self.probe_max_views} and {self.probe_move_mm}")
+        if self.rescue_fit_ratio is not None and not self.rescue_fit_ratio > 0.0:
+            raise ValueError(f"SceneConfig: rescue_fit_ratio must be > 0 or None, got {self.rescue_fit_ratio}")
+        if not all(np.isfinite(m) and m > 0 for m in self.rescue_offsets):
+            raise ValueError(f"SceneConfig: rescue_offsets must be finite and > 0, got {self.rescue_offsets}")
 
 
 @dataclass(frozen=True)
@@ -367,6 +384,7 @@ class SceneEstimator:
                                      config.refined_center_sigma_min_px)
         self._edges: list[EdgesFn | None] = []
         self._aligned: dict[int, tuple] = {}  # object -> (key, (R_w_o, t_w_o, cost) or None) of its last refinement
+        self._rescued: dict[int, tuple] = {}  # object -> (key, (R_w_o, t_w_o, cost) or None): config.rescue_fit_ratio
         self.refine_seconds = 0.0
         """Time spent in the pose refiner so far (it runs when :meth:`objects` is asked, not per view)."""
         self.bank = MixtureBank(symmetries, config.orientation_gate_deg, config.orientation_sigma_deg)
@@ -1012,15 +1030,22 @@ class SceneEstimator:
         cov_t = 0.5 * (cov_t + np.swapaxes(cov_t, -1, -2))
         h_t = differential_entropy(cov_t)
         misses = self._misses(alive)
-        all_comps = self.bank.components_of(alive)
+        all_comps = [tuple(c) for c in self.bank.components_of(alive)]
+        aligned = [self._aligned_pose(int(o), comps) for o, comps in zip(alive, all_comps, strict=True)]
+        ratio = self.config.rescue_fit_ratio
+        costs = np.array([np.nan if g is None else g[2] for g in aligned])
+        if ratio is not None and np.isfinite(costs).sum() >= 3:
+            worse = np.flatnonzero(costs > ratio * np.nanmedian(costs))
+            for i in worse:
+                aligned[i] = self._rescued_pose(int(alive[i]), all_comps[i], aligned[i])
         out = []
         for i, o in enumerate(alive):
-            comps = tuple(all_comps[i])
+            comps = all_comps[i]
             R = comps[0].R_w_o if comps else None
             cov_R = comps[0].cov if comps else None
             t = self._t[o] - (0.0 if R is None else R @ self.center_o)
             cost = float("nan")
-            got = self._aligned_pose(int(o), comps)
+            got = aligned[i]
             if got is not None:
                 R, t, cost = got
                 near = np.argmin(symmetric_angle(R, np.stack([c.R_w_o for c in comps]), self.bank.S))
@@ -1050,6 +1075,26 @@ class SceneEstimator:
     def _aligned_pose(self, o: int, comps: tuple[Component, ...]):
         """``(R_w_o, t_w_o, cost)`` of object ``o`` from the pose refiner, or ``None`` (no refiner, too few
         views with edges, no orientation, or the refiner failed). Cached until the observations change."""
+        inputs = self._refiner_inputs(o, comps)
+        if inputs is None:
+            return None
+        key, obs, hyps = inputs
+        hit = self._aligned.get(o)
+        if hit is not None and hit[0] == key:
+            return hit[1]
+        got = None
+        t0 = time.perf_counter()
+        try:  # the refiner is the caller's code: a failure costs this object's refinement, not the estimate
+            got = self._refine_from(hyps, self._t[o].copy(), self._refiner_views(obs), self._t[o])
+        except Exception as exc:
+            _LOG.warning("object %d: pose refinement failed, the mixture's pose is used: %s", o, exc)
+        self.refine_seconds += time.perf_counter() - t0
+        self._aligned[o] = (key, got)
+        return got
+
+    def _refiner_inputs(self, o: int, comps: tuple[Component, ...]):
+        """``(cache key, [(view, detection)], hypotheses (H, 3, 3))`` of object ``o`` for the pose refiner, or
+        ``None`` when it is not to be asked (no refiner, no orientation, too few views with edges)."""
         if self.pose_refiner is None or not comps:
             return None
         obs = [(int(w), int(self._det[o, w])) for w in np.flatnonzero(self._det[o] >= 0)
@@ -1058,28 +1103,67 @@ class SceneEstimator:
             return None
         slots = np.flatnonzero(self.bank.assign[o, : self.bank.n_slots] >= 0)
         key = (tuple(obs), tuple(int(x) for x in slots), tuple(np.round(self._t[o] * 1e5).astype(int)))
-        hit = self._aligned.get(o)
+        return key, obs, np.concatenate([np.stack([c.R_w_o for c in comps]), self.bank.meas[o, slots]])
+
+    def _refiner_views(self, obs) -> list[tuple]:
+        views = []
+        for w, d in obs:
+            got_w = self._edges_fn(w, d)()
+            edge, mask = got_w if isinstance(got_w, tuple) else (got_w, None)
+            views.append((edge, self._T[w], self._K[w]) + (() if mask is None else (mask,)))
+        return views
+
+    def _refine_from(self, hyps: np.ndarray, start: np.ndarray, views: list, anchor: np.ndarray):
+        """The refiner's ``(R_w_o, t_w_o, cost)`` from ``hyps`` at vote point ``start``, or ``None``; a translation
+        further than ``refine_max_shift`` from ``anchor`` is replaced by ``anchor``'s."""
+        res = self.pose_refiner(hyps, start, views)
+        if res is None:
+            return None
+        R = so3.check_rotation(np.asarray(res[0], float), "pose_refiner()[0]")
+        t = np.asarray(res[1], float).reshape(3)
+        shift = np.linalg.norm(t + R @ self.center_o - anchor)
+        if not np.all(np.isfinite(t)) or shift > self.config.refine_max_shift * self._diameter:
+            t = anchor - R @ self.center_o
+        return R, t, float(res[2])
+
+    def _rescued_pose(self, o: int, comps: tuple[Component, ...], got):
+        """``got`` (the refiner's pose of object ``o``), or a better-fitting one refined from starts
+        ``config.rescue_offsets`` away with orientations measured there (see ``SceneConfig.rescue_fit_ratio``)."""
+        inputs = self._refiner_inputs(o, comps)
+        if inputs is None or got is None:
+            return got
+        key, obs, hyps = inputs
+        hit = self._rescued.get(o)
         if hit is not None and hit[0] == key:
             return hit[1]
-        hyps = np.concatenate([np.stack([c.R_w_o for c in comps]), self.bank.meas[o, slots]])
-        got = None
+        best = got
         t0 = time.perf_counter()
-        try:  # the refiner is the caller's code: a failure costs this object's refinement, not the estimate
-            views = []
-            for w, d in obs:
-                got_w = self._edges_fn(w, d)()
-                edge, mask = got_w if isinstance(got_w, tuple) else (got_w, None)
-                views.append((edge, self._T[w], self._K[w]) + (() if mask is None else (mask,)))
-            res = self.pose_refiner(hyps, self._t[o].copy(), views)
-            if res is not None:
-                R = so3.check_rotation(np.asarray(res[0], float), "pose_refiner()[0]")
-                t = np.asarray(res[1], float).reshape(3)
-                shift = np.linalg.norm(t + R @ self.center_o - self._t[o])
-                if not np.all(np.isfinite(t)) or shift > self.config.refine_max_shift * self._diameter:
-                    t = self._t[o] - R @ self.center_o
-                got = (R, t, float(res[2]))
+        try:
+            views = self._refiner_views(obs)
+            cov = np.linalg.inv(self._H[o])
+            steps = [s * m * self._diameter * e for m in self.config.rescue_offsets for e in np.eye(3) for s in (-1, 1)]
+            center = self._t[o].copy()
+            for _ in range(2):
+                improved = None
+                for dt in steps:
+                    start = center + dt
+                    found = [hyps]
+                    for w, d in obs if self.config.rescue_orientations else ():
+                        fn = self._orient_fn(w, d)
+                        if fn is None:
+                            continue
+                        m = fn(self._R_c_w[w] @ start + self._t_c_w[w], self._R_c_w[w] @ cov @ self._R_c_w[w].T)
+                        if m is not None:
+                            found.append((self._T[w, :3, :3] @ so3.check_rotation(np.asarray(m[0], float),
+                                                                                   "orient()[0]"))[None])
+                    res = self._refine_from(np.concatenate(found), start, views, start)
+                    if res is not None and res[2] < best[2]:
+                        best, improved = res, res[1] + res[0] @ self.center_o
+                if improved is None:
+                    break
+                center = improved
         except Exception as exc:
-            _LOG.warning("object %d: pose refinement failed, the mixture's pose is used: %s", o, exc)
+            _LOG.warning("object %d: rescue refinement failed, its first refinement is kept: %s", o, exc)
         self.refine_seconds += time.perf_counter() - t0
-        self._aligned[o] = (key, got)
-        return got
+        self._rescued[o] = (key, best)
+        return best

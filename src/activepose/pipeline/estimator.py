@@ -71,6 +71,10 @@ class PipelineConfig:
     dissolve_interpenetrating: bool = False
     """Dissolve, after each view from the third on, an estimate sharing more than 5 % of its volume with one that
     fits better (:attr:`~activepose.estimate.SceneConfig.dissolve_interpenetrating`; README "Room")."""
+    rescue_fit_ratio: float | None = None
+    """Refine a pose again from translations around it, with orientations measured there, when it fits its
+    views' edges worse than this many times the bin's median (:attr:`~activepose.estimate.SceneConfig.
+    rescue_fit_ratio`; ``None``: off; README "Rescue")."""
     occluder_bin: object | None = None
     """``BinSpec`` of your bin (world frame as :class:`~activepose.synth.BinSpec`), rendered as an occluder by
     the ``nbv-occlusion`` policy of :meth:`ActivePoseEstimator.next_best_view`; ``None``: only the estimated
@@ -85,7 +89,8 @@ class PipelineConfig:
                            orientation_sigma_deg=self.orientation_sigma_deg, reorient_mm=self.reorient_mm,
                            check_pair_orientation=self.check_pair_orientation, probe_misses=self.probe_misses,
                            refined_center_score_knee=self.refined_center_score_knee,
-                           dissolve_interpenetrating=self.dissolve_interpenetrating)
+                           dissolve_interpenetrating=self.dissolve_interpenetrating,
+                           rescue_fit_ratio=self.rescue_fit_ratio)
 
 
 @dataclass(frozen=True)
