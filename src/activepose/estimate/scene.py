@@ -1079,9 +1079,8 @@ class SceneEstimator:
         if inputs is None:
             return None
         key, obs, hyps = inputs
-        hit = self._aligned.get(o)
-        if hit is not None and hit[0] == key:
-            return hit[1]
+        if (hit := self._cached(self._aligned, o, key)) is not None:
+            return hit[0]
         got = None
         t0 = time.perf_counter()
         try:  # the refiner is the caller's code: a failure costs this object's refinement, not the estimate
@@ -1104,6 +1103,12 @@ class SceneEstimator:
         slots = np.flatnonzero(self.bank.assign[o, : self.bank.n_slots] >= 0)
         key = (tuple(obs), tuple(int(x) for x in slots), tuple(np.round(self._t[o] * 1e5).astype(int)))
         return key, obs, np.concatenate([np.stack([c.R_w_o for c in comps]), self.bank.meas[o, slots]])
+
+    @staticmethod
+    def _cached(store: dict, o: int, key) -> tuple | None:
+        """``(result,)`` stored for object ``o`` under ``key``, or ``None`` when there is none or it is stale."""
+        hit = store.get(o)
+        return (hit[1],) if hit is not None and hit[0] == key else None
 
     def _refiner_views(self, obs) -> list[tuple]:
         views = []
@@ -1133,9 +1138,8 @@ class SceneEstimator:
         if inputs is None or got is None:
             return got
         key, obs, hyps = inputs
-        hit = self._rescued.get(o)
-        if hit is not None and hit[0] == key:
-            return hit[1]
+        if (hit := self._cached(self._rescued, o, key)) is not None:
+            return hit[0]
         best = got
         t0 = time.perf_counter()
         try:
