@@ -1131,6 +1131,17 @@ class SceneEstimator:
             t = anchor - R @ self.center_o
         return R, t, float(res[2])
 
+    def _orientations_at(self, obs, q_w: np.ndarray, cov_t: np.ndarray) -> list[np.ndarray]:
+        """``R_w_o`` (1, 3, 3) each observation's ``orient`` callback measures with the vote point at ``q_w``."""
+        out = []
+        for w, d in obs:
+            fn = self._orient_fn(w, d)
+            m = None if fn is None else fn(self._R_c_w[w] @ q_w + self._t_c_w[w],
+                                            self._R_c_w[w] @ cov_t @ self._R_c_w[w].T)
+            if m is not None:
+                out.append((self._T[w, :3, :3] @ so3.check_rotation(np.asarray(m[0], float), "orient()[0]"))[None])
+        return out
+
     def _rescued_pose(self, o: int, comps: tuple[Component, ...], got):
         """``got`` (the refiner's pose of object ``o``), or a better-fitting one refined from starts
         ``config.rescue_offsets`` away with orientations measured there (see ``SceneConfig.rescue_fit_ratio``)."""
@@ -1151,16 +1162,8 @@ class SceneEstimator:
                 improved = None
                 for dt in steps:
                     start = center + dt
-                    found = [hyps]
-                    for w, d in obs if self.config.rescue_orientations else ():
-                        fn = self._orient_fn(w, d)
-                        if fn is None:
-                            continue
-                        m = fn(self._R_c_w[w] @ start + self._t_c_w[w], self._R_c_w[w] @ cov @ self._R_c_w[w].T)
-                        if m is not None:
-                            found.append((self._T[w, :3, :3] @ so3.check_rotation(np.asarray(m[0], float),
-                                                                                   "orient()[0]"))[None])
-                    res = self._refine_from(np.concatenate(found), start, views, start)
+                    found = self._orientations_at(obs, start, cov) if self.config.rescue_orientations else []
+                    res = self._refine_from(np.concatenate([hyps, *found]), start, views, start)
                     if res is not None and res[2] < best[2]:
                         best, improved = res, res[1] + res[0] @ self.center_o
                 if improved is None:
