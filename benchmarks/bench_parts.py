@@ -30,10 +30,19 @@ from pathlib import Path
 from rich.logging import RichHandler
 
 from activepose.cache import cache_dir
+from activepose.evaluate import bootstrap_difference, bootstrap_mean_rate, bootstrap_rate
 from activepose.io import atomic_write_text
 from activepose.nbv import InformationConfig, NBVConfig
 from activepose.objects import BUILTIN_PARTS, ObjectModel, builtin_part
-from activepose.pipeline import EvaluationConfig, PipelineConfig, evaluate_dataset, load_frontend
+from activepose.pipeline import (
+    EvaluationConfig,
+    PipelineConfig,
+    SceneRecord,
+    evaluate_dataset,
+    load_frontend,
+    paired_counts,
+    scene_counts,
+)
 from activepose.synth import SynthConfig, generate_dataset
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -121,6 +130,9 @@ def measure_part(model, weights, scenes: int, seed: int, threads: int,
     for p in cfg.policies:
         a, s, _ = res.pooled(p, 4)
         row[f"add_{p}"], row[f"strict_{p}"] = a, s
+    # per bin, for intervals over bins (activepose.evaluate.intervals) computed when the table is written
+    row["records"] = [{"scene": r.scene, "mode": r.mode, "n_views": list(r.n_views), "add": list(r.add),
+                       "strict": list(r.strict), "trials": list(r.trials)} for r in res.records]
     return row
 
 
@@ -160,6 +172,59 @@ def table(rows: list[dict]) -> list[str]:
             f"{_pct(r.get('add_8'))} | {_pct(r.get('strict_8'))} | "
             f"{cells} | " + (f"{_false(r)} | " if false else "") + (f"{_correct(r)} | " if correct else "")
             + f"{r['ms_per_view']:.0f} |")
+    return out
+
+
+_VERSUS = (("nbv-occlusion", "random"), ("nbv", "random"), ("max-distance", "random"),
+           ("nbv-occlusion", "max-distance"), ("nbv", "max-distance"))
+
+
+def _records(r: dict) -> list[SceneRecord]:
+    return [SceneRecord(d["scene"], d["mode"], tuple(d["n_views"]), tuple(d["add"]), tuple(d["strict"]),
+                        tuple(d["trials"])) for d in r.get("records", ())]
+
+
+def interval_table(rows: list[dict]) -> list[str]:
+    """95 % intervals over bins of the rows that kept their per-bin records, and the policies' differences;
+    then, per weights label with several parts, the mean over those parts (bins resampled within each)."""
+    rows = [r for r in rows if r.get("records")]
+    if not rows:
+        return []
+    recs = {id(r): _records(r) for r in rows}
+    fixed = sorted({n for r in rows for x in recs[id(r)] if x.mode == "fixed" for n in x.n_views})
+    modes = {x.mode.split("#")[0] for r in rows for x in recs[id(r)]}
+    pairs = [(a, b) for a, b in _VERSUS if a in modes and b in modes]
+    cols = ["part", "weights", "bins", *(f"{m} {n} v" for n in fixed for m in ("ADD*", "5/10")),
+            *(f"{a} − {b} 5/10 (ADD*)" for a, b in pairs)]
+    head = "| " + " | ".join(cols) + " |"
+    out = [head, "|" + "---|" * (head.count("|") - 1)]
+
+    def diff(rs, a, b, metric):
+        return bootstrap_difference(*paired_counts(rs, a, b, 4, metric))
+
+    def cell(d):
+        return f"**{d.format(signed=True)}**" if d.excludes_zero() else d.format(signed=True)
+
+    for r in rows:
+        rs = recs[id(r)]
+        bins = len({x.scene for x in rs})
+        cells = [bootstrap_rate(*scene_counts(rs, "fixed", n, m)[1:]).format()
+                 for n in fixed for m in ("add", "strict")]
+        cells += [f"{cell(diff(rs, a, b, 'strict'))} ({cell(diff(rs, a, b, 'add'))})" for a, b in pairs]
+        out.append(f"| {r['part']} | {r['weights']} | {bins} | " + " | ".join(cells) + " |")
+    groups: dict[str, list[dict]] = {}
+    for r in rows:
+        groups.setdefault(r["weights"], []).append(r)
+    for label, rg in groups.items():
+        if len(rg) < 2:
+            continue
+        cells = [bootstrap_mean_rate([scene_counts(recs[id(r)], "fixed", n, m)[1:] for r in rg]).format()
+                 for n in fixed for m in ("add", "strict")]
+        for a, b in pairs:
+            d = [bootstrap_mean_rate([paired_counts(recs[id(r)], a, b, 4, m) for r in rg]) for m in ("strict", "add")]
+            cells.append(f"{cell(d[0])} ({cell(d[1])})")
+        out.append(f"| mean of {len(rg)} parts | {label} | {sum(len({x.scene for x in recs[id(r)]}) for r in rg)} | "
+                   + " | ".join(cells) + " |")
     return out
 
 
@@ -259,6 +324,13 @@ def main() -> None:
             "",
             *table(rows),
             "",
+            *(["### How sure these figures are", "",
+               "Rows that kept their per-bin records (from 2026-12-21 05:00): 95 % intervals over bins "
+               "(`activepose.evaluate.bootstrap_rate`; bins resampled, not trials, since the parts of one bin fail "
+               "together); the 2 + 2 policies' differences in points, (5 mm, 10°) and in brackets ADD*, bins "
+               "resampled jointly (`bootstrap_difference`), bold where the interval excludes 0. \"mean of N parts\": "
+               "the mean over the parts of one weights label (`bootstrap_mean_rate`). With 4 bins an interval is "
+               "too narrow.", "", *interval_table(rows), ""] if interval_table(rows) else []),
             "Runs that made these rows (weights paths as given):",
             "",
             *[f"- `{c}`" for c in dict.fromkeys(r.get("command", "?") for r in rows)],

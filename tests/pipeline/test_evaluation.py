@@ -1,5 +1,7 @@
 """evaluate_dataset's active comparison: what the Random policy draws."""
 
+import pytest
+
 from activepose.data import list_scenes, load_scene
 
 
@@ -145,7 +147,49 @@ def test_false_estimates_are_counted_per_run_and_pooled(bin_dataset, tmp_path):
     assert np.isnan(pooled.false_share("fixed", 8)[0]) and np.isnan(pooled.correct_share_confident("fixed", 8))
     out = write_report(res, tmp_path)
     assert "## False estimates" in out["report"].read_text() and "| 3 fixed views |" in out["report"].read_text()
+    assert "## How sure these figures are" in out["report"].read_text()
+    assert f"| 3 fixed views | 1 | {res.interval('fixed', 3, 'add').format()} |" in out["report"].read_text()
     row = next(csv.DictReader(out["accuracy_csv"].open()))
     assert int(row["estimates"]) == len(objs)
     share = fixed.correct_confident[0] / fixed.confident[0]
     assert abs(float(row["correct_share_confident"]) - share) < 1e-3
+
+
+def test_intervals_resample_bins_with_random_s_draws_summed_into_their_bin(tmp_path):
+    """``scene_counts`` sums the seeded Random runs of a bin (the bin is the unit resampled), pairs policies
+    on the bins both ran, and the report gives each policy against Random."""
+    import numpy as np
+
+    from activepose.evaluate import bootstrap_difference, bootstrap_rate
+    from activepose.pipeline import (
+        EvaluationConfig,
+        EvaluationResult,
+        SceneRecord,
+        paired_counts,
+        scene_counts,
+        write_report,
+    )
+
+    def rec(scene, mode, add, strict, trials):
+        return SceneRecord(scene, mode, (2, 4), (1.0, add), (1.0, strict), (9, trials))
+
+    records = [rec("a", "nbv", 0.9, 0.8, 10), rec("b", "nbv", 0.5, 0.5, 20), rec("c", "nbv", 1.0, 1.0, 5),
+               rec("a", "random#0", 0.8, 0.7, 10), rec("a", "random#1", 0.6, 0.5, 10),
+               rec("b", "random#0", 0.5, 0.25, 20), rec("b", "random#1", float("nan"), float("nan"), 0)]
+    scenes, s, t = scene_counts(records, "random", 4, "strict")
+    assert scenes == ["a", "b"]
+    np.testing.assert_allclose(s, [7 + 5, 5])
+    np.testing.assert_allclose(t, [20, 20])
+    sa, ta, sb, tb = paired_counts(records, "nbv", "random", 4, "add")
+    np.testing.assert_allclose(np.stack([sa, ta, sb, tb]), [[9, 10], [10, 20], [14, 10], [20, 20]])
+    with pytest.raises(ValueError, match="metric"):
+        scene_counts(records, "nbv", 4, "add*")
+    cfg = EvaluationConfig(view_counts=(), policies=("nbv", "random"), init_views=2, max_views=4,
+                           measurements="simulated")
+    res = EvaluationResult("p", cfg, records)
+    assert res.interval("nbv", 4, "add") == bootstrap_rate([9, 10, 5], [10, 20, 5])
+    assert res.interval("nbv", 4, "add").estimate == res.pooled("nbv", 4)[0]
+    assert res.difference("nbv", "random", 4, "add") == bootstrap_difference([9, 10], [10, 20], [14, 10], [20, 20])
+    text = write_report(res, tmp_path)["report"].read_text()
+    d = res.difference("nbv", "random", 4, "strict")
+    assert "| policy − Random |" in text and f"{d.format(signed=True)}" in text

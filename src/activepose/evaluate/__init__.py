@@ -1,5 +1,6 @@
 """Evaluation: ADD* and (5 mm, 10°) over the symmetric ground-truth set, scene-level matching (paper §5.4)."""
 
+from .intervals import RateInterval, bootstrap_difference, bootstrap_mean_rate, bootstrap_rate
 from .metrics import (
     EvalConfig,
     SceneEvaluation,
@@ -19,6 +20,10 @@ __all__ = [
     "evaluate_scene",
     "EvalConfig",
     "SceneEvaluation",
+    "RateInterval",
+    "bootstrap_rate",
+    "bootstrap_difference",
+    "bootstrap_mean_rate",
     "accuracy_table",
     "policy_table",
     "plot_curves",

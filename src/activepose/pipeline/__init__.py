@@ -9,7 +9,16 @@
 
 from .demo import DemoConfig, DemoPart, DemoResult, run_demo
 from .estimator import ActivePoseEstimator, NextView, PartPose, PipelineConfig, load_frontend, load_part
-from .evaluation import EvaluationConfig, EvaluationResult, SceneRecord, evaluate_dataset, fixed_views, write_report
+from .evaluation import (
+    EvaluationConfig,
+    EvaluationResult,
+    SceneRecord,
+    evaluate_dataset,
+    fixed_views,
+    paired_counts,
+    scene_counts,
+    write_report,
+)
 from .frontend import (
     FrameMeasurement,
     FrontEndConfig,
@@ -39,6 +48,8 @@ __all__ = [
     "SceneRecord",
     "evaluate_dataset",
     "fixed_views",
+    "scene_counts",
+    "paired_counts",
     "write_report",
     "DemoConfig",
     "DemoPart",

@@ -20,7 +20,7 @@ if TYPE_CHECKING:
     from activepose.nbv import NBVConfig
 
 __all__ = ["EvaluationConfig", "SceneRecord", "EvaluationResult", "fixed_views", "evaluate_dataset",
-           "write_report"]
+           "write_report", "scene_counts", "paired_counts"]
 
 _LOG = logging.getLogger(__name__)
 
@@ -168,6 +168,21 @@ class EvaluationResult:
             c, ok = c + r.confident[k], ok + r.correct_confident[k]
         return ok / c if c else float("nan")
 
+    def interval(self, mode: str, n: int, metric: str = "strict", level: float = 0.95):
+        """:class:`~activepose.evaluate.RateInterval` of :meth:`pooled`'s ``metric`` (``"add"`` or ``"strict"``)
+        for ``mode`` at ``n`` views, bins resampled (:func:`~activepose.evaluate.bootstrap_rate`)."""
+        from activepose.evaluate.intervals import bootstrap_rate
+
+        _, s, t = scene_counts(self.records, mode, n, metric)
+        return bootstrap_rate(s, t, level=level)
+
+    def difference(self, mode_a: str, mode_b: str, n: int, metric: str = "strict", level: float = 0.95):
+        """``mode_a``'s rate minus ``mode_b``'s at ``n`` views on the bins both ran, bins resampled jointly
+        (:func:`~activepose.evaluate.bootstrap_difference`): is NBV's lead over Random more than luck?"""
+        from activepose.evaluate.intervals import bootstrap_difference
+
+        return bootstrap_difference(*paired_counts(self.records, mode_a, mode_b, n, metric), level=level)
+
     def curve(self, mode: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``n_views (n,)`` and per-scene ``strict``, ``add`` ``(runs, n)`` curves of ``mode``."""
         rs = [r for r in self.records if r.mode.split("#")[0] == mode]
@@ -175,6 +190,38 @@ class EvaluationResult:
             return np.zeros(0, int), np.zeros((0, 0)), np.zeros((0, 0))
         n = min(len(r.n_views) for r in rs)
         return (np.array(rs[0].n_views[:n]), np.array([r.strict[:n] for r in rs]), np.array([r.add[:n] for r in rs]))
+
+
+def scene_counts(records, mode: str, n: int, metric: str = "strict") -> tuple[list[str], np.ndarray, np.ndarray]:
+    """Per scene: ``(scenes, successes (S,), trials (S,))`` of ``metric`` (``"add"``: ADD*, ``"strict"``:
+    (5 mm, 10°)) for runs of ``mode`` at ``n`` views, in first-seen scene order. Seeded runs of one
+    scene (``random#0``, ``random#1``) are summed into it: the scene, not the run, is the unit that
+    :mod:`activepose.evaluate.intervals` resamples."""
+    if metric not in ("add", "strict"):
+        raise ValueError(f"metric must be 'add' or 'strict', got {metric!r}")
+    acc: dict[str, list[float]] = {}
+    for r in records:
+        if r.mode.split("#")[0] != mode or n not in r.n_views:
+            continue
+        k = r.n_views.index(n)
+        rate = getattr(r, metric)[k]
+        if not np.isfinite(rate):
+            continue
+        a = acc.setdefault(r.scene, [0.0, 0.0])
+        a[0] += rate * r.trials[k]
+        a[1] += r.trials[k]
+    scenes = list(acc)
+    return scenes, np.array([acc[c][0] for c in scenes]), np.array([acc[c][1] for c in scenes])
+
+
+def paired_counts(records, mode_a: str, mode_b: str, n: int, metric: str = "strict") -> tuple[np.ndarray, ...]:
+    """:func:`scene_counts` of two modes on the scenes both have: ``(s_a, t_a, s_b, t_b)``, each ``(S,)``."""
+    ca, sa, ta = scene_counts(records, mode_a, n, metric)
+    cb, sb, tb = scene_counts(records, mode_b, n, metric)
+    ib = {c: i for i, c in enumerate(cb)}
+    both = [(i, ib[c]) for i, c in enumerate(ca) if c in ib]
+    ia, jb = (np.array([p[k] for p in both], int) for k in (0, 1))
+    return sa[ia], ta[ia], sb[jb], tb[jb]
 
 
 def fixed_views(n_available: int, n: int) -> list[int]:
@@ -305,6 +352,36 @@ def _false_columns(result: EvaluationResult, mode: str, n: int) -> dict:
             "correct_share_confident": result.correct_share_confident(mode, n)}
 
 
+def _interval_section(result: EvaluationResult) -> list[str]:
+    """Markdown: each pooled figure with its 95 % interval over bins, and each policy against Random."""
+    cfg = result.config
+    runs = [(f"{n} fixed views", "fixed", n) for n in cfg.view_counts] + \
+        [(f"{cfg.init_views} + 2, {p}", p, cfg.init_views + 2) for p in cfg.policies]
+    rows = []
+    for label, mode, n in runs:
+        add, strict = result.interval(mode, n, "add"), result.interval(mode, n, "strict")
+        if add.scenes:
+            rows.append(f"| {label} | {add.scenes} | {add.format()} | {strict.format()} |")
+    if not rows:
+        return []
+    out = ["## How sure these figures are\n",
+           "95 % intervals over bins (`activepose.evaluate.bootstrap_rate`: bins resampled, not trials, since the "
+           "parts of one bin fail together). Intervals on fewer than about 8 bins are too narrow.\n",
+           "| run | bins | ADD* % [95 %] | 5mm/10° % [95 %] |", "|---|---|---|---|", *rows, ""]
+    others = [p for p in cfg.policies if p != "random"]
+    if "random" in cfg.policies and others:
+        n = cfg.init_views + 2
+        out += ["Each policy against Random on the same bins, in points (`bootstrap_difference`, bins resampled "
+                "jointly); bold where the interval excludes 0.\n",
+                "| policy − Random | bins | ADD* [95 %] | 5mm/10° [95 %] |", "|---|---|---|---|"]
+        for p in others:
+            d = [result.difference(p, "random", n, m) for m in ("add", "strict")]
+            cells = [f"**{x.format(signed=True)}**" if x.excludes_zero() else x.format(signed=True) for x in d]
+            out.append(f"| {p} | {d[0].scenes} | {cells[0]} | {cells[1]} |")
+        out.append("")
+    return out
+
+
 def _share(x: float) -> str:
     return "–" if x != x else f"{100 * x:.1f} %"
 
@@ -371,6 +448,7 @@ def write_report(result: EvaluationResult, out_dir) -> dict[str, Path]:
                  f"{_share(r['false_share_confident'])} | {_share(r['correct_share_confident'])} |"
                  for label, r in false_rows]
         text.append("")
+    text += _interval_section(result)
     if curves_strict:
         paths["curve_strict"] = plot_curves(curves_strict, out / "accuracy_vs_views.png",
                                             title=f"{result.part}: (5 mm, 10°) against views")
