@@ -228,6 +228,62 @@ def interval_table(rows: list[dict]) -> list[str]:
     return out
 
 
+def report(args, rows: list[dict]) -> str:
+    """The markdown of ``<name>.md``: how it was run, the table, the intervals, the commands of the rows."""
+    ci = interval_table(rows)
+    lines = [
+        "# Every part, learned measurements (`benchmarks/bench_parts.py`)",
+        "",
+        f"Rewritten from `{args.name}.json` without measuring (`--rewrite`), {time.strftime('%Y-%m-%d %H:%M')}; "
+        "the runs of the rows are listed at the end." if args.rewrite else
+        f"Last run: `python benchmarks/bench_parts.py --scenes {args.scenes} --seed {args.seed}"
+        f"{' --weights ' + args.weights if args.weights else ''}{' --flip' if args.flip else ''}"
+        f"{' --probe' if args.probe else ''}{f' --score-knee {args.score_knee:g}' if args.score_knee else ''}"
+        f"{f' --screen-sigmas {args.screen_sigmas:g}' if args.screen_sigmas is not None else ''}"
+        f"{f' --occluded-sigma-power {args.occluded_sigma_power:g}' if args.occluded_sigma_power else ''}"
+        f"{' --dissolve-interpenetrating' if args.dissolve_interpenetrating else ''}"
+        f"{f' --rescue-fit-ratio {args.rescue_fit_ratio:g}' if args.rescue_fit_ratio else ''}"
+        f"{f' --detector-threshold {args.detector_threshold:g}' if args.detector_threshold else ''}"
+        f"{f' --reference-depth {args.reference_depth}' if args.reference_depth else ''}"
+        f"{f' --resolution-px {args.resolution_px:g}' if args.resolution_px is not None else ''}` on "
+        f"{platform.node() or 'this machine'} "
+        f"({os.cpu_count()} cores), {time.strftime('%Y-%m-%d %H:%M')}, {args.threads} torch threads.",
+        "",
+        ("Per part: held-out bins of 10–20 parts (`--scenes` and `--seed` of its row's run, never a training "
+         "seed), 55 " if args.rewrite else
+         f"Per part: {args.scenes} held-out bins of 10–20 parts (seed {args.seed}, not a training seed), 55 ")
+        "candidate views each; trials are (view, part) pairs with the part visible > 75 % in that view. "
+        "Fixed views spread over the view list; 2 + 2: the first two views, then each policy's two "
+        "(Random: mean of 2 draws per bin, seeds 1000 · bin + s; rows measured before 2026-12-14 03:00 "
+        "drew the same two view pairs in every bin; NBV occlusion-aware, Max-Angle: rows of runs with them in "
+        "`--policies`). "
+        "Accuracies in %; \"trained on it: no\" means the weights never saw the "
+        "part. False est.: estimates matched to no part of the bin, % of all estimates (in brackets: of those "
+        "`activepose.estimate.confident` keeps: support ≥ 0.5, fit ≤ 1.3 × the bin's median and, in rows "
+        "measured from 2026-12-21 01:00, no more than 5 % of the volume inside a better-fitting estimate and, "
+        "from 2026-12-21 03:30, a translation σ ≤ 2 × the bin's median; the live API's `poses(confident=True)`); "
+        "rows before 2026-12-20 22:00 lack it. Confident with ADD* "
+        "correct: the share of the confident estimates matched to a part with ADD* below 10 % of its diameter, "
+        "the picks that would find their part where the estimate says (rows from 2026-12-21 01:00). "
+        "ms/view: every stage (front end and estimator).",
+        "",
+        *table(rows),
+        "",
+        *(["### How sure these figures are", "",
+           "Rows that kept their per-bin records (from 2026-12-21 05:00): 95 % intervals over bins "
+           "(`activepose.evaluate.bootstrap_rate`; bins resampled, not trials, since the parts of one bin fail "
+           "together); the 2 + 2 policies' differences in points, (5 mm, 10°) and in brackets ADD*, bins "
+           "resampled jointly (`bootstrap_difference`), bold where the interval excludes 0. \"mean of N parts\": "
+           "the mean over the parts of one weights label (`bootstrap_mean_rate`). With 4 bins an interval is "
+           "too narrow.", "", *ci, ""] if ci else []),
+        "Runs that made these rows (weights paths as given):",
+        "",
+        *[f"- `{c}`" for c in dict.fromkeys(r.get("command", "?") for r in rows)],
+        "",
+    ]
+    return "\n".join(lines)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--scenes", type=int, default=4)
@@ -266,6 +322,8 @@ def main() -> None:
                     help="PipelineConfig.rescue_fit_ratio: refine again, from translations around it, a pose whose "
                     "edge fit is worse than R × the bin's median (default: off)")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results"))
+    ap.add_argument("--rewrite", action="store_true",
+                    help="rewrite <name>.md from <name>.json (new table layout, intervals) without measuring")
     args = ap.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(message)s", handlers=[RichHandler(show_path=False)])
     warnings.filterwarnings("ignore", category=UserWarning)
@@ -278,6 +336,11 @@ def main() -> None:
     out = Path(args.out)
     store = out / f"{args.name}.json"
     rows = json.loads(store.read_text()) if store.exists() else []
+    if args.rewrite:
+        if not rows:
+            raise SystemExit(f"--rewrite: {store} has no rows")
+        atomic_write_text(out / f"{args.name}.md", report(args, rows))
+        return
     for name in chosen:
         t0 = time.perf_counter()
         row = measure_part(parts[name](), args.weights, args.scenes, args.seed, args.threads,
@@ -290,53 +353,7 @@ def main() -> None:
         order = {n: i for i, n in enumerate(parts)}
         rows.sort(key=lambda r: (r["weights"], order.get(r["part"], 99)))
         atomic_write_text(store, json.dumps(rows, indent=1))
-        lines = [
-            "# Every part, learned measurements (`benchmarks/bench_parts.py`)",
-            "",
-            f"Last run: `python benchmarks/bench_parts.py --scenes {args.scenes} --seed {args.seed}"
-            f"{' --weights ' + args.weights if args.weights else ''}{' --flip' if args.flip else ''}"
-            f"{' --probe' if args.probe else ''}{f' --score-knee {args.score_knee:g}' if args.score_knee else ''}"
-            f"{f' --screen-sigmas {args.screen_sigmas:g}' if args.screen_sigmas is not None else ''}"
-            f"{f' --occluded-sigma-power {args.occluded_sigma_power:g}' if args.occluded_sigma_power else ''}"
-            f"{' --dissolve-interpenetrating' if args.dissolve_interpenetrating else ''}"
-            f"{f' --rescue-fit-ratio {args.rescue_fit_ratio:g}' if args.rescue_fit_ratio else ''}"
-            f"{f' --detector-threshold {args.detector_threshold:g}' if args.detector_threshold else ''}"
-            f"{f' --reference-depth {args.reference_depth}' if args.reference_depth else ''}"
-            f"{f' --resolution-px {args.resolution_px:g}' if args.resolution_px is not None else ''}` on "
-            f"{platform.node() or 'this machine'} "
-            f"({os.cpu_count()} cores), {time.strftime('%Y-%m-%d %H:%M')}, {args.threads} torch threads.",
-            "",
-            f"Per part: {args.scenes} held-out bins of 10–20 parts (seed {args.seed}, not a training seed), 55 "
-            "candidate views each; trials are (view, part) pairs with the part visible > 75 % in that view. "
-            "Fixed views spread over the view list; 2 + 2: the first two views, then each policy's two "
-            "(Random: mean of 2 draws per bin, seeds 1000 · bin + s; rows measured before 2026-12-14 03:00 "
-            "drew the same two view pairs in every bin; NBV occlusion-aware, Max-Angle: rows of runs with them in "
-            "`--policies`). "
-            "Accuracies in %; \"trained on it: no\" means the weights never saw the "
-            "part. False est.: estimates matched to no part of the bin, % of all estimates (in brackets: of those "
-            "`activepose.estimate.confident` keeps: support ≥ 0.5, fit ≤ 1.3 × the bin's median and, in rows "
-            "measured from 2026-12-21 01:00, no more than 5 % of the volume inside a better-fitting estimate and, "
-            "from 2026-12-21 03:30, a translation σ ≤ 2 × the bin's median; the live API's `poses(confident=True)`); "
-            "rows before 2026-12-20 22:00 lack it. Confident with ADD* "
-            "correct: the share of the confident estimates matched to a part with ADD* below 10 % of its diameter, "
-            "the picks that would find their part where the estimate says (rows from 2026-12-21 01:00). "
-            "ms/view: every stage (front end and estimator).",
-            "",
-            *table(rows),
-            "",
-            *(["### How sure these figures are", "",
-               "Rows that kept their per-bin records (from 2026-12-21 05:00): 95 % intervals over bins "
-               "(`activepose.evaluate.bootstrap_rate`; bins resampled, not trials, since the parts of one bin fail "
-               "together); the 2 + 2 policies' differences in points, (5 mm, 10°) and in brackets ADD*, bins "
-               "resampled jointly (`bootstrap_difference`), bold where the interval excludes 0. \"mean of N parts\": "
-               "the mean over the parts of one weights label (`bootstrap_mean_rate`). With 4 bins an interval is "
-               "too narrow.", "", *interval_table(rows), ""] if interval_table(rows) else []),
-            "Runs that made these rows (weights paths as given):",
-            "",
-            *[f"- `{c}`" for c in dict.fromkeys(r.get("command", "?") for r in rows)],
-            "",
-        ]
-        atomic_write_text(out / f"{args.name}.md", "\n".join(lines))
+        atomic_write_text(out / f"{args.name}.md", report(args, rows))
         log.info("%s: 8 views ADD* %s %%, 2 + 2 NBV %s %% (%.0f s)", name, _pct(row.get("add_8")),
                  _pct(row.get("add_nbv")), time.perf_counter() - t0)
 
