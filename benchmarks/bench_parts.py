@@ -231,6 +231,9 @@ def interval_table(rows: list[dict]) -> list[str]:
 def report(args, rows: list[dict]) -> str:
     """The markdown of ``<name>.md``: how it was run, the table, the intervals, the commands of the rows."""
     ci = interval_table(rows)
+    bins = ("held-out bins of 10–20 parts (`--scenes` and `--seed` of its row's run, never a training seed)"
+            if args.rewrite else
+            f"{args.scenes} held-out bins of 10–20 parts (seed {args.seed}, not a training seed)")
     lines = [
         "# Every part, learned measurements (`benchmarks/bench_parts.py`)",
         "",
@@ -249,9 +252,7 @@ def report(args, rows: list[dict]) -> str:
         f"{platform.node() or 'this machine'} "
         f"({os.cpu_count()} cores), {time.strftime('%Y-%m-%d %H:%M')}, {args.threads} torch threads.",
         "",
-        ("Per part: held-out bins of 10–20 parts (`--scenes` and `--seed` of its row's run, never a training "
-         "seed), 55 " if args.rewrite else
-         f"Per part: {args.scenes} held-out bins of 10–20 parts (seed {args.seed}, not a training seed), 55 ")
+        f"Per part: {bins}, 55 "
         "candidate views each; trials are (view, part) pairs with the part visible > 75 % in that view. "
         "Fixed views spread over the view list; 2 + 2: the first two views, then each policy's two "
         "(Random: mean of 2 draws per bin, seeds 1000 · bin + s; rows measured before 2026-12-14 03:00 "
