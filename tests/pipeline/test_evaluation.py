@@ -151,6 +151,7 @@ def test_false_estimates_are_counted_per_run_and_pooled(bin_dataset, tmp_path):
     assert f"| 3 fixed views | 1 | {res.interval('fixed', 3, 'add').format()} |" in out["report"].read_text()
     row = next(csv.DictReader(out["accuracy_csv"].open()))
     assert int(row["estimates"]) == len(objs)
+    assert int(row["bins"]) == 1 and float(row["add_low"]) <= float(row["add"]) <= float(row["add_high"])
     share = fixed.correct_confident[0] / fixed.confident[0]
     assert abs(float(row["correct_share_confident"]) - share) < 1e-3
 

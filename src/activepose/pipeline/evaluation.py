@@ -352,6 +352,15 @@ def _false_columns(result: EvaluationResult, mode: str, n: int) -> dict:
             "correct_share_confident": result.correct_share_confident(mode, n)}
 
 
+def _interval_columns(result: EvaluationResult, mode: str, n: int) -> dict:
+    """CSV columns: the 95 % interval over bins of each rate, and the bins it rests on."""
+    out = {}
+    for m in ("add", "strict"):
+        r = result.interval(mode, n, m)
+        out[f"{m}_low"], out[f"{m}_high"], out["bins"] = r.low, r.high, r.scenes
+    return out
+
+
 def _interval_section(result: EvaluationResult) -> list[str]:
     """Markdown: each pooled figure with its 95 % interval over bins, and each policy against Random."""
     cfg = result.config
@@ -405,14 +414,14 @@ def write_report(result: EvaluationResult, out_dir) -> dict[str, Path]:
         a, s, t = result.pooled("fixed", n)
         if t:
             acc_rows.append({"part": result.part, "views": n, "add": a, "strict": s, "n": t,
-                             **_false_columns(result, "fixed", n)})
+                             **_interval_columns(result, "fixed", n), **_false_columns(result, "fixed", n)})
     pol_rows, curves_strict, curves_add = [], {}, {}
     n_pol = cfg.init_views + 2
     for name in cfg.policies:
         a, s, t = result.pooled(name, n_pol)
         if t:
             pol_rows.append({"part": result.part, "policy": name, "add": a, "strict": s, "n": t,
-                             **_false_columns(result, name, n_pol)})
+                             **_interval_columns(result, name, n_pol), **_false_columns(result, name, n_pol)})
         nv, strict, add = result.curve(name)
         if len(nv):
             curves_strict[name] = (nv, strict)
