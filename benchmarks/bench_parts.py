@@ -164,10 +164,12 @@ def table(rows: list[dict]) -> list[str]:
             + " | ".join(h for _, h in pols) + (" | false est. 4 v / 8 v (confident)" if false else "")
             + (" | confident with ADD* correct 4 v / 8 v" if correct else "") + " | ms/view |")
     out = [head, "|" + "---|" * (head.count("|") - 1)]
+    seeds = len({r.get("seed") for r in rows}) > 1
     for r in rows:
+        part = f"{r['part']} (seed {r.get('seed')})" if seeds else r["part"]
         cells = " | ".join(f"{_pct(r.get(f'add_{p}'))} / {_pct(r.get(f'strict_{p}'))}" for p, _ in pols)
         out.append(
-            f"| {r['part']} | {r['weights']} | {'yes' if r['seen'] else 'no'} | {r.get('n_8', '–')} | "
+            f"| {part} | {r['weights']} | {'yes' if r['seen'] else 'no'} | {r.get('n_8', '–')} | "
             f"{_pct(r.get('add_4'))} | {_pct(r.get('strict_4'))} | "
             f"{_pct(r.get('add_8'))} | {_pct(r.get('strict_8'))} | "
             f"{cells} | " + (f"{_false(r)} | " if false else "") + (f"{_correct(r)} | " if correct else "")
@@ -177,6 +179,11 @@ def table(rows: list[dict]) -> list[str]:
 
 _VERSUS = (("nbv-occlusion", "random"), ("nbv", "random"), ("max-distance", "random"),
            ("nbv-occlusion", "max-distance"), ("nbv", "max-distance"))
+
+
+def _key(r: dict) -> tuple:
+    """A row's identity: part, weights label and bins (rows of other seeds or bin counts are kept side by side)."""
+    return r["part"], r["weights"], r.get("seed"), r.get("scenes")
 
 
 def _records(r: dict) -> list[SceneRecord]:
@@ -194,7 +201,7 @@ def interval_table(rows: list[dict]) -> list[str]:
     fixed = sorted({n for r in rows for x in recs[id(r)] if x.mode == "fixed" for n in x.n_views})
     modes = {x.mode.split("#")[0] for r in rows for x in recs[id(r)]}
     pairs = [(a, b) for a, b in _VERSUS if a in modes and b in modes]
-    cols = ["part", "weights", "bins", *(f"{m} {n} v" for n in fixed for m in ("ADD*", "5/10")),
+    cols = ["part", "weights", "bins (seed)", *(f"{m} {n} v" for n in fixed for m in ("ADD*", "5/10")),
             *(f"{a} − {b} 5/10 (ADD*)" for a, b in pairs)]
     head = "| " + " | ".join(cols) + " |"
     out = [head, "|" + "---|" * (head.count("|") - 1)]
@@ -211,19 +218,20 @@ def interval_table(rows: list[dict]) -> list[str]:
         cells = [bootstrap_rate(*scene_counts(rs, "fixed", n, m)[1:]).format()
                  for n in fixed for m in ("add", "strict")]
         cells += [f"{cell(diff(rs, a, b, 'strict'))} ({cell(diff(rs, a, b, 'add'))})" for a, b in pairs]
-        out.append(f"| {r['part']} | {r['weights']} | {bins} | " + " | ".join(cells) + " |")
-    groups: dict[str, list[dict]] = {}
+        out.append(f"| {r['part']} | {r['weights']} | {bins} ({r.get('seed', '?')}) | " + " | ".join(cells) + " |")
+    groups: dict[tuple, list[dict]] = {}
     for r in rows:
-        groups.setdefault(r["weights"], []).append(r)
-    for label, rg in groups.items():
-        if len(rg) < 2:
+        groups.setdefault((r["weights"], r.get("seed")), []).append(r)
+    for (label, seed), rg in groups.items():
+        if len({r["part"] for r in rg}) < 2 or len({r["part"] for r in rg}) < len(rg):
             continue
         cells = [bootstrap_mean_rate([scene_counts(recs[id(r)], "fixed", n, m)[1:] for r in rg]).format()
                  for n in fixed for m in ("add", "strict")]
         for a, b in pairs:
             d = [bootstrap_mean_rate([paired_counts(recs[id(r)], a, b, 4, m) for r in rg]) for m in ("strict", "add")]
             cells.append(f"{cell(d[0])} ({cell(d[1])})")
-        out.append(f"| mean of {len(rg)} parts | {label} | {sum(len({x.scene for x in recs[id(r)]}) for r in rg)} | "
+        out.append(f"| mean of {len(rg)} parts | {label} | {sum(len({x.scene for x in recs[id(r)]}) for r in rg)} "
+                   f"({seed}) | "
                    + " | ".join(cells) + " |")
     return out
 
@@ -350,7 +358,7 @@ def main() -> None:
                            args.resolution_px, tuple(int(n) for n in args.view_counts.split(",") if n),
                            args.occluded_sigma_power, args.dissolve_interpenetrating, args.rescue_fit_ratio)
         row["command"] = " ".join(["python benchmarks/bench_parts.py", *sys.argv[1:]])
-        rows = [r for r in rows if (r["part"], r["weights"]) != (row["part"], row["weights"])] + [row]
+        rows = [r for r in rows if _key(r) != _key(row)] + [row]
         order = {n: i for i, n in enumerate(parts)}
         rows.sort(key=lambda r: (r["weights"], order.get(r["part"], 99)))
         atomic_write_text(store, json.dumps(rows, indent=1))
