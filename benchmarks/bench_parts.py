@@ -132,7 +132,8 @@ def measure_part(model, weights, scenes: int, seed: int, threads: int,
         row[f"add_{p}"], row[f"strict_{p}"] = a, s
     # per bin, for intervals over bins (activepose.evaluate.intervals) computed when the table is written
     row["records"] = [{"scene": r.scene, "mode": r.mode, "n_views": list(r.n_views), "add": list(r.add),
-                       "strict": list(r.strict), "trials": list(r.trials)} for r in res.records]
+                       "strict": list(r.strict), "trials": list(r.trials), "views": list(r.views)}
+                      for r in res.records]
     return row
 
 
