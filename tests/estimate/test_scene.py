@@ -706,8 +706,69 @@ def test_a_pose_that_fits_far_worse_than_the_bin_s_is_refined_again_from_around_
     assert len(calls) == n1  # nothing changed: cached
 
 
+def test_the_rescue_measures_orientations_again_where_the_part_s_own_hypotheses_fit_best():
+    """Part 0's centres are 20 mm off and so are its crops: ``orient`` there gives an orientation 40° wrong,
+    and the refiner, within reach of the part but with no hypothesis near its orientation, fits it only half
+    well. Refined from around it with its own hypotheses (``rescue_remeasure=0``) its translation is found
+    and its orientation stays wrong; with ``rescue_remeasure=2`` LINE-2D (here ``orient``) is asked again at
+    the best refined starts, where it sees the part, and the pose is right, for a fraction of the calls of
+    measuring at every start (``None``)."""
+    model = builtin_part("zigzag")
+    rng = np.random.default_rng(11)
+    T_w_o = dense_bin(rng, 3, 2, 0.06)[:6]
+    T_w_q = T_w_o.copy()
+    T_w_q[0, :3, 3] += [0.02, 0.0, 0.0]
+    T_w_c = viewpoints.candidate_views(55, seed=9)[::9]
+    sims = simulate_views(T_w_q, T_w_c, K0, NoiseModel.constant(0.3, 1.0, 0.0), 5, None, model.symmetries)
+    wrong = so3.exp(np.array([0.0, 0.0, np.radians(40.0)]))
+
+    def angle_deg(R, G):
+        return min(float(np.degrees(so3.angle_between(R, G @ S))) for S in model.symmetries)
+
+    calls = []
+
+    def orient(view, det, t_c_o):
+        calls.append(view)
+        t_w = T_w_c[view, :3, :3] @ t_c_o + T_w_c[view, :3, 3]
+        d = np.linalg.norm(T_w_o[:, :3, 3] - t_w, axis=1)
+        g = int(np.argmin(d))
+        R_w = T_w_o[g, :3, :3] if d[g] < 0.005 else T_w_o[g, :3, :3] @ wrong
+        return T_w_c[view, :3, :3].T @ R_w, 1.0
+
+    def refiner(hyps, t_w_o, views):
+        d = np.linalg.norm(T_w_o[:, :3, 3] - t_w_o, axis=1)
+        g = int(np.argmin(d))
+        if d[g] < 0.010:
+            if min(angle_deg(h, T_w_o[g, :3, :3]) for h in hyps) < 5.0:
+                return T_w_o[g, :3, :3], T_w_o[g, :3, 3], 0.5
+            return hyps[0], T_w_o[g, :3, 3], 1.0
+        return hyps[0], t_w_o, 1.5
+
+    def run(k):
+        cfg = dataclasses.replace(CFG, rescue_fit_ratio=1.1, rescue_remeasure=k)
+        est = SceneEstimator(model, cfg, pose_refiner=refiner)
+        for v, sim in enumerate(sims):
+            est.add_view(dataclasses.replace(sim.measurements, R_c_o=None), T_w_c[v], K0, orient=orient,
+                         edges=(lambda w, d: np.zeros((480, 640), np.float32)))
+        n0 = len(calls)
+        objs = est.objects()
+        part0 = min(objs, key=lambda o: np.linalg.norm(o.t_w_o - T_w_o[0, :3, 3]))
+        return part0, [o.alignment_cost for o in objs], len(calls) - n0
+
+    p0, costs0, _ = run(0)
+    assert np.linalg.norm(p0.t_w_o - T_w_o[0, :3, 3]) < 1e-9 and p0.alignment_cost == 1.0
+    assert angle_deg(p0.R_w_o, T_w_o[0, :3, :3]) > 30.0
+    p2, costs2, n2 = run(2)
+    assert costs2 == [0.5] * 6 and angle_deg(p2.R_w_o, T_w_o[0, :3, :3]) < 1e-6
+    # measured at every start instead: many more calls, and none of the starts is within orient's 5 mm of the
+    # part, so its orientation is never seen right
+    pn, costsn, nn = run(None)
+    assert 0 < n2 < nn / 2 and sorted(costsn) == [0.5] * 5 + [1.0]
+
+
 @pytest.mark.parametrize("kw", [{"rescue_fit_ratio": 0.0}, {"rescue_fit_ratio": float("nan")},
-                                {"rescue_offsets": (0.1, -0.2)}, {"rescue_offsets": (float("inf"),)}])
+                                {"rescue_offsets": (0.1, -0.2)}, {"rescue_offsets": (float("inf"),)},
+                                {"rescue_remeasure": -1}, {"rescue_remeasure": True}, {"rescue_remeasure": 1.5}])
 def test_bad_rescue_settings_are_refused(kw):
     with pytest.raises(ValueError, match="rescue_"):
         SceneConfig(**kw)

@@ -232,16 +232,19 @@ class SceneConfig:
     rescue_fit_ratio: float | None = None
     """An object whose refined pose fits its views' edges worse than this many times the median of the bin's
     objects is refined again from translations ``rescue_offsets`` away from its centres' fit, with
-    orientations measured anew there; the pose that fits best is kept. ``None``: off. A translation 15–35 mm
-    off (a crop re-cut in the wrong place, a voted centre 10–20 px off) gives wrong orientations, and the
-    refiner, started there, stays in that basin, while its cost at the true pose is lower in 2 of 3 such
-    cases (fandisk, seed 555, 4 views). README "Rescue"."""
+    orientations measured anew at the best of them (``rescue_remeasure``); the pose that fits best is kept.
+    ``None``: off. A translation 15–35 mm off (a crop re-cut in the wrong place, a voted centre 10–20 px off)
+    gives wrong orientations, and the refiner, started there, stays in that basin, while its cost at the true
+    pose is lower in 2 of 3 such cases (fandisk, seed 555, 4 views). README "Rescue"."""
     rescue_offsets: tuple[float, ...] = (0.13, 0.27)
     """Offsets of those starts along each world axis, both ways, as fractions of the part's diameter (12 mm
     and 24 mm for the fandisk); a second round starts around the best one when it improved."""
-    rescue_orientations: bool = True
-    """Measure orientations anew at each of those starts (the ``orient`` callback of each view: LINE-2D for
-    the learned front end, most of the rescue's time); ``False``: the object's own hypotheses only."""
+    rescue_remeasure: int | None = 2
+    """Orientations measured anew (the ``orient`` callback of each view: LINE-2D for the learned front end) at
+    this many of those starts, the best-fitting after each start has been refined with the object's own
+    hypotheses, at the vote point that refinement found; then refined again with them. ``0``: the object's
+    own hypotheses only. ``None``: measured at every start before it is refined (the first version, which
+    spends most of the rescue's time in LINE-2D; README "Rescue")."""
     refined_fallback: bool = True
     """A view failing the deletion test whose observation holds a refined centre gets its voted centre back
     and is judged again; only a voted centre that fails is taken out. The refined centre is the alignment of
@@ -280,6 +283,9 @@ class SceneConfig:
             raise ValueError(f"SceneConfig: rescue_fit_ratio must be > 0 or None, got {self.rescue_fit_ratio}")
         if not all(np.isfinite(m) and m > 0 for m in self.rescue_offsets):
             raise ValueError(f"SceneConfig: rescue_offsets must be finite and > 0, got {self.rescue_offsets}")
+        k = self.rescue_remeasure
+        if k is not None and (isinstance(k, bool) or not isinstance(k, int) or k < 0):
+            raise ValueError(f"SceneConfig: rescue_remeasure must be an int >= 0 or None, got {k!r}")
 
 
 @dataclass(frozen=True)
@@ -1144,7 +1150,8 @@ class SceneEstimator:
 
     def _rescued_pose(self, o: int, comps: tuple[Component, ...], got):
         """``got`` (the refiner's pose of object ``o``), or a better-fitting one refined from starts
-        ``config.rescue_offsets`` away with orientations measured there (see ``SceneConfig.rescue_fit_ratio``)."""
+        ``config.rescue_offsets`` away, with orientations measured anew at the best of them
+        (``config.rescue_remeasure``; see ``SceneConfig.rescue_fit_ratio``)."""
         inputs = self._refiner_inputs(o, comps)
         if inputs is None or got is None:
             return got
@@ -1158,14 +1165,28 @@ class SceneEstimator:
             cov = np.linalg.inv(self._H[o])
             steps = [s * m * self._diameter * e for m in self.config.rescue_offsets for e in np.eye(3) for s in (-1, 1)]
             center = self._t[o].copy()
+            k = self.config.rescue_remeasure
             for _ in range(2):
-                improved = None
+                improved, tried = None, []
                 for dt in steps:
                     start = center + dt
-                    found = self._orientations_at(obs, start, cov) if self.config.rescue_orientations else []
+                    found = self._orientations_at(obs, start, cov) if k is None else []
                     res = self._refine_from(np.concatenate([hyps, *found]), start, views, start)
-                    if res is not None and res[2] < best[2]:
+                    if res is None:
+                        continue
+                    tried.append(res)
+                    if res[2] < best[2]:
                         best, improved = res, res[1] + res[0] @ self.center_o
+                # LINE-2D again where the object's own hypotheses fit best: there the crops are re-cut nearest
+                # the part, at a fraction of measuring at every start
+                for res in sorted(tried, key=lambda r: r[2])[: k or 0]:
+                    q = res[1] + res[0] @ self.center_o
+                    found = self._orientations_at(obs, q, cov)
+                    if not found:
+                        continue
+                    again = self._refine_from(np.concatenate([hyps, *found]), q, views, q)
+                    if again is not None and again[2] < best[2]:
+                        best, improved = again, again[1] + again[0] @ self.center_o
                 if improved is None:
                     break
                 center = improved
