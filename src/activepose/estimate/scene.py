@@ -232,19 +232,21 @@ class SceneConfig:
     rescue_fit_ratio: float | None = None
     """An object whose refined pose fits its views' edges worse than this many times the median of the bin's
     objects is refined again from translations ``rescue_offsets`` away from its centres' fit, with
-    orientations measured anew at the best of them (``rescue_remeasure``); the pose that fits best is kept.
+    orientations measured anew there (``rescue_remeasure``); the pose that fits best is kept.
     ``None``: off. A translation 15–35 mm off (a crop re-cut in the wrong place, a voted centre 10–20 px off)
     gives wrong orientations, and the refiner, started there, stays in that basin, while its cost at the true
     pose is lower in 2 of 3 such cases (fandisk, seed 555, 4 views). README "Rescue"."""
     rescue_offsets: tuple[float, ...] = (0.13, 0.27)
     """Offsets of those starts along each world axis, both ways, as fractions of the part's diameter (12 mm
     and 24 mm for the fandisk); a second round starts around the best one when it improved."""
-    rescue_remeasure: int | None = 2
-    """Orientations measured anew (the ``orient`` callback of each view: LINE-2D for the learned front end) at
-    this many of those starts, the best-fitting after each start has been refined with the object's own
-    hypotheses, at the vote point that refinement found; then refined again with them. ``0``: the object's
-    own hypotheses only. ``None``: measured at every start before it is refined (the first version, which
-    spends most of the rescue's time in LINE-2D; README "Rescue")."""
+    rescue_remeasure: int | None = None
+    """``None``: orientations measured anew (the ``orient`` callback of each view: LINE-2D for the learned
+    front end) at every start before it is refined, most of the rescue's time. ``k``: each start refined with
+    the object's own hypotheses first, then orientations measured at the vote points of the ``k`` best-fitting
+    and refined again with them; ``0``: the object's own hypotheses only. Fandisk, 16 bins, 4 views, ADD* /
+    ms per view: seed 555, ``None`` 87.6 / 2776, ``2`` 86.4 / 2065, ``0`` 86.4 / 1675 (off: 84.5 / 1113);
+    seed 901, ``None`` 97.2 / 2519, ``2`` 97.0 / 1834. A wrong orientation refines to a wrong translation,
+    so the search has to pair starts with orientations measured there (README "Rescue")."""
     refined_fallback: bool = True
     """A view failing the deletion test whose observation holds a refined centre gets its voted centre back
     and is judged again; only a voted centre that fails is taken out. The refined centre is the alignment of
@@ -1150,8 +1152,8 @@ class SceneEstimator:
 
     def _rescued_pose(self, o: int, comps: tuple[Component, ...], got):
         """``got`` (the refiner's pose of object ``o``), or a better-fitting one refined from starts
-        ``config.rescue_offsets`` away, with orientations measured anew at the best of them
-        (``config.rescue_remeasure``; see ``SceneConfig.rescue_fit_ratio``)."""
+        ``config.rescue_offsets`` away, with orientations measured anew there (``config.rescue_remeasure``;
+        see ``SceneConfig.rescue_fit_ratio``)."""
         inputs = self._refiner_inputs(o, comps)
         if inputs is None or got is None:
             return got
@@ -1177,8 +1179,8 @@ class SceneEstimator:
                     tried.append(res)
                     if res[2] < best[2]:
                         best, improved = res, res[1] + res[0] @ self.center_o
-                # LINE-2D again where the object's own hypotheses fit best: there the crops are re-cut nearest
-                # the part, at a fraction of measuring at every start
+                # rescue_remeasure=k: LINE-2D again only where the object's own hypotheses fit best, for a
+                # fraction of the time of measuring at every start (and a point of ADD* on the fandisk)
                 for res in sorted(tried, key=lambda r: r[2])[: k or 0]:
                     q = res[1] + res[0] @ self.center_o
                     found = self._orientations_at(obs, q, cov)
