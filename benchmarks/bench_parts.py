@@ -211,7 +211,7 @@ def interval_table(rows: list[dict]) -> list[str]:
         return bootstrap_difference(*paired_counts(rs, a, b, 4, metric))
 
     def cell(d):
-        return f"**{d.format(signed=True)}**" if d.excludes_zero() else d.format(signed=True)
+        return f"**{d.format(signed=True)}**" if d.settles() else d.format(signed=True)
 
     for r in rows:
         rs = recs[id(r)]
@@ -283,7 +283,8 @@ def report(args, rows: list[dict]) -> str:
            "Rows that kept their per-bin records (from 2026-12-21 05:00): 95 % intervals over bins "
            "(`activepose.evaluate.bootstrap_rate`; bins resampled, not trials, since the parts of one bin fail "
            "together); the 2 + 2 policies' differences in points, (5 mm, 10°) and in brackets ADD*, bins "
-           "resampled jointly (`bootstrap_difference`), bold where the interval excludes 0. \"mean of N parts\": "
+           "resampled jointly (`bootstrap_difference`), bold where the interval excludes 0 on at least 8 bins "
+           "(`RateInterval.settles`). \"mean of N parts\": "
            "the mean over the parts of one weights label (`bootstrap_mean_rate`). With 4 bins an interval is "
            "too narrow.", "", *ci, ""] if ci else []),
         "Runs that made these rows (weights paths as given):",

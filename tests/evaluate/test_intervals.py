@@ -78,7 +78,8 @@ def test_a_paired_difference_cancels_what_the_bins_share():
     sa = np.minimum(sb + np.round(0.03 * t) + rng.integers(0, 2, size=16), t)
     d = bootstrap_difference(sa, t, sb, t)
     assert d.estimate == pytest.approx(sa.sum() / t.sum() - sb.sum() / t.sum())
-    assert d.excludes_zero() and d.low > 0
+    assert d.excludes_zero() and d.low > 0 and d.settles()
+    assert not bootstrap_difference(sa[:4], t[:4], sb[:4], t[:4]).settles()  # too few bins to settle anything
     ra, rb = bootstrap_rate(sa, t), bootstrap_rate(sb, t)
     assert (d.high - d.low) < 0.5 * min(ra.high - ra.low, rb.high - rb.low)
     # the same rates, b's bins shuffled: nothing shared left to cancel, the interval widens to straddle 0

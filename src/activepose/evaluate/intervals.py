@@ -20,11 +20,16 @@ from dataclasses import dataclass
 import numpy as np
 
 __all__ = [
+    "MIN_SCENES",
     "RateInterval",
     "bootstrap_rate",
     "bootstrap_difference",
     "bootstrap_mean_rate",
 ]
+
+
+MIN_SCENES = 8
+"""Fewest scenes on which an interval is taken to settle anything (:meth:`RateInterval.settles`)."""
 
 
 @dataclass(frozen=True)
@@ -45,6 +50,11 @@ class RateInterval:
     def excludes_zero(self) -> bool:
         """For a difference: the whole interval on one side of 0."""
         return bool(self.low > 0.0 or self.high < 0.0)
+
+    def settles(self, min_scenes: int = MIN_SCENES) -> bool:
+        """For a difference: it excludes 0 *and* rests on at least ``min_scenes`` scenes (with fewer, the
+        percentile interval is too narrow to settle an order)."""
+        return self.excludes_zero() and self.scenes >= min_scenes
 
     def format(self, signed: bool = False) -> str:
         """``"93.1 [90.2, 95.6]"`` in percent (``signed``: ``"+2.1 [-0.4, +4.5]"``); ``"–"`` if undefined."""

@@ -381,11 +381,11 @@ def _interval_section(result: EvaluationResult) -> list[str]:
     if "random" in cfg.policies and others:
         n = cfg.init_views + 2
         out += ["Each policy against Random on the same bins, in points (`bootstrap_difference`, bins resampled "
-                "jointly); bold where the interval excludes 0.\n",
+                "jointly); bold where the interval excludes 0 on at least 8 bins (`RateInterval.settles`).\n",
                 "| policy − Random | bins | ADD* [95 %] | 5mm/10° [95 %] |", "|---|---|---|---|"]
         for p in others:
             d = [result.difference(p, "random", n, m) for m in ("add", "strict")]
-            cells = [f"**{x.format(signed=True)}**" if x.excludes_zero() else x.format(signed=True) for x in d]
+            cells = [f"**{x.format(signed=True)}**" if x.settles() else x.format(signed=True) for x in d]
             out.append(f"| {p} | {d[0].scenes} | {cells[0]} | {cells[1]} |")
         out.append("")
     return out
