@@ -49,7 +49,7 @@ def test_scenes_that_agree_leave_no_doubt(trials, k):
 def test_the_interval_covers_a_clustered_rate_where_a_per_trial_one_does_not():
     """Bins of 30 trials, each bin its own success rate (Beta, mean 0.9): what a hard bin does to all of its
     parts. Over 200 such 16-bin benchmarks the bins-resampled 95 % interval holds the mean rate close to 95 %
-    of the time; the per-trial binomial interval, several times too narrow, far less often."""
+    of the time; the per-trial binomial interval, too narrow, far less often."""
     rng = np.random.default_rng(5)
     hit_boot = hit_naive = 0
     widths = []
