@@ -210,15 +210,13 @@ def interval_table(rows: list[dict]) -> list[str]:
     def diff(rs, a, b, metric):
         return bootstrap_difference(*paired_counts(rs, a, b, 4, metric))
 
-    def cell(d):
-        return f"**{d.format(signed=True)}**" if d.settles() else d.format(signed=True)
-
     for r in rows:
         rs = recs[id(r)]
         bins = len({x.scene for x in rs})
         cells = [bootstrap_rate(*scene_counts(rs, "fixed", n, m)[1:]).format()
                  for n in fixed for m in ("add", "strict")]
-        cells += [f"{cell(diff(rs, a, b, 'strict'))} ({cell(diff(rs, a, b, 'add'))})" for a, b in pairs]
+        cells += [f"{diff(rs, a, b, 'strict').format(True, True)} ({diff(rs, a, b, 'add').format(True, True)})"
+                  for a, b in pairs]
         out.append(f"| {r['part']} | {r['weights']} | {bins} ({r.get('seed', '?')}) | " + " | ".join(cells) + " |")
     groups: dict[tuple, list[dict]] = {}
     for r in rows:
@@ -230,7 +228,7 @@ def interval_table(rows: list[dict]) -> list[str]:
                  for n in fixed for m in ("add", "strict")]
         for a, b in pairs:
             d = [bootstrap_mean_rate([paired_counts(recs[id(r)], a, b, 4, m) for r in rg]) for m in ("strict", "add")]
-            cells.append(f"{cell(d[0])} ({cell(d[1])})")
+            cells.append(f"{d[0].format(True, True)} ({d[1].format(True, True)})")
         out.append(f"| mean of {len(rg)} parts | {label} | {sum(len({x.scene for x in recs[id(r)]}) for r in rg)} "
                    f"({seed}) | "
                    + " | ".join(cells) + " |")

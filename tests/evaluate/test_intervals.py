@@ -79,7 +79,9 @@ def test_a_paired_difference_cancels_what_the_bins_share():
     d = bootstrap_difference(sa, t, sb, t)
     assert d.estimate == pytest.approx(sa.sum() / t.sum() - sb.sum() / t.sum())
     assert d.excludes_zero() and d.low > 0 and d.settles()
-    assert not bootstrap_difference(sa[:4], t[:4], sb[:4], t[:4]).settles()  # too few bins to settle anything
+    few = bootstrap_difference(sa[:4], t[:4], sb[:4], t[:4])
+    assert few.excludes_zero() and not few.settles()  # too few bins to settle anything
+    assert d.format(True, True) == f"**{d.format(signed=True)}**" and "**" not in few.format(True, True)
     ra, rb = bootstrap_rate(sa, t), bootstrap_rate(sb, t)
     assert (d.high - d.low) < 0.5 * min(ra.high - ra.low, rb.high - rb.low)
     # the same rates, b's bins shuffled: nothing shared left to cancel, the interval widens to straddle 0

@@ -57,12 +57,14 @@ class RateInterval:
         percentile interval is too narrow to settle an order)."""
         return self.excludes_zero() and self.scenes >= min_scenes
 
-    def format(self, signed: bool = False) -> str:
-        """``"93.1 [90.2, 95.6]"`` in percent (``signed``: ``"+2.1 [-0.4, +4.5]"``); ``"–"`` if undefined."""
+    def format(self, signed: bool = False, bold_settled: bool = False) -> str:
+        """``"93.1 [90.2, 95.6]"`` in percent (``signed``: ``"+2.1 [-0.4, +4.5]"``); ``"–"`` if undefined;
+        ``bold_settled``: in markdown bold where :meth:`settles`."""
         if not np.isfinite(self.estimate):
             return "–"
         f = "{:+.1f}" if signed else "{:.1f}"
-        return f"{f.format(100 * self.estimate)} [{f.format(100 * self.low)}, {f.format(100 * self.high)}]"
+        text = f"{f.format(100 * self.estimate)} [{f.format(100 * self.low)}, {f.format(100 * self.high)}]"
+        return f"**{text}**" if bold_settled and self.settles() else text
 
 
 def _counts(successes, trials, name: str) -> tuple[np.ndarray, np.ndarray]:

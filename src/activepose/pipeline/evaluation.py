@@ -352,23 +352,30 @@ def _false_columns(result: EvaluationResult, mode: str, n: int) -> dict:
             "correct_share_confident": result.correct_share_confident(mode, n)}
 
 
-def _interval_columns(result: EvaluationResult, mode: str, n: int) -> dict:
+def _intervals(result: EvaluationResult) -> dict[tuple[str, int], tuple]:
+    """``(mode, views) -> (ADD* interval, (5 mm, 10°) interval)`` of every run the report shows, computed once
+    for its CSV columns and its section."""
+    cfg = result.config
+    runs = [("fixed", n) for n in cfg.view_counts] + [(p, cfg.init_views + 2) for p in cfg.policies]
+    return {(mode, n): (result.interval(mode, n, "add"), result.interval(mode, n, "strict")) for mode, n in runs}
+
+
+def _interval_columns(intervals: tuple) -> dict:
     """CSV columns: the 95 % interval over bins of each rate, and the bins it rests on."""
     out = {}
-    for m in ("add", "strict"):
-        r = result.interval(mode, n, m)
+    for m, r in zip(("add", "strict"), intervals, strict=True):
         out[f"{m}_low"], out[f"{m}_high"], out["bins"] = r.low, r.high, r.scenes
     return out
 
 
-def _interval_section(result: EvaluationResult) -> list[str]:
+def _interval_section(result: EvaluationResult, intervals: dict[tuple[str, int], tuple]) -> list[str]:
     """Markdown: each pooled figure with its 95 % interval over bins, and each policy against Random."""
     cfg = result.config
     runs = [(f"{n} fixed views", "fixed", n) for n in cfg.view_counts] + \
         [(f"{cfg.init_views} + 2, {p}", p, cfg.init_views + 2) for p in cfg.policies]
     rows = []
     for label, mode, n in runs:
-        add, strict = result.interval(mode, n, "add"), result.interval(mode, n, "strict")
+        add, strict = intervals[mode, n]
         if add.scenes:
             rows.append(f"| {label} | {add.scenes} | {add.format()} | {strict.format()} |")
     if not rows:
@@ -385,8 +392,7 @@ def _interval_section(result: EvaluationResult) -> list[str]:
                 "| policy − Random | bins | ADD* [95 %] | 5mm/10° [95 %] |", "|---|---|---|---|"]
         for p in others:
             d = [result.difference(p, "random", n, m) for m in ("add", "strict")]
-            cells = [f"**{x.format(signed=True)}**" if x.settles() else x.format(signed=True) for x in d]
-            out.append(f"| {p} | {d[0].scenes} | {cells[0]} | {cells[1]} |")
+            out.append(f"| {p} | {d[0].scenes} | {d[0].format(True, True)} | {d[1].format(True, True)} |")
         out.append("")
     return out
 
@@ -410,18 +416,19 @@ def write_report(result: EvaluationResult, out_dir) -> dict[str, Path]:
     paths: dict[str, Path] = {}
     cfg = result.config
     acc_rows = []
+    ivals = _intervals(result)
     for n in cfg.view_counts:
         a, s, t = result.pooled("fixed", n)
         if t:
             acc_rows.append({"part": result.part, "views": n, "add": a, "strict": s, "n": t,
-                             **_interval_columns(result, "fixed", n), **_false_columns(result, "fixed", n)})
+                             **_interval_columns(ivals["fixed", n]), **_false_columns(result, "fixed", n)})
     pol_rows, curves_strict, curves_add = [], {}, {}
     n_pol = cfg.init_views + 2
     for name in cfg.policies:
         a, s, t = result.pooled(name, n_pol)
         if t:
             pol_rows.append({"part": result.part, "policy": name, "add": a, "strict": s, "n": t,
-                             **_interval_columns(result, name, n_pol), **_false_columns(result, name, n_pol)})
+                             **_interval_columns(ivals[name, n_pol]), **_false_columns(result, name, n_pol)})
         nv, strict, add = result.curve(name)
         if len(nv):
             curves_strict[name] = (nv, strict)
@@ -457,7 +464,7 @@ def write_report(result: EvaluationResult, out_dir) -> dict[str, Path]:
                  f"{_share(r['false_share_confident'])} | {_share(r['correct_share_confident'])} |"
                  for label, r in false_rows]
         text.append("")
-    text += _interval_section(result)
+    text += _interval_section(result, ivals)
     if curves_strict:
         paths["curve_strict"] = plot_curves(curves_strict, out / "accuracy_vs_views.png",
                                             title=f"{result.part}: (5 mm, 10°) against views")
