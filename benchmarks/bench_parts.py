@@ -192,9 +192,16 @@ def _records(r: dict) -> list[SceneRecord]:
                         tuple(d["trials"])) for d in r.get("records", ())]
 
 
+def pooled_records(rows: list[dict]) -> list[SceneRecord]:
+    """The per-bin records of rows of one part measured on different seeds, as one benchmark: each scene
+    named ``<seed>/<scene>``, so that bins of different seeds stay apart when resampled."""
+    return [replace(x, scene=f"{r.get('seed', '?')}/{x.scene}") for r in rows for x in _records(r)]
+
+
 def interval_table(rows: list[dict]) -> list[str]:
     """95 % intervals over bins of the rows that kept their per-bin records, and the policies' differences;
-    then, per weights label with several parts, the mean over those parts (bins resampled within each)."""
+    then, per part and weights label measured on several seeds, the seeds' bins pooled; then, per weights
+    label with several parts, the mean over those parts (bins resampled within each)."""
     rows = [r for r in rows if r.get("records")]
     if not rows:
         return []
@@ -210,34 +217,87 @@ def interval_table(rows: list[dict]) -> list[str]:
     def diff(rs, a, b, metric):
         return bootstrap_difference(*paired_counts(rs, a, b, 4, metric))
 
+    def cells(rs: list[SceneRecord]) -> str:
+        got = [bootstrap_rate(*scene_counts(rs, "fixed", n, m)[1:]).format() for n in fixed for m in ("add", "strict")]
+        got += [f"{diff(rs, a, b, 'strict').format(True, True)} ({diff(rs, a, b, 'add').format(True, True)})"
+                for a, b in pairs]
+        return " | ".join(got)
+
     for r in rows:
         rs = recs[id(r)]
-        bins = len({x.scene for x in rs})
-        cells = [bootstrap_rate(*scene_counts(rs, "fixed", n, m)[1:]).format()
-                 for n in fixed for m in ("add", "strict")]
-        cells += [f"{diff(rs, a, b, 'strict').format(True, True)} ({diff(rs, a, b, 'add').format(True, True)})"
-                  for a, b in pairs]
-        out.append(f"| {r['part']} | {r['weights']} | {bins} ({r.get('seed', '?')}) | " + " | ".join(cells) + " |")
+        out.append(f"| {r['part']} | {r['weights']} | {len({x.scene for x in rs})} ({r.get('seed', '?')}) | "
+                   f"{cells(rs)} |")
+    by_part: dict[tuple, list[dict]] = {}
+    for r in rows:
+        by_part.setdefault((r["part"], r["weights"]), []).append(r)
+    for (part, label), rg in by_part.items():
+        seeds = sorted({r.get("seed") for r in rg}, key=str)
+        if len(seeds) < 2 or len(seeds) < len(rg):
+            continue
+        rs = pooled_records(rg)
+        out.append(f"| {part}, {len(seeds)} seeds pooled | {label} | {len({x.scene for x in rs})} "
+                   f"({', '.join(map(str, seeds))}) | {cells(rs)} |")
     groups: dict[tuple, list[dict]] = {}
     for r in rows:
         groups.setdefault((r["weights"], r.get("seed")), []).append(r)
     for (label, seed), rg in groups.items():
         if len({r["part"] for r in rg}) < 2 or len({r["part"] for r in rg}) < len(rg):
             continue
-        cells = [bootstrap_mean_rate([scene_counts(recs[id(r)], "fixed", n, m)[1:] for r in rg]).format()
+        means = [bootstrap_mean_rate([scene_counts(recs[id(r)], "fixed", n, m)[1:] for r in rg]).format()
                  for n in fixed for m in ("add", "strict")]
         for a, b in pairs:
             d = [bootstrap_mean_rate([paired_counts(recs[id(r)], a, b, 4, m) for r in rg]) for m in ("strict", "add")]
-            cells.append(f"{d[0].format(True, True)} ({d[1].format(True, True)})")
+            means.append(f"{d[0].format(True, True)} ({d[1].format(True, True)})")
         out.append(f"| mean of {len(rg)} parts | {label} | {sum(len({x.scene for x in recs[id(r)]}) for r in rg)} "
                    f"({seed}) | "
-                   + " | ".join(cells) + " |")
+                   + " | ".join(means) + " |")
     return out
+
+
+def weights_table(rows: list[dict]) -> list[str]:
+    """Fixed views, one weights label against another on the same bins: per part, each label against the
+    first one measured (the first row of that part in the file), on the seeds both were measured on, those
+    seeds' bins pooled and paired (``bootstrap_difference``). Empty when no part has two labels on one seed."""
+    rows = [r for r in rows if r.get("records")]
+    fixed = sorted({n for r in rows for x in _records(r) if x.mode == "fixed" for n in x.n_views})
+    out = []
+    for part in dict.fromkeys(r["part"] for r in rows):
+        rp = [r for r in rows if r["part"] == part]
+        labels = list(dict.fromkeys(r["weights"] for r in rp))
+        for label in labels[1:]:
+            seeds = sorted({r.get("seed") for r in rp if r["weights"] == label}
+                           & {r.get("seed") for r in rp if r["weights"] == labels[0]}, key=str)
+            if not seeds:
+                continue
+            recs = []
+            for tag, lab in (("new", label), ("old", labels[0])):
+                got = pooled_records([r for r in rp if r["weights"] == lab and r.get("seed") in seeds])
+                recs += [replace(x, mode=tag) for x in got if x.mode == "fixed"]
+            cells = []
+            for n in fixed:
+                for m in ("add", "strict"):
+                    old = bootstrap_rate(*scene_counts(recs, "old", n, m)[1:])
+                    new = bootstrap_rate(*scene_counts(recs, "new", n, m)[1:])
+                    d = bootstrap_difference(*paired_counts(recs, "new", "old", n, m))
+                    cells.append(f"{100 * old.estimate:.1f} → {100 * new.estimate:.1f}, {d.format(True, True)}")
+            bins = len({x.scene for x in recs if x.mode == "new"})
+            (a, _, flags_a), (b, _, flags_b) = label.partition(" "), labels[0].partition(" ")
+            versus = f"{label} − {labels[0]}"
+            if flags_a == flags_b:  # the flags once
+                versus = f"{a} − {b}" + (f" ({flags_a})" if flags_a else "")
+            out.append(f"| {part} | {versus} | {bins} ({', '.join(map(str, seeds))}) | "
+                       + " | ".join(cells) + " |")
+    if not out:
+        return []
+    head = "| part | weights | bins (seeds) | " + " | ".join(f"{m} {n} v" for n in fixed for m in ("ADD*", "5/10"))
+    head += " |"
+    return [head, "|" + "---|" * (head.count("|") - 1), *out]
 
 
 def report(args, rows: list[dict]) -> str:
     """The markdown of ``<name>.md``: how it was run, the table, the intervals, the commands of the rows."""
     ci = interval_table(rows)
+    wt = weights_table(rows)
     bins = ("held-out bins of 10–20 parts (`--scenes` and `--seed` of its row's run, never a training seed)"
             if args.rewrite else
             f"{args.scenes} held-out bins of 10–20 parts (seed {args.seed}, not a training seed)")
@@ -282,9 +342,14 @@ def report(args, rows: list[dict]) -> str:
            "(`activepose.evaluate.bootstrap_rate`; bins resampled, not trials, since the parts of one bin fail "
            "together); the 2 + 2 policies' differences in points, (5 mm, 10°) and in brackets ADD*, bins "
            "resampled jointly (`bootstrap_difference`), bold where the interval excludes 0 on at least 8 bins "
-           "(`RateInterval.settles`). \"mean of N parts\": "
+           "(`RateInterval.settles`). \"N seeds pooled\": the bins of one part's rows of several seeds as one "
+           "benchmark (the policies' differences over the bins that have them). \"mean of N parts\": "
            "the mean over the parts of one weights label (`bootstrap_mean_rate`). With 4 bins an interval is "
            "too narrow.", "", *ci, ""] if ci else []),
+        *(["### Weights against weights, fixed views", "",
+           "Each weights label of a part against the first one in this file, on the bins both were measured on "
+           "(seeds pooled): the pooled rates, then the difference in points [95 %], bins resampled jointly, bold "
+           "where it excludes 0 on at least 8 bins.", "", *wt, ""] if wt else []),
         "Runs that made these rows (weights paths as given):",
         "",
         *[f"- `{c}`" for c in dict.fromkeys(r.get("command", "?") for r in rows)],
