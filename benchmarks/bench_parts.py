@@ -276,10 +276,10 @@ def weights_table(rows: list[dict]) -> list[str]:
             cells = []
             for n in fixed:
                 for m in ("add", "strict"):
-                    old = bootstrap_rate(*scene_counts(recs, "old", n, m)[1:])
-                    new = bootstrap_rate(*scene_counts(recs, "new", n, m)[1:])
-                    d = bootstrap_difference(*paired_counts(recs, "new", "old", n, m))
-                    cells.append(f"{100 * old.estimate:.1f} → {100 * new.estimate:.1f}, {d.format(True, True)}")
+                    s_new, t_new, s_old, t_old = paired_counts(recs, "new", "old", n, m)
+                    d = bootstrap_difference(s_new, t_new, s_old, t_old)  # the pooled rates need no resampling
+                    cells.append(f"{100 * s_old.sum() / t_old.sum():.1f} → {100 * s_new.sum() / t_new.sum():.1f}, "
+                                 f"{d.format(True, True)}")
             bins = len({x.scene for x in recs if x.mode == "new"})
             (a, _, flags_a), (b, _, flags_b) = label.partition(" "), labels[0].partition(" ")
             versus = f"{label} − {labels[0]}"
