@@ -10,8 +10,10 @@ For every built-in part and every part in ../shared/models (skipped when absent)
   ground-truth edge map (``edges & instance``) at its ground-truth translation: top-1 and top-5
   within 10° (symmetry-aware), and the time of re-crop + match per object on one core.
 
-Then, in the same run, the multi-scale variant on the same instances of ``--multiscale-part``, and
-the error with and without the viewing-ray correction for parts placed near the image corners.
+Then, in the same run, the two LINE-2D screening kernels on the same instances at the pipeline's wide search
+(±16 px, ``FrontEndConfig.screen_radius``), the multi-scale variant on the same instances of
+``--multiscale-part``, and the error with and without the viewing-ray correction for parts placed near the
+image corners.
 Writes benchmarks/results/match.md and match.json (atomically). Not run by CI.
 """
 
@@ -34,7 +36,8 @@ import numpy as np  # noqa: E402
 
 from activepose.data.bop import atomic_write_json  # noqa: E402
 from activepose.geometry import so3  # noqa: E402
-from activepose.match import MultiScaleBank, TemplateBank, estimate_orientation  # noqa: E402
+from activepose.match import MultiScaleBank, TemplateBank, estimate_orientation, line2d  # noqa: E402
+from activepose.match.roi import crop_edge_roi  # noqa: E402
 from activepose.objects import BUILTIN_PARTS, ObjectModel, builtin_part  # noqa: E402
 from activepose.render import RenderItem, edge_maps, make_renderer  # noqa: E402
 from activepose.synth import SynthConfig, render_scene  # noqa: E402
@@ -91,6 +94,35 @@ def evaluate(model, bank, cases, matcher) -> dict:
             "ms_p90": float(np.percentile(ms, 90))}
 
 
+def screen_kernels(bank, cases, radius: int, n: int = 40) -> dict:
+    """ms per screening pass over the whole bank, ``gather`` against ``grid`` kernel (interleaved, same RoIs),
+    whether they agree to the bit, and ms per object of ``estimate_orientation`` screened over ``radius``."""
+    p = bank.match_params
+    win = line2d.window_offsets(radius, p.screen_step)
+    idx = np.arange(len(bank))
+    maps = [bank.responses(crop_edge_roi(e, T[:3, 3], K, bank.z_r, bank.roi_size, bank.focal), p)[1]
+            for e, T, K in cases[:n]]
+    ms = {"gather": [], "grid": []}
+    equal = True
+    for screen in maps:
+        got = {}
+        for kernel in ms:
+            t0 = time.perf_counter()
+            got[kernel] = line2d.score_templates(screen, bank.offsets, bank.labels, bank.n_valid, idx, (0, 0), win,
+                                                 max_features=p.screen_features, kernel=kernel)
+            ms[kernel].append(1e3 * (time.perf_counter() - t0))
+        equal &= bool(np.array_equal(got["gather"], got["grid"]))
+    wide = bank.with_params(screen_radius=radius)
+    per_object = []
+    for e, T, K in cases[:n]:
+        t0 = time.perf_counter()
+        estimate_orientation(e, T[:3, 3], K, wide, top_k=5)
+        per_object.append(1e3 * (time.perf_counter() - t0))
+    med = {k: float(np.median(v)) for k, v in ms.items()}
+    return {"radius": radius, "n": len(maps), "gather_ms": med["gather"], "grid_ms": med["grid"],
+            "speedup": med["gather"] / med["grid"], "equal": equal, "estimate_ms": float(np.median(per_object))}
+
+
 def corner_errors(model, bank, K, W, H, n: int, seed: int) -> dict:
     """Median error and top-1 rate with/without the ray correction, parts near the four corners."""
     r = make_renderer("auto", W, H, near=0.05, far=3.0)
@@ -136,6 +168,7 @@ def main() -> None:
     ap.add_argument("--multiscale-part", default="zigzag", help="part of the multi-scale timing ('' for none)")
     ap.add_argument("--corner-parts", nargs="*", default=["zigzag", "din_clip", "fandisk"])
     ap.add_argument("--corner-n", type=int, default=40)
+    ap.add_argument("--screen-radius", type=int, default=16, help="screening radius of the kernel timing (0: none)")
     ap.add_argument("--core", type=int, default=0, help="CPU the benchmark is pinned to")
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "match.md"))
     args = ap.parse_args()
@@ -146,7 +179,7 @@ def main() -> None:
     cfg = SynthConfig(scenes=args.scenes, views=args.views, parts=(10, 20), seed=args.seed, width=args.width,
                       height=args.width * 3 // 4)
     K_img = cfg.intrinsics()
-    results, corner, multi = {}, {}, None
+    results, corner, multi, kernels = {}, {}, None, {}
     t_all = time.perf_counter()
     for label, model in load_parts(args.parts):
         t0 = time.perf_counter()
@@ -168,6 +201,11 @@ def main() -> None:
         print(f"{label:28s} n={seq['n']:4d} top1 {seq['top1']:.3f} top5 {seq['top5']:.3f} "
               f"median {seq['median_deg']:.1f}° {seq['ms_median']:.2f} ms  build {build_s:.1f} s | LINE-2D only "
               f"top1 {l2d['top1']:.3f} top5 {l2d['top5']:.3f} {l2d['ms_median']:.2f} ms", flush=True)
+        if args.screen_radius > 0:
+            kernels[label] = k = screen_kernels(bank, cases, args.screen_radius)
+            print(f"  screening ±{args.screen_radius} px: gather {k['gather_ms']:.2f} ms, grid {k['grid_ms']:.2f} ms "
+                  f"({k['speedup']:.1f}×, equal: {k['equal']}); estimate_orientation {k['estimate_ms']:.2f} ms",
+                  flush=True)
         if model.name == args.multiscale_part:
             t0 = time.perf_counter()
             ms_bank = MultiScaleBank.build(model, K_img)
@@ -226,6 +264,22 @@ def main() -> None:
               f"over {pooled_n} instances (LINE-2D only: {100 * l2d1:.1f} %, {100 * l2d5:.1f} %); per-object time "
               f"{min(ms_all):.2f}-{max(ms_all):.2f} ms (median per part; target ≤ 5 ms).**" if results
               else "no results", ""]
+    if kernels:
+        lines += [f"## Screening over ±{args.screen_radius} px: the gather and grid kernels, same run", "",
+                  "The pipeline screens a bank over ±16 px (`FrontEndConfig.screen_radius`, less with "
+                  "`screen_sigmas` where the translation is sure), in steps of 4 px: every template's first "
+                  "32 features at 81 shifts. `line2d.score_templates(kernel=...)`: *gather* reads each feature's "
+                  "shifts one by one; *grid* first lays the response maps out so that they are one contiguous run "
+                  "(`_compiled.grid_layout`; layout included in its time). Timed interleaved on the same RoIs "
+                  "(ground-truth translation, as above), one core; *equal*: the two score arrays agree to the "
+                  "bit. Last column: `estimate_orientation` per object with that screening (`auto` kernel).", "",
+                  "| part | templates | RoIs | gather ms | grid ms | speed-up | equal | ms / object |",
+                  "|---|---|---|---|---|---|---|---|"]
+        for label, k in kernels.items():
+            lines.append(f"| {label} | {results[label]['templates']} | {k['n']} | {k['gather_ms']:.2f} | "
+                         f"{k['grid_ms']:.2f} | {k['speedup']:.1f}× | {'yes' if k['equal'] else '**no**'} | "
+                         f"{k['estimate_ms']:.2f} |")
+        lines.append("")
     if multi:
         s, m, sl = multi["sequential"], multi["multiscale"], multi["sequential_line2d"]
         lines += ["## Sequential (canonical re-crop) vs simultaneous (multi-scale), same run", "",
@@ -265,6 +319,7 @@ def main() -> None:
     tmp.write_text(text)
     tmp.replace(out)
     atomic_write_json(out.with_suffix(".json"), {"parts": results, "multiscale": multi, "corners": corner,
+                                                 "screen_kernels": kernels,
                                                  "pooled_top1": pooled1, "pooled_top5": pooled5, "args": vars(args)})
     print(text)
 

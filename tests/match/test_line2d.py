@@ -2,6 +2,8 @@
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from activepose.match import line2d
 
@@ -87,6 +89,48 @@ def test_fast_scoring_equals_reference_including_shifts_past_the_border():
     np.testing.assert_allclose(
         line2d.score_templates(responses, xy, labels, n_valid, idx, base, win, max_features=7),
         line2d.score_templates_reference(responses, xy, labels, n_valid, idx, base, win, max_features=7), atol=1e-6)
+
+
+@pytest.mark.parametrize(("radius", "step"), [(0, 1), (4, 2), (5, 2), (8, 4), (16, 4), (6, 3), (3, 1)])
+def test_grid_kernel_equals_reference_including_windows_past_the_layout(radius, step):
+    rng = np.random.default_rng(radius * 10 + step)
+    responses, xy, labels, n_valid = _random_case(rng)
+    idx = rng.integers(0, len(xy), 30)
+    base = rng.integers(-60, 61, (30, 2))  # many windows partly or wholly outside the maps and their padding
+    base[:10] = rng.integers(-3, 4, (10, 2))
+    win = line2d.window_offsets(radius, step)
+    assert line2d.window_grid(win) == ((step, radius // step) if radius >= step else (1, 0))
+    ref = line2d.score_templates_reference(responses, xy, labels, n_valid, idx, base, win)
+    for kernel in ("grid", "gather", "auto"):
+        got = line2d.score_templates(responses, xy, labels, n_valid, idx, base, win, kernel=kernel)
+        np.testing.assert_array_equal(got, ref)
+    np.testing.assert_array_equal(
+        line2d.score_templates(responses, xy, labels, n_valid, idx, base, win, max_features=7, kernel="grid"),
+        line2d.score_templates_reference(responses, xy, labels, n_valid, idx, base, win, max_features=7))
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.integers(1, 5), st.integers(0, 4), st.integers(3, 30), st.integers(3, 30))
+def test_grid_kernel_property(seed, step, k, H, W):
+    rng = np.random.default_rng(seed)
+    responses, xy, labels, n_valid = _random_case(rng, N=6, F=9, H=H, W=W)
+    base = rng.integers(-2 * step * k - 3, 2 * step * k + 4, (6, 2))
+    win = line2d.window_offsets(k * step, step)
+    np.testing.assert_array_equal(
+        line2d.score_templates(responses, xy, labels, n_valid, np.arange(6), base, win, kernel="grid"),
+        line2d.score_templates_reference(responses, xy, labels, n_valid, np.arange(6), base, win))
+
+
+def test_window_grid_rejects_other_windows():
+    assert line2d.window_grid(np.array([[0, 0], [1, 0]])) is None
+    assert line2d.window_grid(line2d.window_offsets(4, 2)[::-1]) is None
+    assert line2d.window_grid(np.zeros((9, 2), int)) is None
+    with pytest.raises(ValueError, match="window_offsets"):
+        line2d.score_templates(np.zeros((8, 4, 4), np.uint8), np.zeros((1, 1, 2), np.int16), np.zeros((1, 1), np.uint8),
+                               [1], [0], (0, 0), [[0, 0], [1, 0]], kernel="grid")
+    with pytest.raises(ValueError, match="kernel must be"):
+        line2d.score_templates(np.zeros((8, 4, 4), np.uint8), np.zeros((1, 1, 2), np.int16), np.zeros((1, 1), np.uint8),
+                               [1], [0], (0, 0), [[0, 0]], kernel="fast")
 
 
 def test_screening_gather_equals_scoring_at_zero_shift():

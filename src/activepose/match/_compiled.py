@@ -128,6 +128,73 @@ def score(resp, xy, labels, n_valid, idx, base, window, max_f, out):  # pragma: 
             out[m, d] = acc[d] * s
 
 @numba.njit(cache=True, nogil=True, boundscheck=False)
+def grid_layout(resp, s, k):  # pragma: no cover - compiled
+    # score_grid's layout of (8, H, W) maps for shifts (2k+1)² on a grid of step s (LINE-MOD's linearised
+    # memory, one step further): lin[b, py, px, yc, xc, i] = resp[b, (yc + i - pad) s + py, (xc - pad) s + px],
+    # zero where that pixel is outside the maps. A feature at (x, y) then reads its (2k+1)² shifts as one
+    # contiguous run: lin[b, y % s, x % s, y // s + pad - k, x // s + pad - k + j, i] over j, i.
+    n_bins, H, W = resp.shape
+    n = 2 * k + 1
+    pad = k + 1
+    hc = (H + s - 1) // s + 2 * pad
+    wc = (W + s - 1) // s + 2 * pad
+    lin = np.zeros((n_bins, s, s, hc, wc, n), np.uint8)
+    for b in range(n_bins):
+        for py in range(s):
+            for px in range(s):
+                for yc in range(hc):
+                    for i in range(n):
+                        y = (yc + i - pad) * s + py
+                        if y < 0 or y >= H:
+                            continue
+                        for xc in range(pad, wc - pad):
+                            x = (xc - pad) * s + px
+                            if x < W:
+                                lin[b, py, px, yc, xc, i] = resp[b, y, x]
+    return lin
+
+
+@numba.njit(cache=True, nogil=True, boundscheck=False)
+def score_grid(lin, xy, labels, n_valid, idx, base, k, max_f, out):  # pragma: no cover - compiled
+    # `score` for the window line2d.window_offsets(k * s, s) on grid_layout(resp, s, k): the same sums,
+    # 4x faster on the screening pass (the contiguous run vectorises; `score` gathers (2k+1)² scattered
+    # bytes per feature). Only a window that leaves the padded layout is bounds-checked, and what lies
+    # outside it is outside the maps, which counts 0 as in the reference. uint16 sums: a feature adds
+    # at most 4 and a template has far fewer than 2**14 features.
+    _, s, _, hc, wc, n = lin.shape
+    pad = k + 1
+    nn = n * n
+    flat = lin.reshape(lin.size)
+    acc = np.zeros(nn, np.uint16)
+    for m in range(idx.shape[0]):
+        t = idx[m]
+        F = min(n_valid[t], max_f)
+        acc[:] = 0
+        for f in range(F):
+            x = np.int64(xy[t, f, 0]) + base[m, 0]
+            y = np.int64(xy[t, f, 1]) + base[m, 1]
+            x0 = x // s + pad - k  # floor division and modulo as in Python, negative x included
+            y0 = y // s + pad - k
+            plane = (np.int64(labels[t, f]) * s + y % s) * s + x % s
+            if x0 >= 0 and x0 + n <= wc and y0 >= 0 and y0 + n <= hc:
+                r = np.uint64(((plane * hc + y0) * wc + x0) * n)  # unsigned: no wraparound test, so it vectorises
+                for q in range(nn):
+                    acc[q] += flat[r + np.uint64(q)]
+            else:
+                for j in range(n):
+                    xx = x0 + j
+                    if 0 <= xx < wc:
+                        for i in range(n):
+                            yy = y0 + i
+                            if 0 <= yy < hc:
+                                acc[j * n + i] += flat[((plane * hc + yy) * wc + xx) * n]
+        sc = 1.0 / (4.0 * F) if F > 0 else 0.0
+        for i in range(n):
+            for j in range(n):
+                out[m, i * n + j] = acc[j * n + i] * sc
+
+
+@numba.njit(cache=True, nogil=True, boundscheck=False)
 def screen(flat_resp, flat_idx, n_valid, max_f, out):  # pragma: no cover - compiled
     for n in range(flat_idx.shape[0]):
         F = min(n_valid[n], max_f)
