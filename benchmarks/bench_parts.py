@@ -11,7 +11,9 @@ weights were trained on the part ("seen") or not ("unseen": a new part without a
 
 Rows are kept per (part, weights) in ``<name>.json`` and the table is rewritten after each part, so
 an interrupted run keeps what it measured and a later run adds to it. Written atomically to
-``benchmarks/results/<name>.md``.
+``benchmarks/results/<name>.md``. ``--with OTHER`` copies the rows of another results file (its parts among
+``--parts``, each with the command that measured it) into this one, to be paired with the new rows on the
+same bins ("Weights against weights"): with ``--rewrite``, without measuring.
 """
 
 from __future__ import annotations
@@ -358,6 +360,34 @@ def report(args, rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def _merge(rows: list[dict], new: list[dict]) -> list[dict]:
+    """``rows`` with ``new`` in, each replacing the row of its key, sorted as the tables list them."""
+    keys = {_key(r) for r in new}
+    order = {n: i for i, n in enumerate(available_parts())}
+    return sorted([r for r in rows if _key(r) not in keys] + new,
+                  key=lambda r: (r["weights"], order.get(r["part"], 99)))
+
+
+def _borrowed(out: Path, others: list[str], parts: set[str]) -> list[dict]:
+    """The rows of ``parts`` in the results files ``others`` (stems in ``out`` or paths to JSON files)."""
+    got = []
+    for other in others:
+        path = Path(other) if other.endswith(".json") else out / f"{other}.json"
+        if not path.is_file():
+            raise SystemExit(f"--with {other}: {path} not found")
+        try:
+            rows = json.loads(path.read_text())
+        except json.JSONDecodeError as exc:
+            raise SystemExit(f"--with {other}: {path} is not valid JSON ({exc})") from None
+        if not isinstance(rows, list) or not all(isinstance(r, dict) and "part" in r and "weights" in r for r in rows):
+            raise SystemExit(f"--with {other}: {path} does not hold bench_parts rows")
+        mine = [r for r in rows if r["part"] in parts]
+        if not mine:
+            raise SystemExit(f"--with {other}: {path} has no rows of {', '.join(sorted(parts))}")
+        got += mine
+    return got
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--scenes", type=int, default=4)
@@ -398,6 +428,9 @@ def main() -> None:
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results"))
     ap.add_argument("--rewrite", action="store_true",
                     help="rewrite <name>.md from <name>.json (new table layout, intervals) without measuring")
+    ap.add_argument("--with", dest="with_", action="append", default=[], metavar="OTHER",
+                    help="copy the rows of OTHER.json (a results stem in --out, or a path) of the chosen parts into "
+                    "this file, to compare with on the same bins (repeatable; with --rewrite: without measuring)")
     args = ap.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(message)s", handlers=[RichHandler(show_path=False)])
     warnings.filterwarnings("ignore", category=UserWarning)
@@ -410,6 +443,9 @@ def main() -> None:
     out = Path(args.out)
     store = out / f"{args.name}.json"
     rows = json.loads(store.read_text()) if store.exists() else []
+    if args.with_:
+        rows = _merge(rows, _borrowed(out, args.with_, set(chosen)))
+        atomic_write_text(store, json.dumps(rows, indent=1))
     if args.rewrite:
         if not rows:
             raise SystemExit(f"--rewrite: {store} has no rows")
@@ -423,9 +459,7 @@ def main() -> None:
                            args.resolution_px, tuple(int(n) for n in args.view_counts.split(",") if n),
                            args.occluded_sigma_power, args.dissolve_interpenetrating, args.rescue_fit_ratio)
         row["command"] = " ".join(["python benchmarks/bench_parts.py", *sys.argv[1:]])
-        rows = [r for r in rows if _key(r) != _key(row)] + [row]
-        order = {n: i for i, n in enumerate(parts)}
-        rows.sort(key=lambda r: (r["weights"], order.get(r["part"], 99)))
+        rows = _merge(rows, [row])
         atomic_write_text(store, json.dumps(rows, indent=1))
         atomic_write_text(out / f"{args.name}.md", report(args, rows))
         log.info("%s: 8 views ADD* %s %%, 2 + 2 NBV %s %% (%.0f s)", name, _pct(row.get("add_8")),
