@@ -7,7 +7,7 @@ from hypothesis import strategies as st
 
 from activepose.geometry import so3
 from activepose.match import TemplateBank
-from activepose.match.multiview import MultiViewParams, PoseAligner, point_spacing, silhouette_iou
+from activepose.match.multiview import MultiViewParams, PoseAligner, closing, point_spacing, silhouette_iou
 from activepose.objects import builtin_part
 from activepose.pipeline.frontend import silhouette_points
 from activepose.render import RenderItem, make_renderer
@@ -92,3 +92,24 @@ def test_aligner_choice_weighs_silhouettes(eye_bolt):
     assert PoseAligner(bank, MultiViewParams())._choose(R, tt, cost, views) == 0  # no points: chamfer alone
     with pytest.raises(ValueError, match=r"points_o must have shape .*\(5, 2\)"):
         PoseAligner(bank, points_o=np.zeros((5, 2)))
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.integers(1, 40), st.integers(1, 40), st.integers(1, 9),
+       st.sampled_from([0.0, 0.02, 0.1, 0.3, 0.7, 1.0]))
+def test_closing_from_distance_transforms_equals_scipys(seed, h, w, k, density):
+    # The splat's closing (two city-block distance transforms) against ndimage.binary_closing, borders included.
+    m = np.random.default_rng(seed).random((h, w)) < density
+    np.testing.assert_array_equal(closing(m, k), closing(m, k, backend="reference"))
+
+
+def test_closing_of_a_splat_fills_its_gaps_and_rejects_bad_input():
+    m = np.zeros((40, 40), bool)
+    m[5:34:2, 5:34:2] = True  # a grid of points 2 px apart: its inside closed, nothing beyond it
+    c = closing(m, 2)
+    assert c[7:32, 7:32].all() and not c[:4].any() and not c[:, 36:].any()
+    np.testing.assert_array_equal(c, closing(m, 2, backend="reference"))
+    with pytest.raises(ValueError, match="2-D mask"):
+        closing(np.zeros((2, 2, 2), bool), 1)
+    with pytest.raises(ValueError, match="iterations"):
+        closing(m, 0)

@@ -204,6 +204,51 @@ def screen(flat_resp, flat_idx, n_valid, max_f, out):  # pragma: no cover - comp
         out[n] = acc / (4.0 * F) if F > 0 else 0.0
 
 
+# Binary closing by the 4-neighbour cross (multiview.closing).
+
+@numba.njit(cache=True, nogil=True, boundscheck=False)
+def _l1_pass(d):  # pragma: no cover - compiled; two raster passes: the exact city-block distance
+    h, w = d.shape
+    for y in range(h):
+        for x in range(w):
+            if y > 0 and d[y - 1, x] + 1 < d[y, x]:
+                d[y, x] = d[y - 1, x] + 1
+            if x > 0 and d[y, x - 1] + 1 < d[y, x]:
+                d[y, x] = d[y, x - 1] + 1
+    for y in range(h - 1, -1, -1):
+        for x in range(w - 1, -1, -1):
+            if y < h - 1 and d[y + 1, x] + 1 < d[y, x]:
+                d[y, x] = d[y + 1, x] + 1
+            if x < w - 1 and d[y, x + 1] + 1 < d[y, x]:
+                d[y, x] = d[y, x + 1] + 1
+
+
+@numba.njit(cache=True, nogil=True, boundscheck=False)
+def l1_closing(on, k, out):  # pragma: no cover - compiled; ndimage.binary_closing(on, iterations=k)
+    # k dilations by the cross reach the pixels within city-block distance k of a set one; k erosions (the
+    # outside counting 0, as ndimage's border_value) keep those whose nearest unset pixel, or the outside,
+    # is farther than k. Two distance transforms instead of 2k passes over the window.
+    h, w = on.shape
+    big = h + w + 2
+    d = np.empty((h + 2, w + 2), np.int32)
+    for y in range(h + 2):
+        for x in range(w + 2):
+            d[y, x] = big
+    for y in range(h):
+        for x in range(w):
+            if on[y, x]:
+                d[y + 1, x + 1] = 0
+    _l1_pass(d)  # the frame is never set, so it does not change the distances inside
+    for y in range(h + 2):
+        for x in range(w + 2):
+            inside = 0 < y < h + 1 and 0 < x < w + 1
+            d[y, x] = big if inside and d[y, x] <= k else 0
+    _l1_pass(d)
+    for y in range(h):
+        for x in range(w):
+            out[y, x] = d[y + 1, x + 1] > k
+
+
 # Capped distance transform (refine.capped_distance).
 
 @numba.njit(cache=True, nogil=True, boundscheck=False)

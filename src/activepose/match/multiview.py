@@ -372,12 +372,28 @@ def _window_iou(points_o, R_w_o, t_w_o, win, T_w_c, K, spacing_m) -> float:
     sil[ij[:, 1], ij[:, 0]] = True
     # Gaps between projected points are ~2 nearest-neighbour spacings (fewer where front and back overlap).
     gap = 2.0 * spacing_m * K[0, 0] / np.median(X[:, 2]) * sub
-    sil |= ndimage.binary_closing(sil, iterations=max(1, int(np.ceil(gap / 2))))
+    sil |= closing(sil, max(1, int(np.ceil(gap / 2))))
     m = np.zeros((y1 - y0, x1 - x0), bool)
     m[my - y0:my - y0 + mh, mx - x0:mx - x0 + mw] = on
     m = np.repeat(np.repeat(m, sub, axis=0), sub, axis=1)
     union = (sil | m).sum()
     return float((sil & m).sum() / union) if union else float("nan")
+
+
+def closing(mask: np.ndarray, iterations: int, backend: str = "numba") -> np.ndarray:
+    """``ndimage.binary_closing(mask (h, w) bool, iterations=iterations)`` (the 4-neighbour cross, outside the
+    array 0): from two city-block distance transforms (``"numba"``, a third of the time at the silhouettes'
+    4-5 iterations), or scipy's ``2 · iterations`` passes (``"reference"``)."""
+    mask = np.asarray(mask, bool)
+    if mask.ndim != 2 or iterations < 1:
+        raise ValueError(f"closing: need a 2-D mask and iterations >= 1, got {mask.shape} and {iterations}")
+    if backend == "reference":
+        return ndimage.binary_closing(mask, iterations=int(iterations))
+    from . import _compiled  # numba, imported on first use
+
+    out = np.empty(mask.shape, bool)
+    _compiled.l1_closing(np.ascontiguousarray(mask), int(iterations), out)
+    return out
 
 
 def point_spacing(points_o: np.ndarray) -> float:
