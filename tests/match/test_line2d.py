@@ -121,6 +121,24 @@ def test_grid_kernel_property(seed, step, k, H, W):
         line2d.score_templates_reference(responses, xy, labels, n_valid, np.arange(6), base, win))
 
 
+@pytest.mark.parametrize(("radius", "step", "kernel"), [(16, 4, "grid"), (16, 4, "gather"), (4, 2, "auto"),
+                                                      (0, 1, "grid")])
+def test_best_scores_are_the_max_and_first_argmax_of_the_scores(radius, step, kernel):
+    rng = np.random.default_rng(7)
+    responses, xy, labels, n_valid = _random_case(rng)
+    responses = np.minimum(responses, 1)  # few distinct values: many ties, where the first shift must win
+    base = rng.integers(-20, 21, (40, 2))
+    win = line2d.window_offsets(radius, step)
+    ref = line2d.score_templates_reference(responses, xy, labels, n_valid, np.arange(40), base, win)
+    best, arg = line2d.best_scores(responses, xy, labels, n_valid, np.arange(40), base, win, kernel=kernel)
+    np.testing.assert_array_equal(arg, np.argmax(ref, axis=1))
+    np.testing.assert_array_equal(best, ref.max(axis=1))
+    assert best.dtype == np.float32
+    b2, a2 = line2d.best_scores_reference(responses, xy, labels, n_valid, np.arange(40), base, win)
+    np.testing.assert_array_equal(b2, best)
+    np.testing.assert_array_equal(a2, arg)
+
+
 def test_window_grid_rejects_other_windows():
     assert line2d.window_grid(np.array([[0, 0], [1, 0]])) is None
     assert line2d.window_grid(line2d.window_offsets(4, 2)[::-1]) is None

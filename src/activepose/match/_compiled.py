@@ -155,15 +155,18 @@ def grid_layout(resp, s, k):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True, nogil=True, boundscheck=False)
-def score_grid(lin, xy, labels, n_valid, idx, base, k, max_f, out):  # pragma: no cover - compiled
+def score_grid(lin, xy, labels, n_valid, idx, base, k, max_f, out, best, arg):  # pragma: no cover - compiled
     # `score` for the window line2d.window_offsets(k * s, s) on grid_layout(resp, s, k): the same sums,
     # 4x faster on the screening pass (the contiguous run vectorises; `score` gathers (2k+1)² scattered
     # bytes per feature). Only a window that leaves the padded layout is bounds-checked, and what lies
     # outside it is outside the maps, which counts 0 as in the reference. uint16 sums: a feature adds
-    # at most 4 and a template has far fewer than 2**14 features.
+    # at most 4 and a template has far fewer than 2**14 features. `out (M, D)` gets every score, or, when
+    # it has no rows, `best (M,)` and `arg (M,)` get each template's best and its first shift in window
+    # order (np.argmax's), without the (M, D) array a whole bank's screening would fill.
     _, s, _, hc, wc, n = lin.shape
     pad = k + 1
     nn = n * n
+    every = out.shape[0] > 0
     flat = lin.reshape(lin.size)
     acc = np.zeros(nn, np.uint16)
     for m in range(idx.shape[0]):
@@ -189,9 +192,18 @@ def score_grid(lin, xy, labels, n_valid, idx, base, k, max_f, out):  # pragma: n
                             if 0 <= yy < hc:
                                 acc[j * n + i] += flat[((plane * hc + yy) * wc + xx) * n]
         sc = 1.0 / (4.0 * F) if F > 0 else 0.0
-        for i in range(n):
-            for j in range(n):
-                out[m, i * n + j] = acc[j * n + i] * sc
+        if every:
+            for i in range(n):
+                for j in range(n):
+                    out[m, i * n + j] = acc[j * n + i] * sc
+        else:
+            top, at = -1, 0
+            for i in range(n):
+                for j in range(n):
+                    if acc[j * n + i] > top:  # equal sums, equal scores: the first stays, as np.argmax's
+                        top, at = np.int64(acc[j * n + i]), i * n + j
+            best[m] = top * sc
+            arg[m] = at
 
 
 @numba.njit(cache=True, nogil=True, boundscheck=False)

@@ -436,19 +436,55 @@ def score_templates(responses: np.ndarray, xy: np.ndarray, labels: np.ndarray, n
     4x faster on the screening pass over a whole bank, slower where little is scored; ``"auto"`` picks by
     the work. Any input is safe and gives the reference's scores.
     """
+    got = _score(responses, xy, labels, n_valid, idx, base, window, max_features, kernel, every=True)
+    if got is None:  # pragma: no cover - without numba
+        return score_templates_reference(responses, xy, labels, n_valid, idx, base, window, max_features)
+    return got
+
+
+def best_scores(responses: np.ndarray, xy: np.ndarray, labels: np.ndarray, n_valid: np.ndarray,
+                idx: np.ndarray, base: np.ndarray, window: np.ndarray, max_features: int | None = None,
+                kernel: str = "auto") -> tuple[np.ndarray, np.ndarray]:
+    """Each template's best score ``(M,)`` float32 over ``window`` and the index ``(M,)`` of its shift (the
+    first of equal ones): ``s.max(1)`` and ``s.argmax(1)`` of :func:`score_templates`'s ``s``, without
+    the ``(M, D)`` array where the grid kernel runs (a whole bank's screening: 23 112 × 81 for the fandisk)."""
+    got = _score(responses, xy, labels, n_valid, idx, base, window, max_features, kernel, every=False)
+    if isinstance(got, tuple):
+        return got
+    s = got if got is not None else score_templates_reference(responses, xy, labels, n_valid, idx, base, window,
+                                                              max_features)
+    if s.shape[1] == 0:
+        raise ValueError("best_scores: the window is empty")
+    arg = np.argmax(s, axis=1)
+    return s[np.arange(len(s)), arg], arg
+
+
+def best_scores_reference(responses: np.ndarray, xy: np.ndarray, labels: np.ndarray, n_valid: np.ndarray,
+                          idx: np.ndarray, base: np.ndarray, window: np.ndarray,
+                          max_features: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`best_scores` from :func:`score_templates_reference` (the plain-numpy reference)."""
+    s = score_templates_reference(responses, xy, labels, n_valid, idx, base, window, max_features)
+    if s.shape[1] == 0:
+        raise ValueError("best_scores: the window is empty")
+    arg = np.argmax(s, axis=1)
+    return s[np.arange(len(s)), arg], arg
+
+
+def _score(responses, xy, labels, n_valid, idx, base, window, max_features, kernel: str, every: bool):
+    """The compiled scores (``every``) or, where the grid kernel runs and not ``every``, ``(best, arg)``;
+    None without numba."""
     if kernel not in ("auto", "gather", "grid"):
         raise ValueError(f"score_templates: kernel must be 'auto', 'gather' or 'grid', got {kernel!r}")
     gather, _ = _kernels()
     if gather is None:  # pragma: no cover
-        return score_templates_reference(responses, xy, labels, n_valid, idx, base, window, max_features)
+        return None
     responses, xy, labels, n_valid, idx, base, window = _check_score_args(
         responses, xy, labels, n_valid, idx, base, window)
     grid = window_grid(window)
     if kernel == "grid" and grid is None:
         raise ValueError(f"score_templates: kernel 'grid' needs a window of window_offsets(), got {window.tolist()}")
-    out = np.zeros((len(idx), len(window)), dtype=np.float32)
     if len(idx) == 0 or len(window) == 0:
-        return out
+        return np.zeros((len(idx), len(window)), dtype=np.float32)
     max_f = xy.shape[1] if max_features is None else int(max_features)
     # Conversions are no-ops for a TemplateBank's arrays (stored in these dtypes).
     args = (np.ascontiguousarray(xy, dtype=np.int16), np.ascontiguousarray(labels, dtype=np.uint8),
@@ -458,13 +494,16 @@ def score_templates(responses: np.ndarray, xy: np.ndarray, labels: np.ndarray, n
         # candidates' full pass, where laying it out costs more than the gather.
         big = grid is not None and len(idx) * len(window) * max_f > 8 * responses.size * (2 * grid[1] + 1)
         kernel = "grid" if big else "gather"
-    if kernel == "grid":
-        layout, score_grid = _GRID
-        step, k = grid
-        score_grid(layout(responses, step, k), *args, k, max_f, out)
-    else:
+    if kernel == "gather":
+        out = np.zeros((len(idx), len(window)), dtype=np.float32)
         gather(responses, *args, window, max_f, out)
-    return out
+        return out
+    layout, score_grid = _GRID
+    step, k = grid
+    out = np.zeros((len(idx) if every else 0, len(window)), dtype=np.float32)
+    best, arg = np.zeros(0 if every else len(idx), np.float32), np.zeros(0 if every else len(idx), np.int64)
+    score_grid(layout(responses, step, k), *args, k, max_f, out, best, arg)
+    return out if every else (best, arg)
 
 
 def window_grid(window: np.ndarray) -> tuple[int, int] | None:

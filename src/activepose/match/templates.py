@@ -631,10 +631,9 @@ class TemplateBank:
                 best_off = np.zeros((len(self), 2), np.int64)
             else:  # shifted or inside larger maps (multi-scale): the general kernel
                 swin = line2d.window_offsets(p.screen_radius, p.screen_step)
-                s = score(screen, self.offsets, self.labels, self.n_valid, np.arange(len(self)), shift, swin,
-                          max_features=p.screen_features)
-                best_d = np.argmax(s, axis=1)
-                best = s[np.arange(len(self)), best_d]
+                best_of = line2d.best_scores if p.backend == "numba" else line2d.best_scores_reference
+                best, best_d = best_of(screen, self.offsets, self.labels, self.n_valid, np.arange(len(self)), shift,
+                                       swin, max_features=p.screen_features)
                 best_off = swin[best_d]
             n_c = min(p.candidates, len(self))
             idx = np.argpartition(-best, n_c - 1)[:n_c]
