@@ -157,12 +157,13 @@ def grid_layout(resp, s, k):  # pragma: no cover - compiled
 @numba.njit(cache=True, nogil=True, boundscheck=False)
 def score_grid(lin, xy, labels, n_valid, idx, base, k, max_f, out, best, arg):  # pragma: no cover - compiled
     # `score` for the window line2d.window_offsets(k * s, s) on grid_layout(resp, s, k): the same sums,
-    # 4x faster on the screening pass (the contiguous run vectorises; `score` gathers (2k+1)² scattered
-    # bytes per feature). Only a window that leaves the padded layout is bounds-checked, and what lies
-    # outside it is outside the maps, which counts 0 as in the reference. uint16 sums: a feature adds
-    # at most 4 and a template has far fewer than 2**14 features. `out (M, D)` gets every score, or, when
-    # it has no rows, `best (M,)` and `arg (M,)` get each template's best and its first shift in window
-    # order (np.argmax's), without the (M, D) array a whole bank's screening would fill.
+    # 2.3-2.9x faster on a bank's screening at +-16 px (bench_match.py): the contiguous run vectorises,
+    # where `score` gathers (2k+1)² scattered bytes per feature. Only a window that leaves the padded
+    # layout is bounds-checked, and what lies outside it is outside the maps, which counts 0 as in the
+    # reference. uint16 sums: a feature adds at most 4 and a template has far fewer than 2**14 features.
+    # `out (M, D)` gets every score, or, when it has no rows, `best (M,)` and `arg (M,)` get each
+    # template's best and its first shift in window order (np.argmax's), without the (M, D) array a
+    # whole bank's screening would fill.
     _, s, _, hc, wc, n = lin.shape
     pad = k + 1
     nn = n * n

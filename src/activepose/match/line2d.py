@@ -433,8 +433,8 @@ def score_templates(responses: np.ndarray, xy: np.ndarray, labels: np.ndarray, n
     ``kernel``: ``"gather"`` reads each feature's shifts one by one (a feature whose whole window lies inside
     the maps skips the bounds checks); ``"grid"``, for a window of :func:`window_offsets`, first lays the maps
     out so that each feature's shifts are one contiguous run (:func:`~activepose.match._compiled.grid_layout`),
-    4x faster on the screening pass over a whole bank, slower where little is scored; ``"auto"`` picks by
-    the work. Any input is safe and gives the reference's scores.
+    2.3–2.9× faster on the screening pass over a whole bank at ±16 px (``bench_match.py``), slower where little
+    is scored; ``"auto"`` picks by the work. Any input is safe and gives the reference's scores.
     """
     got = _score(responses, xy, labels, n_valid, idx, base, window, max_features, kernel, every=True)
     if got is None:  # pragma: no cover - without numba

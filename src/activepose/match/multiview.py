@@ -382,7 +382,7 @@ def _window_iou(points_o, R_w_o, t_w_o, win, T_w_c, K, spacing_m) -> float:
 
 def closing(mask: np.ndarray, iterations: int, backend: str = "numba") -> np.ndarray:
     """``ndimage.binary_closing(mask (h, w) bool, iterations=iterations)`` (the 4-neighbour cross, outside the
-    array 0): from two city-block distance transforms (``"numba"``, a third of the time at the silhouettes'
+    array 0): from two city-block distance transforms (``"numba"``, 2–3× faster at the silhouettes'
     4-5 iterations), or scipy's ``2 · iterations`` passes (``"reference"``)."""
     mask = np.asarray(mask, bool)
     if mask.ndim != 2 or iterations < 1:
