@@ -706,6 +706,38 @@ def test_a_pose_that_fits_far_worse_than_the_bin_s_is_refined_again_from_around_
     assert len(calls) == n1  # nothing changed: cached
 
 
+def test_a_rescued_pose_must_fit_better_by_the_margin():
+    """The same bin, but the part's true pose fits only 2 % better than where its centres put it: with the
+    default margin (5 %) the first refinement stays, with none the rescue takes the other pose."""
+    model = builtin_part("zigzag")
+    rng = np.random.default_rng(11)
+    T_w_o = dense_bin(rng, 3, 2, 0.06)[:6]
+    T_w_q = T_w_o.copy()
+    T_w_q[0, :3, 3] += [0.02, 0.0, 0.0]
+    T_w_c = viewpoints.candidate_views(55, seed=9)[::9]
+    sims = simulate_views(T_w_q, T_w_c, K0, NoiseModel.constant(0.3, 1.0, 0.0), 5, None, model.symmetries)
+
+    def refiner(hyps, t_w_o, views):
+        d = np.linalg.norm(T_w_o[:, :3, 3] - t_w_o, axis=1)
+        g = int(np.argmin(d))
+        if d[g] < 0.010:
+            return T_w_o[g, :3, :3], T_w_o[g, :3, 3], (1.47 if g == 0 else 0.5)
+        return hyps[0], t_w_o, 1.5
+
+    def part0_error_mm(margin):
+        cfg = dataclasses.replace(CFG, rescue_fit_ratio=1.1, rescue_margin=margin)
+        est = SceneEstimator(model, cfg, pose_refiner=refiner)
+        for v, s in enumerate(sims):
+            est.add_view(s.measurements, T_w_c[v], K0, edges=(lambda w, d: np.zeros((480, 640), np.float32)))
+        return 1e3 * min(np.linalg.norm(o.t_w_o - T_w_o[0, :3, 3]) for o in est.objects())
+
+    assert SceneConfig().rescue_margin == 0.05
+    assert part0_error_mm(0.05) > 15.0
+    assert part0_error_mm(0.0) < 1e-6
+    with pytest.raises(ValueError, match="rescue_margin"):
+        SceneConfig(rescue_margin=1.0)
+
+
 def test_the_rescue_measures_orientations_again_where_the_part_s_own_hypotheses_fit_best():
     """Part 0's centres are 20 mm off and so are its crops: ``orient`` there gives an orientation 40° wrong,
     and the refiner, within reach of the part but with no hypothesis near its orientation, fits it only half

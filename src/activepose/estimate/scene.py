@@ -236,6 +236,11 @@ class SceneConfig:
     ``None``: off. A translation 15–35 mm off (a crop re-cut in the wrong place, a voted centre 10–20 px off)
     gives wrong orientations, and the refiner, started there, stays in that basin, while its cost at the true
     pose is lower in 2 of 3 such cases (fandisk, seed 555, 4 views). README "Rescue"."""
+    rescue_margin: float = 0.05
+    """A pose refined from a rescue start replaces the first refinement only if it fits at least this fraction
+    better (cost below ``(1 - margin)`` × the first's). Without it (0) a wrong pose that fits a little better
+    (a neighbour's edges) replaced right ones: tube_fitting, 16 bins, 4 views, ADD* off 98.4, rescue 96.5,
+    with 5 % 98.7; dsub 96.3, 97.7, 97.8 (README "Rescue")."""
     rescue_offsets: tuple[float, ...] = (0.13, 0.27)
     """Offsets of those starts along each world axis, both ways, as fractions of the part's diameter (12 mm
     and 24 mm for the fandisk); a second round starts around the best one when it improved."""
@@ -283,6 +288,8 @@ class SceneConfig:
                              f"and >= 0, got {self.probe_min_views}, {self.probe_max_views} and {self.probe_move_mm}")
         if self.rescue_fit_ratio is not None and not self.rescue_fit_ratio > 0.0:
             raise ValueError(f"SceneConfig: rescue_fit_ratio must be > 0 or None, got {self.rescue_fit_ratio}")
+        if not 0.0 <= self.rescue_margin < 1.0:  # also refuses NaN
+            raise ValueError(f"SceneConfig: rescue_margin must be in [0, 1), got {self.rescue_margin}")
         if not all(np.isfinite(m) and m > 0 for m in self.rescue_offsets):
             raise ValueError(f"SceneConfig: rescue_offsets must be finite and > 0, got {self.rescue_offsets}")
         k = self.rescue_remeasure
@@ -1161,6 +1168,7 @@ class SceneEstimator:
         if (hit := self._cached(self._rescued, o, key)) is not None:
             return hit[0]
         best = got
+        limit = (1.0 - self.config.rescue_margin) * got[2]  # what a start's pose must beat to replace the first
         t0 = time.perf_counter()
         try:
             views = self._refiner_views(obs)
@@ -1177,7 +1185,7 @@ class SceneEstimator:
                     if res is None:
                         continue
                     tried.append(res)
-                    if res[2] < best[2]:
+                    if res[2] < min(best[2], limit):
                         best, improved = res, res[1] + res[0] @ self.center_o
                 # rescue_remeasure=k: LINE-2D again only where the object's own hypotheses fit best, for a
                 # fraction of the time of measuring at every start (and a point of ADD* on the fandisk)
@@ -1187,7 +1195,7 @@ class SceneEstimator:
                     if not found:
                         continue
                     again = self._refine_from(np.concatenate([hyps, *found]), q, views, q)
-                    if again is not None and again[2] < best[2]:
+                    if again is not None and again[2] < min(best[2], limit):
                         best, improved = again, again[1] + again[0] @ self.center_o
                 if improved is None:
                     break
