@@ -240,7 +240,7 @@ class SceneConfig:
     """A pose refined from a rescue start replaces the first refinement only if it fits at least this fraction
     better (cost below ``(1 - margin)`` × the first's). Without it (0) a wrong pose that fits a little better
     (a neighbour's edges) replaced right ones: tube_fitting, 16 bins, 4 views, ADD* off 98.4, rescue 96.5,
-    with 5 % 98.7; dsub 96.3, 97.7, 97.8 (README "Rescue")."""
+    with 5 % 98.7; dsub 96.3, 97.7, 97.8; fandisk (48 bins) 90.9, 94.0, 93.2 (README "Rescue")."""
     rescue_offsets: tuple[float, ...] = (0.13, 0.27)
     """Offsets of those starts along each world axis, both ways, as fractions of the part's diameter (12 mm
     and 24 mm for the fandisk); a second round starts around the best one when it improved."""
