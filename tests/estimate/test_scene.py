@@ -661,18 +661,25 @@ def test_centres_of_another_point_of_the_part_give_the_origin_s_pose():
         SceneEstimator(model, CFG, center_o=[0.0, np.nan, 0.0])
 
 
+def _rescue_bin():
+    """Six zigzag brackets in one layer, apart; part 0's centres are all 20 mm off (a wrong crop in every view)
+    while its edges are where it is. ``(model, T_w_o (6, 4, 4), T_w_c (V, 4, 4), simulated views)``."""
+    model = builtin_part("zigzag")
+    rng = np.random.default_rng(11)
+    T_w_o = dense_bin(rng, 3, 2, 0.06)[:6]
+    T_w_q = T_w_o.copy()
+    T_w_q[0, :3, 3] += [0.02, 0.0, 0.0]
+    T_w_c = viewpoints.candidate_views(55, seed=9)[::9]
+    sims = simulate_views(T_w_q, T_w_c, K0, NoiseModel.constant(0.3, 1.0, 0.0), 5, None, model.symmetries)
+    return model, T_w_o, T_w_c, sims
+
+
 def test_a_pose_that_fits_far_worse_than_the_bin_s_is_refined_again_from_around_it():
     """Part 0's centres are all 20 mm off (a wrong crop in every view) while its edges are where it is: the
     refiner, started at the centres' fit, stays there and fits badly. With ``rescue_fit_ratio`` that pose is
     refined again from starts around it, one of which is within the refiner's reach of the part: the part's
     true pose is reported, the other parts' poses do not change, and the rescue is cached like the alignment."""
-    model = builtin_part("zigzag")
-    rng = np.random.default_rng(11)
-    T_w_o = dense_bin(rng, 3, 2, 0.06)[:6]  # one layer, parts apart
-    T_w_q = T_w_o.copy()
-    T_w_q[0, :3, 3] += [0.02, 0.0, 0.0]
-    T_w_c = viewpoints.candidate_views(55, seed=9)[::9]
-    sims = simulate_views(T_w_q, T_w_c, K0, NoiseModel.constant(0.3, 1.0, 0.0), 5, None, model.symmetries)
+    model, T_w_o, T_w_c, sims = _rescue_bin()
     calls = []
 
     def refiner(hyps, t_w_o, views):
@@ -709,13 +716,7 @@ def test_a_pose_that_fits_far_worse_than_the_bin_s_is_refined_again_from_around_
 def test_a_rescued_pose_must_fit_better_by_the_margin():
     """The same bin, but the part's true pose fits only 2 % better than where its centres put it: with the
     default margin (5 %) the first refinement stays, with none the rescue takes the other pose."""
-    model = builtin_part("zigzag")
-    rng = np.random.default_rng(11)
-    T_w_o = dense_bin(rng, 3, 2, 0.06)[:6]
-    T_w_q = T_w_o.copy()
-    T_w_q[0, :3, 3] += [0.02, 0.0, 0.0]
-    T_w_c = viewpoints.candidate_views(55, seed=9)[::9]
-    sims = simulate_views(T_w_q, T_w_c, K0, NoiseModel.constant(0.3, 1.0, 0.0), 5, None, model.symmetries)
+    model, T_w_o, T_w_c, sims = _rescue_bin()
 
     def refiner(hyps, t_w_o, views):
         d = np.linalg.norm(T_w_o[:, :3, 3] - t_w_o, axis=1)
@@ -745,13 +746,7 @@ def test_the_rescue_measures_orientations_again_where_the_part_s_own_hypotheses_
     and its orientation stays wrong; with ``rescue_remeasure=2`` LINE-2D (here ``orient``) is asked again at
     the best refined starts, where it sees the part, and the pose is right, for a fraction of the calls of
     measuring at every start (``None``)."""
-    model = builtin_part("zigzag")
-    rng = np.random.default_rng(11)
-    T_w_o = dense_bin(rng, 3, 2, 0.06)[:6]
-    T_w_q = T_w_o.copy()
-    T_w_q[0, :3, 3] += [0.02, 0.0, 0.0]
-    T_w_c = viewpoints.candidate_views(55, seed=9)[::9]
-    sims = simulate_views(T_w_q, T_w_c, K0, NoiseModel.constant(0.3, 1.0, 0.0), 5, None, model.symmetries)
+    model, T_w_o, T_w_c, sims = _rescue_bin()
     wrong = so3.exp(np.array([0.0, 0.0, np.radians(40.0)]))
 
     def angle_deg(R, G):
