@@ -361,10 +361,11 @@ def report(args, rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def _merge(rows: list[dict], new: list[dict]) -> list[dict]:
-    """``rows`` with ``new`` in, each replacing the row of its key, sorted as the tables list them."""
+def _merge(rows: list[dict], new: list[dict], parts: list[str]) -> list[dict]:
+    """``rows`` with ``new`` in, each replacing the row of its key, sorted as the tables list them (weights,
+    then ``parts``' order)."""
     keys = {_key(r) for r in new}
-    order = {n: i for i, n in enumerate(available_parts())}
+    order = {n: i for i, n in enumerate(parts)}
     return sorted([r for r in rows if _key(r) not in keys] + new,
                   key=lambda r: (r["weights"], order.get(r["part"], 99)))
 
@@ -445,7 +446,7 @@ def main() -> None:
     store = out / f"{args.name}.json"
     rows = json.loads(store.read_text()) if store.exists() else []
     if args.with_:
-        rows = _merge(rows, _borrowed(out, args.with_, set(chosen)))
+        rows = _merge(rows, _borrowed(out, args.with_, set(chosen)), list(parts))
         atomic_write_text(store, json.dumps(rows, indent=1))
     if args.rewrite:
         if not rows:
@@ -460,7 +461,7 @@ def main() -> None:
                            args.resolution_px, tuple(int(n) for n in args.view_counts.split(",") if n),
                            args.occluded_sigma_power, args.dissolve_interpenetrating, args.rescue_fit_ratio)
         row["command"] = " ".join(["python benchmarks/bench_parts.py", *sys.argv[1:]])
-        rows = _merge(rows, [row])
+        rows = _merge(rows, [row], list(parts))
         atomic_write_text(store, json.dumps(rows, indent=1))
         atomic_write_text(out / f"{args.name}.md", report(args, rows))
         log.info("%s: 8 views ADD* %s %%, 2 + 2 NBV %s %% (%.0f s)", name, _pct(row.get("add_8")),

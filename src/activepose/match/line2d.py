@@ -449,21 +449,20 @@ def best_scores(responses: np.ndarray, xy: np.ndarray, labels: np.ndarray, n_val
     first of equal ones): ``s.max(1)`` and ``s.argmax(1)`` of :func:`score_templates`'s ``s``, without
     the ``(M, D)`` array where the grid kernel runs (a whole bank's screening: 23 112 × 81 for the fandisk)."""
     got = _score(responses, xy, labels, n_valid, idx, base, window, max_features, kernel, every=False)
-    if isinstance(got, tuple):
-        return got
-    s = got if got is not None else score_templates_reference(responses, xy, labels, n_valid, idx, base, window,
-                                                              max_features)
-    if s.shape[1] == 0:
-        raise ValueError("best_scores: the window is empty")
-    arg = np.argmax(s, axis=1)
-    return s[np.arange(len(s)), arg], arg
+    if got is None:  # pragma: no cover - without numba
+        return best_scores_reference(responses, xy, labels, n_valid, idx, base, window, max_features)
+    return got if isinstance(got, tuple) else _best_of(got)
 
 
 def best_scores_reference(responses: np.ndarray, xy: np.ndarray, labels: np.ndarray, n_valid: np.ndarray,
                           idx: np.ndarray, base: np.ndarray, window: np.ndarray,
                           max_features: int | None = None) -> tuple[np.ndarray, np.ndarray]:
     """:func:`best_scores` from :func:`score_templates_reference` (the plain-numpy reference)."""
-    s = score_templates_reference(responses, xy, labels, n_valid, idx, base, window, max_features)
+    return _best_of(score_templates_reference(responses, xy, labels, n_valid, idx, base, window, max_features))
+
+
+def _best_of(s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each row's max of scores ``s (M, D)`` and its first argmax."""
     if s.shape[1] == 0:
         raise ValueError("best_scores: the window is empty")
     arg = np.argmax(s, axis=1)
