@@ -29,6 +29,7 @@ import warnings
 from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
 from rich.logging import RichHandler
 
 from activepose.cache import cache_dir
@@ -257,13 +258,24 @@ def interval_table(rows: list[dict]) -> list[str]:
     return out
 
 
+def _versus(label: str, first: str) -> str:
+    """``label − first``, with the flags both share written once."""
+    (a, _, flags_a), (b, _, flags_b) = label.partition(" "), first.partition(" ")
+    if flags_a == flags_b:
+        return f"{a} − {b}" + (f" ({flags_a})" if flags_a else "")
+    return f"{label} − {first}"
+
+
 def weights_table(rows: list[dict]) -> list[str]:
     """Fixed views, one weights label against another on the same bins: per part, each label against the
     first one measured (the first row of that part in the file), on the seeds both were measured on, those
-    seeds' bins pooled and paired (``bootstrap_difference``). Empty when no part has two labels on one seed."""
+    seeds' bins pooled and paired (``bootstrap_difference``); then, for a pair of labels that several parts
+    have, the mean over those parts of the difference (bins resampled within each part,
+    ``bootstrap_mean_rate``). Empty when no part has two labels on one seed."""
     rows = [r for r in rows if r.get("records")]
     fixed = sorted({n for r in rows for x in _records(r) if x.mode == "fixed" for n in x.n_views})
     out = []
+    pairs: dict[tuple, list[list[SceneRecord]]] = {}  # (label, first label, seeds) -> each part's records
     for part in dict.fromkeys(r["part"] for r in rows):
         rp = [r for r in rows if r["part"] == part]
         labels = list(dict.fromkeys(r["weights"] for r in rp))
@@ -284,12 +296,21 @@ def weights_table(rows: list[dict]) -> list[str]:
                     cells.append(f"{100 * s_old.sum() / t_old.sum():.1f} → {100 * s_new.sum() / t_new.sum():.1f}, "
                                  f"{d.format(True, True)}")
             bins = len({x.scene for x in recs if x.mode == "new"})
-            (a, _, flags_a), (b, _, flags_b) = label.partition(" "), labels[0].partition(" ")
-            versus = f"{label} − {labels[0]}"
-            if flags_a == flags_b:  # the flags once
-                versus = f"{a} − {b}" + (f" ({flags_a})" if flags_a else "")
-            out.append(f"| {part} | {versus} | {bins} ({', '.join(map(str, seeds))}) | "
+            pairs.setdefault((label, labels[0], tuple(seeds)), []).append(recs)
+            out.append(f"| {part} | {_versus(label, labels[0])} | {bins} ({', '.join(map(str, seeds))}) | "
                        + " | ".join(cells) + " |")
+    for (label, first, seeds), per_part in pairs.items():
+        if len(per_part) < 2:
+            continue
+        cells = []
+        for n in fixed:
+            for m in ("add", "strict"):
+                counts = [paired_counts(recs, "new", "old", n, m) for recs in per_part]
+                rate = [100 * np.mean([c[i].sum() / c[i + 1].sum() for c in counts]) for i in (2, 0)]
+                cells.append(f"{rate[0]:.1f} → {rate[1]:.1f}, {bootstrap_mean_rate(counts).format(True, True)}")
+        bins = sum(len({x.scene for x in recs if x.mode == "new"}) for recs in per_part)
+        out.append(f"| mean of {len(per_part)} parts | {_versus(label, first)} | {bins} "
+                   f"({', '.join(map(str, seeds))}) | " + " | ".join(cells) + " |")
     if not out:
         return []
     head = "| part | weights | bins (seeds) | " + " | ".join(f"{m} {n} v" for n in fixed for m in ("ADD*", "5/10"))

@@ -59,3 +59,16 @@ def test_a_worse_label_reads_negative_and_an_unsettled_one_is_not_bold(bench):
     mixed = [_row("b.pt", 901, [16, 15, 15, 14, 17, 13, 15, 16])]
     line = bench.weights_table(old + mixed)[2]
     assert "**" not in line.split("|")[4]  # the 4-view ADD* cell: ± one trial per bin, not settled
+
+
+def test_two_labels_on_several_parts_get_the_mean_of_their_differences(bench):
+    rows = [_row("old.pt", 901, [10] * 8, part="fandisk"), _row("new.pt", 901, [14] * 8, part="fandisk"),
+            _row("old.pt", 901, [16] * 8, part="gear"), _row("new.pt", 901, [16] * 8, part="gear")]
+    table = bench.weights_table(rows)
+    assert len(table) == 2 + 3  # head, rule, two parts, their mean
+    line = table[-1]
+    assert line.startswith("| mean of 2 parts | new.pt − old.pt (+probe) | 16 (901) |")
+    # fandisk +20 points in every bin, gear +0: the mean +10, and no resample moves it (every bin alike)
+    assert line.split("|")[4].strip() == "65.0 → 75.0, **+10.0 [+10.0, +10.0]**"
+    # one part with both labels: no mean row
+    assert not any("mean of" in x for x in bench.weights_table(rows[:2] + rows[2:3]))
