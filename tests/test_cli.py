@@ -92,6 +92,9 @@ def test_train_on_several_datasets_from_shipped_weights(tiny_dataset, tiny_gear_
         main(["train", *data, "--out", str(tmp_path), "--mecnet-loss-weights", "1,3", "--quiet"])
     with pytest.raises(SystemExit):
         main(["train", *data, "--out", str(tmp_path), "--vote-point", "tip", "--quiet"])
+    for bad in ("2,2,2", "2,0,2,2", "deep"):  # argparse: "expected four block counts >= 1"
+        with pytest.raises(SystemExit):
+            main(["train", *data, "--out", str(tmp_path), "--detector-layers", bad, "--quiet"])
     # Σ_u refitted on the held-out scenes of both parts (a run stopped before calibrating is mended so).
     del ck["cov_scale"]
     atomic_save(ck, tmp_path / "mecnet.pt")

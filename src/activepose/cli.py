@@ -185,7 +185,9 @@ def _cmd_train(args) -> int:
         init = shipped_weights(init)
     if args.net in ("detector", "both"):
         cfg = TrainConfig(minutes=args.detector_minutes, batch=args.detector_batch, **common)
-        p = train_detector(data, det_ck, cfg, CenterNetConfig(input_scale=args.detector_scale), part=args.part,
+        det_cfg = CenterNetConfig(encoder=ResNetConfig(width=args.detector_width, layers=args.detector_layers),
+                                  input_scale=args.detector_scale)
+        p = train_detector(data, det_ck, cfg, det_cfg, part=args.part,
                            resume=args.resume, init=init, crop=args.detector_crop)
         log.info("detector: %d steps in %.1f min -> %s", p["steps"], p["elapsed_s"] / 60, det_ck)
     if args.net in ("mecnet", "both"):
@@ -204,6 +206,13 @@ def _cmd_train(args) -> int:
         export_weights(det_ck, mec_ck, args.export)
         log.info("wrote weights %s (%.1f MB)", args.export, Path(args.export).stat().st_size / 1e6)
     return 0
+
+
+def _four_blocks(text: str) -> tuple[int, ...]:
+    got = _int_list(text)
+    if len(got) != 4 or min(got) < 1:
+        raise argparse.ArgumentTypeError(f"expected four block counts >= 1 (e.g. 2,2,2,2), got {text!r}")
+    return got
 
 
 def _int_list(text: str) -> tuple[int, ...]:
@@ -571,6 +580,12 @@ def build_parser() -> argparse.ArgumentParser:
                          "of 32) instead of whole frames: cheaper steps (default: whole frames)")
     tr.add_argument("--detector-scale", type=float, default=0.5,
                     help="image scale the detector sees (default 0.5; its heatmap has one cell per 4 / scale px)")
+    tr.add_argument("--detector-width", type=int, default=32,
+                    help="detector ResNet width (default 32, half; 64 full). Another width than --init's trains "
+                         "from scratch")
+    tr.add_argument("--detector-layers", type=_four_blocks, default=(1, 1, 1, 1), metavar="A,B,C,D",
+                    help="detector ResNet blocks per stage (default 1,1,1,1: ResNet-10; 2,2,2,2: ResNet-18). More "
+                         "blocks than --init's start as the identity: the deeper detector starts as --init's")
     tr.add_argument("--mecnet-batch", type=int, default=32)
     tr.add_argument("--vote-point", choices=VOTE_POINTS, default="origin",
                     help="the point of the part MEC-Net's vector field points at: origin (default) or centroid "

@@ -168,6 +168,43 @@ def test_datasets_of_several_parts_train_generic_weights(tiny_dataset, tiny_gear
         initial_state(tmp_path / "zm.pt", "detector", asdict(det_cfg))
 
 
+
+def test_a_deeper_detector_starts_as_the_one_it_grows_from(tiny_dataset, tmp_path):
+    from dataclasses import asdict, replace
+
+    from activepose.detect.centernet import CenterNet, CenterNetConfig
+    from activepose.detect.train import train_detector
+    from activepose.net.checkpoint import initial_state
+
+    small = CenterNetConfig(encoder=ResNetConfig(width=8, layers=(1, 1, 1, 1)), head_width=8, image_size=(160, 128))
+    train_detector(tiny_dataset, tmp_path / "d.pt", TrainConfig(max_steps=2, batch=4, **QUIET), small)
+    ck = load_file(tmp_path / "d.pt")
+    net = CenterNet(small)
+    net.load_state_dict(ck["state"])
+    deep_cfg = replace(small, encoder=ResNetConfig(width=8, layers=(2, 1, 3, 2)))
+    torch.manual_seed(1)
+    deep = CenterNet(deep_cfg)
+    deep.load_state_dict(initial_state(tmp_path / "d.pt", "detector", asdict(deep_cfg), fresh=deep.state_dict()))
+    x = torch.rand(2, 3, 128, 160)
+    with torch.no_grad():
+        for a, b in zip(net.eval()(x), deep.eval()(x), strict=True):
+            assert torch.equal(a, b)  # the added blocks are the identity: the same network to the bit
+    # ... until it trains: the added blocks are parameters like any other (their last BN scale starts at 0)
+    assert deep.encoder.stages[2][2].bn2.weight.requires_grad
+    assert sum(p.numel() for p in deep.parameters()) > sum(p.numel() for p in net.parameters())
+    train_detector(tiny_dataset, tmp_path / "deep.pt", TrainConfig(max_steps=1, batch=4, **QUIET), deep_cfg,
+                   init=tmp_path / "d.pt")
+    assert tuple(load_file(tmp_path / "deep.pt")["arch"]["encoder"]["layers"]) == (2, 1, 3, 2)
+    # another width or another head: not a deepening; fewer blocks neither
+    for bad in (replace(small, encoder=ResNetConfig(width=16, layers=(2, 1, 1, 1))), replace(small, head_width=16)):
+        with pytest.raises(ValueError, match="only a deeper encoder"):
+            initial_state(tmp_path / "d.pt", "detector", asdict(bad), fresh=CenterNet(bad).state_dict())
+    deep_ck = tmp_path / "deep.pt"
+    with pytest.raises(ValueError, match="differs"):
+        initial_state(deep_ck, "detector", asdict(small), fresh=net.state_dict())
+    with pytest.raises(ValueError, match="differs"):  # without the new network's state, no deepening
+        initial_state(tmp_path / "d.pt", "detector", asdict(deep_cfg))
+
 def test_calibration_of_several_parts_goes_in_chunks_and_export_needs_it(tiny_dataset, tiny_gear_dataset, crops,
                                                                            tmp_path):
     from activepose.detect.centernet import CenterNetConfig

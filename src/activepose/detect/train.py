@@ -40,7 +40,7 @@ def train_detector(dataset, checkpoint: str | os.PathLike, cfg: TrainConfig | No
     meta = {"kind": "detector", "part": part, "model_hash": model_hash, "parts": parts, "arch": arch_dict(net_cfg),
             "crop": crop}
     if init is not None:
-        model.load_state_dict(initial_state(init, "detector", meta["arch"]))
+        model.load_state_dict(initial_state(init, "detector", meta["arch"], fresh=model.state_dict()))
         meta["init"] = str(init)
     torch.manual_seed(cfg.seed)
     sampler = frame_sampler(frames, cfg.batch, net_cfg, crop=crop)

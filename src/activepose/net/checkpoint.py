@@ -13,6 +13,7 @@ from __future__ import annotations
 import gzip
 import io
 import os
+import re
 import tempfile
 from dataclasses import asdict
 from pathlib import Path
@@ -102,9 +103,15 @@ def build_network(kind: str, arch: dict, state: dict, source: str = "checkpoint"
     return net.eval()
 
 
-def initial_state(path: str | os.PathLike, kind: str, arch: dict) -> dict:
+def initial_state(path: str | os.PathLike, kind: str, arch: dict, fresh: dict | None = None) -> dict:
     """State of the ``kind`` network in a weights file or training checkpoint, to start training from
-    (fine-tuning); ValueError if it holds no such network or its architecture differs from ``arch``."""
+    (fine-tuning); ValueError if it holds no such network or its architecture differs from ``arch``.
+
+    ``fresh``: the state of the network being trained (its ``state_dict()``). With it, an ``arch`` whose
+    encoder has more blocks per stage than the file's (and is otherwise the same) is allowed: the file's
+    blocks fill their places and each added block keeps ``fresh``'s, which a new :class:`~.resnet.ResNetEncoder`
+    initialises as the identity, so the deeper network starts as the file's network to the bit.
+    """
     ck = load_file(path)
     if ck.get("kind") == "weights":
         if kind not in ck:
@@ -115,12 +122,28 @@ def initial_state(path: str | os.PathLike, kind: str, arch: dict) -> dict:
     else:
         raise ValueError(f"{path}: a {ck.get('kind')} checkpoint, not a {kind} network or weights file")
     # The input scale resamples the images, not the weights: a detector may be fine-tuned at another one.
-    def weights_arch(a):
-        return {k: v for k, v in a.items() if k != "input_scale"}
+    def weights_arch(a, layers=None):
+        a = {k: v for k, v in a.items() if k != "input_scale"}
+        if layers is not None:
+            a["encoder"] = {**a["encoder"], "layers": tuple(layers)}
+        return a
 
-    if weights_arch(net_arch) != weights_arch(arch):
-        raise ValueError(f"{path}: its {kind} architecture {net_arch} differs from the one trained {arch}")
-    return state
+    src_layers = [int(n) for n in net_arch.get("encoder", {}).get("layers", ())]
+    dst_layers = [int(n) for n in arch.get("encoder", {}).get("layers", ())]
+    if weights_arch(net_arch) == weights_arch(arch):
+        return state
+    deeper = (fresh is not None and len(src_layers) == len(dst_layers) == 4
+              and all(d >= s for s, d in zip(src_layers, dst_layers, strict=True))
+              and weights_arch(net_arch, dst_layers) == weights_arch(arch, dst_layers))
+    if not deeper:
+        raise ValueError(f"{path}: its {kind} architecture {net_arch} differs from the one trained {arch}"
+                         + ("" if fresh is None else " (only a deeper encoder, the rest equal, can start from it)"))
+    added = {k for k in fresh if k not in state}
+    for k in added:
+        m = re.search(r"(?:^|\.)stages\.(\d+)\.(\d+)\.", k)
+        if m is None or int(m.group(2)) < src_layers[int(m.group(1))]:
+            raise ValueError(f"{path}: {k} of the deeper {kind} is not in an added block")
+    return {**state, **{k: fresh[k] for k in added}}
 
 
 def export_weights(detector_ckpt: str | os.PathLike, mecnet_ckpt: str | os.PathLike, out: str | os.PathLike) -> dict:

@@ -334,7 +334,7 @@ def train_mecnet(dataset, checkpoint: str | os.PathLike, cfg: TrainConfig | None
             "edge_dense_radius_px": float(crops.dense_radius_px), "loss_weights": list(lw),
             "vote_point": crops.vote_point, "box_jitter": float(crops.box_jitter)}
     if init is not None:
-        model.load_state_dict(initial_state(init, "mecnet", meta["arch"]))
+        model.load_state_dict(initial_state(init, "mecnet", meta["arch"], fresh=model.state_dict()))
         meta["init"] = str(init)
     sample = _crop_sampler(train_set, cfg.batch, aug, net_cfg.crop)
 
