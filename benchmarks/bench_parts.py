@@ -266,14 +266,19 @@ def _versus(label: str, first: str) -> str:
     return f"{label} − {first}"
 
 
-def weights_table(rows: list[dict]) -> list[str]:
-    """Fixed views, one weights label against another on the same bins: per part, each label against the
-    first one measured (the first row of that part in the file), on the seeds both were measured on, those
-    seeds' bins pooled and paired (``bootstrap_difference``); then, for a pair of labels that several parts
-    have, the mean over those parts of the difference (bins resampled within each part,
-    ``bootstrap_mean_rate``). Empty when no part has two labels on one seed."""
-    rows = [r for r in rows if r.get("records")]
-    fixed = sorted({n for r in rows for x in _records(r) if x.mode == "fixed" for n in x.n_views})
+def weights_table(rows: list[dict], mode: str = "fixed") -> list[str]:
+    """One weights label against another on the same bins, in fixed views or a 2 + 2 policy's runs (``mode``,
+    at its last view): per part, each label against the first one measured (the first row of that part in
+    the file), on the seeds both were measured on, those seeds' bins pooled and paired
+    (``bootstrap_difference``); then, for a pair of labels that several parts have, the mean over those parts
+    of the difference (bins resampled within each part, ``bootstrap_mean_rate``). Empty when no part has two
+    labels measured in ``mode`` on one seed."""
+    def ours(x: SceneRecord) -> bool:
+        return x.mode.split("#")[0] == mode
+
+    rows = [r for r in rows if any(ours(x) for x in _records(r))]
+    counts_at = sorted({n for r in rows for x in _records(r) if ours(x) for n in x.n_views})
+    counts_at = counts_at if mode == "fixed" else counts_at[-1:]
     out = []
     pairs: dict[tuple, list[list[SceneRecord]]] = {}  # (label, first label, seeds) -> each part's records
     for part in dict.fromkeys(r["part"] for r in rows):
@@ -287,15 +292,16 @@ def weights_table(rows: list[dict]) -> list[str]:
             recs = []
             for tag, lab in (("new", label), ("old", labels[0])):
                 got = pooled_records([r for r in rp if r["weights"] == lab and r.get("seed") in seeds])
-                recs += [replace(x, mode=tag) for x in got if x.mode == "fixed"]
+                # a policy's seeded draws (random#0, random#1) keep their suffix: scene_counts sums them per bin
+                recs += [replace(x, mode=tag + x.mode[len(mode):]) for x in got if ours(x)]
             cells = []
-            for n in fixed:
+            for n in counts_at:
                 for m in ("add", "strict"):
                     s_new, t_new, s_old, t_old = paired_counts(recs, "new", "old", n, m)
                     d = bootstrap_difference(s_new, t_new, s_old, t_old)  # the pooled rates need no resampling
                     cells.append(f"{100 * s_old.sum() / t_old.sum():.1f} → {100 * s_new.sum() / t_new.sum():.1f}, "
                                  f"{d.format(True, True)}")
-            bins = len({x.scene for x in recs if x.mode == "new"})
+            bins = len({x.scene for x in recs if x.mode.startswith("new")})
             pairs.setdefault((label, labels[0], tuple(seeds)), []).append(recs)
             out.append(f"| {part} | {_versus(label, labels[0])} | {bins} ({', '.join(map(str, seeds))}) | "
                        + " | ".join(cells) + " |")
@@ -303,17 +309,17 @@ def weights_table(rows: list[dict]) -> list[str]:
         if len(per_part) < 2:
             continue
         cells = []
-        for n in fixed:
+        for n in counts_at:
             for m in ("add", "strict"):
                 counts = [paired_counts(recs, "new", "old", n, m) for recs in per_part]
                 rate = [100 * np.mean([c[i].sum() / c[i + 1].sum() for c in counts]) for i in (2, 0)]
                 cells.append(f"{rate[0]:.1f} → {rate[1]:.1f}, {bootstrap_mean_rate(counts).format(True, True)}")
-        bins = sum(len({x.scene for x in recs if x.mode == "new"}) for recs in per_part)
+        bins = sum(len({x.scene for x in recs if x.mode.startswith("new")}) for recs in per_part)
         out.append(f"| mean of {len(per_part)} parts | {_versus(label, first)} | {bins} "
                    f"({', '.join(map(str, seeds))}) | " + " | ".join(cells) + " |")
     if not out:
         return []
-    head = "| part | weights | bins (seeds) | " + " | ".join(f"{m} {n} v" for n in fixed for m in ("ADD*", "5/10"))
+    head = "| part | weights | bins (seeds) | " + " | ".join(f"{m} {n} v" for n in counts_at for m in ("ADD*", "5/10"))
     head += " |"
     return [head, "|" + "---|" * (head.count("|") - 1), *out]
 
@@ -322,6 +328,8 @@ def report(args, rows: list[dict]) -> str:
     """The markdown of ``<name>.md``: how it was run, the table, the intervals, the commands of the rows."""
     ci = interval_table(rows)
     wt = weights_table(rows)
+    policies = dict.fromkeys(x.mode.split("#")[0] for r in rows for x in _records(r) if x.mode != "fixed")
+    wp = {m: t for m in policies if (t := weights_table(rows, m))}
     bins = ("held-out bins of 10–20 parts (`--scenes` and `--seed` of its row's run, never a training seed)"
             if args.rewrite else
             f"{args.scenes} held-out bins of 10–20 parts (seed {args.seed}, not a training seed)")
@@ -374,6 +382,9 @@ def report(args, rows: list[dict]) -> str:
            "Each weights label of a part against the first one in this file, on the bins both were measured on "
            "(seeds pooled): the pooled rates, then the difference in points [95 %], bins resampled jointly, bold "
            "where it excludes 0 on at least 8 bins.", "", *wt, ""] if wt else []),
+        *[line for m, t in wp.items() for line in (f"### Weights against weights, 2 + 2 {m}", "",
+                                                    "The same for the runs of that policy, at their last view.",
+                                                    "", *t, "")],
         "Runs that made these rows (weights paths as given):",
         "",
         *[f"- `{c}`" for c in dict.fromkeys(r.get("command", "?") for r in rows)],

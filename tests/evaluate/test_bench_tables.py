@@ -72,3 +72,18 @@ def test_two_labels_on_several_parts_get_the_mean_of_their_differences(bench):
     assert line.split("|")[4].strip() == "65.0 → 75.0, **+10.0 [+10.0, +10.0]**"
     # one part with both labels: no mean row
     assert not any("mean of" in x for x in bench.weights_table(rows[:2] + rows[2:3]))
+
+
+def test_a_policy_is_compared_across_labels_with_its_seeded_draws_summed_per_bin(bench):
+    def policy_row(weights, ok):  # two Random draws per bin, ok[k] of 10 right in each, at 2, 3 and 4 views
+        recs = [{"scene": f"{k:06d}", "mode": f"random#{d}", "n_views": [2, 3, 4], "add": [0.0, 0.0, s / 10],
+                 "strict": [0.0, 0.0, s / 10], "trials": [10, 10, 10]} for k, s in enumerate(ok) for d in (0, 1)]
+        return {"part": "gear", "weights": weights, "seed": 901, "scenes": len(ok), "records": recs}
+
+    rows = [policy_row("a.pt", [5] * 8), policy_row("b.pt", [7] * 8), _row("a.pt", 901, [10] * 8, part="gear")]
+    table = bench.weights_table(rows, "random")
+    assert len(table) == 3 and "| ADD* 4 v | 5/10 4 v |" in table[0]  # the 2 + 2 runs' last view only
+    assert "| 8 (901) |" in table[2]
+    assert table[2].split("|")[4].strip() == "50.0 → 70.0, **+20.0 [+20.0, +20.0]**"
+    assert bench.weights_table(rows, "nbv-occlusion") == []  # no runs of it
+    assert bench.weights_table(rows) == []  # fixed views: only a.pt has them
