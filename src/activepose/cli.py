@@ -581,8 +581,8 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--detector-scale", type=float, default=0.5,
                     help="image scale the detector sees (default 0.5; its heatmap has one cell per 4 / scale px)")
     tr.add_argument("--detector-width", type=int, default=32,
-                    help="detector ResNet width (default 32, half; 64 full). Another width than --init's trains "
-                         "from scratch")
+                    help="detector ResNet width (default 32, half; 64 full). --init needs the same width: another "
+                         "one trains from scratch, without --init")
     tr.add_argument("--detector-layers", type=_four_blocks, default=(1, 1, 1, 1), metavar="A,B,C,D",
                     help="detector ResNet blocks per stage (default 1,1,1,1: ResNet-10; 2,2,2,2: ResNet-18). More "
                          "blocks than --init's start as the identity: the deeper detector starts as --init's")
