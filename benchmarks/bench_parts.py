@@ -280,7 +280,8 @@ def weights_table(rows: list[dict], mode: str = "fixed") -> list[str]:
     counts_at = sorted({n for r in rows for x in _records(r) if ours(x) for n in x.n_views})
     counts_at = counts_at if mode == "fixed" else counts_at[-1:]
     out = []
-    pairs: dict[tuple, list[list[SceneRecord]]] = {}  # (label, first label, seeds) -> each part's records
+    # (label, first label, seeds) -> per part, its bins and its paired counts at each (views, metric)
+    pairs: dict[tuple, list[tuple[int, dict]]] = {}
     for part in dict.fromkeys(r["part"] for r in rows):
         rp = [r for r in rows if r["part"] == part]
         labels = list(dict.fromkeys(r["weights"] for r in rp))
@@ -294,27 +295,25 @@ def weights_table(rows: list[dict], mode: str = "fixed") -> list[str]:
                 got = pooled_records([r for r in rp if r["weights"] == lab and r.get("seed") in seeds])
                 # a policy's seeded draws (random#0, random#1) keep their suffix: scene_counts sums them per bin
                 recs += [replace(x, mode=tag + x.mode[len(mode):]) for x in got if ours(x)]
+            counts = {(n, m): paired_counts(recs, "new", "old", n, m) for n in counts_at for m in ("add", "strict")}
             cells = []
-            for n in counts_at:
-                for m in ("add", "strict"):
-                    s_new, t_new, s_old, t_old = paired_counts(recs, "new", "old", n, m)
-                    d = bootstrap_difference(s_new, t_new, s_old, t_old)  # the pooled rates need no resampling
-                    cells.append(f"{100 * s_old.sum() / t_old.sum():.1f} → {100 * s_new.sum() / t_new.sum():.1f}, "
-                                 f"{d.format(True, True)}")
+            for s_new, t_new, s_old, t_old in counts.values():
+                d = bootstrap_difference(s_new, t_new, s_old, t_old)  # the pooled rates need no resampling
+                cells.append(f"{100 * s_old.sum() / t_old.sum():.1f} → {100 * s_new.sum() / t_new.sum():.1f}, "
+                             f"{d.format(True, True)}")
             bins = len({x.scene for x in recs if x.mode.startswith("new")})
-            pairs.setdefault((label, labels[0], tuple(seeds)), []).append(recs)
+            pairs.setdefault((label, labels[0], tuple(seeds)), []).append((bins, counts))
             out.append(f"| {part} | {_versus(label, labels[0])} | {bins} ({', '.join(map(str, seeds))}) | "
                        + " | ".join(cells) + " |")
     for (label, first, seeds), per_part in pairs.items():
         if len(per_part) < 2:
             continue
         cells = []
-        for n in counts_at:
-            for m in ("add", "strict"):
-                counts = [paired_counts(recs, "new", "old", n, m) for recs in per_part]
-                rate = [100 * np.mean([c[i].sum() / c[i + 1].sum() for c in counts]) for i in (2, 0)]
-                cells.append(f"{rate[0]:.1f} → {rate[1]:.1f}, {bootstrap_mean_rate(counts).format(True, True)}")
-        bins = sum(len({x.scene for x in recs if x.mode.startswith("new")}) for recs in per_part)
+        for key in per_part[0][1]:
+            counts = [c[key] for _, c in per_part]
+            rate = [100 * np.mean([c[i].sum() / c[i + 1].sum() for c in counts]) for i in (2, 0)]
+            cells.append(f"{rate[0]:.1f} → {rate[1]:.1f}, {bootstrap_mean_rate(counts).format(True, True)}")
+        bins = sum(b for b, _ in per_part)
         out.append(f"| mean of {len(per_part)} parts | {_versus(label, first)} | {bins} "
                    f"({', '.join(map(str, seeds))}) | " + " | ".join(cells) + " |")
     if not out:
