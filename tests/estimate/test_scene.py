@@ -713,6 +713,37 @@ def test_a_pose_that_fits_far_worse_than_the_bin_s_is_refined_again_from_around_
     assert len(calls) == n1  # nothing changed: cached
 
 
+def test_the_poses_before_the_rescue_are_those_of_the_estimator_without_it():
+    """``objects(rescue=False)`` (NBV's belief) reports what the estimator without the rescue would, and pays
+    for no rescue start; ``objects()`` then rescues as before."""
+    model, T_w_o, T_w_c, sims = _rescue_bin()
+    calls = []
+
+    def refiner(hyps, t_w_o, views):
+        calls.append(1)
+        d = np.linalg.norm(T_w_o[:, :3, 3] - t_w_o, axis=1)
+        g = int(np.argmin(d))
+        return (T_w_o[g, :3, :3], T_w_o[g, :3, 3], 0.5) if d[g] < 0.010 else (hyps[0], t_w_o, 1.5)
+
+    def run(ratio):
+        est = SceneEstimator(model, dataclasses.replace(CFG, rescue_fit_ratio=ratio), pose_refiner=refiner)
+        for v, s in enumerate(sims):
+            est.add_view(s.measurements, T_w_c[v], K0, edges=(lambda w, d: np.zeros((480, 640), np.float32)))
+        return est
+
+    plain = run(None).objects()
+    est = run(1.1)
+    n0 = len(calls)
+    before = est.objects(rescue=False)
+    assert len(calls) == n0 + len(before)  # each part refined once, no rescue start
+    assert [o.id for o in before] == [o.id for o in plain]
+    for a, b in zip(before, plain, strict=True):
+        np.testing.assert_array_equal(a.T_w_o, b.T_w_o)
+        assert a.alignment_cost == b.alignment_cost
+    after = est.objects()
+    assert len(calls) > n0 + len(before) and sorted(o.alignment_cost for o in after) == [0.5] * 6
+
+
 def test_a_rescued_pose_must_fit_better_by_the_margin():
     """The same bin, but the part's true pose fits only 2 % better than where its centres put it: with the
     default margin (5 %) the first refinement stays, with none the rescue takes the other pose."""

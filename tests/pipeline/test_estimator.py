@@ -81,6 +81,18 @@ def test_occlusion_aware_next_view_weighs_information_by_rendered_visibility(liv
     assert est._vis is renderer  # made once
 
 
+def test_next_best_view_scores_the_poses_before_the_rescue_and_poses_rescues(live, monkeypatch):
+    """The opt-in rescue is paid once, by ``poses()``; NBV's belief takes the poses before it."""
+    est, _ = live
+    seen = []
+    real = est.estimator.objects
+    monkeypatch.setattr(est.estimator, "objects", lambda rescue=True: seen.append(rescue) or real(rescue=rescue))
+    est.next_best_view(candidate_views(10), policy="nbv")
+    assert seen == [False]
+    est.poses()
+    assert seen == [False, True]
+
+
 def test_bad_views_are_refused_and_leave_the_state_alone(live, bin_dataset):
     est, scene = live
     n = est.estimator.n_views

@@ -1036,8 +1036,11 @@ class SceneEstimator:
         inside = (z > 1e-6) & np.all((uv >= -0.5) & (uv <= size - 0.5), axis=-1)
         return (inside & (self._det[objs] < 0)).sum(axis=1)
 
-    def objects(self) -> list[ObjectEstimate]:
-        """Every live object: pose, covariances, entropies, the views used."""
+    def objects(self, rescue: bool = True) -> list[ObjectEstimate]:
+        """Every live object: pose, covariances, entropies, the views used. ``rescue=False``: the poses before
+        ``config.rescue_fit_ratio``'s rescue (what the estimator without it reports), for what can do with
+        them, such as NBV's belief: the rescue costs 1.6–2.8× the time per view and does not move the 2 + 2
+        accuracy (README "Rescue"), so an active loop pays it once, when the poses are asked for."""
         alive = np.flatnonzero(self._alive)
         if len(alive) == 0:
             return []
@@ -1049,7 +1052,7 @@ class SceneEstimator:
         aligned = [self._aligned_pose(int(o), comps) for o, comps in zip(alive, all_comps, strict=True)]
         ratio = self.config.rescue_fit_ratio
         costs = np.array([np.nan if g is None else g[2] for g in aligned])
-        if ratio is not None and np.isfinite(costs).sum() >= 3:
+        if rescue and ratio is not None and np.isfinite(costs).sum() >= 3:
             worse = np.flatnonzero(costs > ratio * np.nanmedian(costs))
             for i in worse:
                 aligned[i] = self._rescued_pose(int(alive[i]), all_comps[i], aligned[i])

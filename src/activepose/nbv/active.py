@@ -323,11 +323,12 @@ class ActiveSession:
     def belief(self, estimator: SceneEstimator | None = None, views: list[int] | None = None,
                intensity: list | None = None, information: InformationConfig | None = None) -> SceneBelief:
         """The current estimate packed for scoring (estimator view ``k`` is candidate ``views[k]``), its past
-        views weighed by ``information`` (default: :attr:`information`)."""
+        views weighed by ``information`` (default: :attr:`information`); the poses before the opt-in rescue
+        (``SceneEstimator.objects(rescue=False)``), as the live estimator's."""
         est = self.estimator if estimator is None else estimator
         views = self.views if views is None else views
         inten = self._intensity if intensity is None else intensity
-        return pack_belief(est.objects(), self.candidates[views], self.K[views], inten, self.edges,
+        return pack_belief(est.objects(rescue=False), self.candidates[views], self.K[views], inten, self.edges,
                            information or self.information)
 
     def objective(self, belief: SceneBelief, ids: np.ndarray | None = None) -> float:

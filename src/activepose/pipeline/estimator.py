@@ -283,10 +283,11 @@ class ActivePoseEstimator:
 
     def belief(self, objects=None):
         """The estimate packed for NBV scoring (:class:`~activepose.nbv.SceneBelief`); ``objects``: the
-        estimator's :meth:`~activepose.estimate.SceneEstimator.objects`, if already at hand."""
+        estimator's :meth:`~activepose.estimate.SceneEstimator.objects`, if already at hand (default: its
+        poses before the opt-in rescue, ``objects(rescue=False)``)."""
         from activepose.nbv import pack_belief
 
-        objects = self.estimator.objects() if objects is None else objects
+        objects = self.estimator.objects(rescue=False) if objects is None else objects
         return pack_belief(objects, self.T_w_c, self.estimator.K, [f.intensity for f in self.frames], self.edges,
                            self.information)
 
@@ -327,7 +328,7 @@ class ActivePoseEstimator:
         Kc = np.array(np.broadcast_to(self._K(K), (N, 3, 3)))
         pol = make_policy(policy, self.edges, NBVConfig(information=self.information, target=target), seed=seed)
         visited = self.T_w_c if self.estimator.n_views else np.zeros((0, 4, 4))
-        objects = self.estimator.objects()
+        objects = self.estimator.objects(rescue=False)  # the rescue is paid in poses(), not at every view
         belief = self.belief(objects)
         visib = self._visibility(objects, cands, Kc) if pol.needs_visibility and len(belief) else None
         choice = pol.choose(Decision(belief, cands, Kc, np.arange(N), visited, visib))
