@@ -1038,9 +1038,9 @@ class SceneEstimator:
 
     def objects(self, rescue: bool = True) -> list[ObjectEstimate]:
         """Every live object: pose, covariances, entropies, the views used. ``rescue=False``: the poses before
-        ``config.rescue_fit_ratio``'s rescue (what the estimator without it reports), for what can do with
-        them, such as NBV's belief: the rescue costs 1.6–2.8× the time per view and does not move the 2 + 2
-        accuracy (README "Rescue"), so an active loop pays it once, when the poses are asked for."""
+        ``config.rescue_fit_ratio``'s rescue (what the estimator without it reports), for NBV's belief: the
+        rescue costs 1.6–2.8× the time per view (README "Rescue"), and choosing views does without it, so an
+        active loop pays it once, when the poses are asked for."""
         alive = np.flatnonzero(self._alive)
         if len(alive) == 0:
             return []
