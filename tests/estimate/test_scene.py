@@ -674,14 +674,17 @@ def _rescue_bin():
     return model, T_w_o, T_w_c, sims
 
 
-def test_a_pose_that_fits_far_worse_than_the_bin_s_is_refined_again_from_around_it():
-    """Part 0's centres are all 20 mm off (a wrong crop in every view) while its edges are where it is: the
-    refiner, started at the centres' fit, stays there and fits badly. With ``rescue_fit_ratio`` that pose is
-    refined again from starts around it, one of which is within the refiner's reach of the part: the part's
-    true pose is reported, the other parts' poses do not change, and the rescue is cached like the alignment."""
-    model, T_w_o, T_w_c, sims = _rescue_bin()
-    calls = []
+def _rescue_estimator(model, T_w_c, sims, refiner, **config) -> SceneEstimator:
+    """``_rescue_bin``'s views through an estimator with ``refiner`` and ``CFG`` with ``config`` replaced."""
+    est = SceneEstimator(model, dataclasses.replace(CFG, **config), pose_refiner=refiner)
+    for v, s in enumerate(sims):
+        est.add_view(s.measurements, T_w_c[v], K0, edges=(lambda w, d: np.zeros((480, 640), np.float32)))
+    return est
 
+
+def _reach_refiner(T_w_o, calls: list):
+    """A refiner that finds a part's pose (cost 0.5) from within 10 mm of it, else stays (cost 1.5); it
+    records each start in ``calls``."""
     def refiner(hyps, t_w_o, views):
         calls.append(t_w_o.copy())
         d = np.linalg.norm(T_w_o[:, :3, 3] - t_w_o, axis=1)
@@ -689,13 +692,20 @@ def test_a_pose_that_fits_far_worse_than_the_bin_s_is_refined_again_from_around_
         if d[g] < 0.010:  # within reach of a part's edges: its pose, a good fit
             return T_w_o[g, :3, :3], T_w_o[g, :3, 3], 0.5
         return hyps[0], t_w_o, 1.5  # nothing to align to: it stays, a poor fit
+    return refiner
+
+
+def test_a_pose_that_fits_far_worse_than_the_bin_s_is_refined_again_from_around_it():
+    """Part 0's centres are all 20 mm off (a wrong crop in every view) while its edges are where it is: the
+    refiner, started at the centres' fit, stays there and fits badly. With ``rescue_fit_ratio`` that pose is
+    refined again from starts around it, one of which is within the refiner's reach of the part: the part's
+    true pose is reported, the other parts' poses do not change, and the rescue is cached like the alignment."""
+    model, T_w_o, T_w_c, sims = _rescue_bin()
+    calls = []
+    refiner = _reach_refiner(T_w_o, calls)
 
     def run(ratio):
-        cfg = dataclasses.replace(CFG, rescue_fit_ratio=ratio)
-        est = SceneEstimator(model, cfg, pose_refiner=refiner)
-        for v, s in enumerate(sims):
-            est.add_view(s.measurements, T_w_c[v], K0, edges=(lambda w, d: np.zeros((480, 640), np.float32)))
-        return est
+        return _rescue_estimator(model, T_w_c, sims, refiner, rescue_fit_ratio=ratio)
 
     def error_mm(objs):
         return np.array([1e3 * np.min(np.linalg.norm(T_w_o[:, :3, 3] - o.t_w_o, axis=1)) for o in objs])
@@ -718,21 +728,9 @@ def test_the_poses_before_the_rescue_are_those_of_the_estimator_without_it():
     for no rescue start; ``objects()`` then rescues as before."""
     model, T_w_o, T_w_c, sims = _rescue_bin()
     calls = []
-
-    def refiner(hyps, t_w_o, views):
-        calls.append(1)
-        d = np.linalg.norm(T_w_o[:, :3, 3] - t_w_o, axis=1)
-        g = int(np.argmin(d))
-        return (T_w_o[g, :3, :3], T_w_o[g, :3, 3], 0.5) if d[g] < 0.010 else (hyps[0], t_w_o, 1.5)
-
-    def run(ratio):
-        est = SceneEstimator(model, dataclasses.replace(CFG, rescue_fit_ratio=ratio), pose_refiner=refiner)
-        for v, s in enumerate(sims):
-            est.add_view(s.measurements, T_w_c[v], K0, edges=(lambda w, d: np.zeros((480, 640), np.float32)))
-        return est
-
-    plain = run(None).objects()
-    est = run(1.1)
+    refiner = _reach_refiner(T_w_o, calls)
+    plain = _rescue_estimator(model, T_w_c, sims, refiner, rescue_fit_ratio=None).objects()
+    est = _rescue_estimator(model, T_w_c, sims, refiner, rescue_fit_ratio=1.1)
     n0 = len(calls)
     before = est.objects(rescue=False)
     assert len(calls) == n0 + len(before)  # each part refined once, no rescue start
@@ -757,10 +755,7 @@ def test_a_rescued_pose_must_fit_better_by_the_margin():
         return hyps[0], t_w_o, 1.5
 
     def part0_error_mm(margin):
-        cfg = dataclasses.replace(CFG, rescue_fit_ratio=1.1, rescue_margin=margin)
-        est = SceneEstimator(model, cfg, pose_refiner=refiner)
-        for v, s in enumerate(sims):
-            est.add_view(s.measurements, T_w_c[v], K0, edges=(lambda w, d: np.zeros((480, 640), np.float32)))
+        est = _rescue_estimator(model, T_w_c, sims, refiner, rescue_fit_ratio=1.1, rescue_margin=margin)
         return 1e3 * min(np.linalg.norm(o.t_w_o - T_w_o[0, :3, 3]) for o in est.objects())
 
     assert SceneConfig().rescue_margin == 0.05
