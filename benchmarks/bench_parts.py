@@ -78,13 +78,15 @@ def measure_part(model, weights, scenes: int, seed: int, threads: int,
                  score_knee: float = 0.0, screen_sigmas: float | None = None,
                  resolution_px: float | None = None, view_counts: tuple[int, ...] = (4, 8),
                  occluded_sigma_power: float = 0.0, dissolve: bool = False,
-                 rescue: float | None = None) -> dict:
+                 rescue: float | None = None, match_threads: int | None = None) -> dict:
     from activepose.net.checkpoint import default_weights, load_file
 
     data = bench_dataset(model, scenes, seed)
     pcfg = PipelineConfig(threads=threads, detector_flip=flip, probe_misses=probe,
                           refined_center_score_knee=score_knee, dissolve_interpenetrating=dissolve,
                           rescue_fit_ratio=rescue)
+    if match_threads is not None:
+        pcfg = replace(pcfg, match_threads=match_threads)
     if screen_sigmas is not None:
         pcfg = replace(pcfg, frontend=replace(pcfg.frontend, screen_sigmas=screen_sigmas or None))
     if threshold is not None:  # else the config's own default
@@ -120,7 +122,7 @@ def measure_part(model, weights, scenes: int, seed: int, threads: int,
              + (f" @{threshold:g}" if threshold is not None else ""))
     row = {"part": model.name, "reference_depth_m": reference_depth, "resolution_px": resolution_px, "weights": label,
            "seen": model.name in trained_on, "scenes": scenes, "seed": seed, "setup_s": round(setup, 1),
-           "wall_s": round(wall, 1),
+           "wall_s": round(wall, 1), "match_threads": pcfg.match_threads,
            "ms_per_view": 1000.0 * sum(v for k, v in res.timings.items() if k != "orientation")
            / max(res.views_measured, 1)
            + 1000.0 * sum(res.update_timings.values()) / max(res.views_updated, 1),
@@ -344,6 +346,7 @@ def report(args, rows: list[dict]) -> str:
         f"{f' --occluded-sigma-power {args.occluded_sigma_power:g}' if args.occluded_sigma_power else ''}"
         f"{' --dissolve-interpenetrating' if args.dissolve_interpenetrating else ''}"
         f"{f' --rescue-fit-ratio {args.rescue_fit_ratio:g}' if args.rescue_fit_ratio else ''}"
+        f"{f' --match-threads {args.match_threads}' if args.match_threads is not None else ''}"
         f"{f' --detector-threshold {args.detector_threshold:g}' if args.detector_threshold else ''}"
         f"{f' --reference-depth {args.reference_depth}' if args.reference_depth else ''}"
         f"{f' --resolution-px {args.resolution_px:g}' if args.resolution_px is not None else ''}` on "
@@ -458,6 +461,9 @@ def main() -> None:
     ap.add_argument("--rescue-fit-ratio", type=float,
                     help="PipelineConfig.rescue_fit_ratio: refine again, from translations around it, a pose whose "
                     "edge fit is worse than R × the bin's median (default: off)")
+    ap.add_argument("--match-threads", type=int,
+                    help="PipelineConfig.match_threads: threads of LINE-2D and the multi-view alignment (the same "
+                    "poses for any count; default: the config's; rows before 2026-12-21 21:00 ran on 1)")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results"))
     ap.add_argument("--rewrite", action="store_true",
                     help="rewrite <name>.md from <name>.json (new table layout, intervals) without measuring")
@@ -490,7 +496,8 @@ def main() -> None:
                            [p for p in args.policies.split(",") if p], args.reference_depth, args.flip,
                            args.detector_threshold, args.probe, args.score_knee, args.screen_sigmas,
                            args.resolution_px, tuple(int(n) for n in args.view_counts.split(",") if n),
-                           args.occluded_sigma_power, args.dissolve_interpenetrating, args.rescue_fit_ratio)
+                           args.occluded_sigma_power, args.dissolve_interpenetrating, args.rescue_fit_ratio,
+                           match_threads=args.match_threads)
         row["command"] = " ".join(["python benchmarks/bench_parts.py", *sys.argv[1:]])
         rows = _merge(rows, [row], list(parts))
         atomic_write_text(store, json.dumps(rows, indent=1))

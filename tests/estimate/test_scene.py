@@ -15,6 +15,7 @@ from activepose.estimate import (
     simulate_views,
 )
 from activepose.estimate.association import fundamental_matrix
+from activepose.estimate.scene import call_each
 from activepose.estimate.simulate import confusion_axes
 from activepose.evaluate import evaluate_scene, within_5mm_10deg
 from activepose.geometry import camera, se3, so3, viewpoints
@@ -825,3 +826,33 @@ def test_the_rescue_measures_orientations_again_where_the_part_s_own_hypotheses_
 def test_bad_rescue_settings_are_refused(kw):
     with pytest.raises(ValueError, match="rescue_"):
         SceneConfig(**kw)
+
+
+def test_call_each_keeps_the_order_and_hands_back_each_failure_in_its_place():
+    def f(x):
+        if x == 2:
+            raise ValueError("two")
+        return 10 * x
+
+    for threads in (1, 2, 8):
+        got = call_each(f, [0, 1, 2, 3], threads)
+        assert [r for r, _ in got] == [0, 10, None, 30]
+        assert [type(e).__name__ if e else None for _, e in got] == [None, None, "ValueError", None]
+    assert call_each(f, [], 2) == []
+
+
+def test_call_each_runs_the_calls_at_once_on_two_threads():
+    import threading
+
+    barrier = threading.Barrier(2, timeout=5.0)  # passed only when two calls wait on it together
+    got = call_each(lambda x: barrier.wait() >= 0, [0, 1], 2)
+    assert [r for r, e in got] == [True, True] and all(e is None for _, e in got)
+    barrier = threading.Barrier(2, timeout=0.2)
+    one = call_each(lambda x: barrier.wait(), [0, 1], 1)  # in turn: the first waits alone and breaks it
+    assert all(isinstance(e, threading.BrokenBarrierError) for _, e in one)
+
+
+def test_callback_threads_must_be_a_positive_int():
+    for bad in (0, -1, 1.5, True):
+        with pytest.raises(ValueError, match="callback_threads"):
+            SceneConfig(callback_threads=bad)

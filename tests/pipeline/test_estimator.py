@@ -217,3 +217,25 @@ def test_poses_confident_keeps_what_the_confidence_filter_keeps(live):
     got = est.poses(min_views=1, confident=True)
     assert [p.id for p in got] == [o.id for o, k in zip(objs, keep, strict=True) if k]
     assert all(p.support >= 0.5 for p in got)
+
+
+def test_the_poses_are_the_same_on_one_thread_and_on_two(bin_dataset, frontend):
+    """``match_threads`` runs LINE-2D, the alignment and the rescue's starts at once; the results are used in
+    one thread's order, so the poses must not change to the bit."""
+    from activepose.pipeline import PipelineConfig
+
+    scene = load_scene(scene_dir(bin_dataset, 0))
+    got, rescued = [], []
+    for n in (1, 2):
+        # a ratio of 1.0 sends the worse-fitting half of the parts through the rescue
+        est = ActivePoseEstimator("zigzag", scene.K[0], bank=frontend.bank, predictor=frontend.predictor,
+                                  config=PipelineConfig(match_threads=n, rescue_fit_ratio=1.0))
+        for v in range(3):
+            est.add_view(scene.rgb(v), scene.T_w_c[v])
+        got.append(est.poses(min_support=0.0, min_views=1))
+        rescued.append(len(est.estimator._rescued))
+    assert rescued[0] == rescued[1] >= 2
+    assert len(got[0]) == len(got[1]) >= 5
+    for a, b in zip(*got, strict=True):
+        assert a.id == b.id and np.array_equal(a.T_w_o, b.T_w_o) and np.array_equal(a.cov_t, b.cov_t)
+        assert a.alignment_cost == b.alignment_cost or (np.isnan(a.alignment_cost) and np.isnan(b.alignment_cost))

@@ -30,7 +30,8 @@ from __future__ import annotations
 import inspect
 import logging
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -86,6 +87,23 @@ def takes_translation_covariance(fn: Callable) -> bool:
     except (TypeError, ValueError):  # builtins without a signature: call them as documented
         return False
     return "cov_t_c" in params or any(p.kind is p.VAR_KEYWORD for p in params.values())
+
+
+def call_each(fn: Callable, items: Sequence, threads: int = 1) -> list[tuple[object, Exception | None]]:
+    """``[(fn(item), None) or (None, exception)]`` in the order of ``items``, ``fn`` called from up to
+    ``threads`` threads. An exception is returned, not raised, so that the caller meets it where a loop over
+    ``items`` would have, with every earlier result used as that loop would have."""
+
+    def one(item):
+        try:
+            return fn(item), None
+        except Exception as exc:  # handed back to the caller, who decides (the callbacks are user code)
+            return None, exc
+
+    if threads <= 1 or len(items) < 2:
+        return [one(x) for x in items]
+    with ThreadPoolExecutor(min(threads, len(items))) as pool:
+        return list(pool.map(one, items))
 
 
 @dataclass(frozen=True)
@@ -273,6 +291,11 @@ class SceneConfig:
     mostly occlusions, where MEC-Net's crop measures the occluder or a biased centre."""
     probe_move_mm: float = 3.0
     """Translation change (mm) after which a miss already probed is probed again."""
+    callback_threads: int = 1
+    """Threads the ``orient`` callbacks of one update (and the ``pose_refiner`` with the rescue's starts) are
+    called from; their results are used in the order of one thread, so any count gives the same estimate.
+    Give more than 1 only with thread-safe callbacks: the learned front end's are, and their compiled
+    kernels (LINE-2D, the edge alignment) release the GIL (``PipelineConfig.callback_threads``)."""
 
     def __post_init__(self):
         sig, floor = self.refined_center_sigma_px_per_mm, self.refined_center_sigma_min_px
@@ -295,6 +318,9 @@ class SceneConfig:
         k = self.rescue_remeasure
         if k is not None and (isinstance(k, bool) or not isinstance(k, int) or k < 0):
             raise ValueError(f"SceneConfig: rescue_remeasure must be an int >= 0 or None, got {k!r}")
+        n = self.callback_threads
+        if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+            raise ValueError(f"SceneConfig: callback_threads must be an int >= 1, got {n!r}")
 
 
 @dataclass(frozen=True)
@@ -878,7 +904,18 @@ class SceneEstimator:
         self._t_asked[cells[:, 0], cells[:, 1]] = self._t[cells[:, 0]]
         objs, slots, Ms, scores = [], [], [], []
         refined: list[int] = []
-        for w in np.unique(cells[:, 1]):
+        views = np.unique(cells[:, 1])
+        fns = {(int(o), int(w)): self._orient_fn(int(w), int(self._det[o, w]))
+               for w in views if self._meas[w].R_c_o is None for o in cells[cells[:, 1] == w, 0]}
+        asks = [(o, w) for (o, w), fn in fns.items() if fn is not None]
+
+        def ask(cell):  # the callbacks change no state the next one reads, so they may run at once
+            o, w = cell
+            return fns[cell](self._R_c_w[w] @ self._t[o] + self._t_c_w[w],
+                             self._R_c_w[w] @ np.linalg.inv(self._H[o]) @ self._R_c_w[w].T)
+
+        answers = dict(zip(asks, call_each(ask, asks, self.config.callback_threads), strict=True))
+        for w in views:
             sel = cells[cells[:, 1] == w, 0]
             dets = self._det[sel, w]
             meas = self._meas[w]
@@ -889,15 +926,14 @@ class SceneEstimator:
                 scores.append(np.ones(len(sel)) if meas.score is None else meas.score[dets])
                 continue
             for o, d in zip(sel, dets, strict=True):
-                fn = self._orient_fn(int(w), int(d))
-                if fn is None:
+                if (int(o), int(w)) not in answers:
                     continue
-                t_c_o = self._R_c_w[w] @ self._t[o] + self._t_c_w[w]
-                cov_t_c = self._R_c_w[w] @ np.linalg.inv(self._H[o]) @ self._R_c_w[w].T
+                got, err = answers[int(o), int(w)]
                 # The callback is the caller's code (re-crop + template matching): whatever it does
                 # wrong costs this one measurement, not the update half-applied.
                 try:
-                    got = fn(t_c_o, cov_t_c)
+                    if err is not None:
+                        raise err
                     if got is None:
                         continue
                     R_c_o = so3.check_rotation(np.asarray(got[0], dtype=float), "orient()[0]")
@@ -1049,13 +1085,20 @@ class SceneEstimator:
         h_t = differential_entropy(cov_t)
         misses = self._misses(alive)
         all_comps = [tuple(c) for c in self.bank.components_of(alive)]
-        aligned = [self._aligned_pose(int(o), comps) for o, comps in zip(alive, all_comps, strict=True)]
+        t0 = time.perf_counter()  # wall time, which the threads' summed times would overstate
+        aligned = []
+        for got, err in call_each(lambda i: self._aligned_pose(int(alive[i]), all_comps[i]), range(len(alive)),
+                                  self.config.callback_threads):
+            if err is not None:  # _aligned_pose catches the refiner's failures: this is a bug of ours
+                raise err
+            aligned.append(got)
         ratio = self.config.rescue_fit_ratio
         costs = np.array([np.nan if g is None else g[2] for g in aligned])
         if rescue and ratio is not None and np.isfinite(costs).sum() >= 3:
             worse = np.flatnonzero(costs > ratio * np.nanmedian(costs))
-            for i in worse:
+            for i in worse:  # each rescue runs its starts on the threads
                 aligned[i] = self._rescued_pose(int(alive[i]), all_comps[i], aligned[i])
+        self.refine_seconds += time.perf_counter() - t0
         out = []
         for i, o in enumerate(alive):
             comps = all_comps[i]
@@ -1100,12 +1143,10 @@ class SceneEstimator:
         if (hit := self._cached(self._aligned, o, key)) is not None:
             return hit[0]
         got = None
-        t0 = time.perf_counter()
         try:  # the refiner is the caller's code: a failure costs this object's refinement, not the estimate
             got = self._refine_from(hyps, self._t[o].copy(), self._refiner_views(obs), self._t[o])
         except Exception as exc:
             _LOG.warning("object %d: pose refinement failed, the mixture's pose is used: %s", o, exc)
-        self.refine_seconds += time.perf_counter() - t0
         self._aligned[o] = (key, got)
         return got
 
@@ -1172,19 +1213,27 @@ class SceneEstimator:
             return hit[0]
         best = got
         limit = (1.0 - self.config.rescue_margin) * got[2]  # what a start's pose must beat to replace the first
-        t0 = time.perf_counter()
         try:
             views = self._refiner_views(obs)
             cov = np.linalg.inv(self._H[o])
             steps = [s * m * self._diameter * e for m in self.config.rescue_offsets for e in np.eye(3) for s in (-1, 1)]
             center = self._t[o].copy()
             k = self.config.rescue_remeasure
+            threads = self.config.callback_threads
+
+            def from_start(start):  # the starts are independent of each other, so call_each may run them at once
+                found = self._orientations_at(obs, start, cov) if k is None else []
+                return self._refine_from(np.concatenate([hyps, *found]), start, views, start)
+
+            def remeasured(q):
+                found = self._orientations_at(obs, q, cov)
+                return self._refine_from(np.concatenate([hyps, *found]), q, views, q) if found else None
+
             for _ in range(2):
                 improved, tried = None, []
-                for dt in steps:
-                    start = center + dt
-                    found = self._orientations_at(obs, start, cov) if k is None else []
-                    res = self._refine_from(np.concatenate([hyps, *found]), start, views, start)
+                for res, err in call_each(from_start, [center + dt for dt in steps], threads):
+                    if err is not None:
+                        raise err
                     if res is None:
                         continue
                     tried.append(res)
@@ -1192,12 +1241,10 @@ class SceneEstimator:
                         best, improved = res, res[1] + res[0] @ self.center_o
                 # rescue_remeasure=k: LINE-2D again only where the object's own hypotheses fit best, for a
                 # fraction of the time of measuring at every start (and a point of ADD* on the fandisk)
-                for res in sorted(tried, key=lambda r: r[2])[: k or 0]:
-                    q = res[1] + res[0] @ self.center_o
-                    found = self._orientations_at(obs, q, cov)
-                    if not found:
-                        continue
-                    again = self._refine_from(np.concatenate([hyps, *found]), q, views, q)
+                qs = [r[1] + r[0] @ self.center_o for r in sorted(tried, key=lambda r: r[2])[: k or 0]]
+                for again, err in call_each(remeasured, qs, threads):
+                    if err is not None:
+                        raise err
                     if again is not None and again[2] < min(best[2], limit):
                         best, improved = again, again[1] + again[0] @ self.center_o
                 if improved is None:
@@ -1205,6 +1252,5 @@ class SceneEstimator:
                 center = improved
         except Exception as exc:
             _LOG.warning("object %d: rescue refinement failed, its first refinement is kept: %s", o, exc)
-        self.refine_seconds += time.perf_counter() - t0
         self._rescued[o] = (key, best)
         return best

@@ -83,6 +83,10 @@ class PipelineConfig:
     """Template edge points per part and view for the orientation Fisher information."""
     threads: int | None = None
     """torch CPU threads (``None``: torch's default)."""
+    match_threads: int = 2
+    """Threads LINE-2D (an update's orientations, the rescue's starts) and the multi-view alignment (one per
+    part) run on: their compiled kernels release the GIL. The poses are the same for any count
+    (:attr:`~activepose.estimate.SceneConfig.callback_threads`); 1: all on the caller's thread."""
 
     def scene_config(self) -> SceneConfig:
         return SceneConfig(association=AssociationConfig(workspace=self.workspace),
@@ -90,7 +94,7 @@ class PipelineConfig:
                            check_pair_orientation=self.check_pair_orientation, probe_misses=self.probe_misses,
                            refined_center_score_knee=self.refined_center_score_knee,
                            dissolve_interpenetrating=self.dissolve_interpenetrating,
-                           rescue_fit_ratio=self.rescue_fit_ratio)
+                           rescue_fit_ratio=self.rescue_fit_ratio, callback_threads=self.match_threads)
 
 
 @dataclass(frozen=True)
