@@ -268,6 +268,8 @@ def _pipeline_config(args):
                          refined_center_score_knee=getattr(args, "score_knee", 0.0),
                          dissolve_interpenetrating=getattr(args, "dissolve_interpenetrating", False),
                          rescue_fit_ratio=getattr(args, "rescue_fit_ratio", None))
+    if getattr(args, "match_threads", None) is not None:
+        cfg = replace(cfg, match_threads=args.match_threads)
     sigmas = getattr(args, "screen_sigmas", None)
     if sigmas is not None:  # 0: the full radius always
         cfg = replace(cfg, frontend=replace(cfg.frontend, screen_sigmas=sigmas or None))
@@ -495,6 +497,8 @@ def _add_learned_args(a) -> None:
                    "false estimates, some 4-view accuracy lost (0: off, the default; "
                    "FrontEndConfig.occluded_sigma_power)")
     a.add_argument("--threads", type=int, help="torch CPU threads")
+    a.add_argument("--match-threads", type=int, metavar="N",
+                   help="threads of LINE-2D and the multi-view alignment (default 2; the same poses for any N)")
 
 
 def build_parser() -> argparse.ArgumentParser:

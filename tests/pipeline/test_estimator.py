@@ -239,3 +239,12 @@ def test_the_poses_are_the_same_on_one_thread_and_on_two(bin_dataset, frontend):
     for a, b in zip(*got, strict=True):
         assert a.id == b.id and np.array_equal(a.T_w_o, b.T_w_o) and np.array_equal(a.cov_t, b.cov_t)
         assert a.alignment_cost == b.alignment_cost or (np.isnan(a.alignment_cost) and np.isnan(b.alignment_cost))
+
+
+def test_match_threads_must_be_a_positive_int():
+    from activepose.pipeline import PipelineConfig
+
+    assert PipelineConfig().scene_config().callback_threads == PipelineConfig().match_threads == 2
+    for bad in (0, -2, 1.5, True):
+        with pytest.raises(ValueError, match="match_threads"):
+            PipelineConfig(match_threads=bad)

@@ -88,6 +88,11 @@ class PipelineConfig:
     part) run on: their compiled kernels release the GIL. The poses are the same for any count
     (:attr:`~activepose.estimate.SceneConfig.callback_threads`); 1: all on the caller's thread."""
 
+    def __post_init__(self):
+        n = self.match_threads
+        if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+            raise ValueError(f"PipelineConfig: match_threads must be an int >= 1, got {n!r}")
+
     def scene_config(self) -> SceneConfig:
         return SceneConfig(association=AssociationConfig(workspace=self.workspace),
                            orientation_sigma_deg=self.orientation_sigma_deg, reorient_mm=self.reorient_mm,
