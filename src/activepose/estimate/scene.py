@@ -292,10 +292,10 @@ class SceneConfig:
     probe_move_mm: float = 3.0
     """Translation change (mm) after which a miss already probed is probed again."""
     callback_threads: int = 1
-    """Threads the ``orient`` callbacks of one update (and the ``pose_refiner`` with the rescue's starts) are
-    called from; their results are used in the order of one thread, so any count gives the same estimate.
-    Give more than 1 only with thread-safe callbacks: the learned front end's are, and their compiled
-    kernels (LINE-2D, the edge alignment) release the GIL (``PipelineConfig.callback_threads``)."""
+    """Threads that the ``orient`` callbacks of one update, the ``pose_refiner`` (one part each) and the
+    rescue's starts are called from; their results are used in the order of one thread, so any count gives the
+    same estimate. Give more than 1 only with thread-safe callbacks: the learned front end's are, and LINE-2D's
+    compiled kernels release the GIL (``PipelineConfig.match_threads``, README "Rescue", "On two threads")."""
 
     def __post_init__(self):
         sig, floor = self.refined_center_sigma_px_per_mm, self.refined_center_sigma_min_px
