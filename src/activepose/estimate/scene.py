@@ -89,6 +89,12 @@ def takes_translation_covariance(fn: Callable) -> bool:
     return "cov_t_c" in params or any(p.kind is p.VAR_KEYWORD for p in params.values())
 
 
+def check_thread_count(n, what: str) -> None:
+    """Refuse a thread count ``n`` that is not an int >= 1 (bools included), naming the setting ``what``."""
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+        raise ValueError(f"{what} must be an int >= 1, got {n!r}")
+
+
 def call_each(fn: Callable, items: Sequence, threads: int = 1) -> list[tuple[object, Exception | None]]:
     """``[(fn(item), None) or (None, exception)]`` in the order of ``items``, ``fn`` called from up to
     ``threads`` threads. An exception is returned, not raised, so that the caller meets it where a loop over
@@ -318,9 +324,7 @@ class SceneConfig:
         k = self.rescue_remeasure
         if k is not None and (isinstance(k, bool) or not isinstance(k, int) or k < 0):
             raise ValueError(f"SceneConfig: rescue_remeasure must be an int >= 0 or None, got {k!r}")
-        n = self.callback_threads
-        if isinstance(n, bool) or not isinstance(n, int) or n < 1:
-            raise ValueError(f"SceneConfig: callback_threads must be an int >= 1, got {n!r}")
+        check_thread_count(self.callback_threads, "SceneConfig: callback_threads")
 
 
 @dataclass(frozen=True)

@@ -22,6 +22,7 @@ import numpy as np
 from activepose.estimate import SceneConfig, SceneEstimator, ViewReport, part_volume
 from activepose.estimate import confident as keep_confident
 from activepose.estimate.association import AssociationConfig
+from activepose.estimate.scene import check_thread_count
 from activepose.geometry import camera, se3
 
 from .frontend import FrameMeasurement, FrontEndConfig, LearnedFrontEnd
@@ -89,9 +90,7 @@ class PipelineConfig:
     (:attr:`~activepose.estimate.SceneConfig.callback_threads`); 1: all on the caller's thread."""
 
     def __post_init__(self):
-        n = self.match_threads
-        if isinstance(n, bool) or not isinstance(n, int) or n < 1:
-            raise ValueError(f"PipelineConfig: match_threads must be an int >= 1, got {n!r}")
+        check_thread_count(self.match_threads, "PipelineConfig: match_threads")
 
     def scene_config(self) -> SceneConfig:
         return SceneConfig(association=AssociationConfig(workspace=self.workspace),
