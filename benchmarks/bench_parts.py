@@ -108,7 +108,8 @@ def measure_part(model, weights, scenes: int, seed: int, threads: int,
     wall = time.perf_counter() - t0
     resolution_px = res.config.nbv.information.resolution_px  # the one in use (default: the front end's)
     wpath = weights if weights is not None else default_weights(model.name)
-    margin = pcfg.scene_config().rescue_margin  # rows before 2026-12-21 15:00 had none: "+rescue 1.1" alone
+    # rows before 2026-12-21 15:00 had no margin ("+rescue 1.1" alone), before 2026-12-22 no "cov×" (it was 1)
+    margin, cov_scale = pcfg.scene_config().rescue_margin, pcfg.scene_config().rescue_cov_scale
     w = load_file(wpath)
     trained_on = w.get("parts") or [w["part"]]
     label = (Path(wpath).name + (" +flip" if flip else "") + (" +probe" if probe else "")
@@ -116,7 +117,7 @@ def measure_part(model, weights, scenes: int, seed: int, threads: int,
              + (f" +screen {screen_sigmas:g}σ" if screen_sigmas else "")
              + (f" +occl {occluded_sigma_power:g}" if occluded_sigma_power else "")
              + (" +room" if dissolve else "")
-             + (f" +rescue {rescue:g} {100 * margin:g}%" if rescue else "")
+             + (f" +rescue {rescue:g} {100 * margin:g}% cov×{cov_scale:g}" if rescue else "")
              + (f" +res {resolution_px:g}px" if resolution_px else "")
              + (f" +zref {reference_depth:g}" if reference_depth else "")
              + (f" @{threshold:g}" if threshold is not None else ""))

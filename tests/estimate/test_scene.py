@@ -820,7 +820,46 @@ def test_the_rescue_measures_orientations_again_where_the_part_s_own_hypotheses_
     assert 0 < n2 < nn / 2 and sorted(costsn) == [0.5] * 5 + [1.0]
 
 
+def test_the_rescue_matches_each_start_as_the_point_it_is():
+    """At each rescue start ``orient`` is given the object's translation covariance times ``rescue_cov_scale``
+    (it sets LINE-2D's screening window): by default none (zeros, a window of one point), with 1 the object's own
+    in the view's camera frame. The updates before the rescue always get the object's own."""
+    model, T_w_o, T_w_c, sims = _rescue_bin()
+    got = []
+
+    def orient(view, det, t_c_o, cov_t_c=None):
+        got.append((view, np.array(cov_t_c)))
+        return T_w_c[view, :3, :3].T @ T_w_o[0, :3, :3], 1.0
+
+    def refiner(hyps, t_w_o, views):
+        d = np.linalg.norm(T_w_o[:, :3, 3] - t_w_o, axis=1)
+        return hyps[0], t_w_o, (0.5 if d.min() < 0.010 else 1.5)
+
+    def rescue_covs(scale):
+        cfg = dataclasses.replace(CFG, rescue_fit_ratio=1.1, **({} if scale is None else {"rescue_cov_scale": scale}))
+        got.clear()
+        est = SceneEstimator(model, cfg, pose_refiner=refiner)
+        for v, sim in enumerate(sims):
+            est.add_view(dataclasses.replace(sim.measurements, R_c_o=None), T_w_c[v], K0, orient=orient,
+                         edges=(lambda w, d: np.zeros((480, 640), np.float32)))
+        n0 = len(got)
+        assert n0 > 0 and all(np.trace(c) > 0 for _, c in got)  # the updates': the object's own
+        part0 = min(est.objects(rescue=False), key=lambda o: np.linalg.norm(o.t_w_o - T_w_o[0, :3, 3]))
+        est.objects()
+        assert len(got) > n0 + 6  # measured at every start of one part
+        return got[n0:], part0.cov_t
+
+    assert SceneConfig().rescue_cov_scale == 0.0
+    covs, _ = rescue_covs(None)
+    assert all(np.array_equal(c, np.zeros((3, 3))) for _, c in covs)
+    covs, cov_t = rescue_covs(1.0)
+    for view, c in covs:
+        R_c_w = T_w_c[view, :3, :3].T
+        np.testing.assert_allclose(c, R_c_w @ cov_t @ R_c_w.T, rtol=1e-9, atol=1e-15)
+
+
 @pytest.mark.parametrize("kw", [{"rescue_fit_ratio": 0.0}, {"rescue_fit_ratio": float("nan")},
+                                {"rescue_cov_scale": -0.5}, {"rescue_cov_scale": float("nan")},
                                 {"rescue_offsets": (0.1, -0.2)}, {"rescue_offsets": (float("inf"),)},
                                 {"rescue_remeasure": -1}, {"rescue_remeasure": True}, {"rescue_remeasure": 1.5}])
 def test_bad_rescue_settings_are_refused(kw):

@@ -268,6 +268,13 @@ class SceneConfig:
     rescue_offsets: tuple[float, ...] = (0.13, 0.27)
     """Offsets of those starts along each world axis, both ways, as fractions of the part's diameter (12 mm
     and 24 mm for the fandisk); a second round starts around the best one when it improved."""
+    rescue_cov_scale: float = 0.0
+    """The object's translation covariance is scaled by this before it goes with each rescue start to the
+    ``orient`` callbacks, where it sets LINE-2D's screening search (``FrontEndConfig.screen_sigmas``). ``0``: each
+    start is matched as the one point it is: the starts, 12–24 mm apart on the fandisk, already do the searching.
+    ``1``: the object's own covariance (the rescue before 2026-12-22). Fandisk, 48 bins, ADD* at 4 / 8 views: 0
+    92.5 / 96.3 %, 1 92.7 / 96.2 (paired −0.2 [−0.5, +0.1], +0.1); LINE-2D at the starts 35 % and the rescue 8–20 %
+    faster (README "Rescue")."""
     rescue_remeasure: int | None = None
     """``None``: orientations measured anew (the ``orient`` callback of each view: LINE-2D for the learned
     front end) at every start before it is refined, most of the rescue's time. ``k``: each start refined with
@@ -321,6 +328,8 @@ class SceneConfig:
             raise ValueError(f"SceneConfig: rescue_margin must be in [0, 1), got {self.rescue_margin}")
         if not all(np.isfinite(m) and m > 0 for m in self.rescue_offsets):
             raise ValueError(f"SceneConfig: rescue_offsets must be finite and > 0, got {self.rescue_offsets}")
+        if not (np.isfinite(self.rescue_cov_scale) and self.rescue_cov_scale >= 0):
+            raise ValueError(f"SceneConfig: rescue_cov_scale must be finite and >= 0, got {self.rescue_cov_scale}")
         k = self.rescue_remeasure
         if k is not None and (isinstance(k, bool) or not isinstance(k, int) or k < 0):
             raise ValueError(f"SceneConfig: rescue_remeasure must be an int >= 0 or None, got {k!r}")
@@ -1219,7 +1228,7 @@ class SceneEstimator:
         limit = (1.0 - self.config.rescue_margin) * got[2]  # what a start's pose must beat to replace the first
         try:
             views = self._refiner_views(obs)
-            cov = np.linalg.inv(self._H[o])
+            cov = self.config.rescue_cov_scale * np.linalg.inv(self._H[o])
             steps = [s * m * self._diameter * e for m in self.config.rescue_offsets for e in np.eye(3) for s in (-1, 1)]
             center = self._t[o].copy()
             k = self.config.rescue_remeasure
