@@ -273,7 +273,7 @@ class SceneConfig:
     ``orient`` callbacks, where it sets LINE-2D's screening search (``FrontEndConfig.screen_sigmas``). ``0``: each
     start is matched as the one point it is: the starts, 12–24 mm apart on the fandisk, already do the searching.
     ``1``: the object's own covariance (the rescue before 2026-12-22). Fandisk, 48 bins, ADD* at 4 / 8 views: 0
-    92.5 / 96.3 %, 1 92.7 / 96.2 (paired −0.2 [−0.5, +0.1], +0.1); LINE-2D at the starts 35 % and the rescue 8–20 %
+    92.5 / 96.3 %, 1 92.7 / 96.2 (paired −0.2 [−0.5, +0.1], +0.1); LINE-2D at the starts 31–39 % and the rescue 8–20 %
     faster (README "Rescue")."""
     rescue_remeasure: int | None = None
     """``None``: orientations measured anew (the ``orient`` callback of each view: LINE-2D for the learned
