@@ -109,7 +109,8 @@ def measure_part(model, weights, scenes: int, seed: int, threads: int,
     resolution_px = res.config.nbv.information.resolution_px  # the one in use (default: the front end's)
     wpath = weights if weights is not None else default_weights(model.name)
     # rows before 2026-12-21 15:00 had no margin ("+rescue 1.1" alone), before 2026-12-22 no "cov×" (it was 1)
-    margin, cov_scale = pcfg.scene_config().rescue_margin, pcfg.scene_config().rescue_cov_scale
+    scfg = pcfg.scene_config()
+    margin, cov_scale = scfg.rescue_margin, scfg.rescue_cov_scale
     w = load_file(wpath)
     trained_on = w.get("parts") or [w["part"]]
     label = (Path(wpath).name + (" +flip" if flip else "") + (" +probe" if probe else "")
