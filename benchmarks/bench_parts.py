@@ -111,6 +111,7 @@ def measure_part(model, weights, scenes: int, seed: int, threads: int,
     # rows before 2026-12-21 15:00 had no margin ("+rescue 1.1" alone), before 2026-12-22 no "cov×" (it was 1)
     scfg = pcfg.scene_config()
     margin, cov_scale = scfg.rescue_margin, scfg.rescue_cov_scale
+    starts = " views" if scfg.rescue_view_starts else ""  # rows before 2026-12-22 02:00: the offsets alone
     w = load_file(wpath)
     trained_on = w.get("parts") or [w["part"]]
     label = (Path(wpath).name + (" +flip" if flip else "") + (" +probe" if probe else "")
@@ -118,7 +119,7 @@ def measure_part(model, weights, scenes: int, seed: int, threads: int,
              + (f" +screen {screen_sigmas:g}σ" if screen_sigmas else "")
              + (f" +occl {occluded_sigma_power:g}" if occluded_sigma_power else "")
              + (" +room" if dissolve else "")
-             + (f" +rescue {rescue:g} {100 * margin:g}% cov×{cov_scale:g}" if rescue else "")
+             + (f" +rescue {rescue:g} {100 * margin:g}% cov×{cov_scale:g}{starts}" if rescue else "")
              + (f" +res {resolution_px:g}px" if resolution_px else "")
              + (f" +zref {reference_depth:g}" if reference_depth else "")
              + (f" @{threshold:g}" if threshold is not None else ""))

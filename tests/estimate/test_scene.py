@@ -858,10 +858,58 @@ def test_the_rescue_matches_each_start_as_the_point_it_is():
         np.testing.assert_allclose(c, R_c_w @ cov_t @ R_c_w.T, rtol=1e-9, atol=1e-15)
 
 
+def test_the_rescue_starts_from_the_fit_without_the_view_that_pulls_it():
+    """Four views; in the last, part 0's centre is 9 px off (2.2 σ of its stated 4 px: it passes the gates, as a
+    voted centre from a box that holds a neighbour does) and pulls the centres' fit out of the refiner's 1.5 mm
+    reach. The fit without that view is the part's: with ``rescue_view_starts`` (the default) the rescue starts
+    there and finds the pose, from fewer starts than the 12 offsets, which all miss it."""
+    model, T_w_o, T_w_c, _ = _rescue_bin()
+    T_w_c = T_w_c[:4]
+    sims = simulate_views(T_w_o, T_w_c, K0, NoiseModel.constant(0.05, 1.0, 0.0), 3, None, model.symmetries)
+    views = []
+    for v, sim in enumerate(sims):
+        m = sim.measurements
+        u = m.u.copy()
+        if v == 3:
+            d = int(np.flatnonzero(sim.gt_index == 0)[0])
+            u[d] += [9.0 / np.sqrt(2.0), 9.0 / np.sqrt(2.0)]
+        views.append(dataclasses.replace(m, u=u, cov_u=np.broadcast_to(16.0 * np.eye(2), m.cov_u.shape).copy()))
+    starts = []
+
+    def refiner(hyps, t_w_o, views_):
+        starts.append(t_w_o.copy())
+        d = np.linalg.norm(T_w_o[:, :3, 3] - t_w_o, axis=1)
+        g = int(np.argmin(d))
+        if d[g] < 0.0015:
+            return T_w_o[g, :3, :3], T_w_o[g, :3, 3], 0.5
+        return hyps[0], t_w_o, 1.5
+
+    def run(view_starts):
+        cfg = dataclasses.replace(CFG, rescue_fit_ratio=1.1, rescue_view_starts=view_starts)
+        est = SceneEstimator(model, cfg, pose_refiner=refiner)
+        for v, m in enumerate(views):
+            est.add_view(m, T_w_c[v], K0, edges=(lambda w, d: np.zeros((480, 640), np.float32)))
+        assert all(o.n_views == 4 for o in est.objects(rescue=False))  # the pulled view was kept
+        starts.clear()
+        objs = est.objects()
+        part0 = min(objs, key=lambda o: np.linalg.norm(o.t_w_o - T_w_o[0, :3, 3]))
+        reached = [i for i, t in enumerate(starts) if np.linalg.norm(t - T_w_o[0, :3, 3]) < 0.0015]
+        return part0, reached, len(starts)
+
+    assert SceneConfig().rescue_view_starts is True
+    part0, reached, _ = run(True)
+    assert part0.alignment_cost == 0.5 and np.linalg.norm(part0.t_w_o - T_w_o[0, :3, 3]) < 1e-9
+    assert reached and reached[0] < 4 + 6 + 1  # a first-round start: the fits without one view or two, or voted
+    part0_off, reached_off, n_offsets = run(False)
+    assert part0_off.alignment_cost == 1.5 and np.linalg.norm(part0_off.t_w_o - T_w_o[0, :3, 3]) > 0.0015
+    assert reached_off == [] and n_offsets == 12
+
+
 @pytest.mark.parametrize("kw", [{"rescue_fit_ratio": 0.0}, {"rescue_fit_ratio": float("nan")},
                                 {"rescue_cov_scale": -0.5}, {"rescue_cov_scale": float("nan")},
                                 {"rescue_offsets": (0.1, -0.2)}, {"rescue_offsets": (float("inf"),)},
-                                {"rescue_remeasure": -1}, {"rescue_remeasure": True}, {"rescue_remeasure": 1.5}])
+                                {"rescue_remeasure": -1}, {"rescue_remeasure": True}, {"rescue_remeasure": 1.5},
+                                {"rescue_view_starts": 1}, {"rescue_view_starts": None}])
 def test_bad_rescue_settings_are_refused(kw):
     with pytest.raises(ValueError, match="rescue_"):
         SceneConfig(**kw)

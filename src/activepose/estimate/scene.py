@@ -28,6 +28,7 @@ State is structure-of-arrays: observation ``(object, view)`` cells for the centr
 from __future__ import annotations
 
 import inspect
+import itertools
 import logging
 import time
 from collections.abc import Callable, Sequence
@@ -255,7 +256,7 @@ class SceneConfig:
     no built-in part loses)."""
     rescue_fit_ratio: float | None = None
     """An object whose refined pose fits its views' edges worse than this many times the median of the bin's
-    objects is refined again from translations ``rescue_offsets`` away from its centres' fit, with
+    objects is refined again from other translations (``rescue_view_starts``, ``rescue_offsets``), with
     orientations measured anew there (``rescue_remeasure``); the pose that fits best is kept.
     ``None``: off. A translation 15–35 mm off (a crop re-cut in the wrong place, a voted centre 10–20 px off)
     gives wrong orientations, and the refiner, started there, stays in that basin, while its cost at the true
@@ -266,8 +267,16 @@ class SceneConfig:
     (a neighbour's edges) replaced right ones: tube_fitting, 16 bins, 4 views, ADD* off 98.4, rescue 96.5,
     with 5 % 98.7; dsub 96.3, 97.7, 97.8; fandisk (48 bins) 90.9, 94.0, 93.2 (README "Rescue")."""
     rescue_offsets: tuple[float, ...] = (0.13, 0.27)
-    """Offsets of those starts along each world axis, both ways, as fractions of the part's diameter (12 mm
-    and 24 mm for the fandisk); a second round starts around the best one when it improved."""
+    """Offsets of starts along each world axis, both ways, as fractions of the part's diameter (12 mm and 24 mm
+    for the fandisk): the second round's, about the best start when it fit better, and the first round's where
+    ``rescue_view_starts`` finds none (or is off)."""
+    rescue_view_starts: bool = True
+    """The rescue's first round starts from the object's centres refitted without one view (objects in three or
+    more views), without two (in four or five) and on the voted centres alone (where refined ones replaced
+    some), instead of from ``rescue_offsets`` about the fit. What puts a pose in the wrong basin is a centre or
+    two that pull the fit: a voted centre 10–20 px off (a box that holds a neighbour), or a refined one aligned
+    with a wrong orientation; the fit without them is near the part. 4–10 starts instead of 12, each measured
+    by LINE-2D in every view. ``False``: the offsets (the rescue before 2026-12-22). README "Rescue"."""
     rescue_cov_scale: float = 0.0
     """The object's translation covariance is scaled by this before it goes with each rescue start to the
     ``orient`` callbacks, where it sets LINE-2D's screening search (``FrontEndConfig.screen_sigmas``). ``0``: each
@@ -328,6 +337,8 @@ class SceneConfig:
             raise ValueError(f"SceneConfig: rescue_margin must be in [0, 1), got {self.rescue_margin}")
         if not all(np.isfinite(m) and m > 0 for m in self.rescue_offsets):
             raise ValueError(f"SceneConfig: rescue_offsets must be finite and > 0, got {self.rescue_offsets}")
+        if not isinstance(self.rescue_view_starts, (bool, np.bool_)):
+            raise ValueError(f"SceneConfig: rescue_view_starts must be True or False, got {self.rescue_view_starts!r}")
         if not (np.isfinite(self.rescue_cov_scale) and self.rescue_cov_scale >= 0):
             raise ValueError(f"SceneConfig: rescue_cov_scale must be finite and >= 0, got {self.rescue_cov_scale}")
         k = self.rescue_remeasure
@@ -1214,10 +1225,41 @@ class SceneEstimator:
                 out.append((self._T[w, :3, :3] @ so3.check_rotation(np.asarray(m[0], float), "orient()[0]"))[None])
         return out
 
+    def _view_starts(self, o: int) -> list[np.ndarray]:
+        """``rescue_view_starts``' vote points ``(3,)`` for object ``o``: its centres refitted without one view (3 or
+        more views), without two (4 or 5 views) and on the voted centres alone (with their own covariances), each
+        further than 2 mm from the fit and from the others."""
+        views = np.flatnonzero(self._det[o] >= 0)
+        u, W, _cov, valid = self._obs(np.array([o]))
+        drops = [(w,) for w in views] if len(views) >= 3 else []
+        if 4 <= len(views) <= 5:
+            drops += list(itertools.combinations(views, 2))
+        us, Ws, vs = [], [], []
+        for d in drops:
+            v = valid.copy()
+            v[0, list(d)] = False
+            us.append(u), Ws.append(W), vs.append(v)
+        voted = np.array([self._meas[w].u[self._det[o, w]] for w in views])
+        if not np.array_equal(voted, u[0, views]):
+            uv, Wv = u.copy(), W.copy()
+            uv[0, views] = voted
+            Wv[0, views] = np.linalg.inv(np.array([self._meas[w].cov_u[self._det[o, w]] for w in views]))
+            us.append(uv), Ws.append(Wv), vs.append(valid)
+        if not us:
+            return []
+        t, _H, _cost, _it, ok = gauss_newton(np.repeat(self._t[o][None], len(us), axis=0), np.concatenate(us),
+                                             np.concatenate(Ws), np.concatenate(vs), self._R_c_w, self._t_c_w,
+                                             self._K, self.config.max_iter)
+        starts: list[np.ndarray] = []
+        for q in t[ok]:
+            if np.linalg.norm(q - self._t[o]) > 2e-3 and all(np.linalg.norm(q - p) > 2e-3 for p in starts):
+                starts.append(q)
+        return starts
+
     def _rescued_pose(self, o: int, comps: tuple[Component, ...], got):
-        """``got`` (the refiner's pose of object ``o``), or a better-fitting one refined from starts
-        ``config.rescue_offsets`` away, with orientations measured anew there (``config.rescue_remeasure``;
-        see ``SceneConfig.rescue_fit_ratio``)."""
+        """``got`` (the refiner's pose of object ``o``), or a better-fitting one refined from other starts
+        (``config.rescue_view_starts``, then ``rescue_offsets`` about the best), with orientations measured anew
+        there (``config.rescue_remeasure``; see ``SceneConfig.rescue_fit_ratio``)."""
         inputs = self._refiner_inputs(o, comps)
         if inputs is None or got is None:
             return got
@@ -1242,9 +1284,11 @@ class SceneEstimator:
                 found = self._orientations_at(obs, q, cov)
                 return self._refine_from(np.concatenate([hyps, *found]), q, views, q) if found else None
 
+            starts = self._view_starts(o) if self.config.rescue_view_starts else []
             for _ in range(2):
                 improved, tried = None, []
-                for res, err in call_each(from_start, [center + dt for dt in steps], threads):
+                starts = starts or [center + dt for dt in steps]
+                for res, err in call_each(from_start, starts, threads):
                     if err is not None:
                         raise err
                     if res is None:
@@ -1262,7 +1306,7 @@ class SceneEstimator:
                         best, improved = again, again[1] + again[0] @ self.center_o
                 if improved is None:
                     break
-                center = improved
+                center, starts = improved, []
         except Exception as exc:
             _LOG.warning("object %d: rescue refinement failed, its first refinement is kept: %s", o, exc)
         self._rescued[o] = (key, best)

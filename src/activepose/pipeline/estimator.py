@@ -73,8 +73,9 @@ class PipelineConfig:
     """Dissolve, after each view from the third on, an estimate sharing more than 5 % of its volume with one that
     fits better (:attr:`~activepose.estimate.SceneConfig.dissolve_interpenetrating`; README "Room")."""
     rescue_fit_ratio: float | None = None
-    """Refine a pose again from translations around it, with orientations measured there, when it fits its
-    views' edges worse than this many times the bin's median (:attr:`~activepose.estimate.SceneConfig.
+    """Refine a pose again from other translations (its centres refitted without the views that may pull them,
+    then offsets about the best), with orientations measured there, when it fits its views' edges worse than
+    this many times the bin's median (:attr:`~activepose.estimate.SceneConfig.
     rescue_fit_ratio`; ``None``: off; README "Rescue")."""
     occluder_bin: object | None = None
     """``BinSpec`` of your bin (world frame as :class:`~activepose.synth.BinSpec`), rendered as an occluder by
