@@ -260,7 +260,8 @@ class SceneConfig:
     orientations measured anew there (``rescue_remeasure``); the pose that fits best is kept.
     ``None``: off. A translation 15–35 mm off (a crop re-cut in the wrong place, a voted centre 10–20 px off)
     gives wrong orientations, and the refiner, started there, stays in that basin, while its cost at the true
-    pose is lower in 2 of 3 such cases (fandisk, seed 555, 4 views). README "Rescue"."""
+    pose is lower in 2 of 3 such cases (fandisk, seed 555, 4 views). With ``rescue_view_starts``, 0.9: fandisk,
+    48 bins, ADD* at 4 views 90.9 → 93.4 % (1.1 with the offsets alone: 92.5). README "Rescue"."""
     rescue_margin: float = 0.05
     """A pose refined from a rescue start replaces the first refinement only if it fits at least this fraction
     better (cost below ``(1 - margin)`` × the first's). Without it (0) a wrong pose that fits a little better
