@@ -485,7 +485,8 @@ def _add_learned_args(a) -> None:
                    "volume with one that fits better (fewer false estimates; README 'Room')")
     a.add_argument("--rescue-fit-ratio", type=float, metavar="R",
                    help="refine a pose again from translations around it, with orientations measured there, when "
-                   "its edge fit is worse than R x the bin's median (README 'Rescue'; off by default; 0.9 for large parts)")
+                   "its edge fit is worse than R x the bin's median (README 'Rescue'; off by default; 0.9 for "
+                   "large parts)")
     a.add_argument("--score-knee", type=float, default=0.0, metavar="S",
                    help="trust a refined centre less when its LINE-2D score is below S (0: off; large parts, "
                    "e.g. 0.7 for a 90 mm part; PipelineConfig.refined_center_score_knee)")
