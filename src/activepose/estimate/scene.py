@@ -276,8 +276,9 @@ class SceneConfig:
     more views), without two (in four or five) and on the voted centres alone (where refined ones replaced
     some), instead of from ``rescue_offsets`` about the fit. What puts a pose in the wrong basin is a centre or
     two that pull the fit: a voted centre 10–20 px off (a box that holds a neighbour), or a refined one aligned
-    with a wrong orientation; the fit without them is near the part. 4–10 starts instead of 12, each measured
-    by LINE-2D in every view. ``False``: the offsets (the rescue before 2026-12-22). README "Rescue"."""
+    with a wrong orientation; the fit without them is near the part. 1–16 starts instead of 12 (at most 11 at 4
+    views, 9 at 8), each measured by LINE-2D in every view. ``False``: the offsets (the rescue before 2026-12-22).
+    README "Rescue"."""
     rescue_cov_scale: float = 0.0
     """The object's translation covariance is scaled by this before it goes with each rescue start to the
     ``orient`` callbacks, where it sets LINE-2D's screening search (``FrontEndConfig.screen_sigmas``). ``0``: each
@@ -1235,22 +1236,22 @@ class SceneEstimator:
         drops = [(w,) for w in views] if len(views) >= 3 else []
         if 4 <= len(views) <= 5:
             drops += list(itertools.combinations(views, 2))
-        us, Ws, vs = [], [], []
+        cases = []  # (u, W, valid) of each refit, all fitted in one batched call
         for d in drops:
             v = valid.copy()
             v[0, list(d)] = False
-            us.append(u), Ws.append(W), vs.append(v)
+            cases.append((u, W, v))
         voted = np.array([self._meas[w].u[self._det[o, w]] for w in views])
         if not np.array_equal(voted, u[0, views]):
             uv, Wv = u.copy(), W.copy()
             uv[0, views] = voted
             Wv[0, views] = np.linalg.inv(np.array([self._meas[w].cov_u[self._det[o, w]] for w in views]))
-            us.append(uv), Ws.append(Wv), vs.append(valid)
-        if not us:
+            cases.append((uv, Wv, valid))
+        if not cases:
             return []
-        t, _H, _cost, _it, ok = gauss_newton(np.repeat(self._t[o][None], len(us), axis=0), np.concatenate(us),
-                                             np.concatenate(Ws), np.concatenate(vs), self._R_c_w, self._t_c_w,
-                                             self._K, self.config.max_iter)
+        u_all, W_all, valid_all = (np.concatenate(x) for x in zip(*cases, strict=True))
+        t, _H, _cost, _it, ok = gauss_newton(np.repeat(self._t[o][None], len(cases), axis=0), u_all, W_all,
+                                             valid_all, self._R_c_w, self._t_c_w, self._K, self.config.max_iter)
         starts: list[np.ndarray] = []
         for q in t[ok]:
             if np.linalg.norm(q - self._t[o]) > 2e-3 and all(np.linalg.norm(q - p) > 2e-3 for p in starts):
