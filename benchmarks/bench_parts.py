@@ -74,19 +74,25 @@ def bench_dataset(model, scenes: int, seed: int) -> Path:
 
 def measure_part(model, weights, scenes: int, seed: int, threads: int,
                  policies=("nbv", "random", "max-distance"), reference_depth: float | None = None,
-                 flip: bool = False, threshold: float | None = None, probe: bool = False,
+                 flip: bool = False, threshold: float | None = None, probe: bool | None = None,
                  score_knee: float = 0.0, screen_sigmas: float | None = None,
                  resolution_px: float | None = None, view_counts: tuple[int, ...] = (4, 8),
                  occluded_sigma_power: float = 0.0, dissolve: bool = False,
-                 rescue: float | None = None, match_threads: int | None = None) -> dict:
+                 rescue: float | None = None, match_threads: int | None = None,
+                 rescue_first_offsets: tuple[float, ...] | None = None) -> dict:
     from activepose.net.checkpoint import default_weights, load_file
 
     data = bench_dataset(model, scenes, seed)
-    pcfg = PipelineConfig(threads=threads, detector_flip=flip, probe_misses=probe,
-                          refined_center_score_knee=score_knee, dissolve_interpenetrating=dissolve,
-                          rescue_fit_ratio=rescue)
+    pcfg = PipelineConfig(threads=threads, detector_flip=flip, refined_center_score_knee=score_knee,
+                          dissolve_interpenetrating=dissolve)
+    if probe is not None:  # None: the config's default (on since 2026-12-22)
+        pcfg = replace(pcfg, probe_misses=probe)
+    if rescue is not None:  # None: the config's default (0.9 since 2026-12-22); 0: off
+        pcfg = replace(pcfg, rescue_fit_ratio=rescue or None)
     if match_threads is not None:
         pcfg = replace(pcfg, match_threads=match_threads)
+    if rescue_first_offsets is not None:
+        pcfg = replace(pcfg, rescue_first_offsets=rescue_first_offsets)
     if screen_sigmas is not None:
         pcfg = replace(pcfg, frontend=replace(pcfg.frontend, screen_sigmas=screen_sigmas or None))
     if threshold is not None:  # else the config's own default
@@ -108,10 +114,13 @@ def measure_part(model, weights, scenes: int, seed: int, threads: int,
     wall = time.perf_counter() - t0
     resolution_px = res.config.nbv.information.resolution_px  # the one in use (default: the front end's)
     wpath = weights if weights is not None else default_weights(model.name)
-    # rows before 2026-12-21 15:00 had no margin ("+rescue 1.1" alone), before 2026-12-22 no "cov×" (it was 1)
+    # the label says what ran, whatever the defaults: rows before 2026-12-21 15:00 had no margin ("+rescue 1.1"
+    # alone), before 2026-12-22 no "cov×" (it was 1)
     scfg = pcfg.scene_config()
+    probe, rescue, screen_sigmas = pcfg.probe_misses, pcfg.rescue_fit_ratio, pcfg.frontend.screen_sigmas
     margin, cov_scale = scfg.rescue_margin, scfg.rescue_cov_scale
     starts = " views" if scfg.rescue_view_starts else ""  # rows before 2026-12-22 02:00: the offsets alone
+    starts += "+" + ",".join(f"{m:g}" for m in scfg.rescue_first_offsets) if scfg.rescue_first_offsets else ""
     w = load_file(wpath)
     trained_on = w.get("parts") or [w["part"]]
     label = (Path(wpath).name + (" +flip" if flip else "") + (" +probe" if probe else "")
@@ -337,6 +346,8 @@ def report(args, rows: list[dict]) -> str:
     bins = ("held-out bins of 10–20 parts (`--scenes` and `--seed` of its row's run, never a training seed)"
             if args.rewrite else
             f"{args.scenes} held-out bins of 10–20 parts (seed {args.seed}, not a training seed)")
+    first_offsets = (" --rescue-first-offsets " + ",".join(f"{m:g}" for m in args.rescue_first_offsets)
+                     if getattr(args, "rescue_first_offsets", None) else "")
     lines = [
         "# Every part, learned measurements (`benchmarks/bench_parts.py`)",
         "",
@@ -344,12 +355,14 @@ def report(args, rows: list[dict]) -> str:
         "the runs of the rows are listed at the end." if args.rewrite else
         f"Last run: `python benchmarks/bench_parts.py --scenes {args.scenes} --seed {args.seed}"
         f"{' --weights ' + args.weights if args.weights else ''}{' --flip' if args.flip else ''}"
-        f"{' --probe' if args.probe else ''}{f' --score-knee {args.score_knee:g}' if args.score_knee else ''}"
+        f"{'' if args.probe is None else ' --probe' if args.probe else ' --no-probe'}"
+        f"{f' --score-knee {args.score_knee:g}' if args.score_knee else ''}"
         f"{f' --screen-sigmas {args.screen_sigmas:g}' if args.screen_sigmas is not None else ''}"
         f"{f' --occluded-sigma-power {args.occluded_sigma_power:g}' if args.occluded_sigma_power else ''}"
         f"{' --dissolve-interpenetrating' if args.dissolve_interpenetrating else ''}"
-        f"{f' --rescue-fit-ratio {args.rescue_fit_ratio:g}' if args.rescue_fit_ratio else ''}"
+        f"{f' --rescue-fit-ratio {args.rescue_fit_ratio:g}' if args.rescue_fit_ratio is not None else ''}"
         f"{f' --match-threads {args.match_threads}' if args.match_threads is not None else ''}"
+        f"{first_offsets}"
         f"{f' --detector-threshold {args.detector_threshold:g}' if args.detector_threshold else ''}"
         f"{f' --reference-depth {args.reference_depth}' if args.reference_depth else ''}"
         f"{f' --resolution-px {args.resolution_px:g}' if args.resolution_px is not None else ''}` on "
@@ -447,9 +460,9 @@ def main() -> None:
                     help="detector score cut (default PipelineConfig.detector_threshold)")
     ap.add_argument("--flip", action="store_true",
                     help="the detector also reads each frame mirrored (PipelineConfig.detector_flip)")
-    ap.add_argument("--probe", action="store_true",
+    ap.add_argument("--probe", action=argparse.BooleanOptionalAction,
                     help="measure parts where the estimate says they are in views without their detection "
-                    "(PipelineConfig.probe_misses)")
+                    "(PipelineConfig.probe_misses; default: the config's, on)")
     ap.add_argument("--score-knee", type=float, default=0.0,
                     help="PipelineConfig.refined_center_score_knee (0: off)")
     ap.add_argument("--screen-sigmas", type=float,
@@ -463,7 +476,10 @@ def main() -> None:
                     "better-fitting one after each view")
     ap.add_argument("--rescue-fit-ratio", type=float,
                     help="PipelineConfig.rescue_fit_ratio: refine again, from translations around it, a pose whose "
-                    "edge fit is worse than R × the bin's median (default: off)")
+                    "edge fit is worse than R × the bin's median (default: the config's, 0.9; 0: off)")
+    ap.add_argument("--rescue-first-offsets", type=lambda t: tuple(float(x) for x in t.split(",") if x.strip()),
+                    help="PipelineConfig.rescue_first_offsets: offsets about the fit (fractions of the diameter) "
+                    "that join the rescue's first starts, e.g. 0.13,0.27 (default: the config's, none)")
     ap.add_argument("--match-threads", type=int,
                     help="PipelineConfig.match_threads: threads of LINE-2D and the multi-view alignment (the same "
                     "poses for any count; default: the config's; rows before 2026-12-21 21:00 ran on 1)")
@@ -500,7 +516,7 @@ def main() -> None:
                            args.detector_threshold, args.probe, args.score_knee, args.screen_sigmas,
                            args.resolution_px, tuple(int(n) for n in args.view_counts.split(",") if n),
                            args.occluded_sigma_power, args.dissolve_interpenetrating, args.rescue_fit_ratio,
-                           match_threads=args.match_threads)
+                           match_threads=args.match_threads, rescue_first_offsets=args.rescue_first_offsets)
         row["command"] = " ".join(["python benchmarks/bench_parts.py", *sys.argv[1:]])
         rows = _merge(rows, [row], list(parts))
         atomic_write_text(store, json.dumps(rows, indent=1))

@@ -222,6 +222,13 @@ def _int_list(text: str) -> tuple[int, ...]:
         raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
 
 
+def _float_list(text: str) -> tuple[float, ...]:
+    try:
+        return tuple(float(x) for x in text.split(",") if x.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
+
+
 def _box_jitter(text: str) -> float:
     try:
         v = float(text)
@@ -263,11 +270,18 @@ def _pipeline_config(args):
 
     from .pipeline import PipelineConfig
 
-    cfg = PipelineConfig(threads=getattr(args, "threads", None), detector_flip=getattr(args, "detector_flip", False),
-                         probe_misses=getattr(args, "probe_misses", False),
-                         refined_center_score_knee=getattr(args, "score_knee", 0.0),
-                         dissolve_interpenetrating=getattr(args, "dissolve_interpenetrating", False),
-                         rescue_fit_ratio=getattr(args, "rescue_fit_ratio", None))
+    # an option the command lacks or the user left unset keeps PipelineConfig's default
+    given = {k: getattr(args, a) for k, a in (("threads", "threads"), ("detector_flip", "detector_flip"),
+                                              ("probe_misses", "probe_misses"),
+                                              ("refined_center_score_knee", "score_knee"),
+                                              ("dissolve_interpenetrating", "dissolve_interpenetrating"),
+                                              ("rescue_fit_ratio", "rescue_fit_ratio"))
+             if getattr(args, a, None) is not None}
+    if given.get("rescue_fit_ratio") == 0:  # 0: off
+        given["rescue_fit_ratio"] = None
+    if (offsets := getattr(args, "rescue_first_offsets", None)) is not None:
+        given["rescue_first_offsets"] = offsets
+    cfg = PipelineConfig(**given)
     if getattr(args, "match_threads", None) is not None:
         cfg = replace(cfg, match_threads=args.match_threads)
     sigmas = getattr(args, "screen_sigmas", None)
@@ -478,15 +492,20 @@ def _add_learned_args(a) -> None:
     a.add_argument("--weights", help="weights from `activepose train --export` (default: the part's shipped ones)")
     a.add_argument("--detector-flip", action="store_true",
                    help="the detector also reads each frame mirrored and averages the two (twice its time)")
-    a.add_argument("--probe-misses", action="store_true",
-                   help="measure a part with MEC-Net where the estimate puts it, in views whose detector missed it")
+    a.add_argument("--probe-misses", action=argparse.BooleanOptionalAction, default=None,
+                   help="measure a part with MEC-Net where the estimate puts it, in views whose detector missed it "
+                   "(default: on)")
     a.add_argument("--dissolve-interpenetrating", action="store_true",
                    help="after each view from the third on, dissolve an estimate that shares more than 5 %% of its "
                    "volume with one that fits better (fewer false estimates; README 'Room')")
     a.add_argument("--rescue-fit-ratio", type=float, metavar="R",
-                   help="refine a pose again from translations around it, with orientations measured there, when "
-                   "its edge fit is worse than R x the bin's median (README 'Rescue'; off by default; 0.9 for "
-                   "large parts)")
+                   help="refine a pose again from other translations, with orientations measured there, when "
+                   "its edge fit is worse than R x the bin's median (README 'Rescue'; default: "
+                   "PipelineConfig.rescue_fit_ratio, 0.9; 0: off)")
+    a.add_argument("--rescue-first-offsets", type=_float_list, metavar="F,F",
+                   help="offsets about the fit (fractions of the part's diameter) the rescue also starts from in its "
+                   "first round, e.g. 0.13,0.27: more poses found on large parts, for 2-3x the rescue's time "
+                   "(default: none; README 'Rescue')")
     a.add_argument("--score-knee", type=float, default=0.0, metavar="S",
                    help="trust a refined centre less when its LINE-2D score is below S (0: off; large parts, "
                    "e.g. 0.7 for a 90 mm part; PipelineConfig.refined_center_score_knee)")

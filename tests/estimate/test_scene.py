@@ -905,11 +905,50 @@ def test_the_rescue_starts_from_the_fit_without_the_view_that_pulls_it():
     assert reached_off == [] and n_offsets == 12
 
 
+def test_offsets_join_the_view_starts_where_every_centre_is_off_the_same_way():
+    """Four views; part 0's centres are all 20 mm off (a wrong crop in every view) and, in the last view, 9 px
+    further. The fits without one view or two are 20 mm off too, out of the refiner's 10 mm reach, so the view
+    starts alone miss the part and the offsets about the fit are never tried. With ``rescue_first_offsets``
+    they join the first round, and one of them is within reach."""
+    model, T_w_o, T_w_c, _ = _rescue_bin()
+    T_w_c = T_w_c[:4]
+    T_w_q = T_w_o.copy()
+    T_w_q[0, :3, 3] += [0.02, 0.0, 0.0]
+    sims = simulate_views(T_w_q, T_w_c, K0, NoiseModel.constant(0.05, 1.0, 0.0), 3, None, model.symmetries)
+    views = []
+    for v, sim in enumerate(sims):
+        u = sim.measurements.u.copy()
+        if v == 3:
+            u[int(np.flatnonzero(sim.gt_index == 0)[0])] += [9.0 / np.sqrt(2.0), 9.0 / np.sqrt(2.0)]
+        cov_u = np.broadcast_to(16.0 * np.eye(2), u.shape + (2,)).copy()
+        views.append(dataclasses.replace(sim.measurements, u=u, cov_u=cov_u))
+    starts = []
+
+    def run(first_offsets):
+        cfg = dataclasses.replace(CFG, rescue_fit_ratio=1.1, rescue_first_offsets=first_offsets)
+        est = SceneEstimator(model, cfg, pose_refiner=_reach_refiner(T_w_o, starts))
+        for v, m in enumerate(views):
+            est.add_view(m, T_w_c[v], K0, edges=(lambda w, d: np.zeros((480, 640), np.float32)))
+        est.objects(rescue=False)
+        starts.clear()
+        part0 = min(est.objects(), key=lambda o: np.linalg.norm(o.t_w_o - T_w_o[0, :3, 3]))
+        return part0, len(starts)
+
+    assert SceneConfig().rescue_first_offsets == ()
+    alone, n_alone = run(())
+    assert alone.alignment_cost == 1.5 and np.linalg.norm(alone.t_w_o - T_w_o[0, :3, 3]) > 0.015
+    assert 0 < n_alone < 12  # view starts only: none within reach, so no second round
+    joined, n_joined = run((0.13, 0.27))
+    assert joined.alignment_cost == 0.5 and np.linalg.norm(joined.t_w_o - T_w_o[0, :3, 3]) < 1e-9
+    assert n_joined > n_alone + 12  # the 12 offsets in the first round, then 12 about the pose found
+
+
 @pytest.mark.parametrize("kw", [{"rescue_fit_ratio": 0.0}, {"rescue_fit_ratio": float("nan")},
                                 {"rescue_cov_scale": -0.5}, {"rescue_cov_scale": float("nan")},
                                 {"rescue_offsets": (0.1, -0.2)}, {"rescue_offsets": (float("inf"),)},
                                 {"rescue_remeasure": -1}, {"rescue_remeasure": True}, {"rescue_remeasure": 1.5},
-                                {"rescue_view_starts": 1}, {"rescue_view_starts": None}])
+                                {"rescue_view_starts": 1}, {"rescue_view_starts": None},
+                                {"rescue_first_offsets": (0.0,)}, {"rescue_first_offsets": (float("nan"),)}])
 def test_bad_rescue_settings_are_refused(kw):
     with pytest.raises(ValueError, match="rescue_"):
         SceneConfig(**kw)

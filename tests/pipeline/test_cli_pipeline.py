@@ -126,9 +126,9 @@ def test_evaluate_probe_misses_reaches_the_estimator(bin_dataset, tmp_path, monk
         real(self, symmetries, config, *a, **k)
 
     monkeypatch.setattr(scene.SceneEstimator, "__init__", spy)
-    rc = main(["evaluate", "--dataset", str(bin_dataset), "--view-counts", "4", "--policies", "", "--probe-misses",
+    rc = main(["evaluate", "--dataset", str(bin_dataset), "--view-counts", "4", "--policies", "", "--no-probe-misses",
                "--out", str(tmp_path / "eval")])
-    assert rc == 0 and seen == [True]
+    assert rc == 0 and seen == [False]  # on by default
     acc = list(csv.DictReader((tmp_path / "eval" / "accuracy.csv").open()))
     assert float(acc[0]["add"]) >= 0.5
 
@@ -141,7 +141,7 @@ def test_screen_sigmas_from_the_command_line():
     assert _pipeline_config(argparse.Namespace(screen_sigmas=2.5)).frontend.screen_sigmas == 2.5
     assert _pipeline_config(argparse.Namespace(screen_sigmas=0.0)).frontend.screen_sigmas is None
     default = _pipeline_config(argparse.Namespace()).frontend.screen_sigmas
-    assert default == _pipeline_config(argparse.Namespace(screen_sigmas=None)).frontend.screen_sigmas
+    assert default == 3.0 == _pipeline_config(argparse.Namespace(screen_sigmas=None)).frontend.screen_sigmas
     with pytest.raises(ValueError, match="screen_sigmas"):
         _pipeline_config(argparse.Namespace(screen_sigmas=-1.0))
     args = build_parser().parse_args(["evaluate", "--dataset", "d", "--out", "o", "--screen-sigmas", "3"])
@@ -172,9 +172,33 @@ def test_dissolve_interpenetrating_from_the_command_line():
                 ["active", "--dataset", "d", "--scene", "0", "--out", "o"]):
         args = build_parser().parse_args([*cmd, "--dissolve-interpenetrating"])
         assert _pipeline_config(args).scene_config().dissolve_interpenetrating
-        assert _pipeline_config(args).scene_config().rescue_fit_ratio is None  # off by default
+        assert _pipeline_config(args).scene_config().rescue_fit_ratio == 0.9  # on by default
         args = build_parser().parse_args([*cmd, "--rescue-fit-ratio", "1.1"])
         assert _pipeline_config(args).scene_config().rescue_fit_ratio == 1.1
+        args = build_parser().parse_args([*cmd, "--rescue-fit-ratio", "0"])
+        assert _pipeline_config(args).scene_config().rescue_fit_ratio is None  # 0: off
+        with pytest.raises(ValueError, match="rescue_fit_ratio"):
+            _pipeline_config(build_parser().parse_args([*cmd, "--rescue-fit-ratio", "-1"])).scene_config()
+        assert _pipeline_config(args).scene_config().rescue_first_offsets == ()
+        args = build_parser().parse_args([*cmd, "--rescue-first-offsets", "0.13,0.27"])
+        assert _pipeline_config(args).scene_config().rescue_first_offsets == (0.13, 0.27)
+        with pytest.raises(ValueError, match="rescue_first_offsets"):
+            _pipeline_config(build_parser().parse_args([*cmd, "--rescue-first-offsets", "0.1,-1"])).scene_config()
+
+
+def test_probe_misses_is_on_unless_turned_off_on_the_command_line():
+    import argparse
+
+    from activepose.cli import _pipeline_config, build_parser
+
+    assert _pipeline_config(argparse.Namespace()).scene_config().probe_misses
+    for cmd in (["evaluate", "--dataset", "d", "--out", "o"],
+                ["estimate", "--dataset", "d", "--scene", "0", "--views", "0,1", "--out", "o"]):
+        assert _pipeline_config(build_parser().parse_args(cmd)).scene_config().probe_misses
+        off = build_parser().parse_args([*cmd, "--no-probe-misses"])
+        assert not _pipeline_config(off).scene_config().probe_misses
+        on = build_parser().parse_args([*cmd, "--probe-misses"])
+        assert _pipeline_config(on).scene_config().probe_misses
 
 
 def test_resolution_px_zero_turns_the_front_end_s_resolution_off(frontend):

@@ -279,6 +279,13 @@ class SceneConfig:
     with a wrong orientation; the fit without them is near the part. 1–16 starts instead of 12 (at most 11 at 4
     views, 9 at 8), each measured by LINE-2D in every view. ``False``: the offsets (the rescue before 2026-12-22).
     README "Rescue"."""
+    rescue_first_offsets: tuple[float, ...] = ()
+    """Offsets about the fit along each world axis, both ways, as fractions of the part's diameter, that join
+    ``rescue_view_starts``' starts in the first round (``()``: the view starts alone). Where the view starts all
+    miss (every centre of the object off the same way, a wrong crop in every view) the offsets are otherwise
+    never tried. ``(0.13, 0.27)`` (the 12 starts of ``rescue_offsets``) on the fandisk, 48 bins, with the same
+    estimator states: ADD* at 4 views 93.7 → 94.3 %, at 8 views 95.8 → 97.3 %, for about 3× the rescue's time;
+    so off by default (README "Rescue")."""
     rescue_cov_scale: float = 0.0
     """The object's translation covariance is scaled by this before it goes with each rescue start to the
     ``orient`` callbacks, where it sets LINE-2D's screening search (``FrontEndConfig.screen_sigmas``). ``0``: each
@@ -339,6 +346,9 @@ class SceneConfig:
             raise ValueError(f"SceneConfig: rescue_margin must be in [0, 1), got {self.rescue_margin}")
         if not all(np.isfinite(m) and m > 0 for m in self.rescue_offsets):
             raise ValueError(f"SceneConfig: rescue_offsets must be finite and > 0, got {self.rescue_offsets}")
+        if not all(np.isfinite(m) and m > 0 for m in self.rescue_first_offsets):
+            raise ValueError(
+                f"SceneConfig: rescue_first_offsets must be finite and > 0, got {self.rescue_first_offsets}")
         if not isinstance(self.rescue_view_starts, (bool, np.bool_)):
             raise ValueError(f"SceneConfig: rescue_view_starts must be True or False, got {self.rescue_view_starts!r}")
         if not (np.isfinite(self.rescue_cov_scale) and self.rescue_cov_scale >= 0):
@@ -1273,7 +1283,10 @@ class SceneEstimator:
         try:
             views = self._refiner_views(obs)
             cov = self.config.rescue_cov_scale * np.linalg.inv(self._H[o])
-            steps = [s * m * self._diameter * e for m in self.config.rescue_offsets for e in np.eye(3) for s in (-1, 1)]
+            def offsets(fractions):
+                return [s * m * self._diameter * e for m in fractions for e in np.eye(3) for s in (-1, 1)]
+
+            steps = offsets(self.config.rescue_offsets)
             center = self._t[o].copy()
             k = self.config.rescue_remeasure
             threads = self.config.callback_threads
@@ -1287,6 +1300,8 @@ class SceneEstimator:
                 return self._refine_from(np.concatenate([hyps, *found]), q, views, q) if found else None
 
             starts = self._view_starts(o) if self.config.rescue_view_starts else []
+            if starts:
+                starts += [center + dt for dt in offsets(self.config.rescue_first_offsets)]
             for _ in range(2):
                 improved, tried = None, []
                 starts = starts or [center + dt for dt in steps]

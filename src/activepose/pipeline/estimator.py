@@ -59,9 +59,10 @@ class PipelineConfig:
     reorient_mm: float | None = 2.0
     """Match a detection's orientation again once its part's translation moved more than this (mm) since
     (the canonical re-crop's scale and the viewing ray depend on it)."""
-    probe_misses: bool = False
+    probe_misses: bool = True
     """Measure a part where the estimate says it is in views whose detector missed it (MEC-Net on a crop at
-    its projection; :attr:`~activepose.estimate.SceneConfig.probe_misses`)."""
+    its projection; :attr:`~activepose.estimate.SceneConfig.probe_misses`). On by default since 2026-12-22:
+    every benchmark figure since 2026-12-18 was measured with it (README "Probing misses")."""
     refined_center_score_knee: float = 0.0
     """Trust a refined centre less when its orientation's LINE-2D score is below this (σ × (knee / score)²;
     0: off; :attr:`~activepose.estimate.SceneConfig.refined_center_score_knee`). For large parts, whose
@@ -72,11 +73,18 @@ class PipelineConfig:
     dissolve_interpenetrating: bool = False
     """Dissolve, after each view from the third on, an estimate sharing more than 5 % of its volume with one that
     fits better (:attr:`~activepose.estimate.SceneConfig.dissolve_interpenetrating`; README "Room")."""
-    rescue_fit_ratio: float | None = None
+    rescue_fit_ratio: float | None = 0.9
     """Refine a pose again from other translations (its centres refitted without the views that may pull them,
     then offsets about the best), with orientations measured there, when it fits its views' edges worse than
-    this many times the bin's median (:attr:`~activepose.estimate.SceneConfig.
-    rescue_fit_ratio`; ``None``: off; README "Rescue")."""
+    this many times the bin's median (:attr:`~activepose.estimate.SceneConfig.rescue_fit_ratio`; ``None``:
+    off; README "Rescue"). On by default since 2026-12-22: fandisk 48 bins, ADD* at 4 views +2.5 points
+    (settled), the six built-in parts unchanged (−0.1 at 4 views), for about a tenth more time; live, only
+    :meth:`ActivePoseEstimator.poses` pays for it, not NBV."""
+    rescue_first_offsets: tuple[float, ...] = ()
+    """Offsets about the fit (fractions of the part's diameter along each world axis, both ways) tried with the
+    rescue's first starts (:attr:`~activepose.estimate.SceneConfig.rescue_first_offsets`; ``()``: none). ``(0.13,
+    0.27)``: more poses found on large parts (fandisk, 8 views, +1.4 points of ADD*) for about 3× the rescue's
+    time (README "Rescue")."""
     occluder_bin: object | None = None
     """``BinSpec`` of your bin (world frame as :class:`~activepose.synth.BinSpec`), rendered as an occluder by
     the ``nbv-occlusion`` policy of :meth:`ActivePoseEstimator.next_best_view`; ``None``: only the estimated
@@ -99,7 +107,8 @@ class PipelineConfig:
                            check_pair_orientation=self.check_pair_orientation, probe_misses=self.probe_misses,
                            refined_center_score_knee=self.refined_center_score_knee,
                            dissolve_interpenetrating=self.dissolve_interpenetrating,
-                           rescue_fit_ratio=self.rescue_fit_ratio, callback_threads=self.match_threads)
+                           rescue_fit_ratio=self.rescue_fit_ratio, rescue_first_offsets=self.rescue_first_offsets,
+                           callback_threads=self.match_threads)
 
 
 @dataclass(frozen=True)

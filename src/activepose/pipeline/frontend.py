@@ -75,7 +75,7 @@ class FrontEndConfig:
     Benchmark bins, 4 views, ADD* / (5 mm, 10°), 0 → 16 (with ``SceneConfig.refined_fallback``; probing on):
     fandisk 16 bins 82.7 → 90.7 % ADD*, dsub 94.2 / 90.8 → 98.1 / 94.7, tube_fitting 96.9 / 88.2 → 99.0 /
     92.3 (4 bins); LINE-2D's time per view 3–8× (fandisk 0.2 → 1.5 s, zigzag 0.1 → 0.8 s)."""
-    screen_sigmas: float | None = None
+    screen_sigmas: float | None = 3.0
     """Narrow the screening search to this many σ of the projected translation uncertainty (the estimator's
     covariance, given to :meth:`FrameMeasurement.orient`), in steps of the bank's ``screen_step``, less the
     ±``screen_spread // 2`` px the screening spread absorbs, and never beyond ``screen_radius``; ``None``:
@@ -84,7 +84,8 @@ class FrontEndConfig:
     (one run, one machine; README "LINE-2D's search from the translation's covariance"), ``None`` → 3:
     built-in parts (4 bins each, mean of six) ADD* 4 v 97.6 → 98.2 %, 8 v 99.4 → 99.0 %, ms per view 1039 →
     528 (LINE-2D and the mixture 743 → 239); fandisk (16 bins, probing) 4 v 95.5 → 95.4 %, 8 v 95.7 → 94.7 %,
-    2327 → 1192 ms per view. Twice as fast, but off by default: it takes the fandisk's 8 views under 95 %."""
+    2327 → 1192 ms per view. Twice as fast; 3 by default since 2026-12-22, as in every benchmark figure since
+    2026-12-19 (with the rescue, the fandisk's 8 views are back above 95 %)."""
     occluded_sigma_power: float = 0.0
     """Σ_u of a detection whose visible mask is smaller than its frame's reference area (the 90th percentile of
     the frame's mask areas, :data:`OCCLUSION_REFERENCE_QUANTILE`) is multiplied by ``(reference / area) ** power``
