@@ -283,9 +283,9 @@ class SceneConfig:
     """Offsets about the fit along each world axis, both ways, as fractions of the part's diameter, that join
     ``rescue_view_starts``' starts in the first round (``()``: the view starts alone). Where the view starts all
     miss (every centre of the object off the same way, a wrong crop in every view) the offsets are otherwise
-    never tried. ``(0.13, 0.27)`` (the 12 starts of ``rescue_offsets``) on the fandisk, 48 bins, with the same
-    estimator states: ADD* at 4 views 93.7 → 94.3 %, at 8 views 95.8 → 97.3 %, for about 3× the rescue's time;
-    so off by default (README "Rescue")."""
+    never tried. ``(0.13, 0.27)`` (the 12 starts of ``rescue_offsets``), fandisk, 48 bins, ADD* at 4 views 93.4 →
+    94.3 % (+0.9 [+0.2, +1.8], paired), at 8 views 96.1 → 97.4 % (+1.3 [+0.5, +2.2]), for TIMEX the rescue's
+    time; so off by default (README "Rescue")."""
     rescue_cov_scale: float = 0.0
     """The object's translation covariance is scaled by this before it goes with each rescue start to the
     ``orient`` callbacks, where it sets LINE-2D's screening search (``FrontEndConfig.screen_sigmas``). ``0``: each

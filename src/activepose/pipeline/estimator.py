@@ -83,8 +83,8 @@ class PipelineConfig:
     rescue_first_offsets: tuple[float, ...] = ()
     """Offsets about the fit (fractions of the part's diameter along each world axis, both ways) tried with the
     rescue's first starts (:attr:`~activepose.estimate.SceneConfig.rescue_first_offsets`; ``()``: none). ``(0.13,
-    0.27)``: more poses found on large parts (fandisk, 8 views, +1.4 points of ADD*) for about 3× the rescue's
-    time (README "Rescue")."""
+    0.27)``: more poses found on large parts (fandisk, 48 bins, ADD* +0.9 points at 4 views, +1.3 at 8, both
+    settled) for TIMEX the rescue's time (README "Rescue")."""
     occluder_bin: object | None = None
     """``BinSpec`` of your bin (world frame as :class:`~activepose.synth.BinSpec`), rendered as an occluder by
     the ``nbv-occlusion`` policy of :meth:`ActivePoseEstimator.next_best_view`; ``None``: only the estimated
