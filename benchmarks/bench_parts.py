@@ -87,7 +87,7 @@ def measure_part(model, weights, scenes: int, seed: int, threads: int,
                           dissolve_interpenetrating=dissolve)
     if probe is not None:  # None: the config's default (on since 2026-12-22)
         pcfg = replace(pcfg, probe_misses=probe)
-    if rescue is not None:  # None: the config's default (0.9 since 2026-12-22); 0: off
+    if rescue is not None:  # None: the config's default (off); 0: off
         pcfg = replace(pcfg, rescue_fit_ratio=rescue or None)
     if match_threads is not None:
         pcfg = replace(pcfg, match_threads=match_threads)
@@ -476,7 +476,7 @@ def main() -> None:
                     "better-fitting one after each view")
     ap.add_argument("--rescue-fit-ratio", type=float,
                     help="PipelineConfig.rescue_fit_ratio: refine again, from translations around it, a pose whose "
-                    "edge fit is worse than R × the bin's median (default: the config's, 0.9; 0: off)")
+                    "edge fit is worse than R × the bin's median (default: the config's, off; 0: off)")
     ap.add_argument("--rescue-first-offsets", type=lambda t: tuple(float(x) for x in t.split(",") if x.strip()),
                     help="PipelineConfig.rescue_first_offsets: offsets about the fit (fractions of the diameter) "
                     "that join the rescue's first starts, e.g. 0.13,0.27 (default: the config's, none)")

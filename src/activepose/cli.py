@@ -500,8 +500,8 @@ def _add_learned_args(a) -> None:
                    "volume with one that fits better (fewer false estimates; README 'Room')")
     a.add_argument("--rescue-fit-ratio", type=float, metavar="R",
                    help="refine a pose again from other translations, with orientations measured there, when "
-                   "its edge fit is worse than R x the bin's median (README 'Rescue'; default: "
-                   "PipelineConfig.rescue_fit_ratio, 0.9; 0: off)")
+                   "its edge fit is worse than R x the bin's median (README 'Rescue'; off by default, 0: off; "
+                   "0.9 for large parts, for 1.6-1.9x the estimation's time)")
     a.add_argument("--rescue-first-offsets", type=_float_list, metavar="F,F",
                    help="offsets about the fit (fractions of the part's diameter) the rescue also starts from in its "
                    "first round, e.g. 0.13,0.27: more poses found on large parts, for 2-3x the rescue's time "

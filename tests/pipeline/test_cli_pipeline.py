@@ -172,7 +172,7 @@ def test_dissolve_interpenetrating_from_the_command_line():
                 ["active", "--dataset", "d", "--scene", "0", "--out", "o"]):
         args = build_parser().parse_args([*cmd, "--dissolve-interpenetrating"])
         assert _pipeline_config(args).scene_config().dissolve_interpenetrating
-        assert _pipeline_config(args).scene_config().rescue_fit_ratio == 0.9  # on by default
+        assert _pipeline_config(args).scene_config().rescue_fit_ratio is None  # off by default
         args = build_parser().parse_args([*cmd, "--rescue-fit-ratio", "1.1"])
         assert _pipeline_config(args).scene_config().rescue_fit_ratio == 1.1
         args = build_parser().parse_args([*cmd, "--rescue-fit-ratio", "0"])

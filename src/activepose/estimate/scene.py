@@ -284,7 +284,7 @@ class SceneConfig:
     ``rescue_view_starts``' starts in the first round (``()``: the view starts alone). Where the view starts all
     miss (every centre of the object off the same way, a wrong crop in every view) the offsets are otherwise
     never tried. ``(0.13, 0.27)`` (the 12 starts of ``rescue_offsets``), fandisk, 48 bins, ADD* at 4 views 93.4 →
-    94.3 % (+0.9 [+0.2, +1.8], paired), at 8 views 96.1 → 97.4 % (+1.3 [+0.5, +2.2]), for TIMEX the rescue's
+    94.3 % (+0.9 [+0.2, +1.8], paired), at 8 views 96.1 → 97.4 % (+1.3 [+0.5, +2.2]), for 1.8–3.3× the rescue's
     time; so off by default (README "Rescue")."""
     rescue_cov_scale: float = 0.0
     """The object's translation covariance is scaled by this before it goes with each rescue start to the

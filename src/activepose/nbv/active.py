@@ -323,7 +323,7 @@ class ActiveSession:
     def belief(self, estimator: SceneEstimator | None = None, views: list[int] | None = None,
                intensity: list | None = None, information: InformationConfig | None = None) -> SceneBelief:
         """The current estimate packed for scoring (estimator view ``k`` is candidate ``views[k]``), its past
-        views weighed by ``information`` (default: :attr:`information`); the poses before the opt-in rescue
+        views weighed by ``information`` (default: :attr:`information`); the poses before the rescue
         (``SceneEstimator.objects(rescue=False)``), as the live estimator's."""
         est = self.estimator if estimator is None else estimator
         views = self.views if views is None else views

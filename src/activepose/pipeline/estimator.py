@@ -73,18 +73,19 @@ class PipelineConfig:
     dissolve_interpenetrating: bool = False
     """Dissolve, after each view from the third on, an estimate sharing more than 5 % of its volume with one that
     fits better (:attr:`~activepose.estimate.SceneConfig.dissolve_interpenetrating`; README "Room")."""
-    rescue_fit_ratio: float | None = 0.9
+    rescue_fit_ratio: float | None = None
     """Refine a pose again from other translations (its centres refitted without the views that may pull them,
     then offsets about the best), with orientations measured there, when it fits its views' edges worse than
     this many times the bin's median (:attr:`~activepose.estimate.SceneConfig.rescue_fit_ratio`; ``None``:
-    off; README "Rescue"). On by default since 2026-12-22: fandisk 48 bins, ADD* at 4 views +2.5 points
-    (settled), the six built-in parts unchanged (−0.1 at 4 views), for about a tenth more time; live, only
-    :meth:`ActivePoseEstimator.poses` pays for it, not NBV."""
+    off; README "Rescue"). 0.9 for large parts: fandisk, 48 bins, ADD* at 4 views +2.5 points (settled); the
+    six built-in parts unchanged (−0.1 at 4 views). Off by default for its time: in one process it took 0.6–0.9×
+    the time of adding the views (fandisk 442 against 707 ms per view at 4 views, zigzag 600 against 668); live,
+    only :meth:`ActivePoseEstimator.poses` pays for it, not NBV."""
     rescue_first_offsets: tuple[float, ...] = ()
     """Offsets about the fit (fractions of the part's diameter along each world axis, both ways) tried with the
     rescue's first starts (:attr:`~activepose.estimate.SceneConfig.rescue_first_offsets`; ``()``: none). ``(0.13,
     0.27)``: more poses found on large parts (fandisk, 48 bins, ADD* +0.9 points at 4 views, +1.3 at 8, both
-    settled) for TIMEX the rescue's time (README "Rescue")."""
+    settled) for 1.8–3.3× the rescue's time (README "Rescue")."""
     occluder_bin: object | None = None
     """``BinSpec`` of your bin (world frame as :class:`~activepose.synth.BinSpec`), rendered as an occluder by
     the ``nbv-occlusion`` policy of :meth:`ActivePoseEstimator.next_best_view`; ``None``: only the estimated
@@ -302,7 +303,7 @@ class ActivePoseEstimator:
     def belief(self, objects=None):
         """The estimate packed for NBV scoring (:class:`~activepose.nbv.SceneBelief`); ``objects``: the
         estimator's :meth:`~activepose.estimate.SceneEstimator.objects`, if already at hand (default: its
-        poses before the opt-in rescue, ``objects(rescue=False)``)."""
+        poses before the rescue, ``objects(rescue=False)``)."""
         from activepose.nbv import pack_belief
 
         objects = self.estimator.objects(rescue=False) if objects is None else objects
