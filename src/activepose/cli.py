@@ -504,7 +504,7 @@ def _add_learned_args(a) -> None:
                    "0.9 for large parts, for 1.6-1.9x the estimation's time)")
     a.add_argument("--rescue-first-offsets", type=_float_list, metavar="F,F",
                    help="offsets about the fit (fractions of the part's diameter) the rescue also starts from in its "
-                   "first round, e.g. 0.13,0.27: more poses found on large parts, for 2-3x the rescue's time "
+                   "first round, e.g. 0.13,0.27: more poses found on large parts, for 1.8-3.3x the rescue's time "
                    "(default: none; README 'Rescue')")
     a.add_argument("--score-knee", type=float, default=0.0, metavar="S",
                    help="trust a refined centre less when its LINE-2D score is below S (0: off; large parts, "
