@@ -79,7 +79,8 @@ def measure_part(model, weights, scenes: int, seed: int, threads: int,
                  resolution_px: float | None = None, view_counts: tuple[int, ...] = (4, 8),
                  occluded_sigma_power: float = 0.0, dissolve: bool = False,
                  rescue: float | None = None, match_threads: int | None = None,
-                 rescue_first_offsets: tuple[float, ...] | None = None) -> dict:
+                 rescue_first_offsets: tuple[float, ...] | None = None,
+                 rescue_min_cost: float | None = None) -> dict:
     from activepose.net.checkpoint import default_weights, load_file
 
     data = bench_dataset(model, scenes, seed)
@@ -87,12 +88,14 @@ def measure_part(model, weights, scenes: int, seed: int, threads: int,
                           dissolve_interpenetrating=dissolve)
     if probe is not None:  # None: the config's default (on since 2026-12-22)
         pcfg = replace(pcfg, probe_misses=probe)
-    if rescue is not None:  # None: the config's default (off); 0: off
+    if rescue is not None:  # None: the config's default (0.9 since 2026-12-22); 0: off
         pcfg = replace(pcfg, rescue_fit_ratio=rescue or None)
     if match_threads is not None:
         pcfg = replace(pcfg, match_threads=match_threads)
     if rescue_first_offsets is not None:
         pcfg = replace(pcfg, rescue_first_offsets=rescue_first_offsets)
+    if rescue_min_cost is not None:
+        pcfg = replace(pcfg, rescue_min_cost=rescue_min_cost)
     if screen_sigmas is not None:
         pcfg = replace(pcfg, frontend=replace(pcfg.frontend, screen_sigmas=screen_sigmas or None))
     if threshold is not None:  # else the config's own default
@@ -121,6 +124,7 @@ def measure_part(model, weights, scenes: int, seed: int, threads: int,
     margin, cov_scale = scfg.rescue_margin, scfg.rescue_cov_scale
     starts = " views" if scfg.rescue_view_starts else ""  # rows before 2026-12-22 02:00: the offsets alone
     starts += "+" + ",".join(f"{m:g}" for m in scfg.rescue_first_offsets) if scfg.rescue_first_offsets else ""
+    starts += f" min {scfg.rescue_min_cost:g}" if scfg.rescue_min_cost else ""  # rows before 05:00 had none
     w = load_file(wpath)
     trained_on = w.get("parts") or [w["part"]]
     label = (Path(wpath).name + (" +flip" if flip else "") + (" +probe" if probe else "")
@@ -348,6 +352,8 @@ def report(args, rows: list[dict]) -> str:
             f"{args.scenes} held-out bins of 10–20 parts (seed {args.seed}, not a training seed)")
     first_offsets = (" --rescue-first-offsets " + ",".join(f"{m:g}" for m in args.rescue_first_offsets)
                      if getattr(args, "rescue_first_offsets", None) else "")
+    min_cost = (f" --rescue-min-cost {args.rescue_min_cost:g}"
+                if getattr(args, "rescue_min_cost", None) is not None else "")
     lines = [
         "# Every part, learned measurements (`benchmarks/bench_parts.py`)",
         "",
@@ -362,7 +368,7 @@ def report(args, rows: list[dict]) -> str:
         f"{' --dissolve-interpenetrating' if args.dissolve_interpenetrating else ''}"
         f"{f' --rescue-fit-ratio {args.rescue_fit_ratio:g}' if args.rescue_fit_ratio is not None else ''}"
         f"{f' --match-threads {args.match_threads}' if args.match_threads is not None else ''}"
-        f"{first_offsets}"
+        f"{first_offsets}{min_cost}"
         f"{f' --detector-threshold {args.detector_threshold:g}' if args.detector_threshold else ''}"
         f"{f' --reference-depth {args.reference_depth}' if args.reference_depth else ''}"
         f"{f' --resolution-px {args.resolution_px:g}' if args.resolution_px is not None else ''}` on "
@@ -476,7 +482,10 @@ def main() -> None:
                     "better-fitting one after each view")
     ap.add_argument("--rescue-fit-ratio", type=float,
                     help="PipelineConfig.rescue_fit_ratio: refine again, from translations around it, a pose whose "
-                    "edge fit is worse than R × the bin's median (default: the config's, off; 0: off)")
+                    "edge fit is worse than R × the bin's median (default: the config's, 0.9; 0: off)")
+    ap.add_argument("--rescue-min-cost", type=float,
+                    help="PipelineConfig.rescue_min_cost: poses that fit at or below this cost are not rescued "
+                    "(default: the config's, 1.0; 0: the ratio alone, as in rows before 2026-12-22 05:00)")
     ap.add_argument("--rescue-first-offsets", type=lambda t: tuple(float(x) for x in t.split(",") if x.strip()),
                     help="PipelineConfig.rescue_first_offsets: offsets about the fit (fractions of the diameter) "
                     "that join the rescue's first starts, e.g. 0.13,0.27 (default: the config's, none)")
@@ -516,7 +525,8 @@ def main() -> None:
                            args.detector_threshold, args.probe, args.score_knee, args.screen_sigmas,
                            args.resolution_px, tuple(int(n) for n in args.view_counts.split(",") if n),
                            args.occluded_sigma_power, args.dissolve_interpenetrating, args.rescue_fit_ratio,
-                           match_threads=args.match_threads, rescue_first_offsets=args.rescue_first_offsets)
+                           match_threads=args.match_threads, rescue_first_offsets=args.rescue_first_offsets,
+                           rescue_min_cost=args.rescue_min_cost)
         row["command"] = " ".join(["python benchmarks/bench_parts.py", *sys.argv[1:]])
         rows = _merge(rows, [row], list(parts))
         atomic_write_text(store, json.dumps(rows, indent=1))

@@ -275,7 +275,8 @@ def _pipeline_config(args):
                                               ("probe_misses", "probe_misses"),
                                               ("refined_center_score_knee", "score_knee"),
                                               ("dissolve_interpenetrating", "dissolve_interpenetrating"),
-                                              ("rescue_fit_ratio", "rescue_fit_ratio"))
+                                              ("rescue_fit_ratio", "rescue_fit_ratio"),
+                                              ("rescue_min_cost", "rescue_min_cost"))
              if getattr(args, a, None) is not None}
     if given.get("rescue_fit_ratio") == 0:  # 0: off
         given["rescue_fit_ratio"] = None
@@ -500,8 +501,11 @@ def _add_learned_args(a) -> None:
                    "volume with one that fits better (fewer false estimates; README 'Room')")
     a.add_argument("--rescue-fit-ratio", type=float, metavar="R",
                    help="refine a pose again from other translations, with orientations measured there, when "
-                   "its edge fit is worse than R x the bin's median (README 'Rescue'; off by default, 0: off; "
-                   "0.9 for large parts, for 1.6-1.9x the estimation's time)")
+                   "its edge fit is worse than R x the bin's median and than --rescue-min-cost (README 'Rescue'; "
+                   "default: PipelineConfig.rescue_fit_ratio, 0.9; 0: off)")
+    a.add_argument("--rescue-min-cost", type=float, metavar="C",
+                   help="poses whose edge fit costs C or less are not rescued (0 perfect, 2 nothing in place; "
+                   "default: PipelineConfig.rescue_min_cost, 1.0; 0: the ratio alone)")
     a.add_argument("--rescue-first-offsets", type=_float_list, metavar="F,F",
                    help="offsets about the fit (fractions of the part's diameter) the rescue also starts from in its "
                    "first round, e.g. 0.13,0.27: more poses found on large parts, for 1.8-3.3x the rescue's time "

@@ -724,6 +724,39 @@ def test_a_pose_that_fits_far_worse_than_the_bin_s_is_refined_again_from_around_
     assert len(calls) == n1  # nothing changed: cached
 
 
+def test_a_pose_that_fits_its_edges_well_is_not_rescued():
+    """Part 0 stays where its centres put it, 20 mm off, with a cost of 0.9: above 1.1 × the bin's median (0.5)
+    but below ``rescue_min_cost`` (1.0 by default), so it is not rescued; with no floor it is, and found."""
+    model, T_w_o, T_w_c, sims = _rescue_bin()
+    calls = []
+
+    def refiner(hyps, t_w_o, views):
+        calls.append(t_w_o.copy())
+        d = np.linalg.norm(T_w_o[:, :3, 3] - t_w_o, axis=1)
+        g = int(np.argmin(d))
+        if d[g] < 0.010:
+            return T_w_o[g, :3, :3], T_w_o[g, :3, 3], 0.5
+        return hyps[0], t_w_o, 0.9
+
+    def part0(**config):
+        est = _rescue_estimator(model, T_w_c, sims, refiner, rescue_fit_ratio=1.1, **config)
+        n0 = len(calls)
+        objs = est.objects()
+        return min(objs, key=lambda o: np.linalg.norm(o.t_w_o - T_w_o[0, :3, 3])), len(calls) - n0
+
+    assert SceneConfig().rescue_min_cost == 1.0
+    kept, n_kept = part0()
+    assert kept.alignment_cost == 0.9 and np.linalg.norm(kept.t_w_o - T_w_o[0, :3, 3]) > 0.015
+    assert n_kept == 6  # each part refined once, no rescue start
+    found, n_found = part0(rescue_min_cost=0.0)
+    assert found.alignment_cost == 0.5 and np.linalg.norm(found.t_w_o - T_w_o[0, :3, 3]) < 1e-9
+    assert n_found > 6 + 6
+    with pytest.raises(ValueError, match="rescue_min_cost"):
+        SceneConfig(rescue_min_cost=float("nan"))
+    with pytest.raises(ValueError, match="rescue_min_cost"):
+        SceneConfig(rescue_min_cost=-0.1)
+
+
 def test_the_poses_before_the_rescue_are_those_of_the_estimator_without_it():
     """``objects(rescue=False)`` (NBV's belief) reports what the estimator without the rescue would, and pays
     for no rescue start; ``objects()`` then rescues as before."""

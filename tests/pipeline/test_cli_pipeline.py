@@ -172,7 +172,8 @@ def test_dissolve_interpenetrating_from_the_command_line():
                 ["active", "--dataset", "d", "--scene", "0", "--out", "o"]):
         args = build_parser().parse_args([*cmd, "--dissolve-interpenetrating"])
         assert _pipeline_config(args).scene_config().dissolve_interpenetrating
-        assert _pipeline_config(args).scene_config().rescue_fit_ratio is None  # off by default
+        assert _pipeline_config(args).scene_config().rescue_fit_ratio == 0.9  # on by default
+        assert _pipeline_config(args).scene_config().rescue_min_cost == 1.0
         args = build_parser().parse_args([*cmd, "--rescue-fit-ratio", "1.1"])
         assert _pipeline_config(args).scene_config().rescue_fit_ratio == 1.1
         args = build_parser().parse_args([*cmd, "--rescue-fit-ratio", "0"])
@@ -180,6 +181,8 @@ def test_dissolve_interpenetrating_from_the_command_line():
         with pytest.raises(ValueError, match="rescue_fit_ratio"):
             _pipeline_config(build_parser().parse_args([*cmd, "--rescue-fit-ratio", "-1"])).scene_config()
         assert _pipeline_config(args).scene_config().rescue_first_offsets == ()
+        args = build_parser().parse_args([*cmd, "--rescue-min-cost", "0"])
+        assert _pipeline_config(args).scene_config().rescue_min_cost == 0.0
         args = build_parser().parse_args([*cmd, "--rescue-first-offsets", "0.13,0.27"])
         assert _pipeline_config(args).scene_config().rescue_first_offsets == (0.13, 0.27)
         with pytest.raises(ValueError, match="rescue_first_offsets"):

@@ -227,9 +227,9 @@ def test_the_poses_are_the_same_on_one_thread_and_on_two(bin_dataset, frontend):
     scene = load_scene(scene_dir(bin_dataset, 0))
     got, rescued = [], []
     for n in (1, 2):
-        # a ratio of 1.0 sends the worse-fitting half of the parts through the rescue
+        # a ratio of 1.0 with no cost floor sends the worse-fitting half of the parts through the rescue
         est = ActivePoseEstimator("zigzag", scene.K[0], bank=frontend.bank, predictor=frontend.predictor,
-                                  config=PipelineConfig(match_threads=n, rescue_fit_ratio=1.0))
+                                  config=PipelineConfig(match_threads=n, rescue_fit_ratio=1.0, rescue_min_cost=0.0))
         for v in range(3):
             est.add_view(scene.rgb(v), scene.T_w_c[v])
         got.append(est.poses(min_support=0.0, min_views=1))

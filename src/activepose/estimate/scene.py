@@ -262,6 +262,13 @@ class SceneConfig:
     gives wrong orientations, and the refiner, started there, stays in that basin, while its cost at the true
     pose is lower in 2 of 3 such cases (fandisk, seed 555, 4 views). With ``rescue_view_starts``, 0.9: fandisk,
     48 bins, ADD* at 4 views 90.9 → 93.4 % (1.1 with the offsets alone: 92.5). README "Rescue"."""
+    rescue_min_cost: float = 1.0
+    """An object goes through the rescue (``rescue_fit_ratio``) only if its cost is above this too: the alignment's
+    mean truncated chamfer cost on its views' edges (0 perfect, 2 nothing in place). A pose that fits its edges
+    well is left alone however well the bin's others fit. On the built-in parts, whose poses mostly fit below 0.8,
+    the rescue then costs a tenth of its time for the same poses (zigzag, 16 bins, 4 views, ratio 0.9: 185 → 13
+    objects rescued, 33.7 → 2.8 s, ADD* 97.3 % both); fandisk (16 bins of seed 555): 193 → 140 rescued, ADD* 90.1 %
+    both (0.9: 90.1; 1.1: 89.4). ``0``: the ratio alone (the rescue before 2026-12-22). README "Rescue"."""
     rescue_margin: float = 0.05
     """A pose refined from a rescue start replaces the first refinement only if it fits at least this fraction
     better (cost below ``(1 - margin)`` × the first's). Without it (0) a wrong pose that fits a little better
@@ -342,6 +349,8 @@ class SceneConfig:
                              f"and >= 0, got {self.probe_min_views}, {self.probe_max_views} and {self.probe_move_mm}")
         if self.rescue_fit_ratio is not None and not self.rescue_fit_ratio > 0.0:
             raise ValueError(f"SceneConfig: rescue_fit_ratio must be > 0 or None, got {self.rescue_fit_ratio}")
+        if not (np.isfinite(self.rescue_min_cost) and self.rescue_min_cost >= 0):
+            raise ValueError(f"SceneConfig: rescue_min_cost must be finite and >= 0, got {self.rescue_min_cost}")
         if not 0.0 <= self.rescue_margin < 1.0:  # also refuses NaN
             raise ValueError(f"SceneConfig: rescue_margin must be in [0, 1), got {self.rescue_margin}")
         if not all(np.isfinite(m) and m > 0 for m in self.rescue_offsets):
@@ -1131,7 +1140,7 @@ class SceneEstimator:
         ratio = self.config.rescue_fit_ratio
         costs = np.array([np.nan if g is None else g[2] for g in aligned])
         if rescue and ratio is not None and np.isfinite(costs).sum() >= 3:
-            worse = np.flatnonzero(costs > ratio * np.nanmedian(costs))
+            worse = np.flatnonzero((costs > ratio * np.nanmedian(costs)) & (costs > self.config.rescue_min_cost))
             for i in worse:  # each rescue runs its starts on the threads
                 aligned[i] = self._rescued_pose(int(alive[i]), all_comps[i], aligned[i])
         self.refine_seconds += time.perf_counter() - t0

@@ -73,14 +73,18 @@ class PipelineConfig:
     dissolve_interpenetrating: bool = False
     """Dissolve, after each view from the third on, an estimate sharing more than 5 % of its volume with one that
     fits better (:attr:`~activepose.estimate.SceneConfig.dissolve_interpenetrating`; README "Room")."""
-    rescue_fit_ratio: float | None = None
+    rescue_fit_ratio: float | None = 0.9
     """Refine a pose again from other translations (its centres refitted without the views that may pull them,
     then offsets about the best), with orientations measured there, when it fits its views' edges worse than
-    this many times the bin's median (:attr:`~activepose.estimate.SceneConfig.rescue_fit_ratio`; ``None``:
-    off; README "Rescue"). 0.9 for large parts: fandisk, 48 bins, ADD* at 4 views +2.5 points (settled); the
-    six built-in parts unchanged (−0.1 at 4 views). Off by default for its time: in one process it took 0.6–0.9×
-    the time of adding the views (fandisk 442 against 707 ms per view at 4 views, zigzag 600 against 668); live,
-    only :meth:`ActivePoseEstimator.poses` pays for it, not NBV."""
+    this many times the bin's median and worse than ``rescue_min_cost``
+    (:attr:`~activepose.estimate.SceneConfig.rescue_fit_ratio`; ``None``: off; README "Rescue"). Fandisk, 48
+    bins, ADD* at 4 views +2.5 points (settled); the six built-in parts unchanged. On by default since
+    2026-12-22, with ``rescue_min_cost``: without it the rescue took 0.6–0.9× the time of adding the views (one
+    process; fandisk 442 against 707 ms per view at 4 views, zigzag 600 against 668), with it the zigzag's
+    rescue takes a tenth of that. Live, only :meth:`ActivePoseEstimator.poses` pays for it, not NBV."""
+    rescue_min_cost: float = 1.0
+    """Poses that fit their edges at or below this cost are not rescued
+    (:attr:`~activepose.estimate.SceneConfig.rescue_min_cost`; 0: the ratio alone)."""
     rescue_first_offsets: tuple[float, ...] = ()
     """Offsets about the fit (fractions of the part's diameter along each world axis, both ways) tried with the
     rescue's first starts (:attr:`~activepose.estimate.SceneConfig.rescue_first_offsets`; ``()``: none). ``(0.13,
@@ -108,7 +112,8 @@ class PipelineConfig:
                            check_pair_orientation=self.check_pair_orientation, probe_misses=self.probe_misses,
                            refined_center_score_knee=self.refined_center_score_knee,
                            dissolve_interpenetrating=self.dissolve_interpenetrating,
-                           rescue_fit_ratio=self.rescue_fit_ratio, rescue_first_offsets=self.rescue_first_offsets,
+                           rescue_fit_ratio=self.rescue_fit_ratio, rescue_min_cost=self.rescue_min_cost,
+                           rescue_first_offsets=self.rescue_first_offsets,
                            callback_threads=self.match_threads)
 
 
