@@ -85,7 +85,7 @@ class FrontEndConfig:
     built-in parts (4 bins each, mean of six) ADD* 4 v 97.6 → 98.2 %, 8 v 99.4 → 99.0 %, ms per view 1039 →
     528 (LINE-2D and the mixture 743 → 239); fandisk (16 bins, probing) 4 v 95.5 → 95.4 %, 8 v 95.7 → 94.7 %,
     2327 → 1192 ms per view. Twice as fast; 3 by default since 2026-12-22, as in every benchmark figure since
-    2026-12-19 (with the opt-in rescue, the fandisk's 8 views are back above 95 %)."""
+    2026-12-19 (with the rescue, on by default since then, the fandisk's 8 views are back above 95 %)."""
     occluded_sigma_power: float = 0.0
     """Σ_u of a detection whose visible mask is smaller than its frame's reference area (the 90th percentile of
     the frame's mask areas, :data:`OCCLUSION_REFERENCE_QUANTILE`) is multiplied by ``(reference / area) ** power``
