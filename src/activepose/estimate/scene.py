@@ -268,7 +268,10 @@ class SceneConfig:
     well is left alone however well the bin's others fit. On the built-in parts, whose poses mostly fit below 0.8,
     the rescue then costs a tenth of its time for the same poses (zigzag, 16 bins, 4 views, ratio 0.9: 185 → 13
     objects rescued, 33.7 → 2.8 s, ADD* 97.3 % both); fandisk (16 bins of seed 555): 193 → 140 rescued, ADD* 90.1 %
-    both (0.9: 90.1; 1.1: 89.4). ``0``: the ratio alone (the rescue before 2026-12-22). README "Rescue"."""
+    both (0.9: 90.1; 1.1: 89.4). The price: the built-in parts' gains from the rescue came from poses fitting below
+    0.7 (dsub, 16 bins, 4 views: 94.6 % without the rescue and with the floor, 96.4 with the ratio alone; mean of
+    six parts +0.6 points). ``0``: the ratio alone (the rescue before 2026-12-22), for about twice the time.
+    README "Rescue"."""
     rescue_margin: float = 0.05
     """A pose refined from a rescue start replaces the first refinement only if it fits at least this fraction
     better (cost below ``(1 - margin)`` × the first's). Without it (0) a wrong pose that fits a little better

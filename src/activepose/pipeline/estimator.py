@@ -78,10 +78,10 @@ class PipelineConfig:
     then offsets about the best), with orientations measured there, when it fits its views' edges worse than
     this many times the bin's median and worse than ``rescue_min_cost``
     (:attr:`~activepose.estimate.SceneConfig.rescue_fit_ratio`; ``None``: off; README "Rescue"). Fandisk, 48
-    bins, ADD* at 4 views +2.5 points (settled); the six built-in parts unchanged. On by default since
-    2026-12-22, with ``rescue_min_cost``: without it the rescue took 0.6–0.9× the time of adding the views (one
-    process; fandisk 442 against 707 ms per view at 4 views, zigzag 600 against 668), with it the zigzag's
-    rescue takes a tenth of that. Live, only :meth:`ActivePoseEstimator.poses` pays for it, not NBV."""
+    bins, ADD* at 4 views +2.5 points (settled); the six built-in parts unchanged (+0.6 without the floor). On by
+    default since 2026-12-22, with ``rescue_min_cost``: without it the rescue took 0.6–0.9× the time of adding the
+    views (one process; fandisk 442 against 707 ms per view at 4 views, zigzag 600 against 668), with it the
+    zigzag's rescue takes a tenth of that. Live, only :meth:`ActivePoseEstimator.poses` pays for it, not NBV."""
     rescue_min_cost: float = 1.0
     """Poses that fit their edges at or below this cost are not rescued
     (:attr:`~activepose.estimate.SceneConfig.rescue_min_cost`; 0: the ratio alone)."""
