@@ -683,16 +683,16 @@ def _rescue_estimator(model, T_w_c, sims, refiner, **config) -> SceneEstimator:
     return est
 
 
-def _reach_refiner(T_w_o, calls: list):
-    """A refiner that finds a part's pose (cost 0.5) from within 10 mm of it, else stays (cost 1.5); it
-    records each start in ``calls``."""
+def _reach_refiner(T_w_o, calls: list, reach: float = 0.010, stay_cost: float = 1.5):
+    """A refiner that finds a part's pose (cost 0.5) from within ``reach`` (m) of it, else stays (cost
+    ``stay_cost``); it records each start in ``calls``."""
     def refiner(hyps, t_w_o, views):
         calls.append(t_w_o.copy())
         d = np.linalg.norm(T_w_o[:, :3, 3] - t_w_o, axis=1)
         g = int(np.argmin(d))
-        if d[g] < 0.010:  # within reach of a part's edges: its pose, a good fit
+        if d[g] < reach:  # within reach of a part's edges: its pose, a good fit
             return T_w_o[g, :3, :3], T_w_o[g, :3, 3], 0.5
-        return hyps[0], t_w_o, 1.5  # nothing to align to: it stays, a poor fit
+        return hyps[0], t_w_o, stay_cost  # nothing to align to: it stays
     return refiner
 
 
@@ -729,14 +729,7 @@ def test_a_pose_that_fits_its_edges_well_is_not_rescued():
     but below ``rescue_min_cost`` (1.0 by default), so it is not rescued; with no floor it is, and found."""
     model, T_w_o, T_w_c, sims = _rescue_bin()
     calls = []
-
-    def refiner(hyps, t_w_o, views):
-        calls.append(t_w_o.copy())
-        d = np.linalg.norm(T_w_o[:, :3, 3] - t_w_o, axis=1)
-        g = int(np.argmin(d))
-        if d[g] < 0.010:
-            return T_w_o[g, :3, :3], T_w_o[g, :3, 3], 0.5
-        return hyps[0], t_w_o, 0.9
+    refiner = _reach_refiner(T_w_o, calls, stay_cost=0.9)
 
     def part0(**config):
         est = _rescue_estimator(model, T_w_c, sims, refiner, rescue_fit_ratio=1.1, **config)
@@ -908,14 +901,7 @@ def test_the_rescue_starts_from_the_fit_without_the_view_that_pulls_it():
             u[d] += [9.0 / np.sqrt(2.0), 9.0 / np.sqrt(2.0)]
         views.append(dataclasses.replace(m, u=u, cov_u=np.broadcast_to(16.0 * np.eye(2), m.cov_u.shape).copy()))
     starts = []
-
-    def refiner(hyps, t_w_o, views_):
-        starts.append(t_w_o.copy())
-        d = np.linalg.norm(T_w_o[:, :3, 3] - t_w_o, axis=1)
-        g = int(np.argmin(d))
-        if d[g] < 0.0015:
-            return T_w_o[g, :3, :3], T_w_o[g, :3, 3], 0.5
-        return hyps[0], t_w_o, 1.5
+    refiner = _reach_refiner(T_w_o, starts, reach=0.0015)
 
     def run(view_starts):
         cfg = dataclasses.replace(CFG, rescue_fit_ratio=1.1, rescue_view_starts=view_starts)
