@@ -271,20 +271,14 @@ def _pipeline_config(args):
     from .pipeline import PipelineConfig
 
     # an option the command lacks or the user left unset keeps PipelineConfig's default
-    given = {k: getattr(args, a) for k, a in (("threads", "threads"), ("detector_flip", "detector_flip"),
-                                              ("probe_misses", "probe_misses"),
-                                              ("refined_center_score_knee", "score_knee"),
-                                              ("dissolve_interpenetrating", "dissolve_interpenetrating"),
-                                              ("rescue_fit_ratio", "rescue_fit_ratio"),
-                                              ("rescue_min_cost", "rescue_min_cost"))
+    fields = {"score_knee": "refined_center_score_knee"}  # option name -> PipelineConfig field, where they differ
+    given = {fields.get(a, a): getattr(args, a)
+             for a in ("threads", "detector_flip", "probe_misses", "score_knee", "dissolve_interpenetrating",
+                       "rescue_fit_ratio", "rescue_min_cost", "rescue_first_offsets", "match_threads")
              if getattr(args, a, None) is not None}
     if given.get("rescue_fit_ratio") == 0:  # 0: off
         given["rescue_fit_ratio"] = None
-    if (offsets := getattr(args, "rescue_first_offsets", None)) is not None:
-        given["rescue_first_offsets"] = offsets
     cfg = PipelineConfig(**given)
-    if getattr(args, "match_threads", None) is not None:
-        cfg = replace(cfg, match_threads=args.match_threads)
     sigmas = getattr(args, "screen_sigmas", None)
     if sigmas is not None:  # 0: the full radius always
         cfg = replace(cfg, frontend=replace(cfg.frontend, screen_sigmas=sigmas or None))
