@@ -3,7 +3,7 @@ add / adi / re / te definitions (written out below)."""
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 from scipy.spatial import cKDTree
 
@@ -100,6 +100,8 @@ def test_symmetry_with_offset_axis():
 @FAST
 @given(st.integers(0, 2**32 - 1), st.floats(0.0, 0.02), st.floats(0.0, 40.0))
 def test_agrees_with_bop_definitions(seed, t_err, r_err_deg):
+    # on a threshold itself the two sides round differently (5 mm as 0.005 m against 5.0 mm)
+    assume(abs(t_err - 0.005) > 1e-9 and abs(r_err_deg - 10.0) > 1e-6)
     rng = np.random.default_rng(seed)
     model = builtin_part("gear")  # 12-fold
     S = model.symmetries
