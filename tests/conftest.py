@@ -28,7 +28,8 @@ def tiny_gear_dataset(tmp_path_factory):
 def zigzag_only_weights(tmp_path_factory):
     """The shipped networks in a weights file for one part (``zigzag``): what ``activepose train --export``
     writes for a dataset of one part, and what must refuse any other part."""
-    from activepose.net.checkpoint import atomic_save, default_weights, load_file
+    from activepose.net.checkpoint import default_weights
+    from activepose.nn.checkpoint import atomic_save, load_file
 
     w = load_file(default_weights("zigzag"))
     w["part"], w["parts"] = "zigzag", ["zigzag"]

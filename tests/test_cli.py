@@ -8,15 +8,101 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from activepose.cli import main
+from activepose.cli import COMMANDS, main
 
 
 def test_help_runs_without_gpu_or_network():
     r = subprocess.run([sys.executable, "-m", "activepose.cli", "--help"], capture_output=True, text=True,
                        timeout=60)
     assert r.returncode == 0
-    for cmd in ("synth", "model"):
+    for cmd in COMMANDS:
         assert cmd in r.stdout
+
+
+def test_help_imports_neither_torch_nor_the_library():
+    code = ("import sys\nfrom activepose.cli import main\ntry:\n    main(['--help'])\nexcept SystemExit:\n    pass\n"
+            "print(sorted(m for m in sys.modules if m == 'torch' or m.startswith(('activepose.pipeline', "
+            "'activepose.estimate', 'activepose.net'))))")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and r.stdout.strip().splitlines()[-1] == "[]"
+
+
+@pytest.mark.parametrize("cmd", [[], *([c] for c in COMMANDS), ["model", "inspect"], ["model", "preview"]])
+def test_every_help_fits_on_one_screen(cmd, capsys):
+    with pytest.raises(SystemExit) as e:
+        main([*cmd, "--help"])
+    assert e.value.code == 0
+    out = capsys.readouterr().out
+    assert len(out.splitlines()) <= 40, out
+    assert max(len(line) for line in out.splitlines()) <= 80, out
+
+
+def test_every_command_is_registered_and_builds():
+    from activepose.cli import build_parser
+
+    sub = next(a for a in build_parser()._actions if a.dest == "command")
+    assert tuple(sub.choices) == COMMANDS
+    for name, parser in sub.choices.items():
+        assert parser.get_default("run") is not None or name == "model"
+
+
+BAD_CONFIGS = [
+    ("unknown.toml", "detector_treshold = 0.3\n", "'detector_treshold'"),
+    ("nested.toml", "[scene.rescue]\nfit_ration = 0.8\n", "'scene.rescue.fit_ration'"),
+    ("type.toml", "[frontend]\nscreen_sigmas = \"wide\"\n", "'frontend.screen_sigmas'"),
+    ("broken.toml", "detector_threshold = \n", "not valid TOML"),
+]
+
+
+@pytest.mark.parametrize("name,text,key", BAD_CONFIGS)
+@pytest.mark.parametrize("cmd", [
+    ["estimate", "--scene", "0", "--views", "0,1", "--out", "o.csv"],
+    ["active", "--scene", "0", "--out", "o.csv"],
+    ["evaluate", "--out", "o"],
+])
+def test_a_bad_config_file_fails_before_any_work_naming_file_and_key(tmp_path, capsys, monkeypatch, cmd, name,
+                                                                     text, key):
+    import activepose.objects
+
+    def no_work(*a, **k):
+        raise AssertionError("work started before the config was checked")
+
+    monkeypatch.setattr(activepose.objects, "builtin_part", no_work)
+    cfg = tmp_path / name
+    cfg.write_text(text)
+    rc = main([cmd[0], "--dataset", str(tmp_path / "no_dataset"), *cmd[1:], "--config", str(cfg)])
+    assert rc == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and str(cfg) in err and key in err and "Traceback" not in err
+
+
+def test_a_bad_config_file_of_demo_synth_and_templates_names_file_and_key(tmp_path, capsys):
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text("[frontend]\ntop_k = 2.5\n")
+    assert main(["demo", "--out", str(tmp_path / "demo"), "--config", str(cfg)]) == 2
+    err = capsys.readouterr().err
+    assert str(cfg) in err and "'frontend.top_k' must be an integer" in err
+    assert not (tmp_path / "demo").exists()
+    cfg.write_text("views = -1\n")  # SynthConfig refuses it
+    assert main(["synth", "--out", str(tmp_path / "ds"), "--config", str(cfg)]) == 2
+    assert str(cfg) in capsys.readouterr().err and not (tmp_path / "ds").exists()
+    cfg.write_text("n_views = [1, 2]\n")
+    assert main(["templates", "--out", str(tmp_path / "b.npz"), "--config", str(cfg)]) == 2
+    assert "'n_views' must be an integer" in capsys.readouterr().err
+    assert main(["estimate", "--dataset", "d", "--scene", "0", "--views", "0", "--out", "o.csv", "--config",
+                 str(tmp_path / "missing.toml")]) == 2
+    assert "missing.toml: config file not found" in capsys.readouterr().err
+
+
+def test_synth_config_file_under_the_flags(tmp_path):
+    cfg = tmp_path / "synth.toml"
+    cfg.write_text("width = 96\nheight = 72\nmax_polar_deg = 30.0\n")
+    out = tmp_path / "ds"
+    assert main(["synth", "--part", "gear", "--scenes", "1", "--views", "1", "--parts", "2", "--height", "80",
+                 "--config", str(cfg), "--out", str(out), "--quiet"]) == 0
+    info = json.loads((out / "dataset_info.json").read_text())["config"]
+    assert (info["width"], info["height"], info["max_polar_deg"], info["scenes"]) == (96, 80, 30.0, 1)
+    assert Image.open(out / "000000" / "rgb" / "000000.jpg").size == (96, 80)
 
 
 def test_model_list_prints_every_builtin_part(capsys):
@@ -72,8 +158,9 @@ def test_model_preview_writes_png(tmp_path, name):
 
 
 def test_train_on_several_datasets_from_shipped_weights(tiny_dataset, tiny_gear_dataset, tmp_path, caplog):
-    from activepose.net.checkpoint import atomic_save, load_file, shipped_weights
-    from activepose.net.data import GENERIC_PART
+    from activepose.net.checkpoint import shipped_weights
+    from activepose.nn.checkpoint import atomic_save, load_file
+    from activepose.nn.datasets import GENERIC_PART
 
     data = ["--data", str(tiny_dataset), str(tiny_gear_dataset)]
     assert main(["train", *data, "--out", str(tmp_path), "--init", "no_such_weights", "--quiet"]) == 2

@@ -15,8 +15,8 @@ from activepose.detect.centernet import (
     flip_average,
 )
 from activepose.detect.data import FrameSet, build_frame_set, frame_sampler
-from activepose.net.resnet import ResNetConfig
-from activepose.net.train import TrainConfig, fit
+from activepose.nn.resnet import ResNetConfig
+from activepose.nn.train import TrainConfig, fit
 
 TINY = CenterNetConfig(encoder=ResNetConfig(width=8, layers=(1, 1, 1, 1)), head_width=8, image_size=(160, 128))
 

@@ -7,14 +7,47 @@ import logging
 import numpy as np
 import pytest
 
-from activepose.estimate import AssociationConfig, Measurements, Probe, SceneConfig, SceneEstimator
+from activepose.estimate import (
+    SIMULATED_SCENE,
+    AssociationConfig,
+    EdgeMaps,
+    Measurements,
+    Probe,
+    ProbeConfig,
+    SceneEstimator,
+)
 from activepose.geometry import camera, se3, so3, viewpoints
 from activepose.objects import builtin_part
 
 K0 = camera.intrinsics(554.3, 554.3, 319.5, 239.5)
 BIN = ((-0.18, -0.14, -0.02), (0.18, 0.14, 0.12))
-CFG = SceneConfig(association=AssociationConfig(workspace=BIN))
+CFG = dataclasses.replace(SIMULATED_SCENE, association=AssociationConfig(workspace=BIN))
 SIGMA = 1.5
+
+
+@dataclasses.dataclass
+class Callbacks:
+    """A ``ViewMeasurer`` of view ``view`` from the tests' functions ``orient(view, det, t_c_o)`` (or with
+    ``cov_t_c=`` when ``with_cov``), ``edges(view, det)`` -> edge map and ``probe(view, u, radius_px)``."""
+
+    view: int
+    orient_fn: object = None
+    edges_fn: object = None
+    probe_fn: object = None
+    with_cov: bool = False
+
+    def orient(self, detection, t_c_o, cov_t_c):
+        if self.orient_fn is None:
+            return None
+        if self.with_cov:
+            return self.orient_fn(self.view, detection, t_c_o, cov_t_c=cov_t_c)
+        return self.orient_fn(self.view, detection, t_c_o)
+
+    def maps(self, detection):
+        return None if self.edges_fn is None else EdgeMaps(self.edges_fn(self.view, detection))
+
+    def probe(self, u, radius_px):
+        return None if self.probe_fn is None else self.probe_fn(self.view, u, radius_px)
 
 
 def _two_parts():
@@ -50,19 +83,20 @@ def _run(probe_misses, finds=None, fail=False, gate=None, max_views=2):
             else:
                 g = int(np.argmin(np.linalg.norm(exact[view] - u, axis=1)))
                 uu = exact[view, g]
-            return Probe(uu, SIGMA**2 * np.eye(2), _orient(T_w_c, T_w_o, view, g))
+            orient = _orient(T_w_c, T_w_o, view, g)
+            return Probe(uu, SIGMA**2 * np.eye(2), Callbacks(view, lambda _v, _d, t_c_o: orient(t_c_o)))
         return probe
 
-    cfg = dataclasses.replace(CFG, probe_misses=probe_misses, probe_max_views=max_views)
+    cfg = dataclasses.replace(CFG, probe=dataclasses.replace(CFG.probe, enabled=probe_misses, max_views=max_views))
     if gate is not None:
-        cfg = dataclasses.replace(cfg, gate=gate, association=dataclasses.replace(cfg.association, gate=gate))
+        cfg = dataclasses.replace(cfg, deletion_gate=gate, association=dataclasses.replace(cfg.association, gate=gate))
     est = SceneEstimator(model, cfg)
     reports = []
     for v in range(4):
         seen = [0, 1] if v < 2 else [1]
         meas = Measurements(exact[v, seen], np.tile(SIGMA**2 * np.eye(2), (len(seen), 1, 1)))
-        reports.append(est.add_view(meas, T_w_c[v], K0, lambda view, d, t, seen=seen: _orient(
-            T_w_c, T_w_o, view, seen[d])(t), probe=probe_for(v)))
+        reports.append(est.add_view(meas, T_w_c[v], K0, Callbacks(v, lambda view, d, t, seen=seen: _orient(
+            T_w_c, T_w_o, view, seen[d])(t), probe_fn=probe_for(v))))
     objs = sorted(est.objects(), key=lambda o: o.t_w_o[0])
     return objs, T_w_o, T_w_c, calls, reports
 
@@ -112,16 +146,16 @@ def test_a_probe_far_from_the_prediction_is_not_taken():
 
 
 def test_a_failing_probe_is_logged_and_skipped(caplog):
-    with caplog.at_level(logging.WARNING, logger="activepose.estimate.scene"):
+    with caplog.at_level(logging.WARNING, logger="activepose.estimate.probe"):
         (a, b), *_ = _run(True, fail=True)
     assert a.views == (0, 1) and b.views == (0, 1, 2, 3)
     assert "probing object" in caplog.text and "camera unplugged" in caplog.text
 
 
 def test_probe_settings_are_checked():
-    with pytest.raises(ValueError, match="probe_min_views"):
-        SceneConfig(probe_min_views=0)
-    with pytest.raises(ValueError, match="probe_max_views"):
-        SceneConfig(probe_min_views=3, probe_max_views=2)
-    with pytest.raises(ValueError, match="probe_move_mm"):
-        SceneConfig(probe_move_mm=float("nan"))
+    with pytest.raises(ValueError, match="min_views"):
+        ProbeConfig(min_views=0)
+    with pytest.raises(ValueError, match="max_views"):
+        ProbeConfig(min_views=3, max_views=2)
+    with pytest.raises(ValueError, match="move_mm"):
+        ProbeConfig(move_mm=float("nan"))

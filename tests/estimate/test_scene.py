@@ -7,15 +7,19 @@ import numpy as np
 import pytest
 
 from activepose.estimate import (
+    SIMULATED_SCENE,
     AssociationConfig,
+    EdgeMaps,
     Measurements,
     NoiseModel,
+    RefineConfig,
+    RescueConfig,
     SceneConfig,
     SceneEstimator,
     simulate_views,
 )
 from activepose.estimate.association import fundamental_matrix
-from activepose.estimate.scene import call_each
+from activepose.estimate.measurer import call_each
 from activepose.estimate.simulate import confusion_axes
 from activepose.evaluate import evaluate_scene, within_5mm_10deg
 from activepose.geometry import camera, se3, so3, viewpoints
@@ -23,7 +27,36 @@ from activepose.objects import builtin_part
 
 K0 = camera.intrinsics(554.3, 554.3, 319.5, 239.5)
 BIN = ((-0.18, -0.14, -0.02), (0.18, 0.14, 0.12))
-CFG = SceneConfig(association=AssociationConfig(workspace=BIN))
+CFG = dataclasses.replace(SIMULATED_SCENE, association=AssociationConfig(workspace=BIN))
+
+
+def _blank_edges(view, det):
+    return np.zeros((480, 640), np.float32)
+
+
+@dataclasses.dataclass
+class Callbacks:
+    """A ``ViewMeasurer`` of view ``view`` from the tests' functions ``orient(view, det, t_c_o)`` (or with
+    ``cov_t_c=`` when ``with_cov``), ``edges(view, det)`` -> edge map and ``probe(view, u, radius_px)``."""
+
+    view: int
+    orient_fn: object = None
+    edges_fn: object = None
+    probe_fn: object = None
+    with_cov: bool = False
+
+    def orient(self, detection, t_c_o, cov_t_c):
+        if self.orient_fn is None:
+            return None
+        if self.with_cov:
+            return self.orient_fn(self.view, detection, t_c_o, cov_t_c=cov_t_c)
+        return self.orient_fn(self.view, detection, t_c_o)
+
+    def maps(self, detection):
+        return None if self.edges_fn is None else EdgeMaps(self.edges_fn(self.view, detection))
+
+    def probe(self, u, radius_px):
+        return None if self.probe_fn is None else self.probe_fn(self.view, u, radius_px)
 
 
 def dense_bin(rng, n_x=5, n_y=4, spacing=0.028):
@@ -121,7 +154,8 @@ def test_entropy_falls_and_views_accumulate():
     T_w_o = dense_bin(rng, 3, 2, 0.045)
     T_w_c = viewpoints.candidate_views(55, seed=9)[::9]
     sims = simulate_views(T_w_o, T_w_c, K0, NoiseModel.constant(1.5, 5.0, 0.0), 4, None, model.symmetries)
-    est = SceneEstimator(model, SceneConfig(association=AssociationConfig(workspace=BIN), orientation_sigma_deg=5.0))
+    cfg = dataclasses.replace(CFG, orientation=dataclasses.replace(CFG.orientation, sigma_deg=5.0))
+    est = SceneEstimator(model, cfg)
     h_prev = n_prev = None
     for v, s in enumerate(sims):
         est.add_view(s.measurements, T_w_c[v], K0)
@@ -219,7 +253,7 @@ def _grow_by_a_bad_detection(seed, delta_px, growth_gate):
         def orient(view, det, t_c_o, v=v):
             return (se3.inv_T(T_w_c[v]) @ T_w_o[0])[:3, :3], 1.0, exact[v]
 
-        est.add_view(Measurements(u[None], sigma**2 * np.eye(2)[None]), T_w_c[v], K0, orient=orient)
+        est.add_view(Measurements(u[None], sigma**2 * np.eye(2)[None]), T_w_c[v], K0, Callbacks(v, orient_fn=orient))
     return est.objects(), T_w_o[0, :3, 3]
 
 
@@ -251,7 +285,8 @@ def test_a_young_object_with_wrong_refined_centres_is_still_grown(seed, shift_px
         def orient(view, det, t_c_o, v=v, refined=refined):
             return (se3.inv_T(T_w_c[v]) @ T_w_o[0])[:3, :3], 1.0, refined
 
-        est.add_view(Measurements(exact[v][None], 1.5**2 * np.eye(2)[None]), T_w_c[v], K0, orient=orient)
+        est.add_view(Measurements(exact[v][None], 1.5**2 * np.eye(2)[None]), T_w_c[v], K0,
+                     Callbacks(v, orient_fn=orient))
         if v == 1:
             (young,) = est.objects()
             assert np.linalg.norm(young.t_w_o - T_w_o[0, :3, 3]) > 0.01  # the premise: refined centres moved it
@@ -277,7 +312,7 @@ def test_orientation_callback_is_used_for_every_view_of_a_new_object():
     est = SceneEstimator(model, CFG)
     for v in range(4):
         u = camera.project(K0, se3.transform_points(se3.inv_T(T_w_c[v]), T_w_o[:, :3, 3]))
-        est.add_view(Measurements(u, np.eye(2)[None]), T_w_c[v], K0, orient=orient_for(v))
+        est.add_view(Measurements(u, np.eye(2)[None]), T_w_c[v], K0, Callbacks(v, orient_fn=orient_for(v)))
     assert sorted(calls) == [(0, 0), (1, 0), (2, 0), (3, 0)]
     (o,) = est.objects()
     assert within_5mm_10deg(o.R_w_o, o.t_w_o, T_w_o[0, :3, :3], T_w_o[0, :3, 3], model.symmetries)
@@ -285,29 +320,25 @@ def test_orientation_callback_is_used_for_every_view_of_a_new_object():
 
 
 def test_an_orient_callback_with_cov_t_c_gets_the_translation_covariance_in_its_camera_frame():
-    """Callbacks that name ``cov_t_c`` get the object's translation covariance rotated into the view's camera
-    frame (what the front end narrows its search with); the others are called as before."""
+    """A measurer's ``orient`` gets the object's translation covariance rotated into the view's camera frame
+    (what the front end narrows its search with)."""
     model = builtin_part("zigzag")
     T_w_o = se3.make_T(so3.exp(np.array([0.3, 0.2, 0.1]))[None], np.array([[0.0, 0.0, 0.02]]))
     T_w_c = viewpoints.candidate_views(55, seed=15)[::14]
-    got, plain = {}, []
+    got = {}
 
     def with_cov(view, det, t_c_o, cov_t_c=None):
         got[view] = cov_t_c
         T_c_o = se3.inv_T(T_w_c[view]) @ T_w_o[0]
         return T_c_o[:3, :3], 0.8
 
-    def without(view, det, t_c_o):
-        plain.append(view)
-        return (se3.inv_T(T_w_c[view]) @ T_w_o[0])[:3, :3], 0.8
-
     est = SceneEstimator(model, CFG)
     rng = np.random.default_rng(3)
     for v in range(4):
         u = camera.project(K0, se3.transform_points(se3.inv_T(T_w_c[v]), T_w_o[:, :3, 3]))
         est.add_view(Measurements(u + rng.normal(scale=1.0, size=u.shape), 4.0 * np.eye(2)[None]), T_w_c[v], K0,
-                     orient=with_cov if v % 2 else without)
-    assert plain == [0, 2] and sorted(got) == [1, 3]
+                     Callbacks(v, orient_fn=with_cov, with_cov=True))
+    assert sorted(got) == [0, 1, 2, 3]
     for cov in got.values():
         assert cov.shape == (3, 3) and np.allclose(cov, cov.T) and np.all(np.linalg.eigvalsh(cov) > 0)
     assert np.trace(got[1]) > 1.5 * np.trace(got[3])  # two views' worth against four
@@ -338,7 +369,7 @@ def test_refined_centres_from_the_callback_replace_the_voted_ones(seed):
             def orient(view, det, t_c_o, v=v):
                 R = (se3.inv_T(T_w_c[view]) @ T_w_o[0])[:3, :3]
                 return (R, 0.9, exact[view][det] + offset) if refine else (R, 0.9)
-            est.add_view(Measurements(noisy[v], cov), T_w_c[v], K0, orient=orient)
+            est.add_view(Measurements(noisy[v], cov), T_w_c[v], K0, Callbacks(v, orient_fn=orient))
         (o,) = est.objects()
         return np.linalg.norm(o.t_w_o - T_w_o[0, :3, 3]), o
 
@@ -362,19 +393,19 @@ def test_a_view_whose_refined_centre_fails_falls_back_to_its_voted_centre(seed):
     cov = 9.0 * np.eye(2)[None]
 
     def run(fallback: bool):
-        est = SceneEstimator(model, dataclasses.replace(CFG, refined_fallback=fallback))
+        est = SceneEstimator(model, dataclasses.replace(CFG, refine=dataclasses.replace(CFG.refine, fallback=fallback)))
         for v in range(4):
             def orient(view, det, t_c_o, v=v):
                 R = (se3.inv_T(T_w_c[view]) @ T_w_o[0])[:3, :3]
                 return R, 0.9, exact[view][det] + (np.array([6.0, 0.0]) if view == 2 else 0.0)
-            est.add_view(Measurements(noisy[v], cov), T_w_c[v], K0, orient=orient)
+            est.add_view(Measurements(noisy[v], cov), T_w_c[v], K0, Callbacks(v, orient_fn=orient))
         (o,) = est.objects()
         return o, est
 
     o, est = run(True)
     assert o.views == (0, 1, 2, 3) and o.rejected_views == ()
-    np.testing.assert_allclose(est._u[o.id, 2], noisy[2][0])  # view 2 on its voted centre, the others refined
-    assert all(np.linalg.norm(est._u[o.id, v] - exact[v][0]) < 1e-9 for v in (0, 1, 3))
+    np.testing.assert_allclose(est.obs.u[o.id, 2], noisy[2][0])  # view 2 on its voted centre, the others refined
+    assert all(np.linalg.norm(est.obs.u[o.id, v] - exact[v][0]) < 1e-9 for v in (0, 1, 3))
     assert np.linalg.norm(o.t_w_o - T_w_o[0, :3, 3]) < 1e-3
     lost, _ = run(False)
     assert 2 in lost.rejected_views and 2 not in lost.views
@@ -393,58 +424,22 @@ def test_a_refined_centre_is_trusted_in_proportion_to_the_part_s_size():
         for v in range(4):
             def orient(view, det, t_c_o, v=v):
                 return (se3.inv_T(T_w_c[view]) @ T_w_o[0])[:3, :3], 0.9, exact[view][det]
-            est.add_view(Measurements(noisy[v], cov), T_w_c[v], K0, orient=orient)
+            est.add_view(Measurements(noisy[v], cov), T_w_c[v], K0, Callbacks(v, orient_fn=orient))
         (o,) = est.objects()
         assert np.linalg.norm(o.t_w_o - T_w_o[0, :3, 3]) < 0.5e-3
         return o.cov_t
 
-    no_floor = dataclasses.replace(CFG, refined_center_sigma_min_px=0.0)
+    no_floor = dataclasses.replace(CFG, refine=dataclasses.replace(CFG.refine, center_sigma_min_px=0.0))
     small, large = cov_t(1.0, no_floor), cov_t(2.0, no_floor)
     np.testing.assert_allclose(large, 4 * small, rtol=1e-3, atol=1e-3 * np.abs(large).max())
-    assert 0.5 < CFG.refined_center_sigma_px_per_mm * model.diameter * 1e3 < 1.0  # the 55 mm zigzag: ≈ 0.6 px
+    assert 0.5 < CFG.refine.center_sigma_px_per_mm * model.diameter * 1e3 < 1.0  # the 55 mm zigzag: ≈ 0.6 px
     # below the floor, a smaller part is trusted no more
     np.testing.assert_allclose(cov_t(0.5, CFG), cov_t(0.25, CFG), rtol=1e-9)
     assert np.trace(cov_t(0.5, CFG)) > 1.5 * np.trace(cov_t(0.5, no_floor))
-    for bad in ({"refined_center_sigma_px_per_mm": -0.01}, {"refined_center_sigma_min_px": float("nan")},
-                {"refined_center_sigma_px_per_mm": 0.0, "refined_center_sigma_min_px": 0.0}):
-        with pytest.raises(ValueError, match="refined_center_sigma"):
-            SceneConfig(**bad)
-
-
-@pytest.mark.parametrize("seed", range(2))
-def test_a_refined_centre_with_a_low_match_score_is_trusted_less(seed):
-    """With ``refined_center_score_knee`` k, a refined centre whose orientation scored s < k gets
-    σ · (k / s)²; at s ≥ k, or with the knee off (0), σ. So a poorly matched view's refined centre, 1.5 px
-    off here, pulls the translation less than the well-matched views' exact ones."""
-    model = builtin_part("zigzag")
-    T_w_o, T_w_c, exact, noisy = _noisy_single_part(seed)
-    cov = 9.0 * np.eye(2)[None]
-
-    def run(knee: float, low: float):
-        est = SceneEstimator(model, dataclasses.replace(CFG, refined_center_score_knee=knee))
-        for v in range(4):
-            def orient(view, det, t_c_o):
-                R = (se3.inv_T(T_w_c[view]) @ T_w_o[0])[:3, :3]
-                return R, (low if view == 1 else 0.9), exact[view][det] + (np.array([0.0, 1.5]) if view == 1 else 0.0)
-            est.add_view(Measurements(noisy[v], cov), T_w_c[v], K0, orient=orient)
-        (o,) = est.objects()
-        assert o.views == (0, 1, 2, 3)
-        return est, o
-
-    sigma = max(CFG.refined_center_sigma_px_per_mm * 1e3 * model.diameter, CFG.refined_center_sigma_min_px)
-    est, o = run(0.7, 0.35)
-    np.testing.assert_allclose(est._cov[o.id, 1], (sigma * 4.0) ** 2 * np.eye(2))  # (0.7 / 0.35)² = 4
-    for v in (0, 2, 3):
-        np.testing.assert_allclose(est._cov[o.id, v], sigma ** 2 * np.eye(2))
-    err_knee = np.linalg.norm(o.t_w_o - T_w_o[0, :3, 3])
-    est_off, o_off = run(0.0, 0.35)
-    np.testing.assert_allclose(est_off._cov[o_off.id, 1], sigma ** 2 * np.eye(2))
-    assert err_knee < 0.5 * np.linalg.norm(o_off.t_w_o - T_w_o[0, :3, 3])
-    est_hi, o_hi = run(0.7, 0.7)  # at the knee: not inflated
-    np.testing.assert_allclose(est_hi._cov[o_hi.id, 1], sigma ** 2 * np.eye(2))
-    for bad in (-0.1, 1.5, float("nan")):
-        with pytest.raises(ValueError, match="refined_center_score_knee"):
-            SceneConfig(refined_center_score_knee=bad)
+    for bad in ({"center_sigma_px_per_mm": -0.01}, {"center_sigma_min_px": float("nan")},
+                {"center_sigma_px_per_mm": 0.0, "center_sigma_min_px": 0.0}):
+        with pytest.raises(ValueError, match="center_sigma"):
+            RefineConfig(**bad)
 
 
 def test_orientation_is_asked_again_when_the_translation_moves():
@@ -458,10 +453,10 @@ def test_orientation_is_asked_again_when_the_translation_moves():
             calls.append(view)
             return (se3.inv_T(T_w_c[view]) @ T_w_o[0])[:3, :3], 0.9
 
-        cfg = SceneConfig(association=AssociationConfig(workspace=BIN), reorient_mm=reorient_mm)
+        cfg = dataclasses.replace(CFG, orientation=dataclasses.replace(CFG.orientation, reorient_mm=reorient_mm))
         est = SceneEstimator(model, cfg)
         for v in range(4):
-            est.add_view(Measurements(noisy[v], 16.0 * np.eye(2)[None]), T_w_c[v], K0, orient=orient)
+            est.add_view(Measurements(noisy[v], 16.0 * np.eye(2)[None]), T_w_c[v], K0, Callbacks(v, orient_fn=orient))
         (o,) = est.objects()
         assert len(o.components) == 1 and sum(c.score for c in o.components) == pytest.approx(0.9 * 4)
         return calls
@@ -469,29 +464,6 @@ def test_orientation_is_asked_again_when_the_translation_moves():
     assert sorted(run(None)) == [0, 1, 2, 3]
     again = run(0.01)  # every later view moves the translation by more than 10 µm
     assert len(again) > 4 and set(again) == {0, 1, 2, 3}
-
-
-def test_two_views_with_disagreeing_orientations_do_not_make_an_object():
-    model = builtin_part("zigzag")
-    T_w_o, T_w_c, exact, _ = _noisy_single_part(0)
-    R_true = T_w_o[0, :3, :3]
-
-    def run(check: bool, n_views: int):
-        cfg = SceneConfig(association=AssociationConfig(workspace=BIN), check_pair_orientation=check)
-        est = SceneEstimator(model, cfg)
-        for v in range(n_views):
-            def orient(view, det, t_c_o):
-                R_w_o = R_true if view != 1 else so3.exp(np.array([0.0, 0.0, np.pi / 2])) @ R_true  # view 1: 90° off
-                return T_w_c[view, :3, :3].T @ R_w_o, 0.9
-            est.add_view(Measurements(exact[v], np.eye(2)[None]), T_w_c[v], K0, orient=orient)
-        return est
-
-    assert len(run(False, 2).objects()) == 1
-    est = run(True, 2)
-    assert est.objects() == []  # the pair (view 0, view 1) disagrees: dissolved, never paired again
-    (o,) = run(True, 3).objects()  # a third view starts it from another pair and supports it
-    assert o.n_views == 3 and np.linalg.norm(o.t_w_o - T_w_o[0, :3, 3]) < 1e-3
-    assert so3.angle_between(o.R_w_o, R_true) < np.radians(1.0)
 
 
 def test_failing_orientation_callback_skips_the_measurement(caplog):
@@ -506,7 +478,7 @@ def test_failing_orientation_callback_skips_the_measurement(caplog):
 
     for v in range(2):
         u = camera.project(K0, se3.transform_points(se3.inv_T(T_w_c[v]), np.array([[0.0, 0.0, 0.02]])))
-        est.add_view(Measurements(u, np.eye(2)[None]), T_w_c[v], K0, orient=broken)
+        est.add_view(Measurements(u, np.eye(2)[None]), T_w_c[v], K0, Callbacks(v, orient_fn=broken))
     (o,) = est.objects()
     assert o.R_w_o is None and o.n_views == 2
     assert "matcher crashed" in caplog.text and "not a rotation" in caplog.text
@@ -587,12 +559,13 @@ def test_pose_refiner_picks_among_the_hypotheses_and_is_asked_again_only_on_chan
     def run(refiner, n_views=3, cfg=CFG):
         est = SceneEstimator(model, cfg, pose_refiner=refiner)
         for v in range(n_views):
-            est.add_view(Measurements(exact[v], np.eye(2)[None]), T_w_c[v], K0, orient=orient, edges=edges)
+            est.add_view(Measurements(exact[v], np.eye(2)[None]), T_w_c[v], K0,
+                         Callbacks(v, orient_fn=orient, edges_fn=edges))
         return est
 
     plain = SceneEstimator(model, CFG)
     for v in range(3):
-        plain.add_view(Measurements(exact[v], np.eye(2)[None]), T_w_c[v], K0, orient=orient)
+        plain.add_view(Measurements(exact[v], np.eye(2)[None]), T_w_c[v], K0, Callbacks(v, orient_fn=orient))
     (p,) = plain.objects()
     assert so3.angle_between(p.R_w_o, wrong) < np.radians(1.0) and np.isnan(p.alignment_cost)
 
@@ -606,7 +579,7 @@ def test_pose_refiner_picks_among_the_hypotheses_and_is_asked_again_only_on_chan
     n_calls = len(calls)
     est.objects()
     assert len(calls) == n_calls  # nothing changed: cached
-    est.add_view(Measurements(exact[3], np.eye(2)[None]), T_w_c[3], K0, orient=orient, edges=edges)
+    est.add_view(Measurements(exact[3], np.eye(2)[None]), T_w_c[3], K0, Callbacks(3, orient_fn=orient, edges_fn=edges))
     est.objects()
     assert len(calls) == n_calls + 1 and calls[-1][1] == [0, 1, 2, 3]
 
@@ -615,7 +588,8 @@ def test_pose_refiner_picks_among_the_hypotheses_and_is_asked_again_only_on_chan
     # The limit is a fraction of the part's diameter (zigzag 54.8 mm): 12 mm is within 0.3 d, beyond 0.2 d.
     (mid,) = run(make(0.012)).objects()
     assert np.linalg.norm(mid.t_w_o - p.t_w_o - [0.012, 0, 0]) < 1e-9
-    (mid,) = run(make(0.012), cfg=dataclasses.replace(CFG, refine_max_shift=0.2)).objects()
+    narrow = dataclasses.replace(CFG, refine=dataclasses.replace(CFG.refine, max_shift=0.2))
+    (mid,) = run(make(0.012), cfg=narrow).objects()
     assert np.linalg.norm(mid.t_w_o - p.t_w_o) < 1e-9
 
     (broken,) = run(make(0.0, fail=True)).objects()
@@ -637,7 +611,7 @@ def test_centres_of_another_point_of_the_part_give_the_origin_s_pose():
     def fit(center_o, refiner=None):
         est = SceneEstimator(model, CFG, pose_refiner=refiner, center_o=center_o)
         for v, s in enumerate(sims):
-            est.add_view(s.measurements, T_w_c[v], K0, edges=(lambda w, d: np.zeros((480, 640), np.float32)))
+            est.add_view(s.measurements, T_w_c[v], K0, Callbacks(v, edges_fn=_blank_edges))
         objs = est.objects()
         ev = evaluate_scene(np.stack([o.T_w_o for o in objs]), T_w_o, model.points, model, model.diameter)
         t_err = [np.linalg.norm(objs[j].t_w_o - T_w_o[g, :3, 3]) for g, j in enumerate(ev.match) if j >= 0]
@@ -675,11 +649,16 @@ def _rescue_bin():
     return model, T_w_o, T_w_c, sims
 
 
-def _rescue_estimator(model, T_w_c, sims, refiner, **config) -> SceneEstimator:
-    """``_rescue_bin``'s views through an estimator with ``refiner`` and ``CFG`` with ``config`` replaced."""
-    est = SceneEstimator(model, dataclasses.replace(CFG, **config), pose_refiner=refiner)
+def _rescue_cfg(**rescue) -> SceneConfig:
+    """``CFG`` with the ``rescue`` settings replaced."""
+    return dataclasses.replace(CFG, rescue=dataclasses.replace(CFG.rescue, **rescue))
+
+
+def _rescue_estimator(model, T_w_c, sims, refiner, **rescue) -> SceneEstimator:
+    """``_rescue_bin``'s views through an estimator with ``refiner`` and ``CFG`` with ``rescue`` settings replaced."""
+    est = SceneEstimator(model, _rescue_cfg(**rescue), pose_refiner=refiner)
     for v, s in enumerate(sims):
-        est.add_view(s.measurements, T_w_c[v], K0, edges=(lambda w, d: np.zeros((480, 640), np.float32)))
+        est.add_view(s.measurements, T_w_c[v], K0, Callbacks(v, edges_fn=_blank_edges))
     return est
 
 
@@ -706,7 +685,7 @@ def test_a_pose_that_fits_far_worse_than_the_bin_s_is_refined_again_from_around_
     refiner = _reach_refiner(T_w_o, calls)
 
     def run(ratio):
-        return _rescue_estimator(model, T_w_c, sims, refiner, rescue_fit_ratio=ratio)
+        return _rescue_estimator(model, T_w_c, sims, refiner, fit_ratio=ratio)
 
     def error_mm(objs):
         return np.array([1e3 * np.min(np.linalg.norm(T_w_o[:, :3, 3] - o.t_w_o, axis=1)) for o in objs])
@@ -732,22 +711,22 @@ def test_a_pose_that_fits_its_edges_well_is_not_rescued():
     refiner = _reach_refiner(T_w_o, calls, stay_cost=0.9)
 
     def part0(**config):
-        est = _rescue_estimator(model, T_w_c, sims, refiner, rescue_fit_ratio=1.1, **config)
+        est = _rescue_estimator(model, T_w_c, sims, refiner, fit_ratio=1.1, **config)
         n0 = len(calls)
         objs = est.objects()
         return min(objs, key=lambda o: np.linalg.norm(o.t_w_o - T_w_o[0, :3, 3])), len(calls) - n0
 
-    assert SceneConfig().rescue_min_cost == 1.0
+    assert SceneConfig().rescue.min_cost == 1.0
     kept, n_kept = part0()
     assert kept.alignment_cost == 0.9 and np.linalg.norm(kept.t_w_o - T_w_o[0, :3, 3]) > 0.015
     assert n_kept == 6  # each part refined once, no rescue start
-    found, n_found = part0(rescue_min_cost=0.0)
+    found, n_found = part0(min_cost=0.0)
     assert found.alignment_cost == 0.5 and np.linalg.norm(found.t_w_o - T_w_o[0, :3, 3]) < 1e-9
     assert n_found > 6 + 6
-    with pytest.raises(ValueError, match="rescue_min_cost"):
-        SceneConfig(rescue_min_cost=float("nan"))
-    with pytest.raises(ValueError, match="rescue_min_cost"):
-        SceneConfig(rescue_min_cost=-0.1)
+    with pytest.raises(ValueError, match="min_cost"):
+        RescueConfig(min_cost=float("nan"))
+    with pytest.raises(ValueError, match="min_cost"):
+        RescueConfig(min_cost=-0.1)
 
 
 def test_the_poses_before_the_rescue_are_those_of_the_estimator_without_it():
@@ -756,8 +735,8 @@ def test_the_poses_before_the_rescue_are_those_of_the_estimator_without_it():
     model, T_w_o, T_w_c, sims = _rescue_bin()
     calls = []
     refiner = _reach_refiner(T_w_o, calls)
-    plain = _rescue_estimator(model, T_w_c, sims, refiner, rescue_fit_ratio=None).objects()
-    est = _rescue_estimator(model, T_w_c, sims, refiner, rescue_fit_ratio=1.1)
+    plain = _rescue_estimator(model, T_w_c, sims, refiner, fit_ratio=None).objects()
+    est = _rescue_estimator(model, T_w_c, sims, refiner, fit_ratio=1.1)
     n0 = len(calls)
     before = est.objects(rescue=False)
     assert len(calls) == n0 + len(before)  # each part refined once, no rescue start
@@ -782,23 +761,21 @@ def test_a_rescued_pose_must_fit_better_by_the_margin():
         return hyps[0], t_w_o, 1.5
 
     def part0_error_mm(margin):
-        est = _rescue_estimator(model, T_w_c, sims, refiner, rescue_fit_ratio=1.1, rescue_margin=margin)
+        est = _rescue_estimator(model, T_w_c, sims, refiner, fit_ratio=1.1, margin=margin)
         return 1e3 * min(np.linalg.norm(o.t_w_o - T_w_o[0, :3, 3]) for o in est.objects())
 
-    assert SceneConfig().rescue_margin == 0.05
+    assert SceneConfig().rescue.margin == 0.05
     assert part0_error_mm(0.05) > 15.0
     assert part0_error_mm(0.0) < 1e-6
-    with pytest.raises(ValueError, match="rescue_margin"):
-        SceneConfig(rescue_margin=1.0)
+    with pytest.raises(ValueError, match="margin"):
+        RescueConfig(margin=1.0)
 
 
-def test_the_rescue_measures_orientations_again_where_the_part_s_own_hypotheses_fit_best():
+def test_the_rescue_measures_orientations_at_every_start():
     """Part 0's centres are 20 mm off and so are its crops: ``orient`` there gives an orientation 40° wrong,
     and the refiner, within reach of the part but with no hypothesis near its orientation, fits it only half
-    well. Refined from around it with its own hypotheses (``rescue_remeasure=0``) its translation is found
-    and its orientation stays wrong; with ``rescue_remeasure=2`` LINE-2D (here ``orient``) is asked again at
-    the best refined starts, where it sees the part, and the pose is right, for a fraction of the calls of
-    measuring at every start (``None``)."""
+    well. The rescue asks ``orient`` at every start; none of the starts is within ``orient``'s 5 mm of the
+    part, so its orientation is never seen right and its cost stays 1.0."""
     model, T_w_o, T_w_c, sims = _rescue_bin()
     wrong = so3.exp(np.array([0.0, 0.0, np.radians(40.0)]))
 
@@ -824,32 +801,24 @@ def test_the_rescue_measures_orientations_again_where_the_part_s_own_hypotheses_
             return hyps[0], T_w_o[g, :3, 3], 1.0
         return hyps[0], t_w_o, 1.5
 
-    def run(k):
-        cfg = dataclasses.replace(CFG, rescue_fit_ratio=1.1, rescue_remeasure=k)
+    def run():
+        cfg = _rescue_cfg(fit_ratio=1.1)
         est = SceneEstimator(model, cfg, pose_refiner=refiner)
         for v, sim in enumerate(sims):
-            est.add_view(dataclasses.replace(sim.measurements, R_c_o=None), T_w_c[v], K0, orient=orient,
-                         edges=(lambda w, d: np.zeros((480, 640), np.float32)))
+            est.add_view(dataclasses.replace(sim.measurements, R_c_o=None), T_w_c[v], K0,
+                         Callbacks(v, orient_fn=orient, edges_fn=_blank_edges))
         n0 = len(calls)
         objs = est.objects()
         part0 = min(objs, key=lambda o: np.linalg.norm(o.t_w_o - T_w_o[0, :3, 3]))
         return part0, [o.alignment_cost for o in objs], len(calls) - n0
 
-    p0, costs0, _ = run(0)
-    assert np.linalg.norm(p0.t_w_o - T_w_o[0, :3, 3]) < 1e-9 and p0.alignment_cost == 1.0
-    assert angle_deg(p0.R_w_o, T_w_o[0, :3, :3]) > 30.0
-    p2, costs2, n2 = run(2)
-    assert costs2 == [0.5] * 6 and angle_deg(p2.R_w_o, T_w_o[0, :3, :3]) < 1e-6
-    # measured at every start instead: many more calls, and none of the starts is within orient's 5 mm of the
-    # part, so its orientation is never seen right
-    pn, costsn, nn = run(None)
-    assert 0 < n2 < nn / 2 and sorted(costsn) == [0.5] * 5 + [1.0]
+    _, costs, n = run()
+    assert n > 6 and sorted(costs) == [0.5] * 5 + [1.0]
 
 
 def test_the_rescue_matches_each_start_as_the_point_it_is():
-    """At each rescue start ``orient`` is given the object's translation covariance times ``rescue_cov_scale``
-    (it sets LINE-2D's screening window): by default none (zeros, a window of one point), with 1 the object's own
-    in the view's camera frame. The updates before the rescue always get the object's own."""
+    """At each rescue start ``orient`` is given a zero translation covariance (it sets LINE-2D's screening
+    window: one point, since the starts do the searching). The updates before the rescue get the object's own."""
     model, T_w_o, T_w_c, sims = _rescue_bin()
     got = []
 
@@ -861,13 +830,13 @@ def test_the_rescue_matches_each_start_as_the_point_it_is():
         d = np.linalg.norm(T_w_o[:, :3, 3] - t_w_o, axis=1)
         return hyps[0], t_w_o, (0.5 if d.min() < 0.010 else 1.5)
 
-    def rescue_covs(scale):
-        cfg = dataclasses.replace(CFG, rescue_fit_ratio=1.1, **({} if scale is None else {"rescue_cov_scale": scale}))
+    def rescue_covs():
+        cfg = _rescue_cfg(fit_ratio=1.1)
         got.clear()
         est = SceneEstimator(model, cfg, pose_refiner=refiner)
         for v, sim in enumerate(sims):
-            est.add_view(dataclasses.replace(sim.measurements, R_c_o=None), T_w_c[v], K0, orient=orient,
-                         edges=(lambda w, d: np.zeros((480, 640), np.float32)))
+            est.add_view(dataclasses.replace(sim.measurements, R_c_o=None), T_w_c[v], K0,
+                         Callbacks(v, orient_fn=orient, edges_fn=_blank_edges, with_cov=True))
         n0 = len(got)
         assert n0 > 0 and all(np.trace(c) > 0 for _, c in got)  # the updates': the object's own
         part0 = min(est.objects(rescue=False), key=lambda o: np.linalg.norm(o.t_w_o - T_w_o[0, :3, 3]))
@@ -875,13 +844,8 @@ def test_the_rescue_matches_each_start_as_the_point_it_is():
         assert len(got) > n0 + 6  # measured at every start of one part
         return got[n0:], part0.cov_t
 
-    assert SceneConfig().rescue_cov_scale == 0.0
-    covs, _ = rescue_covs(None)
+    covs, _ = rescue_covs()
     assert all(np.array_equal(c, np.zeros((3, 3))) for _, c in covs)
-    covs, cov_t = rescue_covs(1.0)
-    for view, c in covs:
-        R_c_w = T_w_c[view, :3, :3].T
-        np.testing.assert_allclose(c, R_c_w @ cov_t @ R_c_w.T, rtol=1e-9, atol=1e-15)
 
 
 def test_the_rescue_starts_from_the_fit_without_the_view_that_pulls_it():
@@ -904,10 +868,10 @@ def test_the_rescue_starts_from_the_fit_without_the_view_that_pulls_it():
     refiner = _reach_refiner(T_w_o, starts, reach=0.0015)
 
     def run(view_starts):
-        cfg = dataclasses.replace(CFG, rescue_fit_ratio=1.1, rescue_view_starts=view_starts)
+        cfg = _rescue_cfg(fit_ratio=1.1, view_starts=view_starts)
         est = SceneEstimator(model, cfg, pose_refiner=refiner)
         for v, m in enumerate(views):
-            est.add_view(m, T_w_c[v], K0, edges=(lambda w, d: np.zeros((480, 640), np.float32)))
+            est.add_view(m, T_w_c[v], K0, Callbacks(v, edges_fn=_blank_edges))
         assert all(o.n_views == 4 for o in est.objects(rescue=False))  # the pulled view was kept
         starts.clear()
         objs = est.objects()
@@ -915,7 +879,7 @@ def test_the_rescue_starts_from_the_fit_without_the_view_that_pulls_it():
         reached = [i for i, t in enumerate(starts) if np.linalg.norm(t - T_w_o[0, :3, 3]) < 0.0015]
         return part0, reached, len(starts)
 
-    assert SceneConfig().rescue_view_starts is True
+    assert SceneConfig().rescue.view_starts is True
     part0, reached, _ = run(True)
     assert part0.alignment_cost == 0.5 and np.linalg.norm(part0.t_w_o - T_w_o[0, :3, 3]) < 1e-9
     assert reached and reached[0] < 4 + 6 + 1  # a first-round start: the fits without one view or two, or voted
@@ -944,16 +908,16 @@ def test_offsets_join_the_view_starts_where_every_centre_is_off_the_same_way():
     starts = []
 
     def run(first_offsets):
-        cfg = dataclasses.replace(CFG, rescue_fit_ratio=1.1, rescue_first_offsets=first_offsets)
+        cfg = _rescue_cfg(fit_ratio=1.1, first_offsets=first_offsets)
         est = SceneEstimator(model, cfg, pose_refiner=_reach_refiner(T_w_o, starts))
         for v, m in enumerate(views):
-            est.add_view(m, T_w_c[v], K0, edges=(lambda w, d: np.zeros((480, 640), np.float32)))
+            est.add_view(m, T_w_c[v], K0, Callbacks(v, edges_fn=_blank_edges))
         est.objects(rescue=False)
         starts.clear()
         part0 = min(est.objects(), key=lambda o: np.linalg.norm(o.t_w_o - T_w_o[0, :3, 3]))
         return part0, len(starts)
 
-    assert SceneConfig().rescue_first_offsets == ()
+    assert SceneConfig().rescue.first_offsets == ()
     alone, n_alone = run(())
     assert alone.alignment_cost == 1.5 and np.linalg.norm(alone.t_w_o - T_w_o[0, :3, 3]) > 0.015
     assert 0 < n_alone < 12  # view starts only: none within reach, so no second round
@@ -962,15 +926,13 @@ def test_offsets_join_the_view_starts_where_every_centre_is_off_the_same_way():
     assert n_joined > n_alone + 12  # the 12 offsets in the first round, then 12 about the pose found
 
 
-@pytest.mark.parametrize("kw", [{"rescue_fit_ratio": 0.0}, {"rescue_fit_ratio": float("nan")},
-                                {"rescue_cov_scale": -0.5}, {"rescue_cov_scale": float("nan")},
-                                {"rescue_offsets": (0.1, -0.2)}, {"rescue_offsets": (float("inf"),)},
-                                {"rescue_remeasure": -1}, {"rescue_remeasure": True}, {"rescue_remeasure": 1.5},
-                                {"rescue_view_starts": 1}, {"rescue_view_starts": None},
-                                {"rescue_first_offsets": (0.0,)}, {"rescue_first_offsets": (float("nan"),)}])
+@pytest.mark.parametrize("kw", [{"fit_ratio": 0.0}, {"fit_ratio": float("nan")},
+                                {"offsets": (0.1, -0.2)}, {"offsets": (float("inf"),)},
+                                {"view_starts": 1}, {"view_starts": None},
+                                {"first_offsets": (0.0,)}, {"first_offsets": (float("nan"),)}])
 def test_bad_rescue_settings_are_refused(kw):
-    with pytest.raises(ValueError, match="rescue_"):
-        SceneConfig(**kw)
+    with pytest.raises(ValueError, match="RescueConfig: " + next(iter(kw))):
+        RescueConfig(**kw)
 
 
 def test_call_each_keeps_the_order_and_hands_back_each_failure_in_its_place():

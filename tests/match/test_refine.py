@@ -100,16 +100,15 @@ def test_compiled_refinement_equals_the_numpy_reference(bank, renderer):
     t = np.array([0.02, -0.01, 0.55])
     e = _edges(renderer, R0, t)
     uv0 = project(K, t)
-    q = query_edges(e, uv0, 40.0, RerankParams(orientation_weight=0.5))  # with normals: both terms testable
+    q = query_edges(e, uv0, 40.0)
     views = bank.view[[900, 901, 50, 1800]]
     R = np.stack([bank.R_c_o[i] for i in (900, 901, 50, 1800)])
     ts = np.repeat(t[None], 4, axis=0) + [0.001, 0.0, 0.0]
     pts = bank.edge_points_o[views].astype(float)
-    tan = bank.edge_tangents_o[views].astype(float)
-    for p in (RerankParams(), RerankParams(orientation_weight=0.5, iterations=2)):
-        fast = refine_and_score(q, R, ts, K, pts, tan, bank.n_edge[views], p)
+    for p in (RerankParams(), RerankParams(iterations=2)):
+        fast = refine_and_score(q, R, ts, K, pts, bank.n_edge[views], p)
         slow = RerankParams(**{**vars(p), "backend": "reference"})
-        ref = refine_and_score(q, R, ts, K, pts, tan, bank.n_edge[views], slow)
+        ref = refine_and_score(q, R, ts, K, pts, bank.n_edge[views], slow)
         for a, b in zip(fast, ref, strict=True):
             np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12)
 

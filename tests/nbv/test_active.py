@@ -156,8 +156,10 @@ def test_learned_measurements_need_a_front_end(model, dataset):
                       ActiveConfig(init_views=(0, 99)))
 
 
-@pytest.mark.parametrize("policy", [["max-distance"], ["nbv-occlusion", "--reference-depth", "0.6"]])
+@pytest.mark.parametrize("policy", [["max-distance"], ["nbv-occlusion", "--config", "ref_depth.toml"]])
 def test_cli_active_writes_bop_csv_and_json(dataset, tmp_path, policy):
+    (tmp_path / "ref_depth.toml").write_text("[information]\nreference_depth_m = 0.6\n")
+    policy = [str(tmp_path / p) if p.endswith(".toml") else p for p in policy]
     root = dataset[0]
     out = tmp_path / "res.csv"
     rc = main(["active", "--dataset", str(root), "--scene", "0", "--init", "2,5", "--max-views", "4",
@@ -197,36 +199,40 @@ def test_write_results_is_atomic_and_standalone(model, dataset, tmp_path):
     assert not list((tmp_path / "a").glob(".*tmp"))
 
 
-def test_an_acquired_orient_that_takes_cov_t_c_is_given_the_translation_covariance(model, dataset):
-    """The session passes the estimator's translation covariance on to a view's ``orient`` that names
-    ``cov_t_c`` (the learned front end narrows its LINE-2D search with it), and calls one without as before."""
+def test_an_acquired_measurer_is_given_the_translation_covariance(model, dataset):
+    """The session hands each view's measurer to the estimator, whose ``orient`` calls carry the translation
+    covariance (the learned front end narrows its LINE-2D search with it)."""
     from activepose.estimate import Measurements, simulate_view
     from activepose.nbv import Acquired
 
     scene = load_scene(dataset[0] / "test" / "000000")
     T_w_o = dataset[1]
-    covs, plain = [], []
+    covs = []
+
+    class Orienter:
+        def __init__(self, T_c_o):
+            self.T_c_o = T_c_o
+
+        def orient(self, det, t_c_o, cov_t_c):
+            covs.append(cov_t_c)
+            return self.T_c_o[det, :3, :3], 0.9
+
+        def maps(self, det):
+            return None
+
+        def probe(self, u, radius_px):
+            return None
 
     def acquire(v):
         sim = simulate_view(T_w_o, scene.T_w_c[v], K, NoiseModel(), 10 + v)
         m = sim.measurements
-        T_c_o = se3.inv_T(scene.T_w_c[v]) @ T_w_o[sim.gt_index]
-
-        def with_cov(det, t_c_o, cov_t_c=None):
-            covs.append(cov_t_c)
-            return T_c_o[det, :3, :3], 0.9
-
-        def without(det, t_c_o):
-            plain.append(det)
-            return T_c_o[det, :3, :3], 0.9
-
-        return Acquired(Measurements(m.u, m.cov_u), orient=with_cov if v % 2 else without)
+        return Acquired(Measurements(m.u, m.cov_u), measurer=Orienter(se3.inv_T(scene.T_w_c[v]) @ T_w_o[sim.gt_index]))
 
     edges = EdgePoints.from_model(model, 24)
     s = ActiveSession(scene.T_w_c, K, acquire, model, make_policy("random", edges, seed=0), edges,
                       ActiveConfig(init_views=(0, 1, 2, 3), stop=StoppingRule(4)))
     s.run()
-    assert plain and covs
+    assert covs
     assert all(c.shape == (3, 3) and np.all(np.linalg.eigvalsh(c) > 0) for c in covs)
 
 

@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from activepose.net.mecnet import MECNet, MECNetConfig, mecnet_loss
-from activepose.net.resnet import ResNetConfig, ResNetEncoder
+from activepose.nn.resnet import ResNetConfig, ResNetEncoder
 
 TINY = MECNetConfig(encoder=ResNetConfig(width=8, layers=(1, 1, 1, 1)), decoder_width=8, crop=64)
 

@@ -3,27 +3,14 @@
 import pytest
 import torch
 
-from activepose.net.checkpoint import (
-    build_network,
-    export_weights,
-    load_file,
-    pack_state,
-    unpack_state,
-)
+from activepose.net.checkpoint import build_network, export_weights
 from activepose.net.data import AugmentConfig, CropSetConfig, build_crop_set
 from activepose.net.mecnet import MECNet, MECNetConfig, mecnet_loss
-from activepose.net.resnet import ResNetConfig
-from activepose.net.train import (
-    TrainConfig,
-    _crop_sampler,
-    _run_crops,
-    _to_device,
-    bf16_is_native,
-    calibrate_checkpoint,
-    calibrate_cov,
-    fit,
-    train_mecnet,
-)
+from activepose.net.train import _crop_sampler, _run_crops, calibrate_checkpoint, calibrate_cov, train_mecnet
+from activepose.nn.checkpoint import load_file, pack_state, unpack_state
+from activepose.nn.precision import bf16_is_native
+from activepose.nn.resnet import ResNetConfig
+from activepose.nn.train import TrainConfig, _to_device, fit
 
 TINY = MECNetConfig(encoder=ResNetConfig(width=8, layers=(1, 1, 1, 1)), decoder_width=8, crop=64)
 QUIET = dict(progress=False, threads=1, warmup_steps=2)
@@ -117,9 +104,9 @@ def test_datasets_of_several_parts_train_generic_weights(tiny_dataset, tiny_gear
 
     from activepose.detect.centernet import CenterNetConfig
     from activepose.detect.train import train_detector
-    from activepose.net.checkpoint import initial_state
-    from activepose.net.data import GENERIC_PART, dataset_part, training_part
     from activepose.net.predictor import FramePredictor
+    from activepose.nn.checkpoint import initial_state
+    from activepose.nn.datasets import GENERIC_PART, dataset_part, training_part
 
     assert training_part(tiny_dataset) == ("zigzag", dataset_part(tiny_dataset)[1], ["zigzag"])
     assert training_part([tiny_dataset, tiny_gear_dataset])[::2] == (GENERIC_PART, ["gear", "zigzag"])
@@ -174,7 +161,7 @@ def test_a_deeper_detector_starts_as_the_one_it_grows_from(tiny_dataset, tmp_pat
 
     from activepose.detect.centernet import CenterNet, CenterNetConfig
     from activepose.detect.train import train_detector
-    from activepose.net.checkpoint import initial_state
+    from activepose.nn.checkpoint import initial_state
 
     small = CenterNetConfig(encoder=ResNetConfig(width=8, layers=(1, 1, 1, 1)), head_width=8, image_size=(160, 128))
     train_detector(tiny_dataset, tmp_path / "d.pt", TrainConfig(max_steps=2, batch=4, **QUIET), small)
@@ -209,8 +196,8 @@ def test_calibration_of_several_parts_goes_in_chunks_and_export_needs_it(tiny_da
                                                                            tmp_path):
     from activepose.detect.centernet import CenterNetConfig
     from activepose.detect.train import train_detector
-    from activepose.net.checkpoint import atomic_save
     from activepose.net.train import evaluate_crops
+    from activepose.nn.checkpoint import atomic_save
 
     torch.manual_seed(0)
     model = MECNet(TINY).eval()
@@ -290,7 +277,7 @@ def test_the_vote_point_is_recorded_checked_on_resume_and_reaches_the_front_end(
         LearnedFrontEnd(pred, None)
     with pytest.raises(ValueError, match="vote point"):
         model.vote_point("tip")
-    from activepose.net.checkpoint import atomic_save
+    from activepose.nn.checkpoint import atomic_save
 
     w = load_file(tmp_path / "w.pt")
     w["mecnet"]["vote_point"] = "tip"
@@ -316,7 +303,7 @@ def test_bf16_autocast_only_where_the_cpu_computes_it(monkeypatch, caplog, tmp_p
         seen.append(out.mask.dtype)
         return out.mask.float().pow(2).mean(), {}
 
-    with caplog.at_level("INFO", logger="activepose.net.train"):
+    with caplog.at_level("INFO", logger="activepose.nn.train"):
         fit(model, lambda g: (x, None), loss_fn, TrainConfig(max_steps=1, **QUIET), tmp_path / "ck.pt", {"kind": "t"})
     assert seen == [torch.float32] and "fp32" in caplog.text
 

@@ -7,7 +7,8 @@ import pytest
 
 from activepose.objects import BUILTIN_PARTS, DEFAULT_PART, builtin_part, describe_parts, detect_symmetries
 from activepose.objects.builtin import builtin_mesh
-from activepose.objects.symmetry import same_rotation_set, symmetry_errors
+from activepose.objects.groups import same_rotation_set
+from activepose.objects.symmetry import symmetry_errors
 
 # name -> [(axis, order)] of the true proper-rotation group; [] = no symmetry.
 TRUE_GROUPS = {
@@ -80,7 +81,7 @@ def test_zigzag_has_no_half_turn_symmetry_at_all():
     axes = rng.normal(size=(400, 3))
     axes /= np.linalg.norm(axes, axis=1, keepdims=True)
     axes = np.vstack([axes, np.eye(3)])
-    from activepose.objects.symmetry import rotation_about
+    from activepose.objects.groups import rotation_about
 
     errors = symmetry_errors(model, rotation_about(axes, np.full(len(axes), np.pi)), n_query=600)
     assert errors.min() > 0.05

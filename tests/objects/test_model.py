@@ -10,8 +10,9 @@ import trimesh
 
 from activepose.geometry import so3
 from activepose.objects import ObjectModel, builtin_part, write_models_info
+from activepose.objects.groups import rotation_about, same_rotation_set
 from activepose.objects.model import mesh_diameter
-from activepose.objects.symmetry import rotation_about, same_rotation_set, symmetry_errors
+from activepose.objects.symmetry import symmetry_errors
 
 
 def _box_mm(size=(30.0, 40.0, 50.0)) -> trimesh.Trimesh:

@@ -12,13 +12,8 @@ import trimesh
 from activepose.geometry import so3
 from activepose.objects import ObjectModel, builtin_part, detect_symmetries, inspect_model, write_models_info
 from activepose.objects.builtin import builtin_mesh
-from activepose.objects.symmetry import (
-    close_group,
-    discretise_continuous,
-    rotation_about,
-    same_rotation_set,
-    symmetry_errors,
-)
+from activepose.objects.groups import close_group, discretise_continuous, rotation_about, same_rotation_set
+from activepose.objects.symmetry import symmetry_errors
 
 Z = np.array([0.0, 0.0, 1.0])
 SHARED = (Path(__file__).parents[2] / ".." / "shared" / "models").resolve()

@@ -4,7 +4,6 @@ import csv
 import json
 
 import numpy as np
-import pytest
 from PIL import Image
 
 from activepose.cli import main
@@ -96,7 +95,7 @@ def test_demo_runs_and_writes_pictures(tmp_path, capsys):
     assert len(doc["views_chosen"]) == 3 and doc["policy"] == "nbv-occlusion"
 
 
-def test_evaluate_reference_depth_reaches_the_nbv_policies(bin_dataset, tmp_path, monkeypatch):
+def test_evaluate_config_file_reaches_the_nbv_policies(bin_dataset, tmp_path, monkeypatch):
     from activepose.nbv import policies
 
     seen = []
@@ -107,113 +106,45 @@ def test_evaluate_reference_depth_reaches_the_nbv_policies(bin_dataset, tmp_path
         real(self, edges, config)
 
     monkeypatch.setattr(policies.NBVPolicy, "__init__", spy)
+    cfg = tmp_path / "nbv.toml"
+    cfg.write_text("[information]\nreference_depth_m = 0.6\nresolution_px = 104\n")
     rc = main(["evaluate", "--dataset", str(bin_dataset), "--measurements", "simulated", "--view-counts", "",
-               "--policies", "nbv,nbv-occlusion,random", "--max-views", "3", "--reference-depth", "0.6",
-               "--resolution-px", "104", "--out", str(tmp_path / "eval")])
+               "--policies", "nbv,nbv-occlusion,random", "--max-views", "3", "--config", str(cfg),
+               "--out", str(tmp_path / "eval")])
     assert rc == 0 and seen == [(0.6, 104.0, False), (0.6, 104.0, True)]
     report = (tmp_path / "eval" / "report.md").read_text()
     assert "0.6 m / depth" in report and "above 104 px" in report
 
 
-def test_evaluate_probe_misses_reaches_the_estimator(bin_dataset, tmp_path, monkeypatch):
+def test_evaluate_config_file_reaches_the_estimator_and_the_front_end(bin_dataset, tmp_path, monkeypatch):
     from activepose.estimate import scene
 
     seen = []
     real = scene.SceneEstimator.__init__
 
     def spy(self, symmetries, config, *a, **k):
-        seen.append(config.probe_misses)
+        seen.append(config.probe.enabled)
         real(self, symmetries, config, *a, **k)
 
     monkeypatch.setattr(scene.SceneEstimator, "__init__", spy)
-    rc = main(["evaluate", "--dataset", str(bin_dataset), "--view-counts", "4", "--policies", "", "--no-probe-misses",
-               "--out", str(tmp_path / "eval")])
-    assert rc == 0 and seen == [False]  # on by default
+    cfg = tmp_path / "pipeline.toml"
+    cfg.write_text("[frontend]\nnbv_resolution = false\n\n[scene.probe]\nenabled = false\n")
+    rc = main(["evaluate", "--dataset", str(bin_dataset), "--view-counts", "4", "--policies", "nbv", "--max-views", "3",
+               "--config", str(cfg), "--out", str(tmp_path / "eval")])
+    assert rc == 0 and seen == [False, False]  # on by default
+    report = (tmp_path / "eval" / "report.md").read_text()
+    assert "image size above" not in report  # NBV's model without the front end's resolution
     acc = list(csv.DictReader((tmp_path / "eval" / "accuracy.csv").open()))
     assert float(acc[0]["add"]) >= 0.5
 
 
-def test_screen_sigmas_from_the_command_line():
-    import argparse
-
-    from activepose.cli import _pipeline_config, build_parser
-
-    assert _pipeline_config(argparse.Namespace(screen_sigmas=2.5)).frontend.screen_sigmas == 2.5
-    assert _pipeline_config(argparse.Namespace(screen_sigmas=0.0)).frontend.screen_sigmas is None
-    default = _pipeline_config(argparse.Namespace()).frontend.screen_sigmas
-    assert default == 3.0 == _pipeline_config(argparse.Namespace(screen_sigmas=None)).frontend.screen_sigmas
-    with pytest.raises(ValueError, match="screen_sigmas"):
-        _pipeline_config(argparse.Namespace(screen_sigmas=-1.0))
-    args = build_parser().parse_args(["evaluate", "--dataset", "d", "--out", "o", "--screen-sigmas", "3"])
-    assert _pipeline_config(args).frontend.screen_sigmas == 3.0
-
-
-def test_occluded_sigma_power_from_the_command_line():
-    import argparse
-
-    from activepose.cli import _pipeline_config, build_parser
-
-    assert _pipeline_config(argparse.Namespace()).frontend.occluded_sigma_power == 0.0  # off by default
-    with pytest.raises(ValueError, match="occluded_sigma_power"):
-        _pipeline_config(argparse.Namespace(occluded_sigma_power=-1.0))
-    for cmd in (["evaluate", "--dataset", "d", "--out", "o"],
-                ["estimate", "--dataset", "d", "--scene", "0", "--views", "0,1", "--out", "o"]):
-        args = build_parser().parse_args([*cmd, "--occluded-sigma-power", "1.3"])
-        assert _pipeline_config(args).frontend.occluded_sigma_power == 1.3
-
-
-def test_dissolve_interpenetrating_from_the_command_line():
-    import argparse
-
-    from activepose.cli import _pipeline_config, build_parser
-
-    assert not _pipeline_config(argparse.Namespace()).scene_config().dissolve_interpenetrating  # off by default
-    for cmd in (["evaluate", "--dataset", "d", "--out", "o"],
-                ["active", "--dataset", "d", "--scene", "0", "--out", "o"]):
-        args = build_parser().parse_args([*cmd, "--dissolve-interpenetrating"])
-        assert _pipeline_config(args).scene_config().dissolve_interpenetrating
-        assert _pipeline_config(args).scene_config().rescue_fit_ratio == 0.9  # on by default
-        assert _pipeline_config(args).scene_config().rescue_min_cost == 1.0
-        args = build_parser().parse_args([*cmd, "--rescue-fit-ratio", "1.1"])
-        assert _pipeline_config(args).scene_config().rescue_fit_ratio == 1.1
-        args = build_parser().parse_args([*cmd, "--rescue-fit-ratio", "0"])
-        assert _pipeline_config(args).scene_config().rescue_fit_ratio is None  # 0: off
-        with pytest.raises(ValueError, match="rescue_fit_ratio"):
-            _pipeline_config(build_parser().parse_args([*cmd, "--rescue-fit-ratio", "-1"])).scene_config()
-        assert _pipeline_config(args).scene_config().rescue_first_offsets == ()
-        args = build_parser().parse_args([*cmd, "--rescue-min-cost", "0"])
-        assert _pipeline_config(args).scene_config().rescue_min_cost == 0.0
-        args = build_parser().parse_args([*cmd, "--rescue-first-offsets", "0.13,0.27"])
-        assert _pipeline_config(args).scene_config().rescue_first_offsets == (0.13, 0.27)
-        with pytest.raises(ValueError, match="rescue_first_offsets"):
-            _pipeline_config(build_parser().parse_args([*cmd, "--rescue-first-offsets", "0.1,-1"])).scene_config()
-
-
-def test_probe_misses_is_on_unless_turned_off_on_the_command_line():
-    import argparse
-
-    from activepose.cli import _pipeline_config, build_parser
-
-    assert _pipeline_config(argparse.Namespace()).scene_config().probe_misses
-    for cmd in (["evaluate", "--dataset", "d", "--out", "o"],
-                ["estimate", "--dataset", "d", "--scene", "0", "--views", "0,1", "--out", "o"]):
-        assert _pipeline_config(build_parser().parse_args(cmd)).scene_config().probe_misses
-        off = build_parser().parse_args([*cmd, "--no-probe-misses"])
-        assert not _pipeline_config(off).scene_config().probe_misses
-        on = build_parser().parse_args([*cmd, "--probe-misses"])
-        assert _pipeline_config(on).scene_config().probe_misses
-
-
-def test_resolution_px_zero_turns_the_front_end_s_resolution_off(frontend):
-    from argparse import Namespace
-
-    from activepose.cli import _information, _pipeline_config
-    from activepose.pipeline import LearnedFrontEnd
-
-    assert _pipeline_config(Namespace()).frontend.nbv_resolution
-    off = _pipeline_config(Namespace(resolution_px=0.0))
-    assert not off.frontend.nbv_resolution
-    fe = LearnedFrontEnd(frontend.predictor, frontend.bank, off.frontend)
-    assert _information(Namespace(resolution_px=0.0), fe).resolution_px is None
-    assert _information(Namespace(resolution_px=80.0), frontend).resolution_px == 80.0
-    assert _information(Namespace(), frontend).resolution_px == frontend.resolution_px
+def test_estimate_config_file_changes_the_poses_written(bin_dataset, tmp_path):
+    """A workspace far from the bin (a ``[scene.association]`` key of the file) lets no part be created."""
+    args = ["estimate", "--dataset", str(bin_dataset), "--scene", "0", "--views", "0,2,4", "--measurements",
+            "simulated", "--part", "zigzag"]
+    assert main([*args, "--out", str(tmp_path / "a.csv")]) == 0
+    assert json.loads((tmp_path / "a.json").read_text())["objects"]
+    cfg = tmp_path / "far.toml"
+    cfg.write_text("[scene.association]\nworkspace = [[5.0, 5.0, 5.0], [6.0, 6.0, 6.0]]\n")
+    assert main([*args, "--config", str(cfg), "--out", str(tmp_path / "b.csv")]) == 0
+    assert json.loads((tmp_path / "b.json").read_text())["objects"] == []

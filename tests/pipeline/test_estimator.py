@@ -1,9 +1,12 @@
 """ActivePoseEstimator, the live API: views in, poses with covariances out, a next view; bad input."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
 from activepose.data.bop import load_scene, scene_dir
+from activepose.estimate import ProbeConfig, RescueConfig
 from activepose.evaluate import EvalConfig, evaluate_scene
 from activepose.geometry import candidate_views, se3
 from activepose.nbv import scene_ground_truth
@@ -128,7 +131,7 @@ def test_each_part_gets_the_shipped_weights_trained_on_it_else_the_generic_ones(
                                                                                  zigzag_only_weights):
     import activepose.net.checkpoint as checkpoint
     from activepose.net import FramePredictor
-    from activepose.net.data import GENERIC_PART
+    from activepose.nn.datasets import GENERIC_PART
     from activepose.objects import BUILTIN_PARTS
 
     for part in BUILTIN_PARTS:  # trained on all six: builtin.pt
@@ -151,8 +154,6 @@ def test_each_part_gets_the_shipped_weights_trained_on_it_else_the_generic_ones(
 
 def _drop_nearest(frame, uv):
     """``frame`` without its detection nearest ``uv (2,)`` px: the detector missed that part."""
-    import dataclasses
-
     from activepose.estimate import Measurements
 
     k = int(np.argmin(np.linalg.norm(frame.measurements.u - uv, axis=1)))
@@ -186,7 +187,8 @@ def test_a_part_the_detector_missed_is_probed_where_the_estimate_puts_it(bin_dat
     g = int(np.argmin(err))
     assert err[g] < 1.5
     est = ActivePoseEstimator("zigzag", scene.K[0], bank=frontend.bank, predictor=frontend.predictor,
-                              config=PipelineConfig(probe_misses=probe))
+                              config=PipelineConfig(scene=dataclasses.replace(
+                                  PipelineConfig().scene, probe=ProbeConfig(enabled=probe))))
     measure = est.frontend.measure
 
     def missing_g(image, K, where):
@@ -220,7 +222,7 @@ def test_poses_confident_keeps_what_the_confidence_filter_keeps(live):
 
 
 def test_the_poses_are_the_same_on_one_thread_and_on_two(bin_dataset, frontend):
-    """``match_threads`` runs LINE-2D, the alignment and the rescue's starts at once; the results are used in
+    """``callback_threads`` runs LINE-2D, the alignment and the rescue's starts at once; the results are used in
     one thread's order, so the poses must not change to the bit."""
     from activepose.pipeline import PipelineConfig
 
@@ -229,11 +231,13 @@ def test_the_poses_are_the_same_on_one_thread_and_on_two(bin_dataset, frontend):
     for n in (1, 2):
         # a ratio of 1.0 with no cost floor sends the worse-fitting half of the parts through the rescue
         est = ActivePoseEstimator("zigzag", scene.K[0], bank=frontend.bank, predictor=frontend.predictor,
-                                  config=PipelineConfig(match_threads=n, rescue_fit_ratio=1.0, rescue_min_cost=0.0))
+                                  config=PipelineConfig(scene=dataclasses.replace(
+                                      PipelineConfig().scene, callback_threads=n,
+                                      rescue=RescueConfig(fit_ratio=1.0, min_cost=0.0))))
         for v in range(3):
             est.add_view(scene.rgb(v), scene.T_w_c[v])
         got.append(est.poses(min_support=0.0, min_views=1))
-        rescued.append(len(est.estimator._rescued))
+        rescued.append(len(est.estimator.rescue.cache))
     assert rescued[0] == rescued[1] >= 2
     assert len(got[0]) == len(got[1]) >= 5
     for a, b in zip(*got, strict=True):
@@ -241,10 +245,7 @@ def test_the_poses_are_the_same_on_one_thread_and_on_two(bin_dataset, frontend):
         assert a.alignment_cost == b.alignment_cost or (np.isnan(a.alignment_cost) and np.isnan(b.alignment_cost))
 
 
-def test_match_threads_must_be_a_positive_int():
+def test_the_product_runs_its_callbacks_on_two_threads():
     from activepose.pipeline import PipelineConfig
 
-    assert PipelineConfig().scene_config().callback_threads == PipelineConfig().match_threads == 2
-    for bad in (0, -2, 1.5, True):
-        with pytest.raises(ValueError, match="match_threads"):
-            PipelineConfig(match_threads=bad)
+    assert PipelineConfig().scene.callback_threads == 2

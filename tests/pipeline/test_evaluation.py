@@ -121,7 +121,7 @@ def test_false_estimates_are_counted_per_run_and_pooled(bin_dataset, tmp_path):
     views = fixed_views(len(scene.im_ids), 3)
     edges = EdgePoints.from_bank(TemplateBank.cached(model), 32, model.symmetries)
     acfg = ActiveConfig(init_views=tuple(views), stop=StoppingRule(3), information=cfg.nbv.information,
-                        scene=PipelineConfig().scene_config())
+                        scene=PipelineConfig().scene)
     s = ActiveSession.simulated(scene.T_w_c, scene.K, gt[0], gt[1], model, make_policy("random"), edges, acfg)
     s.run()
     objs = s.estimator.objects()

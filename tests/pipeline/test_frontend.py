@@ -2,8 +2,6 @@
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
-from hypothesis import strategies as st
 from scipy import ndimage
 
 from activepose.data.bop import load_scene, scene_dir
@@ -153,9 +151,9 @@ def test_a_probe_at_a_part_s_image_measures_that_part(bin_dataset, frontend):
         errs.append(np.linalg.norm(pr.u - uv))
         assert pr.cov_u.shape == (2, 2) and np.all(np.linalg.eigvalsh(pr.cov_u) > 0)
     assert len(errs) >= 5 and np.median(errs) < 2.0
-    got = pr.orient(p)
+    got = pr.measurer.orient(pr.detection, p)
     assert got is not None and got[0].shape == (3, 3)
-    edge, mask = pr.edges()
+    edge, mask = pr.measurer.maps(pr.detection)
     assert edge.shape == mask.shape == scene.rgb(0).shape[:2] and edge.max() > 0
     assert f.seconds["probe"] > 0
     assert len(f) == len(f.measurements)  # probing leaves the frame's own detections as they were
@@ -288,80 +286,3 @@ def test_nbv_takes_the_front_end_s_resolution_unless_told_otherwise(frontend):
     assert frontend.information(InformationConfig(resolution_px=60.0)).resolution_px == 60.0
     off = LearnedFrontEnd(frontend.predictor, frontend.bank, replace(frontend.config, nbv_resolution=False))
     assert off.information(InformationConfig()).resolution_px is None
-
-
-@settings(max_examples=60, deadline=None)
-@given(st.lists(st.floats(0, 5000), min_size=1, max_size=12), st.floats(1, 5000), st.floats(0, 3),
-       st.floats(0.05, 1))
-def test_the_occlusion_factor_grows_sigma_only_for_masks_smaller_than_the_reference(area, ref, power, floor):
-    from activepose.pipeline import occlusion_sigma_factor
-
-    a = np.sort(np.array(area))
-    f = occlusion_sigma_factor(a, ref, power, floor)
-    assert f.shape == a.shape and np.all(f >= 1.0)
-    assert np.all(np.diff(f) <= 1e-9 * f[:-1])  # a larger visible mask never gets a larger Σ_u
-    assert np.all(f[a >= ref] == 1.0)
-    assert np.all(f <= floor ** -power * (1 + 1e-9))
-    np.testing.assert_allclose(occlusion_sigma_factor(a, ref, power, floor)[a < ref],
-                               (np.maximum(a[a < ref] / ref, floor)) ** -power)
-    assert np.all(occlusion_sigma_factor(a, ref, 0.0, floor) == 1.0)
-    assert np.all(occlusion_sigma_factor(a, float("nan"), power, floor) == 1.0)
-
-
-def test_the_occlusion_factor_and_its_config_refuse_bad_input():
-    from activepose.pipeline import occlusion_sigma_factor, reference_area
-    from activepose.pipeline.frontend import FrontEndConfig
-
-    for kw in ({"power": -1.0}, {"power": float("nan")}, {"power": 1.0, "min_fraction": 0.0}):
-        with pytest.raises(ValueError, match="occlusion_sigma_factor"):
-            occlusion_sigma_factor(np.ones(3), 10.0, **kw)
-    with pytest.raises(ValueError, match="area_px"):
-        occlusion_sigma_factor(np.array([1.0, np.nan]), 10.0, 1.0)
-    for kw in ({"occluded_sigma_power": -0.5}, {"occluded_min_fraction": 0.0},
-               {"occluded_min_fraction": float("nan")}):
-        with pytest.raises(ValueError, match=next(iter(kw))):
-            FrontEndConfig(**kw)
-    assert np.isnan(reference_area(np.array([100.0, 200.0, 300.0])))  # too few detections to say
-    assert reference_area(np.arange(1.0, 11.0)) == pytest.approx(np.percentile(np.arange(1.0, 11.0), 90))
-
-
-def test_partly_hidden_parts_get_a_wider_centre_covariance(bin_dataset, frontend):
-    """With ``occluded_sigma_power`` the centres stay, and Σ_u grows by the factor of each detection's mask
-    area against the frame's reference; the parts that grow are the partly hidden ones. Probes compare with
-    the frame's reference too."""
-    from dataclasses import replace
-
-    from activepose.objects import builtin_part
-    from activepose.pipeline import LearnedFrontEnd, occlusion_sigma_factor
-
-    wide = LearnedFrontEnd(frontend.predictor, frontend.bank, replace(frontend.config, occluded_sigma_power=1.3))
-    scene = load_scene(scene_dir(bin_dataset, 0))
-    T_w_o, visib = scene_ground_truth(scene)
-    hidden, whole, n_grown = [], [], 0
-    for v in range(len(scene.im_ids)):
-        f0, f1 = frontend.measure(scene.rgb(v), scene.K[v]), wide.measure(scene.rgb(v), scene.K[v])
-        np.testing.assert_allclose(f1.measurements.u, f0.measurements.u)
-        assert f1.mask_area_px.shape == (len(f1),) and np.isfinite(f1.reference_area_px)
-        k = occlusion_sigma_factor(f1.mask_area_px, f1.reference_area_px, 1.3, wide.config.occluded_min_fraction)
-        np.testing.assert_allclose(f1.measurements.cov_u, f0.measurements.cov_u * k[:, None, None], rtol=1e-9)
-        n_grown += int((k > 1.05).sum())
-        T_c_o = se3.inv_T(scene.T_w_c[v]) @ T_w_o
-        uv = (scene.K[v] @ T_c_o[:, :3, 3].T).T
-        uv = uv[:, :2] / uv[:, 2:]
-        for g in range(len(uv)):
-            d = np.linalg.norm(f1.measurements.u - uv[g], axis=1)
-            if not (len(d) and d.min() < 15):  # a hidden part's voted centre is further off
-                continue
-            if visib[v, g] < 0.7:
-                hidden.append(k[np.argmin(d)])
-            elif visib[v, g] > 0.9:
-                whole.append(k[np.argmin(d)])
-    assert n_grown >= 3
-    assert len(hidden) >= 3 and len(whole) >= 3 and np.median(hidden) > np.median(whole)
-    # A probe's mask is compared with its frame's reference, not with itself.
-    p = T_c_o[int(np.argmax(visib[v])), :3, 3]
-    u, r = (scene.K[v] @ p)[:2] / p[2], scene.K[v][0, 0] * 0.5 * builtin_part("zigzag").diameter / p[2]
-    pr0, pr1 = f0.probe(u, r), f1.probe(u, r)
-    area = float((pr1.edges()[1] > 0.5).sum())
-    want = occlusion_sigma_factor(np.array([area]), f1.reference_area_px, 1.3, wide.config.occluded_min_fraction)[0]
-    np.testing.assert_allclose(pr1.cov_u, pr0.cov_u * want, rtol=1e-9)

@@ -15,8 +15,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..net.mecnet import _conv, _Up
-from ..net.resnet import ResNetConfig, ResNetEncoder
+from ..nn.layers import UpBlock, conv_bn_relu
+from ..nn.resnet import ResNetConfig, ResNetEncoder
 from .protocol import check_image
 
 __all__ = ["CenterNetConfig", "CenterNet", "CenterNetDetector", "centernet_targets", "centernet_loss",
@@ -53,10 +53,10 @@ class CenterNet(nn.Module):
         self.cfg = cfg
         self.encoder = ResNetEncoder(cfg.encoder)
         c, d = cfg.encoder.channels, cfg.head_width
-        self.up16 = _Up(c[4], c[3], d)
-        self.up8 = _Up(d, c[2], d)
-        self.up4 = _Up(d, c[1], d)
-        self.heads = nn.ModuleList([nn.Sequential(_conv(d, d), nn.Conv2d(d, k, 1)) for k in (1, 2, 2)])
+        self.up16 = UpBlock(c[4], c[3], d)
+        self.up8 = UpBlock(d, c[2], d)
+        self.up4 = UpBlock(d, c[1], d)
+        self.heads = nn.ModuleList([nn.Sequential(conv_bn_relu(d, d), nn.Conv2d(d, k, 1)) for k in (1, 2, 2)])
         nn.init.constant_(self.heads[0][1].bias, -2.19)  # prior 0.1: focal loss starts stable
 
     def forward(self, x: torch.Tensor):

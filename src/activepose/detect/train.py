@@ -1,4 +1,4 @@
-"""Training of the centre-heatmap detector (the loop is :func:`activepose.net.train.fit`)."""
+"""Training of the centre-heatmap detector (the loop is :func:`activepose.nn.train.fit`)."""
 
 from __future__ import annotations
 
@@ -8,9 +8,9 @@ import os
 import torch
 
 from ..data.bop import list_scenes
-from ..net.checkpoint import arch_dict, initial_state
-from ..net.data import as_datasets, training_part
-from ..net.train import TrainConfig, fit, split_scenes
+from ..nn.checkpoint import arch_dict, initial_state
+from ..nn.datasets import as_datasets, training_part
+from ..nn.train import TrainConfig, fit, split_scenes
 from .centernet import CenterNet, CenterNetConfig, centernet_loss
 from .data import FrameSet, build_frame_set, check_crop, frame_sampler
 

@@ -1,13 +1,26 @@
 """Multi-view estimation: translation, data association, symmetry-aware orientation mixture, scene state.
 
 Paper §3.1–3.3; the DESIGN §5 contract is :func:`estimate_translation` and :class:`OrientationMixture`.
+:class:`SceneEstimator` (``scene``) coordinates the stages (``refit``, ``lifecycle``, ``probe``, ``orient``,
+``alignment``, ``rescue``) over an ``observations`` table; :class:`SceneConfig` (``config``) holds their settings;
+a view's measurements on demand come through the :class:`ViewMeasurer` protocol (``measurer``). numpy only.
 """
 
 from .association import AssociationConfig, associate, epipolar_chi2, fundamental_matrix, propose_objects
 from .collision import MAX_OVERLAP, PartVolume, fit_rank, overlap_matrix, part_volume, suppress_interpenetrating
 from .confidence import MAX_FIT_RATIO, MAX_SIGMA_RATIO, MIN_SUPPORT, confident
+from .config import (
+    DEFAULT_WORKSPACE,
+    SIMULATED_SCENE,
+    OrientationConfig,
+    ProbeConfig,
+    RefineConfig,
+    RescueConfig,
+    SceneConfig,
+)
+from .measurer import EdgeMaps, Measurements, Orientation, Probe, ViewMeasurer
 from .orientation import Component, MixtureBank, OrientationMixture, mixture_entropy_upper_bound
-from .scene import Measurements, ObjectEstimate, Probe, SceneConfig, SceneEstimator, ViewReport
+from .scene import ObjectEstimate, SceneEstimator, ViewReport
 from .simulate import NoiseModel, SimulatedView, simulate_view, simulate_views
 from .translation import (
     CHI2_2DOF_99,
@@ -36,7 +49,16 @@ __all__ = [
     "propose_objects",
     "Measurements",
     "Probe",
+    "ViewMeasurer",
+    "Orientation",
+    "EdgeMaps",
     "SceneConfig",
+    "OrientationConfig",
+    "RefineConfig",
+    "ProbeConfig",
+    "RescueConfig",
+    "SIMULATED_SCENE",
+    "DEFAULT_WORKSPACE",
     "SceneEstimator",
     "ObjectEstimate",
     "ViewReport",

@@ -1,10 +1,8 @@
 """Physical consistency of a bin's estimates: two rigid parts cannot share space.
 
 A wrong pairing of identical parts ("ghost") or a second estimate of one part is placed where real parts
-are: on the fandisk's held-out bins (seed 901, 16 bins), 97 of 138 false estimates after 8 views share more
-than 5 % of their volume with another estimate, and the ground-truth poses of the physics engine share none.
-:func:`suppress_interpenetrating` keeps, of two estimates that interpenetrate, the better one; README "False
-estimates" has what it does to the confident estimates.
+are, so most false estimates share volume with another estimate, while real parts share none.
+:func:`suppress_interpenetrating` keeps, of two estimates that interpenetrate, the better one.
 
 The part's volume is a voxel grid of the mesh's inside, built once per part (:class:`PartVolume`). The share
 of estimate ``i``'s volume inside estimate ``j`` is the share of ``i``'s interior samples that fall in ``j``'s
@@ -35,8 +33,7 @@ _LOG = logging.getLogger(__name__)
 
 MAX_OVERLAP = 0.05
 """Share of an estimate's volume inside a better one above which it is taken for false. Correct estimates of
-touching parts overlap by their pose errors: on the held-out bins after 8 views one pair of correct eye-bolt
-estimates (interlocked rings) shares 4.7 %, and no correct pair of any other part more than 2 %."""
+touching parts overlap by their pose errors (interlocked rings the most), which stays below this."""
 
 _SEED = 0
 
@@ -192,7 +189,7 @@ def overlap_matrix_reference(T_w_o: np.ndarray, mesh: trimesh.Trimesh, samples_o
 def fit_rank(cost: np.ndarray, support: np.ndarray) -> np.ndarray:
     """``(E,)`` ranks (0 best) for :func:`suppress_interpenetrating`: lower alignment ``cost (E,)`` first, no
     cost (NaN) last, then higher ``support (E,)``. Of a ghost and the part it sits in, the part fits its views'
-    edges better; support ranks worse (README "Room")."""
+    edges better; support ranks worse."""
     cost = np.asarray(cost, dtype=float)
     order = np.lexsort((-np.asarray(support, dtype=float), np.where(np.isfinite(cost), cost, np.inf)))
     rank = np.empty(len(cost))

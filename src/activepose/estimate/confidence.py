@@ -1,13 +1,12 @@
 """Which estimates to trust: a filter against false estimates (wrong pairings of identical parts, "ghosts").
 
-Three signals an estimate carries. *Support*, views with the part over views that should have seen it: a wrong
+Four signals an estimate carries. *Support*, views with the part over views that should have seen it: a wrong
 pairing is seen only where it was made. *Fit*, the multi-view edge alignment's cost, relative to the bin's
-other estimates: a wrong pairing's pose fits its views' edges worse than the bin's typical part. The cost's
-scale differs between parts (correct poses: median 0.5 on the built-in parts, 0.9 on the fandisk), the ratio
-to the bin's median much less. *Room*, given the part's volume: a ghost is placed where real parts are, so
-it shares space with a better-fitting estimate (:mod:`~activepose.estimate.collision`). *Spread*, the
-translation's 1-σ relative to the bin's other estimates: a wrong pairing's rays meet badly, or it rests on
-fewer or closer views than the parts around it. Measured on held-out bins in README "False estimates".
+other estimates: a wrong pairing's pose fits its views' edges worse than the bin's typical part (the cost's
+scale differs between parts, the ratio to the bin's median much less). *Room*, given the part's volume: a ghost
+is placed where real parts are, so it shares space with a better-fitting estimate
+(:mod:`~activepose.estimate.collision`). *Spread*, the translation's 1-σ relative to the bin's other estimates:
+a wrong pairing's rays meet badly, or it rests on fewer or closer views than the parts around it.
 """
 
 from __future__ import annotations
@@ -19,12 +18,12 @@ from .collision import MAX_OVERLAP, PartVolume, fit_rank, suppress_interpenetrat
 __all__ = ["MIN_SUPPORT", "MAX_FIT_RATIO", "MAX_SIGMA_RATIO", "confident"]
 
 MIN_SUPPORT = 0.5
-"""Support below which an estimate is most often a wrong pairing (README "Python")."""
+"""Support below which an estimate is most often a wrong pairing."""
 MAX_FIT_RATIO = 1.3
 """Alignment cost, over the median of the bin's estimates, above which an estimate is most often false."""
 MAX_SIGMA_RATIO = 2.0
 """Translation 1-σ (the largest axis of ``cov_t``), over the median of the bin's estimates, above which an
-estimate is more often wrong than the bin's others (README "Spread")."""
+estimate is more often wrong than the bin's others."""
 
 
 def confident(objects, min_support: float | None = MIN_SUPPORT, max_fit_ratio: float | None = MAX_FIT_RATIO,

@@ -3,8 +3,8 @@
 A pooled rate (successes over trials, summed over scenes) counts many trials per scene, but the
 trials of one scene are not independent: parts hide one another, one bad view spoils the estimates
 of several parts, one wrong association breaks two. So the unit resampled is the **scene** (a
-cluster bootstrap), not the trial: on simulated 16-bin benchmarks of clustered outcomes a 95 % interval
-over trials held the true rate 72 % of the time, this one 91 % (README "How sure"). Comparisons of two
+cluster bootstrap), not the trial: on clustered outcomes an interval over trials is far too narrow
+(it holds the true rate much less often than its nominal 95 %). Comparisons of two
 runs on the same scenes (NBV against Random) resample the scenes jointly, so that what the two share
 (a hard bin is hard for both) cancels.
 

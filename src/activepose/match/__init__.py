@@ -2,11 +2,14 @@
 viewing-ray correction, chamfer refinement + re-ranking of the top hypotheses at image resolution, and
 the multi-scale ("simultaneous") variant (paper §3.3.1, DESIGN §4-5)."""
 
+from .build import TemplateConfig
+from .hypothesis import Match
 from .line2d import Line2DParams
 from .multiscale import MultiScaleBank
+from .orientation import estimate_orientation
 from .refine import RerankParams, rerank
-from .roi import canonical_side, crop_edge_roi, estimate_orientation, ray_rotation
-from .templates import Match, MatchParams, StaleTemplateBank, TemplateBank, TemplateConfig
+from .roi import canonical_side, crop_edge_roi, ray_rotation
+from .templates import MatchParams, StaleTemplateBank, TemplateBank
 
 __all__ = [
     "Line2DParams",

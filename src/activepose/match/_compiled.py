@@ -2,8 +2,8 @@
 
 numba's on-disk cache keys a closure by its pickled free variables too, and a jitted callee
 (``orient`` calling ``corr_sep``, ``refine_score`` calling ``bil3``) pickles differently in every
-process: defined inside the lazy accessors, these kernels were recompiled by each new process
-(~7 s before the first orientation estimate) and piled up cache entries. As module globals they
+process: defined inside the lazy accessors, these kernels would be recompiled by each new process
+(seconds before the first orientation estimate) and pile up cache entries. As module globals they
 have no free variables and load from the cache.
 
 Importing this module imports numba; the public modules import it lazily on first use, so
@@ -16,7 +16,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from .line2d import N_BINS
+from .bins import N_BINS
 
 # LINE-2D preprocessing (line2d.edge_orientations, line2d.spread_responses).
 
@@ -157,7 +157,7 @@ def grid_layout(resp, s, k):  # pragma: no cover - compiled
 @numba.njit(cache=True, nogil=True, boundscheck=False)
 def score_grid(lin, xy, labels, n_valid, idx, base, k, max_f, out, best, arg):  # pragma: no cover - compiled
     # `score` for the window line2d.window_offsets(k * s, s) on grid_layout(resp, s, k): the same sums,
-    # 2.3-2.9x faster on a bank's screening at +-16 px (bench_match.py): the contiguous run vectorises,
+    # 2-3x faster on a bank's screening at +-16 px: the contiguous run vectorises,
     # where `score` gathers (2k+1)² scattered bytes per feature. Only a window that leaves the padded
     # layout is bounds-checked, and what lies outside it is outside the maps, which counts 0 as in the
     # reference. uint16 sums: a feature adds at most 4 and a template has far fewer than 2**14 features.
@@ -377,8 +377,8 @@ def sample_point(dist, gx, gy, fx, fy, s, cx, cy, ox, oy, tau, p0, p1, p2):  # p
     return True, d, g0 * fx / z, (g0 * s + g1 * fy) / z, -(g0 * (fx * x + s * y) + g1 * fy * y) / z
 
 @numba.njit(cache=True, nogil=True, boundscheck=False)
-def refine_score(dist, gx, gy, nx, ny, ox, oy, Kf, R, t, pts, tan, nval, qpts, tau, w_ori, w_rev, iters, damping,
-           lim, out_cost):  # pragma: no cover - compiled
+def refine_score(dist, gx, gy, ox, oy, Kf, R, t, pts, nval, qpts, tau, w_rev, iters, damping,
+                 lim, out_cost):  # pragma: no cover - compiled
     h, w = dist.shape
     fx, s, cx, fy, cy = Kf[0], Kf[1], Kf[2], Kf[3], Kf[4]
     k = R.shape[0]
@@ -475,18 +475,7 @@ def refine_score(dist, gx, gy, nx, ny, ox, oy, Kf, R, t, pts, tan, nval, qpts, t
             d = tau
             if u >= 0 and u <= w - 1 and v >= 0 and v <= h - 1:
                 d = min(bil(dist, u, v), tau)
-            ori = 1.0
-            if w_ori > 0 and d < tau:
-                d0 = R[hh, 0, 0] * tan[hh, p, 0] + R[hh, 0, 1] * tan[hh, p, 1] + R[hh, 0, 2] * tan[hh, p, 2]
-                d1 = R[hh, 1, 0] * tan[hh, p, 0] + R[hh, 1, 1] * tan[hh, p, 1] + R[hh, 1, 2] * tan[hh, p, 2]
-                d2 = R[hh, 2, 0] * tan[hh, p, 0] + R[hh, 2, 1] * tan[hh, p, 1] + R[hh, 2, 2] * tan[hh, p, 2]
-                du = (fx * (d0 - x * d2) + s * (d1 - y * d2)) / z
-                dv = fy * (d1 - y * d2) / z
-                nrm = max(np.sqrt(du * du + dv * dv), 1e-12)
-                xi = int(min(max(np.rint(u), 0), w - 1))
-                yi = int(min(max(np.rint(v), 0), h - 1))
-                ori = abs(du / nrm * nx[yi, xi] + dv / nrm * ny[yi, xi])
-            fwd += d / tau + w_ori * ori
+            fwd += d / tau
         cost = fwd / max(P, 1)
         if w_rev > 0:
             rev = tau

@@ -30,6 +30,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .bins import N_BINS
+
 __all__ = [
     "N_BINS",
     "Line2DParams",
@@ -47,9 +49,6 @@ __all__ = [
 ]
 
 log = logging.getLogger(__name__)
-
-N_BINS = 8
-"""Orientation bins over [0, π); bin b is centred on b·π/8."""
 
 _BIN_WIDTH = np.pi / N_BINS
 _RESPONSE_EXACT = 4  # LINE-MOD's lookup: same bin scores 4, a neighbouring bin 1
@@ -433,7 +432,7 @@ def score_templates(responses: np.ndarray, xy: np.ndarray, labels: np.ndarray, n
     ``kernel``: ``"gather"`` reads each feature's shifts one by one (a feature whose whole window lies inside
     the maps skips the bounds checks); ``"grid"``, for a window of :func:`window_offsets`, first lays the maps
     out so that each feature's shifts are one contiguous run (:func:`~activepose.match._compiled.grid_layout`),
-    2.3–2.9× faster on the screening pass over a whole bank at ±16 px (``bench_match.py``), slower where little
+    2–3× faster on the screening pass over a whole bank at ±16 px, slower where little
     is scored; ``"auto"`` picks by the work. Any input is safe and gives the reference's scores.
     """
     got = _score(responses, xy, labels, n_valid, idx, base, window, max_features, kernel, every=True)

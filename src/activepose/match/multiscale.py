@@ -25,8 +25,10 @@ from pathlib import Path
 import numpy as np
 
 from ..geometry.camera import check_K
+from .build import TemplateConfig
+from .hypothesis import Match
 from .roi import crop_edge_roi, ray_rotation
-from .templates import FORMAT_VERSION, Match, MatchParams, StaleTemplateBank, TemplateBank, TemplateConfig
+from .templates import FORMAT_VERSION, MatchParams, StaleTemplateBank, TemplateBank
 
 __all__ = ["MultiScaleBank", "default_distances"]
 

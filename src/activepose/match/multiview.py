@@ -42,10 +42,8 @@ class MultiViewParams:
     """How pose hypotheses are refined and scored against several views' edge maps."""
 
     iterations: int = 8
-    """Gauss-Newton steps on the full pose (0: score only). Held-out eye_bolt bins, 4 views, (5 mm, 10°)
-    of the matched parts: 29 % without the refinement, 49 % after 4 steps, 56 % after 8; tube_fitting
-    61 → 81 → 81 %. Spreading extra hypotheses (±20–30° about the axes, each view's top-5) did not help:
-    the cost then picks a wrong one as often as it finds a better one."""
+    """Gauss-Newton steps on the full pose (0: score only); more steps pay up to about 8. Extra spread
+    hypotheses are not added: the cost then picks a wrong one as often as it finds a better one."""
     truncate_px: float = 3.0
     """Chamfer truncation (image px), as :attr:`.refine.RerankParams.truncate_px`."""
     reverse_weight: float = 1.0
@@ -69,20 +67,16 @@ class MultiViewParams:
     silhouette_weight: float = 4.0
     """Weight of ``1 - IoU`` of each refined hypothesis's silhouette with the views' visible masks (mean
     over the views) added to its chamfer cost when the best one is chosen (0: chamfer alone). Edges
-    barely tell the eye bolt's ring face-on from edge-on or turned 15° about the shank (chamfer costs
-    within 2 % of each other), its mask does. Tuning bins (seed 555, not the benchmark's), 4 views,
-    ADD* / (5 mm, 10°): eye_bolt 88.2 / 74.5 % (0) → 90.7 / 77.0 (1) → 93.2 / 81.4 (2, 4) → 93.2 / 83.2
-    (8); dsub 96.1 / 89.0 → 98.7 / 91.0 (2–8)."""
+    barely tell the eye bolt's ring face-on from edge-on or turned 15° about the shank, its mask does;
+    weights from 2 to 8 choose alike."""
     polish_iterations: int = 8
     """Gauss-Newton steps more for the chosen hypothesis alone, on ``polish_points`` edge points per view
-    (0: none). Tuning bins (seed 555), 4 views, (5 mm, 10°): eye_bolt 77.6 → 81.4 % with all points for
-    every hypothesis, 83.9 % with 12 steps too (1.8× the alignment's time); polishing the chosen one
-    alone 86.3 % (8 views: 88.8 → 93.2 %) for +32 % of the alignment's time (zigzag, 8 fixed views)."""
+    (0: none): finer than refining every hypothesis on all points, at a third of the alignment's time."""
     polish_points: int = 192
     """Edge points per view of the polishing steps (the templates have ~190: all of them)."""
     silhouette_top: int = 4
-    """Only the hypotheses with the lowest chamfer costs are scored by silhouette (top 3 chose as well
-    as all of them on the tuning bins; each costs a projection and a splat per view)."""
+    """Only the hypotheses with the lowest chamfer costs are scored by silhouette (each costs a projection
+    and a splat per view; the lowest few choose as well as all of them)."""
     backend: str = "numba"
     """``numba``: the Gauss-Newton normal equations by one compiled kernel per view; ``numpy``: the batched
     numpy path it is tested against (same arithmetic)."""
@@ -163,9 +157,8 @@ def _edges_for(bank, R_c_o, t_c_o, max_points):
     P = bank.edge_points_o.shape[1]
     step = max(1, int(np.ceil(P / max_points)))
     pts = bank.edge_points_o[view][:, ::step].astype(np.float64) @ np.swapaxes(S, -1, -2)
-    tan = bank.edge_tangents_o[view][:, ::step].astype(np.float64) @ np.swapaxes(S, -1, -2)
     valid = np.arange(0, P, step)[None, :] < n[:, None]
-    return pts, tan, valid
+    return pts, valid
 
 
 def _in_camera(v: PoseView, R_w_o, t_w_o):
@@ -184,9 +177,8 @@ def multiview_costs(views: list[PoseView], bank, R_w_o: np.ndarray, t_w_o: np.nd
     rp = params.rerank()
     for v in views:
         R, t = _in_camera(v, R_w_o, t_w_o)
-        pts, tan, valid = _edges_for(bank, R, t, params.max_points)
-        uv, tan2d = project_edges(R, t, v.K, pts, tan)
-        total += chamfer_costs(v.query, uv, tan2d, valid, rp)
+        pts, valid = _edges_for(bank, R, t, params.max_points)
+        total += chamfer_costs(v.query, project_edges(R, t, v.K, pts), valid, rp)
     return total / max(len(views), 1)
 
 
@@ -227,7 +219,7 @@ def align_poses(views: list[PoseView], bank, R_w_o: np.ndarray, t_w_o: np.ndarra
         b = np.zeros((len(idx), 6))
         for v in views:
             R, t = _in_camera(v, Ra, ta)
-            pts, tan, valid = _edges_for(bank, R, t, params.max_points)
+            pts, valid = _edges_for(bank, R, t, params.max_points)
             if kernel is not None:
                 q = v.query
                 kernel(q.dist, q.grad[0], q.grad[1], float(q.origin[0]), float(q.origin[1]),
@@ -237,7 +229,7 @@ def align_poses(views: list[PoseView], bank, R_w_o: np.ndarray, t_w_o: np.ndarra
                 continue
             q_w = pts @ np.swapaxes(Ra, -1, -2)  # object points about the part's origin, world axes
             p = q_w @ v.T_c_w[:3, :3].T + t[:, None, :]
-            uv, _ = project_edges(R, t, v.K, pts, tan)
+            uv = project_edges(R, t, v.K, pts)
             d, inside, g, _, _ = _sample(v.query, uv, tau)
             wgt = (valid & inside & (d < tau)).astype(np.float64)
             # d(u, v)/dp_c written out (camera.project_jacobian's formula): its einsum costs ~10 % of this loop
@@ -284,11 +276,11 @@ def align_poses_reference(views: list[PoseView], bank, R_w_o: np.ndarray, t_w_o:
             A, b = np.zeros((6, 6)), np.zeros(6)
             for v in views:
                 R, t = _in_camera(v, R0[None], t0[None])
-                pts, tan, valid = _edges_for(bank, R, t, params.max_points)
+                pts, valid = _edges_for(bank, R, t, params.max_points)
 
-                def image_points(x, v=v, pts=pts, tan=tan, R0=R0, t0=t0):
+                def image_points(x, v=v, pts=pts, R0=R0, t0=t0):
                     Rc, tc = _in_camera(v, (so3.exp(x[:3]) @ R0)[None], (t0 + x[3:])[None])
-                    return project_edges(Rc, tc, v.K, pts, tan)[0][0]  # (P, 2)
+                    return project_edges(Rc, tc, v.K, pts)[0]  # (P, 2)
 
                 uv = image_points(np.zeros(6))
                 d, inside, g, _, _ = _sample(v.query, uv[None], tau)

@@ -3,8 +3,8 @@
 LINE-2D scores a template by its 64 sparse features against a spread, 8-bin quantised query in the
 canonical RoI. On thin parts 35-45 px across, near-symmetric views (a bolt seen from either side,
 a connector flipped) light up the same spread bins, and the right one is in the top 5 far more
-often than first (benchmarks/results/match.md). This stage scores each of the top hypotheses
-again, on the image's own edge map, with what LINE-2D leaves out:
+often than first. This stage scores each of the top hypotheses again, on the image's own edge map,
+with what LINE-2D leaves out:
 
 * **exact geometry**: the view's dense edge points (``TemplateBank.edge_points_o``, ~1.5 image px
   apart) are projected with the hypothesis's full ``R_c_o``, the translation and the image's ``K``
@@ -13,8 +13,6 @@ again, on the image's own edge map, with what LINE-2D leaves out:
   query's edges (once per query, on a crop around the part; only distances up to ``distance_cap``
   are needed, so the fast path splats each edge pixel's neighbourhood, and
   ``scipy.ndimage.distance_transform_edt`` is its reference);
-* **orientation agreement** of each projected edge tangent with the normal of its nearest query
-  edge pixel (continuous, not 8 bins);
 * **both directions**: the query's edge pixels must be near the hypothesis's edges too, which a
   hypothesis whose outline is a subset of the query's (a flipped or edge-on view) fails.
 
@@ -27,11 +25,7 @@ happens to sit on a grid point. The view's edge points are kept fixed under the 
 Fast paths and references (tests compare them): :func:`refine_and_score` runs one numba kernel for
 Gauss-Newton + both chamfer terms, or the batched-numpy :func:`gauss_newton` + :func:`chamfer_costs`
 (with :func:`reverse_distances_reference`); :func:`capped_distance` is a numba splat, or scipy's
-exact transform capped. numpy on these (16, 192) arrays cost ~6 ms per object, the kernels ~1 ms.
-
-Measured on seed 123 (the tuning seed; GT edges, 640×480): pooled top-1 < 10° from 79 % (LINE-2D
-alone) to ~95 %, the thin built-in parts from 36-58 % to 80-95 %. benchmarks/results/match.md has the
-held-out seed.
+exact transform capped. numpy on these (16, 192) arrays costs ~6 ms per object, the kernels ~1 ms.
 """
 
 from __future__ import annotations
@@ -45,6 +39,7 @@ from scipy import ndimage
 from ..geometry import so3
 from ..geometry.camera import check_K
 from . import line2d
+from .hypothesis import Match
 from .roi import canonical_side
 
 __all__ = ["RerankParams", "QueryEdges", "query_edges", "capped_distance", "capped_distance_reference",
@@ -59,24 +54,19 @@ class RerankParams:
     """How the top LINE-2D hypotheses are refined and re-ranked (see module doc)."""
 
     candidates: int = 16
-    """LINE-2D hypotheses (at least ``nms_deg`` apart) re-ranked: LINE-2D's top-5 recall is ~94 %, its
-    top-16 ~98 % (seed 123); 16 gave ~1 point more top-1 than 12 for ~0.4 ms."""
+    """LINE-2D hypotheses (at least ``nms_deg`` apart) re-ranked: more candidates hold the right one more
+    often, each for ~0.1 ms."""
     truncate_px: float = 3.0
     """Chamfer distances are truncated here (image px): farther points count as missed, so clutter or a
-    missing edge costs a bounded amount (2 px: the same, 4.5 px: 1 point worse)."""
-    orientation_weight: float = 0.0
-    """Weight of the orientation term (|tangent · query normal|, 1 for a missed point) against the
-    normalised distance term, per model point. Off by default: on seed 123 it did not add top-1 hits
-    (0.5: 91.0 %, 0.2: 92.3 %, 0: 92.2 % on the built-in parts) and it needs the distance transform's
-    nearest-pixel indices (2-3× its cost)."""
+    missing edge costs a bounded amount."""
     reverse_weight: float = 1.0
-    """Weight of the query → model term (query edge pixels' truncated distance to the projected edges).
-    The term that matters: without it top-1 fell from 85 % to 74 % on the three thinnest parts."""
+    """Weight of the query → model term (query edge pixels' truncated distance to the projected edges):
+    it rejects a hypothesis whose outline is a subset of the query's, which matters most on thin parts."""
     score_weight: float = 0.0
     """Weight of the LINE-2D score subtracted from the chamfer cost (0: chamfer alone decides)."""
     iterations: int = 3
-    """Gauss-Newton steps on rotation + translation x, y per hypothesis (0: score only: 75 % instead of
-    85 % top-1 on the three thinnest parts; 5 steps: no better than 3)."""
+    """Gauss-Newton steps on rotation + translation x, y per hypothesis (0: score only); the right
+    hypothesis starts a few degrees off the template grid."""
     damping: float = 1e-2
     """Levenberg-Marquardt damping, relative to the normal matrix's diagonal."""
     max_step_deg: float = 6.0
@@ -87,8 +77,8 @@ class RerankParams:
     point nearer than ``truncate_px`` reads, bilinear sample and central-difference gradient alike, is
     exact): the fast path splats each edge pixel's neighbourhood instead of a full distance transform."""
     max_query_points: int = 128
-    """Query edge pixels used by the query → model term (evenly strided beyond this; 128 and 256 gave
-    the same top-1 on seed 123, and this term is most of the stage's time)."""
+    """Query edge pixels used by the query → model term (evenly strided beyond this): this term is most
+    of the stage's time, and more pixels do not change the ranking."""
     backend: str = "numba"
     """``numba`` (fast path) or ``reference`` (plain numpy) for the query → model distances."""
 
@@ -111,9 +101,6 @@ class QueryEdges:
     """Euclidean distance (px) to the nearest edge pixel."""
     grad: np.ndarray
     """``(2, h, w)`` d dist / dx, d dist / dy (central differences)."""
-    normal: np.ndarray | None
-    """``(2, h, w)`` unit edge normal (cos, sin) of the nearest edge pixel; None when the orientation
-    term is off (the nearest-pixel indices then need not be computed: 2-3× cheaper)."""
     points: np.ndarray
     """``(Q, 2)`` float crop pixels (x, y) of the query's edge pixels (strided to ``max_query_points``)."""
 
@@ -134,21 +121,11 @@ def query_edges(edge_map: np.ndarray, center: np.ndarray, half: float, params: R
     on = crop > l2d.edge_threshold
     if not on.any():
         return None
-    normal = None
-    if params.orientation_weight > 0:
-        # Orientation of each edge pixel: the structure tensor's (defined on 1-px lines, unlike a gradient).
-        _, angle, _ = line2d.edge_orientations(crop, l2d)
-        dist, (iy, ix) = ndimage.distance_transform_edt(~on, return_indices=True)
-        a = angle[iy, ix]
-        normal = np.stack([np.cos(a), np.sin(a)]).astype(np.float64)
-        dist = np.minimum(dist, params.distance_cap)
-        grad = np.stack(np.gradient(dist)[::-1])
-    else:
-        dist, grad = capped_distance(on, params.distance_cap, params.backend)
+    dist, grad = capped_distance(on, params.distance_cap, params.backend)
     ys, xs = np.nonzero(on)
     step = max(1, int(np.ceil(len(xs) / params.max_query_points)))
     pts = np.stack([xs[::step], ys[::step]], axis=1).astype(np.float64)
-    return QueryEdges(np.array([x0, y0], float), dist, grad, normal, pts)
+    return QueryEdges(np.array([x0, y0], float), dist, grad, pts)
 
 
 def capped_distance_reference(on: np.ndarray, cap: float) -> tuple[np.ndarray, np.ndarray]:
@@ -192,23 +169,17 @@ def kernel_intrinsics(K: np.ndarray) -> np.ndarray:
     return np.array([K[0, 0], K[0, 1], K[0, 2], K[1, 1], K[1, 2]], np.float64)
 
 
-def project_edges(R: np.ndarray, t: np.ndarray, K: np.ndarray, pts_o: np.ndarray, tan_o: np.ndarray):
-    """Project hypotheses' edge points: ``uv (k, P, 2)`` image px and unit image tangents ``(k, P, 2)``.
+def project_edges(R: np.ndarray, t: np.ndarray, K: np.ndarray, pts_o: np.ndarray) -> np.ndarray:
+    """Project hypotheses' edge points: ``uv (k, P, 2)`` image px.
 
     Args:
-        R: ``(k, 3, 3)`` R_c_o; t: ``(k, 3)`` t_c_o; pts_o, tan_o: ``(k, P, 3)`` object-frame points, tangents.
+        R: ``(k, 3, 3)`` R_c_o; t: ``(k, 3)`` t_c_o; pts_o: ``(k, P, 3)`` object-frame points.
     """
     p = np.einsum("kij,kpj->kpi", R, pts_o) + t[:, None, :]
-    d = np.einsum("kij,kpj->kpi", R, tan_o)
     z = np.maximum(p[..., 2], 1e-6)
     fx, fy, s, cx, cy = K[0, 0], K[1, 1], K[0, 1], K[0, 2], K[1, 2]
     x, y = p[..., 0] / z, p[..., 1] / z
-    uv = np.stack([fx * x + s * y + cx, fy * y + cy], axis=-1)
-    # Image tangent: the projection's Jacobian applied to the 3D tangent.
-    du = np.stack([fx * (d[..., 0] - x * d[..., 2]) + s * (d[..., 1] - y * d[..., 2]),
-                   fy * (d[..., 1] - y * d[..., 2])], axis=-1) / z[..., None]
-    du /= np.maximum(np.linalg.norm(du, axis=-1, keepdims=True), 1e-12)
-    return uv, du
+    return np.stack([fx * x + s * y + cx, fy * y + cy], axis=-1)
 
 
 def _bilinear(maps: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -278,22 +249,13 @@ def reverse_distances(query_pts: np.ndarray, uv: np.ndarray, valid: np.ndarray, 
     return out
 
 
-def chamfer_costs(q: QueryEdges, uv: np.ndarray, tan2d: np.ndarray, valid: np.ndarray,
+def chamfer_costs(q: QueryEdges, uv: np.ndarray, valid: np.ndarray,
                   params: RerankParams = RerankParams()) -> np.ndarray:
-    """``(k,)`` cost of each hypothesis (lower is better): model → query truncated distance plus
-    orientation disagreement per point, plus ``reverse_weight`` × query → model distance, all over τ."""
+    """``(k,)`` cost of each hypothesis (lower is better) from its projected edge points ``uv (k, P, 2)``:
+    model → query truncated distance, plus ``reverse_weight`` × query → model distance, all over τ."""
     tau = params.truncate_px
-    d, inside, _, x, y = _sample(q, uv, tau)
+    d = _sample(q, uv, tau)[0]
     per = d / tau
-    if params.orientation_weight > 0:
-        if q.normal is None:
-            raise ValueError("the orientation term needs QueryEdges with normals (query_edges, orientation_weight > 0)")
-        h, w = q.dist.shape
-        xi = np.clip(np.rint(x), 0, w - 1).astype(np.int64)
-        yi = np.clip(np.rint(y), 0, h - 1).astype(np.int64)
-        n = q.normal[:, yi, xi]  # (2, k, P) normal of the nearest query edge pixel
-        ori = np.abs(tan2d[..., 0] * n[0] + tan2d[..., 1] * n[1])  # 0 when the tangent is along the query edge
-        per = per + params.orientation_weight * np.where(d < tau, ori, 1.0)
     cnt = np.maximum(valid.sum(axis=1), 1)
     fwd = np.where(valid, per, 0.0).sum(axis=1) / cnt
     if params.reverse_weight <= 0:
@@ -304,7 +266,7 @@ def chamfer_costs(q: QueryEdges, uv: np.ndarray, tan2d: np.ndarray, valid: np.nd
 
 
 def gauss_newton(q: QueryEdges, R: np.ndarray, t: np.ndarray, K: np.ndarray, pts_o: np.ndarray,
-                 tan_o: np.ndarray, valid: np.ndarray, params: RerankParams = RerankParams()):
+                 valid: np.ndarray, params: RerankParams = RerankParams()):
     """Refine ``R (k, 3, 3)``, ``t (k, 3)`` by Gauss-Newton on the truncated chamfer distance.
 
     Unknowns per hypothesis: a rotation ``ω`` about the object's origin (``R ← exp(ω) R``) and the
@@ -318,7 +280,7 @@ def gauss_newton(q: QueryEdges, R: np.ndarray, t: np.ndarray, K: np.ndarray, pts
     for _ in range(params.iterations):
         qo = np.einsum("kij,kpj->kpi", R, pts_o)
         p = qo + t[:, None, :]
-        uv, _ = project_edges(R, t, K, pts_o, tan_o)
+        uv = project_edges(R, t, K, pts_o)
         d, inside, g, _, _ = _sample(q, uv, tau)
         wgt = (valid & inside & (d < tau)).astype(np.float64)
         z = np.maximum(p[..., 2], 1e-6)
@@ -365,31 +327,26 @@ def _refine_kernel():
 
 
 def refine_and_score(q: QueryEdges, R: np.ndarray, t: np.ndarray, K: np.ndarray, pts_o: np.ndarray,
-                     tan_o: np.ndarray, n_valid: np.ndarray, params: RerankParams = RerankParams()):
+                     n_valid: np.ndarray, params: RerankParams = RerankParams()):
     """:func:`gauss_newton` then :func:`chamfer_costs`: refined ``R (k, 3, 3)``, ``t (k, 3)`` and costs ``(k,)``.
 
-    ``pts_o``, ``tan_o`` ``(k, P, 3)``; the first ``n_valid[h]`` points of hypothesis h are real.
+    ``pts_o`` ``(k, P, 3)``; the first ``n_valid[h]`` points of hypothesis h are real.
     ``params.backend == "numba"`` runs one compiled kernel; ``"reference"`` the numpy functions.
     """
     valid = np.arange(pts_o.shape[1])[None, :] < np.asarray(n_valid)[:, None]
     kern = _refine_kernel()
     if params.backend == "reference" or kern is None:
         if params.iterations:
-            R, t = gauss_newton(q, R, t, K, pts_o, tan_o, valid, params)
-        uv, tan2d = project_edges(R, t, K, pts_o, tan_o)
-        return R, t, chamfer_costs(q, uv, tan2d, valid, params)
+            R, t = gauss_newton(q, R, t, K, pts_o, valid, params)
+        return R, t, chamfer_costs(q, project_edges(R, t, K, pts_o), valid, params)
     R = np.array(R, dtype=np.float64, order="C")
     t = np.array(t, dtype=np.float64, order="C")
     cost = np.empty(len(R))
     Kf = kernel_intrinsics(K)
-    w_ori = float(params.orientation_weight)
-    if w_ori > 0 and q.normal is None:
-        raise ValueError("the orientation term needs QueryEdges with normals (query_edges, orientation_weight > 0)")
-    normal = q.normal if w_ori > 0 else np.zeros((2, 1, 1))
-    kern(q.dist, q.grad[0], q.grad[1], normal[0], normal[1], float(q.origin[0]), float(q.origin[1]), Kf, R, t,
-         np.ascontiguousarray(pts_o, np.float64), np.ascontiguousarray(tan_o, np.float64),
+    kern(q.dist, q.grad[0], q.grad[1], float(q.origin[0]), float(q.origin[1]), Kf, R, t,
+         np.ascontiguousarray(pts_o, np.float64),
          np.ascontiguousarray(n_valid, np.int64), np.ascontiguousarray(q.points + q.origin, np.float64),
-         float(params.truncate_px), w_ori, float(params.reverse_weight),
+         float(params.truncate_px), float(params.reverse_weight),
          int(params.iterations), float(params.damping), float(np.radians(params.max_step_deg)), cost)
     return R, t, cost
 
@@ -429,11 +386,8 @@ def rerank(edge_map: np.ndarray, t_c_o: np.ndarray, K: np.ndarray, bank, matches
         return list(matches)[:top_k]
     views = np.array([m.view for m in matches])
     pts_o = bank.edge_points_o[views].astype(np.float64)
-    tan_o = bank.edge_tangents_o[views].astype(np.float64)
-    R, t, cost = refine_and_score(q, R, t, K, pts_o, tan_o, bank.n_edge[views], params)
+    R, t, cost = refine_and_score(q, R, t, K, pts_o, bank.n_edge[views], params)
     cost = cost - params.score_weight * np.array([m.score for m in matches])
-    from .templates import Match
-
     order = np.argsort(cost, kind="stable")[:top_k]
     out = []
     for i in order:

@@ -28,7 +28,6 @@ edges survive the resampling.
 from __future__ import annotations
 
 import logging
-from dataclasses import replace
 
 import numpy as np
 from scipy import ndimage
@@ -36,14 +35,14 @@ from scipy import ndimage
 from ..geometry import so3
 from ..geometry.camera import check_K
 
-__all__ = ["canonical_side", "ray_rotation", "crop_edge_roi", "estimate_orientation", "warp_reference", "WARPS"]
+__all__ = ["canonical_side", "ray_rotation", "crop_edge_roi", "check_translation", "warp_reference", "WARPS"]
 
 log = logging.getLogger(__name__)
 
 WARPS = ("homography", "scale")
 
 
-def _check_t(t_c_o) -> np.ndarray:
+def check_translation(t_c_o) -> np.ndarray:
     t = np.asarray(t_c_o, dtype=float)
     if t.shape != (3,) or not np.all(np.isfinite(t)):
         raise ValueError(f"t_c_o must be a finite (3,) translation in metres, got {t_c_o!r}")
@@ -54,14 +53,14 @@ def _check_t(t_c_o) -> np.ndarray:
 
 def canonical_side(t_c_o: np.ndarray, K: np.ndarray, z_r: float, roi_size: int, focal_t: float) -> np.ndarray:
     """``(2,)`` image-pixel side (x, y) of the square that holds the canonical RoI: ``l_r z_r f / (z_s f_t)``."""
-    t = _check_t(t_c_o)
+    t = check_translation(t_c_o)
     K = check_K(K)
     return roi_size * (z_r / t[2]) * np.array([K[0, 0], K[1, 1]]) / focal_t
 
 
 def ray_rotation(t_c_o: np.ndarray) -> np.ndarray:
     """``(3, 3)`` smallest rotation taking the optical axis ``e_z`` onto ``t_c_o / |t_c_o|``."""
-    t = _check_t(t_c_o)
+    t = check_translation(t_c_o)
     r = t / np.linalg.norm(t)
     axis = np.cross([0.0, 0.0, 1.0], r)
     s = np.linalg.norm(axis)
@@ -106,7 +105,7 @@ def crop_edge_roi(edge_map: np.ndarray, t_c_o: np.ndarray, K: np.ndarray, z_r: f
     edge = np.asarray(edge_map)
     if edge.ndim != 2:
         raise ValueError(f"edge_map must be (H, W), got shape {edge.shape}")
-    t = _check_t(t_c_o)
+    t = check_translation(t_c_o)
     K = check_K(K)
     H, W = edge.shape
     c = (roi_size - 1) / 2.0
@@ -171,58 +170,3 @@ def _warp_kernel():
         return None
     _WARP = _compiled.warp
     return _WARP
-
-
-_DEFAULT_RERANK = object()
-
-
-def estimate_orientation(edge_map: np.ndarray, t_c_o: np.ndarray, K: np.ndarray, bank, top_k: int = 5,
-                         ray_correction: bool = True, warp: str = "homography", params=None,
-                         rerank=_DEFAULT_RERANK) -> list:
-    """Orientation hypotheses of the part at ``t_c_o`` from a full-image edge map (DESIGN §5).
-
-    Canonical re-crop, :meth:`TemplateBank.match`, then ``R_c_o = R_ray · R_template``.
-
-    Args:
-        edge_map: ``(H, W)`` edge map (bool or float in [0, 1]), e.g. MEC-Net's for this part.
-        t_c_o: ``(3,)`` translation estimate (m).
-        K: ``(3, 3)`` intrinsics of the image.
-        bank: a :class:`~activepose.match.TemplateBank`.
-        ray_correction: apply ``R_ray`` (False only to measure what it is worth).
-        params: :class:`~activepose.match.MatchParams` of the LINE-2D stage (None: the bank's).
-        rerank: :class:`~activepose.match.refine.RerankParams` of the chamfer refinement and
-            re-ranking of the top LINE-2D hypotheses at image resolution (default: its defaults;
-            LINE-2D's own ``refine_deg`` is then turned off); None returns LINE-2D's own ranking.
-
-    Returns:
-        ``Match`` items, best first, unpacking as ``(R_c_o, score)``; each also has ``offset_px``
-        ``(2,)``, the image-pixel shift of the part's centre that matched best, and ``R_template``.
-        ``[]`` when the RoI has no usable edges (logged).
-    """
-    from .refine import RerankParams
-    from .refine import rerank as rerank_matches
-
-    if rerank is _DEFAULT_RERANK:
-        rerank = RerankParams()
-    t = _check_t(t_c_o)
-    roi = crop_edge_roi(edge_map, t, K, bank.z_r, bank.roi_size, bank.focal, warp)
-    if rerank:
-        # The chamfer stage refines each hypothesis itself; LINE-2D's score-weighted mean of neighbouring
-        # templates only moved its starting points (and cost ~2 ms for parts with many symmetries): off,
-        # seed 123 top-1 went up from 94.9 % to 95.0 % (gear 93 % -> 97 %).
-        params = replace(params or bank.match_params, refine_deg=0.0)
-    matches = bank.match(roi, top_k=max(top_k, rerank.candidates) if rerank else top_k, params=params)
-    if not matches:
-        return []
-    R_ray = ray_rotation(t) if ray_correction else np.eye(3)
-    step = canonical_side(t, K, bank.z_r, bank.roi_size, bank.focal) / bank.roi_size
-    out = []
-    from .templates import Match
-
-    for m in matches:
-        out.append(Match(R_ray @ m.R_c_o, m.score, m.offset, m.template, R_template=m.R_c_o,
-                         offset_px=m.offset * step, **{k: v for k, v in vars(m).items()
-                                                       if k not in ("R_c_o", "score", "offset", "template")}))
-    if rerank:
-        return rerank_matches(edge_map, t, K, bank, out, rerank, top_k=top_k)
-    return out[:top_k]

@@ -23,11 +23,17 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from activepose.estimate import Measurements, NoiseModel, SceneConfig, SceneEstimator, simulate_view
-from activepose.estimate.association import AssociationConfig
+from activepose.estimate import (
+    SIMULATED_SCENE,
+    Measurements,
+    NoiseModel,
+    SceneConfig,
+    SceneEstimator,
+    ViewMeasurer,
+    simulate_view,
+)
 from activepose.estimate.collision import part_volume
 from activepose.estimate.confidence import confident as estimate_confident
-from activepose.estimate.scene import takes_translation_covariance
 from activepose.estimate.simulate import confusion_axes
 from activepose.evaluate import EvalConfig, evaluate_scene
 from activepose.geometry import se3
@@ -50,10 +56,6 @@ _LOG = logging.getLogger(__name__)
 
 MEASUREMENTS = ("simulated", "learned")
 
-# The synthetic bin (BinSpec defaults, 0.30 × 0.22 × 0.10 m) with a margin: where parts may be created.
-_BIN_WORKSPACE = ((-0.17, -0.13, -0.01), (0.17, 0.13, 0.12))
-
-
 @dataclass(frozen=True)
 class ActiveConfig:
     """Settings of an :class:`ActiveSession`."""
@@ -65,9 +67,9 @@ class ActiveConfig:
     information: InformationConfig | None = None
     """Measurement models of the belief and of the entropies recorded; ``None``: the NBV policy's own (so that
     the past views it scores against are weighed as its predictions are), else the defaults."""
-    scene: SceneConfig = field(default_factory=lambda: SceneConfig(association=AssociationConfig(
-        workspace=_BIN_WORKSPACE)))
-    """The estimator's settings."""
+    scene: SceneConfig = SIMULATED_SCENE
+    """The estimator's settings (the default: those of the simulated-measurement benchmarks; the learned
+    pipeline's are ``PipelineConfig().scene``)."""
 
     def __post_init__(self):
         if len(self.init_views) < 1:
@@ -84,23 +86,16 @@ class Acquired:
     """What the front end reports."""
     intensity: np.ndarray | None = None
     """``(D,)`` edge-map intensity of each detection in [0, 1] (``Σ_m`` of past views); ``None``: 1."""
-    orient: Callable[..., tuple[np.ndarray, float] | None] | None = None
-    """``orient(detection, t_c_o (3,)[, cov_t_c=(3, 3)])`` -> ``(R_c_o, score)`` when the measurements carry no
-    orientations (learned front end: the canonical re-crop needs the translation first); one with a keyword
-    ``cov_t_c`` is also given the translation's covariance (camera frame, m²)."""
+    measurer: ViewMeasurer | None = None
+    """Measures the view further on demand (:class:`~activepose.estimate.ViewMeasurer`: orientations when the
+    measurements carry none, edge maps for the pose refiner, probes of missed parts); ``None``: nothing more."""
     seconds: dict[str, float] | None = None
     """Front-end time per stage (e.g. ``detect``, ``mecnet``, ``orientation``), kept by reference."""
-    edges: Callable[[int], np.ndarray | tuple[np.ndarray, np.ndarray | None]] | None = None
-    """``edges(detection)`` -> ``(H, W)`` edge map, or ``(edge_map, mask)`` with the visible-mask probability,
-    for the estimator's multi-view pose refiner."""
-    probe: Callable[[np.ndarray, float], object] | None = None
-    """``probe(u (2,), radius_px)`` -> :class:`~activepose.estimate.Probe` or ``None``: measure a part at a given
-    place of this view (``SceneConfig.probe_misses``)."""
 
     @classmethod
     def from_frame(cls, frame) -> Acquired:
-        """From a :class:`~activepose.pipeline.FrameMeasurement` of the learned front end."""
-        return cls(frame.measurements, frame.intensity, frame.orient, frame.seconds, frame.maps, frame.probe)
+        """From a :class:`~activepose.pipeline.FrameMeasurement` of the learned front end (its own measurer)."""
+        return cls(frame.measurements, frame.intensity, frame, frame.seconds)
 
 
 @dataclass(frozen=True)
@@ -192,7 +187,7 @@ def pack_belief(objs, T_w_c: np.ndarray, K: np.ndarray, intensity: list, edges: 
     def intensity_of(obj: int, k: int) -> float:
         a = intensity[k]
         d = det[obj].get(k)
-        # Detections the estimator added by probing (SceneConfig.probe_misses) are past the front end's list.
+        # Detections the estimator added by probing (ProbeConfig.enabled) are past the front end's list.
         return 1.0 if a is None or d is None or d >= len(a) else float(a[d])
 
     return build_belief(objs, T_w_c, K, edges, config or InformationConfig(), intensity_of)
@@ -203,32 +198,9 @@ def _acquired(got) -> Acquired:
         return got
     if isinstance(got, Measurements):
         return Acquired(got)
-    if hasattr(got, "measurements") and hasattr(got, "orient"):
+    if hasattr(got, "measurements") and hasattr(got, "orient"):  # a FrameMeasurement (pipeline is above nbv)
         return Acquired.from_frame(got)
     raise TypeError(f"acquire() must return Acquired, Measurements or a FrameMeasurement, got {type(got).__name__}")
-
-
-def _orient_fn(got: Acquired):
-    if got.orient is None:
-        return None
-    fn = got.orient
-    if takes_translation_covariance(fn):  # the learned front end narrows its search with it
-        return lambda _view, det, t_c_o, cov_t_c=None: fn(det, t_c_o, cov_t_c=cov_t_c)
-    return lambda _view, det, t_c_o: fn(det, t_c_o)
-
-
-def _edges_fn(got: Acquired):
-    if got.edges is None:
-        return None
-    fn = got.edges
-    return lambda _view, det: fn(det)
-
-
-def _probe_fn(got: Acquired):
-    if got.probe is None:
-        return None
-    fn = got.probe
-    return lambda _view, u, radius_px: fn(u, radius_px)
 
 
 class ActiveSession:
@@ -312,8 +284,7 @@ class ActiveSession:
         t0 = time.perf_counter()
         got = _acquired(self.acquire(int(v)))
         dt = time.perf_counter() - t0
-        report = self.estimator.add_view(got.measurements, self.candidates[v], self.K[v], _orient_fn(got),
-                                         _edges_fn(got), _probe_fn(got))
+        report = self.estimator.add_view(got.measurements, self.candidates[v], self.K[v], got.measurer)
         self.views.append(int(v))
         self._intensity.append(got.intensity)
         self.reports.append(report)
@@ -393,7 +364,7 @@ class ActiveSession:
         oracle benchmark), not for the loop."""
         est = copy.deepcopy(self.estimator)
         got = _acquired(self.acquire(int(v)))
-        est.add_view(got.measurements, self.candidates[v], self.K[v], _orient_fn(got), _edges_fn(got), _probe_fn(got))
+        est.add_view(got.measurements, self.candidates[v], self.K[v], got.measurer)
         return est, got
 
     def evaluation_of(self, estimator: SceneEstimator, views: list[int]):

@@ -64,10 +64,9 @@ class InformationConfig:
     """``None``: σ (px) of centres and edge points the same at every depth (paper), so a view's information
     grows as ``1/z²`` and the nearest candidates win. A depth ``z_ref`` (m): σ scales as ``z_ref / z``, as the
     learned front end's errors do — it measures in crops resized to one size (MEC-Net) and matches at a
-    canonical scale (LINE-2D). Voted centres of parts > 90 % visible, camera 0.35–0.5 m against 0.7–0.85 m
-    from the bin (`benchmarks/bench_parts.py` bins): zigzag 1.06 / 0.66 px (0.84 / 0.89 mm at the part),
-    eye_bolt 0.67 / 0.46 px, fandisk 5.9 / 2.9 px (4.2 / 3.8 mm; > 8 px off 33 / 10 %). A view's information
-    then depends on its direction and on what it sees, not on its distance."""
+    canonical scale (LINE-2D): the voted centres' pixel error shrinks with distance while their error at
+    the part stays about the same. A view's information then depends on its direction and on what it
+    sees, not on its distance."""
     resolution_px: float | None = None
     """``None``: σ as above. A size (px): where a part's image (the larger side of its edge points' projected
     extent) is larger than this, σ grows in proportion to it: the front end measures in a window of

@@ -39,11 +39,7 @@ __all__ = [
     "dataset_vote_point",
     "build_crop_set",
     "augment_crops",
-    "dataset_part",
-    "training_part",
-    "as_datasets",
     "concat_crop_sets",
-    "GENERIC_PART",
 ]
 
 log = logging.getLogger(__name__)
@@ -170,53 +166,6 @@ def field_targets(center: torch.Tensor, S: int) -> torch.Tensor:
     dy = (center[:, 1, None, None] - r[None, :, None]).expand(-1, S, S)
     inv = torch.rsqrt(dx * dx + dy * dy + 1e-12)
     return torch.stack([dx * inv, dy * inv], 1)
-
-
-def dataset_part(dataset: str | os.PathLike) -> tuple[str | None, str | None]:
-    """(part name, model hash) recorded by ``activepose synth`` in ``dataset_info.json``, or Nones."""
-    p = Path(dataset) / "dataset_info.json"
-    if not p.exists():
-        return None, None
-    info = json.loads(p.read_text())
-    return info.get("model"), info.get("model_hash")
-
-
-GENERIC_PART = "generic"
-"""Part name of networks trained on several parts' datasets: loadable for any part."""
-
-
-def as_datasets(dataset) -> list:
-    """One dataset path or several, as a list."""
-    return [dataset] if isinstance(dataset, (str, os.PathLike)) else list(dataset)
-
-
-def training_part(datasets, part: str | None = None) -> tuple[str, str | None, list[str]]:
-    """(part recorded in the checkpoint, model hash, parts trained on) for one dataset or several.
-
-    One dataset: its recorded part (``part`` must agree with it). Several: :data:`GENERIC_PART` unless
-    they all hold the same part; ValueError names a dataset whose part is unknown or disagrees.
-    """
-    datasets = as_datasets(datasets)
-    if not datasets:
-        raise ValueError("no training dataset given")
-    found = [dataset_part(d) for d in datasets]
-    for d, (name, _) in zip(datasets, found, strict=True):
-        if name is None and (part is None or len(datasets) > 1):
-            raise ValueError(f"{d}: no dataset_info.json naming the part; "
-                             + ("pass part=" if len(datasets) == 1 else "give datasets from `activepose synth`"))
-        if len(datasets) == 1 and name is not None and part is not None and name != part:
-            raise ValueError(f"{d} holds part {name!r}, not {part!r}")
-    if len(datasets) == 1:
-        name, h = found[0]
-        return part or name, h, [part or name]
-    names = [n for n, _ in found]
-    hashes = {h for _, h in found}
-    if len(set(names)) == 1 and len(hashes) == 1:
-        return names[0], found[0][1], names[:1]
-    label = part or GENERIC_PART
-    if label != GENERIC_PART:
-        raise ValueError(f"datasets hold parts {sorted(set(names))}; part= must be {GENERIC_PART!r} or left out")
-    return label, None, sorted(set(names))
 
 
 def concat_crop_sets(sets: list[CropSet]) -> CropSet:

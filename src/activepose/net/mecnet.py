@@ -13,7 +13,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .resnet import ResNetConfig, ResNetEncoder
+from ..nn.layers import UpBlock, conv_bn_relu
+from ..nn.resnet import ResNetConfig, ResNetEncoder
 
 __all__ = ["MECNetConfig", "MECNet", "MECNetOutput", "mecnet_loss"]
 
@@ -50,22 +51,6 @@ class MECNetOutput:
     """(B, 2, S, S) vector field (x, y) to the centre, not normalised."""
 
 
-def _conv(cin: int, cout: int) -> nn.Sequential:
-    return nn.Sequential(nn.Conv2d(cin, cout, 3, 1, 1, bias=False), nn.BatchNorm2d(cout), nn.ReLU(inplace=True))
-
-
-class _Up(nn.Module):
-    """Upsample ×2, concatenate the skip connection, two 3×3 convolutions."""
-
-    def __init__(self, cin: int, cskip: int, cout: int):
-        super().__init__()
-        self.body = nn.Sequential(_conv(cin + cskip, cout), _conv(cout, cout))
-
-    def forward(self, x, skip):
-        x = F.interpolate(x, size=skip.shape[-2:], mode="bilinear", align_corners=False)
-        return self.body(torch.cat([x, skip], 1))
-
-
 class MECNet(nn.Module):
     """``forward(x (B, 3, S, S) float, normalised)`` -> :class:`MECNetOutput` at full crop resolution."""
 
@@ -75,14 +60,14 @@ class MECNet(nn.Module):
         self.encoder = ResNetEncoder(cfg.encoder)
         c = cfg.encoder.channels  # strides 2, 4, 8, 16, 32
         d = cfg.decoder_width
-        self.up16 = _Up(c[4], c[3], 4 * d)
-        self.up8 = _Up(4 * d, c[2], 2 * d)
-        self.up4 = _Up(2 * d, c[1], 2 * d)
-        self.up2 = _Up(2 * d, c[0], d)
+        self.up16 = UpBlock(c[4], c[3], 4 * d)
+        self.up8 = UpBlock(4 * d, c[2], 2 * d)
+        self.up4 = UpBlock(2 * d, c[1], 2 * d)
+        self.up2 = UpBlock(2 * d, c[0], d)
         # Optional full resolution: a light skip straight from the pixels for 1 px edge precision.
         if cfg.full_res:
-            self.full = nn.Sequential(_conv(3, d // 2))
-            self.up1 = _Up(d, d // 2, d)
+            self.full = nn.Sequential(conv_bn_relu(3, d // 2))
+            self.up1 = UpBlock(d, d // 2, d)
         self.head = nn.Conv2d(d, 4, 1)  # mask, edge, field x, field y
 
     def forward(self, x: torch.Tensor) -> MECNetOutput:

@@ -16,11 +16,13 @@ import torch.nn.functional as F
 
 from ..detect.centernet import CenterNetDetector
 from ..detect.protocol import Detector, check_image
+from ..nn.checkpoint import load_file
+from ..nn.datasets import GENERIC_PART
+from ..nn.precision import bf16_is_native
 from ..objects.model import VOTE_POINTS
-from .checkpoint import build_network, default_weights, load_file, shipped_weights
-from .data import GENERIC_PART, crop_tensor, crop_to_image, square_windows, to_input
+from .checkpoint import build_network, default_weights, shipped_weights
+from .data import crop_tensor, crop_to_image, square_windows, to_input
 from .mecnet import MECNet
-from .precision import bf16_is_native
 from .voting import VoteConfig, vote
 
 __all__ = ["Detection", "FramePredictor", "paste_crops"]
@@ -96,7 +98,7 @@ class FramePredictor:
         self.nms_iou = nms_iou
         self.bf16 = bf16_is_native("cpu") if bf16 is None else bool(bf16)
         """MEC-Net under bf16 autocast; default only where the CPU computes bf16 natively
-        (:func:`~activepose.net.precision.bf16_is_native`): emulated, it is 7× slower than fp32."""
+        (:func:`~activepose.nn.precision.bf16_is_native`): emulated, it is 7× slower than fp32."""
 
     @classmethod
     def load(cls, weights: str | os.PathLike | None = None, part: str | None = None, threshold: float = 0.4,
@@ -108,8 +110,8 @@ class FramePredictor:
         :class:`~activepose.detect.yolo.YoloDetector`); MEC-Net still comes from the file.
 
         ``part``, when given, must match the file's part, or the file must be generic (trained on several
-        parts, :data:`~activepose.net.data.GENERIC_PART`). ``threshold``: detector score cut (0.4: chosen on
-        the training set's held-out scenes, about 72 % of the well-visible parts at IoU > 0.7 for 20 % false).
+        parts, :data:`~activepose.nn.datasets.GENERIC_PART`). ``threshold``: detector score cut (0.4: chosen on
+        the training set's held-out scenes, trading found parts against false detections).
         ``flip``: the file's detector also reads each frame mirrored and averages the two
         (:func:`~activepose.detect.centernet.flip_average`).
         """

@@ -31,8 +31,8 @@ import trimesh
 from shapely.geometry import LineString, Point, Polygon, box
 from shapely.ops import unary_union
 
+from activepose.objects.groups import rotation_about
 from activepose.objects.model import ObjectModel
-from activepose.objects.symmetry import rotation_about
 
 __all__ = ["BUILTIN_PARTS", "DEFAULT_PART", "builtin_part", "describe_parts", "builtin_mesh"]
 

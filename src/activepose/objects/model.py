@@ -21,9 +21,7 @@ continuous axis with a 2-fold flip stays at 144 elements. BOP's toolkit discreti
 from __future__ import annotations
 
 import hashlib
-import json
 import logging
-import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -32,8 +30,15 @@ from typing import Any, Literal
 import numpy as np
 import trimesh
 
-from activepose.geometry import so3
-from activepose.objects import symmetry as _sym
+from activepose.objects.groups import bop_matrix, declared_group
+from activepose.objects.models_info import (
+    as_continuous,
+    as_rigid_array,
+    find_models_info_entry,
+    name_from_names_json,
+    obj_id_from_name,
+    parse_bop_symmetries,
+)
 
 __all__ = [
     "ObjectModel",
@@ -41,7 +46,7 @@ __all__ = [
     "DEFAULT_N_POINTS",
     "mesh_diameter",
     "sample_surface_points",
-    "find_models_info_entry",
+    "checked_mesh",
     "VOTE_POINTS",
     "vote_point",
 ]
@@ -52,11 +57,8 @@ DEFAULT_CONTINUOUS_STEP_DEG = 5.0
 DEFAULT_N_POINTS = 1000
 _POINTS_SEED = 0
 _MM = 1e-3  # metres per millimetre
-_OBJ_ID_RE = re.compile(r"obj_(\d+)")
 VOTE_POINTS = ("origin", "centroid")
 """Where MEC-Net's vector field points on a part (:func:`vote_point`): a choice recorded with the weights."""
-
-_ROT_ATOL = 1e-3  # printed files may carry only a few digits; mirrors and scales are far off
 
 Units = Literal["mm", "m", "auto"]
 
@@ -142,14 +144,14 @@ class ObjectModel:
             raise ValueError(f"{path}: file holds no triangle mesh (got {type(loaded).__name__})")
 
         entry, entry_where = find_models_info_entry(path, models_info)
-        obj_id = _obj_id_from_name(path)
+        obj_id = obj_id_from_name(path)
         scale = _resolve_scale(units, loaded, entry, str(path))
         if name is None:
-            name = _name_from_names_json(path, obj_id) or path.stem
+            name = name_from_names_json(path, obj_id) or path.stem
 
         disc, cont = (np.zeros((0, 4, 4)), [])
         if entry is not None:
-            disc, cont = _parse_bop_symmetries(entry, scale, entry_where)
+            disc, cont = parse_bop_symmetries(entry, scale, entry_where)
         model = cls._build(
             mesh=loaded,
             scale=scale,
@@ -196,8 +198,8 @@ class ObjectModel:
         if not isinstance(mesh, trimesh.Trimesh):
             raise ValueError(f"{name}: expected a trimesh.Trimesh, got {type(mesh).__name__}")
         scale = _resolve_scale(units, mesh, None, name)
-        disc = _as_rigid_array(symmetries_discrete, scale, name)
-        cont = _as_continuous(symmetries_continuous, scale, name)
+        disc = as_rigid_array(symmetries_discrete, scale, name)
+        cont = as_continuous(symmetries_continuous, scale, name)
         return cls._build(
             mesh=mesh,
             scale=scale,
@@ -219,10 +221,10 @@ class ObjectModel:
     ) -> ObjectModel:
         """Same geometry with other symmetries (metres), e.g. from :func:`detect_symmetries`."""
         where = str(self.source) if self.source else self.name
-        disc = _as_rigid_array(symmetries_discrete, 1.0, where)
-        cont = _as_continuous(symmetries_continuous, 1.0, where)
+        disc = as_rigid_array(symmetries_discrete, 1.0, where)
+        cont = as_continuous(symmetries_continuous, 1.0, where)
         step = self.continuous_step_deg if continuous_step_deg is None else continuous_step_deg
-        R, t, disc_full = _symmetry_set(disc, cont, step, self.diameter, where)
+        R, t, disc_full = declared_group(disc, cont, step, self.diameter, where)
         return replace(
             self,
             symmetries=R,
@@ -248,13 +250,13 @@ class ObjectModel:
         n_points: int,
         where: str,
     ) -> ObjectModel:
-        mesh = _checked_mesh(mesh, where)
+        mesh = checked_mesh(mesh, where)
         if scale != 1.0:
             mesh.apply_scale(scale)
         if n_points < 1:
             raise ValueError(f"{where}: n_points must be positive, got {n_points}")
         diameter = mesh_diameter(mesh.vertices)
-        R, t, disc_full = _symmetry_set(discrete, continuous, step_deg, diameter, where)
+        R, t, disc_full = declared_group(discrete, continuous, step_deg, diameter, where)
         points = sample_surface_points(mesh, n_points, seed=_POINTS_SEED)
         for arr in (points, R, t, disc_full):
             arr.setflags(write=False)
@@ -319,7 +321,7 @@ class ObjectModel:
         }
         if len(self.symmetries_discrete):
             entry["symmetries_discrete"] = [
-                _sym.bop_matrix(T[:3, :3], T[:3, 3], 1.0 / _MM) for T in self.symmetries_discrete
+                bop_matrix(T[:3, :3], T[:3, 3], 1.0 / _MM) for T in self.symmetries_discrete
             ]
         if self.symmetries_continuous:
             entry["symmetries_continuous"] = [
@@ -345,12 +347,12 @@ class ObjectModel:
 def vote_point(mesh: trimesh.Trimesh, mode: str) -> np.ndarray:
     """``(3,)`` the point of the part (mesh units, object frame) whose image MEC-Net votes for.
 
-    ``"origin"``: the object frame's origin, the paper's choice and that of weights trained before the
-    option; ``"centroid"``: the area-weighted centroid of the surface. A CAD origin may sit anywhere
+    ``"origin"``: the object frame's origin (the paper's choice; the default of weights files that do
+    not say); ``"centroid"``: the area-weighted centroid of the surface. A CAD origin may sit anywhere
     (a bounding-box centre in empty space, a corner); where it is far from the centroid its image
     moves against the silhouette with the part's orientation, which the network must then read from
-    shading. The centroid's image stays near the silhouette's centre (fandisk: 2.6 against 5.4 px,
-    median over fully visible instances), and every symmetry of the part maps it onto itself.
+    shading. The centroid's image stays near the silhouette's centre, and every symmetry of the part
+    maps it onto itself.
     """
     if mode == "origin":
         return np.zeros(3)
@@ -381,7 +383,7 @@ def sample_surface_points(mesh: trimesh.Trimesh, n: int, seed: int = _POINTS_SEE
 
     Same rejection scheme as ``trimesh.sample.sample_surface_even`` (oversample, drop points
     closer than a radius), but the radius shrinks until ``n`` points survive: its default radius
-    returns far fewer on thin-walled parts (e.g. 395 of 1000). Falls back to plain area-weighted
+    returns far fewer on thin-walled parts. Falls back to plain area-weighted
     sampling if even that fails.
     """
     from trimesh.points import remove_close
@@ -397,7 +399,7 @@ def sample_surface_points(mesh: trimesh.Trimesh, n: int, seed: int = _POINTS_SEE
     return np.ascontiguousarray(pts, dtype=float)
 
 
-def _checked_mesh(mesh: trimesh.Trimesh, where: str) -> trimesh.Trimesh:
+def checked_mesh(mesh: trimesh.Trimesh, where: str) -> trimesh.Trimesh:
     """Copy of ``mesh`` after rejecting what no renderer or metric can use."""
     if len(mesh.faces) == 0 or len(mesh.vertices) == 0:
         raise ValueError(f"{where}: mesh has no faces")
@@ -425,7 +427,7 @@ def _model_hash(mesh: trimesh.Trimesh, R: np.ndarray, t: np.ndarray) -> str:
     return h.hexdigest()
 
 
-# ---------------------------------------------------------------------- units, names, entries
+# ---------------------------------------------------------------------- units
 
 
 def _resolve_scale(units: str, mesh: trimesh.Trimesh, entry: Mapping[str, Any] | None, where: str) -> float:
@@ -442,185 +444,3 @@ def _resolve_scale(units: str, mesh: trimesh.Trimesh, entry: Mapping[str, Any] |
     return _MM if np.all(np.isfinite(ext)) and ext.max() > 1.0 else 1.0
 
 
-def _obj_id_from_name(path: Path) -> int | None:
-    m = _OBJ_ID_RE.search(path.stem)
-    return int(m.group(1)) if m else None
-
-
-def _name_from_names_json(path: Path, obj_id: int | None) -> str | None:
-    names = path.parent / "names.json"
-    if obj_id is None or not names.is_file():
-        return None
-    try:
-        table = json.loads(names.read_text())
-    except (OSError, json.JSONDecodeError):
-        _LOG.warning("%s: unreadable, ignoring names", names)
-        return None
-    value = table.get(str(obj_id)) if isinstance(table, dict) else None
-    return str(value) if value is not None else None
-
-
-def _looks_like_entry(d: Mapping[str, Any]) -> bool:
-    keys = {"diameter", "symmetries_discrete", "symmetries_continuous", "min_x", "size_x"}
-    return bool(keys & set(d.keys())) or len(d) == 0
-
-
-def find_models_info_entry(
-    mesh_path: Path, models_info: str | Path | Mapping[str, Any] | None
-) -> tuple[dict[str, Any] | None, str]:
-    """The BOP entry for ``mesh_path`` and a label naming where it came from (for messages).
-
-    ``models_info``: a path, one entry, an ``{id: entry}`` mapping, or ``None`` (look beside the
-    mesh; no file or no entry there means no entry, not an error).
-    """
-    obj_id = _obj_id_from_name(mesh_path)
-    if models_info is None:
-        beside = mesh_path.parent / "models_info.json"
-        if not beside.is_file() or obj_id is None:
-            return None, ""
-        table = _read_models_info(beside)
-        entry = table.get(str(obj_id))
-        if entry is None:
-            return None, ""
-        return _checked_entry(entry, f"{beside} entry {obj_id}"), f"{beside} entry {obj_id}"
-    if isinstance(models_info, Mapping):
-        if _looks_like_entry(models_info):
-            return _checked_entry(models_info, f"{mesh_path} (models_info dict)"), f"{mesh_path} models_info"
-        return _entry_for(models_info, obj_id, mesh_path, "the given models_info mapping")
-    info_path = Path(models_info)
-    if not info_path.exists():
-        raise FileNotFoundError(f"{info_path}: models_info file does not exist")
-    return _entry_for(_read_models_info(info_path), obj_id, mesh_path, str(info_path))
-
-
-def _entry_for(
-    table: Mapping[str, Any], obj_id: int | None, mesh_path: Path, label: str
-) -> tuple[dict[str, Any], str]:
-    if obj_id is None:
-        raise ValueError(
-            f"{mesh_path}: cannot pick an entry from {label}: the file name has no obj_NNNNNN id"
-        )
-    entry = table.get(str(obj_id), table.get(obj_id) if isinstance(obj_id, int) else None)
-    if entry is None:
-        ids = ", ".join(sorted(map(str, table.keys()))[:20])
-        raise ValueError(f"{label}: no entry for object {obj_id} ({mesh_path.name}); ids: {ids}")
-    where = f"{label} entry {obj_id}"
-    return _checked_entry(entry, where), where
-
-
-def _read_models_info(path: Path) -> dict[str, Any]:
-    try:
-        table = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"{path}: invalid JSON ({exc})") from exc
-    except OSError as exc:
-        raise ValueError(f"{path}: cannot read ({exc})") from exc
-    if not isinstance(table, dict):
-        raise ValueError(f"{path}: expected a JSON object mapping object ids to entries")
-    return table
-
-
-def _checked_entry(entry: Any, where: str) -> dict[str, Any]:
-    if not isinstance(entry, Mapping):
-        raise ValueError(f"{where}: entry must be a JSON object, got {type(entry).__name__}")
-    return dict(entry)
-
-
-def _parse_bop_symmetries(
-    entry: Mapping[str, Any], scale: float, where: str
-) -> tuple[np.ndarray, list[dict[str, np.ndarray]]]:
-    """BOP symmetries (mm rows of 16 floats, axis/offset dicts) → metres."""
-    raw_disc = entry.get("symmetries_discrete", []) or []
-    if not isinstance(raw_disc, Sequence) or isinstance(raw_disc, str):
-        raise ValueError(f"{where}: symmetries_discrete must be a list")
-    disc = np.zeros((len(raw_disc), 4, 4))
-    for i, row in enumerate(raw_disc):
-        disc[i] = _rigid_from_any(row, scale, f"{where}: symmetries_discrete[{i}]")
-    raw_cont = entry.get("symmetries_continuous", []) or []
-    if not isinstance(raw_cont, Sequence) or isinstance(raw_cont, str):
-        raise ValueError(f"{where}: symmetries_continuous must be a list")
-    cont = [_continuous_from_any(c, scale, f"{where}: symmetries_continuous[{i}]") for i, c in enumerate(raw_cont)]
-    return disc, cont
-
-
-def _rigid_from_any(value: Any, scale: float, where: str) -> np.ndarray:
-    """A ``(4, 4)`` rigid transform in metres from a 3x3, 4x4 or 16-float BOP row."""
-    try:
-        a = np.asarray(value, dtype=float)
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"{where}: not numeric ({exc})") from exc
-    if a.size == 16:
-        a = a.reshape(4, 4)
-    elif a.size == 9:
-        a = np.block([[a.reshape(3, 3), np.zeros((3, 1))], [np.zeros((1, 3)), np.ones((1, 1))]])
-    else:
-        raise ValueError(f"{where}: expected 9 or 16 numbers (3x3 or 4x4), got {a.size}")
-    if not np.all(np.isfinite(a)):
-        raise ValueError(f"{where}: contains NaN or infinite values")
-    R = a[:3, :3]
-    if not bool(so3.is_rotation(R, atol=_ROT_ATOL)):
-        raise ValueError(
-            f"{where}: not a rotation (det={np.linalg.det(R):.6f}, "
-            f"|RᵀR - I|max={np.abs(R.T @ R - np.eye(3)).max():.2e})"
-        )
-    out = np.eye(4)
-    out[:3, :3] = so3.project_to_so3(R)  # drop the rounding of printed files
-    out[:3, 3] = a[:3, 3] * scale
-    return out
-
-
-def _continuous_from_any(value: Any, scale: float, where: str) -> dict[str, np.ndarray]:
-    if not isinstance(value, Mapping) or "axis" not in value:
-        raise ValueError(f"{where}: expected {{'axis': [x, y, z], 'offset': [x, y, z]}}")
-    try:
-        axis = np.asarray(value["axis"], dtype=float).reshape(3)
-        offset = np.asarray(value.get("offset", [0.0, 0.0, 0.0]), dtype=float).reshape(3) * scale
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"{where}: axis and offset must be 3 numbers ({exc})") from exc
-    norm = float(np.linalg.norm(axis))
-    if not np.isfinite(norm) or norm < 1e-9 or not np.all(np.isfinite(offset)):
-        raise ValueError(f"{where}: axis must be a finite non-zero vector, got {value['axis']}")
-    return {"axis": axis / norm, "offset": offset}
-
-
-def _as_rigid_array(values: Sequence[Any] | np.ndarray | None, scale: float, where: str) -> np.ndarray:
-    if values is None:
-        return np.zeros((0, 4, 4))
-    if isinstance(values, np.ndarray) and values.ndim == 2 and values.shape in ((3, 3), (4, 4)):
-        values = [values]  # one matrix, not a list of rows
-    rigid = [_rigid_from_any(v, scale, f"{where}: symmetries_discrete[{i}]") for i, v in enumerate(values)]
-    return np.stack(rigid) if rigid else np.zeros((0, 4, 4))
-
-
-def _as_continuous(values: Sequence[Mapping[str, Any]] | None, scale: float, where: str) -> list[dict]:
-    if values is None:
-        return []
-    if isinstance(values, Mapping):
-        values = [values]
-    return [_continuous_from_any(v, scale, f"{where}: symmetries_continuous[{i}]") for i, v in enumerate(values)]
-
-
-def _symmetry_set(
-    discrete: np.ndarray,
-    continuous: list[dict[str, np.ndarray]],
-    step_deg: float,
-    length_scale: float,
-    where: str,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Full group ``(S,3,3)``, ``(S,3)`` and the discrete part completed to a group ``(D,4,4)``."""
-    if not (0.0 < step_deg <= 180.0):
-        raise ValueError(f"{where}: continuous_step_deg must be in (0, 180], got {step_deg}")
-    # Printed files carry ~6 digits; 5e-4 (0.03°, 25 µm on a 50 mm part) still merges their products.
-    atol = 5e-4
-    try:
-        Rd, td = _sym.close_group(discrete[:, :3, :3], discrete[:, :3, 3], length_scale=length_scale, atol=atol)
-        R, t = _sym.symmetry_group(
-            Rd[1:], td[1:], [(c["axis"], c["offset"]) for c in continuous],
-            step_deg=step_deg, length_scale=length_scale, atol=atol,
-        )
-    except ValueError as exc:
-        raise ValueError(f"{where}: {exc}") from exc
-    disc_full = np.tile(np.eye(4), (len(Rd) - 1, 1, 1))
-    disc_full[:, :3, :3] = Rd[1:]
-    disc_full[:, :3, 3] = td[1:]
-    return R, t, disc_full

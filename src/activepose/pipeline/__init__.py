@@ -4,6 +4,7 @@
   detection on demand (canonical re-crop + LINE-2D).
 - :class:`ActivePoseEstimator`: the live API (``add_view``, ``poses``, ``next_best_view``).
 - :func:`evaluate_dataset` / :func:`write_report`: the paper's tables and curves on a dataset.
+- :func:`run_scene`: one dataset scene from given or chosen views (``activepose estimate``, ``active``).
 - :func:`run_demo`: ``activepose demo``.
 """
 
@@ -24,10 +25,9 @@ from .frontend import (
     FrontEndConfig,
     LearnedFrontEnd,
     check_frame,
-    occlusion_sigma_factor,
-    reference_area,
     ridges,
 )
+from .session import SceneRun, run_scene
 
 __all__ = [
     "LearnedFrontEnd",
@@ -35,8 +35,6 @@ __all__ = [
     "FrameMeasurement",
     "check_frame",
     "ridges",
-    "occlusion_sigma_factor",
-    "reference_area",
     "ActivePoseEstimator",
     "PipelineConfig",
     "PartPose",
@@ -51,6 +49,8 @@ __all__ = [
     "scene_counts",
     "paired_counts",
     "write_report",
+    "SceneRun",
+    "run_scene",
     "DemoConfig",
     "DemoPart",
     "DemoResult",

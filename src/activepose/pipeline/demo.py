@@ -46,8 +46,8 @@ class DemoConfig:
     """Seed of the bin (physics drop, materials, view order)."""
     weights: str | None = None
     """Weights file (``None``: the shipped weights of ``part``)."""
-    threads: int | None = None
-    """torch CPU threads (``None``: torch's default)."""
+    pipeline: PipelineConfig = field(default_factory=PipelineConfig)
+    """The pipeline's settings (threads, front end, estimator, NBV's measurement model)."""
 
 
 @dataclass(frozen=True)
@@ -97,7 +97,6 @@ def run_demo(out_dir, config: DemoConfig = DemoConfig(), progress: bool = True, 
         ActiveConfig,
         ActiveSession,
         EdgePoints,
-        InformationConfig,
         NBVConfig,
         StoppingRule,
         make_policy,
@@ -107,7 +106,6 @@ def run_demo(out_dir, config: DemoConfig = DemoConfig(), progress: bool = True, 
     from activepose.objects import builtin_part
     from activepose.synth import SynthConfig, generate_dataset
 
-
     t_all = time.perf_counter()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -116,7 +114,7 @@ def run_demo(out_dir, config: DemoConfig = DemoConfig(), progress: bool = True, 
 
     # Load first: a missing weights file should fail before a minute of rendering.
     t0 = time.perf_counter()
-    pcfg = PipelineConfig(threads=config.threads)
+    pcfg = config.pipeline
     frontend = load_frontend(model, config.weights, pcfg, progress=progress)
     bank = frontend.bank
     frontend.warmup()
@@ -132,10 +130,10 @@ def run_demo(out_dir, config: DemoConfig = DemoConfig(), progress: bool = True, 
 
     t0 = time.perf_counter()
     edges = EdgePoints.from_bank(bank, pcfg.edge_points, model.symmetries)
-    info = frontend.information(InformationConfig())
+    info = frontend.information(pcfg.information)
     policy = make_policy(config.policy, edges, NBVConfig(information=info), seed=config.seed)
     acfg = ActiveConfig(init_views=tuple(range(config.init_views)), stop=StoppingRule(config.max_views),
-                        information=info, scene=pcfg.scene_config())
+                        information=info, scene=pcfg.scene)
     visibility = None
     if policy.needs_visibility:
         from activepose.nbv import VisibilityConfig, VisibilityPredictor

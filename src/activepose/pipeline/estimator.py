@@ -21,9 +21,8 @@ import numpy as np
 
 from activepose.estimate import SceneConfig, SceneEstimator, ViewReport, part_volume
 from activepose.estimate import confident as keep_confident
-from activepose.estimate.association import AssociationConfig
-from activepose.estimate.scene import check_thread_count
 from activepose.geometry import camera, se3
+from activepose.nbv import InformationConfig
 
 from .frontend import FrameMeasurement, FrontEndConfig, LearnedFrontEnd
 
@@ -31,90 +30,33 @@ __all__ = ["PipelineConfig", "PartPose", "NextView", "ActivePoseEstimator", "loa
 
 _LOG = logging.getLogger(__name__)
 
-# The synthetic bin of `activepose synth` (0.30 × 0.22 × 0.10 m, world origin at the floor's centre) with a margin.
-DEFAULT_WORKSPACE = ((-0.17, -0.13, -0.01), (0.17, 0.13, 0.12))
-
 
 @dataclass(frozen=True)
 class PipelineConfig:
     """Settings of the learned pipeline (front end, estimator, NBV)."""
 
     detector_threshold: float = 0.25
-    """Detector score cut. Lower than the single-image optimum (0.4): the multi-view estimator rejects
-    false detections that do not triangulate, while a missed part cannot be recovered (held-out bins:
-    (5 mm, 10°) at 4 views 74 % at 0.4, 81 % at 0.25)."""
+    """Detector score cut, below the single-image optimum (0.4): the multi-view estimator rejects false
+    detections that do not triangulate, while a missed part cannot be recovered."""
     detector_flip: bool = False
     """The built-in detector also reads each frame mirrored and averages the two outputs (test-time flip,
     :func:`~activepose.detect.centernet.flip_average`): twice the detector's time per frame."""
-    workspace: tuple[tuple[float, float, float], tuple[float, float, float]] | None = DEFAULT_WORKSPACE
-    """World-frame box ``(min xyz, max xyz)`` (m) where parts may be created; ``None``: anywhere in front
-    of the cameras. The default is the synthetic bin; set your bin's."""
     frontend: FrontEndConfig = field(default_factory=FrontEndConfig)
     """Per-frame settings (Σ_u floor, edge ridges, hypotheses per detection)."""
-    orientation_sigma_deg: float | None = 4.0
-    """Per-axis σ (degrees) of one orientation measurement of LINE-2D score 1, so that the reported
-    orientation covariance means what it says; ``None``: the paper's uncalibrated ``Λ = score·I`` (which
-    reports σ_R ≈ 25–50° for parts within 5°). Single-view errors on MEC-Net edges with the true
-    translation: median 4.8° (about 2.8° per axis), with a tail the mixture's gate handles."""
-    reorient_mm: float | None = 2.0
-    """Match a detection's orientation again once its part's translation moved more than this (mm) since
-    (the canonical re-crop's scale and the viewing ray depend on it)."""
-    probe_misses: bool = True
-    """Measure a part where the estimate says it is in views whose detector missed it (MEC-Net on a crop at
-    its projection; :attr:`~activepose.estimate.SceneConfig.probe_misses`). On by default since 2026-12-22:
-    every benchmark figure since 2026-12-18 was measured with it (README "Probing misses")."""
-    refined_center_score_knee: float = 0.0
-    """Trust a refined centre less when its orientation's LINE-2D score is below this (σ × (knee / score)²;
-    0: off; :attr:`~activepose.estimate.SceneConfig.refined_center_score_knee`). For large parts, whose
-    poorly matched templates align 5–15 px off: fandisk 0.7."""
-    check_pair_orientation: bool = False
-    """Dissolve two-view objects whose orientations disagree and forbid that pairing (see
-    :class:`~activepose.estimate.SceneConfig`)."""
-    dissolve_interpenetrating: bool = False
-    """Dissolve, after each view from the third on, an estimate sharing more than 5 % of its volume with one that
-    fits better (:attr:`~activepose.estimate.SceneConfig.dissolve_interpenetrating`; README "Room")."""
-    rescue_fit_ratio: float | None = 0.9
-    """Refine a pose again from other translations (its centres refitted without the views that may pull them,
-    then offsets about the best), with orientations measured there, when it fits its views' edges worse than
-    this many times the bin's median and worse than ``rescue_min_cost``
-    (:attr:`~activepose.estimate.SceneConfig.rescue_fit_ratio`; ``None``: off; README "Rescue"). Fandisk, 48
-    bins, ADD* at 4 views +2.5 points (settled); the six built-in parts unchanged (+0.6 without the floor). On by
-    default since 2026-12-22, with ``rescue_min_cost``: without it the rescue took 0.6–0.9× the time of adding the
-    views (one process; fandisk 442 against 707 ms per view at 4 views, zigzag 600 against 668), with it the
-    zigzag's rescue takes a tenth of that. Live, only :meth:`ActivePoseEstimator.poses` pays for it, not NBV."""
-    rescue_min_cost: float = 1.0
-    """Poses that fit their edges at or below this cost are not rescued
-    (:attr:`~activepose.estimate.SceneConfig.rescue_min_cost`; 0: the ratio alone)."""
-    rescue_first_offsets: tuple[float, ...] = ()
-    """Offsets about the fit (fractions of the part's diameter along each world axis, both ways) tried with the
-    rescue's first starts (:attr:`~activepose.estimate.SceneConfig.rescue_first_offsets`; ``()``: none). ``(0.13,
-    0.27)``: more poses found on large parts (fandisk, 48 bins, ADD* +0.9 points at 4 views, +1.3 at 8, both
-    settled) for 1.8–3.3× the rescue's time (README "Rescue")."""
+    scene: SceneConfig = field(default_factory=SceneConfig)
+    """The multi-view estimator's settings (its ``association.workspace`` should be your bin; the default is the
+    synthetic bin)."""
     occluder_bin: object | None = None
     """``BinSpec`` of your bin (world frame as :class:`~activepose.synth.BinSpec`), rendered as an occluder by
     the ``nbv-occlusion`` policy of :meth:`ActivePoseEstimator.next_best_view`; ``None``: only the estimated
     parts occlude each other."""
+    information: InformationConfig = field(default_factory=InformationConfig)
+    """NBV's measurement model (the front end's resolution is added where its ``resolution_px`` is unset and
+    ``frontend.nbv_resolution`` is on)."""
     edge_points: int = 32
     """Template edge points per part and view for the orientation Fisher information."""
     threads: int | None = None
     """torch CPU threads (``None``: torch's default)."""
-    match_threads: int = 2
-    """Threads LINE-2D (an update's orientations, the rescue's starts) and the multi-view alignment (one per
-    part) run on: their compiled kernels release the GIL. The poses are the same for any count
-    (:attr:`~activepose.estimate.SceneConfig.callback_threads`); 1: all on the caller's thread."""
-
-    def __post_init__(self):
-        check_thread_count(self.match_threads, "PipelineConfig: match_threads")
-
-    def scene_config(self) -> SceneConfig:
-        return SceneConfig(association=AssociationConfig(workspace=self.workspace),
-                           orientation_sigma_deg=self.orientation_sigma_deg, reorient_mm=self.reorient_mm,
-                           check_pair_orientation=self.check_pair_orientation, probe_misses=self.probe_misses,
-                           refined_center_score_knee=self.refined_center_score_knee,
-                           dissolve_interpenetrating=self.dissolve_interpenetrating,
-                           rescue_fit_ratio=self.rescue_fit_ratio, rescue_min_cost=self.rescue_min_cost,
-                           rescue_first_offsets=self.rescue_first_offsets,
-                           callback_threads=self.match_threads)
 
 
 @dataclass(frozen=True)
@@ -198,7 +140,7 @@ def load_frontend(model, weights=None, config: PipelineConfig = PipelineConfig()
     cached template bank."""
     from activepose.match import TemplateBank
     from activepose.net import FramePredictor
-    from activepose.net.data import GENERIC_PART
+    from activepose.nn.datasets import GENERIC_PART
 
     predictor = FramePredictor.load(weights, part=None if weights is not None else model.name,
                                     threshold=config.detector_threshold, threads=config.threads,
@@ -232,7 +174,7 @@ class ActivePoseEstimator:
                                             config.frontend, self.model)
         self.bank = self.frontend.bank
         self.edges = EdgePoints.from_bank(self.bank, config.edge_points, self.model.symmetries)
-        self.estimator = SceneEstimator(self.model, config.scene_config(), self.frontend.pose_aligner(self.model),
+        self.estimator = SceneEstimator(self.model, config.scene, self.frontend.pose_aligner(self.model),
                                         center_o=self.frontend.center_o)
         self.volume = part_volume(self.model)
         """The part's inside (:class:`~activepose.estimate.PartVolume`; ``None`` for an open mesh): what
@@ -270,9 +212,7 @@ class ActivePoseEstimator:
         frame = self.frontend.measure(image, K, where)
         if len(frame) == 0:
             _LOG.info("%s: no detections", where)
-        report = self.estimator.add_view(frame.measurements, T_w_c, K,
-                                         lambda _v, d, t, cov_t_c=None: frame.orient(d, t, cov_t_c),
-                                         lambda _v, d: frame.maps(d), lambda _v, u, r: frame.probe(u, r))
+        report = self.estimator.add_view(frame.measurements, T_w_c, K, frame)
         self.frames.append(frame)
         self.reports.append(report)
         timing = dict(frame.seconds)
@@ -285,13 +225,11 @@ class ActivePoseEstimator:
 
     def poses(self, min_support: float = 0.0, min_views: int = 2, confident: bool = False) -> list[PartPose]:
         """The parts estimated so far (world frame, metres), those seen in at least ``min_views`` views
-        with ``support >= min_support``. Wrong pairings of identical parts ("ghosts") have low support:
-        on 8 held-out bins after 8 views, 17 of 124 estimates matched no part; ``min_support=0.5`` kept
-        none of them and lowered ADD* from 97.7 % to 95.0 % (parts first seen in the last views go too).
-        ``confident=True``: only what :func:`~activepose.estimate.confident` keeps (support >= 0.5, an edge fit
-        and a translation σ at most 1.3 × and 2 × the bin's median, and no more than 5 % of the volume inside a
-        better-fitting estimate):
-        what to pick from; README "False estimates" has its rates."""
+        with ``support >= min_support``. Wrong pairings of identical parts ("ghosts") have low support, and so
+        do parts first seen in the last views. ``confident=True``: only what
+        :func:`~activepose.estimate.confident` keeps (support >= 0.5, an edge fit and a translation σ at most
+        1.3 × and 2 × the bin's median, and no more than 5 % of the volume inside a better-fitting estimate):
+        what to pick from."""
         objs = self.estimator.objects()
         keep = keep_confident(objs, volume=self.volume) if confident else np.ones(len(objs), dtype=bool)
         return [PartPose.of(o) for o, k in zip(objs, keep, strict=True)
@@ -299,11 +237,9 @@ class ActivePoseEstimator:
 
     @property
     def information(self):
-        """NBV's measurement model (:class:`~activepose.nbv.InformationConfig`): the defaults with the front end's
-        resolution (:meth:`~activepose.pipeline.LearnedFrontEnd.information`)."""
-        from activepose.nbv import InformationConfig
-
-        return self.frontend.information(InformationConfig())
+        """NBV's measurement model: ``config.information`` with the front end's resolution
+        (:meth:`~activepose.pipeline.LearnedFrontEnd.information`)."""
+        return self.frontend.information(self.config.information)
 
     def belief(self, objects=None):
         """The estimate packed for NBV scoring (:class:`~activepose.nbv.SceneBelief`); ``objects``: the
@@ -336,7 +272,7 @@ class ActivePoseEstimator:
 
         ``policy``: ``nbv-occlusion`` (the default: least predicted entropy, each part's information weighted
         by its visible fraction rendered from the current estimate, ``PipelineConfig.occluder_bin`` included;
-        it led or tied every other policy on every part measured, README "The defaults"), ``nbv`` (the
+        it led or tied every other policy on every part measured), ``nbv`` (the
         paper's: every part seen in full from everywhere), ``random``, ``max-distance``, ``max-angle``;
         ``target``: a part id to reduce the entropy of, instead of the whole bin. Never raises for
         candidates that see nothing (it falls back to the farthest candidate and says so)."""

@@ -47,8 +47,7 @@ class EvaluationConfig:
     seeds: int = 1
     """Random-policy runs per scene (the other policies are deterministic). Run ``s`` of the ``k``-th scene
     draws with seed ``1000 k + s``: the candidate sets of synthetic bins are alike, so one seed for every
-    scene would make "Random" the same few views in every bin (it did: 2 seeds, 8 fandisk bins, always
-    views 47, 35 or 27, 29)."""
+    scene would make "Random" the same few views in every bin."""
     measurements: str = "learned"
     """``learned`` (front end) or ``simulated`` (ground truth + the view-dependent noise model)."""
     nbv: NBVConfig = field(default_factory=_nbv_config)
@@ -266,9 +265,10 @@ def evaluate_dataset(dataset, model, config: EvaluationConfig = EvaluationConfig
     if not paths:
         raise FileNotFoundError(f"{dataset}: no scenes to evaluate")
     bank = frontend.bank if frontend is not None else TemplateBank.cached(model)
-    edges = EdgePoints.from_bank(bank, 32, model.symmetries)
+    pipeline = PipelineConfig() if pipeline is None else pipeline
+    edges = EdgePoints.from_bank(bank, pipeline.edge_points, model.symmetries)
     result = EvaluationResult(part=model.name, config=config)
-    scene_cfg = (pipeline or PipelineConfig()).scene_config()
+    scene_cfg = pipeline.scene
 
     aligner = frontend.pose_aligner(model) if config.measurements == "learned" else None
     center_o = frontend.center_o if config.measurements == "learned" else None

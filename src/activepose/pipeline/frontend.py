@@ -20,8 +20,7 @@ from activepose.geometry import camera
 from activepose.match.multiview import MultiViewParams, PoseAligner
 from activepose.render.edges import outline_dense_edges
 
-__all__ = ["OCCLUSION_MIN_DETECTIONS", "OCCLUSION_REFERENCE_QUANTILE", "FrontEndConfig", "FrameMeasurement",
-           "LearnedFrontEnd", "check_frame", "occlusion_sigma_factor", "reference_area", "ridges"]
+__all__ = ["FrontEndConfig", "FrameMeasurement", "LearnedFrontEnd", "check_frame", "ridges"]
 
 _LOG = logging.getLogger(__name__)
 
@@ -31,103 +30,47 @@ class FrontEndConfig:
     """Settings of a :class:`LearnedFrontEnd`."""
 
     min_sigma_px: float = 0.5
-    """Floor on each axis of Σ_u (px): voting on a clean crop can report a sub-pixel spread that the
-    network's own bias does not support, and a near-singular Σ_u would dominate every fit."""
+    """Floor on each axis of Σ_u (px): a clean crop's votes can report a sub-pixel spread that the network's
+    own bias does not support, and a near-singular Σ_u would dominate every fit."""
     edge_floor: float = 0.1
-    """Edge probability below which a pixel is not counted in a detection's edge intensity."""
+    """Edge probability below which a pixel does not count in a detection's edge intensity."""
     thin: bool = True
-    """Match on the ridge lines of the edge probability (non-maximum suppression across each edge) rather
-    than on the probability itself: MEC-Net's edges are 2–4 px wide and blurred, which LINE-2D's gradient
-    orientations and the chamfer both read as two edges. Measured on held-out bins with the true
-    translation: top-1 < 10° 77 % (probability), 83 % (threshold 0.5), 88 % (ridges above 0.3)."""
+    """Match on the ridge lines of the edge probability, not the probability: MEC-Net's edges are 2–4 px wide,
+    which LINE-2D's gradient orientations and the chamfer would read as two edges."""
     ridge_threshold: float = 0.3
     """Edge probability a ridge pixel needs."""
     dense_radius_px: float = 0.0
-    """For a part with creases closer than the image resolves (a thread; see ``dense_min_fraction``) and
-    weights whose MEC-Net learned outlined targets (:attr:`LearnedFrontEnd.dense_radius_px`),
-    where MEC-Net's edge probability is above 0.5 over a region a disk of this radius (px) fits in —
-    a network that learned raw targets predicts such creases as a plateau, whose ridges are noise —
-    the region's outline replaces its ridges (:func:`~activepose.render.edges.outline_dense_edges`; the
-    templates do the same, ``TemplateConfig.dense_radius_mm``). 0: off, the default: weights trained
-    on outlined targets (``CropSetConfig.dense_radius_px``) no longer need it, and it breaks the cycloidal
-    gear's teeth. Tuning bins (seed 555), 4 views, off / 2 px, ADD* / (5 mm, 10°): eye_bolt (builtin.pt)
-    96.3 / 77.6 against 93.2 / 79.5 %; cycloidal_gear (fine-tuned on outlined targets, 2 held-out bins)
-    73.6 / 72.5 against 35.2 / 30.8 %. (With the weights before builtin.pt, trained on raw targets, it
-    had taken eye_bolt from 59.2 to 81.7 % (5 mm, 10°).)"""
+    """Outline regions of edge probability above 0.5 that a disk of this radius (px) fits in, instead of their
+    ridges (a thread's creases), for weights trained on outlined targets; 0: off."""
     dense_min_fraction: float = 0.02
-    """``dense_radius_px`` applies only to parts whose templates had at least this share of their edge
-    pixels in dense regions (:attr:`~activepose.match.TemplateBank.dense_fraction`: eye_bolt 0.12,
-    cycloidal_gear 0.10, the other parts ≤ 0.007). On the others a wide band of edge probability is
-    MEC-Net's uncertainty about one edge, not a thread, and outlining it as two edges costs accuracy
-    (dsub, 4 views: 94.2 → 44.2 % ADD*)."""
+    """``dense_radius_px`` applies only to parts whose templates have at least this share of their edge pixels in
+    dense regions (:attr:`~activepose.match.TemplateBank.dense_fraction`)."""
     refine_center: bool = True
-    """Report the centre refined by the chamfer alignment with each orientation (the estimator then
-    uses it instead of the voted one: 0.36 px median error against 1.0 px)."""
+    """Report the centre refined by the chamfer alignment with each orientation; the estimator then uses it
+    instead of the voted one (more precise)."""
     top_k: int = 5
-    """Orientation hypotheses matched per detection (the best one, after re-ranking, is used)."""
+    """Orientation hypotheses matched per detection (the best one after re-ranking is used)."""
     screen_radius: int | None = 16
-    """Shifts (RoI px, about 0.9 image px for the fandisk at 0.55 m) that LINE-2D's screening pass searches
-    around the projection of the part's translation estimate (:attr:`~activepose.match.MatchParams.screen_radius`;
-    ``None``: the bank's own, 0). Early translations are 5–15 px off in a view (voted centres 4.8 px
-    off, median, on the fandisk, and an object made from two views rests on the worse one); screened at the
-    projection alone, LINE-2D then matches the wrong template, whose refined centre holds the
-    translation where it is. At the true translation the best template is within 3° in most failing views.
-    Benchmark bins, 4 views, ADD* / (5 mm, 10°), 0 → 16 (with ``SceneConfig.refined_fallback``; probing on):
-    fandisk 16 bins 82.7 → 90.7 % ADD*, dsub 94.2 / 90.8 → 98.1 / 94.7, tube_fitting 96.9 / 88.2 → 99.0 /
-    92.3 (4 bins); LINE-2D's time per view 3–8× (fandisk 0.2 → 1.5 s, zigzag 0.1 → 0.8 s)."""
+    """Shifts (RoI px) LINE-2D's screening pass searches around the projection of the translation estimate:
+    early translations are several px off; ``None``: the bank's own. Wider costs LINE-2D time."""
     screen_sigmas: float | None = 3.0
-    """Narrow the screening search to this many σ of the projected translation uncertainty (the estimator's
-    covariance, given to :meth:`FrameMeasurement.orient`), in steps of the bank's ``screen_step``, less the
-    ±``screen_spread // 2`` px the screening spread absorbs, and never beyond ``screen_radius``; ``None``:
-    always ``screen_radius``. The wide search is for translations made from few views; an object seen in
-    many views projects within a pixel or two, where the ±16 px search only costs time. Benchmark bins
-    (one run, one machine; README "LINE-2D's search from the translation's covariance"), ``None`` → 3:
-    built-in parts (4 bins each, mean of six) ADD* 4 v 97.6 → 98.2 %, 8 v 99.4 → 99.0 %, ms per view 1039 →
-    528 (LINE-2D and the mixture 743 → 239); fandisk (16 bins, probing) 4 v 95.5 → 95.4 %, 8 v 95.7 → 94.7 %,
-    2327 → 1192 ms per view. Twice as fast; 3 by default since 2026-12-22, as in every benchmark figure since
-    2026-12-19 (with the rescue, on by default since then, the fandisk's 8 views are back above 95 %)."""
-    occluded_sigma_power: float = 0.0
-    """Σ_u of a detection whose visible mask is smaller than its frame's reference area (the 90th percentile of
-    the frame's mask areas, :data:`OCCLUSION_REFERENCE_QUANTILE`) is multiplied by ``(reference / area) ** power``
-    (:func:`occlusion_sigma_factor`); 0: off, the default. The voted centre of a part that is partly hidden is
-    pulled towards what is seen while the votes still agree, so its Σ_u is over-confident: fandisk bins (seed 555,
-    6 bins, every ninth view), share of centres with d² > 9.21 (1 % if calibrated) 62 % below 0.4 of the reference
-    area, 12 % above 0.8, 25 % in all; with power 1.3, 9 %, 12 % and 11 %. Benchmark bins, fixed views (seed 901,
-    ``screen_sigmas`` 3, probing; ``benchmarks/results/precision.md``), 0 → 1.3, ADD* 4 v / 8 v and false estimates
-    at 8 views (among the confident ones): fandisk (16 bins) 95.4 / 94.7 → 93.5 / 95.9 %, 37.6 (21.3) → 26.9 (12.4) %;
-    cycloidal_gear 98.7 / 99.1 → 98.9 / 99.3 %; eye_bolt (4 bins) 98.5 / 98.5 → 93.0 / 96.5 %, 21.4 (0) →
-    24.7 (9.8) %; dsub and din_clip 3–4 points down at 4 views. A part's mask also shrinks when it is seen
-    edge-on, which this cannot tell from hiding: it helps large parts at 8 views and hurts the eye bolt, hence
-    off (README "False estimates")."""
-    occluded_min_fraction: float = 0.15
-    """Area fraction below which ``occluded_sigma_power`` stops growing Σ_u (a sliver of mask says little more
-    when it is smaller still)."""
+    """Narrow that search to this many σ of the projected translation uncertainty, never beyond
+    ``screen_radius`` (``None``: always ``screen_radius``): a part seen in many views needs no wide search."""
     probe_box_scale: float = 0.7
     """Half the side of a probe's square box (:meth:`FrameMeasurement.probe`) as a fraction of the part's
-    image radius: a part's visible box is smaller than the circle of its diameter; the mask refinement
-    of the second MEC-Net pass then fits the box to the part found."""
+    image radius (a part's visible box is smaller than the circle of its diameter)."""
     multiview: MultiViewParams | None = field(default_factory=MultiViewParams)
-    """The multi-view pose refinement of the estimator (:mod:`activepose.match.multiview`): each part's
-    orientation hypotheses refined and scored on the edges of all its views at once; ``None``: off (the
-    mixture's heaviest component and the centres' translation)."""
+    """The estimator's multi-view pose refinement (orientation hypotheses refined on the edges of all views at
+    once); ``None``: off (the mixture's heaviest component and the centres' translation)."""
     nbv_resolution: bool = True
-    """NBV's measurement model takes this front end's resolution (:attr:`LearnedFrontEnd.resolution_px`)
-    where its own :attr:`~activepose.nbv.InformationConfig.resolution_px` is unset: a part imaged larger than
-    MEC-Net's crop holds is measured no better for it. ``False``: σ (px) the same at every image size (paper).
-    Fandisk, 2 + 2 occlusion-aware NBV, ADD* / (5 mm, 10°), off → on: seed 555 bins (tuning) 83.8 / 82.4 →
-    86.5 / 85.4 (Random 84.5 / 83.6); seed 901 (benchmark) 91.3 / 90.6 → 93.1 / 92.6; no built-in part
-    changes (README "The defaults: occlusion-aware NBV ...")."""
+    """NBV's measurement model takes this front end's resolution (:attr:`LearnedFrontEnd.resolution_px`) where
+    its own is unset: a part imaged larger than MEC-Net's crop is measured no better; ``False``: the paper's."""
 
     def __post_init__(self):
         if self.screen_radius is not None and not (isinstance(self.screen_radius, int) and self.screen_radius >= 0):
             raise ValueError(f"FrontEndConfig: screen_radius must be an int >= 0 or None, got {self.screen_radius!r}")
         if self.screen_sigmas is not None and not (np.isfinite(self.screen_sigmas) and self.screen_sigmas > 0):
             raise ValueError(f"FrontEndConfig: screen_sigmas must be > 0 or None, got {self.screen_sigmas!r}")
-        if not (np.isfinite(self.occluded_sigma_power) and self.occluded_sigma_power >= 0):
-            raise ValueError(f"FrontEndConfig: occluded_sigma_power must be >= 0, got {self.occluded_sigma_power!r}")
-        if not 0 < self.occluded_min_fraction <= 1:  # also refuses NaN
-            raise ValueError("FrontEndConfig: occluded_min_fraction must be in (0, 1], "
-                             f"got {self.occluded_min_fraction!r}")
 
 
 @dataclass
@@ -166,7 +109,8 @@ class _Edge:
 
 @dataclass
 class FrameMeasurement:
-    """What the front end made of one image: ``D`` detections."""
+    """What the front end made of one image: ``D`` detections; the estimator's
+    :class:`~activepose.estimate.ViewMeasurer` of that view (:meth:`orient`, :meth:`maps`, :meth:`probe`)."""
 
     measurements: Measurements
     """Centres ``u (D, 2)`` px and ``cov_u (D, 2, 2)`` px² (no orientations: see :meth:`orient`)."""
@@ -183,12 +127,6 @@ class FrameMeasurement:
     seconds: dict[str, float]
     """``detect``, ``mecnet`` (MEC-Net + voting, both passes), ``edges`` (ridge extraction); ``orientation``
     grows as :meth:`orient` is called."""
-    mask_area_px: np.ndarray = field(default_factory=lambda: np.zeros(0))
-    """``(D,)`` pixels of each detection's visible mask (probability > 0.5)."""
-    reference_area_px: float = float("nan")
-    """The frame's reference mask area (:func:`reference_area`; NaN with fewer than
-    :data:`OCCLUSION_MIN_DETECTIONS` detections): what ``FrontEndConfig.occluded_sigma_power`` and the frame's
-    probes compare masks with."""
     _edges: list[_Edge] = field(repr=False, default_factory=list)
     _masks: list[_Edge] = field(repr=False, default_factory=list)
     _bank: object = field(repr=False, default=None)
@@ -262,7 +200,7 @@ class FrameMeasurement:
         """MEC-Net on a square box centred at ``u (2,)`` px, of half side ``FrontEndConfig.probe_box_scale``
         × ``radius_px`` (the part's image radius): the measurement of a part that the detector missed or
         boxed badly, where the estimate says it is. Returns an :class:`~activepose.estimate.Probe`, or
-        ``None`` when MEC-Net votes no centre there (the estimator's ``ProbeFn``)."""
+        ``None`` when MEC-Net votes no centre there (:meth:`~activepose.estimate.ViewMeasurer.probe`)."""
         from activepose.estimate import Probe
 
         if self._image is None or self._frontend is None:
@@ -275,48 +213,12 @@ class FrameMeasurement:
             if not (np.all(np.isfinite(u)) and np.isfinite(h) and h >= 2):
                 return None
             box = np.array([[max(u[0] - h, 0.0), max(u[1] - h, 0.0), min(u[0] + h, W), min(u[1] + h, H)]])
-            sub = self._frontend.measure_boxes(self._image, self.K, box, np.ones(1), keep_image=False,
-                                               reference_area_px=self.reference_area_px)
+            sub = self._frontend.measure_boxes(self._image, self.K, box, np.ones(1), keep_image=False)
         finally:
             self.seconds["probe"] = self.seconds.get("probe", 0.0) + time.perf_counter() - t0
         if len(sub) == 0:
             return None
-        return Probe(sub.measurements.u[0], sub.measurements.cov_u[0],
-                     lambda t_c_o, cov_t_c=None: sub.orient(0, t_c_o, cov_t_c), lambda: sub.maps(0))
-
-
-OCCLUSION_REFERENCE_QUANTILE = 90.0
-"""Percentile of a frame's mask areas that :func:`reference_area` takes for a whole part's: in a bin most parts
-are partly hidden, and the best-seen few are nearly whole."""
-OCCLUSION_MIN_DETECTIONS = 4
-"""Detections a frame needs for a reference area (fewer say too little about how large a whole part looks)."""
-
-
-def reference_area(area_px: np.ndarray) -> float:
-    """A frame's reference mask area (px) from its detections' ``area_px (D,)``: their
-    :data:`OCCLUSION_REFERENCE_QUANTILE` percentile, NaN with fewer than :data:`OCCLUSION_MIN_DETECTIONS`."""
-    a = np.asarray(area_px, float).reshape(-1)
-    if len(a) < OCCLUSION_MIN_DETECTIONS:
-        return float("nan")
-    return float(np.percentile(a, OCCLUSION_REFERENCE_QUANTILE))
-
-
-def occlusion_sigma_factor(area_px: np.ndarray, reference_px: float, power: float, min_fraction: float = 0.15
-                           ) -> np.ndarray:
-    """Σ_u factor ``(D,)`` (≥ 1) of detections with visible masks of ``area_px (D,)`` px in a frame whose
-    reference area is ``reference_px``: ``(reference / area) ** power``, the fraction clipped to
-    ``[min_fraction, 1]``; 1 where the reference is not finite or not positive
-    (``FrontEndConfig.occluded_sigma_power``)."""
-    a = np.asarray(area_px, float).reshape(-1)
-    if not (np.isfinite(power) and power >= 0) or not 0 < min_fraction <= 1:
-        raise ValueError(f"occlusion_sigma_factor: power must be >= 0 and min_fraction in (0, 1], "
-                         f"got {power!r} and {min_fraction!r}")
-    if not np.all(np.isfinite(a) & (a >= 0)):
-        raise ValueError(f"occlusion_sigma_factor: area_px must be finite and >= 0, got {a}")
-    if power == 0 or not (np.isfinite(reference_px) and reference_px > 0):
-        return np.ones(len(a))
-    frac = np.clip(a / reference_px, min_fraction, 1.0)
-    return frac ** -float(power)
+        return Probe(sub.measurements.u[0], sub.measurements.cov_u[0], sub, 0)
 
 
 def screen_radius_for(t_c_o: np.ndarray, cov_t_c: np.ndarray, K: np.ndarray, bank, sigmas: float,
@@ -395,7 +297,7 @@ class LearnedFrontEnd:
 
     >>> fe = LearnedFrontEnd(FramePredictor.load(), TemplateBank.cached(model))   # doctest: +SKIP
     >>> frame = fe.measure(image, K)                                               # doctest: +SKIP
-    >>> estimator.add_view(frame.measurements, T_w_c, K, orient=lambda v, d, t: frame.orient(d, t))  # doctest: +SKIP
+    >>> estimator.add_view(frame.measurements, T_w_c, K, frame)  # the frame is a ViewMeasurer  # doctest: +SKIP
     """
 
     def __init__(self, predictor, bank, config: FrontEndConfig = FrontEndConfig(), model=None):
@@ -501,12 +403,10 @@ class LearnedFrontEnd:
         return frame
 
     def measure_boxes(self, image: np.ndarray, K: np.ndarray, boxes: np.ndarray, scores: np.ndarray | None = None,
-                      where: str = "image", keep_image: bool = True,
-                      reference_area_px: float | None = None) -> FrameMeasurement:
+                      where: str = "image", keep_image: bool = True) -> FrameMeasurement:
         """MEC-Net on given ``boxes (N, 4)`` xyxy px of one ``image (H, W, 3) uint8`` instead of the detector's
         (``scores (N,)``, default 1); ``keep_image``: keep a reference to the image, for
-        :meth:`FrameMeasurement.probe`; ``reference_area_px``: the mask area of a whole part in this image
-        (:attr:`FrameMeasurement.reference_area_px`; default: from these detections, :func:`reference_area`)."""
+        :meth:`FrameMeasurement.probe`."""
         image, K = check_frame(image, K, where)
         boxes = np.asarray(boxes, float).reshape(-1, 4)
         t1 = time.perf_counter()
@@ -523,11 +423,6 @@ class LearnedFrontEnd:
                                    self.config.edge_floor, dense_r)
             edges.append(e)
             masks.append(_Edge.of(np.asarray(d.mask, np.float32))[0])
-        area = np.array([float((mk.patch > 0.5).sum()) for mk in masks]).reshape(D)
-        ref = reference_area(area) if reference_area_px is None else float(reference_area_px)
-        if self.config.occluded_sigma_power:
-            cov = cov * occlusion_sigma_factor(area, ref, self.config.occluded_sigma_power,
-                                               self.config.occluded_min_fraction)[:, None, None]
         t3 = time.perf_counter()
         ok = np.all(np.isfinite(u), axis=1) & np.all(np.isfinite(cov), axis=(1, 2))
         if not ok.all():
@@ -541,8 +436,6 @@ class LearnedFrontEnd:
             image_size=image.shape[:2],
             K=K,
             seconds={"detect": 0.0, "mecnet": t2 - t1, "edges": t3 - t2},
-            mask_area_px=area[keep],
-            reference_area_px=ref,
             _edges=[edges[k] for k in keep],
             _masks=[masks[k] for k in keep],
             _bank=self._match_bank(),

@@ -1,9 +1,8 @@
 """Which float precision the networks run in on a device.
 
 bf16 autocast is 2–3× faster than fp32 where the hardware computes bf16 (CUDA, or a CPU with
-AVX512-BF16 or AMX). On an AVX2-only CPU torch emulates it and it is many times *slower* (AMD EPYC,
-AVX2, 2026-12-17: MEC-Net inference 60 ms per 128² crop in bf16 against 8.1 ms in fp32; a training
-step of 16 crops 5.1–6.5 s against 0.44–0.64 s), so training and inference ask first.
+AVX512-BF16 or AMX). On an AVX2-only CPU torch emulates it and it is many times *slower* than fp32,
+so training and inference ask first.
 """
 
 from __future__ import annotations

@@ -1,0 +1,102 @@
+"""What several commands share: argument types, the part and learned-measurement flags, ``--config``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from dataclasses import replace
+from pathlib import Path
+
+__all__ = ["POLICIES", "RENDERERS", "add_config", "add_measurements", "add_part", "add_quiet", "add_renderer",
+           "dataset_model", "float_list", "int_list", "load_model", "pipeline_config"]
+
+# activepose.nbv.POLICIES (a test keeps them equal): importing that package would cost `--help` 0.5 s.
+POLICIES = ("nbv", "nbv-occlusion", "random", "max-distance", "max-angle")
+RENDERERS = ("auto", "gl", "tiny")
+
+
+def int_list(text: str) -> tuple[int, ...]:
+    """``"0,7,14"`` → ``(0, 7, 14)``."""
+    try:
+        return tuple(int(x) for x in text.split(",") if x.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
+
+
+def float_list(text: str) -> tuple[float, ...]:
+    """``"1,1,3"`` → ``(1.0, 1.0, 3.0)``."""
+    try:
+        return tuple(float(x) for x in text.split(",") if x.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
+
+
+def add_part(p: argparse.ArgumentParser, part_help: str = "built-in part (default: the dataset's)") -> None:
+    """``--part`` or ``--model`` (with ``--models-info``, ``--symmetry``)."""
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--part", metavar="NAME", help=part_help)
+    g.add_argument("--model", metavar="MESH", help="PLY/STL/OBJ of your own part (mm)")
+    p.add_argument("--models-info", metavar="JSON", help="BOP models_info.json for --model (default: beside it)")
+    p.add_argument("--symmetry", metavar="JSON", help="symmetries for --model: a models_info entry as JSON")
+
+
+def add_config(p: argparse.ArgumentParser, what: str = "PipelineConfig") -> None:
+    p.add_argument("--config", metavar="TOML", help=f"expert settings: a {what} as TOML tables (see docs/tuning.md)")
+
+
+def add_measurements(p: argparse.ArgumentParser) -> None:
+    """``--measurements``, ``--weights``, ``--threads`` and ``--config`` (a :class:`PipelineConfig`)."""
+    p.add_argument("--measurements", choices=["learned", "simulated"], default="learned",
+                   help="learned: detector + MEC-Net + LINE-2D (default); simulated: from the ground truth")
+    p.add_argument("--weights", metavar="PT", help="weights from `activepose train --export` (default: shipped)")
+    p.add_argument("--threads", type=int, metavar="N", help="torch CPU threads")
+    add_config(p)
+
+
+def add_renderer(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--renderer", choices=RENDERERS, default="auto", help="OpenGL, the CPU one, or auto")
+
+
+def add_quiet(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def pipeline_config(args):
+    """The :class:`~activepose.pipeline.PipelineConfig` of a command: ``--config``'s file over the defaults,
+    then ``--threads``. Raises :class:`~activepose.config.ConfigError` naming the file and the key."""
+    from activepose.config import load_config
+    from activepose.pipeline import PipelineConfig
+
+    cfg = load_config(PipelineConfig, args.config) if getattr(args, "config", None) else PipelineConfig()
+    if getattr(args, "threads", None) is not None:
+        cfg = replace(cfg, threads=args.threads)
+    return cfg
+
+
+def load_model(args):
+    """The part of ``--part`` / ``--model`` (default: the default built-in part)."""
+    from activepose.objects import DEFAULT_PART, ObjectModel, builtin_part
+
+    if getattr(args, "model", None):
+        info = args.models_info
+        if args.symmetry:
+            info = json.loads(args.symmetry)
+        return ObjectModel.from_file(args.model, models_info=info)
+    return builtin_part(getattr(args, "part", None) or DEFAULT_PART)
+
+
+def dataset_model(args, dataset: Path):
+    """The part of a dataset: ``--part``/``--model``, else the built-in part recorded by ``activepose synth``,
+    else its ``models/obj_000001.ply``."""
+    from activepose.net import dataset_part
+    from activepose.objects import BUILTIN_PARTS, ObjectModel, builtin_part
+
+    if getattr(args, "model", None) or getattr(args, "part", None):
+        return load_model(args)
+    name, _ = dataset_part(dataset)
+    if name in BUILTIN_PARTS:
+        return builtin_part(name)
+    mesh = Path(dataset) / "models" / "obj_000001.ply"
+    if mesh.exists():
+        return ObjectModel.from_file(mesh)
+    return load_model(args)

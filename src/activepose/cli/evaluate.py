@@ -1,0 +1,78 @@
+"""``activepose evaluate``: the paper's tables and curves for a dataset (markdown, CSV, PNG)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from ._common import add_measurements, add_part, dataset_model, int_list, load_model, pipeline_config
+
+HELP = "the paper's tables and curves for a dataset (markdown, CSV, PNG)"
+USAGE = "activepose evaluate (--dataset DIR | --robi DIR --object NAME) --out DIR\n       [options]"
+
+
+def _policies(text: str) -> tuple[str, ...]:
+    return tuple(x for x in text.split(",") if x)
+
+
+def add_arguments(p) -> None:
+    from activepose.pipeline.evaluation import EvaluationConfig
+
+    d = EvaluationConfig.__dataclass_fields__
+    g = p.add_mutually_exclusive_group(required=True)
+    g.add_argument("--dataset", metavar="DIR", help="BOP-layout dataset folder")
+    g.add_argument("--robi", metavar="DIR", help="ROBI dataset root (with --object and --part/--model)")
+    p.add_argument("--object", metavar="NAME", help="ROBI object folder, e.g. Zigzag")
+    p.add_argument("--sensor", default="Ensenso", choices=["Ensenso", "RealSense"], help="ROBI sensor")
+    p.add_argument("--scenes", type=int, metavar="N", help="evaluate only the first N scenes")
+    p.add_argument("--view-counts", type=int_list, default=d["view_counts"].default, metavar="N,N",
+                   help="fixed view counts (default {})".format(",".join(map(str, d["view_counts"].default))))
+    p.add_argument("--policies", type=_policies, default=d["policies"].default, metavar="P,P",
+                   help="policies compared (default {}; empty: none)".format(",".join(d["policies"].default)))
+    p.add_argument("--init-views", type=int, default=d["init_views"].default, metavar="N",
+                   help=f"initial views of the active runs (default {d['init_views'].default})")
+    p.add_argument("--max-views", type=int, default=d["max_views"].default, metavar="N",
+                   help=f"view budget of the active runs (default {d['max_views'].default})")
+    p.add_argument("--seeds", type=int, default=d["seeds"].default, metavar="N", help="runs of the random policy")
+    p.add_argument("--out", required=True, metavar="DIR", help="output folder (report.md, CSVs, PNGs)")
+    add_measurements(p)
+    add_part(p)
+
+
+def run(args) -> int:
+    from rich.console import Console
+
+    from activepose.data.bop import list_scenes
+    from activepose.nbv import NBVConfig
+    from activepose.pipeline import EvaluationConfig, evaluate_dataset, load_frontend, write_report
+
+    config = pipeline_config(args)  # a bad --config fails here, before any work
+    loader = None
+    if args.robi:
+        from activepose.data.robi import list_robi_scenes, load_robi_scene
+
+        if not args.object:
+            raise ValueError("--robi needs --object (e.g. Zigzag)")
+        dataset = Path(args.robi)
+        paths = list_robi_scenes(dataset, args.object)
+        sensor = args.sensor
+
+        def loader(p):
+            return load_robi_scene(p, sensor=sensor)
+
+        model = load_model(args)
+    else:
+        dataset = Path(args.dataset)
+        paths = list_scenes(dataset)
+        model = dataset_model(args, dataset)
+    if args.scenes:
+        paths = paths[: args.scenes]
+    frontend = load_frontend(model, args.weights, config, progress=True) if args.measurements == "learned" else None
+    cfg = EvaluationConfig(view_counts=args.view_counts, policies=args.policies, init_views=args.init_views,
+                           max_views=args.max_views, seeds=args.seeds, measurements=args.measurements,
+                           nbv=NBVConfig(information=config.information))  # evaluate_dataset adds the front end's
+    result = evaluate_dataset(dataset, model, cfg, frontend, scenes=paths, loader=loader, pipeline=config)
+    written = write_report(result, args.out)
+    console = Console()
+    console.print(Path(written["report"]).read_text())
+    console.print(f"[green]wrote[/green] {', '.join(str(p) for p in written.values())}")
+    return 0

@@ -1,0 +1,77 @@
+"""``activepose synth``: physics-made bins of a part rendered from many views, in BOP layout."""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import replace
+
+from ._common import RENDERERS, add_config, add_part, add_quiet, load_model
+
+HELP = "physics-made synthetic bins rendered from many views (BOP layout)"
+USAGE = "activepose synth [--part NAME | --model MESH] --out DIR [--scenes N]\n       [--views V] [options]"
+
+# Flags that set a SynthConfig field of the same name; unset, the field keeps --config's value (or the default).
+FIELDS = ("scenes", "views", "parts", "material", "monochrome", "width", "height", "seed", "renderer", "image_format")
+
+
+def _base():
+    from activepose.synth import SynthConfig
+
+    return SynthConfig(scenes=2)  # the command's default: one bin to look at, one to hold out
+
+
+def _parts_range(text: str) -> tuple[int, int]:
+    try:
+        if "-" in text:
+            a, b = text.split("-", 1)
+            return int(a), int(b)
+        return int(text), int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected N or MIN-MAX, got {text!r}") from None
+
+
+def add_arguments(p) -> None:
+    from activepose.synth.randomize import MATERIALS
+
+    d = _base()
+    add_part(p, "built-in part name (default: zigzag)")
+    p.add_argument("--out", required=True, metavar="DIR", help="dataset folder to write (see --overwrite)")
+    p.add_argument("--scenes", type=int, metavar="N", help=f"number of bins (default {d.scenes})")
+    p.add_argument("--views", type=int, metavar="V", help=f"views per bin, of {d.candidates} (default {d.views})")
+    p.add_argument("--parts", type=_parts_range, metavar="N|MIN-MAX",
+                   help=f"parts per bin (default {d.parts[0]}-{d.parts[1]})")
+    p.add_argument("--material", choices=MATERIALS, help=f"part material family (default {d.material})")
+    p.add_argument("--monochrome", action="store_true", default=None, help="grey images, like ROBI's Ensenso")
+    p.add_argument("--width", type=int, help=f"image width (default {d.width})")
+    p.add_argument("--height", type=int, help=f"image height (default {d.height})")
+    p.add_argument("--seed", type=int, help="the same seed gives the same data, whatever --workers (default 0)")
+    p.add_argument("--renderer", choices=RENDERERS, help="OpenGL, the CPU one, or auto (default)")
+    p.add_argument("--image-format", choices=["jpg", "png"], help=f"rgb/ format (default {d.image_format})")
+    p.add_argument("--workers", type=int, default=1, metavar="N", help="parallel processes (one scene each)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
+    add_config(p, "SynthConfig (camera ring, bin, edges)")
+    add_quiet(p)
+
+
+def synth_config(args):
+    """The command's :class:`~activepose.synth.SynthConfig`: ``--config`` over its defaults, then the flags."""
+    from activepose.config import load_config
+    from activepose.synth import SynthConfig
+
+    cfg = load_config(SynthConfig, args.config, base=_base()) if args.config else _base()
+    return replace(cfg, **{k: getattr(args, k) for k in FIELDS if getattr(args, k) is not None})
+
+
+def run(args) -> int:
+    from rich.console import Console
+
+    from activepose.synth import generate_dataset
+
+    cfg = synth_config(args)
+    model = load_model(args)
+    s = generate_dataset(model, args.out, cfg, workers=args.workers, overwrite=args.overwrite,
+                         progress=not args.quiet)
+    Console(stderr=True).print(
+        f"[green]wrote[/green] {args.out}: {s['scenes']} scenes, {s['views']} views, {s['parts_total']} parts, "
+        f"{s['s_per_view'] * 1000:.0f} ms per view ({s['workers']} worker{'s' if s['workers'] > 1 else ''})")
+    return 0
