@@ -2,7 +2,7 @@
 
     python benchmarks/bench_estimate.py [--scenes 50] [--nees-trials 1000] [--part zigzag]
 
-The issue's three acceptance figures, written atomically to benchmarks/results/estimate.md:
+Three figures, written atomically to benchmarks/results/estimate.md:
 
 1. accuracy: 20-part bins (pybullet drop, visible fractions from the renderer), 8 views, centre
    noise σ = 1.5 px, orientation noise 5° (per axis of the rotation vector), 20 % orientation
@@ -15,6 +15,8 @@ The issue's three acceptance figures, written atomically to benchmarks/results/e
    orientation (target ≤ 0.2 ms), and every stage including association and object creation.
 
 Scenes are rendered once and cached under the activepose cache folder. Not run by CI.
+
+``python benchmarks/run.py estimate`` runs it with the arguments of ``benchmarks/manifests/estimate.toml``.
 """
 
 from __future__ import annotations
@@ -28,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from activepose.estimate import (
-    AssociationConfig,
+    SIMULATED_SCENE,
     NoiseModel,
     SceneConfig,
     SceneEstimator,
@@ -166,8 +168,7 @@ def main() -> None:
     model = builtin_part(args.part)
     scenes = load_scenes(args.part, args.scenes, 8, 20, args.seed)
     t_render = time.perf_counter() - t0
-    # The bin (BinSpec defaults: 0.30 × 0.22 × 0.10 m) with a margin: where parts may be created.
-    config = SceneConfig(association=AssociationConfig(workspace=((-0.17, -0.13, -0.01), (0.17, 0.13, 0.12))))
+    config = SIMULATED_SCENE  # the synthetic bin as workspace, the paper's orientation information
     const = NoiseModel.constant(sigma_px=1.5, rot_sigma_deg=5.0, outlier_rate=0.2)
     varied = NoiseModel(sigma_px=1.5, rot_sigma_deg=5.0, outlier_rate=0.2)
 

@@ -2,7 +2,7 @@
 
     python benchmarks/bench_match.py [--scenes 2] [--views 8] [--seed 0] [--parts zigzag gear ...]
 
-For every built-in part and every part in ../shared/models (skipped when absent):
+For every built-in part and every part of the shared models folder (skipped when absent):
 
 * builds its template bank (timed, fresh, not from the cache);
 * renders ``--scenes`` physics bins × ``--views`` views (``activepose.synth.render_scene``, a seed the
@@ -15,6 +15,8 @@ Then, in the same run, the two LINE-2D screening kernels on the same instances a
 ``--multiscale-part``, and the error with and without the viewing-ray correction for parts placed near the
 image corners.
 Writes benchmarks/results/match.md and match.json (atomically). Not run by CI.
+
+``python benchmarks/run.py match`` runs it with the arguments of ``benchmarks/manifests/match.toml``.
 """
 
 from __future__ import annotations

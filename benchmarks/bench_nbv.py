@@ -1,4 +1,4 @@
-"""Next-best-view on physics-made bins with simulated, view-dependent measurements (issue 6).
+"""Next-best-view on physics-made bins with simulated, view-dependent measurements.
 
     python benchmarks/bench_nbv.py [--scenes 10] [--seeds 2] [--max-views 8] [--part zigzag]
 
@@ -19,6 +19,8 @@ first two). Written atomically to benchmarks/results/nbv.md and nbv.png:
 Policies: ``nbv`` (the paper: constant measurement quality), ``nbv-occ`` (predicted information
 weighted by visibility rendered from the current estimate), ``max-distance`` (farthest camera
 centre), ``max-angle`` (farthest viewing direction), ``random``.
+
+``python benchmarks/run.py nbv`` runs it with the arguments of ``benchmarks/manifests/nbv.toml``.
 """
 
 from __future__ import annotations
@@ -258,7 +260,7 @@ def main() -> None:
 
     n_runs = len(res["nbv"]["strict"])
     lines = [
-        "# Next-best-view (issue 6)", "",
+        "# Next-best-view, simulated measurements", "",
         f"`python benchmarks/bench_nbv.py --scenes {args.scenes} --seeds {args.seeds} --max-views {args.max_views} "
         f"--part {args.part}`; {platform.processor() or platform.machine()}, {os.cpu_count()} cores (shared), "
         f"{time.perf_counter() - t_start:.0f} s in all.", "",
@@ -267,7 +269,7 @@ def main() -> None:
         "measurements with the view-dependent `NoiseModel()` defaults (σ 1.5 px / 5° at 0.6 m, fully visible, "
         "face-on; 20 % orientation outliers, more when occluded; detection ramps with visible fraction). Initial "
         "views: the scene's first two, the same for every policy. Accuracy counts (view, part) pairs with visible "
-        "fraction > 0.75 in the views used (DESIGN §4); rates are means over runs.", "",
+        "fraction > 0.75 in the views used (as BOP counts); rates are means over runs.", "",
         "## Does the simulated noise depend on the view?", "",
         "Mean centre σ (px) of the simulated detections (3 bins, all 55 views):", "",
         "| visible fraction | σ px | n |", "|---|---|---|",

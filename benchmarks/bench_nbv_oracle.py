@@ -1,6 +1,6 @@
-"""What each policy's score says about the third view, against what the third view really gives (issue 7).
+"""What each policy's score says about the third view, against what the third view really gives.
 
-    python benchmarks/bench_nbv_oracle.py [--parts fandisk] [--scenes 16] [--bins 8] [--screen-sigmas 3]
+    python benchmarks/bench_nbv_oracle.py [--parts fandisk] [--scenes 16] [--bins 8] [--config pipeline.toml]
 
 For each held-out bin of ``bench_parts.py`` (learned measurements): the two initial views, then *every*
 remaining candidate tried as the third view on a copy of the estimator (``ActiveSession.estimator_with``).
@@ -28,6 +28,7 @@ import numpy as np
 from rich.logging import RichHandler
 from scipy.stats import spearmanr
 
+from activepose.config import ConfigError, load_config
 from activepose.data.bop import list_scenes, load_scene
 from activepose.io import atomic_write_text
 from activepose.nbv import (
@@ -67,7 +68,7 @@ def oracle_bin(session: ActiveSession, visib: np.ndarray, T_w_c: np.ndarray, edg
     scores = {}
     for name, (pol, zref) in SCORES.items():
         cfg = NBVConfig(information=frontend.information(InformationConfig(reference_depth_m=zref)))
-        # the past views weighed as the predictions are (before 2026-12-20 21:00 they were not)
+        # the past views weighed as the predictions are
         d = replace(dec, belief=session.belief(information=cfg.information))
         scores[name] = make_policy(pol, edges, cfg).choose(d).scores
     init = list(session.views)
@@ -127,19 +128,22 @@ def main() -> None:
     ap.add_argument("--bins", type=int, default=8, help="how many of its bins to try every candidate in")
     ap.add_argument("--seed", type=int, default=901)
     ap.add_argument("--weights", help="weights file (default: what the pipeline loads for the part)")
-    ap.add_argument("--screen-sigmas", type=float, default=3.0, help="FrontEndConfig.screen_sigmas (0: off)")
+    ap.add_argument("--config", type=Path, help="PipelineConfig TOML (what differs from the defaults)")
     ap.add_argument("--name", default="nbv_oracle")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results"))
     args = ap.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(message)s", handlers=[RichHandler(show_path=False)])
     warnings.filterwarnings("ignore", category=UserWarning)
     parts = available_parts()
+    base = PipelineConfig(threads=2)
+    try:  # a bad file stops here, before any work
+        pcfg = load_config(PipelineConfig, args.config, base=base) if args.config else base
+    except ConfigError as e:
+        raise SystemExit(f"error: {e}") from None
     results = {}
     for name in args.parts.split(","):
         model = parts[name]()
         data = bench_dataset(model, args.scenes, args.seed)
-        pcfg = PipelineConfig(threads=2, probe_misses=True)
-        pcfg = replace(pcfg, frontend=replace(pcfg.frontend, screen_sigmas=args.screen_sigmas or None))
         frontend = load_frontend(model, args.weights, pcfg)
         frontend.warmup()
         edges = EdgePoints.from_bank(frontend.bank, 32, model.symmetries)
@@ -152,7 +156,7 @@ def main() -> None:
             gt = scene_ground_truth(scene)
             W, H = scene_image_size(scene)
             vis = VisibilityPredictor(model, VisibilityConfig(width=W, height=H, bin=bin_spec))
-            cfg = ActiveConfig(init_views=(0, 1), stop=StoppingRule(2), scene=pcfg.scene_config())
+            cfg = ActiveConfig(init_views=(0, 1), stop=StoppingRule(2), scene=pcfg.scene)
             s = ActiveSession(scene.T_w_c, scene.K, learned_acquire(scene, frontend), model,
                               make_policy("nbv-occlusion", edges), edges, cfg, vis, gt, aligner, frontend.center_o)
             s.run()

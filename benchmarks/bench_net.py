@@ -6,11 +6,13 @@
 zigzag, 20 scenes × 8 views, seed 900; the shipped weights were trained on seed 100). Writes
 benchmarks/results/net.md (atomically). Not run by CI.
 
-Counting (paper Table 1 / DESIGN §4): ground-truth instances with visib_fract > 0.75 are the targets.
+Counting (paper Table 1): ground-truth instances with visib_fract > 0.75 are the targets.
 Detection rate = targets matched one-to-one (greedy by score) by a detection with IoU above the
 threshold; false rate = detections matched to no instance at all (any visibility) at that threshold.
 Mask IoU, edge F-score (2 px), centre error and Σ_u calibration are over targets with a detection at
 IoU > 0.5 (full pipeline), and separately on ground-truth boxes (MEC-Net alone), in image pixels.
+
+``python benchmarks/run.py net`` runs it with the arguments of ``benchmarks/manifests/net.toml``.
 """
 
 from __future__ import annotations
@@ -154,8 +156,9 @@ def main() -> None:
     from rich.progress import track
 
     from activepose.net import FramePredictor
-    from activepose.net.checkpoint import default_weights, load_file
+    from activepose.net.checkpoint import default_weights
     from activepose.net.data import dataset_vote_point
+    from activepose.nn.checkpoint import load_file
 
     torch.set_num_threads(args.threads)
     weights = Path(args.weights) if args.weights else default_weights("zigzag")
@@ -259,7 +262,7 @@ def main() -> None:
         f"detector {tr.get('detector', {}).get('steps', 0)} steps in "
         f"{tr.get('detector', {}).get('elapsed_s', 0) / 60:.1f} min, MEC-Net {tr.get('mecnet', {}).get('steps', 0)} "
         f"steps in {tr.get('mecnet', {}).get('elapsed_s', 0) / 60:.1f} min: {t_train / 60:.1f} min of optimisation "
-        "(2 threads; data building and calibration excluded, see README for the full command's wall time)"
+        "(2 threads; data building and calibration excluded)"
         + _lineage(tr) + ".", "",
     ]
     out = Path(args.out)

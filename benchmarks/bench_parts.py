@@ -1,19 +1,23 @@
-"""Every part, learned measurements: the built-in parts and the CAD parts of ``../shared/models/`` (issue 7).
+"""Every part, learned measurements: the built-in parts and the CAD parts of the shared models folder.
 
     python benchmarks/bench_parts.py [--weights W.pt] [--scenes 4] [--parts zigzag,gear,...] [--name parts]
+                                     [--config pipeline.toml]
 
 For each part: held-out bins (10–20 parts, random material, seed 901: not a training seed) rendered
 from all 55 candidate views, every view run once through the learned front end and shared by:
 ADD* and (5 mm, 10°) at 4 and 8 fixed views (paper Tables 2–4) and NBV / Random (2 draws per bin) /
 Max-Distance at 2 initial + 2 chosen views (Table 6). ``--weights`` (default: what the pipeline loads
-for the part — its own shipped weights, else the shipped generic ones). The table says whether the
-weights were trained on the part ("seen") or not ("unseen": a new part without any training).
+for the part — its own shipped weights, else the shipped generic ones). ``--config``: a PipelineConfig
+TOML stating what differs from the defaults; the row's label lists those settings. The table says whether
+the weights were trained on the part ("seen") or not ("unseen": a new part without any training).
 
-Rows are kept per (part, weights) in ``<name>.json`` and the table is rewritten after each part, so
-an interrupted run keeps what it measured and a later run adds to it. Written atomically to
+Rows are kept per (part, label, seed, bins) in ``<name>.json`` and the table is rewritten after each part,
+so an interrupted run keeps what it measured and a later run adds to it. Written atomically to
 ``benchmarks/results/<name>.md``. ``--with OTHER`` copies the rows of another results file (its parts among
 ``--parts``, each with the command that measured it) into this one, to be paired with the new rows on the
 same bins ("Weights against weights"): with ``--rewrite``, without measuring.
+
+The headline results are made by ``benchmarks/run.py`` from manifests, with this module's measuring code.
 """
 
 from __future__ import annotations
@@ -33,9 +37,10 @@ import numpy as np
 from rich.logging import RichHandler
 
 from activepose.cache import cache_dir
+from activepose.config import ConfigError, load_config, to_dict
 from activepose.evaluate import bootstrap_difference, bootstrap_mean_rate, bootstrap_rate
 from activepose.io import atomic_write_text
-from activepose.nbv import InformationConfig, NBVConfig
+from activepose.nbv import NBVConfig
 from activepose.objects import BUILTIN_PARTS, ObjectModel, builtin_part
 from activepose.pipeline import (
     EvaluationConfig,
@@ -72,77 +77,68 @@ def bench_dataset(model, scenes: int, seed: int) -> Path:
     return data
 
 
-def measure_part(model, weights, scenes: int, seed: int, threads: int,
-                 policies=("nbv", "random", "max-distance"), reference_depth: float | None = None,
-                 flip: bool = False, threshold: float | None = None, probe: bool | None = None,
-                 score_knee: float = 0.0, screen_sigmas: float | None = None,
-                 resolution_px: float | None = None, view_counts: tuple[int, ...] = (4, 8),
-                 occluded_sigma_power: float = 0.0, dissolve: bool = False,
-                 rescue: float | None = None, match_threads: int | None = None,
-                 rescue_first_offsets: tuple[float, ...] | None = None,
-                 rescue_min_cost: float | None = None) -> dict:
-    from activepose.net.checkpoint import default_weights, load_file
+# The 2 + 2 comparison of paper Table 6: two initial views, two chosen; Random drawn twice per bin.
+INIT_VIEWS, MAX_VIEWS, RANDOM_DRAWS = 2, 4, 2
+# Settings that leave the poses alone (thread counts): left out of a row's label.
+_QUIET = {"threads", "match_threads", "callback_threads"}
 
+
+def config_changes(got: dict, ref: dict, prefix: str = "") -> list[str]:
+    """``key=value`` (dotted keys, TOML-like values) for each setting of ``got`` that differs from ``ref``, both
+    :func:`activepose.config.to_dict` trees."""
+    out = []
+    for k, v in got.items():
+        if isinstance(v, dict) and isinstance(ref.get(k), dict):
+            out += config_changes(v, ref[k], f"{prefix}{k}.")
+        elif v != ref.get(k) and k not in _QUIET:
+            out.append(f"{prefix}{k}={json.dumps(v, ensure_ascii=False)}")
+    return out
+
+
+def run_label(base: str, pipeline: PipelineConfig) -> str:
+    """A row's label: ``base`` (the weights file's name) and each setting that differs from the defaults."""
+    return " ".join([base, *config_changes(to_dict(pipeline), to_dict(PipelineConfig()))])
+
+
+def measure_part(model, weights, scenes: int, seed: int, pipeline: PipelineConfig,
+                 policies: tuple[str, ...] = ("nbv", "random", "max-distance"), view_counts: tuple[int, ...] = (4, 8),
+                 measurements: str = "learned") -> dict:
+    """One row: ``model`` on its held-out bins (``scenes``, ``seed``) with ``pipeline``; ADD* and (5 mm, 10°) at
+    ``view_counts`` fixed views and of each of ``policies`` at 2 + 2 views (NBV's measurement model:
+    ``pipeline.information``, as live). ``weights``: a weights file (``None``: what the pipeline loads for the part).
+    ``measurements="simulated"``: ground truth with the view-dependent noise model instead of the learned front end
+    (no weights loaded)."""
+    from activepose.net.checkpoint import default_weights
+    from activepose.nn.checkpoint import load_file
+
+    nbv = NBVConfig(information=pipeline.information)
     data = bench_dataset(model, scenes, seed)
-    pcfg = PipelineConfig(threads=threads, detector_flip=flip, refined_center_score_knee=score_knee,
-                          dissolve_interpenetrating=dissolve)
-    if probe is not None:  # None: the config's default (on since 2026-12-22)
-        pcfg = replace(pcfg, probe_misses=probe)
-    if rescue is not None:  # None: the config's default (0.9 since 2026-12-22); 0: off
-        pcfg = replace(pcfg, rescue_fit_ratio=rescue or None)
-    if match_threads is not None:
-        pcfg = replace(pcfg, match_threads=match_threads)
-    if rescue_first_offsets is not None:
-        pcfg = replace(pcfg, rescue_first_offsets=rescue_first_offsets)
-    if rescue_min_cost is not None:
-        pcfg = replace(pcfg, rescue_min_cost=rescue_min_cost)
-    if screen_sigmas is not None:
-        pcfg = replace(pcfg, frontend=replace(pcfg.frontend, screen_sigmas=screen_sigmas or None))
-    if threshold is not None:  # else the config's own default
-        pcfg = replace(pcfg, detector_threshold=threshold)
-    if occluded_sigma_power:
-        pcfg = replace(pcfg, frontend=replace(pcfg.frontend, occluded_sigma_power=occluded_sigma_power))
-    if resolution_px == 0:  # NBV without the front end's resolution (the paper's)
-        pcfg = replace(pcfg, frontend=replace(pcfg.frontend, nbv_resolution=False))
+    frontend, setup = None, 0.0
+    if measurements == "learned":
+        t0 = time.perf_counter()
+        frontend = load_frontend(model, weights, pipeline)
+        frontend.warmup()
+        setup = time.perf_counter() - t0
+    cfg = EvaluationConfig(view_counts=tuple(view_counts), policies=tuple(policies), init_views=INIT_VIEWS, nbv=nbv,
+                           max_views=MAX_VIEWS, seeds=RANDOM_DRAWS, measurements=measurements)
     t0 = time.perf_counter()
-    frontend = load_frontend(model, weights, pcfg)
-    frontend.warmup()
-    setup = time.perf_counter() - t0
-    nbv = NBVConfig(information=InformationConfig(reference_depth_m=reference_depth,
-                                                  resolution_px=resolution_px or None))
-    cfg = EvaluationConfig(view_counts=tuple(view_counts), policies=tuple(policies), init_views=2, nbv=nbv,
-                           max_views=4, seeds=2, measurements="learned")
-    t0 = time.perf_counter()
-    res = evaluate_dataset(data, model, cfg, frontend, pipeline=pcfg)
+    res = evaluate_dataset(data, model, cfg, frontend, pipeline=pipeline)
     wall = time.perf_counter() - t0
-    resolution_px = res.config.nbv.information.resolution_px  # the one in use (default: the front end's)
-    wpath = weights if weights is not None else default_weights(model.name)
-    # the label says what ran, whatever the defaults: rows before 2026-12-21 15:00 had no margin ("+rescue 1.1"
-    # alone), before 2026-12-22 no "cov×" (it was 1)
-    scfg = pcfg.scene_config()
-    probe, rescue, screen_sigmas = pcfg.probe_misses, pcfg.rescue_fit_ratio, pcfg.frontend.screen_sigmas
-    margin, cov_scale = scfg.rescue_margin, scfg.rescue_cov_scale
-    starts = " views" if scfg.rescue_view_starts else ""  # rows before 2026-12-22 02:00: the offsets alone
-    starts += "+" + ",".join(f"{m:g}" for m in scfg.rescue_first_offsets) if scfg.rescue_first_offsets else ""
-    starts += f" min {scfg.rescue_min_cost:g}" if scfg.rescue_min_cost else ""  # rows before 05:00 had none
-    w = load_file(wpath)
-    trained_on = w.get("parts") or [w["part"]]
-    label = (Path(wpath).name + (" +flip" if flip else "") + (" +probe" if probe else "")
-             + (f" +knee {score_knee}" if score_knee else "")
-             + (f" +screen {screen_sigmas:g}σ" if screen_sigmas else "")
-             + (f" +occl {occluded_sigma_power:g}" if occluded_sigma_power else "")
-             + (" +room" if dissolve else "")
-             + (f" +rescue {rescue:g} {100 * margin:g}% cov×{cov_scale:g}{starts}" if rescue else "")
-             + (f" +res {resolution_px:g}px" if resolution_px else "")
-             + (f" +zref {reference_depth:g}" if reference_depth else "")
-             + (f" @{threshold:g}" if threshold is not None else ""))
-    row = {"part": model.name, "reference_depth_m": reference_depth, "resolution_px": resolution_px, "weights": label,
-           "seen": model.name in trained_on, "scenes": scenes, "seed": seed, "setup_s": round(setup, 1),
-           "wall_s": round(wall, 1), "match_threads": pcfg.match_threads,
+    if measurements == "learned":
+        wpath = Path(weights if weights is not None else default_weights(model.name))
+        w = load_file(wpath)
+        base, seen = wpath.name, model.name in (w.get("parts") or [w["part"]])
+    else:
+        wpath, base, seen = None, measurements, False
+    row = {"part": model.name, "weights": run_label(base, pipeline), "weights_file": str(wpath or ""),
+           "seen": seen, "scenes": scenes, "seed": seed, "measurements": measurements,
+           "resolution_px": res.config.nbv.information.resolution_px,  # the one in use (default: the front end's)
+           "setup_s": round(setup, 1), "wall_s": round(wall, 1),
            "ms_per_view": 1000.0 * sum(v for k, v in res.timings.items() if k != "orientation")
            / max(res.views_measured, 1)
            + 1000.0 * sum(res.update_timings.values()) / max(res.views_updated, 1),
-           "orientation_ms_per_view": 1000.0 * res.update_timings.get("orientation", 0.0) / max(res.views_updated, 1)}
+           "orientation_ms_per_view": 1000.0 * res.update_timings.get("orientation", 0.0) / max(res.views_updated, 1),
+           "pipeline": to_dict(pipeline), "nbv": to_dict(res.config.nbv)}
     for n in cfg.view_counts:
         a, s, t = res.pooled("fixed", n)
         row[f"add_{n}"], row[f"strict_{n}"], row[f"n_{n}"] = a, s, t
@@ -150,7 +146,7 @@ def measure_part(model, weights, scenes: int, seed: int, threads: int,
             res.false_share("fixed", n)
         row[f"correct_confident_{n}"] = res.correct_share_confident("fixed", n)
     for p in cfg.policies:
-        a, s, _ = res.pooled(p, 4)
+        a, s, _ = res.pooled(p, MAX_VIEWS)
         row[f"add_{p}"], row[f"strict_{p}"] = a, s
     # per bin, for intervals over bins (activepose.evaluate.intervals) computed when the table is written
     row["records"] = [{"scene": r.scene, "mode": r.mode, "n_views": list(r.n_views), "add": list(r.add),
@@ -177,26 +173,24 @@ def _correct(r: dict) -> str:
 
 
 def table(rows: list[dict]) -> list[str]:
-    pols = [("nbv", "2+2 NBV ADD* / 5/10"), ("nbv-occlusion", "NBV occlusion-aware"), ("random", "Random"),
+    """One line per row: fixed views, the 2 + 2 policies it has (ADD* / 5/10), false estimates, speed."""
+    pols = [("nbv", "NBV"), ("nbv-occlusion", "NBV-occlusion"), ("random", "Random"),
             ("max-distance", "Max-Distance"), ("max-angle", "Max-Angle")]
-    optional = ("nbv-occlusion", "max-angle")
-    pols = [(p, h) for p, h in pols if p not in optional or any(f"add_{p}" in r for r in rows)]
+    pols = [(p, h) for p, h in pols if any(f"add_{p}" in r for r in rows)]
     false = any("false_4" in r for r in rows)
     correct = any("correct_confident_4" in r for r in rows)
-    head = ("| part | weights | trained on it | trials (8 v) | ADD* 4 v | 5/10 4 v | ADD* 8 v | 5/10 8 v | "
-            + " | ".join(h for _, h in pols) + (" | false est. 4 v / 8 v (confident)" if false else "")
-            + (" | confident with ADD* correct 4 v / 8 v" if correct else "") + " | ms/view |")
-    out = [head, "|" + "---|" * (head.count("|") - 1)]
+    cols = ["part", "weights", "trained on it", "trials (8 v)", "ADD* 4 v", "5/10 4 v", "ADD* 8 v", "5/10 8 v",
+            *(f"2+2 {h} ADD* / 5/10" for _, h in pols), *(["false est. 4 v / 8 v (confident)"] if false else []),
+            *(["confident with ADD* correct 4 v / 8 v"] if correct else []), "ms/view"]
+    out = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
     seeds = len({r.get("seed") for r in rows}) > 1
     for r in rows:
         part = f"{r['part']} (seed {r.get('seed')})" if seeds else r["part"]
-        cells = " | ".join(f"{_pct(r.get(f'add_{p}'))} / {_pct(r.get(f'strict_{p}'))}" for p, _ in pols)
-        out.append(
-            f"| {part} | {r['weights']} | {'yes' if r['seen'] else 'no'} | {r.get('n_8', '–')} | "
-            f"{_pct(r.get('add_4'))} | {_pct(r.get('strict_4'))} | "
-            f"{_pct(r.get('add_8'))} | {_pct(r.get('strict_8'))} | "
-            f"{cells} | " + (f"{_false(r)} | " if false else "") + (f"{_correct(r)} | " if correct else "")
-            + f"{r['ms_per_view']:.0f} |")
+        cells = [part, r["weights"], "yes" if r["seen"] else "no", str(r.get("n_8", "–")),
+                 *(_pct(r.get(k)) for k in ("add_4", "strict_4", "add_8", "strict_8")),
+                 *(f"{_pct(r.get(f'add_{p}'))} / {_pct(r.get(f'strict_{p}'))}" for p, _ in pols),
+                 *([_false(r)] if false else []), *([_correct(r)] if correct else []), f"{r['ms_per_view']:.0f}"]
+        out.append("| " + " | ".join(cells) + " |")
     return out
 
 
@@ -341,80 +335,51 @@ def weights_table(rows: list[dict], mode: str = "fixed") -> list[str]:
     return [head, "|" + "---|" * (head.count("|") - 1), *out]
 
 
-def report(args, rows: list[dict]) -> str:
-    """The markdown of ``<name>.md``: how it was run, the table, the intervals, the commands of the rows."""
+METHOD = (
+    "Per part: held-out bins of 10–20 parts (never a training seed), 55 candidate views each; trials are (view, "
+    "part) pairs with the part visible > 75 % in that view. Fixed views spread over the view list; 2 + 2: the "
+    "first two views, then each policy's two (Random: mean of 2 draws per bin, seeds 1000 · bin + s). "
+    "Accuracies in %; \"trained on it: no\" means the weights never saw the part. False est.: estimates matched "
+    "to no part of the bin, % of all estimates (in brackets: of those `activepose.estimate.confident` keeps, the "
+    "live API's `poses(confident=True)`). Confident with ADD* correct: the share of the confident estimates "
+    "matched to a part with ADD* below 10 % of its diameter. ms/view: every stage (front end and estimator). "
+    "A row's label is its weights file and each setting that differs from the defaults (`key=value`).")
+
+INTERVALS = (
+    "95 % intervals over bins (`activepose.evaluate.bootstrap_rate`; bins resampled, not trials, since the "
+    "parts of one bin fail together); the 2 + 2 policies' differences in points, (5 mm, 10°) and in brackets "
+    "ADD*, bins resampled jointly (`bootstrap_difference`), bold where the interval excludes 0 on at least 8 "
+    "bins (`RateInterval.settles`). \"N seeds pooled\": the bins of one part's rows of several seeds as one "
+    "benchmark. \"mean of N parts\": the mean over the parts of one label (`bootstrap_mean_rate`).")
+
+
+def report(rows: list[dict], how: str, title: str = "Every part, learned measurements") -> str:
+    """The markdown of a results file: ``how`` it was run, the table, the intervals, the commands of the rows."""
     ci = interval_table(rows)
     wt = weights_table(rows)
     policies = dict.fromkeys(x.mode.split("#")[0] for r in rows for x in _records(r) if x.mode != "fixed")
     wp = {m: t for m in policies if (t := weights_table(rows, m))}
-    bins = ("held-out bins of 10–20 parts (`--scenes` and `--seed` of its row's run, never a training seed)"
-            if args.rewrite else
-            f"{args.scenes} held-out bins of 10–20 parts (seed {args.seed}, not a training seed)")
-    first_offsets = (" --rescue-first-offsets " + ",".join(f"{m:g}" for m in args.rescue_first_offsets)
-                     if getattr(args, "rescue_first_offsets", None) else "")
-    min_cost = (f" --rescue-min-cost {args.rescue_min_cost:g}"
-                if getattr(args, "rescue_min_cost", None) is not None else "")
     lines = [
-        "# Every part, learned measurements (`benchmarks/bench_parts.py`)",
-        "",
-        f"Rewritten from `{args.name}.json` without measuring (`--rewrite`), {time.strftime('%Y-%m-%d %H:%M')}; "
-        "the runs of the rows are listed at the end." if args.rewrite else
-        f"Last run: `python benchmarks/bench_parts.py --scenes {args.scenes} --seed {args.seed}"
-        f"{' --weights ' + args.weights if args.weights else ''}{' --flip' if args.flip else ''}"
-        f"{'' if args.probe is None else ' --probe' if args.probe else ' --no-probe'}"
-        f"{f' --score-knee {args.score_knee:g}' if args.score_knee else ''}"
-        f"{f' --screen-sigmas {args.screen_sigmas:g}' if args.screen_sigmas is not None else ''}"
-        f"{f' --occluded-sigma-power {args.occluded_sigma_power:g}' if args.occluded_sigma_power else ''}"
-        f"{' --dissolve-interpenetrating' if args.dissolve_interpenetrating else ''}"
-        f"{f' --rescue-fit-ratio {args.rescue_fit_ratio:g}' if args.rescue_fit_ratio is not None else ''}"
-        f"{f' --match-threads {args.match_threads}' if args.match_threads is not None else ''}"
-        f"{first_offsets}{min_cost}"
-        f"{f' --detector-threshold {args.detector_threshold:g}' if args.detector_threshold else ''}"
-        f"{f' --reference-depth {args.reference_depth}' if args.reference_depth else ''}"
-        f"{f' --resolution-px {args.resolution_px:g}' if args.resolution_px is not None else ''}` on "
-        f"{platform.node() or 'this machine'} "
-        f"({os.cpu_count()} cores), {time.strftime('%Y-%m-%d %H:%M')}, {args.threads} torch threads.",
-        "",
-        f"Per part: {bins}, 55 "
-        "candidate views each; trials are (view, part) pairs with the part visible > 75 % in that view. "
-        "Fixed views spread over the view list; 2 + 2: the first two views, then each policy's two "
-        "(Random: mean of 2 draws per bin, seeds 1000 · bin + s; rows measured before 2026-12-14 03:00 "
-        "drew the same two view pairs in every bin; NBV occlusion-aware, Max-Angle: rows of runs with them in "
-        "`--policies`). "
-        "Accuracies in %; \"trained on it: no\" means the weights never saw the "
-        "part. False est.: estimates matched to no part of the bin, % of all estimates (in brackets: of those "
-        "`activepose.estimate.confident` keeps: support ≥ 0.5, fit ≤ 1.3 × the bin's median and, in rows "
-        "measured from 2026-12-21 01:00, no more than 5 % of the volume inside a better-fitting estimate and, "
-        "from 2026-12-21 03:30, a translation σ ≤ 2 × the bin's median; the live API's `poses(confident=True)`); "
-        "rows before 2026-12-20 22:00 lack it. Confident with ADD* "
-        "correct: the share of the confident estimates matched to a part with ADD* below 10 % of its diameter, "
-        "the picks that would find their part where the estimate says (rows from 2026-12-21 01:00). "
-        "ms/view: every stage (front end and estimator).",
-        "",
-        *table(rows),
-        "",
-        *(["### How sure these figures are", "",
-           "Rows that kept their per-bin records (from 2026-12-21 05:00): 95 % intervals over bins "
-           "(`activepose.evaluate.bootstrap_rate`; bins resampled, not trials, since the parts of one bin fail "
-           "together); the 2 + 2 policies' differences in points, (5 mm, 10°) and in brackets ADD*, bins "
-           "resampled jointly (`bootstrap_difference`), bold where the interval excludes 0 on at least 8 bins "
-           "(`RateInterval.settles`). \"N seeds pooled\": the bins of one part's rows of several seeds as one "
-           "benchmark (the policies' differences over the bins that have them). \"mean of N parts\": "
-           "the mean over the parts of one weights label (`bootstrap_mean_rate`). With 4 bins an interval is "
-           "too narrow.", "", *ci, ""] if ci else []),
+        f"# {title}", "", how, "", METHOD, "", *table(rows), "",
+        *(["### How sure these figures are", "", INTERVALS, "", *ci, ""] if ci else []),
         *(["### Weights against weights, fixed views", "",
-           "Each weights label of a part against the first one in this file, on the bins both were measured on "
+           "Each label of a part against the first one in this file, on the bins both were measured on "
            "(seeds pooled): the pooled rates, then the difference in points [95 %], bins resampled jointly, bold "
            "where it excludes 0 on at least 8 bins.", "", *wt, ""] if wt else []),
         *[line for m, t in wp.items() for line in (f"### Weights against weights, 2 + 2 {m}", "",
                                                     "The same for the runs of that policy, at their last view.",
                                                     "", *t, "")],
-        "Runs that made these rows (weights paths as given):",
+        "Runs that made these rows:",
         "",
         *[f"- `{c}`" for c in dict.fromkeys(r.get("command", "?") for r in rows)],
         "",
     ]
     return "\n".join(lines)
+
+
+def machine(threads: int | None) -> str:
+    """This machine in words: node, cores, torch threads."""
+    return f"{platform.node() or 'this machine'} ({os.cpu_count()} cores), {threads or 'default'} torch threads"
 
 
 def _merge(rows: list[dict], new: list[dict], parts: list[str]) -> list[dict]:
@@ -452,46 +417,13 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=901)
     ap.add_argument("--parts", help="comma-separated part names (default: all)")
     ap.add_argument("--weights", help="weights file (default: what the pipeline loads for each part)")
-    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--config", type=Path,
+                    help="PipelineConfig TOML (what differs from the defaults, as `activepose estimate --config`)")
+    ap.add_argument("--threads", type=int, default=2, help="torch threads (the poses are the same for any count)")
     ap.add_argument("--name", default="parts", help="result file stem")
-    ap.add_argument("--reference-depth", type=float,
-                    help="NBV's σ scales as REF / depth (InformationConfig.reference_depth_m; default: constant)")
-    ap.add_argument("--resolution-px", type=float,
-                    help="NBV's σ grows with a part's image size above PX (InformationConfig.resolution_px; "
-                    "default: the front end's, FrontEndConfig.nbv_resolution; 0: off)")
     ap.add_argument("--view-counts", default="4,8", help="fixed view counts (comma-separated; empty: none)")
     ap.add_argument("--policies", default="nbv,random,max-distance",
                     help="2 + 2 policies (default nbv,random,max-distance; also nbv-occlusion, max-angle)")
-    ap.add_argument("--detector-threshold", type=float,
-                    help="detector score cut (default PipelineConfig.detector_threshold)")
-    ap.add_argument("--flip", action="store_true",
-                    help="the detector also reads each frame mirrored (PipelineConfig.detector_flip)")
-    ap.add_argument("--probe", action=argparse.BooleanOptionalAction,
-                    help="measure parts where the estimate says they are in views without their detection "
-                    "(PipelineConfig.probe_misses; default: the config's, on)")
-    ap.add_argument("--score-knee", type=float, default=0.0,
-                    help="PipelineConfig.refined_center_score_knee (0: off)")
-    ap.add_argument("--screen-sigmas", type=float,
-                    help="FrontEndConfig.screen_sigmas: LINE-2D's screening search over this many σ of the projected "
-                    "translation (0: always the full radius; default: the config's)")
-    ap.add_argument("--occluded-sigma-power", type=float, default=0.0,
-                    help="FrontEndConfig.occluded_sigma_power: Σ_u of a partly hidden detection grown by "
-                    "(reference area / mask area) ** P (0: off)")
-    ap.add_argument("--dissolve-interpenetrating", action="store_true",
-                    help="PipelineConfig.dissolve_interpenetrating: dissolve estimates sharing space with a "
-                    "better-fitting one after each view")
-    ap.add_argument("--rescue-fit-ratio", type=float,
-                    help="PipelineConfig.rescue_fit_ratio: refine again, from translations around it, a pose whose "
-                    "edge fit is worse than R × the bin's median (default: the config's, 0.9; 0: off)")
-    ap.add_argument("--rescue-min-cost", type=float,
-                    help="PipelineConfig.rescue_min_cost: poses that fit at or below this cost are not rescued "
-                    "(default: the config's, 1.0; 0: the ratio alone, as in rows before 2026-12-22 05:00)")
-    ap.add_argument("--rescue-first-offsets", type=lambda t: tuple(float(x) for x in t.split(",") if x.strip()),
-                    help="PipelineConfig.rescue_first_offsets: offsets about the fit (fractions of the diameter) "
-                    "that join the rescue's first starts, e.g. 0.13,0.27 (default: the config's, none)")
-    ap.add_argument("--match-threads", type=int,
-                    help="PipelineConfig.match_threads: threads of LINE-2D and the multi-view alignment (the same "
-                    "poses for any count; default: the config's; rows before 2026-12-21 21:00 ran on 1)")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results"))
     ap.add_argument("--rewrite", action="store_true",
                     help="rewrite <name>.md from <name>.json (new table layout, intervals) without measuring")
@@ -507,6 +439,11 @@ def main() -> None:
     unknown = [p for p in chosen if p not in parts]
     if unknown:
         raise SystemExit(f"unknown parts {unknown}; available: {', '.join(parts)}")
+    base = PipelineConfig(threads=args.threads)
+    try:  # checked before any work
+        pipeline = load_config(PipelineConfig, args.config, base=base) if args.config else base
+    except ConfigError as e:
+        raise SystemExit(f"error: {e}") from None
     out = Path(args.out)
     store = out / f"{args.name}.json"
     rows = json.loads(store.read_text()) if store.exists() else []
@@ -516,21 +453,21 @@ def main() -> None:
     if args.rewrite:
         if not rows:
             raise SystemExit(f"--rewrite: {store} has no rows")
-        atomic_write_text(out / f"{args.name}.md", report(args, rows))
+        how = (f"Rewritten from `{args.name}.json` without measuring (`--rewrite`), {time.strftime('%Y-%m-%d %H:%M')}; "
+               "the runs of the rows are listed at the end.")
+        atomic_write_text(out / f"{args.name}.md", report(rows, how))
         return
+    command = " ".join(["python benchmarks/bench_parts.py", *sys.argv[1:]])
+    how = f"Last run: `{command}` on {machine(args.threads)}, {time.strftime('%Y-%m-%d %H:%M')}."
     for name in chosen:
         t0 = time.perf_counter()
-        row = measure_part(parts[name](), args.weights, args.scenes, args.seed, args.threads,
-                           [p for p in args.policies.split(",") if p], args.reference_depth, args.flip,
-                           args.detector_threshold, args.probe, args.score_knee, args.screen_sigmas,
-                           args.resolution_px, tuple(int(n) for n in args.view_counts.split(",") if n),
-                           args.occluded_sigma_power, args.dissolve_interpenetrating, args.rescue_fit_ratio,
-                           match_threads=args.match_threads, rescue_first_offsets=args.rescue_first_offsets,
-                           rescue_min_cost=args.rescue_min_cost)
-        row["command"] = " ".join(["python benchmarks/bench_parts.py", *sys.argv[1:]])
+        row = measure_part(parts[name](), args.weights, args.scenes, args.seed, pipeline,
+                           tuple(p for p in args.policies.split(",") if p),
+                           tuple(int(n) for n in args.view_counts.split(",") if n))
+        row["command"] = command
         rows = _merge(rows, [row], list(parts))
         atomic_write_text(store, json.dumps(rows, indent=1))
-        atomic_write_text(out / f"{args.name}.md", report(args, rows))
+        atomic_write_text(out / f"{args.name}.md", report(rows, how))
         log.info("%s: 8 views ADD* %s %%, 2 + 2 NBV %s %% (%.0f s)", name, _pct(row.get("add_8")),
                  _pct(row.get("add_nbv")), time.perf_counter() - t0)
 

@@ -1,4 +1,4 @@
-"""End to end on held-out synthetic bins with the learned measurements (issue 7; issue 6's learned rows).
+"""End to end on held-out synthetic bins with the learned measurements.
 
     python benchmarks/bench_pipeline.py [--scenes 8] [--seed 901] [--max-views 8] [--weights W.pt]
 
@@ -18,6 +18,8 @@ LINE-2D per detection when the estimator asks) and shared by every run below:
 
 Trials are (view, part) pairs with the part visible > 75 % in that view, pooled over bins.
 Written atomically to benchmarks/results/pipeline.md (+ pipeline_*.png).
+
+``python benchmarks/run.py pipeline`` runs it with the arguments of ``benchmarks/manifests/pipeline.toml``.
 """
 
 from __future__ import annotations
@@ -139,7 +141,7 @@ def _rank_check(data, model, frontend, pcfg, n_scenes, result) -> list[str]:
     t0 = time.perf_counter()
     for path in list_scenes(data)[:n_scenes]:
         scene = load_scene(path)
-        cfg = ActiveConfig(init_views=(0, 1), stop=StoppingRule(8), scene=pcfg.scene_config())
+        cfg = ActiveConfig(init_views=(0, 1), stop=StoppingRule(8), scene=pcfg.scene)
         sess = ActiveSession(scene.T_w_c, scene.K, learned_acquire(scene, frontend), model,
                              make_policy("nbv", edges), edges, cfg, None, scene_ground_truth(scene),
                              center_o=frontend.center_o)

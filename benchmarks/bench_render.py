@@ -4,6 +4,8 @@ moderngl/EGL against pybullet's TinyRenderer, measured in the same run.
     python benchmarks/bench_render.py [--repeats 20]
 
 Writes benchmarks/results/render.md. Not run by CI.
+
+``python benchmarks/run.py render`` runs it with the arguments of ``benchmarks/manifests/render.toml``.
 """
 
 from __future__ import annotations

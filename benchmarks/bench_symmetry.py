@@ -6,6 +6,8 @@ Prints a markdown table (part, truth, detected, match?, seconds) and writes it a
 benchmarks/results/symmetry.md. Truth: the models_info.json beside the shared parts, the declared
 groups of the built-in parts. Match: the two rotation groups agree one-to-one within 2° (continuous
 axes discretised alike). Not run by CI.
+
+``python benchmarks/run.py symmetry`` runs it with the arguments of ``benchmarks/manifests/symmetry.toml``.
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ from pathlib import Path
 
 from activepose.io import atomic_write_text
 from activepose.objects import BUILTIN_PARTS, ObjectModel, builtin_part, detect_symmetries
-from activepose.objects.symmetry import describe_symmetries, same_rotation_set
+from activepose.objects.groups import describe_symmetries, same_rotation_set
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -3,6 +3,8 @@
     python benchmarks/bench_synth.py [--part zigzag] [--scenes 4] [--views 8] [--workers 1 2]
 
 Writes benchmarks/results/synth.md (atomically). Not run by CI.
+
+``python benchmarks/run.py synth`` runs it with the arguments of ``benchmarks/manifests/synth.toml``.
 """
 
 from __future__ import annotations

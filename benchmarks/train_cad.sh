@@ -1,29 +1,28 @@
 #!/usr/bin/env bash
-# Rebuild the shared weights of the two large CAD parts of ../shared/models (fandisk obj_000001, cycloidal gear
-# obj_000005) from nothing: their four training sets, the detector, MEC-Net, one weights file.
+# Rebuild the shared weights of the two large CAD parts of the shared models folder (fandisk obj_000001,
+# cycloidal gear obj_000005) from nothing: their four training sets, the detector, MEC-Net, one weights file.
+# The defaults make the weights of the `fandisk48` benchmark (benchmarks/manifests/fandisk48.toml):
+# $S/run_shared39d/shared39d.pt. Every step is resumable: rerun the script after an interruption and it skips
+# finished training sets and resumes the networks from their checkpoints (budgets are totals, as with
+# `activepose train --resume`).
 #
-# The README's "shared34" figures rest on this file's defaults; it exists because ~/.cache is lost between
-# machines and the recipe spread over several README sections. Every step is resumable: rerun the script after an
-# interruption and it skips finished training sets and resumes the networks from their checkpoints (budgets are
-# totals, as with `activepose train --resume`).
-#
-#   benchmarks/train_cad.sh                       # shared34: detector 70 min, MEC-Net 60 min (native bf16 CPU)
-#   NAME=shared37d DET_LAYERS=2,2,2,2 DET_MIN=40 MEC_MIN=30 benchmarks/train_cad.sh
+#   benchmarks/train_cad.sh                       # shared39d: detector 70 min, MEC-Net 60 min (native bf16 CPU)
+#   NAME=small DET_MIN=40 MEC_MIN=30 benchmarks/train_cad.sh
 #
 # Environment (all optional):
 #   S           cache folder of the training sets and runs (default ~/.cache/activepose/net/shared)
 #   MODELS      folder of the CAD models (default ../shared/models)
-#   NAME        weights label; the file is $S/run_$NAME/$NAME.pt (default shared34)
+#   NAME        weights label; the file is $S/run_$NAME/$NAME.pt (default shared39d)
 #   DET_MIN     detector budget, minutes (default 70)
 #   MEC_MIN     MEC-Net budget, minutes (default 60)
-#   DET_LAYERS  detector blocks per stage, A,B,C,D (default: the built-in detector's)
+#   DET_LAYERS  detector blocks per stage, A,B,C,D (default 2,2,2,2; empty: the built-in detector's)
 set -euo pipefail
 S=${S:-$HOME/.cache/activepose/net/shared}
 MODELS=${MODELS:-../shared/models}
-NAME=${NAME:-shared34}
+NAME=${NAME:-shared39d}
 DET_MIN=${DET_MIN:-70}
 MEC_MIN=${MEC_MIN:-60}
-DET_LAYERS=${DET_LAYERS:-}
+DET_LAYERS=${DET_LAYERS-2,2,2,2}
 RUN=$S/run_$NAME
 mkdir -p "$S" "$RUN"
 

@@ -136,9 +136,11 @@ def test_a_tiny_run_writes_metrics_config_provenance_and_checks_them(run, tiny, 
     old.write_text(json.dumps([dict(row, weights="old.pt +probe")]))
     (manifests / "tiny.toml").write_text(text)
     assert run.main(["--manifests", str(manifests), "--out", str(results), "tiny", "--import", str(old),
-                     "--label", "+probe"]) == 0
+                     "--label", "+probe", "--commit", "abc123"]) == 0
     imported = json.loads((results / "tiny.json").read_text())
     assert imported["imported"]["label"] == "+probe" and imported["metrics"] == res["metrics"]
+    assert imported["imported"]["sources"] == [{"file": str(old), "commit": "abc123", "tracked": False,
+                                                "date": imported["imported"]["sources"][0]["date"]}]
     docs = tmp_path / "results.md"
     assert run.main(["--manifests", str(manifests), "--out", str(results), "--docs", "--docs-out", str(docs)]) == 0
     text = docs.read_text()
