@@ -40,7 +40,6 @@ from activepose.cache import cache_dir
 from activepose.config import ConfigError, load_config, to_dict
 from activepose.evaluate import bootstrap_difference, bootstrap_mean_rate, bootstrap_rate
 from activepose.io import atomic_write_text
-from activepose.nbv import NBVConfig
 from activepose.objects import BUILTIN_PARTS, ObjectModel, builtin_part
 from activepose.pipeline import (
     EvaluationConfig,
@@ -111,7 +110,6 @@ def measure_part(model, weights, scenes: int, seed: int, pipeline: PipelineConfi
     from activepose.net.checkpoint import default_weights
     from activepose.nn.checkpoint import load_file
 
-    nbv = NBVConfig(information=pipeline.information)
     data = bench_dataset(model, scenes, seed)
     frontend, setup = None, 0.0
     if measurements == "learned":
@@ -119,7 +117,7 @@ def measure_part(model, weights, scenes: int, seed: int, pipeline: PipelineConfi
         frontend = load_frontend(model, weights, pipeline)
         frontend.warmup()
         setup = time.perf_counter() - t0
-    cfg = EvaluationConfig(view_counts=tuple(view_counts), policies=tuple(policies), init_views=INIT_VIEWS, nbv=nbv,
+    cfg = EvaluationConfig(view_counts=tuple(view_counts), policies=tuple(policies), init_views=INIT_VIEWS,
                            max_views=MAX_VIEWS, seeds=RANDOM_DRAWS, measurements=measurements)
     t0 = time.perf_counter()
     res = evaluate_dataset(data, model, cfg, frontend, pipeline=pipeline)
@@ -132,13 +130,13 @@ def measure_part(model, weights, scenes: int, seed: int, pipeline: PipelineConfi
         wpath, base, seen = None, measurements, False
     row = {"part": model.name, "weights": run_label(base, pipeline), "weights_file": str(wpath or ""),
            "seen": seen, "scenes": scenes, "seed": seed, "measurements": measurements,
-           "resolution_px": res.config.nbv.information.resolution_px,  # the one in use (default: the front end's)
+           "resolution_px": res.information.resolution_px,  # the one in use (default: the front end's)
            "setup_s": round(setup, 1), "wall_s": round(wall, 1),
            "ms_per_view": 1000.0 * sum(v for k, v in res.timings.items() if k != "orientation")
            / max(res.views_measured, 1)
            + 1000.0 * sum(res.update_timings.values()) / max(res.views_updated, 1),
            "orientation_ms_per_view": 1000.0 * res.update_timings.get("orientation", 0.0) / max(res.views_updated, 1),
-           "pipeline": to_dict(pipeline), "nbv": to_dict(res.config.nbv)}
+           "pipeline": to_dict(pipeline), "information": to_dict(res.information)}
     for n in cfg.view_counts:
         a, s, t = res.pooled("fixed", n)
         row[f"add_{n}"], row[f"strict_{n}"], row[f"n_{n}"] = a, s, t

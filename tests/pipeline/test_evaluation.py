@@ -120,7 +120,7 @@ def test_false_estimates_are_counted_per_run_and_pooled(bin_dataset, tmp_path):
     gt = scene_ground_truth(scene)
     views = fixed_views(len(scene.im_ids), 3)
     edges = EdgePoints.from_bank(TemplateBank.cached(model), 32, model.symmetries)
-    acfg = ActiveConfig(init_views=tuple(views), stop=StoppingRule(3), information=cfg.nbv.information,
+    acfg = ActiveConfig(init_views=tuple(views), stop=StoppingRule(3), information=res.information,
                         scene=PipelineConfig().scene)
     s = ActiveSession.simulated(scene.T_w_c, scene.K, gt[0], gt[1], model, make_policy("random"), edges, acfg)
     s.run()

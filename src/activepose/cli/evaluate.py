@@ -42,7 +42,6 @@ def run(args) -> int:
     from rich.console import Console
 
     from activepose.data.bop import list_scenes
-    from activepose.nbv import NBVConfig
     from activepose.pipeline import EvaluationConfig, evaluate_dataset, load_frontend, write_report
 
     config = pipeline_config(args)  # a bad --config fails here, before any work
@@ -68,8 +67,7 @@ def run(args) -> int:
         paths = paths[: args.scenes]
     frontend = load_frontend(model, args.weights, config, progress=True) if args.measurements == "learned" else None
     cfg = EvaluationConfig(view_counts=args.view_counts, policies=args.policies, init_views=args.init_views,
-                           max_views=args.max_views, seeds=args.seeds, measurements=args.measurements,
-                           nbv=NBVConfig(information=config.information))  # evaluate_dataset adds the front end's
+                           max_views=args.max_views, seeds=args.seeds, measurements=args.measurements)
     result = evaluate_dataset(dataset, model, cfg, frontend, scenes=paths, loader=loader, pipeline=config)
     written = write_report(result, args.out)
     console = Console()

@@ -10,25 +10,19 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
 
 if TYPE_CHECKING:
-    from activepose.nbv import NBVConfig
+    from activepose.nbv import InformationConfig
 
 __all__ = ["EvaluationConfig", "SceneRecord", "EvaluationResult", "fixed_views", "evaluate_dataset",
            "write_report", "scene_counts", "paired_counts"]
 
 _LOG = logging.getLogger(__name__)
-
-
-def _nbv_config():
-    from activepose.nbv import NBVConfig  # not at import: activepose.nbv costs 0.5 s
-
-    return NBVConfig()
 
 
 @dataclass(frozen=True)
@@ -50,8 +44,6 @@ class EvaluationConfig:
     scene would make "Random" the same few views in every bin."""
     measurements: str = "learned"
     """``learned`` (front end) or ``simulated`` (ground truth + the view-dependent noise model)."""
-    nbv: NBVConfig = field(default_factory=_nbv_config)
-    """Settings of the ``nbv`` and ``nbv-occlusion`` policies (their measurement model)."""
 
     def __post_init__(self):
         from activepose.nbv import POLICIES
@@ -122,6 +114,9 @@ class EvaluationResult:
     the multi-view pose refinement)."""
     views_updated: int = 0
     """Views added to an estimator, over every run."""
+    information: InformationConfig | None = None
+    """NBV's measurement model in use: the pipeline's ``information``, with the front end's resolution for
+    learned measurements."""
 
     def add_updates(self, session) -> None:
         for rep in session.reports:
@@ -246,6 +241,7 @@ def evaluate_dataset(dataset, model, config: EvaluationConfig = EvaluationConfig
         ActiveConfig,
         ActiveSession,
         EdgePoints,
+        NBVConfig,
         StoppingRule,
         learned_acquire,
         make_policy,
@@ -258,16 +254,18 @@ def evaluate_dataset(dataset, model, config: EvaluationConfig = EvaluationConfig
 
     if config.measurements == "learned" and frontend is None:
         raise ValueError("learned measurements need a frontend (LearnedFrontEnd)")
+    pipeline = PipelineConfig() if pipeline is None else pipeline
+    information = pipeline.information
     if config.measurements == "learned":  # NBV's measurement model: the front end's resolution
-        config = replace(config, nbv=replace(config.nbv, information=frontend.information(config.nbv.information)))
+        information = frontend.information(information)
+    nbv = NBVConfig(information=information)
     loader = loader or load_scene
     paths = list(scenes) if scenes is not None else list_scenes(dataset)
     if not paths:
         raise FileNotFoundError(f"{dataset}: no scenes to evaluate")
     bank = frontend.bank if frontend is not None else TemplateBank.cached(model)
-    pipeline = PipelineConfig() if pipeline is None else pipeline
     edges = EdgePoints.from_bank(bank, pipeline.edge_points, model.symmetries)
-    result = EvaluationResult(part=model.name, config=config)
+    result = EvaluationResult(part=model.name, config=config, information=information)
     scene_cfg = pipeline.scene
 
     aligner = frontend.pose_aligner(model) if config.measurements == "learned" else None
@@ -291,7 +289,7 @@ def evaluate_dataset(dataset, model, config: EvaluationConfig = EvaluationConfig
 
     def session(scene, acquire, gt, init, max_views, policy):
         # every policy's belief and entropies with NBV's measurement model, so that the curves compare
-        cfg = ActiveConfig(init_views=tuple(init), stop=StoppingRule(max_views), information=config.nbv.information,
+        cfg = ActiveConfig(init_views=tuple(init), stop=StoppingRule(max_views), information=information,
                            scene=scene_cfg)
         return ActiveSession(scene.T_w_c, scene.K, acquire, model, policy, edges, cfg, visibility(scene, policy), gt,
                              aligner, center_o)
@@ -326,7 +324,7 @@ def evaluate_dataset(dataset, model, config: EvaluationConfig = EvaluationConfig
                     for seed in range(config.seeds if name == "random" else 1):
                         t0 = time.perf_counter()
                         s = session(scene, acquire, gt, init, min(config.max_views, V),
-                                    make_policy(name, edges, config.nbv, seed=1000 * k + seed))
+                                    make_policy(name, edges, nbv, seed=1000 * k + seed))
                         res = s.run()
                         result.add_updates(s)
                         mode = f"random#{seed}" if name == "random" else name
@@ -439,10 +437,11 @@ def write_report(result: EvaluationResult, out_dir) -> dict[str, Path]:
     if acc_rows:
         text += ["## Accuracy at fixed view counts (paper Tables 2–4)\n", accuracy_table(acc_rows), ""]
         paths["accuracy_csv"] = write_csv(out / "accuracy.csv", acc_rows)
-    z_ref = cfg.nbv.information.reference_depth_m
+    info = result.information
+    z_ref = info.reference_depth_m if info is not None else None
     if z_ref is not None and any(p.startswith("nbv") for p in cfg.policies):
         text += [f"NBV's measurement σ scales as {z_ref:g} m / depth (`reference_depth_m`; paper: constant).\n"]
-    res_px = cfg.nbv.information.resolution_px
+    res_px = info.resolution_px if info is not None else None
     if res_px is not None and any(p.startswith("nbv") for p in cfg.policies):
         text += [f"NBV's measurement σ grows with a part's image size above {res_px:g} px (`resolution_px`).\n"]
     if pol_rows:
