@@ -284,3 +284,37 @@ def test_cli_evaluate_reads_a_robi_root(tmp_path):
     text = (out / "report.md").read_text()
     assert "ADD* (2 views)" in text and "| zigzag |" in text
     assert main(["evaluate", "--robi", str(tmp_path / "robi"), "--part", "zigzag", "--out", str(out)]) == 2
+
+
+def test_camera_yml_gives_the_lens_distortion(scene_dir, tmp_path):
+    from activepose.data.robi import read_robi_camera
+
+    K, size, dist = read_robi_camera(tmp_path / "cam" / "Ensenso_LEFT.yml")
+    assert K.tolist() == read_robi_intrinsics(tmp_path / "cam" / "Ensenso_LEFT.yml")[0].tolist() and size == (W, H)
+    assert dist.tolist() == [0.1, 0.01, 0.0, 0.0, 0.0]
+    sc = load_robi_scene(scene_dir)
+    assert sc.dist.shape == (2, 5) and sc.dist.tolist() == [[0.1, 0.01, 0.0, 0.0, 0.0]] * 2
+
+    head = YML.split("distortion_coefficients")[0]
+    yml = tmp_path / "d.yml"
+    for name, shape, data, want in [
+        ("D", "rows: 4\n   cols: 1", "-0.2, 0.05,\n  0.001, -0.002", [-0.2, 0.05, 0.001, -0.002, 0.0]),
+        ("dist_coeffs", "rows: 1\n   cols: 5", "0, 0, 0, 0, 0", None),
+    ]:
+        yml.write_text(head + f"{name}: !!opencv-matrix\n   {shape}\n   dt: d\n   data: [ {data} ]\n")
+        got = read_robi_camera(yml)[2]
+        assert (got is None) if want is None else got.tolist() == want
+    yml.write_text(head)
+    assert read_robi_camera(yml)[2] is None
+    sc = load_robi_scene(scene_dir, cam_file=yml)
+    assert sc.dist is None
+
+    yml.write_text(head + "D: !!opencv-matrix\n   rows: 1\n   cols: 3\n   dt: d\n   data: [ 0.1, 0.2, 0.3 ]\n")
+    with pytest.raises(ValueError, match=r"d\.yml: D: distortion needs 4 or 5 coefficients .* got 3"):
+        read_robi_camera(yml)
+    yml.write_text(head + "D: !!opencv-matrix\n   rows: 2\n   cols: 4\n   dt: d\n   data: [ 0, 0, 0, 0, 0, 0, 0, 0 ]\n")
+    with pytest.raises(ValueError, match=r"d\.yml: D: distortion must be a 1×N or N×1 matrix, got 2×4"):
+        read_robi_camera(yml)
+    yml.write_text(head + "D: !!opencv-matrix\n   rows: 1\n   cols: 5\n   dt: d\n   data: [ 0.1, nan, 0, 0, 0 ]\n")
+    with pytest.raises(ValueError, match=r"d\.yml: D: distortion coefficients must be finite, got \[0.1, nan"):
+        read_robi_camera(yml)

@@ -203,7 +203,8 @@ def test_a_part_the_detector_missed_is_probed_where_the_estimate_puts_it(bin_dat
     assert len(near) == 1
     probed = {(o, w) for r in est.reports for o, w in r.probed}
     if probe:
-        assert near[0].n_views == 3 and probed == {(near[0].id, 2)}
+        # (other parts may be probed too: a two-view part's misses are, wherever the estimate puts it)
+        assert near[0].n_views == 3 and {w for o, w in probed if o == near[0].id} == {2}
         assert "probe" in est.timings[-1]
     else:
         assert near[0].n_views == 2 and probed == set()

@@ -50,6 +50,8 @@ def add_measurements(p: argparse.ArgumentParser) -> None:
                    help="learned: detector + MEC-Net + LINE-2D (default); simulated: from the ground truth")
     p.add_argument("--weights", metavar="PT", help="weights from `activepose train --export` (default: shipped)")
     p.add_argument("--threads", type=int, metavar="N", help="torch CPU threads")
+    p.add_argument("--camera-sigma", type=float_list, metavar="MM,DEG",
+                   help="per-axis accuracy of your hand-eye calibration (default 1,0.1; 0,0: exact poses)")
     add_config(p)
 
 
@@ -63,13 +65,22 @@ def add_quiet(p: argparse.ArgumentParser) -> None:
 
 def pipeline_config(args):
     """The :class:`~activepose.pipeline.PipelineConfig` of a command: ``--config``'s file over the defaults,
-    then ``--threads``. Raises :class:`~activepose.config.ConfigError` naming the file and the key."""
+    then ``--threads`` and ``--camera-sigma``. Raises :class:`~activepose.config.ConfigError` naming the file and
+    the key."""
     from activepose.config import load_config
     from activepose.pipeline import PipelineConfig
 
     cfg = load_config(PipelineConfig, args.config) if getattr(args, "config", None) else PipelineConfig()
     if getattr(args, "threads", None) is not None:
         cfg = replace(cfg, threads=args.threads)
+    sigma = getattr(args, "camera_sigma", None)
+    if sigma is not None:
+        if len(sigma) != 2:
+            raise ValueError(f"--camera-sigma: expected MM,DEG (two numbers), got {sigma}")
+        cam = replace(cfg.scene.camera, sigma_mm=sigma[0], sigma_deg=sigma[1])
+        if sigma[0] == 0 and sigma[1] == 0:
+            from activepose.estimate import EXACT_CAMERAS as cam
+        cfg = replace(cfg, scene=replace(cfg.scene, camera=cam))
     return cfg
 
 

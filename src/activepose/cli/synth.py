@@ -5,13 +5,14 @@ from __future__ import annotations
 import argparse
 from dataclasses import replace
 
-from ._common import RENDERERS, add_config, add_part, add_quiet, load_model
+from ._common import add_config, add_part, add_quiet, load_model
 
 HELP = "physics-made synthetic bins rendered from many views (BOP layout)"
 USAGE = "activepose synth [--part NAME | --model MESH] --out DIR [--scenes N]\n       [--views V] [options]"
 
 # Flags that set a SynthConfig field of the same name; unset, the field keeps --config's value (or the default).
-FIELDS = ("scenes", "views", "parts", "material", "monochrome", "width", "height", "seed", "renderer", "image_format")
+FIELDS = ("scenes", "views", "parts", "material", "monochrome", "width", "height", "seed", "renderer", "image_format",
+          "randomise", "pile")
 
 
 def _base():
@@ -31,6 +32,7 @@ def _parts_range(text: str) -> tuple[int, int]:
 
 
 def add_arguments(p) -> None:
+    from activepose.synth import PILES, RANDOMISE, SYNTH_RENDERERS
     from activepose.synth.randomize import MATERIALS
 
     d = _base()
@@ -45,7 +47,9 @@ def add_arguments(p) -> None:
     p.add_argument("--width", type=int, help=f"image width (default {d.width})")
     p.add_argument("--height", type=int, help=f"image height (default {d.height})")
     p.add_argument("--seed", type=int, help="the same seed gives the same data, whatever --workers (default 0)")
-    p.add_argument("--renderer", choices=RENDERERS, help="OpenGL, the CPU one, or auto (default)")
+    p.add_argument("--renderer", choices=SYNTH_RENDERERS, help="OpenGL, CPU, auto (default), mixed per bin")
+    p.add_argument("--randomise", choices=RANDOMISE, help="world: trays, lights, cameras, clutter vary")
+    p.add_argument("--pile", choices=PILES, help="one layer (default), several, or mixed")
     p.add_argument("--image-format", choices=["jpg", "png"], help=f"rgb/ format (default {d.image_format})")
     p.add_argument("--workers", type=int, default=1, metavar="N", help="parallel processes (one scene each)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing output folder")

@@ -5,14 +5,16 @@ Layout of a dataset written by ``activepose synth`` (millimetres in files, metre
     DIR/dataset_info.json          generator parameters (part, seed, image size, ...)
     DIR/models/models_info.json    BOP model info (diameter, extents, symmetries), mm
     DIR/models/obj_000001.ply      the part's mesh, mm
-    DIR/000000/scene_camera.json   per image: cam_K, cam_R_w2c, cam_t_w2c (mm), depth_scale
+    DIR/000000/scene_camera.json   per image: cam_K, cam_R_w2c, cam_t_w2c (mm), depth_scale[, cam_dist]
     DIR/000000/scene_gt.json       per image: [{obj_id, cam_R_m2c, cam_t_m2c (mm)}]
     DIR/000000/scene_gt_info.json  per image: [{bbox_obj, bbox_visib, px_count_*, visib_fract}]
     DIR/000000/scene_gt_world.json per instance: {obj_id, T_w_o (16 floats, mm)}
     DIR/000000/rgb/000000.png, depth/000000.png (uint16, depth_scale mm per unit)
     DIR/000000/mask/000000_000000.png, mask_visib/..., edge/... (im_id_gt_id)
 
-A reader also accepts the standard BOP nesting ``DIR/<split>/<scene>/``.
+A reader also accepts the standard BOP nesting ``DIR/<split>/<scene>/``. ``cam_dist`` (not in BOP, optional):
+the lens distortion of that image, 4 or 5 floats in OpenCV's order ``k1, k2, p1, p2[, k3]``
+(:mod:`activepose.geometry.distortion`).
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
+from ..geometry.distortion import check_dist
 from ..io import atomic_write_json
 
 __all__ = [
@@ -73,15 +76,20 @@ def bbox_xywh(mask: np.ndarray) -> list[int]:
     return [int(xs[0]), int(ys[0]), int(xs[-1] - xs[0] + 1), int(ys[-1] - ys[0] + 1)]
 
 
-def camera_entry(K: np.ndarray, T_w_c: np.ndarray, depth_scale: float) -> dict:
-    """``scene_camera.json`` entry: intrinsics and the world-to-camera transform in mm."""
+def camera_entry(K: np.ndarray, T_w_c: np.ndarray, depth_scale: float, dist=None) -> dict:
+    """``scene_camera.json`` entry: intrinsics and the world-to-camera transform in mm; ``cam_dist`` (5 floats)
+    when ``dist`` (4 or 5 OpenCV coefficients) is given and not all zeros."""
     T_c_w = np.linalg.inv(T_w_c)
-    return {
+    entry = {
         "cam_K": np.asarray(K, float).ravel().tolist(),
         "cam_R_w2c": T_c_w[:3, :3].ravel().tolist(),
         "cam_t_w2c": (T_c_w[:3, 3] * 1000.0).tolist(),
         "depth_scale": float(depth_scale),
     }
+    d = check_dist(dist, "camera_entry: dist")
+    if d is not None:
+        entry["cam_dist"] = d.tolist()
+    return entry
 
 
 def gt_entry(obj_id: int, T_c_o: np.ndarray) -> dict:
@@ -139,6 +147,9 @@ class BopScene:
     """(N, 4, 4) world poses of the instances when the dataset gives them (``scene_gt_world.json``)."""
     depth_scale: np.ndarray
     """(V,) mm per depth-PNG unit."""
+    dist: np.ndarray | None = None
+    """(V, 5) lens distortion per view (OpenCV's ``k1, k2, p1, p2, k3``; zeros for a view without), or ``None``
+    when no view has any: the images are then pinhole with ``K``."""
 
     def rgb(self, i: int) -> np.ndarray:
         """(H, W, 3) uint8 image of view index ``i`` (grey images are repeated to 3 channels)."""
@@ -181,9 +192,11 @@ def load_scene(path: str | os.PathLike) -> BopScene:
     info_path = path / "scene_gt_info.json"
     infos = _read_json(info_path) if info_path.exists() else {}
     im_ids = sorted(int(k) for k in cams)
-    Ks, Ts, scales, gt = [], [], [], []
+    Ks, Ts, scales, dists, gt = [], [], [], [], []
     for im in im_ids:
         c = cams[str(im)]
+        d = check_dist(c.get("cam_dist"), f"{path / 'scene_camera.json'}: image {im}: cam_dist")
+        dists.append(np.zeros(5) if d is None else d)
         try:
             K = np.asarray(c["cam_K"], float).reshape(3, 3)
             R_c_w = np.asarray(c.get("cam_R_w2c", np.eye(3).ravel()), float).reshape(3, 3)
@@ -211,5 +224,6 @@ def load_scene(path: str | os.PathLike) -> BopScene:
         ws = _read_json(world)
         T_w_o = np.array([np.asarray(w["T_w_o"], float).reshape(4, 4) for w in ws]).reshape(-1, 4, 4)
         T_w_o[:, :3, 3] /= 1000.0
+    dist = np.array(dists).reshape(-1, 5)
     return BopScene(path=path, im_ids=im_ids, K=np.array(Ks), T_w_c=np.array(Ts), gt=gt, T_w_o=T_w_o,
-                    depth_scale=np.array(scales))
+                    depth_scale=np.array(scales), dist=dist if np.any(dist) else None)

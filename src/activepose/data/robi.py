@@ -25,7 +25,9 @@ some instances, an instance it does not list gets 0.0.
 Intrinsics ``*.yml``: either the ROBI toolkit's plain keys (``fx, fy, cx, cy, width, height``) or an
 OpenCV FileStorage ``!!opencv-matrix`` (3×3 camera matrix, ``data: [...]`` possibly over several
 lines); parsed without OpenCV. Without a file the documented values in :data:`SENSORS` are used
-and a warning is logged. Lens distortion (RealSense) is ignored.
+and a warning is logged. Lens distortion, when the file gives it (a 1×4/1×5 or 4×1/5×1 matrix named
+``distortion_coefficients``, ``dist_coeffs`` or ``D``, OpenCV's order), is :attr:`RobiScene.dist`; the
+pipeline undistorts each image with it.
 
 Frames: ``T_a_b`` maps points of frame ``b`` into frame ``a``; ``T_c_o = inv(T_w_c) · T_w_o``.
 ROBI gives no masks; every instance of the scene's single part is listed in every view with
@@ -46,6 +48,7 @@ import numpy as np
 from PIL import Image
 
 from ..geometry import se3, so3
+from ..geometry.distortion import check_dist
 from .bop import BopScene
 
 __all__ = [
@@ -58,6 +61,7 @@ __all__ = [
     "read_robi_gt",
     "read_robi_view",
     "read_robi_intrinsics",
+    "read_robi_camera",
 ]
 
 log = logging.getLogger(__name__)
@@ -294,13 +298,57 @@ def read_robi_intrinsics(path: str | os.PathLike) -> tuple[np.ndarray, tuple[int
     """Camera ``*.yml`` → ``K (3, 3)`` (pixels) and the image size ``(width, height)`` when the file gives it.
 
     Reads an OpenCV ``!!opencv-matrix`` 3×3 (a block named like ``camera_matrix``/``K`` is preferred
-    when there are several) or plain ``fx, fy, cx, cy`` keys.
+    when there are several) or plain ``fx, fy, cx, cy`` keys. The lens distortion too:
+    :func:`read_robi_camera`.
     """
     path = Path(path)
+    return _intrinsics(_read_cam(path), path)
+
+
+def read_robi_camera(path: str | os.PathLike) -> tuple[np.ndarray, tuple[int, int] | None, np.ndarray | None]:
+    """Camera ``*.yml`` → ``(K (3, 3), size (width, height) or None, dist (5,) or None)``: as
+    :func:`read_robi_intrinsics`, with the lens distortion of an ``!!opencv-matrix`` named
+    ``distortion_coefficients``, ``dist_coeffs`` or ``D`` (1×4, 1×5, 4×1 or 5×1, OpenCV's order
+    ``k1, k2, p1, p2[, k3]``; ``None`` when absent or all zeros)."""
+    path = Path(path)
+    text = _read_cam(path)
+    K, size = _intrinsics(text, path)
+    return K, size, _distortion(text, path)
+
+
+_DIST_NAMES = ("distortion_coefficients", "dist_coeffs", "D")
+
+
+def _distortion(text: str, path: Path) -> np.ndarray | None:
+    found = [m for m in _OCV_MATRIX.finditer(text) if m.group(1) in _DIST_NAMES]
+    if not found:
+        return None
+    if len(found) > 1:
+        raise ValueError(f"{path}: several distortion matrices {[m.group(1) for m in found]}")
+    m = found[0]
+    where = f"{path}: {m.group(1)}"
+    rows, cols = (re.search(rf"\b{k}\s*:\s*(\d+)", m.group(2)) for k in ("rows", "cols"))
     try:
-        text = path.read_text()
+        data = [float(x) for x in m.group(3).replace(",", " ").split()]
+    except ValueError:
+        raise ValueError(f"{where}: distortion data is not numeric: [{m.group(3).strip():.80}]") from None
+    if rows and cols:
+        r, c = int(rows.group(1)), int(cols.group(1))
+        if 1 not in (r, c):
+            raise ValueError(f"{where}: distortion must be a 1×N or N×1 matrix, got {r}×{c}")
+        if r * c != len(data):
+            raise ValueError(f"{where}: a {r}×{c} matrix needs {r * c} numbers, got {len(data)}")
+    return check_dist(data, where)
+
+
+def _read_cam(path: Path) -> str:
+    try:
+        return path.read_text()
     except FileNotFoundError:
         raise FileNotFoundError(f"{path}: missing (camera intrinsics)") from None
+
+
+def _intrinsics(text: str, path: Path) -> tuple[np.ndarray, tuple[int, int] | None]:
     K = None
     mats = []
     for m in _OCV_MATRIX.finditer(text):
@@ -393,7 +441,8 @@ def load_robi_scene(root_or_scene_dir: str | os.PathLike, object: str | None = N
     Result: ``im_ids`` the view numbers N (sorted), ``K (V, 3, 3)``, ``T_w_c (V, 4, 4)`` from ``cam_pose``,
     ``T_w_o (N, 4, 4)`` from ``GT_world2obj.json`` (instances by ``Object_i``, ``i`` sorted) and per view
     every instance ``{obj_id: 1, T_c_o = inv(T_w_c) T_w_o, gt_id (instance order), inst_id: i,
-    visib_fract, bbox_visib: None}``; ``depth_scale (V,)`` mm per depth-PNG unit.
+    visib_fract, bbox_visib: None}``; ``depth_scale (V,)`` mm per depth-PNG unit; ``dist (V, 5)`` the camera
+    file's lens distortion, or ``None`` when it gives none (or there is no file).
     """
     s = _sensor(sensor)
     path = _scene_path(root_or_scene_dir, object, scene)
@@ -411,13 +460,13 @@ def load_robi_scene(root_or_scene_dir: str | os.PathLike, object: str | None = N
         raise FileNotFoundError(f"{path}: no {s.name} image folder ({' or '.join(str(d) for d in img_dirs)})")
 
     cam_dirs = [path.parent / "cam", path.parent.parent / "cam", path / "cam"]
-    size = None
+    size, dist = None, None
     if cam_file is not None:
-        K, size = read_robi_intrinsics(cam_file)
+        K, size, dist = read_robi_camera(cam_file)
     else:
         found = next((d / s.cam_file for d in cam_dirs if (d / s.cam_file).is_file()), None)
         if found is not None:
-            K, size = read_robi_intrinsics(found)
+            K, size, dist = read_robi_camera(found)
         else:
             log.warning("%s: no %s in %s; using the documented %s intrinsics", path, s.cam_file,
                         ", ".join(str(d) for d in cam_dirs), s.name)
@@ -442,8 +491,9 @@ def load_robi_scene(root_or_scene_dir: str | os.PathLike, object: str | None = N
         _check_images(images, K, size)
     V = len(views)
     return RobiScene(path=path, im_ids=views, K=np.repeat(K[None], V, axis=0), T_w_c=np.array(Ts), gt=gt,
-                     T_w_o=T_w_o, depth_scale=np.full(V, depth_unit), sensor=s.name, image_paths=images,
-                     visib_given=np.array(given, bool))
+                     T_w_o=T_w_o, depth_scale=np.full(V, depth_unit),
+                     dist=None if dist is None else np.repeat(dist[None], V, axis=0), sensor=s.name,
+                     image_paths=images, visib_given=np.array(given, bool))
 
 
 def _check_images(images: list[Path], K: np.ndarray, size: tuple[int, int] | None) -> None:

@@ -2,16 +2,20 @@
 
 Paper §3.1–3.3; the DESIGN §5 contract is :func:`estimate_translation` and :class:`OrientationMixture`.
 :class:`SceneEstimator` (``scene``) coordinates the stages (``refit``, ``lifecycle``, ``probe``, ``orient``,
-``alignment``, ``rescue``) over an ``observations`` table; :class:`SceneConfig` (``config``) holds their settings;
+``alignment``, ``rescue``, ``registration``: the cameras) over an ``observations``
+table; :class:`SceneConfig` (``config``) holds their settings;
 a view's measurements on demand come through the :class:`ViewMeasurer` protocol (``measurer``). numpy only.
 """
 
 from .association import AssociationConfig, associate, epipolar_chi2, fundamental_matrix, propose_objects
+from .cameras import ViewCorrection, ViewResidual, bundle_adjust, camera_covariance, camera_jacobian
 from .collision import MAX_OVERLAP, PartVolume, fit_rank, overlap_matrix, part_volume, suppress_interpenetrating
 from .confidence import MAX_FIT_RATIO, MAX_SIGMA_RATIO, MIN_SUPPORT, confident
 from .config import (
     DEFAULT_WORKSPACE,
+    EXACT_CAMERAS,
     SIMULATED_SCENE,
+    CameraConfig,
     OrientationConfig,
     ProbeConfig,
     RefineConfig,
@@ -57,6 +61,13 @@ __all__ = [
     "RefineConfig",
     "ProbeConfig",
     "RescueConfig",
+    "CameraConfig",
+    "EXACT_CAMERAS",
+    "camera_covariance",
+    "camera_jacobian",
+    "bundle_adjust",
+    "ViewCorrection",
+    "ViewResidual",
     "SIMULATED_SCENE",
     "DEFAULT_WORKSPACE",
     "SceneEstimator",

@@ -13,8 +13,8 @@ import numpy as np
 from .association import AssociationConfig
 from .translation import CHI2_2DOF_99
 
-__all__ = ["DEFAULT_WORKSPACE", "OrientationConfig", "RefineConfig", "ProbeConfig", "RescueConfig", "SceneConfig",
-           "SIMULATED_SCENE"]
+__all__ = ["DEFAULT_WORKSPACE", "EXACT_CAMERAS", "CameraConfig", "OrientationConfig", "RefineConfig", "ProbeConfig",
+           "RescueConfig", "SceneConfig", "SIMULATED_SCENE"]
 
 DEFAULT_WORKSPACE = ((-0.17, -0.13, -0.01), (0.17, 0.13, 0.12))
 """The synthetic bin of ``activepose synth`` (0.30 × 0.22 × 0.10 m, world origin at the floor's centre) with a
@@ -96,6 +96,71 @@ class ProbeConfig:
 
 
 @dataclass(frozen=True)
+class CameraConfig:
+    """How exact the stated camera poses are, and what is done about their error (:mod:`.cameras`).
+
+    An eye-in-hand camera's pose is the robot's flange pose times the hand-eye calibration: the calibration's
+    error is the same in every view (``sigma_*``), the robot's own error differs per view (``view_sigma_*``)."""
+
+    sigma_mm: float = 1.0
+    """Per-axis σ (mm, camera frame) of the hand-eye calibration's position error, shared by every view: a good
+    calibration's. All four σ 0: the poses are exact (nothing is corrected)."""
+    sigma_deg: float = 0.1
+    """Per-axis σ (degrees) of the hand-eye calibration's orientation error, shared by every view."""
+    view_sigma_mm: float = 0.2
+    """Per-axis σ (mm, camera frame) of each view's own position error (the robot's accuracy, or a tracker's)."""
+    view_sigma_deg: float = 0.02
+    """Per-axis σ (degrees) of each view's own orientation error."""
+    refine: bool = True
+    """Correct the views' poses from the parts they see, with the σ above as priors, jointly with the parts'
+    positions (a σ pair with a 0 leaves that correction out)."""
+    min_parts: int = 4
+    """Parts seen in two views or more that the correction needs; a view's own correction is judged by ``gate``
+    only when it sees that many."""
+    gate: float = 22.46
+    """χ²(6) 99.9 % gate of a correction against its σ: a view whose own correction needs more is left out (while
+    such views are a quarter of the views at most, else the σ are too small and nothing is left out), and a shared
+    correction needing more is not applied (the errors are not a calibration's)."""
+    min_found: float = 0.25
+    """A view in which fewer than this share of the parts known from other views that project into it are found
+    (of as many as it has detections) is left out: its pose is wrong or the bin moved. 0: never."""
+    min_expected: int = 5
+    """Parts known from other views that must project into a view before it is judged by ``min_found``."""
+    depth_m: float = 0.6
+    """Depth (m) of the camera's share of a centre's covariance while no part and no workspace place the view's
+    parts."""
+
+    def __post_init__(self):
+        for name in ("sigma_mm", "sigma_deg", "view_sigma_mm", "view_sigma_deg", "depth_m", "gate", "min_found"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v >= 0):
+                raise ValueError(f"CameraConfig: {name} must be finite and >= 0, got {v}")
+        if self.depth_m <= 0 or self.min_parts < 3 or self.min_expected < 1:
+            raise ValueError(f"CameraConfig: need depth_m > 0, min_parts >= 3 and min_expected >= 1, got "
+                             f"{self.depth_m}, {self.min_parts} and {self.min_expected}")
+
+    @property
+    def shared_sigma(self) -> tuple[float, float]:
+        """``(m, rad)`` per-axis σ of the shared correction."""
+        return 1e-3 * self.sigma_mm, float(np.radians(self.sigma_deg))
+
+    @property
+    def own_sigma(self) -> tuple[float, float]:
+        """``(m, rad)`` per-axis σ of each view's own correction."""
+        return 1e-3 * self.view_sigma_mm, float(np.radians(self.view_sigma_deg))
+
+    @property
+    def total_sigma(self) -> tuple[float, float]:
+        """``(m, rad)`` per-axis σ of a view's pose error, shared and own together."""
+        (a, b), (c, d) = self.shared_sigma, self.own_sigma
+        return float(np.hypot(a, c)), float(np.hypot(b, d))
+
+
+EXACT_CAMERAS = CameraConfig(sigma_mm=0.0, sigma_deg=0.0, view_sigma_mm=0.0, view_sigma_deg=0.0)
+"""Camera poses taken as exact: no covariance share, no correction (views that disagree are still left out)."""
+
+
+@dataclass(frozen=True)
 class RescueConfig:
     """Refining a badly fitting pose again from other translations, with orientations measured there."""
 
@@ -153,6 +218,8 @@ class SceneConfig:
     """Probing misses."""
     rescue: RescueConfig = field(default_factory=RescueConfig)
     """The rescue of badly fitting poses."""
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    """The stated camera poses' accuracy, their correction, and views left out."""
     dissolve_interpenetrating: bool = False
     """From the third view on, dissolve objects sharing over 5 % of their volume with a better-fitting one (never
     to be made again from those detections): fewer false estimates at the same accuracy; needs the mesh."""
@@ -172,7 +239,9 @@ SIMULATED_SCENE = SceneConfig(
     orientation=OrientationConfig(sigma_deg=None, reorient_mm=None),
     probe=ProbeConfig(enabled=False),
     rescue=RescueConfig(fit_ratio=None),
+    camera=EXACT_CAMERAS,
     callback_threads=1,
 )
 """The estimator of the simulated-measurement benchmarks (``ActiveConfig``'s default, ``bench_estimate``): the
-paper's uncalibrated orientation information, the synthetic bin as workspace, nothing for measurers to do."""
+paper's uncalibrated orientation information, the synthetic bin as workspace, nothing for measurers to do, the
+cameras exact (the views are simulated from them)."""

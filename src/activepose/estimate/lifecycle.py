@@ -28,6 +28,7 @@ def pool(obs: Observations) -> Pool:
         keep = own < 0
         if obs.n_obj:
             keep |= (own >= 0) & young[np.maximum(own, 0)]
+        keep &= not obs.left_out[w]
         idx = np.flatnonzero(keep)
         view.append(np.full(len(idx), w))
         det.append(idx)

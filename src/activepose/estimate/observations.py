@@ -8,6 +8,9 @@
 * **Cells** ``(M, V)``: the detection index (-1: none), the centre used (voted, or refined by the measurer) with its
   covariance and inverse, whether its orientation was asked for and at which translation.
 * The orientation :class:`~activepose.estimate.orientation.MixtureBank`, whose slot is the view index.
+* The cameras as stated and as corrected (:mod:`.cameras`): with a stated calibration accuracy every centre's
+  covariance includes the camera's share (at the view's reference depth), and views found to disagree with the
+  others are left out.
 
 Every change of a cell goes through :meth:`Observations.attach` / :meth:`detach` so that cells, owners and the
 bank stay in step.
@@ -19,6 +22,7 @@ import copy
 
 import numpy as np
 
+from .cameras import camera_covariance
 from .measurer import Measurements, Probe, ViewMeasurer
 from .orientation import MixtureBank
 from .translation import cameras_from_poses
@@ -36,9 +40,14 @@ def _inverse_2x2(cov: np.ndarray) -> np.ndarray:
 class Observations:
     """Views, objects and observation cells of one bin (structure of arrays; see the module doc)."""
 
-    def __init__(self, bank: MixtureBank):
+    def __init__(self, bank: MixtureBank, sigma_t_m: float = 0.0, sigma_r_rad: float = 0.0):
         self.bank = bank
         """Orientation mixtures, one per object, slot = view."""
+        self.sigma_t_m, self.sigma_r_rad = float(sigma_t_m), float(sigma_r_rad)
+        """Per-axis σ of the stated camera poses (m, rad)."""
+        self.T_w_c_stated = np.zeros((0, 4, 4))
+        self.z_ref = np.zeros(0)                   # per view: depth (m) of the camera's share of the centres' cov
+        self.left_out = np.zeros(0, dtype=bool)    # per view: its pose disagrees with the others; not used
         self.T_w_c = np.zeros((0, 4, 4))
         self.R_c_w = np.zeros((0, 3, 3))
         self.t_c_w = np.zeros((0, 3))
@@ -83,14 +92,32 @@ class Observations:
 
     # -- growing ---------------------------------------------------------------
 
+    @property
+    def uncertain_cameras(self) -> bool:
+        return self.sigma_t_m > 0 or self.sigma_r_rad > 0
+
+    def camera_cov(self, w: int, uv: np.ndarray) -> np.ndarray:
+        """``(..., 2, 2)`` the camera's share of the covariance of centres ``uv (..., 2)`` of view ``w``."""
+        uv = np.asarray(uv, float)
+        if not self.uncertain_cameras:
+            return np.zeros(uv.shape[:-1] + (2, 2))
+        return camera_covariance(uv, self.z_ref[w], self.K[w], self.sigma_t_m, self.sigma_r_rad)
+
     def add_view(self, measurements: Measurements, T_w_c: np.ndarray, K: np.ndarray,
-                 measurer: ViewMeasurer | None) -> int:
-        """Append one view (inputs validated by the caller); its index."""
+                 measurer: ViewMeasurer | None, z_ref: float = 0.6) -> int:
+        """Append one view (inputs validated by the caller); its index. With uncertain cameras its centres'
+        covariances gain the camera's share at depth ``z_ref`` (m)."""
         R_c_w, t_c_w = cameras_from_poses(T_w_c)
+        self.T_w_c_stated = np.concatenate([self.T_w_c_stated, T_w_c[None]])
+        self.z_ref = np.r_[self.z_ref, float(z_ref)]
+        self.left_out = np.r_[self.left_out, False]
         self.T_w_c = np.concatenate([self.T_w_c, T_w_c[None]])
         self.R_c_w = np.concatenate([self.R_c_w, R_c_w[None]])
         self.t_c_w = np.concatenate([self.t_c_w, t_c_w[None]])
         self.K = np.concatenate([self.K, K[None]])
+        if self.uncertain_cameras and len(measurements):
+            m = measurements
+            measurements = Measurements(m.u, m.cov_u + self.camera_cov(self.n_views, m.u), m.R_c_o, m.score)
         self.meas.append(measurements)
         D = len(measurements)
         self.owner.append(np.full(D, -1, dtype=int))
@@ -111,6 +138,7 @@ class Observations:
         a score of 1); its index."""
         m = self.meas[w]
         d = len(m)
+        cov = cov + self.camera_cov(w, u)
         self.meas[w] = Measurements(np.concatenate([m.u, u[None]]), np.concatenate([m.cov_u, cov[None]]),
                                     None, None if m.score is None else np.r_[m.score, 1.0])
         self.owner[w] = np.r_[self.owner[w], -1]
@@ -162,8 +190,8 @@ class Observations:
     def set_centre(self, o: int, w: int, u: np.ndarray, sigma2: float) -> None:
         """Observation ``(o, w)`` uses centre ``u (2,)`` px with covariance ``sigma2 · I`` instead of the voted one."""
         self.u[o, w] = u
-        self.cov[o, w] = sigma2 * np.eye(2)
-        self.W[o, w] = np.eye(2) / sigma2
+        self.cov[o, w] = sigma2 * np.eye(2) + self.camera_cov(w, u)
+        self.W[o, w] = _inverse_2x2(self.cov[o, w])
 
     def uses_refined_centre(self, o: int, w: int) -> bool:
         """Whether observation ``(o, w)`` holds a refined centre rather than its detection's voted one."""
@@ -207,6 +235,25 @@ class Observations:
         m = self.measurers[w]
         return None if m is None else (m, d)
 
+    def own_information(self, objs: np.ndarray, w: int) -> np.ndarray:
+        """``(m, 2, 2)`` information of the centres of objects ``objs`` in view ``w`` without the camera's share."""
+        return _inverse_2x2(self.cov[objs, w] - self.camera_cov(w, self.u[objs, w]))
+
+    def set_camera(self, w: int, T_c_w: np.ndarray) -> None:
+        """View ``w``'s camera is now at ``T_c_w (4, 4)`` (world to camera), a correction of the stated pose."""
+        self.R_c_w[w], self.t_c_w[w] = T_c_w[:3, :3], T_c_w[:3, 3]
+        self.T_w_c[w] = np.linalg.inv(T_c_w)
+
+    def leave_out(self, w: int) -> list[int]:
+        """View ``w`` is not used any more: its observations are released and its detections leave the pool.
+        Returns the objects that lost an observation."""
+        self.left_out[w] = True
+        self.fresh[w][:] = False
+        objs = [int(o) for o in np.flatnonzero(self.det[:, w] >= 0)]
+        for o in objs:
+            self.release(o, w)
+        return objs
+
     # -- geometry --------------------------------------------------------------
 
     def project(self, objs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -224,5 +271,5 @@ class Observations:
             return np.zeros(len(objs), dtype=int)
         z, uv = self.project(objs)
         size = 2.0 * self.K[:, :2, 2] + 1.0
-        inside = (z > 1e-6) & np.all((uv >= -0.5) & (uv <= size - 0.5), axis=-1)
+        inside = (z > 1e-6) & np.all((uv >= -0.5) & (uv <= size - 0.5), axis=-1) & ~self.left_out
         return (inside & (self.det[objs] < 0)).sum(axis=1)

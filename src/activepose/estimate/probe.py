@@ -40,7 +40,7 @@ def probe_misses(obs: Observations, config: SceneConfig, diameter: float
     for i, w in cells:
         o, w = int(alive[i]), int(w)
         # A view the deletion test took out stays out: probing it again measures what it rejected.
-        if obs.measurers[w] is None or w in obs.rejected[o] or obs.meas[w].R_c_o is not None:
+        if obs.measurers[w] is None or obs.left_out[w] or w in obs.rejected[o] or obs.meas[w].R_c_o is not None:
             continue
         last = obs.probed_at.get((o, w))
         if last is not None and np.linalg.norm(obs.t[o] - last) <= 1e-3 * cfg.move_mm:

@@ -13,6 +13,11 @@ Per view (:meth:`SceneEstimator.add_view`), all objects handled together in batc
    (:mod:`.orient`);
 6. optionally, objects sharing space with a better-fitting one are dissolved (``dissolve_interpenetrating``).
 
+With a stated camera accuracy (``CameraConfig``), every centre's covariance holds the camera's share, and after
+step 2 each view's pose is corrected by the parts it sees (:mod:`.registration`); at every update a view whose pose
+disagrees with the others (its parts not where they project, or a correction beyond its prior) is left out and
+named in :attr:`SceneEstimator.warnings`; :attr:`SceneEstimator.view_residuals` says how each view agrees.
+
 With a ``pose_refiner`` and views whose :class:`~activepose.estimate.ViewMeasurer` gives edge maps, the pose
 reported for an object is the best of its orientation hypotheses after a joint refinement against the edges of
 every view that sees it (:mod:`.alignment`), and a pose that fits far worse than the bin's is refined again from
@@ -38,6 +43,7 @@ from activepose.geometry import camera, se3
 
 from .alignment import PoseAlignment, PoseRefiner
 from .association import associate
+from .cameras import ViewResidual
 from .collision import part_volume
 from .config import SceneConfig
 from .lifecycle import create_objects, dissolve_interpenetrating, reclaim
@@ -47,6 +53,7 @@ from .orient import add_orientations, forget_stale_orientations
 from .orientation import Component, MixtureBank, mixture_entropy_upper_bound, symmetric_angle
 from .probe import probe_misses
 from .refit import refit
+from .registration import check_views, correct_cameras, reference_depth
 from .rescue import PoseRescue
 from .translation import differential_entropy
 
@@ -130,8 +137,8 @@ class ViewReport:
     """(object, view) observations this update added: the matched detections kept, plus every
     observation of each object created (the unit of the per-update timings)."""
     seconds: dict[str, float]
-    """Time per stage: ``associate``, ``translation``, ``create``, ``probe``, ``orientation``, ``room`` (with
-    ``SceneConfig.dissolve_interpenetrating``), ``total``."""
+    """Time per stage: ``associate``, ``translation``, ``cameras``, ``create``, ``probe``, ``orientation``,
+    ``room`` (with ``SceneConfig.dissolve_interpenetrating``), ``total``."""
     probed: tuple[tuple[int, int], ...] = ()
     """``(object id, view)`` observations that probing misses added (``ProbeConfig.enabled``)."""
 
@@ -161,7 +168,7 @@ class SceneEstimator:
         self._refined_sigma_px = max(config.refine.center_sigma_px_per_mm * 1e3 * self._diameter,
                                      config.refine.center_sigma_min_px)
         self.bank = MixtureBank(symmetries, config.orientation.gate_deg, config.orientation.sigma_deg)
-        self.obs = Observations(self.bank)
+        self.obs = Observations(self.bank, *config.camera.total_sigma)
         """Views, objects and their observations."""
         self.alignment = PoseAlignment(pose_refiner, self.obs, config, self.center_o, self._diameter)
         """The pose refiner's poses, cached per object."""
@@ -170,6 +177,31 @@ class SceneEstimator:
         self.refine_seconds = 0.0
         """Time spent in the pose refiner so far (it runs when :meth:`objects` is asked, not per view)."""
         self._volume = part_volume(symmetries) if config.dissolve_interpenetrating else None
+        self._corrections: dict = {}  # view -> (ViewCorrection, parts) of its last correction
+        self._found: dict[int, float] = {}  # view -> share of the expected parts found there
+        self.warnings: list[str] = []
+        """What the estimator found wrong with its input, one line each (also logged)."""
+
+    @property
+    def view_residuals(self) -> list[ViewResidual]:
+        """How each view's stated camera pose agrees with the others, in view order."""
+        out = []
+        for w in range(self.n_views):
+            c, n = self._corrections.get(w, (None, 0))
+            out.append(ViewResidual(
+                view=w, parts=n,
+                correction_mm=float("nan") if c is None else 1e3 * float(np.linalg.norm(c.rho)),
+                correction_deg=float("nan") if c is None else float(np.degrees(np.linalg.norm(c.delta[3:]))),
+                mahalanobis2=float("nan") if c is None else c.mahalanobis2,
+                rms_px=float("nan") if c is None else c.rms_px,
+                found=self._found.get(w, float("nan")), left_out=bool(self.obs.left_out[w])))
+        return out
+
+    def _left_out(self, views: list[int], why: str) -> None:
+        for w in views:
+            msg = f"view {w}: its camera pose disagrees with the other views ({why}); it is left out of the estimate"
+            self.warnings.append(msg)
+            _LOG.warning(msg)
 
     @property
     def n_views(self) -> int:
@@ -177,7 +209,7 @@ class SceneEstimator:
 
     @property
     def T_w_c(self) -> np.ndarray:
-        """``(V, 4, 4)`` camera poses added so far."""
+        """``(V, 4, 4)`` camera poses in use: as added, or as corrected (``CameraConfig``)."""
         return self.obs.T_w_c.copy()
 
     @property
@@ -209,7 +241,9 @@ class SceneEstimator:
             _LOG.debug("view %d: no orientation measurements and no measurer", self.n_views)
 
         obs, cfg = self.obs, self.config
-        v = obs.add_view(measurements, T_w_c, K, measurer)
+        z_ref = reference_depth(obs, T_w_c, K, cfg) if obs.uncertain_cameras else cfg.camera.depth_m
+        v = obs.add_view(measurements, T_w_c, K, measurer, z_ref)
+        measurements = obs.meas[v]  # with the camera's share of the covariance
         D = len(measurements)
         seconds: dict[str, float] = {}
 
@@ -233,6 +267,20 @@ class SceneEstimator:
         if len(seen):
             rejected = refit(obs, seen, cfg)
         seconds["translation"] = time.perf_counter() - t0
+
+        # 2b. cameras: views whose parts are not where they project left out; each view's pose corrected
+        t0 = time.perf_counter()
+        if cfg.camera.min_found > 0:
+            self._left_out(check_views(obs, cfg, self._found), "the parts seen in other views are not found where "
+                                                               "they project")
+        if cfg.camera.refine and obs.uncertain_cameras and obs.n_views >= 3:
+            left, notes = correct_cameras(obs, cfg, self._corrections)
+            self._left_out(left, "its own correction is beyond its stated accuracy")
+            for note in notes:
+                if note not in self.warnings:
+                    self.warnings.append(note)
+                    _LOG.warning(note)
+        seconds["cameras"] = time.perf_counter() - t0
 
         # 3. new objects from the pool; objects whose detections others explain dissolved
         t0 = time.perf_counter()

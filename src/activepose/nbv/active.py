@@ -458,7 +458,8 @@ class ActiveSession:
 
 class learned_acquire:  # noqa: N801 - used like a function: acquire = learned_acquire(scene, frontend)
     """``acquire(view)`` over a dataset scene's images through the learned front end, each view measured
-    once; ``.cache`` maps the views measured so far to their :class:`Acquired`.
+    once (undistorted first where the scene has a lens distortion, ``scene.dist``); ``.cache`` maps the views
+    measured so far to their :class:`Acquired`.
 
     A view whose image is missing, unreadable or disagrees with its K is logged (naming the file and the
     problem), recorded in ``.failed`` and acquired as a view without detections, so the loop goes on."""
@@ -473,8 +474,10 @@ class learned_acquire:  # noqa: N801 - used like a function: acquire = learned_a
         if v not in self.cache:
             sc = self.scene
             where = f"{sc.path} view {sc.im_ids[v]}"
+            dist = getattr(sc, "dist", None)  # (V, 5) or None; loaders without it give pinhole images
+            extra = {} if dist is None else {"dist": dist[v]}
             try:
-                self.cache[v] = Acquired.from_frame(self.frontend.measure(sc.rgb(v), sc.K[v], where))
+                self.cache[v] = Acquired.from_frame(self.frontend.measure(sc.rgb(v), sc.K[v], where, **extra))
             except (OSError, ValueError) as exc:  # FileNotFoundError, PIL's decode errors, size checks
                 _LOG.error("%s: skipped (%s)", where, exc)
                 self.failed[v] = str(exc)

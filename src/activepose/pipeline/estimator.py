@@ -22,6 +22,7 @@ import numpy as np
 from activepose.estimate import SceneConfig, SceneEstimator, ViewReport, part_volume
 from activepose.estimate import confident as keep_confident
 from activepose.geometry import camera, se3
+from activepose.geometry.distortion import check_dist
 from activepose.nbv import InformationConfig
 
 from .frontend import FrameMeasurement, FrontEndConfig, LearnedFrontEnd
@@ -155,15 +156,19 @@ class ActivePoseEstimator:
     """Poses of every instance of one part in a bin, view by view, and where to look next."""
 
     def __init__(self, model="zigzag", K: np.ndarray | None = None, weights=None,
-                 config: PipelineConfig = PipelineConfig(), bank=None, predictor=None):
+                 config: PipelineConfig = PipelineConfig(), bank=None, predictor=None, dist=None):
         """``model``: ``ObjectModel``, built-in part name or mesh path; ``K (3, 3)``: the camera's intrinsics
         (or give ``K`` per view); ``weights``: a weights file from ``activepose train --export`` (``None``:
-        the weights shipped for a built-in part); ``bank``/``predictor``: prebuilt ones to share."""
+        the weights shipped for a built-in part); ``bank``/``predictor``: prebuilt ones to share; ``dist``: the
+        camera's lens distortion, OpenCV's ``k1, k2, p1, p2[, k3]`` (``None``: a pinhole camera; or give it per
+        view): each image is undistorted to the pinhole camera ``K`` before the front end."""
         from activepose.match import TemplateBank
         from activepose.nbv import EdgePoints
 
         self.model = load_part(model)
         self.K = None if K is None else camera.check_K(np.asarray(K, float))
+        self.dist = check_dist(dist, "ActivePoseEstimator: dist")
+        """``(5,)`` the camera's lens distortion, or ``None``."""
         self.config = config
         if predictor is None:
             self.frontend = load_frontend(self.model, weights, config, bank)
@@ -189,8 +194,19 @@ class ActivePoseEstimator:
 
     @property
     def T_w_c(self) -> np.ndarray:
-        """``(V, 4, 4)`` the camera poses added so far."""
+        """``(V, 4, 4)`` the camera poses in use: as added, or as corrected (``CameraConfig``)."""
         return self.estimator.T_w_c
+
+    @property
+    def view_residuals(self):
+        """How each view's stated camera pose agrees with the others
+        (:class:`~activepose.estimate.ViewResidual` per view: its correction, residual, whether it is left out)."""
+        return self.estimator.view_residuals
+
+    @property
+    def warnings(self) -> list[str]:
+        """What the estimator found wrong with the input (views left out, camera errors unlike the stated)."""
+        return list(self.estimator.warnings)
 
     def _K(self, K) -> np.ndarray:
         if K is None:
@@ -199,9 +215,10 @@ class ActivePoseEstimator:
             return self.K
         return camera.check_K(np.asarray(K, float))
 
-    def add_view(self, image: np.ndarray, T_w_c: np.ndarray, K: np.ndarray | None = None) -> ViewReport:
+    def add_view(self, image: np.ndarray, T_w_c: np.ndarray, K: np.ndarray | None = None, dist=None) -> ViewReport:
         """Add one view: ``image (H, W, 3)`` or ``(H, W)`` uint8 from a camera at ``T_w_c (4, 4)`` (camera-to-world,
-        metres). Raises ``ValueError`` for invalid input (the state is unchanged then)."""
+        metres). ``K``, ``dist``: this view's intrinsics and lens distortion where they differ from the camera's
+        (``dist`` zeros: a pinhole view). Raises ``ValueError`` for invalid input (the state is unchanged then)."""
         t0 = time.perf_counter()
         where = f"view {len(self.frames)}"
         T_w_c = np.asarray(T_w_c, float)
@@ -209,7 +226,10 @@ class ActivePoseEstimator:
             raise ValueError(f"{where}: T_w_c must have shape (4, 4), got {T_w_c.shape}")
         se3.check_T(T_w_c, f"{where}: T_w_c")
         K = self._K(K)
-        frame = self.frontend.measure(image, K, where)
+        dist = self.dist if dist is None else check_dist(dist, f"{where}: dist")
+        # A pinhole view keeps the front end's three-argument call (wrapped or substitute front ends).
+        frame = (self.frontend.measure(image, K, where) if dist is None
+                 else self.frontend.measure(image, K, where, dist=dist))
         if len(frame) == 0:
             _LOG.info("%s: no detections", where)
         report = self.estimator.add_view(frame.measurements, T_w_c, K, frame)

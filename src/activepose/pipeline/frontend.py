@@ -17,6 +17,7 @@ import numpy as np
 
 from activepose.estimate import Measurements
 from activepose.geometry import camera
+from activepose.geometry.distortion import check_dist, undistort_image
 from activepose.match.multiview import MultiViewParams, PoseAligner
 from activepose.render.edges import outline_dense_edges
 
@@ -125,8 +126,8 @@ class FrameMeasurement:
     K: np.ndarray
     """``(3, 3)`` intrinsics of the image."""
     seconds: dict[str, float]
-    """``detect``, ``mecnet`` (MEC-Net + voting, both passes), ``edges`` (ridge extraction); ``orientation``
-    grows as :meth:`orient` is called."""
+    """``detect``, ``mecnet`` (MEC-Net + voting, both passes), ``edges`` (ridge extraction), ``undistort`` (only
+    for an image with a lens distortion); ``orientation`` grows as :meth:`orient` is called."""
     _edges: list[_Edge] = field(repr=False, default_factory=list)
     _masks: list[_Edge] = field(repr=False, default_factory=list)
     _bank: object = field(repr=False, default=None)
@@ -392,14 +393,25 @@ class LearnedFrontEnd:
             aligner(np.eye(3)[None], t_c_o, [(edge, np.eye(4), np.asarray(K, float))])
         return time.perf_counter() - t0
 
-    def measure(self, image: np.ndarray, K: np.ndarray, where: str = "image") -> FrameMeasurement:
-        """Detections of one ``image (H, W, 3) uint8`` with intrinsics ``K (3, 3)``; empty when nothing is found."""
+    def measure(self, image: np.ndarray, K: np.ndarray, where: str = "image", dist=None) -> FrameMeasurement:
+        """Detections of one ``image (H, W, 3) uint8`` with intrinsics ``K (3, 3)``; empty when nothing is found.
+
+        ``dist``: the lens distortion of the image (OpenCV's ``k1, k2, p1, p2[, k3]``, or ``None``): the image is
+        undistorted to the pinhole camera ``K`` first (:func:`~activepose.geometry.undistort_image`, maps cached
+        per camera), so the frame, its centres and edge maps are all pinhole."""
         image, K = check_frame(image, K, where)
+        dist = check_dist(dist, f"{where}: dist")
+        t0 = time.perf_counter()
+        if dist is not None:
+            image = undistort_image(image, K, dist)
+        t_undistort = time.perf_counter() - t0
         t0 = time.perf_counter()
         boxes, scores = self.predictor.detector.detect(image)
         t_detect = time.perf_counter() - t0
         frame = self.measure_boxes(image, K, boxes, scores, where)
         frame.seconds["detect"] = t_detect
+        if dist is not None:
+            frame.seconds["undistort"] = t_undistort
         return frame
 
     def measure_boxes(self, image: np.ndarray, K: np.ndarray, boxes: np.ndarray, scores: np.ndarray | None = None,

@@ -19,6 +19,9 @@ __all__ = ["GLRenderer", "RendererUnavailable"]
 
 log = logging.getLogger(__name__)
 
+MAX_LIGHTS = 4
+"""Most lights one :meth:`GLRenderer.render` call shades with (the shader's array size)."""
+
 
 class RendererUnavailable(RuntimeError):
     """The requested backend cannot start on this machine (no EGL, missing package, ...)."""
@@ -44,6 +47,7 @@ void main() {
 
 _FRAG = """
 #version 330
+#define MAX_LIGHTS 4
 uniform vec3 u_albedo;
 uniform float u_specular;
 uniform float u_shininess;
@@ -55,6 +59,9 @@ uniform float u_noise_scale;
 uniform vec3 u_light_pos;
 uniform float u_light_intensity;
 uniform float u_ambient;
+uniform int u_n_lights;  // 0: the one white light above; else the tinted lights below
+uniform vec3 u_lights_pos[MAX_LIGHTS];
+uniform vec3 u_lights_rgb[MAX_LIGHTS];
 uniform int u_instance;
 uniform int u_use_bg;
 uniform vec2 u_viewport;
@@ -104,9 +111,28 @@ void main() {
     vec3 spec_col = mix(vec3(1.0), albedo, u_metallic);
     vec3 r = reflect(-v, n);
     vec3 diffuse = albedo * (1.0 - 0.8 * u_metallic);
-    vec3 color = diffuse * (u_ambient + u_light_intensity * ndl)
-               + u_light_intensity * u_specular * spec * spec_col
-               + u_metallic * u_specular * 0.5 * environment(r) * spec_col;
+    vec3 color;
+    vec3 glare;
+    if (u_n_lights == 0) {
+        color = diffuse * (u_ambient + u_light_intensity * ndl)
+              + u_light_intensity * u_specular * spec * spec_col
+              + u_metallic * u_specular * 0.5 * environment(r) * spec_col;
+        glare = vec3(u_light_intensity * max(u_specular, 0.5) * spec);
+    } else {
+        // A separate branch so that one white light keeps exactly the images it always gave.
+        vec3 lit = vec3(u_ambient);
+        vec3 highlight = vec3(0.0);
+        for (int i = 0; i < u_n_lights; ++i) {
+            vec3 li = normalize(u_lights_pos[i] - v_pos_c);
+            float nd = max(dot(n, li), 0.0);
+            float sp = pow(max(dot(n, normalize(li + v)), 0.0), u_shininess) * step(0.0, nd);
+            lit += u_lights_rgb[i] * nd;
+            highlight += u_lights_rgb[i] * sp;
+        }
+        color = diffuse * lit + u_specular * highlight * spec_col
+              + u_metallic * u_specular * 0.5 * environment(r) * spec_col;
+        glare = max(u_specular, 0.5) * highlight;
+    }
     if (u_transparency > 0.0 && u_use_bg == 1) {
         float cos_t = clamp(dot(n, v), 0.0, 1.0);
         float fresnel = 0.04 + 0.96 * pow(1.0 - cos_t, 5.0);
@@ -115,8 +141,7 @@ void main() {
         // Light crossing a thick part at a grazing angle is bent away and absorbed: transparent
         // parts show dark rims around a clear centre, the cue that makes them visible at all.
         float rim = mix(0.2, 1.0, pow(cos_t, 0.7));
-        vec3 glass = (1.0 - fresnel) * behind * rim + fresnel * environment(r)
-                   + u_light_intensity * max(u_specular, 0.5) * spec;
+        vec3 glass = (1.0 - fresnel) * behind * rim + fresnel * environment(r) + glare;
         color = mix(color, glass, u_transparency);
     }
     f_color = vec4(pow(clamp(color, 0.0, 1.0), vec3(1.0 / 2.2)), 1.0);
@@ -211,11 +236,22 @@ class GLRenderer:
         self.ctx.enable(moderngl.DEPTH_TEST)
         self.ctx.disable(moderngl.CULL_FACE)
 
-    def _draw(self, items: Sequence[RenderItem], light: Light, use_bg: bool) -> None:
+    def _draw(self, items: Sequence[RenderItem], lights: Sequence[Light], use_bg: bool) -> None:
         prog = self._prog
+        light = lights[0]
         prog["u_light_pos"].value = tuple(float(x) for x in light.position_c)
         prog["u_light_intensity"].value = float(light.intensity)
-        prog["u_ambient"].value = float(light.ambient)
+        tinted = len(lights) > 1 or tuple(light.color) != (1.0, 1.0, 1.0)
+        prog["u_n_lights"].value = len(lights) if tinted else 0
+        prog["u_ambient"].value = float(sum(lt.ambient for lt in lights)) if tinted else float(light.ambient)
+        if tinted:
+            pos = np.zeros((MAX_LIGHTS, 3), "f4")
+            rgb = np.zeros((MAX_LIGHTS, 3), "f4")
+            for i, lt in enumerate(lights):
+                pos[i] = lt.position_c
+                rgb[i] = np.asarray(lt.color, float) * lt.intensity
+            prog["u_lights_pos"].write(pos.tobytes())
+            prog["u_lights_rgb"].write(rgb.tobytes())
         prog["u_viewport"].value = (float(self.width), float(self.height))
         prog["u_use_bg"].value = int(use_bg)
         if use_bg:
@@ -235,23 +271,28 @@ class GLRenderer:
             prog["u_instance"].value = int(it.instance_id)
             self._meshes[it.mesh_key][0].render()
 
-    def render(self, K: np.ndarray, items: Sequence[RenderItem], light: Light | None = None,
+    def render(self, K: np.ndarray, items: Sequence[RenderItem], light: Light | Sequence[Light] | None = None,
                background: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> RenderOutput:
-        """Render ``items`` seen through ``K`` (3, 3); returns RGB, depth, instance ids and normals."""
+        """Render ``items`` seen through ``K`` (3, 3); returns RGB, depth, instance ids and normals.
+
+        ``light``: one light or up to :data:`MAX_LIGHTS` (their ambient terms add up); None: ``Light()``.
+        """
         # Without making our context current, a renderer created earlier in the same process would
         # draw into (and read back from) the most recently created one.
         with self.ctx:
             return self._render(K, items, light, background)
 
     def _render(self, K, items, light, background) -> RenderOutput:
-        light = light or Light()
+        lights = [Light()] if light is None else [light] if isinstance(light, Light) else list(light)
+        if not 1 <= len(lights) <= MAX_LIGHTS:
+            raise ValueError(f"render() takes 1 to {MAX_LIGHTS} lights, got {len(lights)}")
         self._check_items(items)
         self._setup(K)
         if any(it.material.transparency > 0 for it in items):
             self._clear(self._bg_fbo, self._bg_only, background)
-            self._draw([it for it in items if it.material.transparency == 0], light, use_bg=False)
+            self._draw([it for it in items if it.material.transparency == 0], lights, use_bg=False)
         self._clear(self._fbo, self._color_only, background)
-        self._draw(items, light, use_bg=True)
+        self._draw(items, lights, use_bg=True)
         H, W = self.height, self.width
         rgb = np.frombuffer(self._fbo.read(components=3, attachment=0), np.uint8).reshape(H, W, 3)
         geom = np.frombuffer(self._fbo.read(components=4, attachment=1, dtype="f4"), np.float32)

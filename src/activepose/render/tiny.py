@@ -105,17 +105,19 @@ class TinyRenderer:
                 p.resetBasePositionAndOrientation(b, [0, 0, -1e3], [0, 0, 0, 1], physicsClientId=self._cid)
         return body_to_inst
 
-    def _shoot(self, K: np.ndarray, light: Light):
+    def _shoot(self, K: np.ndarray, light: Light, ambient: float):
         p = self._p
         P = gl_projection_from_K(np.asarray(K, float), self.width, self.height, self.near, self.far,
                                  pixel_offset=(0.0, 1.0)) @ _CV_TO_GL
         # The "world" is the camera frame, so the view matrix only changes the axis convention.
+        # lightColor goes with every call: pybullet keeps the last one it was given.
         img = p.getCameraImage(
             self.width, self.height, viewMatrix=_CV_TO_GL.T.ravel().tolist(),
             projectionMatrix=P.T.ravel().tolist(), renderer=p.ER_TINY_RENDERER,
             lightDirection=(-np.asarray(light.position_c) * [1, -1, -1]).tolist(),
-            lightAmbientCoeff=light.ambient, lightDiffuseCoeff=0.7 * light.intensity,
-            lightSpecularCoeff=0.1, shadow=0, physicsClientId=self._cid,
+            lightAmbientCoeff=ambient, lightDiffuseCoeff=0.7 * light.intensity,
+            lightSpecularCoeff=0.1, shadow=0, lightColor=[float(c) for c in light.color],
+            physicsClientId=self._cid,
         )
         H, W = self.height, self.width
         rgb = np.reshape(np.asarray(img[2], np.uint8), (H, W, 4))[..., :3]
@@ -125,11 +127,15 @@ class TinyRenderer:
         z = 2.0 * f * n / (f + n - (2.0 * d - 1.0) * (f - n))
         return rgb, z.astype(np.float32), seg
 
-    def render(self, K: np.ndarray, items: Sequence[RenderItem], light: Light | None = None,
+    def render(self, K: np.ndarray, items: Sequence[RenderItem], light: Light | Sequence[Light] | None = None,
                background: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> RenderOutput:
-        light = light or Light()
+        """As :meth:`.gl.GLRenderer.render`; of several lights only the first shades (ambient terms add up)."""
+        lights = [Light()] if light is None else [light] if isinstance(light, Light) else list(light)
+        if not lights:
+            raise ValueError("render() needs at least one light, got an empty list")
         body_to_inst = self._place(items)
-        rgb, z, seg = self._shoot(K, light)
+        ambient = lights[0].ambient if len(lights) == 1 else float(sum(lt.ambient for lt in lights))
+        rgb, z, seg = self._shoot(K, lights[0], ambient)
         inst = np.full(seg.shape, BACKGROUND_ID, np.int32)
         for b, i in body_to_inst.items():
             inst[(seg & ((1 << 24) - 1)) == b] = i
@@ -142,7 +148,9 @@ class TinyRenderer:
     def render_masks(self, K: np.ndarray, items: Sequence[RenderItem]) -> np.ndarray:
         out = np.zeros((len(items), self.height, self.width), dtype=bool)
         for i, it in enumerate(items):
-            out[i] = self.render(K, [it]).instance == it.instance_id
+            # The segmentation alone: colour, depth and normals of a lone item are not needed.
+            (body,) = self._place([it])
+            out[i] = (self._shoot(K, Light(), Light().ambient)[2] & ((1 << 24) - 1)) == body
         return out
 
     def release(self) -> None:

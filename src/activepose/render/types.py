@@ -41,6 +41,8 @@ class Light:
     position_c: tuple[float, float, float] = (0.1, -0.2, 0.0)
     intensity: float = 1.0
     ambient: float = 0.25
+    color: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    """Linear RGB tint of the light (warm or cool lamps); white keeps every backend's plain shading."""
 
 
 @dataclass(frozen=True)

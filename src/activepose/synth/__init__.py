@@ -1,18 +1,41 @@
 """Synthetic training and test data: physics-made bins rendered from many views, in BOP layout."""
 
-from .dataset import SynthConfig, default_K, generate_dataset, recorded_bin, render_scene, scene_geometry
-from .physics import BinSpec, bin_mesh, convex_decomposition, drop_parts
-from .randomize import MATERIALS
+from .dataset import (
+    PILES,
+    RANDOMISE,
+    SYNTH_RENDERERS,
+    SynthConfig,
+    default_K,
+    generate_dataset,
+    recorded_bin,
+    render_scene,
+    scene_geometry,
+)
+from .degrade import DEGRADATION_STRENGTHS, Degradation, apply_degradation, random_degradation
+from .physics import BinSpec, Pile, bin_mesh, convex_decomposition, drop_parts, drop_pile
+from .randomize import DISTRACTOR_SHAPES, MATERIALS, Distractor, random_distractors
 
 __all__ = [
     "BinSpec",
+    "DEGRADATION_STRENGTHS",
+    "DISTRACTOR_SHAPES",
+    "Degradation",
+    "Distractor",
     "MATERIALS",
+    "PILES",
+    "Pile",
+    "RANDOMISE",
+    "SYNTH_RENDERERS",
     "SynthConfig",
+    "apply_degradation",
     "bin_mesh",
     "convex_decomposition",
     "default_K",
     "drop_parts",
+    "drop_pile",
     "generate_dataset",
+    "random_degradation",
+    "random_distractors",
     "recorded_bin",
     "render_scene",
     "scene_geometry",

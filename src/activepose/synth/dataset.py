@@ -3,6 +3,12 @@
 Every scene depends only on ``(config.seed, scene_id)``, so the output is the same whatever the
 number of workers. The dataset is built in a hidden sibling folder and renamed into place at the
 end: an interrupted run never leaves a half-written dataset under the requested name.
+
+``randomise="basic"`` keeps one camera, bin and white light, and mild sensor effects, with the images
+it always gave for a seed. ``"world"`` varies per scene what a real cell varies: trays, lamps (1-3,
+tinted), camera intrinsics and distance, a floor, background, distractor objects, both renderers,
+and degrades each view with the training mix of :func:`~activepose.synth.degrade.random_degradation`.
+Each scene folder records what it used in ``scene_synth.json`` (bin, renderer, camera, distractors).
 """
 
 from __future__ import annotations
@@ -13,42 +19,70 @@ import os
 import shutil
 import time
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
+import trimesh
 from PIL import Image
 
 from ..data.bop import atomic_write_json, bbox_xywh, camera_entry, gt_entry, write_png
 from ..geometry.camera import intrinsics
 from ..geometry.viewpoints import candidate_views
 from ..render.edges import EdgeParams, edge_maps
-from ..render.types import RenderItem
-from .physics import BinSpec, bin_mesh, drop_parts
+from ..render.types import Material, RenderItem
+from .degrade import apply_degradation, random_degradation
+from .physics import BinSpec, bin_mesh, drop_pile
 from .randomize import (
     MATERIALS,
-    apply_sensor,
+    Distractor,
+    dense_pile,
+    random_background,
+    random_bin,
     random_bin_material,
+    random_distractors,
+    random_intrinsics,
     random_light,
+    random_lights,
     random_part_material,
-    random_sensor,
 )
 
-__all__ = ["SynthConfig", "default_K", "generate_dataset", "recorded_bin", "render_scene", "scene_geometry"]
+__all__ = ["PILES", "RANDOMISE", "SYNTH_RENDERERS", "SynthConfig", "default_K", "generate_dataset", "recorded_bin",
+           "render_scene", "scene_geometry"]
 
 log = logging.getLogger(__name__)
 
-_BIN_ID = 60000  # instance id of the bin in the render; reported as background
+RANDOMISE = ("basic", "world")
+"""Levels of :attr:`SynthConfig.randomise`."""
+PILES = ("sparse", "dense", "mixed")
+"""Kinds of :attr:`SynthConfig.pile`."""
+SYNTH_RENDERERS = ("auto", "gl", "tiny", "mixed")
+"""Values of :attr:`SynthConfig.renderer`."""
+
+_BIN_ID = 60000  # instance id of the bin in the render; ids from here on are background (bin, floor, clutter)
+_FLOOR_ID = 60001
+_DISTRACTOR_ID = 60002  # first distractor's id
 DEPTH_SCALE_MM = 0.1  # depth PNG unit: 0.1 mm, so uint16 reaches 6.5 m
+SCENE_RECORD = "scene_synth.json"
+"""Per-scene record of the bin, renderer, camera and distractors a scene was made with."""
 
 
-def recorded_bin(dataset) -> BinSpec | None:
-    """The ``BinSpec`` that :func:`generate_dataset` recorded in ``dataset/dataset_info.json``; ``None`` for
-    a dataset it did not write (or an unreadable record, logged)."""
-    info = Path(dataset) / "dataset_info.json"
+def recorded_bin(path) -> BinSpec | None:
+    """The ``BinSpec`` that :func:`generate_dataset` used: of a scene folder (its ``scene_synth.json``),
+    or of a dataset (its ``dataset_info.json``) whose scenes all share one bin. ``None`` for a dataset
+    whose bins differ per scene (``randomise="world"`` or dense piles: ask its scene folders), one it
+    did not write, or an unreadable record (logged)."""
+    path = Path(path)
+    scene = path / SCENE_RECORD
+    info = scene if scene.exists() else path / "dataset_info.json"
     try:
-        meta = json.loads(info.read_text()) if info.exists() else {}
-        spec = meta.get("config", {}).get("bin") if meta.get("generator") == "activepose synth" else None
+        if info is scene:
+            spec = json.loads(scene.read_text()).get("bin")
+        else:
+            meta = json.loads(info.read_text()) if info.exists() else {}
+            cfg = meta.get("config", {}) if meta.get("generator") == "activepose synth" else {}
+            varies = cfg.get("randomise", "basic") != "basic" or cfg.get("pile", "sparse") != "sparse"
+            spec = None if varies else cfg.get("bin")
         return BinSpec(**spec) if isinstance(spec, dict) else None
     except (OSError, ValueError, TypeError) as exc:
         log.warning("%s: unreadable (%s); no bin recorded", info, exc)
@@ -70,13 +104,14 @@ class SynthConfig:
     views: int = 8
     """Views rendered per scene, drawn without repetition from the candidate viewpoint set."""
     parts: tuple[int, int] = (10, 20)
-    """Range (inclusive) of parts dropped per scene."""
+    """Range (inclusive) of parts dropped per scene in a sparse pile (dense piles choose their own count)."""
     width: int = 640
     """Image width, pixels."""
     height: int = 480
     """Image height, pixels."""
     K: tuple[float, ...] | None = None
-    """Row-major 3×3 intrinsics; None: a 60° horizontal field of view centred camera."""
+    """Row-major 3×3 intrinsics; None: a 60° horizontal field of view centred camera (under
+    ``randomise="world"``: drawn per scene)."""
     material: str = "random"
     """Part material family: matte, metal, transparent or random (one draw per scene)."""
     monochrome: bool = False
@@ -84,20 +119,35 @@ class SynthConfig:
     candidates: int = 55
     """Size of the candidate viewpoint set over the bin."""
     distance_range: tuple[float, float] = (0.4, 0.8)
-    """Camera distance to the bin centre, metres."""
+    """Camera distance to the bin centre, metres, for the 60° camera and ``bin``; under
+    ``randomise="world"`` scaled by ``tan(30°) / tan(hfov / 2)`` and the tray's size relative to ``bin``
+    (within 0.5-2), so that the tray fills a similar share of every image."""
     max_polar_deg: float = 40.0
     """Largest angle between a camera's direction from the bin centre and the vertical."""
     bin: BinSpec = field(default_factory=BinSpec)
-    """Bin geometry."""
+    """Bin geometry (under ``randomise="world"``, the tray that per-scene trays vary about)."""
     edge: EdgeParams = field(default_factory=EdgeParams)
     """Edge map definition (shared with the template renderer)."""
     seed: int = 0
     """Master seed; scene s uses the stream (seed, s)."""
     renderer: str = "auto"
-    """Renderer backend: auto, gl or tiny."""
+    """Renderer backend: auto, gl, tiny or mixed (gl or tiny drawn per scene; what auto means under
+    ``randomise="world"``)."""
     image_format: str = "jpg"
     """rgb/ file format: jpg (quality 95, as BOP's PBR training sets; 30× faster to write than a
     noisy PNG) or png (lossless)."""
+    randomise: str = "basic"
+    """basic: one camera, bin and white light, mild sensor effects; world: trays, 1-3 tinted lights,
+    camera intrinsics and distance, floor, background, distractors (0-6), renderer and strong image
+    degradations vary per scene or view (what training for real images uses)."""
+    pile: str = "sparse"
+    """sparse: ``parts`` on the bin's floor; dense: 30-40 parts of the built-in size (scaled by the
+    diameter) in several layers on a smaller floor; mixed: one or the other drawn per scene."""
+    distractors: tuple[int, int] | None = None
+    """Range (inclusive) of objects of other shapes dropped with the parts; None: 0-6 under
+    ``randomise="world"``, none under basic."""
+    hfov_deg: tuple[float, float] = (40.0, 72.0)
+    """Range of the drawn cameras' horizontal field of view, degrees (``randomise="world"``)."""
 
     def __post_init__(self):
         if self.material not in MATERIALS:
@@ -110,6 +160,14 @@ class SynthConfig:
             raise ValueError(f"image_format must be 'jpg' or 'png', got {self.image_format!r}")
         if not 1 <= self.parts[0] <= self.parts[1]:
             raise ValueError(f"parts range must satisfy 1 <= min <= max, got {self.parts}")
+        for name, value, allowed in (("randomise", self.randomise, RANDOMISE), ("pile", self.pile, PILES),
+                                     ("renderer", self.renderer, SYNTH_RENDERERS)):
+            if value not in allowed:
+                raise ValueError(f"unknown {name} {value!r}; choose one of {', '.join(allowed)}")
+        if self.distractors is not None and not 0 <= self.distractors[0] <= self.distractors[1]:
+            raise ValueError(f"distractors range must satisfy 0 <= min <= max, got {self.distractors}")
+        if not 1.0 <= self.hfov_deg[0] <= self.hfov_deg[1] < 179.0:
+            raise ValueError(f"hfov_deg must satisfy 1 <= min <= max < 179, got {self.hfov_deg}")
 
     def intrinsics(self) -> np.ndarray:
         if self.K is None:
@@ -117,27 +175,89 @@ class SynthConfig:
         return np.asarray(self.K, float).reshape(3, 3)
 
 
-# One renderer per worker process: creating a GL context costs ~50 ms and meshes upload once.
+@dataclass(frozen=True, eq=False)
+class _ScenePlan:
+    """What a scene is made of, drawn before the drop."""
+
+    pile: str
+    bin: BinSpec
+    n_parts: int
+    distractors: list[Distractor]
+    renderer: str
+    K: np.ndarray
+    distance_range: tuple[float, float]
+    hfov_deg: float | None
+    floor: Material | None  # of a floor under the bin; None: the flat background colour
+
+
+def _plan(model, cfg: SynthConfig, rng: np.random.Generator, extra: np.random.Generator) -> _ScenePlan:
+    """The scene's set-up. ``rng`` is the stream of basic scenes, drawn exactly as they always were;
+    everything else comes from ``extra``, so turning an option on leaves the other draws alone."""
+    world = cfg.randomise == "world"
+    pile = cfg.pile if cfg.pile != "mixed" else ("dense" if extra.uniform() < 0.5 else "sparse")
+    base = random_bin(extra, cfg.bin) if world else cfg.bin
+    count = cfg.distractors if cfg.distractors is not None else ((0, 6) if world else (0, 0))
+    distractors = random_distractors(extra, model.diameter, count) if count[1] > 0 else []
+    if pile == "dense":
+        n, spec = dense_pile(extra, model.mesh, model.diameter, base, [d.mesh for d in distractors])
+    else:
+        n, spec = int(rng.integers(cfg.parts[0], cfg.parts[1] + 1)), base
+    renderer = cfg.renderer
+    if renderer == "mixed" or (renderer == "auto" and world):
+        renderer = str(extra.choice(["gl", "tiny"]))
+    K, hfov, distances = cfg.intrinsics(), None, tuple(cfg.distance_range)
+    if world and cfg.K is None:
+        K, hfov = random_intrinsics(extra, cfg.width, cfg.height, cfg.hfov_deg)
+        # The tray fills a similar share of every image: the distance follows the field of view and
+        # the tray's size (relative to the 60° camera and ``cfg.bin`` that distance_range is for).
+        size = np.hypot(spec.size_x, spec.size_y) / np.hypot(cfg.bin.size_x, cfg.bin.size_y)
+        scale = np.tan(np.radians(30.0)) / np.tan(np.radians(hfov) / 2.0) * float(np.clip(size, 0.5, 2.0))
+        distances = (cfg.distance_range[0] * scale, cfg.distance_range[1] * scale)
+    floor = random_bin_material(extra, world=True) if world and extra.uniform() < 0.6 else None
+    return _ScenePlan(pile, spec, n, distractors, renderer, K, distances, hfov, floor)
+
+
+# One renderer per worker process and backend: creating a GL context costs ~50 ms and meshes upload once.
 _WORKER: dict = {}
+_SCENE_MESHES_MAX = 256  # per-scene meshes (trays, distractors) a worker's renderer holds before it is renewed
 
 
-def _renderer(cfg: SynthConfig, model):
+def _floor_mesh() -> trimesh.Trimesh:
+    m = trimesh.creation.box((2.4, 2.4, 0.01))
+    m.apply_translation((0, 0, -0.005))  # top face at z = 0
+    return m
+
+
+def _renderer(cfg: SynthConfig, backend: str, model, plan: _ScenePlan):
     from ..render import make_renderer
 
-    key = (cfg.renderer, cfg.width, cfg.height)
-    r = _WORKER.get(key)
-    if r is None:
-        r = _WORKER[key] = make_renderer(cfg.renderer, cfg.width, cfg.height, near=0.05, far=3.0)
+    key = (backend, cfg.width, cfg.height)
+    entry = _WORKER.get(key)
+    if entry is not None and entry[1] > _SCENE_MESHES_MAX:
+        entry[0].release()
+        entry = None
+    if entry is None:
+        # A drawn "gl" may still fall back to TinyRenderer where no GL context can be made.
+        r = make_renderer("auto" if backend == "gl" and cfg.renderer != "gl" else backend, cfg.width, cfg.height,
+                          near=0.05, far=3.0)
+        entry = _WORKER[key] = [r, 0]
+    r = entry[0]
     if not r.has_mesh("part:" + model.model_hash):
         r.add_mesh("part:" + model.model_hash, model.mesh)
-    if not r.has_mesh(f"bin:{cfg.bin}"):
-        r.add_mesh(f"bin:{cfg.bin}", bin_mesh(cfg.bin), smooth_angle_deg=1.0)
+    meshes = [(f"bin:{plan.bin}", lambda: bin_mesh(plan.bin), 1.0)]
+    meshes += [(d.key, lambda d=d: d.mesh, 30.0) for d in plan.distractors]
+    if plan.floor is not None:
+        meshes.append(("floor", _floor_mesh, 1.0))
+    for k, make, smooth in meshes:
+        if not r.has_mesh(k):
+            r.add_mesh(k, make(), smooth_angle_deg=smooth)
+            entry[1] += 1
     return r
 
 
-def _part_edges(out, params: EdgeParams) -> np.ndarray:
-    """Edge maps of the parts, computed only over the box that holds them (the bin is most pixels)."""
-    parts = (out.instance > 0) & (out.instance != _BIN_ID)
+def _part_edges(out, inst: np.ndarray, params: EdgeParams) -> np.ndarray:
+    """Edge maps of the parts (``inst > 0``), computed only over the box that holds them (the bin is most pixels)."""
+    parts = inst > 0
     edges = np.zeros(parts.shape, dtype=bool)
     ys, xs = np.flatnonzero(parts.any(1)), np.flatnonzero(parts.any(0))
     if len(xs):
@@ -146,28 +266,59 @@ def _part_edges(out, params: EdgeParams) -> np.ndarray:
     return edges
 
 
+def _wall_top(mesh: trimesh.Trimesh, T_w: np.ndarray, spec: BinSpec, reach: float = 0.003) -> float:
+    """Highest world z of the points of ``mesh`` at the poses ``T_w`` (N, 4, 4) within ``reach`` of
+    the bin's walls; 0 where none is."""
+    v = np.asarray(mesh.convex_hull.vertices)
+    p = np.einsum("nij,pj->npi", T_w[:, :3, :3], v) + T_w[:, None, :3, 3]
+    near = (np.abs(p[..., 0]) > spec.size_x / 2 - reach) | (np.abs(p[..., 1]) > spec.size_y / 2 - reach)
+    return float(p[..., 2][near].max()) if near.any() else 0.0
+
+
+def _mm(T: np.ndarray) -> list[float]:
+    return np.r_[np.c_[T[:3, :3], T[:3, 3:] * 1000.0], [[0, 0, 0, 1]]].ravel().tolist()
+
+
 def render_scene(model, cfg: SynthConfig, scene_id: int, out_dir: Path | None) -> dict:
     """Drop parts, render the views of scene ``scene_id``; write them under ``out_dir`` if given.
 
-    Returns timing and counts; with ``out_dir=None`` also the arrays (for tests).
+    Returns timing and counts, the renderer and bin used; with ``out_dir=None`` also the arrays (for tests).
     """
     rng = np.random.default_rng([cfg.seed, scene_id])
+    world = cfg.randomise == "world"
     t0 = time.perf_counter()
-    n = int(rng.integers(cfg.parts[0], cfg.parts[1] + 1))
-    T_w_o = drop_parts(model.mesh, n, cfg.bin, seed=rng)
+    plan = _plan(model, cfg, rng, np.random.default_rng([cfg.seed, scene_id, 1]))
+    dense = {"min_wave": 4, "settle_share": 0.9, "max_steps": 720} if plan.pile == "dense" else {}
+    pile = drop_pile(model.mesh, plan.n_parts, plan.bin, seed=rng, distractors=[d.mesh for d in plan.distractors],
+                     **dense)
+    T_w_o = pile.T_w_o
     if len(T_w_o) == 0:
         raise RuntimeError(f"scene {scene_id}: every dropped part left the bin")
+    if plan.pile == "dense":
+        # The simulated walls are taller than the drawn ones; a deep pile may lean on them above the
+        # drawn rim, so the rim is raised to the highest point that touches a wall.
+        tops = [_wall_top(plan.distractors[j].mesh, T[None], plan.bin)
+                for j, T in zip(pile.distractor_index, pile.T_w_d, strict=True)]
+        top = max([_wall_top(model.mesh, T_w_o, plan.bin), *tops])
+        plan = replace(plan, bin=replace(plan.bin, height=max(plan.bin.height, top + 0.002)))
     t_physics = time.perf_counter() - t0
 
-    r = _renderer(cfg, model)
-    K = cfg.intrinsics()
-    cands = candidate_views(cfg.candidates, distance_range=cfg.distance_range,
+    r = _renderer(cfg, plan.renderer, model, plan)
+    K = plan.K
+    cands = candidate_views(cfg.candidates, distance_range=plan.distance_range,
                             max_polar_deg=cfg.max_polar_deg, seed=int(rng.integers(2**31)))
     view_idx = np.sort(rng.choice(cfg.candidates, size=cfg.views, replace=False))
     part_mat = random_part_material(cfg.material, rng)
-    bin_mat = random_bin_material(rng)
-    bg = tuple(rng.uniform(0.0, 0.3, 3))
+    bin_mat = random_bin_material(rng, world=world)
+    bg = random_background(rng) if world else tuple(rng.uniform(0.0, 0.3, 3))
     T_w_bin = np.eye(4)
+    T_w_floor = np.eye(4)
+    T_w_floor[2, 3] = -plan.bin.wall - 5e-4  # just under the bin, so that the two never fight for a pixel
+    extras = [(f"bin:{plan.bin}", T_w_bin, _BIN_ID, bin_mat)]
+    if plan.floor is not None:
+        extras.append(("floor", T_w_floor, _FLOOR_ID, plan.floor))
+    extras += [(plan.distractors[j].key, T, _DISTRACTOR_ID + j, plan.distractors[j].material)
+               for j, T in zip(pile.distractor_index, pile.T_w_d, strict=True)]
 
     cams, gts, infos = {}, {}, {}
     arrays = []
@@ -179,13 +330,15 @@ def render_scene(model, cfg: SynthConfig, scene_id: int, out_dir: Path | None) -
         T_w_c = cands[vi]
         T_c_w = np.linalg.inv(T_w_c)
         items = [RenderItem("part:" + model.model_hash, T_c_w @ T, i + 1, part_mat) for i, T in enumerate(T_w_o)]
-        scene_items = items + [RenderItem(f"bin:{cfg.bin}", T_c_w @ T_w_bin, _BIN_ID, bin_mat)]
-        out = r.render(K, scene_items, light=random_light(rng, T_w_c), background=bg)
-        edges = _part_edges(out, cfg.edge)
+        scene_items = items + [RenderItem(key, T_c_w @ T, iid, mat) for key, T, iid, mat in extras]
+        light = random_lights(rng, T_w_c) if world else random_light(rng, T_w_c)
+        out = r.render(K, scene_items, light=light, background=bg)
+        inst = np.where(out.instance >= _BIN_ID, 0, out.instance)  # bin, floor and clutter are background
+        edges = _part_edges(out, inst, cfg.edge)
         masks = r.render_masks(K, items)
-        inst = np.where(out.instance == _BIN_ID, 0, out.instance)
-        rgb = apply_sensor(out.rgb, random_sensor(rng, cfg.monochrome), rng)
-        if not (inst > 0).any():
+        grey = True if cfg.monochrome else None  # None: drawn (never grey under "basic")
+        rgb = apply_degradation(out.rgb, random_degradation(rng, "train" if world else "basic", grey), rng)
+        if not (inst > 0).any() and not masks.any():
             raise ValueError(f"scene {scene_id}, view {im_id}: the camera sees none of the {len(items)} parts "
                              "(check the model's units and the camera distance range)")
         cams[str(im_id)] = {**camera_entry(K, T_w_c, DEPTH_SCALE_MM), "view_index": int(vi)}
@@ -212,24 +365,33 @@ def render_scene(model, cfg: SynthConfig, scene_id: int, out_dir: Path | None) -
                 Image.fromarray(img).save(out_dir / "rgb" / f"{im_id:06d}.jpg", format="JPEG", quality=95)
             else:
                 write_png(out_dir / "rgb" / f"{im_id:06d}.png", img)
-            depth = np.where(inst > 0, out.depth, out.depth * (out.instance == _BIN_ID))
+            depth = np.where(out.instance > 0, out.depth, 0.0)  # every surface seen, as a depth sensor's
             write_png(out_dir / "depth" / f"{im_id:06d}.png",
-                             np.clip(np.round(depth * 1000.0 / DEPTH_SCALE_MM), 0, 65535).astype(np.uint16))
+                      np.clip(np.round(depth * 1000.0 / DEPTH_SCALE_MM), 0, 65535).astype(np.uint16))
         else:
-            arrays.append({"rgb": rgb, "depth": out.depth, "instance": inst, "edges": edges, "masks": masks})
+            arrays.append({"rgb": rgb, "depth": out.depth, "instance": inst, "edges": edges, "masks": masks,
+                           "distractors": out.instance >= _DISTRACTOR_ID})
     t_render = time.perf_counter() - t_render
-    world = [{"obj_id": 1, "inst_id": i, "T_w_o": np.r_[np.c_[T[:3, :3], T[:3, 3:] * 1000.0], [[0, 0, 0, 1]]]
-              .ravel().tolist()} for i, T in enumerate(T_w_o)]
+    world_gt = [{"obj_id": 1, "inst_id": i, "T_w_o": _mm(T)} for i, T in enumerate(T_w_o)]
+    record = {
+        "pile": plan.pile, "bin": asdict(plan.bin), "renderer": getattr(r, "backend", plan.renderer),
+        "hfov_deg": plan.hfov_deg, "distance_range": list(plan.distance_range), "floor": plan.floor is not None,
+        "distractors": [{"shape": plan.distractors[j].shape, "T_w_d": _mm(T),
+                         "vertices_mm": np.round(plan.distractors[j].mesh.convex_hull.vertices * 1000.0, 4).tolist()}
+                        for j, T in zip(pile.distractor_index, pile.T_w_d, strict=True)],
+    }
     result = {"scene_id": scene_id, "parts": len(T_w_o), "views": len(view_idx),
-              "t_physics": t_physics, "t_render": t_render}
+              "t_physics": t_physics, "t_render": t_render, "renderer": record["renderer"], "bin": plan.bin,
+              "pile": plan.pile, "distractors": len(pile.T_w_d)}
     if out_dir is not None:
         atomic_write_json(out_dir / "scene_camera.json", cams)
         atomic_write_json(out_dir / "scene_gt.json", gts)
         atomic_write_json(out_dir / "scene_gt_info.json", infos)
-        atomic_write_json(out_dir / "scene_gt_world.json", world)
+        atomic_write_json(out_dir / "scene_gt_world.json", world_gt)
+        atomic_write_json(out_dir / SCENE_RECORD, record)
     else:
         result.update(arrays=arrays, cameras=cams, gt=gts, info=infos, T_w_o=T_w_o,
-                      T_w_c=cands[view_idx], K=K)
+                      T_w_c=cands[view_idx], K=K, T_w_d=pile.T_w_d)
     return result
 
 
@@ -320,7 +482,8 @@ def generate_dataset(model, out: str | os.PathLike, cfg: SynthConfig, workers: i
             "render_s": sum(r["t_render"] for r in results), "workers": workers,
         }
         cfg_dict = asdict(cfg)
-        cfg_dict["K"] = cfg.intrinsics().ravel().tolist()
+        per_scene_K = cfg.randomise == "world" and cfg.K is None  # each scene_camera.json holds its own
+        cfg_dict["K"] = None if per_scene_K else cfg.intrinsics().ravel().tolist()
         atomic_write_json(tmp / "dataset_info.json", {"generator": "activepose synth", "config": cfg_dict,
                                                       "model": model.name, "model_hash": model.model_hash,
                                                       "summary": summary})

@@ -1,4 +1,4 @@
-"""Physics-made bins: identical parts dropped into a bin with pybullet until they rest.
+"""Physics-made bins: identical parts (and other objects) dropped into a bin with pybullet until they rest.
 
 A mesh's plain convex hull makes interlocking parts (brackets, clips) slide over each other and
 jitter forever, so each part gets a V-HACD convex decomposition, computed once and cached on disk
@@ -12,6 +12,7 @@ import hashlib
 import logging
 import os
 import tempfile
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -22,7 +23,7 @@ from scipy.spatial.transform import Rotation
 from ..cache import cache_dir
 from ..geometry.so3 import random_rotation
 
-__all__ = ["BinSpec", "bin_mesh", "convex_decomposition", "drop_parts"]
+__all__ = ["BinSpec", "Pile", "bin_mesh", "convex_decomposition", "drop_parts", "drop_pile"]
 
 log = logging.getLogger(__name__)
 
@@ -39,6 +40,18 @@ class BinSpec:
     """Wall height above the floor (z = 0 is the floor's top surface)."""
     wall: float = 0.01
     """Wall and floor thickness."""
+
+
+@dataclass(frozen=True)
+class Pile:
+    """Resting poses of what :func:`drop_pile` dropped and kept (inside the bin)."""
+
+    T_w_o: np.ndarray
+    """(M, 4, 4) poses of the M parts kept, metres."""
+    T_w_d: np.ndarray
+    """(D, 4, 4) poses of the D distractor objects kept, metres."""
+    distractor_index: np.ndarray
+    """(D,) int index of each kept distractor in the ``distractors`` given to :func:`drop_pile`."""
 
 
 def bin_mesh(spec: BinSpec) -> trimesh.Trimesh:
@@ -117,19 +130,34 @@ def convex_decomposition(mesh: trimesh.Trimesh, resolution: int = 50_000, max_hu
 def drop_parts(mesh: trimesh.Trimesh, n: int, spec: BinSpec = BinSpec(), seed: int | np.random.Generator = 0,
                density: float = 2700.0, max_steps: int = 2400, time_step: float = 1.0 / 240.0,
                decomposition: Path | None = None) -> np.ndarray:
-    """Drop ``n`` copies of ``mesh`` into the bin and let them settle.
-
-    Parts are released in a column of random positions and orientations above the bin, then
-    simulated until every part is slower than 1 cm/s and 0.1 rad/s (or ``max_steps`` pass).
-    Parts that end up outside the bin are removed.
+    """Drop ``n`` copies of ``mesh`` into the bin and let them settle (:func:`drop_pile` without distractors).
 
     Returns:
         T_w_o: (M, 4, 4) resting poses of the M <= n parts inside the bin, metres.
+    """
+    return drop_pile(mesh, n, spec, seed, density=density, max_steps=max_steps, time_step=time_step,
+                     decomposition=decomposition).T_w_o
+
+
+def drop_pile(mesh: trimesh.Trimesh, n: int, spec: BinSpec = BinSpec(), seed: int | np.random.Generator = 0,
+              distractors: Sequence[trimesh.Trimesh] = (), density: float = 2700.0,
+              distractor_density: float = 1000.0, max_steps: int = 2400, time_step: float = 1.0 / 240.0,
+              decomposition: Path | None = None, min_wave: int = 1, settle_share: float = 1.0) -> Pile:
+    """Drop ``n`` copies of ``mesh`` and the ``distractors`` (convex objects, collided as their hulls,
+    each centred on its bounding box) into the bin and let them settle.
+
+    Objects are released in waves of random positions and orientations just above the pile (the
+    distractors at random places in the sequence), then simulated until ``settle_share`` of them
+    move less than 0.3 mm and 0.5° in a quarter second (or ``max_steps`` pass). Objects that end up
+    outside the bin are removed. ``min_wave``: fewest objects released at once; a small bin holds
+    one part per wave, and waiting for each makes deep piles slow.
     """
     import pybullet as p
 
     if n < 1:
         raise ValueError(f"need at least one part to drop, got n={n}")
+    if not 0.0 < settle_share <= 1.0:
+        raise ValueError(f"settle_share must be in (0, 1], got {settle_share}")
     rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
     decomposition = decomposition or convex_decomposition(mesh)
     cid = p.connect(p.DIRECT)
@@ -155,16 +183,26 @@ def drop_parts(mesh: trimesh.Trimesh, n: int, spec: BinSpec = BinSpec(), seed: i
         volume = float(abs(mesh.volume)) if mesh.is_volume else float(mesh.convex_hull.volume)
         mass = max(density * volume, 1e-3)
         r = 0.5 * float(np.linalg.norm(mesh.extents))
-        margin = r + 0.005
+        # What is dropped, in release order: (collision shape, mass, bounding radius), parts first.
+        shapes = [(col, mass, r)] * n
+        for d in distractors:
+            hull = d.convex_hull
+            cs = p.createCollisionShape(p.GEOM_MESH, vertices=np.asarray(hull.vertices).tolist(), physicsClientId=cid)
+            shapes.append((cs, max(distractor_density * float(hull.volume), 1e-3),
+                           0.5 * float(np.linalg.norm(hull.extents))))
+        order = np.arange(len(shapes)) if not distractors else rng.permutation(len(shapes))
         # pybullet reports the pose of the inertial frame; keeping it at the mesh origin (the
         # bounding-box centre) makes reported poses the mesh poses, at a small cost in dynamics.
         bodies = []
-        per_wave = max(1, int((spec.size_x - 2 * margin) * (spec.size_y - 2 * margin) / (2.2 * r) ** 2))
+        margin = r + 0.005
+        per_wave = max(min_wave, 1, int((spec.size_x - 2 * margin) * (spec.size_y - 2 * margin) / (2.2 * r) ** 2))
         top = 0.0  # height of the pile so far
         # Parts are released in waves just above the pile, as a bin is filled in practice: a tall
         # column released at once falls far, bounces hard and takes long to come to rest.
-        wave: list[np.ndarray] = []  # spawn points of the current wave
-        for i in range(n):
+        wave: list[tuple[np.ndarray, float]] = []  # spawn points and radii of the current wave
+        for i, k in enumerate(order):
+            shape, m_k, r_k = shapes[k]
+            margin = r_k + 0.005
             if i and i % per_wave == 0:
                 for _ in range(90):
                     p.stepSimulation(physicsClientId=cid)
@@ -172,21 +210,21 @@ def drop_parts(mesh: trimesh.Trimesh, n: int, spec: BinSpec = BinSpec(), seed: i
                 wave = []
             # Spawn spheres must not overlap: two parts created inside each other fight the
             # penetration solver for ever and never settle.
-            z = max(top, 0.0) + 1.2 * r + rng.uniform(0, 0.5 * r)
+            z = max(top, 0.0) + 1.2 * r_k + rng.uniform(0, 0.5 * r_k)
             for _ in range(100):
                 pos = np.array([
                     rng.uniform(-spec.size_x / 2 + margin, spec.size_x / 2 - margin) if spec.size_x > 2 * margin else 0,
                     rng.uniform(-spec.size_y / 2 + margin, spec.size_y / 2 - margin) if spec.size_y > 2 * margin else 0,
                     z,
                 ])
-                if all(np.linalg.norm(pos - w) > 2.05 * r for w in wave):
+                if all(np.linalg.norm(pos - w) > 1.025 * (r_w + r_k) for w, r_w in wave):
                     break
             else:
-                z += 2.2 * r
+                z += 2.2 * r_k
                 pos[2] = z
-            wave.append(pos)
+            wave.append((pos, r_k))
             q = Rotation.from_matrix(random_rotation(rng)).as_quat()
-            b = p.createMultiBody(mass, col, basePosition=pos.tolist(), baseOrientation=q.tolist(),
+            b = p.createMultiBody(m_k, shape, basePosition=pos.tolist(), baseOrientation=q.tolist(),
                                   physicsClientId=cid)
             # Bullet's sleeping freezes parts whose motion stays below its thresholds for a while:
             # without it, solver jitter on many-hull parts keeps a resting pile creeping for ever.
@@ -200,6 +238,8 @@ def drop_parts(mesh: trimesh.Trimesh, n: int, spec: BinSpec = BinSpec(), seed: i
 
         # Settled means the poses stop changing: contact solvers leave velocity noise on parts
         # that rest (a gear on its teeth, a T fitting's 49 hulls), so velocities never all vanish.
+        # A deep pile never stops boiling everywhere at once; there most of it resting is enough.
+        stat = np.max if settle_share >= 1.0 else (lambda x: np.quantile(x, settle_share))
         last_t, last_q = _poses()
         for step in range(max_steps):
             if step == 240:
@@ -210,25 +250,32 @@ def drop_parts(mesh: trimesh.Trimesh, n: int, spec: BinSpec = BinSpec(), seed: i
             p.stepSimulation(physicsClientId=cid)
             if step % 60 == 59:
                 t_now, q_now = _poses()
-                moved = np.linalg.norm(t_now - last_t, axis=1).max()
-                turned = 2 * np.arccos(np.clip(np.abs(np.einsum("ij,ij->i", q_now, last_q)), 0, 1)).max()
+                moved = stat(np.linalg.norm(t_now - last_t, axis=1))
+                turned = stat(2 * np.arccos(np.clip(np.abs(np.einsum("ij,ij->i", q_now, last_q)), 0, 1)))
                 last_t, last_q = t_now, q_now
                 if moved < 3e-4 and turned < np.radians(0.5):
                     log.debug("settled after %d steps", step + 1)
                     break
-        else:
-            log.info("parts still moving after %d steps; taking their poses anyway", max_steps)
-        poses = []
-        for b in bodies:
+        else:  # expected of deep piles (settle_share < 1), news of a sparse one
+            log.log(logging.DEBUG if settle_share < 1.0 else logging.INFO,
+                    "parts still moving after %d steps; taking their poses anyway", max_steps)
+        poses, kept_d, poses_d = [], [], []
+        for b, k in zip(bodies, order, strict=True):
             pos, q = p.getBasePositionAndOrientation(b, physicsClientId=cid)
             T = np.eye(4)
             T[:3, :3] = Rotation.from_quat(q).as_matrix()
             T[:3, 3] = pos
             inside = abs(pos[0]) < spec.size_x / 2 and abs(pos[1]) < spec.size_y / 2 and -0.01 < pos[2] < 0.5
-            if inside:
+            if inside and k < n:
                 poses.append(T)
+            elif inside:
+                kept_d.append(k - n)
+                poses_d.append(T)
         if len(poses) < n:
             log.info("%d of %d parts left the bin and were removed", n - len(poses), n)
-        return np.array(poses).reshape(-1, 4, 4)
+        # Parts keep their release order; distractors are listed in the order they were given.
+        srt = np.argsort(kept_d, kind="stable")
+        return Pile(T_w_o=np.array(poses).reshape(-1, 4, 4), T_w_d=np.array(poses_d).reshape(-1, 4, 4)[srt],
+                    distractor_index=np.asarray(kept_d, dtype=int)[srt])
     finally:
         p.disconnect(cid)
