@@ -14,9 +14,9 @@ and false estimates among the confident ones at 8 views. The conditions (``CONDI
 * image degradations: noise σ = 8/255, motion blur 5 px, JPEG quality 50, grey images.
 
 Held-out bins (seed 901, as ``bench_parts``; not a training seed); the conditions draw with seed 7001. Rows are
-kept per (part, condition, bins) in ``<name>.json`` and the table rewritten after each row, so an interrupted run
-keeps what it measured. Written atomically to ``benchmarks/results/<name>.md``. ``python benchmarks/run.py
-robust`` runs it with the arguments of ``benchmarks/manifests/robust.toml``.
+kept per (part, condition, bins) in ``<name>.rows.json`` and the table rewritten after each row, so an
+interrupted run keeps what it measured. Written atomically to ``benchmarks/results/<name>.md``.
+``python benchmarks/run.py robust`` runs it with the arguments of ``benchmarks/manifests/robust.toml``.
 """
 
 from __future__ import annotations
@@ -106,7 +106,7 @@ def measure(part: str, name: str, scenes: int, threads: int, frontends: dict) ->
             per[f"{metric}_{n}"] = {"scenes": sc, "s": s.tolist(), "t": t.tolist()}
     k = -1  # the 8-view step
     return {"part": part, "condition": name, "what": what, "bins": kind, "scenes": scenes, "per_scene": per,
-            "estimates_8": int(sum(r.estimates[k] for r in rec)), "parts_8": int(sum(r.trials[k] for r in rec)),
+            "estimates_8": int(sum(r.estimates[k] for r in rec)), "false_8": int(sum(r.false[k] for r in rec)),
             "confident_8": int(sum(r.confident[k] for r in rec)),
             "false_confident_8": int(sum(r.false_confident[k] for r in rec)),
             "seconds": time.perf_counter() - t0, "views_measured": res.views_measured}
@@ -123,7 +123,7 @@ def _fmt(ri) -> str:
 
 def table(rows: list[dict]) -> str:
     head = ("| part | condition | ADD* 4 | (5 mm, 10°) 4 | ADD* 8 | (5 mm, 10°) 8 | ADD* 8 − clean | "
-            "false of confident 8 | estimates / parts 8 |")
+            "false of all 8 | false of confident 8 |")
     out = [head, "|" + "---|" * 9]
     clean = {r["part"]: r for r in rows if r["condition"] == "clean"}
     for r in rows:
@@ -136,16 +136,16 @@ def table(rows: list[dict]) -> str:
             else:  # other bins: the difference of the pooled rates, unpaired
                 diff = f"{100 * (_rate(r, 'add_8').estimate - _rate(c, 'add_8').estimate):+.1f}"
         fc = r["false_confident_8"] / max(r["confident_8"], 1)
+        fa = f"{100 * r['false_8'] / max(r['estimates_8'], 1):.1f} %" if "false_8" in r else "—"
         rates = " | ".join(_fmt(_rate(r, k)) for k in ("add_4", "strict_4", "add_8", "strict_8"))
-        out.append(f"| {r['part']} | {r['condition']}: {r['what']} | {rates} | {diff} | "
-                   f"{100 * fc:.1f} % | {r['estimates_8'] / max(r['parts_8'], 1):.2f} |")
+        out.append(f"| {r['part']} | {r['condition']}: {r['what']} | {rates} | {diff} | {fa} | {100 * fc:.1f} % |")
     return "\n".join(out)
 
 
 def write(rows: list[dict], name: str, args) -> None:
-    res = ROOT / "benchmarks" / "results"
+    res = Path(args.out)
     cmd = "python benchmarks/bench_robust.py " + " ".join(
-        f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items() if v is not None and k != "rewrite")
+        f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items() if v is not None and k not in ("rewrite", "out"))
     text = "\n".join([
         f"# Robustness: {', '.join(sorted({r['part'] for r in rows}))}",
         "",
@@ -160,7 +160,7 @@ def write(rows: list[dict], name: str, args) -> None:
         "",
     ])
     atomic_write_text(res / f"{name}.md", text)
-    atomic_write_text(res / f"{name}.json", json.dumps(rows, indent=1))
+    atomic_write_text(res / f"{name}.rows.json", json.dumps(rows, indent=1))
 
 
 def main(argv=None) -> None:
@@ -169,13 +169,14 @@ def main(argv=None) -> None:
     p.add_argument("--scenes", type=int, default=8)
     p.add_argument("--conditions", default=",".join(CONDITIONS))
     p.add_argument("--name", default="robust")
+    p.add_argument("--out", default=str(ROOT / "benchmarks" / "results"), help="folder of <name>.md and .json")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--rewrite", action="store_true", help="rewrite the table from the JSON, measure nothing")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     logging.getLogger("activepose").setLevel(logging.ERROR)
     warnings.filterwarnings("ignore")
-    store = ROOT / "benchmarks" / "results" / f"{args.name}.json"
+    store = Path(args.out) / f"{args.name}.rows.json"
     rows = json.loads(store.read_text()) if store.exists() else []
     names = [c for c in args.conditions.split(",") if c]
     unknown = [c for c in names if c not in CONDITIONS]

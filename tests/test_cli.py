@@ -187,3 +187,20 @@ def test_train_on_several_datasets_from_shipped_weights(tiny_dataset, tiny_gear_
     atomic_save(ck, tmp_path / "mecnet.pt")
     assert main(["train", *data, "--out", str(tmp_path), "--net", "calibrate", "--quiet"]) == 0
     assert load_file(tmp_path / "mecnet.pt")["cov_scale"] > 0
+
+
+def test_camera_sigma_sets_the_calibration_accuracy_over_the_config_file(tmp_path):
+    import argparse
+
+    from activepose.cli._common import pipeline_config
+    from activepose.estimate import EXACT_CAMERAS
+
+    cfg = tmp_path / "cam.toml"
+    cfg.write_text("[scene.camera]\nview_sigma_mm = 0.5\n")
+    args = argparse.Namespace(config=str(cfg), threads=None, camera_sigma=(2.0, 0.3))
+    cam = pipeline_config(args).scene.camera
+    assert (cam.sigma_mm, cam.sigma_deg, cam.view_sigma_mm) == (2.0, 0.3, 0.5)
+    assert pipeline_config(argparse.Namespace(config=None, threads=None, camera_sigma=(0.0, 0.0))).scene.camera \
+        == EXACT_CAMERAS
+    with pytest.raises(ValueError, match="--camera-sigma"):
+        pipeline_config(argparse.Namespace(config=None, threads=None, camera_sigma=(1.0,)))

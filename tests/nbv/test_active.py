@@ -174,13 +174,17 @@ def test_cli_active_writes_bop_csv_and_json(dataset, tmp_path, policy):
     assert len(rows) == 4 * len(doc["objects"])
     o = doc["objects"][0]
     assert len(o["t_w_o"]) == 3 and np.shape(o["cov_t"]) == (3, 3) and "entropy_6d" in o
-    # the CSV pose is the world pose seen from that view's camera, in mm
+    # the CSV pose is the world pose seen from that view's camera (as the estimator corrected it), in mm
     scene = load_scene(root / "test" / "000000")
     r = rows[0]
     v = scene.im_ids.index(int(r["im_id"]))
+    cam = next(c for c in doc["cameras_in_use"] if c["view"] == int(r["im_id"]))
+    T_w_c = se3.make_T(np.array(cam["R_w_c"]), np.array(cam["t_w_c"]) / 1000.0)
+    assert se3.pose_error(T_w_c, scene.T_w_c[v])[0] < 5e-3  # within the calibration's prior of the stated
     T_w_o = se3.make_T(np.array(o["R_w_o"]), np.array(o["t_w_o"]) / 1000.0)
-    T_c_o = np.linalg.inv(scene.T_w_c[v]) @ T_w_o
+    T_c_o = np.linalg.inv(T_w_c) @ T_w_o
     np.testing.assert_allclose(np.array(r["t"].split(), float), 1000 * T_c_o[:3, 3], atol=1e-2)
+    assert [x["view"] for x in doc["view_residuals"]] == doc["views_chosen"] and doc["warnings"] == []
 
 
 def test_cli_active_learned_on_a_dataset_without_images_names_the_file(dataset, tmp_path, caplog):

@@ -21,6 +21,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.linalg
 
 from activepose.geometry import camera, so3
 
@@ -92,6 +93,9 @@ class Adjustment:
     """The correction every view shares (a hand-eye calibration's error); ``None`` without one."""
     views: list[ViewCorrection]
     """Per view, its whole correction (shared and own); ``mahalanobis2`` is that of its own part against its σ."""
+    log_evidence: float
+    """Laplace approximation of the log evidence of the priors (up to a constant that does not depend on them):
+    ``-½ (robust cost + δᵀPδ) - ½ log det S + ½ log det P``, ``S`` the cameras' information; compares σ."""
 
 
 def bundle_adjust(q_w: np.ndarray, u: np.ndarray, W: np.ndarray, valid: np.ndarray, R_c_w: np.ndarray,
@@ -103,8 +107,9 @@ def bundle_adjust(q_w: np.ndarray, u: np.ndarray, W: np.ndarray, valid: np.ndarr
 
     View ``v``'s camera is ``E_v · S · T_c_w(stated)``: ``S`` a correction all views share (the eye-in-hand
     calibration's error, prior per-axis σ ``shared_sigma = (m, rad)``), ``E_v`` its own (the robot's repetition,
-    ``view_sigma``); a σ pair of zeros leaves that correction out. Gauss-Newton on the dense normal equations
-    (``3M + 6 + 6V`` unknowns at most) with Huber weights (``huber``: the threshold in σ of a centre's residual).
+    ``view_sigma``); a σ pair of zeros leaves that correction out. Gauss-Newton with Huber weights (``huber``: the
+    threshold in σ of a centre's residual), the points eliminated by their Schur complement (the cameras' system
+    has ``6 + 6V`` unknowns at most).
     Fitting each camera alone against points fitted with it converges slowly: a camera's error also moved the
     points it made."""
     M, V = valid.shape
@@ -120,7 +125,6 @@ def bundle_adjust(q_w: np.ndarray, u: np.ndarray, W: np.ndarray, valid: np.ndarr
     i_v = i_s + (6 if Ps is not None else 0)
     n = i_v + (6 * V if Pv is not None else 0)
     w = np.ones(len(om))
-    H = np.zeros((n, n))
 
     def forward():
         p0 = np.einsum("nij,nj->ni", R_c_w[ov], q[om]) + t_c_w[ov]
@@ -130,57 +134,78 @@ def bundle_adjust(q_w: np.ndarray, u: np.ndarray, W: np.ndarray, valid: np.ndarr
         p = np.where(front[:, None], p, 1.0)
         return ps, p, front, uc - camera.project(Kc, p, check=False)
 
+    C = n - 3 * M
+    S = np.zeros((C, C))  # the cameras' information, the points marginalised out
+    eye3 = np.broadcast_to(np.eye(3), (len(om), 3, 3))
     for _ in range(iters):
         ps, p, front, r = forward()
         m2 = np.einsum("ni,nij,nj->n", r, Wc, r)
         w = _huber(m2, huber) * front
         Ww = Wc * w[:, None, None]
         J_pi = camera.project_jacobian(Kc, p, check=False)
-        blocks = [(3 * om[:, None] + np.arange(3), J_pi @ Rv[ov] @ Rs @ R_c_w[ov])]
+        Jq = J_pi @ Rv[ov] @ Rs @ R_c_w[ov]                       # (n, 2, 3)
+        Jc, ic = [], []                                          # the camera unknowns each cell sees
         if Ps is not None:   # left perturbation of S, seen through E_v
-            Js = (J_pi @ Rv[ov]) @ np.concatenate([np.broadcast_to(np.eye(3), ps.shape + (3,)), -so3.hat(ps)], -1)
-            blocks.append((np.broadcast_to(i_s + np.arange(6), (len(om), 6)), Js))
+            Jc.append((J_pi @ Rv[ov]) @ np.concatenate([eye3, -so3.hat(ps)], -1))
+            ic.append(np.broadcast_to(np.arange(6), (len(om), 6)))
         if Pv is not None:   # left perturbation of E_v
-            blocks.append((i_v + 6 * ov[:, None] + np.arange(6), np.concatenate([J_pi, -J_pi @ so3.hat(p)], -1)))
-        H = np.zeros((n, n))
-        g = np.zeros(n)
-        for a, (ia, Ja) in enumerate(blocks):
-            for ib, Jb in blocks[a:]:
-                JaW = np.swapaxes(Ja, 1, 2) @ Ww
-                Hab = JaW @ Jb
-                np.add.at(H, (ia[:, :, None], ib[:, None, :]), Hab)
-                if ib is not ia:
-                    np.add.at(H, (ib[:, :, None], ia[:, None, :]), np.swapaxes(Hab, 1, 2))
-                else:
-                    np.add.at(g, ia, (JaW @ r[..., None])[..., 0])
+            Jc.append(np.concatenate([J_pi, -J_pi @ so3.hat(p)], -1))
+            ic.append(i_v - i_s + 6 * ov[:, None] + np.arange(6))
+        Jc, ic = np.concatenate(Jc, -1), np.concatenate(ic, -1)
+        JqW, JcW = np.swapaxes(Jq, 1, 2) @ Ww, np.swapaxes(Jc, 1, 2) @ Ww
+        # Schur complement on the points: their blocks are 3 × 3 and independent, the cameras' system small.
+        Hqq = np.zeros((M, 3, 3))
+        np.add.at(Hqq, om, JqW @ Jq)
+        Hqq += 1e-6 * np.eye(3)  # a point seen in nearly parallel rays stays solvable (1 km prior)
+        gq = np.zeros((M, 3))
+        np.add.at(gq, om, (JqW @ r[..., None])[..., 0])
+        Hqc = np.zeros((M, 3, C))
+        np.add.at(Hqc, (om[:, None, None], np.arange(3)[None, :, None], ic[:, None, :]), JqW @ Jc)
+        Hcc = np.zeros((C, C))
+        np.add.at(Hcc, (ic[:, :, None], ic[:, None, :]), JcW @ Jc)
+        gc = np.zeros(C)
+        np.add.at(gc, ic, (JcW @ r[..., None])[..., 0])
+        prior = np.zeros(C)
         if Ps is not None:
-            ds = np.r_[rs, so3.log(Rs)]
-            H[i_s:i_v, i_s:i_v] += np.diag(Ps)
-            g[i_s:i_v] -= Ps * ds
+            prior[:6] = Ps
+            gc[:6] -= Ps * np.r_[rs, so3.log(Rs)]
         if Pv is not None:
-            dv = np.concatenate([rv, so3.log(Rv)], axis=1)
-            H[i_v:, i_v:] += np.diag(np.tile(Pv, V))
-            g[i_v:] -= (dv * Pv).ravel()
+            prior[i_v - i_s:] = np.tile(Pv, V)
+            gc[i_v - i_s:] -= (np.concatenate([rv, so3.log(Rv)], axis=1) * Pv).ravel()
+        Hcc[np.diag_indices(C)] += prior
+        Hqq_inv = np.linalg.inv(Hqq)
+        HiHqc = Hqq_inv @ Hqc                                      # (M, 3, C)
+        S = Hcc - np.einsum("mic,mid->cd", Hqc, HiHqc)
+        b = gc - np.einsum("mic,mi->c", HiHqc, gq)
         try:
-            step = np.linalg.solve(H, g)
+            dc = scipy.linalg.cho_solve(scipy.linalg.cho_factor(S), b)
         except np.linalg.LinAlgError:
-            step = np.linalg.lstsq(H, g, rcond=None)[0]
-        q += step[: 3 * M].reshape(M, 3)
+            dc = np.linalg.lstsq(S, b, rcond=None)[0]
+        dq = np.einsum("mij,mj->mi", Hqq_inv, gq) - np.einsum("mic,c->mi", HiHqc, dc)
+        q += dq
         if Ps is not None:
-            R_step = so3.exp(step[i_s + 3:i_s + 6])
-            Rs, rs = R_step @ Rs, R_step @ rs + step[i_s:i_s + 3]
+            R_step = so3.exp(dc[3:6])
+            Rs, rs = R_step @ Rs, R_step @ rs + dc[:3]
         if Pv is not None:
-            sv = step[i_v:].reshape(V, 6)
+            sv = dc[i_v - i_s:].reshape(V, 6)
             R_step = so3.exp(sv[:, 3:])
             Rv, rv = R_step @ Rv, np.einsum("vij,vj->vi", R_step, rv) + sv[:, :3]
-        if np.abs(step).max() < 1e-8:
+        if max(np.abs(dq).max(initial=0.0), np.abs(dc).max()) < 1e-6:  # 1 µm, 1 µrad
             break
     _, p, front, r = forward()
     inl = (w >= 1.0) & front
+    m2 = np.einsum("ni,nij,nj->n", r, Wc, r)
+    d = np.sqrt(np.maximum(m2, 0.0))
+    data_cost = float(np.sum(np.where(d <= huber, m2, 2 * huber * d - huber ** 2)[front]))
+    prior = np.r_[Ps if Ps is not None else [], np.tile(Pv, V) if Pv is not None else []]
+    delta = np.r_[np.r_[rs, so3.log(Rs)] if Ps is not None else [],
+                  np.concatenate([rv, so3.log(Rv)], axis=1).ravel() if Pv is not None else []]
+    log_ev = -0.5 * (data_cost + float(delta @ (prior * delta))) - 0.5 * np.linalg.slogdet(S)[1] \
+        + 0.5 * float(np.sum(np.log(prior)))
     shared = None
     if Ps is not None:
         ds = np.r_[rs, so3.log(Rs)]
-        shared = ViewCorrection(Rs, rs, H[i_s:i_v, i_s:i_v].copy(), float(ds @ (Ps * ds)), float("nan"),
+        shared = ViewCorrection(Rs, rs, S[:6, :6].copy(), float(ds @ (Ps * ds)), float("nan"),
                                 int(inl.sum()))
     views = []
     for v in range(V):
@@ -188,13 +213,13 @@ def bundle_adjust(q_w: np.ndarray, u: np.ndarray, W: np.ndarray, valid: np.ndarr
         rms = float(np.sqrt(np.mean(np.sum(r[sel] ** 2, axis=-1)))) if sel.any() else float("nan")
         R_tot, r_tot = Rv[v] @ Rs, Rv[v] @ rs + rv[v]
         if Pv is not None:
-            b = slice(i_v + 6 * v, i_v + 6 * v + 6)
+            b = slice(i_v - i_s + 6 * v, i_v - i_s + 6 * v + 6)
             dv = np.r_[rv[v], so3.log(Rv[v])]
-            info, m2 = H[b, b].copy(), float(dv @ (Pv * dv))
+            info, m2 = S[b, b].copy(), float(dv @ (Pv * dv))
         else:
-            info, m2 = H[i_s:i_v, i_s:i_v].copy(), 0.0
+            info, m2 = S[:6, :6].copy(), 0.0
         views.append(ViewCorrection(R_tot, r_tot, info, m2, rms, int(sel.sum())))
-    return Adjustment(q, shared, views)
+    return Adjustment(q, shared, views, float(log_ev))
 
 
 @dataclass(frozen=True)

@@ -90,18 +90,19 @@ def check_views(obs: Observations, config: SceneConfig, found: dict[int, float])
 
 
 def correct_cameras(obs: Observations, config: SceneConfig, corrections: dict[int, tuple[ViewCorrection, int]]
-                    ) -> tuple[list[int], list[str]]:
+                    ) -> tuple[list[int], list[str], ViewCorrection | None]:
     """Correct the stated poses of the views in use together with the positions of the parts seen in two of them
     or more (:func:`~activepose.estimate.cameras.bundle_adjust`, ``CameraConfig``'s priors), then refit the parts
     with the views' own tests. ``corrections`` (view -> (correction, parts)) is updated.
 
-    Returns the views left out (own correction beyond ``CameraConfig.gate``) and notes for the user (errors that
-    do not behave as stated: then nothing is corrected, or nothing left out)."""
+    Returns the views left out (own correction beyond ``CameraConfig.gate``), notes for the user (errors that
+    do not behave as stated: then nothing is corrected, or nothing left out) and the shared correction applied
+    (``None``: none), which the next views start from."""
     cam = config.camera
     views = np.flatnonzero(~obs.left_out)
     objs = np.flatnonzero(obs.alive & ((obs.det[:, views] >= 0).sum(axis=1) >= 2))
     if len(objs) < cam.min_parts or len(views) < 2:
-        return [], []
+        return [], [], None
     valid = obs.det[np.ix_(objs, views)] >= 0
     W = np.zeros(valid.shape + (2, 2))
     for j, w in enumerate(views):
@@ -111,20 +112,34 @@ def correct_cameras(obs: Observations, config: SceneConfig, corrections: dict[in
     shared = cam.shared_sigma if min(cam.shared_sigma) > 0 else (0.0, 0.0)
     own = cam.own_sigma if min(cam.own_sigma) > 0 else (0.0, 0.0)
     if max(shared) == 0 and max(own) == 0:
-        return [], []
-    ad = bundle_adjust(obs.t[objs], obs.u[np.ix_(objs, views)], W, valid, T_c_w[:, :3, :3], T_c_w[:, :3, 3],
-                       obs.K[views], shared, own)
+        return [], [], None
+
+    def adjust(scale):
+        return bundle_adjust(obs.t[objs], obs.u[np.ix_(objs, views)], W, valid, T_c_w[:, :3, :3], T_c_w[:, :3, 3],
+                             obs.K[views], (scale * shared[0], scale * shared[1]), own)
+
+    ad = adjust(1.0)
+    notes_wide: list[str] = []
+    # A shared correction beyond its σ's expectation (χ²(6) mean 6) may mean a calibration worse than stated:
+    # its σ doubled is kept if the evidence prefers it clearly (a Bayes factor over e²; the prior then shrinks the
+    # correction less).
+    if ad.shared is not None and ad.shared.mahalanobis2 > 6.0:
+        wide = adjust(2.0)
+        if wide.log_evidence > ad.log_evidence + 2.0:
+            ad = wide
+            notes_wide = ["the hand-eye calibration's error looks larger than stated (about twice its σ): state it "
+                          "(--camera-sigma MM,DEG)"]
     parts = valid.sum(axis=0)
     judged = [j for j in range(len(views)) if parts[j] >= cam.min_parts]
     beyond = [j for j in judged if max(own) > 0 and ad.views[j].mahalanobis2 > cam.gate]
-    notes = []
+    notes = list(notes_wide)
     if ad.shared is not None and ad.shared.mahalanobis2 > cam.gate:
         # Larger than stated: a shared error still explains every view if their own corrections stay small;
         # errors of each view on its own do not, and a shared correction fitted to them is wrong.
         if max(own) == 0 or len(beyond) > len(judged) / 4:
             return [], [f"the camera poses' errors do not look like a hand-eye calibration's of the stated accuracy "
                         f"(χ² {ad.shared.mahalanobis2:.0f} > {cam.gate:.0f}); they are not corrected: if each view "
-                        "errs on its own, set CameraConfig.view_sigma_mm / view_sigma_deg"]
+                        "errs on its own, set CameraConfig.view_sigma_mm / view_sigma_deg"], None
         notes.append(f"the hand-eye calibration's error looks larger than stated (χ² {ad.shared.mahalanobis2:.0f} > "
                      f"{cam.gate:.0f}): state it (--camera-sigma MM,DEG)")
     if len(beyond) > len(views) / 4:
@@ -144,4 +159,4 @@ def correct_cameras(obs: Observations, config: SceneConfig, corrections: dict[in
     alive = objs[obs.alive[objs] & ((obs.det[objs] >= 0).sum(axis=1) >= 2)]
     if len(alive):
         refit(obs, alive, config)
-    return out, notes
+    return out, notes, ad.shared

@@ -508,16 +508,19 @@ def write_results(result: ActiveResult, scene, scene_id: int, csv_path, json_pat
     entropies, the views chosen in order (DESIGN §5) and ``timings_ms`` (mean ms per view and stage).
     Both written atomically."""
     import json
+    from dataclasses import asdict
     from pathlib import Path
 
     csv_path = Path(csv_path)
     json_path = csv_path.with_suffix(".json") if json_path is None else Path(json_path)
     objs = result.estimator.objects()
-    T_w_c = scene.T_w_c
+    # each view's camera as the estimator corrected it (CameraConfig): the part in that camera's frame is then
+    # free of the scene's common offset from the stated world frame
+    T_w_c = result.estimator.T_w_c
     lines = ["scene_id,im_id,obj_id,score,R,t,time"]
-    for v in result.views:
+    for k, v in enumerate(result.views):
         for o in objs:
-            T = se3.inv_T(T_w_c[v]) @ o.T_w_o
+            T = se3.inv_T(T_w_c[k]) @ o.T_w_o
             R = " ".join(f"{x:.8f}" for x in T[:3, :3].ravel())
             t = " ".join(f"{x:.4f}" for x in 1000.0 * T[:3, 3])
             lines.append(f"{scene_id},{scene.im_ids[v]},{obj_id},{o.support:.4f},{R},{t},{result.seconds:.4f}")
@@ -530,6 +533,12 @@ def write_results(result: ActiveResult, scene, scene_id: int, csv_path, json_pat
         "units": {"t_w_o": "mm", "cov_t": "m^2", "cov_R": "rad^2 (world-frame tangent)", "entropy": "nats"},
         "views_chosen": [int(scene.im_ids[v]) for v in result.views],
         "stop_reason": result.stop_reason,
+        "warnings": list(result.estimator.warnings),
+        "cameras_in_use": [{"view": int(scene.im_ids[v]), "R_w_c": T_w_c[k, :3, :3].tolist(),
+                            "t_w_c": (1000.0 * T_w_c[k, :3, 3]).tolist()} for k, v in enumerate(result.views)],
+        "view_residuals": [{**{k: _num(x) if isinstance(x, float) else x for k, x in asdict(r).items()},
+                            "view": int(scene.im_ids[result.views[r.view]])}
+                           for r in result.estimator.view_residuals],
         "objects": [{
             "id": o.id, "R_w_o": o.T_w_o[:3, :3].tolist(), "t_w_o": (1000.0 * o.t_w_o).tolist(),
             "cov_t": o.cov_t.tolist(), "cov_R": None if o.cov_R is None else o.cov_R.tolist(),
