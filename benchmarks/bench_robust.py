@@ -86,14 +86,14 @@ def bins(model, kind: str, scenes: int) -> Path:
     return data
 
 
-def measure(part: str, name: str, scenes: int, threads: int, frontends: dict) -> dict:
+def measure(part: str, name: str, scenes: int, threads: int, frontends: dict, weights: str | None = None) -> dict:
     kind, cond, cam, what = CONDITIONS[name]
     model = builtin_part(part)
     data = bins(model, kind, scenes)
     base = PipelineConfig(threads=threads)
     cfg = base if cam is None else replace(base, scene=replace(base.scene, camera=cam))
     if part not in frontends:
-        frontends[part] = load_frontend(model, None, base)
+        frontends[part] = load_frontend(model, weights, base)
     t0 = time.perf_counter()
     res = evaluate_dataset(data, model, EvaluationConfig(view_counts=(4, 8), policies=()), frontends[part],
                            scenes=list_scenes(data)[:scenes], loader=conditioned_loader(cond), progress=False,
@@ -144,13 +144,16 @@ def table(rows: list[dict]) -> str:
 
 def write(rows: list[dict], name: str, args) -> None:
     res = Path(args.out)
+    shown = dict(vars(args), conditions=",".join(c for c in CONDITIONS if any(r["condition"] == c for r in rows)),
+                 parts=",".join(sorted({r["part"] for r in rows})))  # every row's, whichever run measured it
     cmd = "python benchmarks/bench_robust.py " + " ".join(
-        f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items() if v is not None and k not in ("rewrite", "out"))
+        f"--{k.replace('_', '-')} {v}" for k, v in shown.items() if v is not None and k not in ("rewrite", "out"))
+    weights = f"weights {args.weights}" if args.weights else "shipped weights"
     text = "\n".join([
         f"# Robustness: {', '.join(sorted({r['part'] for r in rows}))}",
         "",
         f"`{cmd}` on {platform.processor() or platform.machine()}, {args.threads} threads. Held-out bins (seed "
-        f"{SEED}), the first {args.scenes} of each kind; shipped weights, default settings. Rates over the "
+        f"{SEED}), the first {args.scenes} of each kind; {weights}, default settings. Rates over the "
         "(view, part) trials of parts more than 75 % visible; 95 % intervals resample bins. \"ADD* 8 − clean\" "
         "is paired on the same bins; for other bins (TinyRenderer, dense) it is the plain difference.",
         "",
@@ -171,6 +174,7 @@ def main(argv=None) -> None:
     p.add_argument("--name", default="robust")
     p.add_argument("--out", default=str(ROOT / "benchmarks" / "results"), help="folder of <name>.md and .json")
     p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--weights", help="weights file (default: the shipped ones); use another --name")
     p.add_argument("--rewrite", action="store_true", help="rewrite the table from the JSON, measure nothing")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
@@ -188,7 +192,7 @@ def main(argv=None) -> None:
             for name in names:
                 if any(r["part"] == part and r["condition"] == name and r["scenes"] == args.scenes for r in rows):
                     continue
-                row = measure(part, name, args.scenes, args.threads, frontends)
+                row = measure(part, name, args.scenes, args.threads, frontends, args.weights)
                 rows = [r for r in rows if not (r["part"] == part and r["condition"] == name)] + [row]
                 order = {c: i for i, c in enumerate(CONDITIONS)}
                 rows.sort(key=lambda r: (r["part"], order.get(r["condition"], 99)))

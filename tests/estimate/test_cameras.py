@@ -183,3 +183,18 @@ def test_camera_config_refuses_bad_values():
         CameraConfig(sigma_mm=-1)
     with pytest.raises(ValueError, match="view_sigma_deg"):
         CameraConfig(view_sigma_deg=float("nan"))
+
+
+def test_consistent_shift_tells_a_moved_view_from_one_with_parts_hidden():
+    from activepose.estimate.cameras import consistent_shift
+
+    rng = np.random.default_rng(2)
+    P = rng.uniform([200, 150], [440, 330], (16, 2))
+    moved = P[:12] + [45.0, -20.0] + rng.normal(0, 1.0, (12, 2))
+    shift, n, still, chance = consistent_shift(P, moved, 6.0)
+    np.testing.assert_allclose(shift, [45, -20], atol=3)
+    assert n >= 11 and still <= 2 and chance <= 2
+    hidden = P[rng.permutation(16)[:6]] + rng.normal(0, 1.0, (6, 2))  # a crowded view: few found, none moved
+    shift, n, still, _ = consistent_shift(P, hidden, 6.0)
+    assert still == 6 and n == 6
+    assert consistent_shift(P[:0], moved, 6.0)[1] == 0

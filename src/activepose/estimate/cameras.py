@@ -25,7 +25,7 @@ import scipy.linalg
 
 from activepose.geometry import camera, so3
 
-__all__ = ["camera_jacobian", "camera_covariance", "ViewCorrection", "bundle_adjust", "Adjustment",
+__all__ = ["camera_jacobian", "camera_covariance", "consistent_shift", "ViewCorrection", "bundle_adjust", "Adjustment",
            "ViewResidual"]
 
 
@@ -243,6 +243,29 @@ class ViewResidual:
     to judge)."""
     left_out: bool
     """The view disagrees with the others and is not used."""
+
+
+def consistent_shift(projected: np.ndarray, detected: np.ndarray, radius_px: float
+                     ) -> tuple[np.ndarray, int, int, float]:
+    """The image shift that best maps parts' projections ``projected (N, 2)`` onto detections ``detected (D, 2)``
+    within ``radius_px``: ``(shift (2,), parts it explains, parts no shift explains, parts the median candidate
+    explains)``, the last the level of chance in a crowded view. A view whose pose is wrong sees its parts all
+    moved by about one shift; a view where parts are hidden sees them missing, not moved. Every
+    projection-detection difference is a candidate (``N·D`` of them)."""
+    P, Dt = np.asarray(projected, float).reshape(-1, 2), np.asarray(detected, float).reshape(-1, 2)
+    if len(P) == 0 or len(Dt) == 0:
+        return np.zeros(2), 0, 0, 0.0
+    diff = Dt[None, :, :] - P[:, None, :]                                  # (N, D, 2)
+    cand = diff.reshape(-1, 2)
+    # explained[c, i]: part i has a detection within the radius once shifted by candidate c
+    d = np.linalg.norm(diff[None, :, :, :] - cand[:, None, None, :], axis=-1)  # (C, N, D)
+    near = d <= radius_px
+    # about one to one: parts with a detection near, or detections with a part near, whichever are fewer
+    count = np.minimum(near.any(axis=2).sum(axis=1), near.any(axis=1).sum(axis=1))
+    near0 = np.linalg.norm(diff, axis=-1) <= radius_px
+    zero = int(min(near0.any(axis=1).sum(), near0.any(axis=0).sum()))
+    best = int(np.argmax(count))
+    return cand[best], int(count[best]), zero, float(np.median(count))
 
 
 def found_share(n_found: int, n_expected: int, n_detections: int, min_expected: int) -> float:

@@ -13,7 +13,7 @@ import numpy as np
 
 from activepose.geometry import se3
 
-from .cameras import ViewCorrection, bundle_adjust, found_share
+from .cameras import ViewCorrection, bundle_adjust, consistent_shift, found_share
 from .config import SceneConfig
 from .observations import Observations
 from .refit import refit
@@ -64,19 +64,30 @@ def expected_in_view(obs: Observations, w: int) -> tuple[np.ndarray, np.ndarray]
     return exp, exp[obs.det[exp, w] >= 0]
 
 
-def check_views(obs: Observations, config: SceneConfig, found: dict[int, float]) -> list[int]:
+def check_views(obs: Observations, config: SceneConfig, found: dict[int, float], diameter: float) -> list[int]:
     """Leave out every view in which fewer than ``CameraConfig.min_found`` of the parts known from the others are
-    found where they project (its pose is wrong, or the bin moved); objects left with fewer than two views are
-    dissolved and the rest refitted. ``found`` (view -> share) is updated. Returns the views left out now."""
+    found where they project and one image shift would explain many more (:func:`consistent_shift`: twice as
+    many, four or more, half of those it could, well above chance): its pose is wrong, or the bin moved. Objects
+    left with fewer than two views are dissolved and the rest refitted. ``found`` (view -> share) is updated.
+    Returns the views left out now.
+
+    The shift test keeps a view where parts are missing for other reasons (a dense pile hiding them, a part the
+    networks do not know) from being taken for one whose pose is wrong: there the parts are missing, not moved."""
     cam = config.camera
     out = []
     for w in range(obs.n_views):
         if obs.left_out[w]:
             continue
         exp, got = expected_in_view(obs, w)
-        share = found_share(len(got), len(exp), len(obs.meas[w]), cam.min_expected)
-        found[w] = share
-        if np.isfinite(share) and share < cam.min_found:
+        found[w] = share = found_share(len(got), len(exp), len(obs.meas[w]), cam.min_expected)
+        if not (np.isfinite(share) and share < cam.min_found):
+            continue
+        z, uv = obs.project(exp)
+        radius = 0.15 * diameter * obs.K[w, 0, 0] / float(np.median(z[:, w]))  # px, at the parts' depth
+        shift, moved, still, chance = consistent_shift(uv[:, w], obs.meas[w].u, radius)
+        # well above what any shift explains in a crowded pile by chance, and half of what could be found
+        need = max(4, 2 * still, 2 * chance + 2, 0.5 * min(len(exp), len(obs.meas[w])))
+        if np.linalg.norm(shift) > 2 * radius and moved >= need:
             out.append(w)
     for w in out:
         touched = obs.leave_out(w)
@@ -90,19 +101,18 @@ def check_views(obs: Observations, config: SceneConfig, found: dict[int, float])
 
 
 def correct_cameras(obs: Observations, config: SceneConfig, corrections: dict[int, tuple[ViewCorrection, int]]
-                    ) -> tuple[list[int], list[str], ViewCorrection | None]:
+                    ) -> tuple[list[int], list[str]]:
     """Correct the stated poses of the views in use together with the positions of the parts seen in two of them
     or more (:func:`~activepose.estimate.cameras.bundle_adjust`, ``CameraConfig``'s priors), then refit the parts
     with the views' own tests. ``corrections`` (view -> (correction, parts)) is updated.
 
-    Returns the views left out (own correction beyond ``CameraConfig.gate``), notes for the user (errors that
-    do not behave as stated: then nothing is corrected, or nothing left out) and the shared correction applied
-    (``None``: none), which the next views start from."""
+    Returns the views left out (own correction beyond ``CameraConfig.gate``) and notes for the user (errors that
+    do not behave as stated: then nothing is corrected, or nothing left out)."""
     cam = config.camera
     views = np.flatnonzero(~obs.left_out)
     objs = np.flatnonzero(obs.alive & ((obs.det[:, views] >= 0).sum(axis=1) >= 2))
     if len(objs) < cam.min_parts or len(views) < 2:
-        return [], [], None
+        return [], []
     valid = obs.det[np.ix_(objs, views)] >= 0
     W = np.zeros(valid.shape + (2, 2))
     for j, w in enumerate(views):
@@ -112,7 +122,7 @@ def correct_cameras(obs: Observations, config: SceneConfig, corrections: dict[in
     shared = cam.shared_sigma if min(cam.shared_sigma) > 0 else (0.0, 0.0)
     own = cam.own_sigma if min(cam.own_sigma) > 0 else (0.0, 0.0)
     if max(shared) == 0 and max(own) == 0:
-        return [], [], None
+        return [], []
 
     def adjust(scale):
         return bundle_adjust(obs.t[objs], obs.u[np.ix_(objs, views)], W, valid, T_c_w[:, :3, :3], T_c_w[:, :3, 3],
@@ -139,7 +149,7 @@ def correct_cameras(obs: Observations, config: SceneConfig, corrections: dict[in
         if max(own) == 0 or len(beyond) > len(judged) / 4:
             return [], [f"the camera poses' errors do not look like a hand-eye calibration's of the stated accuracy "
                         f"(χ² {ad.shared.mahalanobis2:.0f} > {cam.gate:.0f}); they are not corrected: if each view "
-                        "errs on its own, set CameraConfig.view_sigma_mm / view_sigma_deg"], None
+                        "errs on its own, set CameraConfig.view_sigma_mm / view_sigma_deg"]
         notes.append(f"the hand-eye calibration's error looks larger than stated (χ² {ad.shared.mahalanobis2:.0f} > "
                      f"{cam.gate:.0f}): state it (--camera-sigma MM,DEG)")
     if len(beyond) > len(views) / 4:
@@ -159,4 +169,4 @@ def correct_cameras(obs: Observations, config: SceneConfig, corrections: dict[in
     alive = objs[obs.alive[objs] & ((obs.det[objs] >= 0).sum(axis=1) >= 2)]
     if len(alive):
         refit(obs, alive, config)
-    return out, notes, ad.shared
+    return out, notes

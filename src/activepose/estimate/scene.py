@@ -179,7 +179,6 @@ class SceneEstimator:
         self._volume = part_volume(symmetries) if config.dissolve_interpenetrating else None
         self._corrections: dict = {}  # view -> (ViewCorrection, parts) of its last correction
         self._found: dict[int, float] = {}  # view -> share of the expected parts found there
-        self._shared = None  # the shared camera correction last applied: where a new view's pose starts
         self.warnings: list[str] = []
         """What the estimator found wrong with its input, one line each (also logged)."""
 
@@ -245,8 +244,6 @@ class SceneEstimator:
         z_ref = reference_depth(obs, T_w_c, K, cfg) if obs.uncertain_cameras else cfg.camera.depth_m
         v = obs.add_view(measurements, T_w_c, K, measurer, z_ref)
         measurements = obs.meas[v]  # with the camera's share of the covariance
-        if self._shared is not None:  # the hand-eye calibration's error found so far is this view's too
-            obs.set_camera(v, se3.make_T(self._shared.R, self._shared.rho) @ se3.inv_T(T_w_c))
         D = len(measurements)
         seconds: dict[str, float] = {}
 
@@ -274,11 +271,11 @@ class SceneEstimator:
         # 2b. cameras: views whose parts are not where they project left out; each view's pose corrected
         t0 = time.perf_counter()
         if cfg.camera.min_found > 0:
-            self._left_out(check_views(obs, cfg, self._found), "the parts seen in other views are not found where "
-                                                               "they project")
+            left = check_views(obs, cfg, self._found, self._diameter)
+            self._left_out(left, "the parts seen in other views are not found where they project, but moved")
         # every view while they are few, then every fourth: an update's time stays flat over a long session
         if cfg.camera.refine and obs.uncertain_cameras and obs.n_views >= 3 and (obs.n_views <= 16 or v % 4 == 0):
-            left, notes, self._shared = correct_cameras(obs, cfg, self._corrections)
+            left, notes = correct_cameras(obs, cfg, self._corrections)
             self._left_out(left, "its own correction is beyond its stated accuracy")
             for note in notes:
                 if note not in self.warnings:
