@@ -62,6 +62,16 @@ CONDITIONS: dict[str, tuple[str, Condition, CameraConfig | None, str]] = {
                          "the same, corrected with the default σ (1 mm / 0.1°)"),
     "cam2-fix": ("default", Condition("cam2-fix", 2.0, 0.3, HE), CameraConfig(sigma_mm=2.0, sigma_deg=0.3),
                  "the same, --camera-sigma 2,0.3"),
+    "roll-clean": ("rolled", Condition(), None, "views rolled about their axis (±180°), clean"),
+    "roll-cam2": ("rolled", Condition("roll-cam2", 2.0, 0.3, HE), EXACT_CAMERAS,
+                  "rolled views, hand-eye error 2 mm / 0.3°, poses taken as exact"),
+    "roll-cam2-fix": ("rolled", Condition("roll-cam2-fix", 2.0, 0.3, HE), CameraConfig(sigma_mm=2.0, sigma_deg=0.3),
+                      "rolled views, the same error, --camera-sigma 2,0.3"),
+    "offc-clean": ("offcentre", Condition(), None, "cameras aimed up to ±0.1 m off the bin centre, clean"),
+    "offc-dist": ("offcentre", Condition("offc-dist", dist=(-0.1, 0, 0, 0, 0), dist_given=False), None,
+                  "aimed off-centre, lens distortion k1 = -0.1, not given"),
+    "offc-dist-given": ("offcentre", Condition("offc-dist-given", dist=(-0.1, 0, 0, 0, 0)), None,
+                        "aimed off-centre, the same distortion, given"),
     "focal1": ("default", Condition("focal1", focal_scale=1.01), None, "fx, fy stated 1 % too long"),
     "dist": ("default", Condition("dist", dist=(-0.1, 0, 0, 0, 0), dist_given=False), None,
              "lens distortion k1 = -0.1, not given"),
@@ -76,7 +86,8 @@ CONDITIONS: dict[str, tuple[str, Condition, CameraConfig | None, str]] = {
 
 def bins(model, kind: str, scenes: int) -> Path:
     """The held-out bins of ``model`` of one kind (cached; generated on first use), 55 views each."""
-    extra = {"default": {}, "tiny": {"renderer": "tiny"}, "dense": {"pile": "dense"}}[kind]
+    extra = {"default": {}, "tiny": {"renderer": "tiny"}, "dense": {"pile": "dense"}, "rolled": {"roll_deg": 180.0},
+             "offcentre": {"aim_offset_m": 0.1}}[kind]
     tag = "" if kind == "default" else f"_{kind}"
     n = 16 if kind == "default" else scenes  # the default bins are bench_parts' own
     data = cache_dir("bench_parts") / f"{model.name}_{model.model_hash[:8]}_55_s{SEED}_n{n}{tag}"
@@ -126,12 +137,14 @@ def table(rows: list[dict]) -> str:
             "false of all 8 | false of confident 8 |")
     out = [head, "|" + "---|" * 9]
     clean = {r["part"]: r for r in rows if r["condition"] == "clean"}
+    # Bins of another kind with a clean row of their own ("roll-clean") are compared with it, paired.
+    own = {(r["part"], r["bins"]): r for r in rows if r["bins"] != "default" and r["condition"].endswith("-clean")}
     for r in rows:
-        c = clean.get(r["part"])
+        c = own.get((r["part"], r["bins"]), clean.get(r["part"]))
         diff = "—"
         if c is not None and r is not c:
             a, b = r["per_scene"]["add_8"], c["per_scene"]["add_8"]
-            if r["bins"] == "default" and a["scenes"] == b["scenes"]:
+            if r["bins"] == c["bins"] and a["scenes"] == b["scenes"]:
                 diff = _fmt(bootstrap_difference(*(np.array(x[k]) for x in (a, b) for k in ("s", "t"))))
             else:  # other bins: the difference of the pooled rates, unpaired
                 diff = f"{100 * (_rate(r, 'add_8').estimate - _rate(c, 'add_8').estimate):+.1f}"
@@ -155,7 +168,8 @@ def write(rows: list[dict], name: str, args) -> None:
         f"`{cmd}` on {platform.processor() or platform.machine()}, {args.threads} threads. Held-out bins (seed "
         f"{SEED}), the first {args.scenes} of each kind; {weights}, default settings. Rates over the "
         "(view, part) trials of parts more than 75 % visible; 95 % intervals resample bins. \"ADD* 8 − clean\" "
-        "is paired on the same bins; for other bins (TinyRenderer, dense) it is the plain difference.",
+        "is paired on the same bins (rolled and off-centre views: against their own clean row); for TinyRenderer and "
+        "dense bins it is the plain difference.",
         "",
         table(rows),
         "",

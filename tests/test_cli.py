@@ -165,13 +165,19 @@ def test_train_on_several_datasets_from_shipped_weights(tiny_dataset, tiny_gear_
     data = ["--data", str(tiny_dataset), str(tiny_gear_dataset)]
     assert main(["train", *data, "--out", str(tmp_path), "--init", "no_such_weights", "--quiet"]) == 2
     assert "no_such_weights" in caplog.text
+    assert main(["train", *data, "--out", str(tmp_path / "empty"), "--resume", "--quiet"]) == 2
+    assert "holds no checkpoint to resume" in caplog.text
     # The shipped weights by name, MEC-Net only (the shipped detector's input is 640×480, these are 160×128).
     assert main(["train", *data, "--out", str(tmp_path), "--net", "mecnet", "--init", "builtin",
                  "--max-steps", "1", "--mecnet-batch", "4", "--threads", "1", "--mecnet-loss-weights", "1,1,3",
-                 "--vote-point", "centroid", "--box-jitter", "0.15", "--quiet"]) == 0
+                 "--vote-point", "centroid", "--box-jitter", "0.15", "--lr", "5e-4", "--quiet"]) == 0
     ck = load_file(tmp_path / "mecnet.pt")
+    assert ck["train_config"]["lr"] == 5e-4
     assert ck["part"] == GENERIC_PART and ck["init"] == str(shipped_weights("builtin"))
     assert ck["loss_weights"] == [1.0, 1.0, 3.0] and ck["vote_point"] == "centroid" and ck["box_jitter"] == 0.15
+    for flag, bad in (("--lr", "0"), ("--lr", "fast")):  # argparse: "expected a number > 0"
+        with pytest.raises(SystemExit):
+            main(["train", *data, "--out", str(tmp_path), flag, bad, "--quiet"])
     for bad in ("0.7", "-0.1", "wide"):  # argparse: "expected a share of the box size in [0, 0.5]"
         with pytest.raises(SystemExit):
             main(["train", *data, "--out", str(tmp_path), "--box-jitter", bad, "--quiet"])
@@ -204,3 +210,43 @@ def test_camera_sigma_sets_the_calibration_accuracy_over_the_config_file(tmp_pat
         == EXACT_CAMERAS
     with pytest.raises(ValueError, match="--camera-sigma"):
         pipeline_config(argparse.Namespace(config=None, threads=None, camera_sigma=(1.0,)))
+
+
+@pytest.mark.parametrize("argv", [["synth", "--part", "zigzag", "--out", "o", "--width"],
+                                  ["synth", "--part", "zigzag", "--out", "o", "--workers"],
+                                  ["train", "--data", "d", "--out", "o", "--threads"],
+                                  ["estimate", "--dataset", "d", "--scene", "0", "--views", "0", "--out", "o",
+                                   "--threads"],
+                                  ["demo", "--threads"]])
+@pytest.mark.parametrize("bad", ["0", "-1", "two"])
+def test_counts_below_one_are_refused_naming_the_flag(argv, bad, capsys):
+    with pytest.raises(SystemExit) as e:
+        main([*argv, bad])
+    assert e.value.code == 2
+    assert f"argument {argv[-1]}: expected a whole number >= 1" in capsys.readouterr().err
+
+
+def test_a_part_other_than_the_datasets_is_refused_unless_forced(tiny_dataset, tmp_path, caplog):
+    import argparse
+
+    from activepose.cli._common import add_part, dataset_model
+
+    assert main(["estimate", "--dataset", str(tiny_dataset), "--scene", "0", "--views", "0,1", "--part", "gear",
+                 "--out", str(tmp_path / "r.csv")]) == 2
+    assert "its bins are of part 'zigzag'" in caplog.text and "--force" in caplog.text
+    assert not (tmp_path / "r.csv").exists()
+    p = argparse.ArgumentParser()
+    add_part(p)
+    assert dataset_model(p.parse_args(["--part", "gear", "--force"]), tiny_dataset).name == "gear"
+    assert dataset_model(p.parse_args(["--part", "zigzag"]), tiny_dataset).name == "zigzag"
+    assert dataset_model(p.parse_args([]), tiny_dataset).name == "zigzag"
+
+
+def test_outputs_of_the_wrong_kind_are_refused_before_any_work(tiny_dataset, tmp_path, caplog):
+    (tmp_path / "dir.csv").mkdir()
+    (tmp_path / "file").write_text("x")
+    argv = ["estimate", "--dataset", str(tiny_dataset), "--scene", "0", "--views", "0,1"]
+    assert main([*argv, "--out", str(tmp_path / "dir.csv")]) == 2
+    assert "is a folder; give a file path" in caplog.text
+    assert main(["evaluate", "--dataset", str(tiny_dataset), "--out", str(tmp_path / "file")]) == 2
+    assert "is a file; give a folder path" in caplog.text

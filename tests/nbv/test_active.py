@@ -201,6 +201,13 @@ def test_write_results_is_atomic_and_standalone(model, dataset, tmp_path):
     write_results(res, scene, 0, tmp_path / "a" / "r.csv", tmp_path / "a" / "r_info.json", policy="random")
     assert (tmp_path / "a" / "r_info.json").exists()
     assert not list((tmp_path / "a").glob(".*tmp"))
+    # The JSON cannot be written (a folder stands at its path): the CSV of the earlier run stays too.
+    before = (tmp_path / "a" / "r.csv").read_text()
+    (tmp_path / "a" / "blocked").mkdir()
+    with pytest.raises(OSError):
+        write_results(res, scene, 7, tmp_path / "a" / "r.csv", tmp_path / "a" / "blocked", policy="random")
+    assert (tmp_path / "a" / "r.csv").read_text() == before
+    assert sorted(p.name for p in (tmp_path / "a").iterdir()) == ["blocked", "r.csv", "r_info.json"]
 
 
 def test_an_acquired_measurer_is_given_the_translation_covariance(model, dataset):

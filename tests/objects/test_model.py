@@ -247,3 +247,26 @@ def test_models_info_problems(tmp_path):
         ObjectModel.from_file(plain, models_info=info)
     with pytest.raises(ValueError, match="units"):
         ObjectModel.from_file(plain, units="inch")
+
+
+def test_a_file_of_no_plausible_size_needs_its_units_and_inches_are_read(tmp_path, caplog):
+    huge = tmp_path / "huge.stl"
+    _box_mm((1390.0, 700.0, 300.0)).export(huge)      # read as mm: 1.6 m across
+    with pytest.raises(ValueError, match="huge.stl.*state the file's units"):
+        ObjectModel.from_file(huge)
+    inch = tmp_path / "inch.stl"
+    _box_mm((2.0, 1.5, 1.0)).export(inch)             # 2 × 1.5 × 1 in, read as auto: 2.7 mm (mm) or 2.7 m (m)
+    with pytest.raises(ValueError, match="state the file's units"):
+        ObjectModel.from_file(inch)
+    model = ObjectModel.from_file(inch, units="in")
+    assert model.extents.max() == pytest.approx(2.0 * 0.0254)
+    assert ObjectModel.from_file(huge, units="mm").extents.max() == pytest.approx(1.39)  # stated: taken
+
+
+def test_several_bodies_are_reported(tmp_path, caplog):
+    a, b = _box_mm(), _box_mm()
+    b.apply_translation((80.0, 0.0, 0.0))
+    p = tmp_path / "two.stl"
+    trimesh.util.concatenate([a, b]).export(p)
+    ObjectModel.from_file(p)
+    assert "holds 2 separate bodies" in caplog.text

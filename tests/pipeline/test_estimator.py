@@ -111,8 +111,18 @@ def test_bad_views_are_refused_and_leave_the_state_alone(live, bin_dataset):
     nan_T[0, 3] = np.nan
     with pytest.raises(ValueError):
         est.add_view(img, nan_T)
+    mm_T = scene.T_w_c[4].copy()
+    mm_T[:3, 3] *= 1000.0  # the pose in millimetres
+    with pytest.raises(ValueError, match="millimetres"):
+        est.add_view(img, mm_T)
+    # The same image again, with its pose or another's: counted once, named in a warning.
+    again = est.add_view(scene.rgb(1), scene.T_w_c[1])
+    assert again is est.reports[1]
+    est.add_view(scene.rgb(2), scene.T_w_c[3])
     assert est.estimator.n_views == n
     assert all(np.allclose(a, p.T_w_o) for a, p in zip(before, est.poses(), strict=True))
+    assert any("view 1's again; not added" in w for w in est.warnings)
+    assert any("view 2's again, with another camera pose" in w for w in est.warnings)
 
 
 def test_a_view_without_detections_is_accepted(bin_dataset, frontend):

@@ -194,3 +194,44 @@ def test_intervals_resample_bins_with_random_s_draws_summed_into_their_bin(tmp_p
     text = write_report(res, tmp_path)["report"].read_text()
     d = res.difference("nbv", "random", 4, "strict")
     assert "| policy − Random |" in text and f"{d.format(signed=True)}" in text
+
+
+def test_a_stopped_evaluation_resumes_from_its_finished_bins(bin_dataset, tmp_path):
+    from dataclasses import asdict
+
+    from activepose.objects import builtin_part
+    from activepose.pipeline import EvaluationConfig, evaluate_dataset
+
+    model = builtin_part("zigzag")
+    path = list_scenes(bin_dataset)[0]
+    cfg = EvaluationConfig(view_counts=(2, 3), policies=("random",), init_views=2, max_views=4, seeds=1,
+                           measurements="simulated")
+
+    def run(loader=None, config=cfg):
+        res = evaluate_dataset(bin_dataset, model, config, scenes=[path] * 3, progress=False, loader=loader,
+                               resume_dir=tmp_path / "resume", resume_key={"weights": None})
+        return [{k: v for k, v in asdict(r).items() if k != "seconds"} for r in res.records], res.views_updated
+
+    whole = evaluate_dataset(bin_dataset, model, cfg, scenes=[path] * 3, progress=False)
+    calls = []
+
+    def stops_at_the_third(p):
+        calls.append(p)
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return load_scene(p)
+
+    with pytest.raises(KeyboardInterrupt):
+        run(stops_at_the_third)
+    assert sorted(f.name for f in (tmp_path / "resume").iterdir()) == ["run.json", "scene_00000.json",
+                                                                       "scene_00001.json"]
+    calls.clear()
+    records, updated = run(lambda p: calls.append(p) or load_scene(p))
+    assert len(calls) == 1  # only the third bin is measured again
+    assert records == [{k: v for k, v in asdict(r).items() if k != "seconds"} for r in whole.records]
+    assert updated == whole.views_updated
+    # Other settings: nothing is taken from the stopped run.
+    calls.clear()
+    run(lambda p: calls.append(p) or load_scene(p), config=EvaluationConfig(view_counts=(2,), policies=(),
+                                                                            measurements="simulated"))
+    assert len(calls) == 3

@@ -1,6 +1,7 @@
 """Physics bins and BOP datasets, with the real physics engine and renderer."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -102,6 +103,41 @@ def test_existing_output_is_refused_and_failures_leave_nothing(zigzag, tmp_path,
     assert sorted(p.name for p in tmp_path.iterdir()) == ["ds"]
 
 
+def test_overwrite_replaces_only_a_dataset_and_never_what_appeared_meanwhile(zigzag, tmp_path, monkeypatch):
+    import activepose.synth.dataset as ds
+
+    one = SynthConfig(scenes=1, **SMALL)
+    (tmp_path / "file").write_text("x")
+    notes = tmp_path / "notes"
+    notes.mkdir()
+    (notes / "a.txt").write_text("keep me")
+    for out, word in ((tmp_path / "file", "is a file"), (notes, "not a dataset")):
+        with pytest.raises(FileExistsError, match=word):
+            generate_dataset(zigzag, out, one, overwrite=True, progress=False)
+    assert (notes / "a.txt").read_text() == "keep me"
+    # A folder made at the output while the run works is not replaced at its end.
+    late = tmp_path / "late"
+    job = ds._scene_job
+
+    def scene_then_someone_writes(j):
+        late.mkdir(exist_ok=True)
+        (late / "theirs.txt").write_text("theirs")
+        return job(j)
+
+    monkeypatch.setattr(ds, "_scene_job", scene_then_someone_writes)
+    with pytest.raises(FileExistsError, match="changed while this run"):
+        generate_dataset(zigzag, late, one, progress=False)
+    assert [p.name for p in late.iterdir()] == ["theirs.txt"]
+    monkeypatch.setattr(ds, "_scene_job", job)
+    # A killed run's partial output (its process gone) is removed by the next run; a dataset is replaced.
+    dead = tmp_path / ".ds.partial-999999999"
+    dead.mkdir()
+    generate_dataset(zigzag, tmp_path / "ds", one, progress=False)
+    generate_dataset(zigzag, tmp_path / "ds", one, overwrite=True, progress=False)
+    assert not dead.exists() and (tmp_path / "ds" / "dataset_info.json").exists()
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
+
+
 def test_bad_config_is_rejected():
     with pytest.raises(ValueError, match="material"):
         SynthConfig(material="wood")
@@ -144,3 +180,52 @@ def test_scene_geometry_matches_render_and_is_cached(zigzag, tmp_path, monkeypat
     assert len(list((tmp_path / "geo").glob("*.npz"))) == 1
     again = scene_geometry(zigzag, cfg, 1, cache="geo")
     np.testing.assert_array_equal(again["visib"], geo["visib"])
+
+
+def _files(root):
+    return {p.relative_to(root).as_posix(): p.read_bytes() for p in sorted(root.rglob("*"))
+            if p.is_file() and p.name != "dataset_info.json"}
+
+
+def test_a_killed_synth_resumes_to_the_same_files(zigzag, tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    cfg = dict(scenes=5, width=64, height=48, views=2, parts=(2, 3), seed=4, renderer="gl")
+    generate_dataset(zigzag, tmp_path / "whole", SynthConfig(**cfg), progress=False)
+    out = tmp_path / "resumed"
+    code = ("from activepose.objects import builtin_part\nfrom activepose.synth import SynthConfig, generate_dataset\n"
+            f"generate_dataset(builtin_part('zigzag'), {str(out)!r}, SynthConfig(**{cfg!r}), workers=2, "
+            "progress=False)\n")
+    mark = f"synth-kill-test-{os.getpid()}-{time.monotonic_ns()}"
+    proc = subprocess.Popen([sys.executable, "-c", code], env={**os.environ, "ACTIVEPOSE_TEST_MARK": mark})
+    partial = tmp_path / ".resumed.partial"
+    deadline = time.monotonic() + 120
+    while not list(partial.glob("000000")) and time.monotonic() < deadline and proc.poll() is None:
+        time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert partial.exists() and not out.exists()
+    deadline = time.monotonic() + 60  # a worker still starting leaves when it finds its parent gone
+    while _marked(mark) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not _marked(mark)  # its workers and resource tracker died with it: no orphan renders on
+    generate_dataset(zigzag, out, SynthConfig(**cfg), progress=False)
+    assert _files(out) == _files(tmp_path / "whole")
+    assert not partial.exists()
+
+
+def _marked(mark: str) -> list[str]:
+    """Command lines of the live processes whose environment holds ``mark``."""
+    found = []
+    for p in Path("/proc").iterdir():
+        try:
+            if p.name.isdigit() and mark.encode() in (p / "environ").read_bytes():
+                if (p / "stat").read_text().rsplit(")", 1)[1].split()[0] not in ("Z", "X"):
+                    found.append((p / "cmdline").read_text())
+        except OSError:
+            continue
+    return found

@@ -191,3 +191,34 @@ def test_cli_flags_reach_the_config(tmp_path):
         ("world", "dense", "mixed", (1, 2), (45.0, 60.0))
     assert cli.synth_config(p.parse_args(["--out", "x", "--config", str(toml), "--pile", "sparse"])).pile == "sparse"
     assert cli.synth_config(p.parse_args(["--out", "x"])).randomise == "basic"
+
+
+def test_rolled_cameras_keep_positions_and_the_other_draws(zigzag):
+    tiny = dict(width=64, height=48, views=3, parts=(2, 3), seed=5, renderer="gl")
+    plain = render_scene(zigzag, SynthConfig(**tiny), 0, None)
+    rolled = render_scene(zigzag, SynthConfig(roll_deg=180.0, **tiny), 0, None)
+    np.testing.assert_array_equal(plain["T_w_o"], rolled["T_w_o"])
+    A, B = np.asarray(plain["T_w_c"]), np.asarray(rolled["T_w_c"])
+    np.testing.assert_allclose(A[:, :3, 3], B[:, :3, 3])           # the same places
+    np.testing.assert_allclose(A[:, :3, 2], B[:, :3, 2], atol=1e-12)  # looking the same way
+    roll = np.degrees(np.arccos(np.clip(np.einsum("vi,vi->v", A[:, :3, 0], B[:, :3, 0]), -1, 1)))
+    assert roll.max() > 10.0  # about their axes
+    with pytest.raises(ValueError, match="roll_deg"):
+        SynthConfig(roll_deg=200.0)
+
+
+def test_aimed_off_centre_cameras_see_the_bin_off_the_image_centre(zigzag):
+    tiny = dict(width=64, height=48, views=4, parts=(2, 3), seed=5, renderer="gl")
+    plain = render_scene(zigzag, SynthConfig(**tiny), 0, None)
+    aimed = render_scene(zigzag, SynthConfig(aim_offset_m=0.1, **tiny), 0, None)
+    np.testing.assert_array_equal(plain["T_w_o"], aimed["T_w_o"])
+    K = np.asarray(plain["K"]).reshape(3, 3)
+
+    def centre_px(T_w_c):  # where the bin centre is imaged, px from the principal point
+        p = np.einsum("vij,j->vi", np.linalg.inv(T_w_c)[:, :3], [0.0, 0.0, 0.0, 1.0])
+        return np.linalg.norm(project(K, p) - K[:2, 2], axis=-1)
+
+    assert centre_px(np.asarray(plain["T_w_c"])).max() < 1.0
+    assert centre_px(np.asarray(aimed["T_w_c"])).mean() > 3.0
+    with pytest.raises(ValueError, match="aim_offset_m"):
+        SynthConfig(aim_offset_m=-0.1)

@@ -64,7 +64,7 @@ def main(argv: list[str] | None = None) -> int:
             raise
         print(f"activepose {args.command}: error: {e}", file=sys.stderr)
         return 2
-    except (FileNotFoundError, FileExistsError, ValueError, KeyError) as e:
+    except (OSError, ValueError, KeyError) as e:  # bad input, or a path that cannot be read or written
         log.error("%s", e.args[0] if isinstance(e, KeyError) and e.args else str(e))
         if args.verbose:
             raise

@@ -8,11 +8,22 @@ from dataclasses import replace
 from pathlib import Path
 
 __all__ = ["POLICIES", "RENDERERS", "add_config", "add_measurements", "add_part", "add_quiet", "add_renderer",
-           "dataset_model", "float_list", "int_list", "load_model", "pipeline_config"]
+           "check_output", "dataset_model", "float_list", "int_list", "positive_int", "load_model", "pipeline_config"]
 
 # activepose.nbv.POLICIES (a test keeps them equal): importing that package would cost `--help` 0.5 s.
 POLICIES = ("nbv", "nbv-occlusion", "random", "max-distance", "max-angle")
 RENDERERS = ("auto", "gl", "tiny")
+
+
+def positive_int(text: str) -> int:
+    """``"4"`` → 4; refuses 0, negatives and non-integers (argparse then names the flag)."""
+    try:
+        v = int(text)
+    except ValueError:
+        v = 0
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {text!r}")
+    return v
 
 
 def int_list(text: str) -> tuple[int, ...]:
@@ -31,13 +42,19 @@ def float_list(text: str) -> tuple[float, ...]:
         raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
 
 
-def add_part(p: argparse.ArgumentParser, part_help: str = "built-in part (default: the dataset's)") -> None:
-    """``--part`` or ``--model`` (with ``--models-info``, ``--symmetry``)."""
+def add_part(p: argparse.ArgumentParser, part_help: str = "built-in part (default: the dataset's)",
+             dataset: bool = True) -> None:
+    """``--part`` or ``--model`` (with ``--models-info``, ``--symmetry``, ``--units``; ``--force`` where a dataset
+    names its part)."""
     g = p.add_mutually_exclusive_group()
     g.add_argument("--part", metavar="NAME", help=part_help)
     g.add_argument("--model", metavar="MESH", help="PLY/STL/OBJ of your own part (mm)")
     p.add_argument("--models-info", metavar="JSON", help="BOP models_info.json for --model (default: beside it)")
     p.add_argument("--symmetry", metavar="JSON", help="symmetries for --model: a models_info entry as JSON")
+    p.add_argument("--units", choices=["auto", "mm", "m", "in"], default="auto", metavar="U",
+                   help="--model's units: auto (default), mm, m, in")
+    if dataset:
+        p.add_argument("--force", action="store_true", help="--part/--model over the dataset's own")
 
 
 def add_config(p: argparse.ArgumentParser, what: str = "PipelineConfig") -> None:
@@ -49,7 +66,7 @@ def add_measurements(p: argparse.ArgumentParser) -> None:
     p.add_argument("--measurements", choices=["learned", "simulated"], default="learned",
                    help="learned: detector + MEC-Net + LINE-2D (default); simulated: from the ground truth")
     p.add_argument("--weights", metavar="PT", help="weights from `activepose train --export` (default: shipped)")
-    p.add_argument("--threads", type=int, metavar="N", help="torch CPU threads")
+    p.add_argument("--threads", type=positive_int, metavar="N", help="torch CPU threads")
     p.add_argument("--camera-sigma", type=float_list, metavar="MM,DEG",
                    help="per-axis accuracy of your hand-eye calibration (default 1,0.1; 0,0: exact poses)")
     add_config(p)
@@ -84,6 +101,21 @@ def pipeline_config(args):
     return cfg
 
 
+def check_output(path, flag: str, folder: bool = False) -> Path:
+    """Refuse an output path before any work: a folder where a file goes (or the reverse), or a place that cannot be
+    written."""
+    import os
+
+    path = Path(path)
+    if path.exists() and path.is_dir() != folder:
+        want, got = ("folder", "file") if folder else ("file", "folder")
+        raise ValueError(f"{flag} {path}: is a {got}; give a {want} path")
+    parent = next((p for p in (path.parent, *path.parent.parents) if p.exists()), Path("."))
+    if not parent.is_dir() or not os.access(parent, os.W_OK | os.X_OK):
+        raise PermissionError(f"{flag} {path}: cannot write in {parent}")
+    return path
+
+
 def load_model(args):
     """The part of ``--part`` / ``--model`` (default: the default built-in part)."""
     from activepose.objects import DEFAULT_PART, ObjectModel, builtin_part
@@ -92,7 +124,7 @@ def load_model(args):
         info = args.models_info
         if args.symmetry:
             info = json.loads(args.symmetry)
-        return ObjectModel.from_file(args.model, models_info=info)
+        return ObjectModel.from_file(args.model, models_info=info, units=getattr(args, "units", "auto"))
     return builtin_part(getattr(args, "part", None) or DEFAULT_PART)
 
 
@@ -102,9 +134,14 @@ def dataset_model(args, dataset: Path):
     from activepose.net import dataset_part
     from activepose.objects import BUILTIN_PARTS, ObjectModel, builtin_part
 
+    name, recorded = dataset_part(dataset)
     if getattr(args, "model", None) or getattr(args, "part", None):
-        return load_model(args)
-    name, _ = dataset_part(dataset)
+        model = load_model(args)
+        if recorded is not None and model.model_hash != recorded and not getattr(args, "force", False):
+            given = f"--model {args.model}" if getattr(args, "model", None) else f"--part {args.part}"
+            raise ValueError(f"{dataset}: its bins are of part {name!r} (model {recorded[:8]}), not of {given} "
+                             f"(model {model.model_hash[:8]}); leave it out to use the dataset's, or pass --force")
+        return model
     if name in BUILTIN_PARTS:
         return builtin_part(name)
     mesh = Path(dataset) / "models" / "obj_000001.ply"

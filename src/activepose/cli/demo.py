@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import sys
 
-from ._common import POLICIES, add_config, pipeline_config
+from ._common import POLICIES, add_config, pipeline_config, positive_int
 
 HELP = "the whole pipeline on a fresh synthetic bin of the default part (offline, CPU)"
 USAGE = "activepose demo [--part NAME] [--policy P] [--out DIR] [options]"
@@ -28,7 +28,7 @@ def add_arguments(p) -> None:
                    help=f"{', '.join(MATERIALS)} (default {d.material})")
     p.add_argument("--seed", type=int, default=d.seed, help=f"seed of the bin (default {d.seed})")
     p.add_argument("--weights", metavar="PT", help="weights file (default: the part's shipped ones)")
-    p.add_argument("--threads", type=int, metavar="N", help="torch CPU threads")
+    p.add_argument("--threads", type=positive_int, metavar="N", help="torch CPU threads")
     add_config(p)
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 

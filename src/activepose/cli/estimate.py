@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from ._common import add_measurements, add_part, dataset_model, int_list, pipeline_config
+from ._common import add_measurements, add_part, check_output, dataset_model, int_list, pipeline_config
 
 HELP = "pose estimation of a dataset scene from given views"
 USAGE = "activepose estimate --dataset DIR --scene S --views 0,7,14,21 --out CSV\n       [options]"
@@ -40,6 +40,8 @@ def run_session(args, init_views, max_views: int, policy: str) -> int:
     from activepose.pipeline import run_scene
 
     config = pipeline_config(args)  # a bad --config fails here, before any work
+    out = check_output(args.out, "--out")
+    check_output(args.json or out.with_suffix(".json"), "--json")
     dataset = Path(args.dataset)
     model = dataset_model(args, dataset)
     got = run_scene(dataset, args.scene, model, init_views, max_views, policy, args.measurements, config,

@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
-from ._common import add_measurements, add_part, dataset_model, int_list, load_model, pipeline_config
+from ._common import add_measurements, add_part, check_output, dataset_model, int_list, load_model, pipeline_config
 
 HELP = "the paper's tables and curves for a dataset (markdown, CSV, PNG)"
 USAGE = "activepose evaluate (--dataset DIR | --robi DIR --object NAME) --out DIR\n       [options]"
@@ -45,6 +46,7 @@ def run(args) -> int:
     from activepose.pipeline import EvaluationConfig, evaluate_dataset, load_frontend, write_report
 
     config = pipeline_config(args)  # a bad --config fails here, before any work
+    check_output(args.out, "--out", folder=True)
     loader = None
     if args.robi:
         from activepose.data.robi import list_robi_scenes, load_robi_scene
@@ -68,8 +70,16 @@ def run(args) -> int:
     frontend = load_frontend(model, args.weights, config, progress=True) if args.measurements == "learned" else None
     cfg = EvaluationConfig(view_counts=args.view_counts, policies=args.policies, init_views=args.init_views,
                            max_views=args.max_views, seeds=args.seeds, measurements=args.measurements)
-    result = evaluate_dataset(dataset, model, cfg, frontend, scenes=paths, loader=loader, pipeline=config)
+    # Each finished bin is kept under the output: a stopped run resumes from them (same settings and weights).
+    resume = Path(args.out) / ".resume"
+    w = Path(args.weights) if args.weights else None
+    key = {"weights": None if w is None else [str(w.resolve()), *([w.stat().st_size, w.stat().st_mtime_ns]
+                                                                  if w.exists() else [])],
+           "robi": [str(args.robi), args.object, args.sensor] if getattr(args, "robi", None) else None}
+    result = evaluate_dataset(dataset, model, cfg, frontend, scenes=paths, loader=loader, pipeline=config,
+                              resume_dir=resume, resume_key=key)
     written = write_report(result, args.out)
+    shutil.rmtree(resume, ignore_errors=True)
     console = Console()
     console.print(Path(written["report"]).read_text())
     console.print(f"[green]wrote[/green] {', '.join(str(p) for p in written.values())}")

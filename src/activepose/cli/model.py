@@ -20,7 +20,7 @@ def add_arguments(p) -> None:
     i.add_argument("file", help="PLY/STL/OBJ mesh")
     i.add_argument("--write-info", metavar="JSON", help="write a BOP models_info.json with the detected symmetries")
     i.add_argument("--json", action="store_true", help="print the full report as JSON")
-    i.add_argument("--units", choices=["mm", "m", "auto"], default="auto", help="mesh units (default: auto)")
+    i.add_argument("--units", choices=["mm", "m", "in", "auto"], default="auto", help="mesh units (default: auto)")
     i.set_defaults(run=run_inspect)
     v = sub.add_parser("preview", help="picture of a part: matte, metal, transparent and its edge map")
     v.add_argument("name", help="built-in part name or a mesh file")

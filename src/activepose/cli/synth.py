@@ -5,14 +5,14 @@ from __future__ import annotations
 import argparse
 from dataclasses import replace
 
-from ._common import add_config, add_part, add_quiet, load_model
+from ._common import add_config, add_part, add_quiet, load_model, positive_int
 
 HELP = "physics-made synthetic bins rendered from many views (BOP layout)"
 USAGE = "activepose synth [--part NAME | --model MESH] --out DIR [--scenes N]\n       [--views V] [options]"
 
 # Flags that set a SynthConfig field of the same name; unset, the field keeps --config's value (or the default).
 FIELDS = ("scenes", "views", "parts", "material", "monochrome", "width", "height", "seed", "renderer", "image_format",
-          "randomise", "pile")
+          "randomise", "pile", "roll_deg", "aim_offset_m")
 
 
 def _base():
@@ -36,22 +36,25 @@ def add_arguments(p) -> None:
     from activepose.synth.randomize import MATERIALS
 
     d = _base()
-    add_part(p, "built-in part name (default: zigzag)")
+    add_part(p, "built-in part name (default: zigzag)", dataset=False)
     p.add_argument("--out", required=True, metavar="DIR", help="dataset folder to write (see --overwrite)")
-    p.add_argument("--scenes", type=int, metavar="N", help=f"number of bins (default {d.scenes})")
-    p.add_argument("--views", type=int, metavar="V", help=f"views per bin, of {d.candidates} (default {d.views})")
+    p.add_argument("--scenes", type=positive_int, metavar="N", help=f"number of bins (default {d.scenes})")
+    p.add_argument("--views", type=positive_int, metavar="V",
+                   help=f"views per bin, of {d.candidates} (default {d.views})")
     p.add_argument("--parts", type=_parts_range, metavar="N|MIN-MAX",
                    help=f"parts per bin (default {d.parts[0]}-{d.parts[1]})")
     p.add_argument("--material", choices=MATERIALS, help=f"part material family (default {d.material})")
     p.add_argument("--monochrome", action="store_true", default=None, help="grey images, like ROBI's Ensenso")
-    p.add_argument("--width", type=int, help=f"image width (default {d.width})")
-    p.add_argument("--height", type=int, help=f"image height (default {d.height})")
+    p.add_argument("--width", type=positive_int, help=f"image width (default {d.width})")
+    p.add_argument("--height", type=positive_int, help=f"image height (default {d.height})")
     p.add_argument("--seed", type=int, help="the same seed gives the same data, whatever --workers (default 0)")
     p.add_argument("--renderer", choices=SYNTH_RENDERERS, help="OpenGL, CPU, auto (default), mixed per bin")
     p.add_argument("--randomise", choices=RANDOMISE, help="world: trays, lights, cameras, clutter vary")
     p.add_argument("--pile", choices=PILES, help="one layer (default), several, or mixed")
+    p.add_argument("--roll-deg", type=float, metavar="DEG", help="cameras turned about their axis up to ±DEG")
+    p.add_argument("--aim-offset", type=float, metavar="M", dest="aim_offset_m", help="aimed up to ±M m off centre")
     p.add_argument("--image-format", choices=["jpg", "png"], help=f"rgb/ format (default {d.image_format})")
-    p.add_argument("--workers", type=int, default=1, metavar="N", help="parallel processes (one scene each)")
+    p.add_argument("--workers", type=positive_int, default=1, metavar="N", help="parallel processes (one scene each)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
     add_config(p, "SynthConfig (camera ring, bin, edges)")
     add_quiet(p)

@@ -17,7 +17,7 @@ def add_arguments(p) -> None:
     from activepose.match.templates import DEFAULT_ROI_SIZE, DEFAULT_Z_R
 
     d = TemplateConfig()
-    add_part(p, "built-in part name (default: zigzag)")
+    add_part(p, "built-in part name (default: zigzag)", dataset=False)
     p.add_argument("--out", required=True, metavar="NPZ", help="bank file to write (.npz, compressed)")
     p.add_argument("--z-r", type=float, default=DEFAULT_Z_R, help=f"canonical distance (m, default {DEFAULT_Z_R})")
     p.add_argument("--roi-size", type=int, default=DEFAULT_ROI_SIZE,

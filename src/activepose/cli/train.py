@@ -7,7 +7,7 @@ import logging
 from dataclasses import replace
 from pathlib import Path
 
-from ._common import add_quiet, float_list, int_list
+from ._common import add_quiet, float_list, int_list, positive_int
 
 HELP = "train the detector and MEC-Net on a synthetic dataset (CPU-first)"
 USAGE = "activepose train --data DIR [DIR ...] --out RUN [--init PT] [--export PT]\n       [options]"
@@ -39,6 +39,16 @@ def _box_jitter(text: str) -> float:
     return v
 
 
+def _positive(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        v = float("nan")
+    if not v > 0.0:
+        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}")
+    return v
+
+
 def add_arguments(p) -> None:
     from activepose.objects import VOTE_POINTS
 
@@ -53,8 +63,8 @@ def add_arguments(p) -> None:
     p.add_argument("--export", metavar="PT", help="write a weights file of both networks")
     p.add_argument("--detector-minutes", type=float, default=20.0, metavar="MIN", help="time budget (default 20)")
     p.add_argument("--mecnet-minutes", type=float, default=35.0, metavar="MIN", help="time budget (default 35)")
-    p.add_argument("--detector-batch", type=int, default=16, metavar="N", help="batch size (default 16)")
-    p.add_argument("--mecnet-batch", type=int, default=32, metavar="N", help="batch size (default 32)")
+    p.add_argument("--detector-batch", type=positive_int, default=16, metavar="N", help="batch size (default 16)")
+    p.add_argument("--mecnet-batch", type=positive_int, default=32, metavar="N", help="batch size (default 32)")
     p.add_argument("--detector-crop", type=int, metavar="PX", help="random windows, not frames (multiple of 32)")
     p.add_argument("--detector-scale", type=float, default=0.5, metavar="S", help="image scale it sees (default 0.5)")
     p.add_argument("--detector-width", type=int, default=32, metavar="W",
@@ -68,9 +78,10 @@ def add_arguments(p) -> None:
                    help="mask, edge, field loss weights (default 1,1,1)")
     p.add_argument("--box-jitter", type=_box_jitter, metavar="F",
                    help="std of box side offsets / box size (CropSetConfig's)")
+    p.add_argument("--lr", type=_positive, metavar="LR", help="peak AdamW learning rate (default: TrainConfig's)")
     p.add_argument("--max-steps", type=int, metavar="N", help="stop after N steps (quick checks)")
     p.add_argument("--device", choices=["cpu", "cuda"], default="cpu", help="cpu (default) or cuda")
-    p.add_argument("--threads", type=int, default=2, metavar="N", help="torch CPU threads (default 2)")
+    p.add_argument("--threads", type=positive_int, default=2, metavar="N", help="torch CPU threads (default 2)")
     p.add_argument("--seed", type=int, default=0, help="seed of the data order and the initial weights")
     add_quiet(p)
 
@@ -92,7 +103,7 @@ def run(args) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     common = dict(device=args.device, threads=args.threads, seed=args.seed, progress=not args.quiet,
-                  max_steps=args.max_steps)
+                  max_steps=args.max_steps, **({} if args.lr is None else {"lr": args.lr}))
     det_ck, mec_ck = out / "detector.pt", out / "mecnet.pt"
     data = args.data[0] if len(args.data) == 1 else args.data
     init = args.init
@@ -100,6 +111,11 @@ def run(args) -> int:
         if not shipped_weights(init).exists():
             raise ValueError(f"--init {init}: no such weights file, nor shipped weights of that name")
         init = shipped_weights(init)
+    if args.resume:  # a resume that finds nothing would silently start over
+        wanted = {"detector": [det_ck], "mecnet": [mec_ck], "both": [det_ck, mec_ck]}.get(args.net, [])
+        if wanted and not any(p.exists() for p in wanted):
+            raise ValueError(f"--resume: {out} holds no checkpoint to resume ({', '.join(p.name for p in wanted)}); "
+                             "leave out --resume to start a run")
     if args.net in ("detector", "both"):
         cfg = TrainConfig(minutes=args.detector_minutes, batch=args.detector_batch, **common)
         det_cfg = CenterNetConfig(encoder=ResNetConfig(width=args.detector_width, layers=args.detector_layers),

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -29,7 +28,7 @@ import numpy as np
 from PIL import Image
 
 from ..geometry.distortion import check_dist
-from ..io import atomic_write_json
+from ..io import atomic_path, atomic_write_json
 
 __all__ = [
     "atomic_write_json",
@@ -55,16 +54,9 @@ def write_png(path: str | os.PathLike, array: np.ndarray, compress_level: int = 
 
 def atomic_write_png(path: str | os.PathLike, array: np.ndarray, compress_level: int = 1) -> None:
     """Like :func:`write_png`, through a temporary file and an atomic rename."""
-    path = Path(path)
     img = Image.fromarray(np.asarray(array))
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".png", dir=path.parent)
-    os.close(fd)
-    try:
+    with atomic_path(path, suffix=".png") as tmp:
         img.save(tmp, format="PNG", compress_level=compress_level)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def bbox_xywh(mask: np.ndarray) -> list[int]:

@@ -37,7 +37,7 @@ from activepose.estimate.confidence import confident as estimate_confident
 from activepose.estimate.simulate import confusion_axes
 from activepose.evaluate import EvalConfig, evaluate_scene
 from activepose.geometry import se3
-from activepose.io import atomic_write_text
+from activepose.io import atomic_write_texts
 
 from .information import (
     EdgePoints,
@@ -506,7 +506,7 @@ def write_results(result: ActiveResult, scene, scene_id: int, csv_path, json_pat
     """BOP results CSV (``scene_id,im_id,obj_id,score,R,t,time``, mm; one row per estimated part for each
     view used, the pose in that view's camera frame) and a JSON with world poses, covariances,
     entropies, the views chosen in order (DESIGN §5) and ``timings_ms`` (mean ms per view and stage).
-    Both written atomically."""
+    Both written atomically and together (neither is replaced if the other cannot be written)."""
     import json
     from dataclasses import asdict
     from pathlib import Path
@@ -553,8 +553,8 @@ def write_results(result: ActiveResult, scene, scene_id: int, csv_path, json_pat
                    "n_objects": r.n_objects, "add_rate": _num(r.add_rate), "strict_rate": _num(r.strict_rate),
                    "reason": r.reason} for r in result.steps],
     }
-    atomic_write_text(csv_path, "\n".join(lines) + "\n")
-    atomic_write_text(json_path, json.dumps(doc, indent=1))
+    # together: a CSV is never left beside the JSON of another run
+    atomic_write_texts({csv_path: "\n".join(lines) + "\n", json_path: json.dumps(doc, indent=1)})
 
 
 def _num(x: float):

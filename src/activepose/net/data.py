@@ -15,7 +15,6 @@ import hashlib
 import json
 import logging
 import os
-import tempfile
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -24,6 +23,7 @@ import torch
 import torch.nn.functional as F
 
 from ..data.bop import list_scenes, load_scene
+from ..io import atomic_path
 from ..render.edges import outline_dense_edges
 
 __all__ = [
@@ -268,11 +268,8 @@ def build_crop_set(dataset: str | os.PathLike, cfg: CropSetConfig = CropSetConfi
         raise ValueError(f"{dataset}: no instance with visib_fract >= {cfg.min_visib}")
     cs = CropSet(**{k: np.concatenate(v) for k, v in out.items()})
     if cache_file is not None:
-        cache_file.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=".crops.", suffix=".npz", dir=cache_file.parent)
-        os.close(fd)
-        np.savez(tmp, **{k: getattr(cs, k) for k in out})
-        os.replace(tmp, cache_file)
+        with atomic_path(cache_file, suffix=".npz") as tmp:
+            np.savez(tmp, **{k: getattr(cs, k) for k in out})
     log.info("built %d crops from %d scenes of %s", len(cs), len(paths), dataset)
     return cs
 

@@ -12,11 +12,12 @@ import gzip
 import io
 import os
 import re
-import tempfile
 from dataclasses import asdict
 from pathlib import Path
 
 import torch
+
+from ..io import atomic_path
 
 __all__ = ["FORMAT", "MISSING_KEY_DEFAULTS", "atomic_save", "load_file", "arch_dict", "pack_state", "unpack_state",
            "initial_state"]
@@ -33,22 +34,14 @@ def atomic_save(obj, path: str | os.PathLike, compress: bool = False) -> None:
     ``compress``: gzip the file (shipped weights: keeps the package small); :func:`load_file` reads both
     forms.
     """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    os.close(fd)
-    try:
+    with atomic_path(path) as tmp:
         if compress:
             buf = io.BytesIO()
             torch.save(obj, buf)
             # mtime=0: the same weights give the same bytes.
-            Path(tmp).write_bytes(gzip.compress(buf.getvalue(), compresslevel=9, mtime=0))
+            tmp.write_bytes(gzip.compress(buf.getvalue(), compresslevel=9, mtime=0))
         else:
             torch.save(obj, tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def load_file(path: str | os.PathLike) -> dict:

@@ -60,7 +60,7 @@ _MM = 1e-3  # metres per millimetre
 VOTE_POINTS = ("origin", "centroid")
 """Where MEC-Net's vector field points on a part (:func:`vote_point`): a choice recorded with the weights."""
 
-Units = Literal["mm", "m", "auto"]
+Units = Literal["mm", "m", "in", "auto"]
 
 
 @dataclass(frozen=True, eq=False, repr=False)
@@ -119,9 +119,10 @@ class ObjectModel:
                 ``models_info.json`` beside the file if it has an entry for this id, else no
                 symmetry.
             name: defaults to ``names.json`` beside the file (id → name) or the file stem.
-            units: units of the file. ``"auto"``: millimetres when a models_info entry with a
-                diameter is used (BOP is mm); otherwise millimetres when the largest extent
-                exceeds 1.0 (no bin-picking part is a metre long), else metres.
+            units: units of the file (``"mm"``, ``"m"``, ``"in"``). ``"auto"``: millimetres when a
+                models_info entry with a diameter is used (BOP is mm); otherwise millimetres when the
+                largest extent exceeds 1.0 (no bin-picking part is a metre long), else metres; a part
+                that is then not 3 mm to 1 m across is refused (state the units).
             continuous_step_deg: discretisation step of continuous symmetries.
             n_points: number of surface samples in ``points``.
 
@@ -146,6 +147,15 @@ class ObjectModel:
         entry, entry_where = find_models_info_entry(path, models_info)
         obj_id = obj_id_from_name(path)
         scale = _resolve_scale(units, loaded, entry, str(path))
+        ext = np.asarray(loaded.extents, dtype=float) * scale if len(loaded.vertices) else np.zeros(3)
+        size = float(np.linalg.norm(ext))
+        if units == "auto" and np.isfinite(size) and not 0.003 <= size <= 1.0:
+            raise ValueError(f"{path}: read as {'millimetres' if scale == _MM else 'metres'}, the part is "
+                             f"{size:.3g} m across, not a bin-picking part's 3 mm to 1 m: state the file's units "
+                             "(units='mm', 'm' or 'in'; CLI --units)")
+        bodies = int(loaded.body_count) if len(loaded.faces) else 0
+        if bodies > 1:
+            _LOG.warning("%s: the mesh holds %d separate bodies; they are taken as one rigid part", path, bodies)
         if name is None:
             name = name_from_names_json(path, obj_id) or path.stem
 
@@ -436,8 +446,10 @@ def _resolve_scale(units: str, mesh: trimesh.Trimesh, entry: Mapping[str, Any] |
         return 1.0
     if units == "mm":
         return _MM
+    if units == "in":
+        return 0.0254
     if units != "auto":
-        raise ValueError(f"{where}: units must be 'mm', 'm' or 'auto', got {units!r}")
+        raise ValueError(f"{where}: units must be 'mm', 'm', 'in' or 'auto', got {units!r}")
     if entry is not None and "diameter" in entry:
         return _MM
     ext = np.asarray(mesh.extents, dtype=float) if len(mesh.vertices) else np.zeros(3)

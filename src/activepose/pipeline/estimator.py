@@ -13,6 +13,7 @@ accepted (it is evidence of absence) and logged.
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import time
 from dataclasses import dataclass, field
@@ -191,6 +192,10 @@ class ActivePoseEstimator:
         self._vis = None  # the nbv-occlusion policy's renderer, made on first use
         self.timings: list[dict[str, float]] = []
         """Seconds per stage of each view: detect, mecnet, associate, translation, create, orientation, total."""
+        self._seen: dict[bytes, int] = {}  # image digest -> the view it was added as
+        self.frames_T_w_c: list[np.ndarray] = []
+        """The camera pose each view was added with (as stated)."""
+        self._notes: list[str] = []
 
     @property
     def T_w_c(self) -> np.ndarray:
@@ -205,8 +210,14 @@ class ActivePoseEstimator:
 
     @property
     def warnings(self) -> list[str]:
-        """What the estimator found wrong with the input (views left out, camera errors unlike the stated)."""
-        return list(self.estimator.warnings)
+        """What the estimator found wrong with the input (views left out, camera errors unlike the stated, images
+        added twice, poses that repeat)."""
+        return self._notes + list(self.estimator.warnings)
+
+    def _note(self, text: str) -> None:
+        if text not in self._notes:
+            self._notes.append(text)
+            _LOG.warning(text)
 
     def _K(self, K) -> np.ndarray:
         if K is None:
@@ -218,21 +229,40 @@ class ActivePoseEstimator:
     def add_view(self, image: np.ndarray, T_w_c: np.ndarray, K: np.ndarray | None = None, dist=None) -> ViewReport:
         """Add one view: ``image (H, W, 3)`` or ``(H, W)`` uint8 from a camera at ``T_w_c (4, 4)`` (camera-to-world,
         metres). ``K``, ``dist``: this view's intrinsics and lens distortion where they differ from the camera's
-        (``dist`` zeros: a pinhole view). Raises ``ValueError`` for invalid input (the state is unchanged then)."""
+        (``dist`` zeros: a pinhole view). Raises ``ValueError`` for invalid input, a camera more than 10 m from
+        the origin included (a pose in millimetres); the state is unchanged then. An image already added is not
+        added again: a warning (:attr:`warnings`) names the view, and its earlier report is returned."""
         t0 = time.perf_counter()
         where = f"view {len(self.frames)}"
         T_w_c = np.asarray(T_w_c, float)
         if T_w_c.shape != (4, 4):
             raise ValueError(f"{where}: T_w_c must have shape (4, 4), got {T_w_c.shape}")
         se3.check_T(T_w_c, f"{where}: T_w_c")
+        if np.linalg.norm(T_w_c[:3, 3]) > 10.0:  # no robot cell is that large: a pose in millimetres
+            raise ValueError(f"{where}: T_w_c puts the camera {np.linalg.norm(T_w_c[:3, 3]):.0f} m from the world "
+                             "origin; poses are in metres (millimetres given?)")
         K = self._K(K)
         dist = self.dist if dist is None else check_dist(dist, f"{where}: dist")
+        digest = hashlib.blake2b(np.ascontiguousarray(image).tobytes(), digest_size=16).digest()
+        if digest in self._seen:  # a stale frame or a repeated call: it holds nothing new, and would count twice
+            k = self._seen[digest]
+            same = np.allclose(T_w_c, self.frames_T_w_c[k], atol=1e-9)
+            self._note(f"{where}: the image is view {k}'s again" + ("" if same else ", with another camera pose (a "
+                       "stale frame?)") + "; not added")
+            return self.reports[k]
+        for k, T in enumerate(self.frames_T_w_c):
+            if np.allclose(T_w_c, T, atol=1e-6):
+                self._note(f"{where}: the same camera pose as view {k} with another image (the bin changed, or the "
+                           "pose is stale?)")
+                break
         # A pinhole view keeps the front end's three-argument call (wrapped or substitute front ends).
         frame = (self.frontend.measure(image, K, where) if dist is None
                  else self.frontend.measure(image, K, where, dist=dist))
         if len(frame) == 0:
             _LOG.info("%s: no detections", where)
         report = self.estimator.add_view(frame.measurements, T_w_c, K, frame)
+        self._seen[digest] = len(self.frames)
+        self.frames_T_w_c.append(T_w_c.copy())
         self.frames.append(frame)
         self.reports.append(report)
         timing = dict(frame.seconds)

@@ -225,17 +225,39 @@ def fixed_views(n_available: int, n: int) -> list[int]:
     return sorted({int(round(x)) for x in np.linspace(0, n_available - 1, n)})
 
 
+def _record_of(d: dict) -> SceneRecord:
+    return SceneRecord(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+
+
+def _run_key(dataset, model, config, pipeline, paths, extra) -> dict:
+    """What a stopped evaluation must have had for its finished scenes to be kept."""
+    import json
+    from dataclasses import asdict
+
+    return json.loads(json.dumps({"dataset": str(dataset), "model": model.model_hash, "config": asdict(config),
+                                  "pipeline": asdict(pipeline), "scenes": [str(p) for p in paths], "extra": extra},
+                                 default=str))
+
+
 def evaluate_dataset(dataset, model, config: EvaluationConfig = EvaluationConfig(), frontend=None,
                      scenes: list | None = None, loader: Callable | None = None,
-                     progress: bool = True, pipeline=None) -> EvaluationResult:
+                     progress: bool = True, pipeline=None, resume_dir=None, resume_key=None) -> EvaluationResult:
     """Evaluate every scene (or ``scenes``, folder paths) of a BOP-layout ``dataset`` folder.
 
     ``frontend``: a :class:`~activepose.pipeline.LearnedFrontEnd` for ``measurements="learned"``;
     ``loader(path) -> scene`` reads a scene (default :func:`activepose.data.bop.load_scene`; the ROBI
     reader for ROBI); ``pipeline``: the :class:`~activepose.pipeline.PipelineConfig` of the estimator
     (default: its defaults).
+
+    ``resume_dir``: a folder where each finished scene's records are kept; a later call with the same settings
+    (``resume_key``: what else must be equal, e.g. the weights file) takes those scenes from there instead of
+    measuring them again, with the same result (the scenes' runs are seeded by their index). Other settings
+    empty it first.
     """
+    import json
+
     from activepose.data.bop import list_scenes, load_scene
+    from activepose.io import atomic_write_json
     from activepose.match import TemplateBank
     from activepose.nbv import (
         ActiveConfig,
@@ -294,11 +316,45 @@ def evaluate_dataset(dataset, model, config: EvaluationConfig = EvaluationConfig
         return ActiveSession(scene.T_w_c, scene.K, acquire, model, policy, edges, cfg, visibility(scene, policy), gt,
                              aligner, center_o)
 
+    done: dict[int, dict] = {}
+    if resume_dir is not None:
+        resume_dir = Path(resume_dir)
+        key = _run_key(dataset, model, config, pipeline, paths, resume_key)
+        try:
+            same = json.loads((resume_dir / "run.json").read_text()) == key
+        except (OSError, ValueError):
+            same = False
+        if not same and resume_dir.exists():
+            import shutil
+
+            shutil.rmtree(resume_dir)
+        resume_dir.mkdir(parents=True, exist_ok=True)
+        atomic_write_json(resume_dir / "run.json", key)
+        for k in range(len(paths)):
+            try:
+                done[k] = json.loads((resume_dir / f"scene_{k:05d}.json").read_text())
+            except (OSError, ValueError):
+                continue
+        if done:
+            _LOG.info("resuming: %d of %d scenes done", len(done), len(paths))
+
     from rich.progress import Progress
 
     with Progress(disable=not progress, transient=True) as bar:
         task = bar.add_task(f"evaluating {model.name}", total=len(paths))
         for k, path in enumerate(paths):
+            if k in done:
+                d = done[k]
+                result.records += [_record_of(r) for r in d["records"]]
+                result.views_measured += d["views_measured"]
+                result.views_updated += d["views_updated"]
+                for name, acc in (("timings", result.timings), ("update_timings", result.update_timings)):
+                    for key_, x in d[name].items():
+                        acc[key_] = acc.get(key_, 0.0) + x
+                bar.advance(task)
+                continue
+            before = (len(result.records), result.views_measured, result.views_updated, dict(result.timings),
+                      dict(result.update_timings))
             scene = loader(path)
             gt = scene_ground_truth(scene)
             V = len(scene.im_ids)
@@ -336,8 +392,17 @@ def evaluate_dataset(dataset, model, config: EvaluationConfig = EvaluationConfig
                     if got.seconds is None:  # a view that could not be read
                         continue
                     result.views_measured += 1
-                    for k, x in (got.seconds or {}).items():
-                        result.timings[k] = result.timings.get(k, 0.0) + x
+                    for name, x in (got.seconds or {}).items():
+                        result.timings[name] = result.timings.get(name, 0.0) + x
+            if resume_dir is not None:
+                from dataclasses import asdict
+
+                n0, vm0, vu0, t0_, u0 = before
+                atomic_write_json(resume_dir / f"scene_{k:05d}.json", {
+                    "records": [asdict(r) for r in result.records[n0:]], "views_measured": result.views_measured - vm0,
+                    "views_updated": result.views_updated - vu0,
+                    "timings": {n: x - t0_.get(n, 0.0) for n, x in result.timings.items()},
+                    "update_timings": {n: x - u0.get(n, 0.0) for n, x in result.update_timings.items()}})
             bar.advance(task)
     for r in renderers.values():
         r.release()

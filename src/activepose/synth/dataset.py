@@ -27,8 +27,9 @@ import trimesh
 from PIL import Image
 
 from ..data.bop import atomic_write_json, bbox_xywh, camera_entry, gt_entry, write_png
+from ..geometry import se3, so3
 from ..geometry.camera import intrinsics
-from ..geometry.viewpoints import candidate_views
+from ..geometry.viewpoints import candidate_views, look_at
 from ..render.edges import EdgeParams, edge_maps
 from ..render.types import Material, RenderItem
 from .degrade import apply_degradation, random_degradation
@@ -124,6 +125,13 @@ class SynthConfig:
     (within 0.5-2), so that the tray fills a similar share of every image."""
     max_polar_deg: float = 40.0
     """Largest angle between a camera's direction from the bin centre and the vertical."""
+    roll_deg: float = 0.0
+    """Each candidate camera is rolled about its optical axis by an angle drawn uniformly within ± this (degrees);
+    0: every image's top faces world +y. A robot that turns the camera between views makes a hand-eye
+    calibration's error observable (with one roll it moves every view's parts the same way)."""
+    aim_offset_m: float = 0.0
+    """Each camera looks at a point drawn uniformly within ± this (m, along world x and y) of the bin centre, so the
+    bin is off the image centre (where lens distortion and vignetting are strongest); 0: at the centre."""
     bin: BinSpec = field(default_factory=BinSpec)
     """Bin geometry (under ``randomise="world"``, the tray that per-scene trays vary about)."""
     edge: EdgeParams = field(default_factory=EdgeParams)
@@ -166,6 +174,10 @@ class SynthConfig:
                 raise ValueError(f"unknown {name} {value!r}; choose one of {', '.join(allowed)}")
         if self.distractors is not None and not 0 <= self.distractors[0] <= self.distractors[1]:
             raise ValueError(f"distractors range must satisfy 0 <= min <= max, got {self.distractors}")
+        if not (np.isfinite(self.roll_deg) and 0.0 <= self.roll_deg <= 180.0):
+            raise ValueError(f"roll_deg must be in [0, 180], got {self.roll_deg}")
+        if not (np.isfinite(self.aim_offset_m) and self.aim_offset_m >= 0.0):
+            raise ValueError(f"aim_offset_m must be finite and >= 0, got {self.aim_offset_m}")
         if not 1.0 <= self.hfov_deg[0] <= self.hfov_deg[1] < 179.0:
             raise ValueError(f"hfov_deg must satisfy 1 <= min <= max < 179, got {self.hfov_deg}")
 
@@ -307,6 +319,12 @@ def render_scene(model, cfg: SynthConfig, scene_id: int, out_dir: Path | None) -
     K = plan.K
     cands = candidate_views(cfg.candidates, distance_range=plan.distance_range,
                             max_polar_deg=cfg.max_polar_deg, seed=int(rng.integers(2**31)))
+    if cfg.roll_deg > 0 or cfg.aim_offset_m > 0:  # a stream of its own: the other draws stay those of a plain set
+        aim = np.random.default_rng([cfg.seed, scene_id, 2])
+        target = np.c_[aim.uniform(-1.0, 1.0, (len(cands), 2)) * cfg.aim_offset_m, np.zeros(len(cands))]
+        cands = look_at(cands[:, :3, 3], target, up=(0.0, 1.0, 0.0))
+        roll = aim.uniform(-1.0, 1.0, len(cands)) * np.radians(cfg.roll_deg)
+        cands = cands @ se3.make_T(so3.exp(roll[:, None] * np.array([0.0, 0.0, 1.0])), np.zeros((len(cands), 3)))
     view_idx = np.sort(rng.choice(cfg.candidates, size=cfg.views, replace=False))
     part_mat = random_part_material(cfg.material, rng)
     bin_mat = random_bin_material(rng, world=world)
@@ -425,7 +443,66 @@ def scene_geometry(model, cfg: SynthConfig, scene_id: int, cache: str | None = N
 
 def _scene_job(args):
     model, cfg, scene_id, out_dir = args
-    return render_scene(model, cfg, scene_id, out_dir)
+    # Written under a hidden name and renamed when whole, with its counts beside it: a run stopped at any point
+    # leaves only finished scenes, which the next run keeps.
+    part = out_dir.parent / f".{out_dir.name}.part"
+    if part.exists():
+        shutil.rmtree(part)
+    res = render_scene(model, cfg, scene_id, part)
+    counts = {k: res[k] for k in ("views", "parts", "t_physics", "t_render")}
+    atomic_write_json(out_dir.parent / f".{out_dir.name}.json", counts)
+    os.replace(part, out_dir)
+    return counts
+
+
+def _die_with_parent(parent: int) -> None:
+    """Worker initialiser: the worker is killed when the process that started it (``parent``) dies (Linux), so a
+    killed ``synth`` leaves no worker rendering on. A parent killed while the worker was still starting is gone
+    already: the worker then leaves at once."""
+    import ctypes
+    import signal
+    import sys
+
+    if sys.platform.startswith("linux"):
+        try:
+            ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+        except (OSError, AttributeError):
+            pass
+    if os.getppid() != parent:
+        os._exit(1)
+
+
+def _run_key(model, cfg: SynthConfig) -> dict:
+    """What a stopped run must have had for its finished scenes to be kept."""
+    return json.loads(json.dumps({"config": asdict(cfg), "model_hash": model.model_hash}))
+
+
+def _partial_folder(out: Path, model, cfg: SynthConfig) -> Path:
+    """The folder this run writes in: a stopped run's of the same settings (resumed), else a new one. Raises
+    ``FileExistsError`` while another run writes there."""
+    tmp = out.parent / f".{out.name}.partial"
+    lock, key_file = tmp / ".lock", tmp / ".run.json"
+    if tmp.exists():
+        try:
+            pid = int(lock.read_text())
+        except (OSError, ValueError):
+            pid = 0
+        if pid and pid != os.getpid() and _alive(pid):
+            raise FileExistsError(f"{out}: another activepose synth (process {pid}) is writing it; wait for it or "
+                                  "choose another output")
+        try:
+            same = json.loads(key_file.read_text()) == _run_key(model, cfg)
+        except (OSError, ValueError):
+            same = False
+        if same:
+            log.info("%s: resuming a stopped run (%d scenes done)", out, len(list(tmp.glob("[0-9]" * 6))))
+        else:
+            shutil.rmtree(tmp)
+            log.info("%s: removed a stopped run of other settings", out)
+    tmp.mkdir(exist_ok=True)
+    atomic_write_json(lock, os.getpid())
+    atomic_write_json(key_file, _run_key(model, cfg))
+    return tmp
 
 
 def _write_models(model, models_dir: Path) -> None:
@@ -436,40 +513,88 @@ def _write_models(model, models_dir: Path) -> None:
     atomic_write_json(models_dir / "models_info.json", {"1": model.to_models_info_entry()})
 
 
+def _is_dataset(path: Path) -> bool:
+    """Whether ``path`` is a folder that :func:`generate_dataset` wrote (its ``dataset_info.json`` says so)."""
+    try:
+        info = json.loads((path / "dataset_info.json").read_text())
+    except (OSError, ValueError):
+        return False
+    return isinstance(info, dict) and info.get("generator") == "activepose synth"
+
+
+def _check_output(out: Path, overwrite: bool) -> bool:
+    """Refuse an output that must not be written, before any work; whether an existing dataset will be replaced."""
+    if out.exists() and not out.is_dir():
+        raise FileExistsError(f"{out}: is a file, not a dataset folder; choose another output")
+    if out.exists() and not overwrite:
+        raise FileExistsError(f"{out}: output folder exists; choose another or pass overwrite (--overwrite)")
+    if out.exists() and not _is_dataset(out):
+        raise FileExistsError(f"{out}: not a dataset written by activepose synth (no dataset_info.json of it); "
+                              "overwrite replaces only those: remove it yourself or choose another output")
+    parent = next((p for p in (out.parent, *out.parent.parents) if p.exists()), Path("."))
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise PermissionError(f"{out}: cannot write in {parent}")
+    return out.exists()
+
+
+def _remove_leftovers(out: Path) -> None:
+    """Remove the partial outputs of runs into ``out`` that were killed (their process is gone)."""
+    for p in out.parent.glob(f".{out.name}.partial-*"):
+        pid = p.name.rsplit("-", 1)[-1]
+        if pid.isdigit() and not _alive(int(pid)):
+            shutil.rmtree(p, ignore_errors=True)
+            log.info("removed %s, left by a run that was stopped", p)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's process
+        return True
+    return pid != 0
+
+
 def generate_dataset(model, out: str | os.PathLike, cfg: SynthConfig, workers: int = 1,
                      overwrite: bool = False, progress: bool = True) -> dict:
     """Write a BOP-layout dataset of ``cfg.scenes`` scenes of ``model`` to ``out``.
 
     Raises:
-        FileExistsError: ``out`` exists and ``overwrite`` is False.
+        FileExistsError: ``out`` exists and ``overwrite`` is False; ``out`` is a file, or a folder that is not a
+            dataset of this function (``overwrite`` replaces only those); ``out`` changed while the run worked.
+        PermissionError: ``out`` cannot be written.
+
+    The dataset is written in a hidden folder beside ``out`` and renamed into place at the end. A run that was
+    stopped (killed, interrupted) is resumed from the scenes it finished when the settings are the same (the scenes
+    are those an uninterrupted run writes: each is seeded by its index); one of other settings is removed.
     """
     out = Path(out)
-    if out.exists() and not overwrite:
-        raise FileExistsError(f"{out}: output folder exists; choose another or pass overwrite (--overwrite)")
+    replaces = _check_output(out, overwrite)
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.parent / f".{out.name}.partial-{os.getpid()}"
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir()
+    _remove_leftovers(out)
+    tmp = _partial_folder(out, model, cfg)
     t0 = time.perf_counter()
     try:
         _write_models(model, tmp / "models")
-        jobs = [(model, cfg, s, tmp / f"{s:06d}") for s in range(cfg.scenes)]
-        results = []
+        done = [s for s in range(cfg.scenes) if (tmp / f"{s:06d}").is_dir() and (tmp / f".{s:06d}.json").exists()]
+        results = [json.loads((tmp / f".{s:06d}.json").read_text()) for s in done]
+        jobs = [(model, cfg, s, tmp / f"{s:06d}") for s in range(cfg.scenes) if s not in set(done)]
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
 
         with Progress("[progress.description]{task.description}", BarColumn(), MofNCompleteColumn(),
                       TimeRemainingColumn(), disable=not progress, transient=False) as bar:
-            task = bar.add_task(f"synth {model.name}", total=cfg.scenes)
+            task = bar.add_task(f"synth {model.name}", total=cfg.scenes, completed=len(done))
             if workers <= 1:
                 for j in jobs:
                     results.append(_scene_job(j))
                     bar.advance(task)
-            else:
+            elif jobs:
                 import multiprocessing as mp
 
                 # spawn, not fork: a forked child must not inherit a parent's GL context.
-                with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as ex:
+                with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"),
+                                         initializer=_die_with_parent, initargs=(os.getpid(),)) as ex:
                     for res in ex.map(_scene_job, jobs):
                         results.append(res)
                         bar.advance(task)
@@ -487,6 +612,12 @@ def generate_dataset(model, out: str | os.PathLike, cfg: SynthConfig, workers: i
         atomic_write_json(tmp / "dataset_info.json", {"generator": "activepose synth", "config": cfg_dict,
                                                       "model": model.name, "model_hash": model.model_hash,
                                                       "summary": summary})
+        if out.exists() != replaces or (replaces and not _is_dataset(out)):
+            # Something else was put there while this run worked: it is not this run's to delete.
+            raise FileExistsError(f"{out}: changed while this run was writing (another run, or a folder made "
+                                  "meanwhile); nothing replaced and this run's output removed")
+        for f in [tmp / ".lock", tmp / ".run.json", *tmp.glob(".[0-9]*.json")]:
+            f.unlink()
         if out.exists():
             trash = out.parent / f".{out.name}.old-{os.getpid()}"
             os.replace(out, trash)
@@ -495,6 +626,9 @@ def generate_dataset(model, out: str | os.PathLike, cfg: SynthConfig, workers: i
         else:
             os.replace(tmp, out)
         return summary
+    except (KeyboardInterrupt, SystemExit):
+        (tmp / ".lock").unlink(missing_ok=True)  # the finished scenes stay for the next run to resume
+        raise
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

@@ -1,0 +1,44 @@
+"""Atomic writes: all or nothing, and files as readable as a plain ``open()`` would make them."""
+
+import os
+import stat
+
+import numpy as np
+import pytest
+
+from activepose.data.bop import atomic_write_png
+from activepose.io import atomic_path, atomic_write_json, new_file_mode
+
+
+@pytest.fixture
+def umask_022():
+    old = os.umask(0o022)
+    new_file_mode.cache_clear()
+    yield
+    os.umask(old)
+    new_file_mode.cache_clear()
+
+
+def _mode(p) -> int:
+    return stat.S_IMODE(os.stat(p).st_mode)
+
+
+def test_atomic_files_get_a_plain_files_mode(tmp_path, umask_022):
+    from activepose.nn.checkpoint import atomic_save
+
+    atomic_write_json(tmp_path / "a.json", {"x": 1})
+    atomic_write_png(tmp_path / "b.png", np.zeros((4, 4), np.uint8))
+    atomic_save({"x": 1}, tmp_path / "c.pt")
+    (tmp_path / "plain").write_text("x")
+    for name in ("a.json", "b.png", "c.pt"):
+        assert _mode(tmp_path / name) == _mode(tmp_path / "plain") == 0o644, name
+
+
+def test_a_failed_write_leaves_the_old_file_and_no_temporary(tmp_path):
+    out = tmp_path / "r.json"
+    atomic_write_json(out, {"run": 1})
+    with pytest.raises(RuntimeError), atomic_path(out) as tmp:
+        tmp.write_text("half")
+        raise RuntimeError("killed")
+    assert out.read_text() == atomic_write_json(tmp_path / "s.json", {"run": 1}).read_text()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["r.json", "s.json"]
