@@ -42,3 +42,23 @@ def test_a_failed_write_leaves_the_old_file_and_no_temporary(tmp_path):
         raise RuntimeError("killed")
     assert out.read_text() == atomic_write_json(tmp_path / "s.json", {"run": 1}).read_text()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["r.json", "s.json"]
+
+
+def test_an_output_lock_stops_a_second_run_and_is_taken_over_from_a_dead_one(tmp_path):
+    import subprocess
+    import sys
+
+    from activepose.io import output_lock
+
+    out = tmp_path / "results.csv"
+    with output_lock(out) as lock:
+        assert lock.read_text() == str(os.getpid())
+        other = subprocess.run([sys.executable, "-c", "from activepose.io import output_lock\n"
+                                f"with output_lock({str(out)!r}):\n    pass\n"], capture_output=True, text=True)
+        assert other.returncode != 0 and "another run" in other.stderr
+    assert not lock.exists()
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    lock.write_text(str(dead.pid))  # a killed run's lock
+    with output_lock(out):
+        assert lock.read_text() == str(os.getpid())

@@ -7,11 +7,12 @@ import functools
 import json
 import os
 import tempfile
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
 __all__ = ["atomic_path", "atomic_write_bytes", "atomic_write_text", "atomic_write_json", "atomic_write_texts",
-           "new_file_mode"]
+           "new_file_mode", "output_lock", "pid_alive"]
 
 
 @functools.cache
@@ -39,6 +40,52 @@ def atomic_path(path: str | os.PathLike, suffix: str = ".tmp") -> Iterator[Path]
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def pid_alive(pid: int) -> bool:
+    """Whether a process ``pid`` runs (another user's counts)."""
+    if pid <= 0:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+@contextlib.contextmanager
+def output_lock(target: str | os.PathLike) -> Iterator[Path]:
+    """Hold ``.NAME.lock`` beside ``target`` (a file or folder to be written) for the block: a second run into the
+    same output while this one lives gets ``FileExistsError``; a lock whose process died is taken over."""
+    target = Path(target)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    lock = target.parent / f".{target.name}.lock"
+    for _ in range(2):
+        try:
+            fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY, new_file_mode())
+        except FileExistsError:
+            try:
+                pid = int(lock.read_text() or 0)
+                # an empty lock of the last seconds: taken by a run that has not written its PID yet
+                fresh = pid == 0 and time.time() - lock.stat().st_mtime < 5.0
+            except (OSError, ValueError):
+                pid, fresh = 0, False
+            if fresh or (pid_alive(pid) and pid != os.getpid()):
+                raise FileExistsError(f"{target}: another run (process {pid}) is writing it; wait for it or choose "
+                                      "another output") from None
+            lock.unlink(missing_ok=True)  # left by a run that was killed
+            continue
+        with os.fdopen(fd, "w") as f:
+            f.write(str(os.getpid()))
+        break
+    else:
+        raise FileExistsError(f"{target}: cannot take its lock {lock}")
+    try:
+        yield lock
+    finally:
+        lock.unlink(missing_ok=True)
 
 
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:

@@ -49,6 +49,8 @@ def test_estimate_goes_on_past_an_unreadable_view(bin_dataset, tmp_path, caplog)
     doc = json.loads(out.with_suffix(".json").read_text())
     assert doc["objects"]  # from views 0 and 5
     assert all(set(o["views"]) <= {0, 5} for o in doc["objects"])
+    skipped = {d["view"]: d["why"] for d in doc["views_skipped"]}  # the results say which views counted for nothing
+    assert sorted(skipped) == [2, 4] and "no image 000002" in skipped[2]
 
 
 def test_evaluate_writes_tables_and_curves(bin_dataset, tmp_path):

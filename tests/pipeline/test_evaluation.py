@@ -235,3 +235,20 @@ def test_a_stopped_evaluation_resumes_from_its_finished_bins(bin_dataset, tmp_pa
     run(lambda p: calls.append(p) or load_scene(p), config=EvaluationConfig(view_counts=(2,), policies=(),
                                                                             measurements="simulated"))
     assert len(calls) == 3
+
+
+def test_a_report_replaces_the_earlier_reports_files_and_nothing_else(bin_dataset, tmp_path):
+    from activepose.objects import builtin_part
+    from activepose.pipeline import EvaluationConfig, evaluate_dataset, write_report
+
+    model = builtin_part("zigzag")
+    scenes = list_scenes(bin_dataset)[:1]
+    with_policies = EvaluationConfig(view_counts=(2,), policies=("random",), init_views=2, max_views=4, seeds=1,
+                                     measurements="simulated")
+    first = write_report(evaluate_dataset(bin_dataset, model, with_policies, scenes=scenes, progress=False), tmp_path)
+    assert first["policies_csv"].exists()
+    (tmp_path / "my_notes.txt").write_text("mine")
+    fixed_only = EvaluationConfig(view_counts=(2,), policies=(), measurements="simulated")
+    second = write_report(evaluate_dataset(bin_dataset, model, fixed_only, scenes=scenes, progress=False), tmp_path)
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted([*(p.name for p in second.values()), "my_notes.txt"])
+    assert not first["policies_csv"].exists()

@@ -37,6 +37,7 @@ def run_session(args, init_views, max_views: int, policy: str) -> int:
     """:func:`~activepose.pipeline.run_scene` with the command's flags (``estimate`` and ``active``)."""
     from rich.console import Console
 
+    from activepose.io import output_lock
     from activepose.pipeline import run_scene
 
     config = pipeline_config(args)  # a bad --config fails here, before any work
@@ -44,10 +45,11 @@ def run_session(args, init_views, max_views: int, policy: str) -> int:
     check_output(args.json or out.with_suffix(".json"), "--json")
     dataset = Path(args.dataset)
     model = dataset_model(args, dataset)
-    got = run_scene(dataset, args.scene, model, init_views, max_views, policy, args.measurements, config,
-                    args.weights, out=args.out, json_path=args.json, templates=not getattr(args, "no_templates", False),
-                    target=getattr(args, "target", None), entropy_threshold=getattr(args, "entropy_threshold", None),
-                    seed=args.seed)
+    extra = dict(templates=not getattr(args, "no_templates", False), target=getattr(args, "target", None),
+                 entropy_threshold=getattr(args, "entropy_threshold", None), seed=args.seed)
+    with output_lock(out):  # a second run into the same CSV while this one runs is an error
+        got = run_scene(dataset, args.scene, model, init_views, max_views, policy, args.measurements, config,
+                        args.weights, out=args.out, json_path=args.json, **extra)
     res = got.result
     Console(stderr=True).print(
         f"[green]wrote[/green] {got.csv} and {got.json}: views {[got.scene.im_ids[v] for v in res.views]} "

@@ -76,10 +76,13 @@ def run(args) -> int:
     key = {"weights": None if w is None else [str(w.resolve()), *([w.stat().st_size, w.stat().st_mtime_ns]
                                                                   if w.exists() else [])],
            "robi": [str(args.robi), args.object, args.sensor] if getattr(args, "robi", None) else None}
-    result = evaluate_dataset(dataset, model, cfg, frontend, scenes=paths, loader=loader, pipeline=config,
-                              resume_dir=resume, resume_key=key)
-    written = write_report(result, args.out)
-    shutil.rmtree(resume, ignore_errors=True)
+    from activepose.io import output_lock
+
+    with output_lock(args.out):
+        result = evaluate_dataset(dataset, model, cfg, frontend, scenes=paths, loader=loader, pipeline=config,
+                                  resume_dir=resume, resume_key=key)
+        written = write_report(result, args.out)
+        shutil.rmtree(resume, ignore_errors=True)
     console = Console()
     console.print(Path(written["report"]).read_text())
     console.print(f"[green]wrote[/green] {', '.join(str(p) for p in written.values())}")

@@ -27,7 +27,9 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
+from ..geometry.camera import check_K
 from ..geometry.distortion import check_dist
+from ..geometry.so3 import check_rotation, project_to_so3
 from ..io import atomic_path, atomic_write_json
 
 __all__ = [
@@ -195,6 +197,12 @@ def load_scene(path: str | os.PathLike) -> BopScene:
             t_c_w = np.asarray(c.get("cam_t_w2c", [0, 0, 0]), float).reshape(3) / 1000.0
         except (KeyError, ValueError) as e:
             raise ValueError(f"{path / 'scene_camera.json'}: image {im}: bad camera entry ({e})") from None
+        where = f"{path / 'scene_camera.json'}: image {im}"
+        check_K(K, f"{where}: cam_K")
+        # printed rotations carry a few digits: accepted to 1e-3, then made exact
+        R_c_w = project_to_so3(check_rotation(R_c_w, f"{where}: cam_R_w2c", atol=1e-3))
+        if not np.all(np.isfinite(t_c_w)):
+            raise ValueError(f"{where}: cam_t_w2c contains NaN or infinite values")
         T_c_w = np.eye(4)
         T_c_w[:3, :3], T_c_w[:3, 3] = R_c_w, t_c_w
         Ks.append(K)

@@ -502,10 +502,12 @@ def scene_ground_truth(scene) -> tuple[np.ndarray, np.ndarray]:
 
 
 def write_results(result: ActiveResult, scene, scene_id: int, csv_path, json_path=None, obj_id: int = 1,
-                  policy: str = "", timings_ms: dict[str, float] | None = None, measurements: str = "") -> None:
+                  policy: str = "", timings_ms: dict[str, float] | None = None, measurements: str = "",
+                  skipped: dict[int, str] | None = None) -> None:
     """BOP results CSV (``scene_id,im_id,obj_id,score,R,t,time``, mm; one row per estimated part for each
     view used, the pose in that view's camera frame) and a JSON with world poses, covariances,
-    entropies, the views chosen in order (DESIGN §5) and ``timings_ms`` (mean ms per view and stage).
+    entropies, the views chosen in order (DESIGN §5), ``timings_ms`` (mean ms per view and stage) and the views
+    ``skipped`` (view index → why: an image that could not be read; they count as views without detections).
     Both written atomically and together (neither is replaced if the other cannot be written)."""
     import json
     from dataclasses import asdict
@@ -534,6 +536,7 @@ def write_results(result: ActiveResult, scene, scene_id: int, csv_path, json_pat
         "views_chosen": [int(scene.im_ids[v]) for v in result.views],
         "stop_reason": result.stop_reason,
         "warnings": list(result.estimator.warnings),
+        "views_skipped": [{"view": int(scene.im_ids[v]), "why": why} for v, why in sorted((skipped or {}).items())],
         "cameras_in_use": [{"view": int(scene.im_ids[v]), "R_w_c": T_w_c[k, :3, :3].tolist(),
                             "t_w_c": (1000.0 * T_w_c[k, :3, 3]).tolist()} for k, v in enumerate(result.views)],
         "view_residuals": [{**{k: _num(x) if isinstance(x, float) else x for k, x in asdict(r).items()},

@@ -464,6 +464,10 @@ def _share(x: float) -> str:
     return "–" if x != x else f"{100 * x:.1f} %"
 
 
+MANIFEST = "manifest.json"
+"""The file of an evaluation report naming the files its run wrote."""
+
+
 def write_report(result: EvaluationResult, out_dir) -> dict[str, Path]:
     """Markdown tables, CSVs and PNG curves of ``result`` into ``out_dir``; returns the paths written."""
     from activepose.evaluate.report import (
@@ -552,4 +556,19 @@ def write_report(result: EvaluationResult, out_dir) -> dict[str, Path]:
                  "seconds": f"{r.seconds:.2f}"} for r in result.records]
     paths["records_csv"] = write_csv(out / "records.csv", rec_rows)
     paths["report"] = write_markdown(out / "report.md", "\n".join(text) + "\n")
+    # An earlier report's files that this one does not write (a curve of a policy not run now) would pass for
+    # this run's: the manifest names each run's files, and the earlier run's are removed. Other files stay.
+    import json
+
+    from activepose.io import atomic_write_json
+
+    names = sorted(p.name for p in paths.values())
+    try:
+        earlier = json.loads((out / MANIFEST).read_text()).get("files", [])
+    except (OSError, ValueError, AttributeError):
+        earlier = []
+    for name in set(earlier) - set(names):
+        if isinstance(name, str) and "/" not in name and name not in ("..", "."):
+            (out / name).unlink(missing_ok=True)
+    paths["manifest"] = atomic_write_json(out / MANIFEST, {"generator": "activepose evaluate", "files": names})
     return paths

@@ -101,5 +101,5 @@ def run_scene(dataset, scene_id: int, model, init_views: Sequence[int], max_view
     out = Path(out)
     json_path = out.with_suffix(".json") if json_path is None else Path(json_path)
     write_results(result, scene, scene_id, out, json_path, policy=policy, timings_ms=session.timings_ms(),
-                  measurements=measurements)
+                  measurements=measurements, skipped=failed)
     return SceneRun(result, scene, out, json_path)

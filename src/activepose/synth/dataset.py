@@ -30,6 +30,7 @@ from ..data.bop import atomic_write_json, bbox_xywh, camera_entry, gt_entry, wri
 from ..geometry import se3, so3
 from ..geometry.camera import intrinsics
 from ..geometry.viewpoints import candidate_views, look_at
+from ..io import pid_alive
 from ..render.edges import EdgeParams, edge_maps
 from ..render.types import Material, RenderItem
 from .degrade import apply_degradation, random_degradation
@@ -487,7 +488,7 @@ def _partial_folder(out: Path, model, cfg: SynthConfig) -> Path:
             pid = int(lock.read_text())
         except (OSError, ValueError):
             pid = 0
-        if pid and pid != os.getpid() and _alive(pid):
+        if pid and pid != os.getpid() and pid_alive(pid):
             raise FileExistsError(f"{out}: another activepose synth (process {pid}) is writing it; wait for it or "
                                   "choose another output")
         try:
@@ -541,19 +542,9 @@ def _remove_leftovers(out: Path) -> None:
     """Remove the partial outputs of runs into ``out`` that were killed (their process is gone)."""
     for p in out.parent.glob(f".{out.name}.partial-*"):
         pid = p.name.rsplit("-", 1)[-1]
-        if pid.isdigit() and not _alive(int(pid)):
+        if pid.isdigit() and not pid_alive(int(pid)):
             shutil.rmtree(p, ignore_errors=True)
             log.info("removed %s, left by a run that was stopped", p)
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:  # someone else's process
-        return True
-    return pid != 0
 
 
 def generate_dataset(model, out: str | os.PathLike, cfg: SynthConfig, workers: int = 1,
