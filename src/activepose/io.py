@@ -12,7 +12,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 __all__ = ["atomic_path", "atomic_write_bytes", "atomic_write_text", "atomic_write_json", "atomic_write_texts",
-           "new_file_mode", "output_lock", "pid_alive"]
+           "check_writable", "new_file_mode", "output_lock", "pid_alive"]
 
 
 @functools.cache
@@ -40,6 +40,16 @@ def atomic_path(path: str | os.PathLike, suffix: str = ".tmp") -> Iterator[Path]
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def check_writable(path: str | os.PathLike, name: str | None = None) -> Path:
+    """Raise ``PermissionError`` (naming ``name``, default the path) unless ``path`` can be created or replaced:
+    its nearest existing folder must be writable. Checked before a long job, not after it."""
+    path = Path(path)
+    parent = next((p for p in (path.parent, *path.parent.parents) if p.exists()), Path("."))
+    if not parent.is_dir() or not os.access(parent, os.W_OK | os.X_OK):
+        raise PermissionError(f"{name or path}: cannot write in {parent}")
+    return path
 
 
 def pid_alive(pid: int) -> bool:

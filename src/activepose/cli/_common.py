@@ -104,16 +104,13 @@ def pipeline_config(args):
 def check_output(path, flag: str, folder: bool = False) -> Path:
     """Refuse an output path before any work: a folder where a file goes (or the reverse), or a place that cannot be
     written."""
-    import os
+    from activepose.io import check_writable
 
     path = Path(path)
     if path.exists() and path.is_dir() != folder:
         want, got = ("folder", "file") if folder else ("file", "folder")
         raise ValueError(f"{flag} {path}: is a {got}; give a {want} path")
-    parent = next((p for p in (path.parent, *path.parent.parents) if p.exists()), Path("."))
-    if not parent.is_dir() or not os.access(parent, os.W_OK | os.X_OK):
-        raise PermissionError(f"{flag} {path}: cannot write in {parent}")
-    return path
+    return check_writable(path, f"{flag} {path}")
 
 
 def load_model(args):

@@ -30,10 +30,10 @@ from ..data.bop import atomic_write_json, bbox_xywh, camera_entry, gt_entry, wri
 from ..geometry import se3, so3
 from ..geometry.camera import intrinsics
 from ..geometry.viewpoints import candidate_views, look_at
-from ..io import pid_alive
 from ..render.edges import EdgeParams, edge_maps
 from ..render.types import Material, RenderItem
 from .degrade import apply_degradation, random_degradation
+from .output import check_output, die_with_parent, is_dataset, partial_folder, remove_leftovers
 from .physics import BinSpec, bin_mesh, drop_pile
 from .randomize import (
     MATERIALS,
@@ -456,95 +456,12 @@ def _scene_job(args):
     return counts
 
 
-def _die_with_parent(parent: int) -> None:
-    """Worker initialiser: the worker is killed when the process that started it (``parent``) dies (Linux), so a
-    killed ``synth`` leaves no worker rendering on. A parent killed while the worker was still starting is gone
-    already: the worker then leaves at once."""
-    import ctypes
-    import signal
-    import sys
-
-    if sys.platform.startswith("linux"):
-        try:
-            ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
-        except (OSError, AttributeError):
-            pass
-    if os.getppid() != parent:
-        os._exit(1)
-
-
-def _run_key(model, cfg: SynthConfig) -> dict:
-    """What a stopped run must have had for its finished scenes to be kept."""
-    return json.loads(json.dumps({"config": asdict(cfg), "model_hash": model.model_hash}))
-
-
-def _partial_folder(out: Path, model, cfg: SynthConfig) -> Path:
-    """The folder this run writes in: a stopped run's of the same settings (resumed), else a new one. Raises
-    ``FileExistsError`` while another run writes there."""
-    tmp = out.parent / f".{out.name}.partial"
-    lock, key_file = tmp / ".lock", tmp / ".run.json"
-    if tmp.exists():
-        try:
-            pid = int(lock.read_text())
-        except (OSError, ValueError):
-            pid = 0
-        if pid and pid != os.getpid() and pid_alive(pid):
-            raise FileExistsError(f"{out}: another activepose synth (process {pid}) is writing it; wait for it or "
-                                  "choose another output")
-        try:
-            same = json.loads(key_file.read_text()) == _run_key(model, cfg)
-        except (OSError, ValueError):
-            same = False
-        if same:
-            log.info("%s: resuming a stopped run (%d scenes done)", out, len(list(tmp.glob("[0-9]" * 6))))
-        else:
-            shutil.rmtree(tmp)
-            log.info("%s: removed a stopped run of other settings", out)
-    tmp.mkdir(exist_ok=True)
-    atomic_write_json(lock, os.getpid())
-    atomic_write_json(key_file, _run_key(model, cfg))
-    return tmp
-
-
 def _write_models(model, models_dir: Path) -> None:
     models_dir.mkdir(parents=True, exist_ok=True)
     mesh_mm = model.mesh.copy()
     mesh_mm.apply_scale(1000.0)
     mesh_mm.export(models_dir / "obj_000001.ply")
     atomic_write_json(models_dir / "models_info.json", {"1": model.to_models_info_entry()})
-
-
-def _is_dataset(path: Path) -> bool:
-    """Whether ``path`` is a folder that :func:`generate_dataset` wrote (its ``dataset_info.json`` says so)."""
-    try:
-        info = json.loads((path / "dataset_info.json").read_text())
-    except (OSError, ValueError):
-        return False
-    return isinstance(info, dict) and info.get("generator") == "activepose synth"
-
-
-def _check_output(out: Path, overwrite: bool) -> bool:
-    """Refuse an output that must not be written, before any work; whether an existing dataset will be replaced."""
-    if out.exists() and not out.is_dir():
-        raise FileExistsError(f"{out}: is a file, not a dataset folder; choose another output")
-    if out.exists() and not overwrite:
-        raise FileExistsError(f"{out}: output folder exists; choose another or pass overwrite (--overwrite)")
-    if out.exists() and not _is_dataset(out):
-        raise FileExistsError(f"{out}: not a dataset written by activepose synth (no dataset_info.json of it); "
-                              "overwrite replaces only those: remove it yourself or choose another output")
-    parent = next((p for p in (out.parent, *out.parent.parents) if p.exists()), Path("."))
-    if not os.access(parent, os.W_OK | os.X_OK):
-        raise PermissionError(f"{out}: cannot write in {parent}")
-    return out.exists()
-
-
-def _remove_leftovers(out: Path) -> None:
-    """Remove the partial outputs of runs into ``out`` that were killed (their process is gone)."""
-    for p in out.parent.glob(f".{out.name}.partial-*"):
-        pid = p.name.rsplit("-", 1)[-1]
-        if pid.isdigit() and not pid_alive(int(pid)):
-            shutil.rmtree(p, ignore_errors=True)
-            log.info("removed %s, left by a run that was stopped", p)
 
 
 def generate_dataset(model, out: str | os.PathLike, cfg: SynthConfig, workers: int = 1,
@@ -561,10 +478,10 @@ def generate_dataset(model, out: str | os.PathLike, cfg: SynthConfig, workers: i
     are those an uninterrupted run writes: each is seeded by its index); one of other settings is removed.
     """
     out = Path(out)
-    replaces = _check_output(out, overwrite)
+    replaces = check_output(out, overwrite)
     out.parent.mkdir(parents=True, exist_ok=True)
-    _remove_leftovers(out)
-    tmp = _partial_folder(out, model, cfg)
+    remove_leftovers(out)
+    tmp = partial_folder(out, model, cfg)
     t0 = time.perf_counter()
     try:
         _write_models(model, tmp / "models")
@@ -585,7 +502,7 @@ def generate_dataset(model, out: str | os.PathLike, cfg: SynthConfig, workers: i
 
                 # spawn, not fork: a forked child must not inherit a parent's GL context.
                 with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"),
-                                         initializer=_die_with_parent, initargs=(os.getpid(),)) as ex:
+                                         initializer=die_with_parent, initargs=(os.getpid(),)) as ex:
                     for res in ex.map(_scene_job, jobs):
                         results.append(res)
                         bar.advance(task)
@@ -603,7 +520,7 @@ def generate_dataset(model, out: str | os.PathLike, cfg: SynthConfig, workers: i
         atomic_write_json(tmp / "dataset_info.json", {"generator": "activepose synth", "config": cfg_dict,
                                                       "model": model.name, "model_hash": model.model_hash,
                                                       "summary": summary})
-        if out.exists() != replaces or (replaces and not _is_dataset(out)):
+        if out.exists() != replaces or (replaces and not is_dataset(out)):
             # Something else was put there while this run worked: it is not this run's to delete.
             raise FileExistsError(f"{out}: changed while this run was writing (another run, or a folder made "
                                   "meanwhile); nothing replaced and this run's output removed")
