@@ -12,7 +12,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 __all__ = ["atomic_path", "atomic_write_bytes", "atomic_write_text", "atomic_write_json", "atomic_write_texts",
-           "check_writable", "new_file_mode", "output_lock", "pid_alive"]
+           "check_writable", "new_file_mode", "output_lock", "pid_alive", "resume_folder"]
 
 
 @functools.cache
@@ -50,6 +50,24 @@ def check_writable(path: str | os.PathLike, name: str | None = None) -> Path:
     if not parent.is_dir() or not os.access(parent, os.W_OK | os.X_OK):
         raise PermissionError(f"{name or path}: cannot write in {parent}")
     return path
+
+
+def resume_folder(folder: str | os.PathLike, key, key_name: str = "run.json") -> bool:
+    """Make ``folder`` the working folder of a run with settings ``key`` (JSON-able): a stopped run's folder of the
+    same key is kept (True: resume from what it holds), one of another key is emptied first (False)."""
+    folder = Path(folder)
+    key = json.loads(json.dumps(key, default=str))
+    try:
+        same = json.loads((folder / key_name).read_text()) == key
+    except (OSError, ValueError):
+        same = False
+    if not same and folder.exists():
+        import shutil
+
+        shutil.rmtree(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(folder / key_name, key)
+    return same
 
 
 def pid_alive(pid: int) -> bool:

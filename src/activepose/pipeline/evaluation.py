@@ -231,12 +231,10 @@ def _record_of(d: dict) -> SceneRecord:
 
 def _run_key(dataset, model, config, pipeline, paths, extra) -> dict:
     """What a stopped evaluation must have had for its finished scenes to be kept."""
-    import json
     from dataclasses import asdict
 
-    return json.loads(json.dumps({"dataset": str(dataset), "model": model.model_hash, "config": asdict(config),
-                                  "pipeline": asdict(pipeline), "scenes": [str(p) for p in paths], "extra": extra},
-                                 default=str))
+    return {"dataset": str(dataset), "model": model.model_hash, "config": asdict(config),
+            "pipeline": asdict(pipeline), "scenes": [str(p) for p in paths], "extra": extra}
 
 
 def evaluate_dataset(dataset, model, config: EvaluationConfig = EvaluationConfig(), frontend=None,
@@ -257,7 +255,7 @@ def evaluate_dataset(dataset, model, config: EvaluationConfig = EvaluationConfig
     import json
 
     from activepose.data.bop import list_scenes, load_scene
-    from activepose.io import atomic_write_json
+    from activepose.io import atomic_write_json, resume_folder
     from activepose.match import TemplateBank
     from activepose.nbv import (
         ActiveConfig,
@@ -319,17 +317,7 @@ def evaluate_dataset(dataset, model, config: EvaluationConfig = EvaluationConfig
     done: dict[int, dict] = {}
     if resume_dir is not None:
         resume_dir = Path(resume_dir)
-        key = _run_key(dataset, model, config, pipeline, paths, resume_key)
-        try:
-            same = json.loads((resume_dir / "run.json").read_text()) == key
-        except (OSError, ValueError):
-            same = False
-        if not same and resume_dir.exists():
-            import shutil
-
-            shutil.rmtree(resume_dir)
-        resume_dir.mkdir(parents=True, exist_ok=True)
-        atomic_write_json(resume_dir / "run.json", key)
+        resume_folder(resume_dir, _run_key(dataset, model, config, pipeline, paths, resume_key))
         for k in range(len(paths)):
             try:
                 done[k] = json.loads((resume_dir / f"scene_{k:05d}.json").read_text())

@@ -15,7 +15,7 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from ..io import atomic_write_json, check_writable, pid_alive
+from ..io import atomic_write_json, check_writable, pid_alive, resume_folder
 
 if TYPE_CHECKING:
     from .dataset import SynthConfig
@@ -44,7 +44,7 @@ def die_with_parent(parent: int) -> None:
 
 def run_key(model, cfg: SynthConfig) -> dict:
     """What a stopped run must have had for its finished scenes to be kept."""
-    return json.loads(json.dumps({"config": asdict(cfg), "model_hash": model.model_hash}))
+    return {"config": asdict(cfg), "model_hash": model.model_hash}
 
 
 def partial_folder(out: Path, model, cfg: SynthConfig) -> Path:
@@ -60,18 +60,12 @@ def partial_folder(out: Path, model, cfg: SynthConfig) -> Path:
         if pid and pid != os.getpid() and pid_alive(pid):
             raise FileExistsError(f"{out}: another activepose synth (process {pid}) is writing it; wait for it or "
                                   "choose another output")
-        try:
-            same = json.loads(key_file.read_text()) == run_key(model, cfg)
-        except (OSError, ValueError):
-            same = False
-        if same:
-            log.info("%s: resuming a stopped run (%d scenes done)", out, len(list(tmp.glob("[0-9]" * 6))))
-        else:
-            shutil.rmtree(tmp)
-            log.info("%s: removed a stopped run of other settings", out)
-    tmp.mkdir(exist_ok=True)
+    existed = tmp.exists()
+    if resume_folder(tmp, run_key(model, cfg), key_file.name):
+        log.info("%s: resuming a stopped run (%d scenes done)", out, len(list(tmp.glob("[0-9]" * 6))))
+    elif existed:
+        log.info("%s: removed a stopped run of other settings", out)
     atomic_write_json(lock, os.getpid())
-    atomic_write_json(key_file, run_key(model, cfg))
     return tmp
 
 
