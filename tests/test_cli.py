@@ -142,9 +142,9 @@ def test_synth_with_own_model_file(tmp_path):
     assert 20 <= info["1"]["diameter"] <= 100  # mm
 
 
-def test_missing_model_file_is_a_clear_error(tmp_path, caplog):
+def test_missing_model_file_is_a_clear_error(tmp_path, capsys):
     assert main(["synth", "--model", str(tmp_path / "nope.ply"), "--out", str(tmp_path / "o"), "--quiet"]) == 2
-    assert "nope.ply" in caplog.text
+    assert "nope.ply" in capsys.readouterr().err
     assert not (tmp_path / "o").exists()
 
 
@@ -157,16 +157,16 @@ def test_model_preview_writes_png(tmp_path, name):
     assert img[:, 192:].max() == 255  # the edge-map tile has edges
 
 
-def test_train_on_several_datasets_from_shipped_weights(tiny_dataset, tiny_gear_dataset, tmp_path, caplog):
+def test_train_on_several_datasets_from_shipped_weights(tiny_dataset, tiny_gear_dataset, tmp_path, capsys):
     from activepose.net.checkpoint import shipped_weights
     from activepose.nn.checkpoint import atomic_save, load_file
     from activepose.nn.datasets import GENERIC_PART
 
     data = ["--data", str(tiny_dataset), str(tiny_gear_dataset)]
     assert main(["train", *data, "--out", str(tmp_path), "--init", "no_such_weights", "--quiet"]) == 2
-    assert "no_such_weights" in caplog.text
+    assert "no_such_weights" in capsys.readouterr().err
     assert main(["train", *data, "--out", str(tmp_path / "empty"), "--resume", "--quiet"]) == 2
-    assert "holds no checkpoint to resume" in caplog.text
+    assert "holds no checkpoint to resume" in capsys.readouterr().err
     # The shipped weights by name, MEC-Net only (the shipped detector's input is 640×480, these are 160×128).
     assert main(["train", *data, "--out", str(tmp_path), "--net", "mecnet", "--init", "builtin",
                  "--max-steps", "1", "--mecnet-batch", "4", "--threads", "1", "--mecnet-loss-weights", "1,1,3",
@@ -226,14 +226,14 @@ def test_counts_below_one_are_refused_naming_the_flag(argv, bad, capsys):
     assert f"argument {argv[-1]}: expected a whole number >= 1" in capsys.readouterr().err
 
 
-def test_a_part_other_than_the_datasets_is_refused_unless_forced(tiny_dataset, tmp_path, caplog):
+def test_a_part_other_than_the_datasets_is_refused_unless_forced(tiny_dataset, tmp_path, capsys):
     import argparse
 
     from activepose.cli._common import add_part, dataset_model
 
     assert main(["estimate", "--dataset", str(tiny_dataset), "--scene", "0", "--views", "0,1", "--part", "gear",
                  "--out", str(tmp_path / "r.csv")]) == 2
-    assert "its bins are of part 'zigzag'" in caplog.text and "--force" in caplog.text
+    assert "its bins are of part 'zigzag'" in (err := capsys.readouterr().err) and "--force" in err
     assert not (tmp_path / "r.csv").exists()
     p = argparse.ArgumentParser()
     add_part(p)
@@ -242,11 +242,48 @@ def test_a_part_other_than_the_datasets_is_refused_unless_forced(tiny_dataset, t
     assert dataset_model(p.parse_args([]), tiny_dataset).name == "zigzag"
 
 
-def test_outputs_of_the_wrong_kind_are_refused_before_any_work(tiny_dataset, tmp_path, caplog):
+def test_outputs_of_the_wrong_kind_are_refused_before_any_work(tiny_dataset, tmp_path, capsys):
     (tmp_path / "dir.csv").mkdir()
     (tmp_path / "file").write_text("x")
     argv = ["estimate", "--dataset", str(tiny_dataset), "--scene", "0", "--views", "0,1"]
     assert main([*argv, "--out", str(tmp_path / "dir.csv")]) == 2
-    assert "is a folder; give a file path" in caplog.text
+    assert "is a folder; give a file path" in capsys.readouterr().err
     assert main(["evaluate", "--dataset", str(tiny_dataset), "--out", str(tmp_path / "file")]) == 2
-    assert "is a file; give a folder path" in caplog.text
+    assert "is a file; give a folder path" in capsys.readouterr().err
+
+
+def test_a_bug_is_told_apart_from_bad_input(tmp_path, capsys, monkeypatch, caplog):
+    """InputError and OS errors: one line, exit 2; anything else is a bug: its traceback, a request for a
+    report, exit 1."""
+    from activepose.errors import InputError
+    from activepose.objects import ObjectModel
+
+    mesh = tmp_path / "x.ply"
+    mesh.write_text("ply")
+
+    def bug(*a, **k):
+        raise IndexError("index 3 is out of bounds")
+
+    monkeypatch.setattr(ObjectModel, "from_file", bug)
+    assert main(["model", "inspect", str(mesh)]) == 1
+    assert "bug in activepose" in caplog.text and "IndexError" in caplog.text
+
+    def bad(*a, **k):
+        raise InputError("x.ply: vertex 3 has NaN coordinates\n(second line)")
+
+    monkeypatch.setattr(ObjectModel, "from_file", bad)
+    capsys.readouterr()
+    assert main(["model", "inspect", str(mesh)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "vertex 3 has NaN" in err and "Traceback" not in err
+    assert issubclass(InputError, ValueError)
+
+
+def test_the_library_raises_input_error_for_bad_input():
+    """One error type: no bare ValueError left in the library's checks."""
+    from pathlib import Path
+
+    src = Path(__file__).resolve().parents[1] / "src" / "activepose"
+    bare = [f"{p.relative_to(src)}:{i + 1}" for p in src.rglob("*.py")
+            for i, line in enumerate(p.read_text().splitlines()) if "raise ValueError(" in line]
+    assert not bare, bare

@@ -7,12 +7,14 @@ from __future__ import annotations
 
 import importlib
 
+from activepose.errors import InputError
+
 __version__ = "0.1.0"
 
 _SUBPACKAGES = ("geometry", "objects", "render", "synth", "data", "match", "estimate", "evaluate", "net", "detect",
                 "nbv", "pipeline")
 
-__all__ = ["ObjectModel", "builtin_part", "ActivePoseEstimator", *_SUBPACKAGES, "__version__"]
+__all__ = ["InputError", "ObjectModel", "builtin_part", "ActivePoseEstimator", *_SUBPACKAGES, "__version__"]
 
 _LAZY = {
     "ObjectModel": ("activepose.objects", "ObjectModel"),

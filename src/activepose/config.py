@@ -27,13 +27,41 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, TypeVar
 
+from activepose.errors import InputError
+
 __all__ = ["ConfigError", "from_dict", "load_config", "to_dict"]
 
 C = TypeVar("C")
 
 
-class ConfigError(ValueError):
+class ConfigError(InputError):
     """A config file or table that does not fit its dataclass (unknown key, wrong type, bad value)."""
+
+
+_RULES = {
+    "positive": (lambda v: v > 0, "a number > 0"),
+    "non-negative": (lambda v: v >= 0, "a number ≥ 0"),
+    "fraction": (lambda v: 0 <= v <= 1, "a number in [0, 1]"),
+    "count": (lambda v: isinstance(v, int) and v >= 1, "an integer ≥ 1"),
+    "index": (lambda v: isinstance(v, int) and v >= 0, "an integer ≥ 0"),
+    "angle": (lambda v: 0 <= v <= 180, "an angle in [0, 180] degrees"),
+}
+
+
+def check_fields(obj, **rules: str) -> None:
+    """InputError naming ``Class.field`` unless each named field of the dataclass ``obj`` is a finite number that
+    meets its rule (``positive``, ``non-negative``, ``fraction``, ``count``, ``index``, ``angle``). ``None``
+    passes (the optional settings); a tuple is checked entry by entry. Called from ``__post_init__``."""
+    cls = type(obj).__name__
+    for name, rule in rules.items():
+        value = getattr(obj, name)
+        test, want = _RULES[rule]
+        for v in value if isinstance(value, tuple) else (value,):
+            if v is None:
+                continue
+            ok = (isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) and test(v))
+            if not ok:
+                raise InputError(f"{cls}.{name} must be {want}, got {value!r}")
 
 
 def load_config(cls: type[C], path: str | Path, base: C | None = None) -> C:

@@ -139,6 +139,24 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
     return atomic_write_bytes(path, text.encode("utf-8"))
 
 
+def read_json(path: str | os.PathLike, what: str = "file"):
+    """The JSON document at ``path``; ``FileNotFoundError`` or :class:`~activepose.InputError` naming the file
+    (``what``: what the file should be, for the message) when it is missing, not UTF-8 or not JSON."""
+    from activepose.errors import InputError
+
+    path = Path(path)
+    try:
+        text = path.read_bytes().decode("utf-8")
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{path}: missing ({what})") from None
+    except UnicodeDecodeError as e:
+        raise InputError(f"{path}: not a text file ({e.reason} at byte {e.start})") from None
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as e:
+        raise InputError(f"{path}: not valid JSON ({e})") from None
+
+
 def atomic_write_json(path: str | os.PathLike, obj, indent: int | None = 1) -> Path:
     """:func:`atomic_write_text` of ``obj`` as JSON."""
     return atomic_write_text(path, json.dumps(obj, indent=indent))

@@ -7,6 +7,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.optimize import minimize
 
+from activepose.errors import InputError
 from activepose.estimate import orientation as ori
 from activepose.geometry import se3, so3, viewpoints
 from activepose.objects import builtin_part
@@ -295,3 +296,228 @@ def test_offset_symmetry_axes_are_warned_about(caplog):
                             symmetry_offsets=np.array([[0.0, 0, 0], [0.01, 0, 0]]))
     ori.OrientationMixture(model)
     assert "do not pass through the object origin" in caplog.text
+
+
+# ---------------------------------------------------------------------------- the one-object fast path
+
+def _world_sequence(kind, n, rng, S=None):
+    """World-frame orientations ``(n, 3, 3)``: near-identical (1° noise), scattered (uniform), clustered (four poses,
+    8° noise), or clustered with a third of uniform outliers; each turned by a random symmetry element of ``S``."""
+    if kind == "near":
+        R = so3.exp(np.radians(1.0) * rng.normal(size=(n, 3))) @ so3.random_rotation(rng)
+    elif kind == "scattered":
+        R = so3.random_rotation(rng, n)
+    else:
+        centres = so3.random_rotation(rng, 4)
+        R = so3.exp(np.radians(8.0) * rng.normal(size=(n, 3))) @ centres[rng.integers(4, size=n)]
+        if kind == "outliers":
+            out = rng.uniform(size=n) < 1 / 3
+            R[out] = so3.random_rotation(rng, int(out.sum()))
+    if S is not None:
+        R = R @ S[rng.integers(len(S), size=n)]
+    return R
+
+
+def assert_same_mixture(fast, ref):
+    """Same components in the same order: members, scores, weights, covariances; means up to a symmetry element
+    (with close equivalents, as a gear's, restarts that end on equivalent means tie to rounding)."""
+    cf, cr = fast.components, ref.components
+    assert [c.measurements for c in cf] == [c.measurements for c in cr]
+    S = ref.symmetries
+    for a, b in zip(cf, cr, strict=True):
+        assert a.score == pytest.approx(b.score, rel=1e-12)
+        assert a.weight == pytest.approx(b.weight, rel=1e-12)
+        assert so3.angle_between(a.R_w_o[None], b.R_w_o @ S).min() < 1e-10
+        np.testing.assert_allclose(a.cov, b.cov, rtol=1e-9, atol=1e-9 * np.abs(b.cov).max())
+    if cr:
+        assert so3.angle_between(fast.best()[None], ref.best() @ S).min() < 1e-10
+        assert fast.entropy() == pytest.approx(ref.entropy(), rel=1e-9, abs=1e-12)
+    assert fast.n_measurements == ref.n_measurements
+
+
+def feed_both(symmetries, R_w_o, rng, every=1, scores=None, **kw):
+    """Feed the same measurements (random cameras, random scores unless given) to the fast mixture and the
+    reference; compare the returned flags at every call and the state every ``every`` calls and at the end."""
+    fast, ref = ori.OrientationMixture(symmetries, **kw), ori._ReferenceMixture(symmetries, **kw)
+    cams = so3.random_rotation(rng, len(R_w_o))
+    scores = rng.uniform(0.2, 1.0, len(R_w_o)) if scores is None else scores
+    for k, (R, C, s) in enumerate(zip(R_w_o, cams, scores, strict=True)):
+        T = se3.make_T(C, rng.normal(size=3))
+        R_c_o = C.T @ R
+        assert fast.add(R_c_o, T, s) == ref.add(R_c_o, T, s), k
+        if k % every == 0 or k == len(R_w_o) - 1:
+            assert_same_mixture(fast, ref)
+    return fast, ref
+
+
+SYMMETRIES = {"none": np.eye(3)[None], "half-turn": cyclic(2), "dsub": builtin_part("dsub").symmetries,
+              "gear": builtin_part("gear").symmetries}
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.sampled_from(["near", "scattered", "clusters", "outliers"]),
+       st.sampled_from(sorted(SYMMETRIES)), st.sampled_from([None, 3.0]), st.sampled_from([15.0, 30.0]))
+def test_fast_mixture_matches_the_reference(seed, kind, sym, sigma_deg, gate_deg):
+    """The same random sequences give the same flags and components as the bank-backed reference, after every
+    call: near-identical, scattered, clustered and outlier sequences; plain, half-turn, two-fold and gear (12-fold,
+    multi-modal) symmetries; with and without a measurement σ; two gates."""
+    rng = np.random.default_rng(seed)
+    S = SYMMETRIES[sym]
+    n = 25 if sym == "gear" else 40
+    feed_both(S, _world_sequence(kind, n, rng, S), rng, sigma_deg=sigma_deg, gate_deg=gate_deg)
+
+
+@pytest.mark.parametrize("kind", ["near", "scattered", "outliers"])
+def test_fast_mixture_matches_the_reference_on_long_sequences(kind):
+    """Hundreds of calls: many components (scattered), merges and moves (outliers), one large component (near)."""
+    rng = np.random.default_rng({"near": 11, "scattered": 12, "outliers": 13}[kind])
+    fast, _ = feed_both(np.eye(3)[None], _world_sequence(kind, 300, rng), rng, every=20)
+    assert len(fast.components) > (100 if kind == "scattered" else 0)
+
+
+@pytest.mark.parametrize("sym", ["none", "half-turn"])
+def test_fast_mixture_matches_the_reference_through_merges(sym):
+    """Components 13° apart (gate 12°) pulled together by heavy measurements in between until they lie within
+    half the gate: they merge (the heavier one stays), as in the reference; then more of both."""
+    rng = np.random.default_rng(14)
+    a = so3.random_rotation(rng)
+    deg = [0.0, 13.0, 7.0, 5.0, 3.0, 13.0, 0.5, 9.0, 4.0]
+    seq = np.stack([rot_about([0, 0, 1], d) for d in deg]) @ a
+    seq = so3.exp(np.radians(0.2) * rng.normal(size=(len(seq), 3))) @ seq
+    scores = np.array([1.0, 1.0, 10.0, 10.0, 10.0, 1.0, 1.0, 10.0, 10.0])
+    fast, ref = feed_both(SYMMETRIES[sym], seq, rng, scores=scores, gate_deg=12.0)
+    assert len(fast.components) < 3
+
+
+def _state(mix):
+    """Every array and number of the fast mixture's state (copies)."""
+    return {k: (v.copy() if isinstance(v, np.ndarray) else set(v) if isinstance(v, set) else v)
+            for k, v in vars(mix._mix).items()}
+
+
+def _assert_same_state(a, b):
+    assert a.keys() == b.keys()
+    for k in a:
+        if isinstance(a[k], np.ndarray):
+            np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+        else:
+            assert a[k] == b[k], k
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        (np.diag([1.0, 1.0, -1.0]), np.eye(4), 1.0),
+        (np.full((3, 3), np.nan), np.eye(4), 1.0),
+        (np.eye(3) + 2e-5, np.eye(4), 1.0),
+        (np.eye(3), np.diag([2.0, 1, 1, 1]), 1.0),
+        (np.eye(3), se3.make_T(np.eye(3), np.array([np.inf, 0, 0])), 1.0),
+        (np.eye(3), np.eye(4), 0.0),
+        (np.eye(3), np.eye(4), -1.0),
+        (np.eye(3), np.eye(4), np.nan),
+        (np.eye(3), np.eye(4), np.inf),
+        (np.eye(3), np.eye(3), 1.0),
+        (np.eye(4), np.eye(4), 1.0),
+    ],
+)
+def test_rejected_call_leaves_the_state_as_it_was(args):
+    rng = np.random.default_rng(15)
+    seq = _world_sequence("outliers", 12, rng)
+    fast, ref = ori.OrientationMixture(np.eye(3)[None]), ori._ReferenceMixture(np.eye(3)[None])
+    for R in seq[:8]:
+        fast.add(R, np.eye(4), 0.7)
+        ref.add(R, np.eye(4), 0.7)
+    before = _state(fast)
+    with pytest.raises(InputError):
+        fast.add(*args)
+    _assert_same_state(before, _state(fast))
+    # and it goes on as if the call had not been made
+    for R in seq[8:]:
+        assert fast.add(R, np.eye(4), 0.9) == ref.add(R, np.eye(4), 0.9)
+    assert_same_mixture(fast, ref)
+
+
+def test_inputs_near_the_check_tolerance_are_judged_as_before():
+    """The compiled pre-check only skips the numpy checks where they cannot fail; inputs between half the
+    tolerance and the tolerance go through them and are accepted (and beyond it rejected) as before."""
+    rng = np.random.default_rng(16)
+    R = so3.random_rotation(rng)
+    for eps, ok in ((1.5e-6, True), (3.5e-6, True), (1e-5, False)):
+        noisy = R @ np.diag([1.0 + eps, 1.0, 1.0])  # |RᵀR - I| = 2 eps: below half the tolerance, within, beyond
+        assert bool(so3.is_rotation(noisy)) == ok
+        T = se3.make_T(R, np.zeros(3))
+        T_noisy = T.copy()
+        T_noisy[3, 0] = 2 * eps
+        for args in ((noisy, T, 1.0), (R, T_noisy, 1.0), (R, se3.make_T(noisy, np.zeros(3)), 1.0)):
+            outcome = []
+            for mix in (ori.OrientationMixture(np.eye(3)[None]), ori._ReferenceMixture(np.eye(3)[None])):
+                try:
+                    mix.add(*args)
+                    outcome.append(("ok", mix.best()))
+                except InputError as e:
+                    outcome.append((str(e), None))
+            assert outcome[0][0] == outcome[1][0]
+            assert (outcome[0][0] == "ok") == ok
+            if outcome[0][1] is not None:
+                np.testing.assert_allclose(outcome[0][1], outcome[1][1], atol=1e-14)
+
+
+@FAST
+@given(st.integers(0, 2**32 - 1), st.sampled_from(sorted(SYMMETRIES)), st.floats(0.5, 179.0))
+def test_compiled_gauss_newton_matches_gauss_newton_orientation(seed, sym, spread_deg):
+    """The kernel against the numpy function, several starts at once, residuals up to near π."""
+    rng = np.random.default_rng(seed)
+    S = ori.check_symmetries(SYMMETRIES[sym])
+    n = int(rng.integers(1, 12))
+    M = so3.exp(np.radians(spread_deg) / 2 * rng.normal(size=(n, 3))) @ so3.random_rotation(rng)
+    w = rng.uniform(0.1, 1.0, n)
+    R0 = so3.random_rotation(rng, 3)
+    k = ori._kernels()
+    M9 = np.ascontiguousarray(M.reshape(n, 9))
+    R, H, cost = k.gauss_newton(R0, M9, np.arange(n), w, S, 20, 1e-7)
+    k.polar(R)
+    R_ref, H_ref, cost_ref, _ = ori.gauss_newton_orientation(R0, np.repeat(M[None], 3, axis=0),
+                                                             np.repeat(w[None], 3, axis=0), S)
+    assert np.all(so3.angle_between(R, R_ref) < 1e-9)
+    np.testing.assert_allclose(H, H_ref, rtol=1e-8, atol=1e-9 * np.abs(H_ref).max())
+    np.testing.assert_allclose(cost, cost_ref, rtol=1e-8, atol=1e-12)
+
+
+def test_compiled_polar_matches_project_to_so3():
+    rng = np.random.default_rng(17)
+    X = so3.random_rotation(rng, 50) + 1e-5 * rng.normal(size=(50, 3, 3))
+    Y = X.copy()
+    ori._kernels().polar(Y)
+    np.testing.assert_allclose(Y, so3.project_to_so3(X), atol=1e-14)
+
+
+@pytest.mark.parametrize("gap", [0.0, 1e-7, 1e-4, 5e-4, 2e-3])
+def test_compiled_gauss_newton_near_pi_residuals(gap):
+    """Residuals within 1e-3 of π take so3.log's axis-from-the-symmetric-part branch in the kernel too."""
+    rng = np.random.default_rng(18)
+    R0 = so3.random_rotation(rng, 1)
+    axes = rng.normal(size=(4, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    M = R0 @ so3.exp((np.pi - gap) * axes)
+    w = np.array([1.0, 0.5, 0.25, 2.0])
+    for S in (np.eye(3)[None], cyclic(2, axis=axes[0])):
+        R, H, cost = ori._kernels().gauss_newton(R0, np.ascontiguousarray(M.reshape(4, 9)), np.arange(4), w, S, 0, 1e-7)
+        _, H_ref, cost_ref, _ = ori.gauss_newton_orientation(R0, M[None], w[None], S, max_iter=0)
+        np.testing.assert_allclose(H, H_ref, rtol=1e-7, atol=1e-9)
+        np.testing.assert_allclose(cost, cost_ref, rtol=1e-9)
+
+
+def test_views_and_lists_are_taken_like_contiguous_arrays():
+    """Transposed, sliced and list inputs go through the compiled pre-check (its contiguous copies) unchanged."""
+    rng = np.random.default_rng(19)
+    R = so3.random_rotation(rng, 3)
+    T = se3.make_T(so3.random_rotation(rng, 3), rng.normal(size=(3, 3)))
+    a, b = ori.OrientationMixture(np.eye(3)[None]), ori.OrientationMixture(np.eye(3)[None])
+    inputs = [(np.asfortranarray(R[0]), np.asfortranarray(T[0])),
+              (R[1].T.copy().T, np.stack([T[1], T[1]], axis=-1)[..., 0]),
+              (R[2].tolist(), T[2].tolist())]
+    assert not inputs[0][0].flags.c_contiguous and not inputs[1][1].flags.c_contiguous
+    for k, (r, t) in enumerate(inputs):
+        a.add(R[k], T[k], 0.5)
+        b.add(r, t, 0.5)
+    assert_same_mixture(a, b)

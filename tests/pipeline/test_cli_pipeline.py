@@ -27,10 +27,10 @@ def test_estimate_learned_writes_bop_csv_and_timed_json(bin_dataset, tmp_path):
     assert 200 < t[2] < 1000
 
 
-def test_estimate_refuses_views_out_of_range(bin_dataset, tmp_path, caplog):
+def test_estimate_refuses_views_out_of_range(bin_dataset, tmp_path, capsys):
     rc = main(["estimate", "--dataset", str(bin_dataset), "--scene", "0", "--views", "0,9", "--out",
                str(tmp_path / "x.csv")])
-    assert rc == 2 and "views [9] out of range" in caplog.text
+    assert rc == 2 and "views [9] out of range" in capsys.readouterr().err
     assert not (tmp_path / "x.csv").exists()
 
 

@@ -49,7 +49,7 @@ def _command(argv: list[str]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from activepose.config import ConfigError
+    from activepose.errors import InputError
 
     argv = sys.argv[1:] if argv is None else list(argv)
     args = build_parser(_command(argv)).parse_args(argv)
@@ -59,13 +59,15 @@ def main(argv: list[str] | None = None) -> int:
                         handlers=[RichHandler(show_time=False, show_path=False)])
     try:
         return int(args.run(args) or 0)
-    except ConfigError as e:  # a settings file that does not fit: one line naming the file and the key
+    except (InputError, OSError) as e:  # bad input, or a path that cannot be read or written: the user can fix it
         if args.verbose:
             raise
-        print(f"activepose {args.command}: error: {e}", file=sys.stderr)
+        print(f"activepose {args.command}: error: {' '.join(str(e).split())}", file=sys.stderr)
         return 2
-    except (OSError, ValueError, KeyError) as e:  # bad input, or a path that cannot be read or written
-        log.error("%s", e.args[0] if isinstance(e, KeyError) and e.args else str(e))
-        if args.verbose:
-            raise
-        return 2
+    except KeyboardInterrupt:
+        print(f"activepose {args.command}: interrupted", file=sys.stderr)
+        return 130
+    except Exception:  # anything else is a bug in activepose, not in the input
+        log.exception("activepose %s failed: this is a bug in activepose. Please report it with the command line "
+                      "and this traceback.", args.command)
+        return 1

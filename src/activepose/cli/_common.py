@@ -4,42 +4,94 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 from dataclasses import replace
 from pathlib import Path
 
+from activepose.errors import InputError
+
 __all__ = ["POLICIES", "RENDERERS", "add_config", "add_measurements", "add_part", "add_quiet", "add_renderer",
-           "check_output", "dataset_model", "float_list", "int_list", "positive_int", "load_model", "pipeline_config"]
+           "check_output", "dataset_model", "float_list", "index", "int_list", "non_negative_float", "positive_float",
+           "positive_int", "positive_int_list", "load_model", "pipeline_config"]
 
 # activepose.nbv.POLICIES (a test keeps them equal): importing that package would cost `--help` 0.5 s.
 POLICIES = ("nbv", "nbv-occlusion", "random", "max-distance", "max-angle")
 RENDERERS = ("auto", "gl", "tiny")
 
 
+def _number(text: str, kind=float):
+    try:
+        v = kind(text)
+    except ValueError:
+        return None
+    return v if math.isfinite(v) else None
+
+
+def _part_name(text: str) -> str:
+    if not text.strip():
+        raise argparse.ArgumentTypeError("expected a part name, got an empty one")
+    return text
+
+
 def positive_int(text: str) -> int:
     """``"4"`` → 4; refuses 0, negatives and non-integers (argparse then names the flag)."""
-    try:
-        v = int(text)
-    except ValueError:
-        v = 0
-    if v < 1:
+    v = _number(text, int)
+    if v is None or v < 1:
         raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {text!r}")
     return v
 
 
+def index(text: str) -> int:
+    """``"0"`` → 0: a whole number ≥ 0 (a scene id, a view index, a seed)."""
+    v = _number(text, int)
+    if v is None or v < 0:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 0, got {text!r}")
+    return v
+
+
+def positive_float(text: str) -> float:
+    """A finite number > 0."""
+    v = _number(text)
+    if v is None or v <= 0:
+        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}")
+    return v
+
+
+def non_negative_float(text: str) -> float:
+    """A finite number ≥ 0."""
+    v = _number(text)
+    if v is None or v < 0:
+        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}")
+    return v
+
+
 def int_list(text: str) -> tuple[int, ...]:
-    """``"0,7,14"`` → ``(0, 7, 14)``."""
-    try:
-        return tuple(int(x) for x in text.split(",") if x.strip())
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
+    """``"0,7,14"`` → ``(0, 7, 14)``: one or more distinct whole numbers ≥ 0 (view indices, view counts)."""
+    parts = text.split(",")
+    got = tuple(_number(x.strip(), int) for x in parts)
+    if not text.strip() or any(v is None or v < 0 for v in got):
+        raise argparse.ArgumentTypeError(f"expected comma-separated whole numbers >= 0, got {text!r}")
+    if len(set(got)) != len(got):
+        raise argparse.ArgumentTypeError(f"expected distinct numbers, got {text!r}")
+    return got
+
+
+def positive_int_list(text: str) -> tuple[int, ...]:
+    """``"4,8"`` → ``(4, 8)``: distinct whole numbers ≥ 1; ``""``: none."""
+    if not text.strip():
+        return ()
+    got = int_list(text)
+    if min(got) < 1:
+        raise argparse.ArgumentTypeError(f"expected comma-separated whole numbers >= 1, got {text!r}")
+    return got
 
 
 def float_list(text: str) -> tuple[float, ...]:
-    """``"1,1,3"`` → ``(1.0, 1.0, 3.0)``."""
-    try:
-        return tuple(float(x) for x in text.split(",") if x.strip())
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
+    """``"1,1,3"`` → ``(1.0, 1.0, 3.0)``: finite numbers ≥ 0."""
+    got = tuple(_number(x.strip()) for x in text.split(","))
+    if not text.strip() or any(v is None or v < 0 for v in got):
+        raise argparse.ArgumentTypeError(f"expected comma-separated finite numbers >= 0, got {text!r}")
+    return got
 
 
 def add_part(p: argparse.ArgumentParser, part_help: str = "built-in part (default: the dataset's)",
@@ -47,7 +99,7 @@ def add_part(p: argparse.ArgumentParser, part_help: str = "built-in part (defaul
     """``--part`` or ``--model`` (with ``--models-info``, ``--symmetry``, ``--units``; ``--force`` where a dataset
     names its part)."""
     g = p.add_mutually_exclusive_group()
-    g.add_argument("--part", metavar="NAME", help=part_help)
+    g.add_argument("--part", type=_part_name, metavar="NAME", help=part_help)
     g.add_argument("--model", metavar="MESH", help="PLY/STL/OBJ of your own part (mm)")
     p.add_argument("--models-info", metavar="JSON", help="BOP models_info.json for --model (default: beside it)")
     p.add_argument("--symmetry", metavar="JSON", help="symmetries for --model: a models_info entry as JSON")
@@ -93,7 +145,7 @@ def pipeline_config(args):
     sigma = getattr(args, "camera_sigma", None)
     if sigma is not None:
         if len(sigma) != 2:
-            raise ValueError(f"--camera-sigma: expected MM,DEG (two numbers), got {sigma}")
+            raise InputError(f"--camera-sigma: expected MM,DEG (two numbers), got {sigma}")
         cam = replace(cfg.scene.camera, sigma_mm=sigma[0], sigma_deg=sigma[1])
         if sigma[0] == 0 and sigma[1] == 0:
             from activepose.estimate import EXACT_CAMERAS as cam
@@ -109,7 +161,7 @@ def check_output(path, flag: str, folder: bool = False) -> Path:
     path = Path(path)
     if path.exists() and path.is_dir() != folder:
         want, got = ("folder", "file") if folder else ("file", "folder")
-        raise ValueError(f"{flag} {path}: is a {got}; give a {want} path")
+        raise InputError(f"{flag} {path}: is a {got}; give a {want} path")
     return check_writable(path, f"{flag} {path}")
 
 
@@ -136,7 +188,7 @@ def dataset_model(args, dataset: Path):
         model = load_model(args)
         if recorded is not None and model.model_hash != recorded and not getattr(args, "force", False):
             given = f"--model {args.model}" if getattr(args, "model", None) else f"--part {args.part}"
-            raise ValueError(f"{dataset}: its bins are of part {name!r} (model {recorded[:8]}), not of {given} "
+            raise InputError(f"{dataset}: its bins are of part {name!r} (model {recorded[:8]}), not of {given} "
                              f"(model {model.model_hash[:8]}); leave it out to use the dataset's, or pass --force")
         return model
     if name in BUILTIN_PARTS:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from ._common import add_measurements, add_part, check_output, dataset_model, int_list, pipeline_config
+from ._common import add_measurements, add_part, check_output, dataset_model, index, int_list, pipeline_config
 
 HELP = "pose estimation of a dataset scene from given views"
 USAGE = "activepose estimate --dataset DIR --scene S --views 0,7,14,21 --out CSV\n       [options]"
@@ -12,13 +12,13 @@ USAGE = "activepose estimate --dataset DIR --scene S --views 0,7,14,21 --out CSV
 
 def add_scene(p) -> None:
     p.add_argument("--dataset", required=True, metavar="DIR", help="BOP-layout dataset folder")
-    p.add_argument("--scene", type=int, required=True, metavar="S", help="scene id")
+    p.add_argument("--scene", type=index, required=True, metavar="S", help="scene id")
 
 
 def add_output(p) -> None:
     p.add_argument("--out", required=True, metavar="CSV", help="BOP results CSV; the JSON goes beside it")
     p.add_argument("--json", metavar="PATH", help="JSON output path (default: --out with .json)")
-    p.add_argument("--seed", type=int, default=0, help="simulated measurements and the random policy")
+    p.add_argument("--seed", type=index, default=0, help="simulated measurements and the random policy")
 
 
 def add_arguments(p) -> None:

@@ -2,17 +2,37 @@
 
 from __future__ import annotations
 
+import argparse
 import shutil
 from pathlib import Path
 
-from ._common import add_measurements, add_part, check_output, dataset_model, int_list, load_model, pipeline_config
+from activepose.errors import InputError
+
+from ._common import (
+    POLICIES,
+    add_measurements,
+    add_part,
+    check_output,
+    dataset_model,
+    load_model,
+    pipeline_config,
+    positive_int,
+    positive_int_list,
+)
 
 HELP = "the paper's tables and curves for a dataset (markdown, CSV, PNG)"
 USAGE = "activepose evaluate (--dataset DIR | --robi DIR --object NAME) --out DIR\n       [options]"
 
 
 def _policies(text: str) -> tuple[str, ...]:
-    return tuple(x for x in text.split(",") if x)
+    """``"nbv,random"`` → the policies; ``""`` or ``"none"``: no active runs."""
+    if text.strip() in ("", "none"):
+        return ()
+    got = tuple(x.strip() for x in text.split(","))
+    unknown = [x for x in got if x not in POLICIES]
+    if not text.strip() or unknown:
+        raise argparse.ArgumentTypeError(f"expected policies from {', '.join(POLICIES)} (or none), got {text!r}")
+    return got
 
 
 def add_arguments(p) -> None:
@@ -24,16 +44,17 @@ def add_arguments(p) -> None:
     g.add_argument("--robi", metavar="DIR", help="ROBI dataset root (with --object and --part/--model)")
     p.add_argument("--object", metavar="NAME", help="ROBI object folder, e.g. Zigzag")
     p.add_argument("--sensor", default="Ensenso", choices=["Ensenso", "RealSense"], help="ROBI sensor")
-    p.add_argument("--scenes", type=int, metavar="N", help="evaluate only the first N scenes")
-    p.add_argument("--view-counts", type=int_list, default=d["view_counts"].default, metavar="N,N",
+    p.add_argument("--scenes", type=positive_int, metavar="N", help="evaluate only the first N scenes")
+    p.add_argument("--view-counts", type=positive_int_list, default=d["view_counts"].default, metavar="N,N",
                    help="fixed view counts (default {})".format(",".join(map(str, d["view_counts"].default))))
     p.add_argument("--policies", type=_policies, default=d["policies"].default, metavar="P,P",
                    help="policies compared (default {}; empty: none)".format(",".join(d["policies"].default)))
-    p.add_argument("--init-views", type=int, default=d["init_views"].default, metavar="N",
+    p.add_argument("--init-views", type=positive_int, default=d["init_views"].default, metavar="N",
                    help=f"initial views of the active runs (default {d['init_views'].default})")
-    p.add_argument("--max-views", type=int, default=d["max_views"].default, metavar="N",
+    p.add_argument("--max-views", type=positive_int, default=d["max_views"].default, metavar="N",
                    help=f"view budget of the active runs (default {d['max_views'].default})")
-    p.add_argument("--seeds", type=int, default=d["seeds"].default, metavar="N", help="runs of the random policy")
+    p.add_argument("--seeds", type=positive_int, default=d["seeds"].default, metavar="N",
+                   help="runs of the random policy")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder (report.md, CSVs, PNGs)")
     add_measurements(p)
     add_part(p)
@@ -52,7 +73,7 @@ def run(args) -> int:
         from activepose.data.robi import list_robi_scenes, load_robi_scene
 
         if not args.object:
-            raise ValueError("--robi needs --object (e.g. Zigzag)")
+            raise InputError("--robi needs --object (e.g. Zigzag)")
         dataset = Path(args.robi)
         paths = list_robi_scenes(dataset, args.object)
         sensor = args.sensor

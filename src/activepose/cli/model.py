@@ -6,7 +6,7 @@ import json
 import logging
 from pathlib import Path
 
-from ._common import add_renderer
+from ._common import add_renderer, positive_int
 
 HELP = "built-in parts and CAD model inspection"
 
@@ -25,7 +25,7 @@ def add_arguments(p) -> None:
     v = sub.add_parser("preview", help="picture of a part: matte, metal, transparent and its edge map")
     v.add_argument("name", help="built-in part name or a mesh file")
     v.add_argument("--out", required=True, help="PNG to write")
-    v.add_argument("--size", type=int, default=256, help="tile size in pixels")
+    v.add_argument("--size", type=positive_int, default=256, help="tile size in pixels")
     add_renderer(v)
     v.set_defaults(run=run_preview)
 

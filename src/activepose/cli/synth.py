@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from dataclasses import replace
 
-from ._common import add_config, add_part, add_quiet, load_model, positive_int
+from ._common import add_config, add_part, add_quiet, index, load_model, non_negative_float, positive_int
 
 HELP = "physics-made synthetic bins rendered from many views (BOP layout)"
 USAGE = "activepose synth [--part NAME | --model MESH] --out DIR [--scenes N]\n       [--views V] [options]"
@@ -23,12 +23,13 @@ def _base():
 
 def _parts_range(text: str) -> tuple[int, int]:
     try:
-        if "-" in text:
-            a, b = text.split("-", 1)
-            return int(a), int(b)
-        return int(text), int(text)
+        a, b = text.split("-", 1) if "-" in text else (text, text)
+        a, b = int(a), int(b)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected N or MIN-MAX, got {text!r}") from None
+        a = b = 0
+    if not 1 <= a <= b:
+        raise argparse.ArgumentTypeError(f"expected N or MIN-MAX with 1 <= MIN <= MAX, got {text!r}")
+    return a, b
 
 
 def add_arguments(p) -> None:
@@ -47,12 +48,14 @@ def add_arguments(p) -> None:
     p.add_argument("--monochrome", action="store_true", default=None, help="grey images, like ROBI's Ensenso")
     p.add_argument("--width", type=positive_int, help=f"image width (default {d.width})")
     p.add_argument("--height", type=positive_int, help=f"image height (default {d.height})")
-    p.add_argument("--seed", type=int, help="the same seed gives the same data, whatever --workers (default 0)")
+    p.add_argument("--seed", type=index, help="the same seed gives the same data, whatever --workers (default 0)")
     p.add_argument("--renderer", choices=SYNTH_RENDERERS, help="OpenGL, CPU, auto (default), mixed per bin")
     p.add_argument("--randomise", choices=RANDOMISE, help="world: trays, lights, cameras, clutter vary")
     p.add_argument("--pile", choices=PILES, help="one layer (default), several, or mixed")
-    p.add_argument("--roll-deg", type=float, metavar="DEG", help="cameras turned about their axis up to ±DEG")
-    p.add_argument("--aim-offset", type=float, metavar="M", dest="aim_offset_m", help="aimed up to ±M m off centre")
+    p.add_argument("--roll-deg", type=non_negative_float, metavar="DEG",
+                   help="cameras turned about their axis up to ±DEG")
+    p.add_argument("--aim-offset", type=non_negative_float, metavar="M", dest="aim_offset_m",
+                   help="aimed up to ±M m off centre")
     p.add_argument("--image-format", choices=["jpg", "png"], help=f"rgb/ format (default {d.image_format})")
     p.add_argument("--workers", type=positive_int, default=1, metavar="N", help="parallel processes (one scene each)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing output folder")

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import replace
 
-from ._common import RENDERERS, add_config, add_part, add_quiet, load_model
+from ._common import RENDERERS, add_config, add_part, add_quiet, load_model, positive_float, positive_int
 
 HELP = "build a part's LINE-2D template bank at the canonical distance"
 
@@ -19,12 +19,13 @@ def add_arguments(p) -> None:
     d = TemplateConfig()
     add_part(p, "built-in part name (default: zigzag)", dataset=False)
     p.add_argument("--out", required=True, metavar="NPZ", help="bank file to write (.npz, compressed)")
-    p.add_argument("--z-r", type=float, default=DEFAULT_Z_R, help=f"canonical distance (m, default {DEFAULT_Z_R})")
-    p.add_argument("--roi-size", type=int, default=DEFAULT_ROI_SIZE,
+    p.add_argument("--z-r", type=positive_float, default=DEFAULT_Z_R,
+                   help=f"canonical distance (m, default {DEFAULT_Z_R})")
+    p.add_argument("--roi-size", type=positive_int, default=DEFAULT_ROI_SIZE,
                    help=f"canonical RoI side (px, default {DEFAULT_ROI_SIZE})")
-    p.add_argument("--views", type=int, help=f"view directions on the sphere (default {d.n_views})")
-    p.add_argument("--inplane", type=int, help=f"in-plane rotations per view (default {d.n_inplane})")
-    p.add_argument("--features", type=int, help=f"features per template (default {d.n_features})")
+    p.add_argument("--views", type=positive_int, help=f"view directions on the sphere (default {d.n_views})")
+    p.add_argument("--inplane", type=positive_int, help=f"in-plane rotations per view (default {d.n_inplane})")
+    p.add_argument("--features", type=positive_int, help=f"features per template (default {d.n_features})")
     p.add_argument("--no-prune", action="store_true", help="keep views that are symmetric copies of others")
     p.add_argument("--renderer", choices=RENDERERS, help="OpenGL, the CPU one, or auto (default)")
     add_config(p, "TemplateConfig")

@@ -7,7 +7,9 @@ import logging
 from dataclasses import replace
 from pathlib import Path
 
-from ._common import add_quiet, float_list, int_list, positive_int
+from activepose.errors import InputError
+
+from ._common import add_quiet, float_list, index, positive_float, positive_int
 
 HELP = "train the detector and MEC-Net on a synthetic dataset (CPU-first)"
 USAGE = "activepose train --data DIR [DIR ...] --out RUN [--init PT] [--export PT]\n       [options]"
@@ -16,7 +18,10 @@ log = logging.getLogger("activepose")
 
 
 def _four_blocks(text: str) -> tuple[int, ...]:
-    got = int_list(text)
+    try:
+        got = tuple(int(x) for x in text.split(","))
+    except ValueError:
+        got = ()
     if len(got) != 4 or min(got) < 1:
         raise argparse.ArgumentTypeError(f"expected four block counts >= 1 (e.g. 2,2,2,2), got {text!r}")
     return got
@@ -39,13 +44,10 @@ def _box_jitter(text: str) -> float:
     return v
 
 
-def _positive(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        v = float("nan")
-    if not v > 0.0:
-        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}")
+def _crop(text: str) -> int:
+    v = positive_int(text)
+    if v % 32:
+        raise argparse.ArgumentTypeError(f"expected a multiple of 32 (the detector's stride), got {text!r}")
     return v
 
 
@@ -61,28 +63,33 @@ def add_arguments(p) -> None:
     p.add_argument("--init", metavar="PT", help="fine-tune from a weights file or shipped ones (generic)")
     p.add_argument("--resume", action="store_true", help="continue from the checkpoints in RUN")
     p.add_argument("--export", metavar="PT", help="write a weights file of both networks")
-    p.add_argument("--detector-minutes", type=float, default=20.0, metavar="MIN", help="time budget (default 20)")
-    p.add_argument("--mecnet-minutes", type=float, default=35.0, metavar="MIN", help="time budget (default 35)")
+    p.add_argument("--detector-minutes", type=positive_float, default=20.0, metavar="MIN",
+                   help="time budget (default 20)")
+    p.add_argument("--mecnet-minutes", type=positive_float, default=35.0, metavar="MIN",
+                   help="time budget (default 35)")
     p.add_argument("--detector-batch", type=positive_int, default=16, metavar="N", help="batch size (default 16)")
     p.add_argument("--mecnet-batch", type=positive_int, default=32, metavar="N", help="batch size (default 32)")
-    p.add_argument("--detector-crop", type=int, metavar="PX", help="random windows, not frames (multiple of 32)")
-    p.add_argument("--detector-scale", type=float, default=0.5, metavar="S", help="image scale it sees (default 0.5)")
-    p.add_argument("--detector-width", type=int, default=32, metavar="W",
+    p.add_argument("--detector-crop", type=_crop, metavar="PX", help="random windows, not frames (multiple of 32)")
+    p.add_argument("--detector-scale", type=positive_float, default=0.5, metavar="S",
+                   help="image scale it sees (default 0.5)")
+    p.add_argument("--detector-width", type=positive_int, default=32, metavar="W",
                    help="ResNet width (default 32; --init's)")
     p.add_argument("--detector-layers", type=_four_blocks, default=(1, 1, 1, 1), metavar="A,B,C,D",
                    help="ResNet blocks per stage (default 1,1,1,1)")
-    p.add_argument("--width", type=int, default=32, metavar="W", help="MEC-Net's ResNet-18 width (default 32)")
+    p.add_argument("--width", type=positive_int, default=32, metavar="W", help="MEC-Net's ResNet-18 width (default 32)")
     p.add_argument("--vote-point", choices=VOTE_POINTS, default="origin", metavar="P",
                    help=f"MEC-Net's vote point: {' or '.join(VOTE_POINTS)} (default origin)")
     p.add_argument("--mecnet-loss-weights", type=_three_floats, default=(1.0, 1.0, 1.0), metavar="M,E,F",
                    help="mask, edge, field loss weights (default 1,1,1)")
     p.add_argument("--box-jitter", type=_box_jitter, metavar="F",
                    help="std of box side offsets / box size (CropSetConfig's)")
-    p.add_argument("--lr", type=_positive, metavar="LR", help="peak AdamW learning rate (default: TrainConfig's)")
-    p.add_argument("--max-steps", type=int, metavar="N", help="stop after N steps (quick checks)")
+    p.add_argument("--lr", type=positive_float, metavar="LR", help="peak AdamW learning rate")
+    p.add_argument("--checkpoint-every", type=positive_float, default=120.0, metavar="S",
+                   help="seconds between checkpoints (default 120)")
+    p.add_argument("--max-steps", type=positive_int, metavar="N", help="stop after N steps (quick checks)")
     p.add_argument("--device", choices=["cpu", "cuda"], default="cpu", help="cpu (default) or cuda")
     p.add_argument("--threads", type=positive_int, default=2, metavar="N", help="torch CPU threads (default 2)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the data order and the initial weights")
+    p.add_argument("--seed", type=index, default=0, help="seed of the data order and the initial weights")
     add_quiet(p)
 
 
@@ -103,18 +110,19 @@ def run(args) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     common = dict(device=args.device, threads=args.threads, seed=args.seed, progress=not args.quiet,
-                  max_steps=args.max_steps, **({} if args.lr is None else {"lr": args.lr}))
+                  max_steps=args.max_steps, checkpoint_every_s=args.checkpoint_every,
+                  **({} if args.lr is None else {"lr": args.lr}))
     det_ck, mec_ck = out / "detector.pt", out / "mecnet.pt"
     data = args.data[0] if len(args.data) == 1 else args.data
     init = args.init
     if init and not Path(init).exists():
         if not shipped_weights(init).exists():
-            raise ValueError(f"--init {init}: no such weights file, nor shipped weights of that name")
+            raise InputError(f"--init {init}: no such weights file, nor shipped weights of that name")
         init = shipped_weights(init)
     if args.resume:  # a resume that finds nothing would silently start over
         wanted = {"detector": [det_ck], "mecnet": [mec_ck], "both": [det_ck, mec_ck]}.get(args.net, [])
         if wanted and not any(p.exists() for p in wanted):
-            raise ValueError(f"--resume: {out} holds no checkpoint to resume ({', '.join(p.name for p in wanted)}); "
+            raise InputError(f"--resume: {out} holds no checkpoint to resume ({', '.join(p.name for p in wanted)}); "
                              "leave out --resume to start a run")
     if args.net in ("detector", "both"):
         cfg = TrainConfig(minutes=args.detector_minutes, batch=args.detector_batch, **common)

@@ -47,6 +47,8 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
+from activepose.errors import InputError
+
 from ..geometry import se3, so3
 from ..geometry.distortion import check_dist
 from .bop import BopScene
@@ -128,7 +130,7 @@ class RobiScene(BopScene):
             raise FileNotFoundError(f"{p}: image of view {self.im_ids[i]} missing") from None
         if img.mode not in ("L", "RGB"):
             if img.mode.startswith(("I", "F")):
-                raise ValueError(f"{p}: unsupported image mode {img.mode!r} (expected 8-bit grey or RGB)")
+                raise InputError(f"{p}: unsupported image mode {img.mode!r} (expected 8-bit grey or RGB)")
             img = img.convert("RGB")
         a = np.asarray(img, np.uint8)
         return np.repeat(a[..., None], 3, axis=2) if a.ndim == 2 else a[..., :3]
@@ -149,7 +151,7 @@ class RobiScene(BopScene):
             raise FileNotFoundError(f"{p}: no depth image for view {self.im_ids[i]}")
         d = np.asarray(Image.open(p))
         if d.ndim != 2:
-            raise ValueError(f"{p}: depth image must be single-channel, got shape {d.shape}")
+            raise InputError(f"{p}: depth image must be single-channel, got shape {d.shape}")
         return d.astype(np.float32) * np.float32(self.depth_scale[i] / 1000.0)
 
     def _no_masks(self, *_args) -> np.ndarray:
@@ -189,7 +191,7 @@ def _sensor(name: str) -> RobiSensor:
     for k, s in SENSORS.items():
         if k.lower() == str(name).lower():
             return s
-    raise ValueError(f"unknown ROBI sensor {name!r}; known sensors: {list(SENSORS)}")
+    raise InputError(f"unknown ROBI sensor {name!r}; known sensors: {list(SENSORS)}")
 
 
 def _pose16(values, where: str, atol: float) -> np.ndarray:
@@ -197,9 +199,9 @@ def _pose16(values, where: str, atol: float) -> np.ndarray:
     try:
         a = np.asarray(values, dtype=float)
     except (TypeError, ValueError):
-        raise ValueError(f"{where}: expected 16 floats (4×4 row-major pose, mm), got {values!r:.80}") from None
+        raise InputError(f"{where}: expected 16 floats (4×4 row-major pose, mm), got {values!r:.80}") from None
     if a.size != 16:
-        raise ValueError(f"{where}: expected 16 floats (4×4 row-major pose, mm), got {a.size}")
+        raise InputError(f"{where}: expected 16 floats (4×4 row-major pose, mm), got {a.size}")
     T = a.reshape(4, 4).copy()
     se3.check_T(T, name=where, atol=atol)
     T[:3, :3] = so3.project_to_so3(T[:3, :3])  # file values have few digits
@@ -215,19 +217,19 @@ def read_robi_gt(path: str | os.PathLike, atol: float = POSE_ATOL) -> tuple[list
     except FileNotFoundError:
         raise FileNotFoundError(f"{path}: missing (ground-truth object poses of a ROBI scene)") from None
     except json.JSONDecodeError as e:
-        raise ValueError(f"{path}: not valid JSON ({e})") from None
+        raise InputError(f"{path}: not valid JSON ({e})") from None
     if not isinstance(doc, dict) or not doc:
-        raise ValueError(f"{path}: expected a non-empty object {{\"Object_i\": [16 floats]}}")
+        raise InputError(f"{path}: expected a non-empty object {{\"Object_i\": [16 floats]}}")
     items = []
     for key, val in doc.items():
         m = re.fullmatch(r"\s*object_?(\d+)\s*", str(key), re.IGNORECASE)
         if m is None:
-            raise ValueError(f"{path}: key {key!r} is not of the form 'Object_i'")
+            raise InputError(f"{path}: key {key!r} is not of the form 'Object_i'")
         items.append((int(m.group(1)), key, val))
     items.sort()
     ids = [i for i, _, _ in items]
     if len(set(ids)) != len(ids):
-        raise ValueError(f"{path}: duplicate instance numbers in {[k for _, k, _ in items]}")
+        raise InputError(f"{path}: duplicate instance numbers in {[k for _, k, _ in items]}")
     T_w_o = np.array([_pose16(v, f"{path}: {k}", atol) for _, k, v in items]).reshape(-1, 4, 4)
     return ids, T_w_o
 
@@ -241,9 +243,9 @@ def _visib_value(raw, where: str) -> float:
     try:
         v = float("nan" if raw is None or str(raw).lower() == "null" else raw)
     except (TypeError, ValueError):
-        raise ValueError(f"{where}: visibility {raw!r} is not a number") from None
+        raise InputError(f"{where}: visibility {raw!r} is not a number") from None
     if not math.isfinite(v) or not -1e-6 <= v <= 1.0 + 1e-6:
-        raise ValueError(f"{where}: visibility {raw!r} is not a fraction in [0, 1]")
+        raise InputError(f"{where}: visibility {raw!r} is not a fraction in [0, 1]")
     return min(max(v, 0.0), 1.0)
 
 
@@ -277,11 +279,11 @@ def read_robi_view(path: str | os.PathLike, atol: float = POSE_ATOL) -> tuple[np
             try:
                 pose = [float(x) for x in re.sub(r"[\[\],]", " ", m.group(1)).split()]
             except ValueError:
-                raise ValueError(f"{path}: cam_pose: expected 16 floats, got [{m.group(1).strip():.80}]") from None
+                raise InputError(f"{path}: cam_pose: expected 16 floats, got [{m.group(1).strip():.80}]") from None
         for m in _VISIB.finditer(text):
             visib[int(m.group(1))] = _visib_value(m.group(2), f"{path}: object_{m.group(1)}_visibility")
     if pose is None:
-        raise ValueError(f"{path}: no 'cam_pose' entry (camera pose in world, 16 floats, mm)")
+        raise InputError(f"{path}: no 'cam_pose' entry (camera pose in world, 16 floats, mm)")
     return _pose16(pose, f"{path}: cam_pose", atol), visib
 
 
@@ -324,20 +326,20 @@ def _distortion(text: str, path: Path) -> np.ndarray | None:
     if not found:
         return None
     if len(found) > 1:
-        raise ValueError(f"{path}: several distortion matrices {[m.group(1) for m in found]}")
+        raise InputError(f"{path}: several distortion matrices {[m.group(1) for m in found]}")
     m = found[0]
     where = f"{path}: {m.group(1)}"
     rows, cols = (re.search(rf"\b{k}\s*:\s*(\d+)", m.group(2)) for k in ("rows", "cols"))
     try:
         data = [float(x) for x in m.group(3).replace(",", " ").split()]
     except ValueError:
-        raise ValueError(f"{where}: distortion data is not numeric: [{m.group(3).strip():.80}]") from None
+        raise InputError(f"{where}: distortion data is not numeric: [{m.group(3).strip():.80}]") from None
     if rows and cols:
         r, c = int(rows.group(1)), int(cols.group(1))
         if 1 not in (r, c):
-            raise ValueError(f"{where}: distortion must be a 1×N or N×1 matrix, got {r}×{c}")
+            raise InputError(f"{where}: distortion must be a 1×N or N×1 matrix, got {r}×{c}")
         if r * c != len(data):
-            raise ValueError(f"{where}: a {r}×{c} matrix needs {r * c} numbers, got {len(data)}")
+            raise InputError(f"{where}: a {r}×{c} matrix needs {r * c} numbers, got {len(data)}")
     return check_dist(data, where)
 
 
@@ -358,23 +360,23 @@ def _intrinsics(text: str, path: Path) -> tuple[np.ndarray, tuple[int, int] | No
         try:
             data = [float(x) for x in m.group(3).replace(",", " ").split()]
         except ValueError:
-            raise ValueError(f"{path}: {m.group(1)}: camera matrix data is not numeric") from None
+            raise InputError(f"{path}: {m.group(1)}: camera matrix data is not numeric") from None
         if len(data) != 9:
-            raise ValueError(f"{path}: {m.group(1)}: 3×3 camera matrix needs 9 numbers, got {len(data)}")
+            raise InputError(f"{path}: {m.group(1)}: 3×3 camera matrix needs 9 numbers, got {len(data)}")
         mats.append((m.group(1), np.array(data).reshape(3, 3)))
     if mats:
         named = [K_ for n, K_ in mats if re.search(r"camera|intrinsic|^k$|^m1?$", n, re.IGNORECASE)]
         if len(mats) > 1 and len(named) != 1:
-            raise ValueError(f"{path}: several 3×3 matrices {[n for n, _ in mats]}; cannot tell the camera matrix")
+            raise InputError(f"{path}: several 3×3 matrices {[n for n, _ in mats]}; cannot tell the camera matrix")
         K = named[0] if len(mats) > 1 else mats[0][1]
     else:
         vals = {k: _yml_scalar(text, k) for k in ("fx", "fy", "cx", "cy")}
         if any(v is None for v in vals.values()):
-            raise ValueError(f"{path}: no 3×3 '!!opencv-matrix' camera matrix and no fx/fy/cx/cy keys")
+            raise InputError(f"{path}: no 3×3 '!!opencv-matrix' camera matrix and no fx/fy/cx/cy keys")
         K = np.array([[vals["fx"], 0.0, vals["cx"]], [0.0, vals["fy"], vals["cy"]], [0.0, 0.0, 1.0]])
     if not (np.all(np.isfinite(K)) and K[0, 0] > 0 and K[1, 1] > 0 and np.allclose(K[2], [0, 0, 1])
             and K[1, 0] == 0):
-        raise ValueError(f"{path}: not a pinhole camera matrix (fx, fy > 0, last row [0, 0, 1]): {K.tolist()}")
+        raise InputError(f"{path}: not a pinhole camera matrix (fx, fy > 0, last row [0, 0, 1]): {K.tolist()}")
     w, h = (_yml_scalar(text, k) for k in ("width", "height"))
     if w is None or h is None:
         w, h = (_yml_scalar(text, k) for k in ("image_width", "image_height"))
@@ -397,7 +399,7 @@ def _view_number(line: str, where: str) -> int:
     stem = re.sub(r"\.(bmp|png|json|jpg|tif+)$", "", stem, flags=re.IGNORECASE)
     m = re.fullmatch(r"(?:[A-Za-z]+_)?view_?(\d+)|(\d+)", stem, re.IGNORECASE)
     if m is None:
-        raise ValueError(f"{where}: cannot read a view number from {line.strip()!r} (expected e.g. 'view_3')")
+        raise InputError(f"{where}: cannot read a view number from {line.strip()!r} (expected e.g. 'view_3')")
     return int(m.group(1) or m.group(2))
 
 
@@ -407,10 +409,10 @@ def _read_list(path: Path) -> list[int]:
         if line.strip() and not line.lstrip().startswith("#"):
             views.append(_view_number(line, f"{path}:{n}"))
     if not views:
-        raise ValueError(f"{path}: empty view list")
+        raise InputError(f"{path}: empty view list")
     dup = sorted({v for v in views if views.count(v) > 1})
     if dup:
-        raise ValueError(f"{path}: views listed twice: {dup}")
+        raise InputError(f"{path}: views listed twice: {dup}")
     return sorted(views)
 
 
@@ -418,7 +420,7 @@ def _scene_path(root_or_scene_dir, object, scene) -> Path:
     if object is None and scene is None:
         path = Path(root_or_scene_dir)
     elif object is None or scene is None:
-        raise ValueError("give both object and scene (or neither, with a Scene_k folder)")
+        raise InputError("give both object and scene (or neither, with a Scene_k folder)")
     else:
         name = scene if isinstance(scene, str) and not scene.isdigit() else f"Scene_{int(scene)}"
         path = Path(root_or_scene_dir) / object / name

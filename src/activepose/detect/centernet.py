@@ -15,6 +15,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from activepose.errors import InputError
+
 from ..nn.layers import UpBlock, conv_bn_relu
 from ..nn.resnet import ResNetConfig, ResNetEncoder
 from .protocol import check_image
@@ -175,7 +177,7 @@ class CenterNetDetector:
         """``images (B, H, W, 3) uint8`` -> per image (boxes (N, 4) xyxy image px, scores (N,))."""
         images = np.asarray(images)
         if images.ndim != 4:
-            raise ValueError(f"expected (B, H, W, 3) images, got shape {images.shape}")
+            raise InputError(f"expected (B, H, W, 3) images, got shape {images.shape}")
         for im in images[:1]:
             check_image(im, self.cfg.image_size)
         x = prepare_frames(images, self.cfg).float() / 255.0

@@ -9,6 +9,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from activepose.errors import InputError
+
 from ..data.bop import list_scenes, load_scene
 from .centernet import CenterNetConfig, prepare_frames
 
@@ -42,7 +44,7 @@ def build_frame_set(dataset: str | os.PathLike, cfg: CenterNetConfig, scenes: li
             for i in range(len(sc.im_ids)):
                 im = sc.rgb(i)
                 if (im.shape[1], im.shape[0]) != tuple(cfg.image_size):
-                    raise ValueError(f"{p}: images are {im.shape[1]}×{im.shape[0]}, the detector expects "
+                    raise InputError(f"{p}: images are {im.shape[1]}×{im.shape[0]}, the detector expects "
                                      f"{cfg.image_size[0]}×{cfg.image_size[1]}")
                 imgs.append(prepare_frames(im[None], cfg)[0])
                 b = [g["bbox_visib"] for g in sc.gt[i] if g["visib_fract"] >= min_visib and g["bbox_visib"]
@@ -57,7 +59,7 @@ def build_frame_set(dataset: str | os.PathLike, cfg: CenterNetConfig, scenes: li
 def check_crop(crop: int | None) -> None:
     """Raise if ``crop`` (a training window's side, network-input px) is not a positive multiple of 32."""
     if crop is not None and (crop < 32 or crop % 32):
-        raise ValueError(f"detector crop must be a positive multiple of 32 (the encoder's stride), got {crop}")
+        raise InputError(f"detector crop must be a positive multiple of 32 (the encoder's stride), got {crop}")
 
 
 def frame_sampler(fs: FrameSet, batch: int, cfg: CenterNetConfig, color: float = 0.2, crop: int | None = None):

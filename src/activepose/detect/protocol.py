@@ -6,6 +6,8 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
+from activepose.errors import InputError
+
 __all__ = ["Detector", "check_image"]
 
 
@@ -20,13 +22,13 @@ class Detector(Protocol):
 
 
 def check_image(image, size: tuple[int, int] | None = None) -> np.ndarray:
-    """Validate an ``(H, W, 3) uint8`` image (and its ``(W, H)`` size if given); clear ValueError otherwise."""
+    """Validate an ``(H, W, 3) uint8`` image (and its ``(W, H)`` size if given); clear InputError otherwise."""
     a = np.asarray(image)
     if a.ndim != 3 or a.shape[2] != 3:
-        raise ValueError(f"expected an (H, W, 3) RGB image, got shape {a.shape}")
+        raise InputError(f"expected an (H, W, 3) RGB image, got shape {a.shape}")
     if a.dtype != np.uint8:
-        raise ValueError(f"expected a uint8 image, got {a.dtype}")
+        raise InputError(f"expected a uint8 image, got {a.dtype}")
     if size is not None and (a.shape[1], a.shape[0]) != tuple(size):
-        raise ValueError(f"this network was trained on {size[0]}×{size[1]} images, got {a.shape[1]}×{a.shape[0]} "
+        raise InputError(f"this network was trained on {size[0]}×{size[1]} images, got {a.shape[1]}×{a.shape[0]} "
                          "(resize the image and scale K accordingly)")
     return a

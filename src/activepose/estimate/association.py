@@ -22,6 +22,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
+from activepose.errors import InputError
+
 from .translation import (
     CHI2_1DOF_99,
     CHI2_2DOF_99,
@@ -67,13 +69,13 @@ class AssociationConfig:
         for name in ("gate", "epipolar_gate", "duplicate_gate"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v > 0):
-                raise ValueError(f"{name} must be a positive number, got {v}")
+                raise InputError(f"{name} must be a positive number, got {v}")
         if not 0.0 <= self.min_angle_deg < 90.0:
-            raise ValueError(f"min_angle_deg must be in [0, 90), got {self.min_angle_deg}")
+            raise InputError(f"min_angle_deg must be in [0, 90), got {self.min_angle_deg}")
         if self.workspace is not None:
             lo, hi = (np.asarray(b, dtype=float) for b in self.workspace)
             if lo.shape != (3,) or hi.shape != (3,) or not np.all(lo < hi):
-                raise ValueError(
+                raise InputError(
                     f"workspace must be ((x0, y0, z0), (x1, y1, z1)) with x0 < x1 ..., got {self.workspace}"
                 )
 

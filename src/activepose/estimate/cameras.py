@@ -23,6 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg
 
+from activepose.errors import InputError
 from activepose.geometry import camera, so3
 
 __all__ = ["camera_jacobian", "camera_covariance", "consistent_shift", "ViewCorrection", "bundle_adjust", "Adjustment",
@@ -115,7 +116,7 @@ def bundle_adjust(q_w: np.ndarray, u: np.ndarray, W: np.ndarray, valid: np.ndarr
     M, V = valid.shape
     Ps, Pv = _prior(*shared_sigma), _prior(*view_sigma)
     if Ps is None and Pv is None:
-        raise ValueError("bundle_adjust: both corrections have a σ of 0; nothing to adjust")
+        raise InputError("bundle_adjust: both corrections have a σ of 0; nothing to adjust")
     q = np.array(q_w, dtype=float, copy=True)
     Rs, rs = np.eye(3), np.zeros(3)
     Rv, rv = np.tile(np.eye(3), (V, 1, 1)), np.zeros((V, 3))

@@ -19,6 +19,8 @@ from dataclasses import dataclass
 import numpy as np
 import trimesh
 
+from activepose.errors import InputError
+
 __all__ = [
     "MAX_OVERLAP",
     "PartVolume",
@@ -68,16 +70,16 @@ class PartVolume:
         and z and a voxel is inside where two of the three agree: a ray through a hole flips one column of
         one axis."""
         if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
-            raise ValueError(f"{where}: need a non-empty triangle mesh")
+            raise InputError(f"{where}: need a non-empty triangle mesh")
         if voxels_per_diameter < 4 or max_samples < 1:
-            raise ValueError(f"{where}: need voxels_per_diameter >= 4 and max_samples >= 1, got "
+            raise InputError(f"{where}: need voxels_per_diameter >= 4 and max_samples >= 1, got "
                              f"{voxels_per_diameter} and {max_samples}")
         lo, hi = mesh.bounds
         ext = hi - lo
         diameter = float(np.linalg.norm(ext))
         pitch = min(diameter / voxels_per_diameter, float(ext.min()) / 6.0)
         if not pitch > 0:
-            raise ValueError(f"{where}: the mesh is flat (extents {ext.tolist()} m), so it has no inside")
+            raise InputError(f"{where}: the mesh is flat (extents {ext.tolist()} m), so it has no inside")
         n = np.ceil(ext / pitch).astype(int) + 1
         origin = lo + 0.5 * (ext - pitch * (n - 1)) + np.array([0.1234, 0.2345, 0.3456]) * pitch
         if mesh.is_watertight:
@@ -86,7 +88,7 @@ class PartVolume:
             occ = sum(_column_parity(mesh, origin, pitch, n, a).astype(np.uint8) for a in range(3)) >= 2
         idx = np.argwhere(occ)
         if len(idx) == 0:
-            raise ValueError(f"{where}: no voxel centre falls inside the mesh (pitch {pitch * 1e3:.2f} mm)")
+            raise InputError(f"{where}: no voxel centre falls inside the mesh (pitch {pitch * 1e3:.2f} mm)")
         samples = origin + pitch * idx
         radius = float(np.linalg.norm(samples, axis=1).max())
         if len(samples) > max_samples:
@@ -142,9 +144,9 @@ def _cached_volume(model) -> PartVolume | None:
 def _check_poses(T_w_o) -> np.ndarray:
     T = np.asarray(T_w_o, dtype=float)
     if T.ndim != 3 or T.shape[1:] != (4, 4):
-        raise ValueError(f"T_w_o must have shape (E, 4, 4), got {T.shape}")
+        raise InputError(f"T_w_o must have shape (E, 4, 4), got {T.shape}")
     if not np.isfinite(T).all():
-        raise ValueError("T_w_o holds NaN or infinite values")
+        raise InputError("T_w_o holds NaN or infinite values")
     return T
 
 
@@ -205,9 +207,9 @@ def suppress_interpenetrating(T_w_o: np.ndarray, rank: np.ndarray, volume: PartV
     T = _check_poses(T_w_o)
     rank = np.asarray(rank, dtype=float)
     if rank.shape != (len(T),):
-        raise ValueError(f"rank must have shape ({len(T)},), got {rank.shape}")
+        raise InputError(f"rank must have shape ({len(T)},), got {rank.shape}")
     if not 0.0 <= max_overlap <= 1.0:  # also refuses NaN
-        raise ValueError(f"max_overlap must be in [0, 1], got {max_overlap}")
+        raise InputError(f"max_overlap must be in [0, 1], got {max_overlap}")
     ov = overlap_matrix(T, volume)
     clash = np.maximum(ov, ov.T) > max_overlap
     keep = np.zeros(len(T), dtype=bool)

@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from activepose.errors import InputError
+
 from .collision import MAX_OVERLAP, PartVolume, fit_rank, suppress_interpenetrating
 
 __all__ = ["MIN_SUPPORT", "MAX_FIT_RATIO", "MAX_SIGMA_RATIO", "confident"]
@@ -40,13 +42,13 @@ def confident(objects, min_support: float | None = MIN_SUPPORT, max_fit_ratio: f
     fits better (lower cost; no cost ranks last; then higher support): :func:`~activepose.estimate.collision.
     suppress_interpenetrating` over all ``objects``, confident or not, as each takes up room."""
     if min_support is not None and not 0.0 <= min_support <= 1.0:  # also refuses NaN
-        raise ValueError(f"min_support must be in [0, 1], got {min_support}")
+        raise InputError(f"min_support must be in [0, 1], got {min_support}")
     if max_fit_ratio is not None and not max_fit_ratio > 0.0:
-        raise ValueError(f"max_fit_ratio must be > 0, got {max_fit_ratio}")
+        raise InputError(f"max_fit_ratio must be > 0, got {max_fit_ratio}")
     if max_sigma_ratio is not None and not max_sigma_ratio > 0.0:
-        raise ValueError(f"max_sigma_ratio must be > 0, got {max_sigma_ratio}")
+        raise InputError(f"max_sigma_ratio must be > 0, got {max_sigma_ratio}")
     if not 0.0 <= max_overlap <= 1.0:
-        raise ValueError(f"max_overlap must be in [0, 1], got {max_overlap}")
+        raise InputError(f"max_overlap must be in [0, 1], got {max_overlap}")
     objects = list(objects)
     keep = np.ones(len(objects), dtype=bool)
     if min_support is not None:

@@ -10,6 +10,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from activepose.config import check_fields
+from activepose.errors import InputError
+
 from .association import AssociationConfig
 from .translation import CHI2_2DOF_99
 
@@ -24,12 +27,12 @@ margin, ``(min xyz, max xyz)`` m."""
 def check_thread_count(n, what: str) -> None:
     """Refuse a thread count ``n`` that is not an int >= 1 (bools included), naming the setting ``what``."""
     if isinstance(n, bool) or not isinstance(n, int) or n < 1:
-        raise ValueError(f"{what} must be an int >= 1, got {n!r}")
+        raise InputError(f"{what} must be an int >= 1, got {n!r}")
 
 
 def _positive_offsets(values, what: str) -> None:
     if not all(np.isfinite(m) and m > 0 for m in values):
-        raise ValueError(f"{what} must be finite and > 0, got {values}")
+        raise InputError(f"{what} must be finite and > 0, got {values}")
 
 
 @dataclass(frozen=True)
@@ -44,6 +47,9 @@ class OrientationConfig:
     reorient_mm: float | None = 2.0
     """Ask ``orient`` again for an observation once its object's translation moved more than this (mm), since the
     canonical re-crop's scale and viewing ray come from it; ``None``: each observation is asked once."""
+
+    def __post_init__(self):
+        check_fields(self, gate_deg="positive", sigma_deg="positive", reorient_mm="non-negative")
 
 
 @dataclass(frozen=True)
@@ -68,9 +74,10 @@ class RefineConfig:
     used (the alignment slid onto a neighbour's edges); the refined orientation still is."""
 
     def __post_init__(self):
+        check_fields(self, center_gate="positive", min_views="count", max_shift="non-negative")
         sig, floor = self.center_sigma_px_per_mm, self.center_sigma_min_px
         if not (np.isfinite(sig) and np.isfinite(floor) and sig >= 0 and floor >= 0 and max(sig, floor) > 0):
-            raise ValueError("RefineConfig: center_sigma_px_per_mm and center_sigma_min_px must be finite, >= 0 "
+            raise InputError("RefineConfig: center_sigma_px_per_mm and center_sigma_min_px must be finite, >= 0 "
                              f"and not both 0, got {sig} and {floor}")
 
 
@@ -91,7 +98,7 @@ class ProbeConfig:
 
     def __post_init__(self):
         if not 1 <= self.min_views <= self.max_views or not (np.isfinite(self.move_mm) and self.move_mm >= 0):
-            raise ValueError("ProbeConfig: need 1 <= min_views <= max_views and move_mm finite and >= 0, got "
+            raise InputError("ProbeConfig: need 1 <= min_views <= max_views and move_mm finite and >= 0, got "
                              f"{self.min_views}, {self.max_views} and {self.move_mm}")
 
 
@@ -134,9 +141,9 @@ class CameraConfig:
         for name in ("sigma_mm", "sigma_deg", "view_sigma_mm", "view_sigma_deg", "depth_m", "gate", "min_found"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v >= 0):
-                raise ValueError(f"CameraConfig: {name} must be finite and >= 0, got {v}")
+                raise InputError(f"CameraConfig: {name} must be finite and >= 0, got {v}")
         if self.depth_m <= 0 or self.min_parts < 3 or self.min_expected < 1:
-            raise ValueError(f"CameraConfig: need depth_m > 0, min_parts >= 3 and min_expected >= 1, got "
+            raise InputError(f"CameraConfig: need depth_m > 0, min_parts >= 3 and min_expected >= 1, got "
                              f"{self.depth_m}, {self.min_parts} and {self.min_expected}")
 
     @property
@@ -185,15 +192,15 @@ class RescueConfig:
 
     def __post_init__(self):
         if self.fit_ratio is not None and not self.fit_ratio > 0.0:
-            raise ValueError(f"RescueConfig: fit_ratio must be > 0 or None, got {self.fit_ratio}")
+            raise InputError(f"RescueConfig: fit_ratio must be > 0 or None, got {self.fit_ratio}")
         if not (np.isfinite(self.min_cost) and self.min_cost >= 0):
-            raise ValueError(f"RescueConfig: min_cost must be finite and >= 0, got {self.min_cost}")
+            raise InputError(f"RescueConfig: min_cost must be finite and >= 0, got {self.min_cost}")
         if not 0.0 <= self.margin < 1.0:  # also refuses NaN
-            raise ValueError(f"RescueConfig: margin must be in [0, 1), got {self.margin}")
+            raise InputError(f"RescueConfig: margin must be in [0, 1), got {self.margin}")
         _positive_offsets(self.offsets, "RescueConfig: offsets")
         _positive_offsets(self.first_offsets, "RescueConfig: first_offsets")
         if not isinstance(self.view_starts, (bool, np.bool_)):
-            raise ValueError(f"RescueConfig: view_starts must be True or False, got {self.view_starts!r}")
+            raise InputError(f"RescueConfig: view_starts must be True or False, got {self.view_starts!r}")
 
 
 @dataclass(frozen=True)
@@ -232,6 +239,7 @@ class SceneConfig:
     gives the same estimate. Needs thread-safe measurers (the front end's are); 1: the caller's thread."""
 
     def __post_init__(self):
+        check_fields(self, deletion_gate="positive", max_iter="count", g_t="non-negative", g_phi="non-negative")
         check_thread_count(self.callback_threads, "SceneConfig: callback_threads")
 
 

@@ -15,6 +15,7 @@ from typing import NamedTuple, Protocol
 
 import numpy as np
 
+from activepose.errors import InputError
 from activepose.geometry import so3
 
 from .translation import check_covariances
@@ -38,15 +39,15 @@ class Measurements:
     def __post_init__(self):
         u = np.asarray(self.u, dtype=float).reshape(-1, 2) if np.size(self.u) == 0 else np.asarray(self.u, float)
         if u.ndim != 2 or u.shape[1] != 2:
-            raise ValueError(f"Measurements.u must have shape (D, 2), got {u.shape}")
+            raise InputError(f"Measurements.u must have shape (D, 2), got {u.shape}")
         if not np.all(np.isfinite(u)):
-            raise ValueError(f"Measurements.u (shape {u.shape}) contains NaN or infinite values")
+            raise InputError(f"Measurements.u (shape {u.shape}) contains NaN or infinite values")
         D = len(u)
         cov = np.asarray(self.cov_u, dtype=float)
         if D == 0:
             cov = cov.reshape(0, 2, 2)
         if cov.shape != (D, 2, 2):
-            raise ValueError(f"Measurements.cov_u must have shape ({D}, 2, 2) to match u {u.shape}, got {cov.shape}")
+            raise InputError(f"Measurements.cov_u must have shape ({D}, 2, 2) to match u {u.shape}, got {cov.shape}")
         check_covariances(cov, "Measurements.cov_u")
         R = self.R_c_o
         if R is not None:
@@ -54,17 +55,17 @@ class Measurements:
             if D == 0:
                 R = R.reshape(0, 3, 3)
             if R.shape != (D, 3, 3):
-                raise ValueError(f"Measurements.R_c_o must have shape ({D}, 3, 3), got {R.shape}")
+                raise InputError(f"Measurements.R_c_o must have shape ({D}, 3, 3), got {R.shape}")
             if D:
                 so3.check_rotation(R, "Measurements.R_c_o")
         s = self.score
         if s is not None:
             s = np.asarray(s, dtype=float).reshape(-1)
             if s.shape != (D,):
-                raise ValueError(f"Measurements.score must have shape ({D},), got {np.shape(self.score)}")
+                raise InputError(f"Measurements.score must have shape ({D},), got {np.shape(self.score)}")
             if not np.all(np.isfinite(s) & (s > 0)):
                 bad = s[~(np.isfinite(s) & (s > 0))]
-                raise ValueError(f"Measurements.score must be positive and finite, got {bad}")
+                raise InputError(f"Measurements.score must be positive and finite, got {bad}")
         for name, a in (("u", u), ("cov_u", cov), ("R_c_o", R), ("score", s)):
             if a is not None:
                 a = np.array(a, copy=True)

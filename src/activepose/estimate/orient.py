@@ -12,6 +12,7 @@ import logging
 
 import numpy as np
 
+from activepose.errors import InputError
 from activepose.geometry import so3
 
 from .config import SceneConfig
@@ -89,7 +90,7 @@ def add_orientations(obs: Observations, cells: np.ndarray, config: SceneConfig, 
                 R_c_o = so3.check_rotation(np.asarray(got.R_c_o, dtype=float), "orient().R_c_o")
                 score = float(got.score)
                 if R_c_o.shape != (3, 3) or not (np.isfinite(score) and score > 0):
-                    raise ValueError(f"need a (3, 3) rotation and a score > 0, got {R_c_o.shape} and {score}")
+                    raise InputError(f"need a (3, 3) rotation and a score > 0, got {R_c_o.shape} and {score}")
                 if got.u is not None and adopt_refined_centre(obs, int(o), int(w), int(d), got.u, config,
                                                             refined_sigma_px):
                     refined.append(int(o))

@@ -23,16 +23,21 @@ A measurement ``R_c_o,k`` with camera pose ``T_w_c,k`` is kept in the world fram
 
 :class:`MixtureBank` holds the mixtures of many objects in flat arrays so that one scene update is
 a handful of batched numpy calls; :class:`OrientationMixture` is the one-object interface of
-DESIGN §5 on top of it.
+DESIGN §5 under the same rules, with compiled kernels and what it learnt kept between calls: a
+call costs the same whatever the number of components, plus one pass over the members of the
+component it refits (``_ReferenceMixture``, the interface on a one-object bank as it used to be,
+is the reference it is tested against).
 """
 
 from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
+from types import SimpleNamespace
 
 import numpy as np
 
+from activepose.errors import InputError
 from activepose.geometry import se3, so3
 
 from .translation import differential_entropy
@@ -72,7 +77,7 @@ def check_symmetries(symmetries) -> np.ndarray:
     if S.ndim == 2:
         S = S[None]
     if S.ndim != 3 or S.shape[1:] != (3, 3) or len(S) == 0:
-        raise ValueError(f"symmetries must have shape (S, 3, 3), got {S.shape}")
+        raise InputError(f"symmetries must have shape (S, 3, 3), got {S.shape}")
     so3.check_rotation(S, "symmetries")
     is_id = np.all(np.abs(S - np.eye(3)) < 1e-9, axis=(1, 2))
     if not is_id.any():
@@ -207,9 +212,9 @@ class MixtureBank:
         (``None``: ``Λ = score · I`` as in the paper, covariances in rad² per unit score).
         ``merge_fraction``: components closer than this fraction of the gate are merged."""
         if not (np.isfinite(gate_deg) and 0.0 < gate_deg <= 180.0):
-            raise ValueError(f"gate_deg must be in (0, 180], got {gate_deg}")
+            raise InputError(f"gate_deg must be in (0, 180], got {gate_deg}")
         if sigma_deg is not None and not (np.isfinite(sigma_deg) and sigma_deg > 0):
-            raise ValueError(f"sigma_deg must be a positive number or None, got {sigma_deg}")
+            raise InputError(f"sigma_deg must be a positive number or None, got {sigma_deg}")
         self.S = check_symmetries(symmetries)
         # Multi-modal only where equivalents are close (a 12-fold axis: 30°; a continuous one): with
         # half-turns alone (180° apart) no noisy measurement lies between two equivalents.
@@ -282,7 +287,7 @@ class MixtureBank:
         self._grow(self.n_obj, int(slot.max()) + 1 if len(slot) else self.n_slots)
         self.n_slots = max(self.n_slots, int(slot.max()) + 1 if len(slot) else 0)
         if np.any(self.assign[obj, slot] >= 0):
-            raise ValueError("measurement cells already hold a measurement")
+            raise InputError("measurement cells already hold a measurement")
         accepted = np.zeros(len(obj), dtype=bool)
         # Rank of each measurement among those of its object: round r takes the r-th of each.
         order = np.argsort(obj, kind="stable")
@@ -510,66 +515,742 @@ class MixtureBank:
         return R, cov, has
 
 
+# ---------------------------------------------------------------------------- one object, per call
+
+# Compiled kernels of the one-object mixture. They are plain functions here and compiled on the first
+# OrientationMixture (``_kernels``), so that importing this module does not import numba. Each is
+# self-contained (no jitted callee), which keeps numba's on-disk cache valid across processes. Their
+# arithmetic is that of the numpy functions named beside them, which the tests compare them with.
+
+
+def _k_rigid_ok(R, T, atol):  # pragma: no cover - compiled
+    """True if ``R (3, 3)`` and ``T (4, 4)`` pass ``so3.check_rotation`` / ``se3.check_T`` with half of ``atol``
+    to spare (finite, orthonormal, det +1, last row ``[0, 0, 0, 1]``): the numpy checks cannot then fail."""
+    for i in range(3):
+        for j in range(3):
+            if not np.isfinite(R[i, j]):
+                return False
+    for i in range(4):
+        for j in range(4):
+            if not np.isfinite(T[i, j]):
+                return False
+    lim = 0.5 * atol
+    for j in range(4):
+        if abs(T[3, j] - (1.0 if j == 3 else 0.0)) > lim:
+            return False
+    A = np.empty((3, 3))
+    for m in range(2):
+        for i in range(3):
+            for j in range(3):
+                A[i, j] = R[i, j] if m == 0 else T[i, j]
+        for i in range(3):
+            for j in range(3):
+                d = A[0, i] * A[0, j] + A[1, i] * A[1, j] + A[2, i] * A[2, j] - (1.0 if i == j else 0.0)
+                if not abs(d) < lim:
+                    return False
+        det = (A[0, 0] * (A[1, 1] * A[2, 2] - A[1, 2] * A[2, 1]) - A[0, 1] * (A[1, 0] * A[2, 2] - A[1, 2] * A[2, 0])
+               + A[0, 2] * (A[1, 0] * A[2, 1] - A[1, 1] * A[2, 0]))
+        if not abs(det - 1.0) < lim:
+            return False
+    return True
+
+
+def _k_polar(X):  # pragma: no cover - compiled
+    """``so3.project_to_so3`` of near-rotations ``X (B, 3, 3)``, in place: their orthogonal polar factor by
+    Newton-Schulz steps ``X ← X (I - (XᵀX - I)/2)``, which reach rounding level in two or three steps from the
+    1e-5 that ``check_rotation`` lets through (the SVD gives the same factor, det +1, at several times the cost)."""
+    E = np.empty((3, 3))
+    Y = np.empty((3, 3))
+    for b in range(X.shape[0]):
+        for _ in range(8):
+            err = 0.0
+            for i in range(3):
+                for j in range(3):
+                    E[i, j] = X[b, 0, i] * X[b, 0, j] + X[b, 1, i] * X[b, 1, j] + X[b, 2, i] * X[b, 2, j]
+                    E[i, j] -= 1.0 if i == j else 0.0
+                    err = max(err, abs(E[i, j]))
+            if err < 1e-15:
+                break
+            for i in range(3):
+                for j in range(3):
+                    Y[i, j] = X[b, i, j] - 0.5 * (X[b, i, 0] * E[0, j] + X[b, i, 1] * E[1, j] + X[b, i, 2] * E[2, j])
+            X[b] = Y
+
+
+# Series of asin(s)/s in s² and of so3.right_jacobian_inv's c(θ) = 1/θ² - cot(θ/2)/(2θ) in θ², to rounding below 0.1.
+_ASIN = np.array([1.0, 1 / 6, 3 / 40, 5 / 112, 35 / 1152, 63 / 2816, 231 / 13312, 143 / 10240, 6435 / 557056])
+_JINV_C = np.array([1 / 12, 1 / 720, 1 / 30240, 1 / 1209600, 1 / 47900160, 1382 / 2615348736000])
+
+
+def _k_gauss_newton(R0, M9, idx, w, S, max_iter, tol):  # pragma: no cover - compiled
+    """:func:`gauss_newton_orientation` of ``B`` starts ``R0 (B, 3, 3)`` on the measurements ``M9[idx] (n, 9)``
+    (rows of ``M``) with weights ``w[idx] (n,)``; returns ``R (B, 3, 3)`` (not re-orthonormalised: ``_k_polar``),
+    ``H (B, 3, 3)`` and ``cost (B,)`` with the reference's iteration and stopping rule.
+
+    One pass over the measurements per evaluation: the trace and ``vee`` of ``E = S_jᵀ Mᵀ R`` are linear in
+    ``M``'s entries, and with ``J = J_r⁻¹(r) Rᵀ`` the sums are ``Σ JᵀJ = R (Σ I + α (rrᵀ - |r|² I)) Rᵀ`` with
+    ``α = 2c - 1/4 - c²|r|²`` (``J_r⁻¹ = I + W/2 + c W²``, ``W = [r]×``: the odd terms cancel) and
+    ``Σ Jᵀ r = R Σ r`` (``W r = 0``). Below 0.1 rad, ``θ = asin |vee|`` and ``c`` come from their series
+    (exact to rounding there; ``arctan2``, ``sin`` and ``cos`` would cost more than the rest of the pass).
+    """
+    B = R0.shape[0]
+    n = idx.shape[0]
+    nS = S.shape[0]
+    R_out = np.empty((B, 3, 3))
+    H_out = np.empty((B, 3, 3))
+    cost_out = np.empty(B)
+    L = np.empty((nS, 4, 9))
+    R = np.empty((3, 3))
+    H = np.empty((3, 3))
+    X = np.empty((3, 3))
+    A = np.empty((3, 3))
+    E = np.empty((3, 3))
+    Q = np.empty((3, 3))
+    a = np.empty((3, 4))
+    r = np.empty(3)
+    u = np.empty(3)
+    gv = np.empty(3)
+    g = np.empty(3)
+    delta = np.empty(3)
+    wsum = 0.0
+    for kk in range(n):
+        wsum += w[idx[kk]]
+    for b in range(B):
+        R[:, :] = R0[b]
+        cost = 0.0
+        it = 0
+        while True:
+            # tr and vee of S_sᵀ Mᵀ R, as linear forms in M[d, c]: dot and half cross product of R[d] and S_s[c].
+            for s in range(nS):
+                for d in range(3):
+                    for c in range(3):
+                        q = 3 * d + c
+                        L[s, 0, q] = R[d, 0] * S[s, c, 0] + R[d, 1] * S[s, c, 1] + R[d, 2] * S[s, c, 2]
+                        L[s, 1, q] = 0.5 * (R[d, 1] * S[s, c, 2] - R[d, 2] * S[s, c, 1])
+                        L[s, 2, q] = 0.5 * (R[d, 2] * S[s, c, 0] - R[d, 0] * S[s, c, 2])
+                        L[s, 3, q] = 0.5 * (R[d, 0] * S[s, c, 1] - R[d, 1] * S[s, c, 0])
+            # Σ w α r rᵀ (upper triangle), Σ w r, Σ w (1 - α t²) and the cost, in scalars (registers).
+            x00 = x01 = x02 = x11 = x12 = x22 = 0.0
+            g0 = g1 = g2 = 0.0
+            diag = 0.0
+            cost = 0.0
+            for kk in range(n):
+                k = idx[kk]
+                j = 0
+                if nS > 1:
+                    best = -np.inf
+                    for s in range(nS):
+                        t = 0.0
+                        for q in range(9):
+                            t += L[s, 0, q] * M9[k, q]
+                        if t > best:
+                            best = t
+                            j = s
+                tr = 0.0
+                v0 = 0.0
+                v1 = 0.0
+                v2 = 0.0
+                for q in range(9):
+                    m = M9[k, q]
+                    tr += L[j, 0, q] * m
+                    v0 += L[j, 1, q] * m
+                    v1 += L[j, 2, q] * m
+                    v2 += L[j, 3, q] * m
+                # r = so3.log(E), t = |r|
+                cs = min(max((tr - 1.0) / 2.0, -1.0), 1.0)
+                s2 = v0 * v0 + v1 * v1 + v2 * v2
+                sn = np.sqrt(s2)
+                if sn <= 0.1 and cs > 0.0:
+                    f = _ASIN[8]
+                    for i in range(7, -1, -1):
+                        f = f * s2 + _ASIN[i]
+                    r[0] = v0 * f
+                    r[1] = v1 * f
+                    r[2] = v2 * f
+                    t = sn * f
+                else:
+                    th = np.arctan2(sn, cs)
+                    if th < 1e-4:
+                        f = 1.0 + th * th / 6.0
+                        r[0] = v0 * f
+                        r[1] = v1 * f
+                        r[2] = v2 * f
+                    elif th > np.pi - 1e-3:
+                        # Near π the axis comes from the symmetric part of E itself, as in so3.log.
+                        for i in range(3):
+                            for c in range(3):
+                                A[i, c] = (M9[k, i] * R[0, c] + M9[k, 3 + i] * R[1, c] + M9[k, 6 + i] * R[2, c])
+                        for i in range(3):
+                            for c in range(3):
+                                E[i, c] = S[j, 0, i] * A[0, c] + S[j, 1, i] * A[1, c] + S[j, 2, i] * A[2, c]
+                        cs = min(max((E[0, 0] + E[1, 1] + E[2, 2] - 1.0) / 2.0, -1.0), 1.0)
+                        u[0] = 0.5 * (E[2, 1] - E[1, 2])
+                        u[1] = 0.5 * (E[0, 2] - E[2, 0])
+                        u[2] = 0.5 * (E[1, 0] - E[0, 1])
+                        sn = np.sqrt(u[0] * u[0] + u[1] * u[1] + u[2] * u[2])
+                        th = np.arctan2(sn, cs)
+                        if th < 1e-4:
+                            for i in range(3):
+                                r[i] = u[i] * (1.0 + th * th / 6.0)
+                        elif th > np.pi - 1e-3:
+                            omc = 1.0 - cs
+                            for i in range(3):
+                                for c in range(3):
+                                    Q[i, c] = (0.5 * (E[i, c] + E[c, i]) - (cs if i == c else 0.0)) / omc
+                            kk = 0
+                            for i in range(1, 3):
+                                if max(Q[i, i], 0.0) > max(Q[kk, kk], 0.0):
+                                    kk = i
+                            dk = np.sqrt(max(Q[kk, kk], 0.0))
+                            for i in range(3):
+                                r[i] = Q[kk, i] / dk
+                            sg = -1.0 if r[0] * u[0] + r[1] * u[1] + r[2] * u[2] < 0.0 else 1.0
+                            nr = np.sqrt(r[0] * r[0] + r[1] * r[1] + r[2] * r[2])
+                            for i in range(3):
+                                r[i] = r[i] * sg / nr * th
+                        else:
+                            for i in range(3):
+                                r[i] = u[i] * (th / sn)
+                    else:
+                        f = th / sn
+                        r[0] = v0 * f
+                        r[1] = v1 * f
+                        r[2] = v2 * f
+                    t = np.sqrt(r[0] * r[0] + r[1] * r[1] + r[2] * r[2])
+                # c(t) of so3.right_jacobian_inv
+                if t < 0.1:
+                    y = t * t
+                    cc = _JINV_C[5]
+                    for i in range(4, -1, -1):
+                        cc = cc * y + _JINV_C[i]
+                else:
+                    cc = 1.0 / (t * t) - np.cos(0.5 * t) / (2.0 * t * np.sin(0.5 * t))
+                wk = w[k]
+                al = wk * (2.0 * cc - 0.25 - cc * cc * t * t)
+                r0, r1, r2 = r[0], r[1], r[2]
+                x00 += al * r0 * r0
+                x01 += al * r0 * r1
+                x02 += al * r0 * r2
+                x11 += al * r1 * r1
+                x12 += al * r1 * r2
+                x22 += al * r2 * r2
+                g0 += wk * r0
+                g1 += wk * r1
+                g2 += wk * r2
+                diag += wk - al * t * t
+                cost += wk * (r0 * r0 + r1 * r1 + r2 * r2)
+            X[0, 0], X[0, 1], X[0, 2] = x00 + diag, x01, x02
+            X[1, 0], X[1, 1], X[1, 2] = x01, x11 + diag, x12
+            X[2, 0], X[2, 1], X[2, 2] = x02, x12, x22 + diag
+            gv[0], gv[1], gv[2] = g0, g1, g2
+            for i in range(3):      # H = R X Rᵀ, g = R gv
+                for c in range(3):
+                    A[i, c] = R[i, 0] * X[0, c] + R[i, 1] * X[1, c] + R[i, 2] * X[2, c]
+                g[i] = R[i, 0] * gv[0] + R[i, 1] * gv[1] + R[i, 2] * gv[2]
+            for i in range(3):
+                for c in range(3):
+                    H[i, c] = A[i, 0] * R[c, 0] + A[i, 1] * R[c, 1] + A[i, 2] * R[c, 2]
+            if not wsum > 0.0 or it >= max_iter:
+                break
+            # delta = -H⁻¹ g: Gaussian elimination with partial pivoting (np.linalg.solve's LU).
+            for i in range(3):
+                for c in range(3):
+                    a[i, c] = H[i, c]
+                a[i, 3] = -g[i]
+            for c in range(3):
+                p = c
+                for i in range(c + 1, 3):
+                    if abs(a[i, c]) > abs(a[p, c]):
+                        p = i
+                if p != c:
+                    for q in range(4):
+                        tmp = a[c, q]
+                        a[c, q] = a[p, q]
+                        a[p, q] = tmp
+                for i in range(c + 1, 3):
+                    f = a[i, c] / a[c, c]
+                    for q in range(c, 4):
+                        a[i, q] -= f * a[c, q]
+            for i in range(2, -1, -1):
+                acc = a[i, 3]
+                for c in range(i + 1, 3):
+                    acc -= a[i, c] * delta[c]
+                delta[i] = acc / a[i, i]
+            # R ← exp(delta) R (so3.exp)
+            th = np.sqrt(delta[0] * delta[0] + delta[1] * delta[1] + delta[2] * delta[2])
+            if th < 1e-6:
+                ca = 1.0 - th * th / 6.0
+                cb = 0.5 - th * th / 24.0
+            else:
+                ca = np.sin(th) / th
+                sh = np.sin(0.5 * th)
+                cb = 2.0 * sh * sh / (th * th)
+            Q[:, :] = 0.0
+            Q[0, 1] = -delta[2]
+            Q[0, 2] = delta[1]
+            Q[1, 0] = delta[2]
+            Q[1, 2] = -delta[0]
+            Q[2, 0] = -delta[1]
+            Q[2, 1] = delta[0]
+            for i in range(3):
+                for c in range(3):
+                    E[i, c] = ((1.0 if i == c else 0.0) + ca * Q[i, c]
+                               + cb * (Q[i, 0] * Q[0, c] + Q[i, 1] * Q[1, c] + Q[i, 2] * Q[2, c]))
+            for i in range(3):
+                for c in range(3):
+                    A[i, c] = E[i, 0] * R[0, c] + E[i, 1] * R[1, c] + E[i, 2] * R[2, c]
+            R[:, :] = A
+            it += 1
+            if not th > tol:
+                break  # H and cost stay those of the point before this step, as in the reference
+        R_out[b] = R
+        H_out[b] = H
+        cost_out[b] = cost
+    return R_out, H_out, cost_out
+
+
+def _k_refresh(M9, rows, K, ids, near, c_near):  # pragma: no cover - compiled
+    """For each of ``rows``: the component of ``ids`` (ascending) with the largest symmetric trace
+    ``max_s tr(S_sᵀ Mᵀ R_c)`` (the smallest :func:`symmetric_angle`, first on ties) into ``near`` and that trace
+    into ``c_near`` (``-1`` and ``-inf`` without components). ``K (C, S·9)``: rows of ``R_c S_sᵀ``."""
+    nS = K.shape[1] // 9
+    for i in rows:
+        best = -np.inf
+        bi = -1
+        for c in ids:
+            v = -np.inf
+            for s in range(nS):
+                t = 0.0
+                for q in range(9):
+                    t += M9[i, q] * K[c, 9 * s + q]
+                v = max(v, t)
+            if v > best:
+                best = v
+                bi = c
+        near[i] = bi
+        c_near[i] = best
+
+
+def _k_column(M9, n, K, c, assign, near, c_near, c_cur):  # pragma: no cover - compiled
+    """Component ``c`` moved: its symmetric trace to measurements ``0..n-1`` into ``c_cur`` (its members) and
+    ``near`` / ``c_near`` (where it is now the closest). Returns the rows whose closest it was and that it
+    moved away from: their closest must be searched anew (``_k_refresh``)."""
+    nS = K.shape[1] // 9
+    out = np.empty(n, dtype=np.int64)
+    m = 0
+    for i in range(n):
+        v = -np.inf
+        for s in range(nS):
+            t = 0.0
+            for q in range(9):
+                t += M9[i, q] * K[c, 9 * s + q]
+            v = max(v, t)
+        if assign[i] == c:
+            c_cur[i] = v
+        if near[i] == c:
+            if v < c_near[i]:
+                out[m] = i
+                m += 1
+            else:
+                c_near[i] = v
+        elif v > c_near[i] or (v == c_near[i] and c < near[i]):
+            near[i] = c
+            c_near[i] = v
+    return out[:m]
+
+
+def _k_pairs(R9, K, c, alive, merge, close):  # pragma: no cover - compiled
+    """Row and column ``c`` of the symmetric ``close`` matrix: alive pairs within ``merge`` rad, the angle of pair
+    ``a < b`` taken as ``symmetric_angle(R_a, R_b)`` as ``MixtureBank._merge`` does. Returns the change in the
+    number of close pairs."""
+    nS = K.shape[1] // 9
+    change = 0
+    for d in range(R9.shape[0]):
+        now = False
+        if d != c and alive[d] and alive[c]:
+            lo, hi = (d, c) if d < c else (c, d)
+            v = -np.inf
+            for s in range(nS):
+                t = 0.0
+                for q in range(9):
+                    t += R9[hi, q] * K[lo, 9 * s + q]
+                v = max(v, t)
+            now = np.arccos(min(max(0.5 * (v - 1.0), -1.0), 1.0)) < merge
+        change += int(now) - int(close[c, d])
+        close[c, d] = now
+        close[d, c] = now
+    return change
+
+
+def _k_moves(n, near, assign, c_near, c_cur, gate):  # pragma: no cover - compiled
+    """Measurements ``0..n-1`` that ``MixtureBank._reassign`` moves: to a strictly closer component within the gate."""
+    out = np.empty(n, dtype=np.int64)
+    m = 0
+    for i in range(n):
+        if near[i] >= 0 and near[i] != assign[i]:
+            tn = np.arccos(min(max(0.5 * (c_near[i] - 1.0), -1.0), 1.0))
+            tc = np.arccos(min(max(0.5 * (c_cur[i] - 1.0), -1.0), 1.0))
+            if tn < gate and tn < tc - 1e-9:
+                out[m] = i
+                m += 1
+    return out[:m]
+
+
+_KERNELS = None
+
+
+def _kernels():
+    """The compiled kernels (numba, on-disk cache), compiled or loaded on the first call."""
+    global _KERNELS
+    if _KERNELS is None:
+        import numba
+
+        jit = numba.njit(cache=True, nogil=True)
+        _KERNELS = SimpleNamespace(rigid_ok=jit(_k_rigid_ok), polar=jit(_k_polar), gauss_newton=jit(_k_gauss_newton),
+                                   refresh=jit(_k_refresh), column=jit(_k_column), pairs=jit(_k_pairs),
+                                   moves=jit(_k_moves))
+    return _KERNELS
+
+
+def _world_measurement(R_c_o, T_w_c, score, rigid_ok=None) -> tuple[np.ndarray, float]:
+    """``(M = R_w_c R_c_o (3, 3), score)`` of one measurement after :meth:`OrientationMixture.add`'s checks.
+
+    ``rigid_ok``: the compiled pre-check; where it passes, the numpy checks are skipped (they cannot fail then),
+    elsewhere they run and raise as they always did. ``M`` is not yet projected onto SO(3).
+    """
+    R_c_o = np.asarray(R_c_o, dtype=float)
+    T_w_c = np.asarray(T_w_c, dtype=float)
+    fast = rigid_ok is not None and R_c_o.shape == (3, 3) and T_w_c.shape == (4, 4)
+    # Contiguous copies only for the kernel: one compiled version for transposed or sliced inputs too.
+    if not (fast and rigid_ok(np.ascontiguousarray(R_c_o), np.ascontiguousarray(T_w_c), 1e-5)):
+        R_c_o = so3.check_rotation(R_c_o, "R_c_o")
+        if R_c_o.shape != (3, 3):
+            raise InputError(f"R_c_o must have shape (3, 3), got {R_c_o.shape}")
+        if T_w_c.shape != (4, 4):
+            raise InputError(f"T_w_c must have shape (4, 4), got {T_w_c.shape}")
+        se3.check_T(T_w_c, "T_w_c")
+    score = float(score)
+    if not (np.isfinite(score) and score > 0.0):
+        raise InputError(f"score must be a positive finite number (it is the measurement's weight), got {score}")
+    return T_w_c[:3, :3] @ R_c_o, score
+
+
+class _SingleMixture:
+    """One object's max-mixture under :class:`MixtureBank`'s rules, at a cost per measurement that does not grow
+    with the number of components.
+
+    The bank re-measures every measurement against every component after each update (``_reassign``) and
+    compares every pair of components (``_merge``): with scattered measurements, hundreds of components times
+    thousands of measurements per call. Here those answers are kept and updated only where a component moved:
+
+    * per measurement: the symmetric trace to its own component (``c_cur``) and the closest alive component
+      with its trace (``near``, ``c_near``), the largest trace being the smallest angle;
+    * per component: ``K = R S_sᵀ`` (its symmetric equivalents, flattened, ``(S·9,)``), and which other
+      components lie within the merge distance (``close``, with the pair count ``n_close``).
+
+    Components keep the bank's row numbering (appended, never reused): ties between equal scores and the
+    order of merges depend on it. A component's Gauss-Newton runs over its members only.
+    """
+
+    def __init__(self, symmetries, gate_deg: float, sigma_deg: float | None):
+        # The bank's constructor is where the parameters are checked and derived: the same rules, one place.
+        bank = MixtureBank(symmetries, gate_deg=gate_deg, sigma_deg=sigma_deg)
+        self.S = bank.S
+        self.multimodal = bank.multimodal
+        self.gate, self.merge = bank.gate, bank.merge
+        self.info_scale, self.max_iter = bank.info_scale, bank.max_iter
+        _kernels()  # compiled (or loaded) now rather than in the first add
+        self.n = 0
+        self.nc = 0
+        self.n_alive = 0
+        self.n_close = 0
+        self.stale: set[int] = set()
+        self._grow_measurements(16)
+        self._grow_components(8)
+
+    # -- storage -------------------------------------------------------------
+
+    def _grow_measurements(self, cap: int) -> None:
+        n = self.n
+        meas = np.tile(np.eye(3), (cap, 1, 1))
+        w = np.zeros(cap)
+        assign, near = np.full(cap, -1), np.full(cap, -1)
+        c_near, c_cur = np.full(cap, -np.inf), np.full(cap, -np.inf)
+        if n:
+            meas[:n], w[:n], assign[:n] = self.meas[:n], self.w[:n], self.assign[:n]
+            near[:n], c_near[:n], c_cur[:n] = self.near[:n], self.c_near[:n], self.c_cur[:n]
+        self.meas, self.w, self.assign, self.near, self.c_near, self.c_cur = meas, w, assign, near, c_near, c_cur
+        self.m9 = meas.reshape(cap, 9)
+
+    def _grow_components(self, cap: int) -> None:
+        nc, nS = self.nc, len(self.S)
+        R = np.tile(np.eye(3), (cap, 1, 1))
+        H = np.zeros((cap, 3, 3))
+        K = np.zeros((cap, 9 * nS))
+        alive = np.zeros(cap, dtype=bool)
+        close = np.zeros((cap, cap), dtype=bool)
+        if nc:
+            R[:nc], H[:nc], K[:nc], alive[:nc] = self.R[:nc], self.H[:nc], self.K[:nc], self.alive[:nc]
+            close[:nc, :nc] = self.close[:nc, :nc]
+        self.R, self.H, self.K, self.alive, self.close = R, H, K, alive, close
+        self.R9 = R.reshape(cap, 9)
+
+    def _set_mean(self, c: int, R: np.ndarray) -> None:
+        self.R[c] = R
+        self.K[c] = (R @ np.swapaxes(self.S, -1, -2)).reshape(-1)
+
+    # -- updates -------------------------------------------------------------
+
+    def add(self, M: np.ndarray, score: float) -> bool:
+        """Add world-frame measurement ``M (3, 3)`` (a rotation) with ``score > 0`` as slot ``n``: ``MixtureBank.add``
+        of one measurement. Returns whether an existing component accepted it."""
+        n = self.n
+        if n == len(self.w):
+            self._grow_measurements(2 * n)
+        self.meas[n] = M
+        self.w[n] = score
+        self.n = n + 1
+        row = np.array([n])
+        _kernels().refresh(self.m9, row, self.K, np.flatnonzero(self.alive[: self.nc]), self.near, self.c_near)
+        c = int(self.near[n])
+        accepted = bool(c >= 0 and _angle(self.c_near[n]) < self.gate)
+        if not accepted:
+            if self.nc == len(self.alive):
+                self._grow_components(2 * self.nc)
+            c = self.nc
+            self.nc += 1
+            self.n_alive += 1
+            self.alive[c] = True
+            self._set_mean(c, M)
+        self.assign[n] = c
+        self._optimise([c])
+        self._reassign()
+        return accepted
+
+    def _optimise(self, comps) -> None:
+        """``MixtureBank._optimise``: refit each alive component of ``comps`` to its members; drop empty ones."""
+        for c in sorted({int(c) for c in comps}):
+            if not self.alive[c]:
+                continue
+            members = np.flatnonzero(self.assign[: self.n] == c)
+            if len(members) == 0:
+                self._kill([c])
+                continue
+            R, H, cost = _kernels().gauss_newton(self.R[c][None], self.m9, members, self.w, self.S, self.max_iter, 1e-7)
+            _kernels().polar(R)
+            R, H = R[0], H[0]
+            if self.multimodal and len(members) >= 3:
+                # MixtureBank restarts from every measurement slot: a member's own measurement, or, for every
+                # other slot, the mean just found. Those all give the same result; the first of them stands for
+                # them, at its slot, so that the lowest cost is taken from the same place on ties.
+                starts, slots = self.meas[members], members
+                rest = np.flatnonzero(self.assign[: self.n] != c)
+                if len(rest):
+                    starts, slots = np.concatenate([starts, R[None]]), np.r_[members, rest[0]]
+                R2, H2, cost2 = _kernels().gauss_newton(np.ascontiguousarray(starts), self.m9, members, self.w, self.S,
+                                                    self.max_iter, 1e-7)
+                _kernels().polar(R2)
+                order = np.argsort(slots)
+                k = order[np.argmin(cost2[order])]
+                if cost2[k] < cost[0] - 1e-12:
+                    R, H = R2[k], H2[k]
+            self._set_mean(c, R)
+            self.H[c] = H * self.info_scale
+            self.stale.add(c)
+            self.n_close += _kernels().pairs(self.R9[: self.nc], self.K, c, self.alive, self.merge, self.close)
+
+    def _flush(self) -> None:
+        """Bring ``near``, ``c_near`` and ``c_cur`` up to date with the components that moved since the last call.
+
+        Deferred to where they are read (``_reassign`` with two components or more): with one component, as
+        when all measurements agree, they are never read and each call saves a pass over the measurements.
+        Applying the moves one component at a time keeps each row's closest right whatever the order.
+        """
+        for c in sorted(self.stale):
+            worse = _kernels().column(self.m9, self.n, self.K, c, self.assign, self.near, self.c_near, self.c_cur)
+            if len(worse):
+                self._refresh(worse)
+        self.stale.clear()
+
+    def _refresh(self, rows: np.ndarray) -> None:
+        _kernels().refresh(self.m9, rows, self.K, np.flatnonzero(self.alive[: self.nc]), self.near, self.c_near)
+
+    def _kill(self, comps) -> None:
+        for c in comps:
+            self.alive[c] = False
+            self.n_alive -= 1
+            self.stale.discard(c)
+            self.n_close += _kernels().pairs(self.R9[: self.nc], self.K, c, self.alive, self.merge, self.close)
+        rows = np.flatnonzero(np.isin(self.near[: self.n], comps))
+        if len(rows):
+            self._refresh(rows)
+
+    def _reassign(self, rounds: int = 3) -> None:
+        """``MixtureBank._reassign``: move measurements to strictly closer components within the gate; merge."""
+        if self.n_alive < 2:
+            return
+        for _ in range(rounds):
+            changed = self._merge()
+            self._flush()
+            move = _kernels().moves(self.n, self.near, self.assign, self.c_near, self.c_cur, self.gate)
+            if len(move):
+                cur = self.assign[move]
+                new = self.near[move]
+                self.assign[move] = new
+                self._optimise(np.r_[cur, new])
+                changed = True
+            if not changed:
+                break
+
+    def _merge(self) -> bool:
+        """``MixtureBank._merge``: greedy over close pairs ``(a, b)``, ``a < b`` in order; the heavier one stays."""
+        if self.n_alive < 2 or self.n_close == 0:
+            return False
+        a, b = np.nonzero(np.triu(self.close[: self.nc, : self.nc], 1))
+        score = self.scores()
+        merged: set[int] = set()
+        touched = []
+        assign = self.assign[: self.n]
+        for ca, cb in zip(a.tolist(), b.tolist(), strict=True):
+            if ca in merged or cb in merged:
+                continue
+            keep, drop = (ca, cb) if score[ca] >= score[cb] else (cb, ca)
+            assign[assign == drop] = keep
+            merged.add(drop)
+            touched.append(keep)
+        self._kill(sorted(merged))
+        self._optimise(touched)
+        return True
+
+    # -- queries -------------------------------------------------------------
+
+    def scores(self) -> np.ndarray:
+        """``c_i`` per component row (0 for dead rows), ``(nc,)``; summed in slot order as the bank does."""
+        c = np.bincount(self.assign[: self.n], weights=self.w[: self.n], minlength=self.nc)[: self.nc]
+        return c * self.alive[: self.nc]
+
+    def components(self) -> list[Component]:
+        """``MixtureBank.components``: heaviest first."""
+        rows = np.flatnonzero(self.alive[: self.nc])
+        if len(rows) == 0:
+            return []
+        c = self.scores()
+        total = np.bincount(np.zeros(len(rows), dtype=int), weights=c[rows])[0]
+        cov = np.linalg.inv(self.H[rows])
+        cov = 0.5 * (cov + np.swapaxes(cov, -1, -2))
+        # Members of every row at once: slots sorted by component (stably, so each run is in slot order).
+        order = np.argsort(self.assign[: self.n], kind="stable")
+        lo = np.searchsorted(self.assign[: self.n][order], rows, "left")
+        hi = np.searchsorted(self.assign[: self.n][order], rows, "right")
+        out = []
+        for i in np.argsort(-c[rows], kind="stable"):
+            r = rows[i]
+            out.append(Component(R_w_o=self.R[r].copy(), weight=float(c[r] / total), cov=cov[i], score=float(c[r]),
+                                 measurements=tuple(order[lo[i]: hi[i]].tolist())))
+        return out
+
+    def best(self) -> np.ndarray | None:
+        """Mean ``(3, 3)`` of the heaviest component (first row on ties), ``None`` before any measurement."""
+        rows = np.flatnonzero(self.alive[: self.nc])
+        if len(rows) == 0:
+            return None
+        return self.R[rows[np.argmax(self.scores()[rows])]].copy()
+
+
+def _angle(trace: float) -> float:
+    """:func:`symmetric_angle` from its largest trace."""
+    return float(np.arccos(np.clip(0.5 * (trace - 1.0), -1.0, 1.0)))
+
+
 class OrientationMixture:
     """Symmetry-aware max-mixture of Gaussians on SO(3) for one object (DESIGN §5 contract).
 
     >>> mix = OrientationMixture(model.symmetries, gate_deg=30)     # doctest: +SKIP
     >>> mix.add(R_c_o, T_w_c, score)                                 # doctest: +SKIP
     >>> mix.best(), [(c.R_w_o, c.weight, c.cov) for c in mix.components]  # doctest: +SKIP
+
+    The rules are :class:`MixtureBank`'s for one object; ``add`` keeps what it learnt between calls, so that
+    its cost does not grow with the number of components (``_ReferenceMixture`` is the bank itself).
     """
 
     def __init__(self, symmetries, gate_deg: float = 30.0, sigma_deg: float | None = None):
         """``symmetries``: ``(S, 3, 3)`` rotations (identity added first if missing) or an ``ObjectModel``.
         ``gate_deg``: acceptance gate. ``sigma_deg``: see :class:`MixtureBank`."""
-        self._bank = MixtureBank(symmetries, gate_deg=gate_deg, sigma_deg=sigma_deg)
-        self._bank.add_objects(1)
-        self._n = 0
+        self._mix = _SingleMixture(symmetries, gate_deg, sigma_deg)
 
     @property
     def symmetries(self) -> np.ndarray:
         """``(S, 3, 3)`` symmetry rotations in use, identity first."""
-        return self._bank.S
+        return self._mix.S
 
     @property
     def n_measurements(self) -> int:
         """Number of measurements added."""
-        return self._n
+        return self._mix.n
 
     def add(self, R_c_o: np.ndarray, T_w_c: np.ndarray, score: float = 1.0) -> bool:
         """Add one measurement ``R_c_o (3, 3)`` seen from camera ``T_w_c (4, 4)`` with confidence ``score > 0``.
 
         Returns ``True`` if an existing component accepted it, ``False`` if it opened a new one.
-        Raises ``ValueError`` for a non-rotation, a non-rigid pose or a score that is not a positive number.
+        Raises ``InputError`` for a non-rotation, a non-rigid pose or a score that is not a positive number;
+        the mixture is then as it was.
         """
-        R_c_o = so3.check_rotation(np.asarray(R_c_o, dtype=float), "R_c_o")
-        if R_c_o.shape != (3, 3):
-            raise ValueError(f"R_c_o must have shape (3, 3), got {R_c_o.shape}")
-        T_w_c = np.asarray(T_w_c, dtype=float)
-        if T_w_c.shape != (4, 4):
-            raise ValueError(f"T_w_c must have shape (4, 4), got {T_w_c.shape}")
-        se3.check_T(T_w_c, "T_w_c")
-        score = float(score)
-        if not (np.isfinite(score) and score > 0.0):
-            raise ValueError(f"score must be a positive finite number (it is the measurement's weight), got {score}")
-        M = so3.project_to_so3(T_w_c[:3, :3] @ R_c_o)
-        acc = self._bank.add(np.array([0]), np.array([self._n]), M[None], np.array([score]))
-        self._n += 1
-        return bool(acc[0])
+        k = _kernels()
+        M, score = _world_measurement(R_c_o, T_w_c, score, k.rigid_ok)
+        M = np.ascontiguousarray(M)[None]
+        k.polar(M)
+        return self._mix.add(M[0], score)
 
     @property
     def components(self) -> list[Component]:
         """The Gaussian components, heaviest first."""
-        return self._bank.components(0)
+        return self._mix.components()
 
     def best(self) -> np.ndarray:
-        """``R_w_o (3, 3)`` of the heaviest component. Raises ``ValueError`` before any measurement."""
-        comps = self.components
-        if not comps:
-            raise ValueError("OrientationMixture.best(): no measurement added yet")
-        return comps[0].R_w_o
+        """``R_w_o (3, 3)`` of the heaviest component. Raises ``InputError`` before any measurement."""
+        R = self._mix.best()
+        if R is None:
+            raise InputError("OrientationMixture.best(): no measurement added yet")
+        return R
 
     def entropy(self) -> float:
         """Upper bound of the mixture's entropy (nats) from the component covariances (``equ_gmm_entropy``)."""
         comps = self.components
         return mixture_entropy_upper_bound(np.array([c.weight for c in comps]),
                                            np.array([c.cov for c in comps]).reshape(-1, 3, 3))
+
+
+class _ReferenceMixture(OrientationMixture):
+    """:class:`OrientationMixture` on a one-object :class:`MixtureBank`, as it was before it kept its answers
+    between calls: slow (every call re-measures every measurement against every component) and the reference
+    that the tests hold the fast one to."""
+
+    def __init__(self, symmetries, gate_deg: float = 30.0, sigma_deg: float | None = None):
+        self._bank = MixtureBank(symmetries, gate_deg=gate_deg, sigma_deg=sigma_deg)
+        self._bank.add_objects(1)
+        self._n = 0
+
+    @property
+    def symmetries(self) -> np.ndarray:
+        return self._bank.S
+
+    @property
+    def n_measurements(self) -> int:
+        return self._n
+
+    def add(self, R_c_o: np.ndarray, T_w_c: np.ndarray, score: float = 1.0) -> bool:
+        M, score = _world_measurement(R_c_o, T_w_c, score)
+        M = so3.project_to_so3(M)
+        acc = self._bank.add(np.array([0]), np.array([self._n]), M[None], np.array([score]))
+        self._n += 1
+        return bool(acc[0])
+
+    @property
+    def components(self) -> list[Component]:
+        return self._bank.components(0)
+
+    def best(self) -> np.ndarray:
+        comps = self.components
+        if not comps:
+            raise InputError("OrientationMixture.best(): no measurement added yet")
+        return comps[0].R_w_o

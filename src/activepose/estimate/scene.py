@@ -39,6 +39,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from activepose.errors import InputError
 from activepose.geometry import camera, se3
 
 from .alignment import PoseAlignment, PoseRefiner
@@ -225,18 +226,18 @@ class SceneEstimator:
         orientation of a detection at the object's translation when the measurements carry none (also later, when
         a detection starts a new object or its object moved by ``OrientationConfig.reorient_mm``), its edge maps
         for the pose refiner, and parts the detector missed (``ProbeConfig``), in this update and later ones.
-        Raises ``ValueError`` for invalid inputs; the state is unchanged then.
+        Raises ``InputError`` for invalid inputs; the state is unchanged then.
         """
         t_start = time.perf_counter()
         if not isinstance(measurements, Measurements):
-            raise ValueError(f"measurements must be a Measurements, got {type(measurements).__name__}")
+            raise InputError(f"measurements must be a Measurements, got {type(measurements).__name__}")
         T_w_c = np.asarray(T_w_c, dtype=float)
         if T_w_c.shape != (4, 4):
-            raise ValueError(f"T_w_c must have shape (4, 4), got {T_w_c.shape}")
+            raise InputError(f"T_w_c must have shape (4, 4), got {T_w_c.shape}")
         se3.check_T(T_w_c, "T_w_c")
         K = camera.check_K(np.asarray(K, dtype=float))
         if K.shape != (3, 3):
-            raise ValueError(f"K must have shape (3, 3), got {K.shape}")
+            raise InputError(f"K must have shape (3, 3), got {K.shape}")
         if measurements.R_c_o is None and measurer is None and len(measurements):
             _LOG.debug("view %d: no orientation measurements and no measurer", self.n_views)
 

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from activepose.errors import InputError
 from activepose.geometry import se3, so3
 
 from .scene import Measurements
@@ -78,23 +79,23 @@ class NoiseModel:
     def __post_init__(self):
         for name in ("sigma_px", "ref_depth"):
             if not getattr(self, name) > 0:
-                raise ValueError(f"NoiseModel.{name} must be > 0, got {getattr(self, name)}")
+                raise InputError(f"NoiseModel.{name} must be > 0, got {getattr(self, name)}")
         for name in ("rot_sigma_deg", "depth_power", "visibility_gain", "foreshortening_gain", "false_detections"):
             if not getattr(self, name) >= 0:
-                raise ValueError(f"NoiseModel.{name} must be >= 0, got {getattr(self, name)}")
+                raise InputError(f"NoiseModel.{name} must be >= 0, got {getattr(self, name)}")
         if not self.anisotropy >= 1.0:
-            raise ValueError(f"NoiseModel.anisotropy must be >= 1, got {self.anisotropy}")
+            raise InputError(f"NoiseModel.anisotropy must be >= 1, got {self.anisotropy}")
         if not self.covariance_scale > 0:
-            raise ValueError(f"NoiseModel.covariance_scale must be > 0, got {self.covariance_scale}")
+            raise InputError(f"NoiseModel.covariance_scale must be > 0, got {self.covariance_scale}")
         if not 0.0 <= self.outlier_rate <= 1.0:
-            raise ValueError(f"NoiseModel.outlier_rate must be in [0, 1], got {self.outlier_rate}")
+            raise InputError(f"NoiseModel.outlier_rate must be in [0, 1], got {self.outlier_rate}")
         if len(self.outlier_mix) != 3 or min(self.outlier_mix) < 0 or sum(self.outlier_mix) <= 0:
-            raise ValueError(f"NoiseModel.outlier_mix must be 3 non-negative weights, got {self.outlier_mix}")
+            raise InputError(f"NoiseModel.outlier_mix must be 3 non-negative weights, got {self.outlier_mix}")
         lo, hi = self.detect_visib
         if not 0.0 <= lo < hi <= 1.0:
-            raise ValueError(f"NoiseModel.detect_visib must satisfy 0 <= lo < hi <= 1, got {self.detect_visib}")
+            raise InputError(f"NoiseModel.detect_visib must satisfy 0 <= lo < hi <= 1, got {self.detect_visib}")
         if np.linalg.norm(self.face_axis) == 0:
-            raise ValueError("NoiseModel.face_axis must be non-zero")
+            raise InputError("NoiseModel.face_axis must be non-zero")
 
     @classmethod
     def constant(cls, sigma_px: float = 1.5, rot_sigma_deg: float = 5.0, outlier_rate: float = 0.2,

@@ -27,6 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from activepose.errors import InputError
 from activepose.geometry import camera, se3
 
 __all__ = [
@@ -72,19 +73,19 @@ def check_covariances(cov: np.ndarray, name: str = "cov_u", n: int = 2) -> np.nd
     """
     cov = np.asarray(cov, dtype=float)
     if cov.ndim < 2 or cov.shape[-2:] != (n, n):
-        raise ValueError(f"{name} must have shape (..., {n}, {n}), got {cov.shape}")
+        raise InputError(f"{name} must have shape (..., {n}, {n}), got {cov.shape}")
     if not np.all(np.isfinite(cov)):
-        raise ValueError(f"{name} (shape {cov.shape}) contains NaN or infinite values")
+        raise InputError(f"{name} (shape {cov.shape}) contains NaN or infinite values")
     scale = np.abs(cov).max(axis=(-2, -1), keepdims=True)
     asym = np.abs(cov - np.swapaxes(cov, -1, -2)) > 1e-9 * np.maximum(scale, 1e-300)
     if np.any(asym):
         idx = tuple(int(i) for i in np.argwhere(asym.any(axis=(-2, -1)))[0])
-        raise ValueError(f"{name} (shape {cov.shape}) is not symmetric at index {idx}: {cov[idx].tolist()}")
+        raise InputError(f"{name} (shape {cov.shape}) is not symmetric at index {idx}: {cov[idx].tolist()}")
     eig = np.linalg.eigvalsh(cov) if cov.size else np.zeros(cov.shape[:-1])
     bad = ~(eig[..., 0] > _DEGENERATE * np.maximum(eig[..., -1], 0.0)) | ~(eig[..., -1] > 0.0)
     if np.any(bad):
         idx = tuple(int(i) for i in np.argwhere(bad)[0])
-        raise ValueError(
+        raise InputError(
             f"{name} (shape {cov.shape}) is singular or not positive definite at index {idx}: "
             f"eigenvalues {eig[idx].tolist()}"
         )
@@ -96,32 +97,32 @@ def check_measurements(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Validate the inputs of a translation fit; returns ``u (V, 2), cov_u (V, 2, 2), T_w_c (V, 4, 4), K (V, 3, 3)``.
 
-    ``K`` may be one ``(3, 3)`` shared by every view. Raises ``ValueError`` quoting the offending
+    ``K`` may be one ``(3, 3)`` shared by every view. Raises ``InputError`` quoting the offending
     shape or value: wrong shapes, NaNs, non-rigid poses, bad intrinsics, covariances that are not
     positive definite, fewer than ``min_views`` views.
     """
     u = np.asarray(u, dtype=float)
     if u.ndim != 2 or u.shape[1] != 2:
-        raise ValueError(f"u must have shape (K, 2), got {u.shape}")
+        raise InputError(f"u must have shape (K, 2), got {u.shape}")
     V = len(u)
     if V < min_views:
-        raise ValueError(f"need at least {min_views} views to fix a translation, got {V} (u shape {u.shape})")
+        raise InputError(f"need at least {min_views} views to fix a translation, got {V} (u shape {u.shape})")
     if not np.all(np.isfinite(u)):
-        raise ValueError(f"u (shape {u.shape}) contains NaN or infinite values in rows "
+        raise InputError(f"u (shape {u.shape}) contains NaN or infinite values in rows "
                          f"{np.flatnonzero(~np.isfinite(u).all(axis=1)).tolist()}")
     cov_u = np.asarray(cov_u, dtype=float)
     if cov_u.shape != (V, 2, 2):
-        raise ValueError(f"cov_u must have shape ({V}, 2, 2) to match u {u.shape}, got {cov_u.shape}")
+        raise InputError(f"cov_u must have shape ({V}, 2, 2) to match u {u.shape}, got {cov_u.shape}")
     check_covariances(cov_u, "cov_u")
     T_w_c = np.asarray(T_w_c, dtype=float)
     if T_w_c.shape != (V, 4, 4):
-        raise ValueError(f"T_w_c must have shape ({V}, 4, 4) to match u {u.shape}, got {T_w_c.shape}")
+        raise InputError(f"T_w_c must have shape ({V}, 4, 4) to match u {u.shape}, got {T_w_c.shape}")
     se3.check_T(T_w_c, "T_w_c")
     K = np.asarray(K, dtype=float)
     if K.shape == (3, 3):
         K = np.broadcast_to(K, (V, 3, 3))
     elif K.shape != (V, 3, 3):
-        raise ValueError(f"K must have shape (3, 3) or ({V}, 3, 3), got {K.shape}")
+        raise InputError(f"K must have shape (3, 3) or ({V}, 3, 3), got {K.shape}")
     camera.check_K(K)
     return u, cov_u, T_w_c, np.ascontiguousarray(K)
 
@@ -149,15 +150,15 @@ def triangulate(u: np.ndarray, T_w_c: np.ndarray, K: np.ndarray, min_angle_deg: 
 
     Minimises the sum of squared distances to the rays (the multi-view midpoint): a start for
     Gauss-Newton, not an estimate in its own right. ``K`` is ``(3, 3)`` or ``(V, 3, 3)``. Raises
-    ``ValueError`` if the rays are (nearly) parallel, spread less than ``min_angle_deg``, or if the
+    ``InputError`` if the rays are (nearly) parallel, spread less than ``min_angle_deg``, or if the
     point lies behind one of the cameras.
     """
     u = np.asarray(u, dtype=float)
     T_w_c = np.asarray(T_w_c, dtype=float)
     if u.ndim != 2 or u.shape[1] != 2 or len(u) < 2:
-        raise ValueError(f"u must have shape (V, 2) with V >= 2, got {u.shape}")
+        raise InputError(f"u must have shape (V, 2) with V >= 2, got {u.shape}")
     if T_w_c.shape != (len(u), 4, 4):
-        raise ValueError(f"T_w_c must have shape ({len(u)}, 4, 4), got {T_w_c.shape}")
+        raise InputError(f"T_w_c must have shape ({len(u)}, 4, 4), got {T_w_c.shape}")
     c, d = _rays_world(u, T_w_c, np.asarray(K, dtype=float))
     P = np.eye(3) - d[:, :, None] * d[:, None, :]  # projector orthogonal to each ray
     A = P.sum(axis=0)
@@ -166,12 +167,12 @@ def triangulate(u: np.ndarray, T_w_c: np.ndarray, K: np.ndarray, min_angle_deg: 
     cos = np.clip(np.abs(d @ d.T), 0.0, 1.0)
     spread = np.degrees(np.arccos(cos.min()))
     if spread < min_angle_deg:
-        raise ValueError(f"viewing rays are nearly parallel (largest angle {spread:.3g}° < {min_angle_deg}°): "
+        raise InputError(f"viewing rays are nearly parallel (largest angle {spread:.3g}° < {min_angle_deg}°): "
                          "the views do not fix the depth")
     t = np.linalg.solve(A, b)
     z = np.einsum("vi,vi->v", t - c, T_w_c[:, :3, 2])
     if np.any(z <= _Z_MIN):
-        raise ValueError(f"the rays meet behind camera(s) {np.flatnonzero(z <= _Z_MIN).tolist()} "
+        raise InputError(f"the rays meet behind camera(s) {np.flatnonzero(z <= _Z_MIN).tolist()} "
                          f"(depths {np.round(z, 4).tolist()} m): the measurements are inconsistent")
     return t
 
@@ -225,13 +226,13 @@ def translation_jacobian(t_w_o: np.ndarray, T_w_c: np.ndarray, K: np.ndarray) ->
 
     Returns ``(M, V, 2, 3)``, or ``(V, 2, 3)`` for a single point.
 
-    ``project_jacobian(K, p_c) · R_c_w``. Raises ``ValueError`` if the point is behind a camera.
+    ``project_jacobian(K, p_c) · R_c_w``. Raises ``InputError`` if the point is behind a camera.
     """
     t = np.asarray(t_w_o, dtype=float)
     single = t.ndim == 1
     t = np.atleast_2d(t)
     if t.shape[-1] != 3 or t.ndim != 2:
-        raise ValueError(f"t_w_o must have shape (3,) or (M, 3), got {np.shape(t_w_o)}")
+        raise InputError(f"t_w_o must have shape (3,) or (M, 3), got {np.shape(t_w_o)}")
     R_c_w, t_c_w = cameras_from_poses(T_w_c)
     p_c = np.einsum("vij,mj->mvi", R_c_w, t) + t_c_w
     J = camera.project_jacobian(K, p_c, check=True) @ R_c_w
@@ -487,7 +488,7 @@ def fit_translation(
         gate: χ²(2) threshold (default 99 %).
 
     Raises:
-        ValueError: invalid inputs (see :func:`check_measurements`), or no two views fix a point in
+        InputError: invalid inputs (see :func:`check_measurements`), or no two views fix a point in
             front of their cameras (parallel rays, a point behind the cameras).
     """
     u, cov_u, T_w_c, K = check_measurements(u, cov_u, T_w_c, K)
@@ -499,7 +500,7 @@ def fit_translation(
     ia, ib = np.triu_indices(V, 1)
     t_pair, _angle, ok = triangulate_pairs(u[ia], T_w_c[ia], K[ia], u[ib], T_w_c[ib], K[ib])
     if not np.any(ok):
-        raise ValueError(f"no pair of the {V} views triangulates to a point in front of both cameras "
+        raise InputError(f"no pair of the {V} views triangulates to a point in front of both cameras "
                          "(parallel rays or inconsistent centres)")
     ia, ib, t_pair = ia[ok], ib[ok], t_pair[ok]
     P = len(ia)
@@ -510,7 +511,7 @@ def fit_translation(
         t_pair, np.broadcast_to(u, (P, V, 2)), np.broadcast_to(W, (P, V, 2, 2)), valid, R_c_w, t_c_w, K, max_iter
     )
     if not np.any(ok):
-        raise ValueError(f"the {V} views do not fix the depth: every pair of rays is (nearly) parallel")
+        raise InputError(f"the {V} views do not fix the depth: every pair of rays is (nearly) parallel")
     agree = valid | (_innovations(t_pair, H_pair, ok, u, cov_u, R_c_w, t_c_w, K) < gate)
     agree &= ok[:, None]
     cost_pair = np.where(ok, _c, np.inf)

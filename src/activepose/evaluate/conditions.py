@@ -15,6 +15,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from activepose.errors import InputError
 from activepose.geometry import se3, so3
 
 __all__ = ["Condition", "ConditionedScene", "perturb_cameras", "conditioned_loader"]
@@ -48,9 +49,9 @@ class Condition:
 
     def __post_init__(self):
         if self.camera_error not in CAMERA_ERRORS:
-            raise ValueError(f"Condition.camera_error must be one of {CAMERA_ERRORS}, got {self.camera_error!r}")
+            raise InputError(f"Condition.camera_error must be one of {CAMERA_ERRORS}, got {self.camera_error!r}")
         if not (np.isfinite(self.focal_scale) and self.focal_scale > 0):
-            raise ValueError(f"Condition.focal_scale must be finite and > 0, got {self.focal_scale}")
+            raise InputError(f"Condition.focal_scale must be finite and > 0, got {self.focal_scale}")
 
 
 def perturb_cameras(T_w_c: np.ndarray, sigma_mm: float, sigma_deg: float, rng: np.random.Generator,

@@ -20,6 +20,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from activepose.errors import InputError
+
 __all__ = [
     "MIN_SCENES",
     "RateInterval",
@@ -71,20 +73,20 @@ def _counts(successes, trials, name: str) -> tuple[np.ndarray, np.ndarray]:
     s = np.asarray(successes, float)
     t = np.asarray(trials, float)
     if s.ndim != 1 or s.shape != t.shape:
-        raise ValueError(f"{name}: successes and trials must be 1-D of one length (one entry per scene), "
+        raise InputError(f"{name}: successes and trials must be 1-D of one length (one entry per scene), "
                          f"got shapes {s.shape} and {t.shape}")
     if not (np.all(np.isfinite(s)) and np.all(np.isfinite(t))):
-        raise ValueError(f"{name}: successes and trials must be finite")
+        raise InputError(f"{name}: successes and trials must be finite")
     if np.any(t < 0) or np.any(s < 0) or np.any(s > t + 1e-9):
-        raise ValueError(f"{name}: need 0 <= successes <= trials in every scene")
+        raise InputError(f"{name}: need 0 <= successes <= trials in every scene")
     return s, t
 
 
 def _check(level: float, n_boot: int) -> None:
     if not 0.0 < level < 1.0:
-        raise ValueError(f"level must be in (0, 1), got {level}")
+        raise InputError(f"level must be in (0, 1), got {level}")
     if int(n_boot) < 10:
-        raise ValueError(f"n_boot must be >= 10, got {n_boot}")
+        raise InputError(f"n_boot must be >= 10, got {n_boot}")
 
 
 def _draws(n_scenes: int, n_boot: int, seed: int) -> np.ndarray:
@@ -107,7 +109,7 @@ def _difference_samples(successes_a, trials_a, successes_b, trials_b, n_boot: in
     sa, ta = _counts(successes_a, trials_a, f"{name} (a)")
     sb, tb = _counts(successes_b, trials_b, f"{name} (b)")
     if sa.shape != sb.shape:
-        raise ValueError(f"{name}: a and b must have one entry per scene each, got {sa.shape} and {sb.shape}")
+        raise InputError(f"{name}: a and b must have one entry per scene each, got {sa.shape} and {sb.shape}")
     k = (ta > 0) & (tb > 0)
     sa, ta, sb, tb = sa[k], ta[k], sb[k], tb[k]
     if len(ta) == 0:
@@ -172,7 +174,7 @@ def bootstrap_mean_rate(groups: Sequence[tuple], level: float = 0.95, n_boot: in
     """
     _check(level, n_boot)
     if len(groups) == 0:
-        raise ValueError("bootstrap_mean_rate: no groups")
+        raise InputError("bootstrap_mean_rate: no groups")
     est, samples, scenes = [], [], 0
     for g, (grp, ss) in enumerate(zip(groups, np.random.SeedSequence(seed).spawn(len(groups)), strict=True)):
         sub, name = int(ss.generate_state(1)[0]), f"bootstrap_mean_rate (group {g})"
@@ -181,7 +183,7 @@ def bootstrap_mean_rate(groups: Sequence[tuple], level: float = 0.95, n_boot: in
         elif len(grp) == 4:
             e, samp, n = _difference_samples(*grp, n_boot, sub, name)
         else:
-            raise ValueError(f"{name} must be (successes, trials) or (successes_a, trials_a, successes_b, "
+            raise InputError(f"{name} must be (successes, trials) or (successes_a, trials_a, successes_b, "
                              f"trials_b), got {len(grp)} arrays")
         est.append(e)
         samples.append(samp)

@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
+from activepose.errors import InputError
 from activepose.geometry import so3
 
 __all__ = [
@@ -41,11 +42,11 @@ def _sym_set(symmetries, offsets) -> tuple[np.ndarray, np.ndarray]:
     if S.ndim == 2:
         S = S[None]
     if S.ndim != 3 or S.shape[1:] != (3, 3) or len(S) == 0:
-        raise ValueError(f"symmetries must have shape (S, 3, 3), got {S.shape}")
+        raise InputError(f"symmetries must have shape (S, 3, 3), got {S.shape}")
     so3.check_rotation(S, "symmetries")
     o = np.zeros((len(S), 3)) if offsets is None else np.asarray(offsets, dtype=float)
     if o.shape != (len(S), 3):
-        raise ValueError(f"offsets must have shape ({len(S)}, 3) to match symmetries {S.shape}, got {o.shape}")
+        raise InputError(f"offsets must have shape ({len(S)}, 3) to match symmetries {S.shape}, got {o.shape}")
     return S, o
 
 
@@ -55,9 +56,9 @@ def _pose_args(R_est, t_est, R_gt, t_gt):
         so3.check_rotation(R, name, atol=1e-4)
     for name, t in (("t_est", t_est), ("t_gt", t_gt)):
         if t.ndim < 1 or t.shape[-1] != 3:
-            raise ValueError(f"{name} must have shape (..., 3), got {t.shape}")
+            raise InputError(f"{name} must have shape (..., 3), got {t.shape}")
         if not np.all(np.isfinite(t)):
-            raise ValueError(f"{name} (shape {t.shape}) contains NaN or infinite values")
+            raise InputError(f"{name} (shape {t.shape}) contains NaN or infinite values")
     return R_est, t_est, R_gt, t_gt
 
 
@@ -72,7 +73,7 @@ def add_star(R_est, t_est, R_gt, t_gt, points, symmetries, offsets=None) -> floa
     S, o = _sym_set(symmetries, offsets)
     x = np.asarray(points, dtype=float)
     if x.ndim != 2 or x.shape[1] != 3 or len(x) == 0:
-        raise ValueError(f"points must have shape (N, 3), got {x.shape}")
+        raise InputError(f"points must have shape (N, 3), got {x.shape}")
     # Both poses act on x; compare in the ground-truth object frame, where one inverse suffices:
     # R_gtᵀ((R_e x + t_e) - (R_gt (S x + o) + t_gt)) = A x + b - (S x + o).
     A = np.swapaxes(R_gt, -1, -2) @ R_est
@@ -246,7 +247,7 @@ def evaluate_scene(T_est, T_gt, points, symmetries, diameter: float, visib=None,
         v = np.asarray(visib, dtype=float)
         v = v[None] if v.ndim == 1 else v
         if v.ndim != 2 or v.shape[1] != G:
-            raise ValueError(f"visib must have shape (V, {G}) or ({G},), got {np.shape(visib)}")
+            raise InputError(f"visib must have shape (V, {G}) or ({G},), got {np.shape(visib)}")
         ok = v > config.min_visib
         counted = ok.sum(axis=0).astype(float) if config.per_view else ok.any(axis=0).astype(float)
     match, err = match_estimates(T_est[:, :3, :3], T_est[:, :3, 3], T_gt[:, :3, :3], T_gt[:, :3, 3],

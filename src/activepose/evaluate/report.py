@@ -20,6 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
+from activepose.errors import InputError
+
 from ..io import atomic_write_bytes, atomic_write_text
 
 __all__ = [
@@ -47,11 +49,11 @@ def _fraction(row: Mapping, key: str, i: int) -> float | None:
     try:
         v = float(v)
     except (TypeError, ValueError):
-        raise ValueError(f"rows[{i}][{key!r}] must be a number, got {v!r}") from None
+        raise InputError(f"rows[{i}][{key!r}] must be a number, got {v!r}") from None
     if math.isnan(v):
         return None
     if not 0.0 <= v <= 1.0:
-        raise ValueError(f"rows[{i}][{key!r}] = {v} is not a fraction in [0, 1] (pass fractions, not percentages)")
+        raise InputError(f"rows[{i}][{key!r}] = {v} is not a fraction in [0, 1] (pass fractions, not percentages)")
     return v
 
 
@@ -66,7 +68,7 @@ def _view_count(v) -> int:
     except (TypeError, ValueError, OverflowError):
         ok = False
     if not ok:
-        raise ValueError(f"'views' must be a positive integer, got {v!r}")
+        raise InputError(f"'views' must be a positive integer, got {v!r}")
     return n
 
 
@@ -74,23 +76,23 @@ def _pivot(rows: Sequence[Mapping], group_key: str, normalise, group_label) -> s
     """Markdown table: one row per part, (ADD*, 5mm/10°) columns per value of ``group_key``."""
     rows = list(rows)
     if not rows:
-        raise ValueError("no rows to tabulate: rows is empty")
+        raise InputError("no rows to tabulate: rows is empty")
     cells: dict[tuple[str, object], dict[str, float | None]] = {}
     parts: list[str] = []
     groups: list = []
     for i, row in enumerate(rows):
         if not isinstance(row, Mapping):
-            raise ValueError(f"rows[{i}] must be a dict, got {type(row).__name__}")
+            raise InputError(f"rows[{i}] must be a dict, got {type(row).__name__}")
         for key in ("part", group_key):
             if key not in row:
-                raise ValueError(f"rows[{i}] has no {key!r} key (keys: {sorted(row)})")
+                raise InputError(f"rows[{i}] has no {key!r} key (keys: {sorted(row)})")
         part = str(row["part"])
         try:
             group = normalise(row[group_key])
         except ValueError as e:
-            raise ValueError(f"rows[{i}]: {e}") from None
+            raise InputError(f"rows[{i}]: {e}") from None
         if (part, group) in cells:
-            raise ValueError(f"rows[{i}] repeats part {part!r} with {group_key}={group!r}")
+            raise InputError(f"rows[{i}] repeats part {part!r} with {group_key}={group!r}")
         cells[part, group] = {key: _fraction(row, key, i) for key, _ in _METRICS}
         if part not in parts:
             parts.append(part)
@@ -122,7 +124,7 @@ def accuracy_table(rows: Iterable[Mapping]) -> str:
     ignored). One table row per part in order of first appearance, columns
     ``"ADD* (4 views)", "5mm/10° (4 views)", ...`` for every view count present, ascending;
     a **Mean** row (unweighted over parts) when there is more than one part. Missing values
-    show as "–". Raises ``ValueError`` on empty input, duplicates or values outside [0, 1].
+    show as "–". Raises ``InputError`` on empty input, duplicates or values outside [0, 1].
     """
     return _pivot(list(rows), "views", _view_count, lambda v: f"{v} view" + ("" if v == 1 else "s"))
 
@@ -147,19 +149,19 @@ def write_csv(path: str | os.PathLike, rows: Iterable[Mapping], columns: Sequenc
     rows = list(rows)
     if columns is None:
         if not rows:
-            raise ValueError("write_csv got no rows and no columns: nothing to write")
+            raise InputError("write_csv got no rows and no columns: nothing to write")
         columns = list(dict.fromkeys(k for r in rows for k in r))
     columns = [str(c) for c in columns]
     if not columns:
-        raise ValueError("write_csv needs at least one column, got none")
+        raise InputError("write_csv needs at least one column, got none")
     if len(set(columns)) != len(columns):
-        raise ValueError(f"columns must be unique, got {columns}")
+        raise InputError(f"columns must be unique, got {columns}")
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=columns, extrasaction="ignore", lineterminator="\n")
     w.writeheader()
     for i, r in enumerate(rows):
         if not isinstance(r, Mapping):
-            raise ValueError(f"rows[{i}] must be a dict, got {type(r).__name__}")
+            raise InputError(f"rows[{i}] must be a dict, got {type(r).__name__}")
         w.writerow({c: r.get(c, "") for c in columns})
     return atomic_write_text(path, buf.getvalue())
 
@@ -167,7 +169,7 @@ def write_csv(path: str | os.PathLike, rows: Iterable[Mapping], columns: Sequenc
 def write_markdown(path: str | os.PathLike, text: str) -> Path:
     """Write markdown ``text`` to ``path`` atomically (ending in a newline); returns the path."""
     if not isinstance(text, str):
-        raise ValueError(f"text must be a str, got {type(text).__name__}")
+        raise InputError(f"text must be a str, got {type(text).__name__}")
     return atomic_write_text(path, text if text.endswith("\n") else text + "\n")
 
 
@@ -177,16 +179,16 @@ def _series(name: str, n_views, values) -> tuple[np.ndarray, np.ndarray]:
     x = np.asarray(n_views, dtype=float)
     y = np.asarray(values, dtype=float)
     if x.ndim != 1 or len(x) == 0:
-        raise ValueError(f"{name}: n_views must have shape (n,) with n >= 1, got {x.shape}")
+        raise InputError(f"{name}: n_views must have shape (n,) with n >= 1, got {x.shape}")
     if y.ndim == 1:
         y = y[None]
     if y.ndim != 2 or y.shape[1] != len(x) or y.shape[0] == 0:
-        raise ValueError(
+        raise InputError(
             f"{name}: values must have shape ({len(x)},) or (seeds, {len(x)}) to match n_views {x.shape}, "
             f"got {np.shape(values)}"
         )
     if not np.all(np.isfinite(x)):
-        raise ValueError(f"{name}: n_views contains NaN or infinite values")
+        raise InputError(f"{name}: n_views contains NaN or infinite values")
     return x, y
 
 
@@ -241,16 +243,16 @@ def plot_curves(curves: Mapping[str, tuple], path: str | os.PathLike, ylabel: st
             percentages of the default ``ylabel``; pass 1 to plot values as given.
         ylim: y range; by default matplotlib's.
 
-    Returns the path. Raises ``ValueError`` for no curves or mismatched shapes.
+    Returns the path. Raises ``InputError`` for no curves or mismatched shapes.
     """
     if not curves:
-        raise ValueError("plot_curves needs at least one curve, got none")
+        raise InputError("plot_curves needs at least one curve, got none")
     data = {}
     for label, curve in curves.items():
         try:
             n_views, values = curve
         except (TypeError, ValueError):
-            raise ValueError(f"curve {label!r} must be a pair (n_views, values)") from None
+            raise InputError(f"curve {label!r} must be a pair (n_views, values)") from None
         data[str(label)] = _series(f"curve {label!r}", n_views, values)
     fig = _new_figure(figsize, dpi)
     ax = fig.add_subplot()

@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from activepose.errors import InputError
+
 __all__ = [
     "check_K",
     "intrinsics",
@@ -29,21 +31,21 @@ def check_K(K: np.ndarray, name: str = "K") -> np.ndarray:
     """Return ``K`` (``(3, 3)``, or a stack ``(N, 3, 3)`` / ``(..., 3, 3)``) as floats after validating it.
 
     Requires finite entries, ``fx, fy > 0``, ``K[1, 0] == 0`` and last row ``[0, 0, 1]``;
-    raises ``ValueError`` naming ``name`` and the problem otherwise.
+    raises ``InputError`` naming ``name`` and the problem otherwise.
     """
     K = np.asarray(K, dtype=float)
     if K.ndim < 2 or K.shape[-2:] != (3, 3):
-        raise ValueError(f"{name} must have shape (3, 3) or (N, 3, 3), got {K.shape}")
+        raise InputError(f"{name} must have shape (3, 3) or (N, 3, 3), got {K.shape}")
     if not np.all(np.isfinite(K)):
-        raise ValueError(f"{name} (shape {K.shape}) contains NaN or infinite values")
+        raise InputError(f"{name} (shape {K.shape}) contains NaN or infinite values")
     if np.any(K[..., 2, :] != np.array([0.0, 0.0, 1.0])):
-        raise ValueError(f"{name} (shape {K.shape}) last row must be [0, 0, 1], got {K[..., 2, :].tolist()}")
+        raise InputError(f"{name} (shape {K.shape}) last row must be [0, 0, 1], got {K[..., 2, :].tolist()}")
     if np.any(K[..., 1, 0] != 0.0):
-        raise ValueError(
+        raise InputError(
             f"{name} (shape {K.shape}) must be upper triangular, K[1, 0] = {K[..., 1, 0].tolist()}"
         )
     if np.any(K[..., 0, 0] <= 0.0) or np.any(K[..., 1, 1] <= 0.0):
-        raise ValueError(
+        raise InputError(
             f"{name} (shape {K.shape}) needs fx, fy > 0, got fx={K[..., 0, 0].tolist()}, "
             f"fy={K[..., 1, 1].tolist()}"
         )
@@ -80,7 +82,7 @@ def scale_K(K: np.ndarray, sx: float, sy: float | None = None) -> np.ndarray:
     K = check_K(K)
     sy = sx if sy is None else sy
     if not (sx > 0 and sy > 0):
-        raise ValueError(f"scale factors must be > 0, got sx={sx}, sy={sy}")
+        raise InputError(f"scale factors must be > 0, got sx={sx}, sy={sy}")
     out = K.copy()
     out[..., 0, 0] *= sx
     out[..., 0, 1] *= sx
@@ -93,14 +95,14 @@ def scale_K(K: np.ndarray, sx: float, sy: float | None = None) -> np.ndarray:
 def _check_points(p_c: np.ndarray) -> np.ndarray:
     p_c = np.asarray(p_c, dtype=float)
     if p_c.ndim < 1 or p_c.shape[-1] != 3:
-        raise ValueError(f"p_c must have shape (..., 3), got {p_c.shape}")
+        raise InputError(f"p_c must have shape (..., 3), got {p_c.shape}")
     return p_c
 
 
 def _check_in_front(z: np.ndarray) -> None:
     behind = ~(z > 0.0)  # NaN counts as behind, it would poison every later step the same way
     if np.any(behind):
-        raise ValueError(
+        raise InputError(
             f"{int(np.count_nonzero(behind))} of {z.size} points are behind the camera (z <= 0); "
             "pass check=False to skip this test"
         )
@@ -109,7 +111,7 @@ def _check_in_front(z: np.ndarray) -> None:
 def project(K: np.ndarray, p_c: np.ndarray, check: bool = True) -> np.ndarray:
     """Project camera-frame points ``p_c (..., 3)`` to pixels ``(..., 2)``.
 
-    ``check=True`` validates ``K`` and raises ``ValueError`` if any point has ``z <= 0``;
+    ``check=True`` validates ``K`` and raises ``InputError`` if any point has ``z <= 0``;
     ``check=False`` skips both, for inner loops on data already known to be valid.
     """
     p_c = _check_points(p_c)
@@ -158,12 +160,12 @@ def back_project(K: np.ndarray, uv: np.ndarray, depth: np.ndarray) -> np.ndarray
     K = check_K(K)
     uv = np.asarray(uv, dtype=float)
     if uv.ndim < 1 or uv.shape[-1] != 2:
-        raise ValueError(f"uv must have shape (..., 2), got {uv.shape}")
+        raise InputError(f"uv must have shape (..., 2), got {uv.shape}")
     depth = np.asarray(depth, dtype=float)
     try:
         np.broadcast_shapes(uv.shape[:-1], depth.shape)
     except ValueError:
-        raise ValueError(
+        raise InputError(
             f"depth {depth.shape} does not broadcast with uv {uv.shape} minus its last axis"
         ) from None
     return _normalised_coords(K, uv) * depth[..., None]
@@ -174,6 +176,6 @@ def pixel_rays(K: np.ndarray, uv: np.ndarray) -> np.ndarray:
     K = check_K(K)
     uv = np.asarray(uv, dtype=float)
     if uv.ndim < 1 or uv.shape[-1] != 2:
-        raise ValueError(f"uv must have shape (..., 2), got {uv.shape}")
+        raise InputError(f"uv must have shape (..., 2), got {uv.shape}")
     d = _normalised_coords(K, uv)
     return d / np.linalg.norm(d, axis=-1, keepdims=True)

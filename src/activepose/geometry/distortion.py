@@ -22,6 +22,8 @@ from collections import OrderedDict
 
 import numpy as np
 
+from activepose.errors import InputError
+
 from .camera import check_K
 
 __all__ = [
@@ -45,30 +47,30 @@ def check_dist(dist, where: str = "dist") -> np.ndarray | None:
     """One camera's distortion ``(k1, k2, p1, p2[, k3])`` → float ``(5,)`` (``k3 = 0`` when 4 are given), or
     ``None`` for ``None`` or all zeros. A ``(1, N)`` / ``(N, 1)`` array (OpenCV's) is accepted.
 
-    Raises ``ValueError`` naming ``where`` for another length (8, the rational model, included), NaN or
+    Raises ``InputError`` naming ``where`` for another length (8, the rational model, included), NaN or
     infinite values and non-numeric entries."""
     if dist is None:
         return None
     if isinstance(dist, (str, bytes)):
-        raise ValueError(f"{where}: distortion must be 4 or 5 numbers (k1, k2, p1, p2[, k3]), got {dist!r:.80}")
+        raise InputError(f"{where}: distortion must be 4 or 5 numbers (k1, k2, p1, p2[, k3]), got {dist!r:.80}")
     try:
         a = np.asarray(dist)
     except (TypeError, ValueError):  # ragged sequences
-        raise ValueError(f"{where}: distortion must be 4 or 5 numbers (k1, k2, p1, p2[, k3]), "
+        raise InputError(f"{where}: distortion must be 4 or 5 numbers (k1, k2, p1, p2[, k3]), "
                          f"got {dist!r:.80}") from None
     if a.dtype.kind not in "iuf":  # strings, None, objects, booleans
-        raise ValueError(f"{where}: distortion coefficients must be numbers, got {dist!r:.80}")
+        raise InputError(f"{where}: distortion coefficients must be numbers, got {dist!r:.80}")
     if a.ndim == 2 and 1 in a.shape:
         a = a.ravel()
     if a.ndim != 1:
-        raise ValueError(f"{where}: distortion must be a flat list of 4 or 5 numbers, got shape {a.shape}")
+        raise InputError(f"{where}: distortion must be a flat list of 4 or 5 numbers, got shape {a.shape}")
     if len(a) not in (4, 5):
         extra = " (8: the rational model, not supported)" if len(a) == 8 else ""
-        raise ValueError(f"{where}: distortion needs 4 or 5 coefficients (k1, k2, p1, p2[, k3]), got {len(a)}"
+        raise InputError(f"{where}: distortion needs 4 or 5 coefficients (k1, k2, p1, p2[, k3]), got {len(a)}"
                          f"{extra}: {a.tolist()}")
     a = a.astype(float)
     if not np.all(np.isfinite(a)):
-        raise ValueError(f"{where}: distortion coefficients must be finite, got {a.tolist()}")
+        raise InputError(f"{where}: distortion coefficients must be finite, got {a.tolist()}")
     out = np.zeros(5)
     out[: len(a)] = a
     return None if not np.any(out) else out
@@ -77,7 +79,7 @@ def check_dist(dist, where: str = "dist") -> np.ndarray | None:
 def _xy(xy, name: str) -> np.ndarray:
     xy = np.asarray(xy, dtype=float)
     if xy.ndim < 1 or xy.shape[-1] != 2:
-        raise ValueError(f"{name} must have shape (..., 2), got {xy.shape}")
+        raise InputError(f"{name} must have shape (..., 2), got {xy.shape}")
     return xy
 
 
@@ -186,10 +188,10 @@ def project_points(P_c: np.ndarray, K: np.ndarray, dist) -> np.ndarray:
     camera ``K (3, 3)``, ``dist``: ``cv::projectPoints`` with zero rotation and translation."""
     P_c = np.asarray(P_c, dtype=float)
     if P_c.ndim < 1 or P_c.shape[-1] != 3:
-        raise ValueError(f"P_c must have shape (..., 3), got {P_c.shape}")
+        raise InputError(f"P_c must have shape (..., 3), got {P_c.shape}")
     behind = ~(P_c[..., 2] > 0.0)
     if np.any(behind):
-        raise ValueError(f"{int(np.count_nonzero(behind))} of {behind.size} points are behind the camera (z <= 0)")
+        raise InputError(f"{int(np.count_nonzero(behind))} of {behind.size} points are behind the camera (z <= 0)")
     K = check_K(K)
     return _to_pixels(K, distort_normalized(P_c[..., :2] / P_c[..., 2:3], dist))
 
@@ -274,16 +276,16 @@ def _map(kind: str, K: np.ndarray, d: np.ndarray, H: int, W: int) -> _Map:
 def _check_K1(K, where: str) -> np.ndarray:
     K = check_K(K, f"{where}: K")
     if K.shape != (3, 3):
-        raise ValueError(f"{where}: K must have shape (3, 3), got {K.shape}")
+        raise InputError(f"{where}: K must have shape (3, 3), got {K.shape}")
     return K
 
 
 def _check_image(image, where: str) -> np.ndarray:
     image = np.asarray(image)
     if image.ndim not in (2, 3) or image.shape[0] < 1 or image.shape[1] < 1:
-        raise ValueError(f"{where}: expected an (H, W) or (H, W, C) image, got shape {image.shape}")
+        raise InputError(f"{where}: expected an (H, W) or (H, W, C) image, got shape {image.shape}")
     if image.dtype.kind not in "iuf":
-        raise ValueError(f"{where}: expected integer or float pixels, got {image.dtype}")
+        raise InputError(f"{where}: expected integer or float pixels, got {image.dtype}")
     return image
 
 

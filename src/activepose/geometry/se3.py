@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from activepose.errors import InputError
+
 from . import so3
 
 __all__ = [
@@ -37,13 +39,13 @@ def make_T(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     R = np.asarray(R, dtype=float)
     t = np.asarray(t, dtype=float)
     if R.ndim < 2 or R.shape[-2:] != (3, 3):
-        raise ValueError(f"R must have shape (..., 3, 3), got {R.shape}")
+        raise InputError(f"R must have shape (..., 3, 3), got {R.shape}")
     if t.ndim < 1 or t.shape[-1] != 3:
-        raise ValueError(f"t must have shape (..., 3), got {t.shape}")
+        raise InputError(f"t must have shape (..., 3), got {t.shape}")
     try:
         batch = np.broadcast_shapes(R.shape[:-2], t.shape[:-1])
     except ValueError:
-        raise ValueError(
+        raise InputError(
             f"R {R.shape} and t {t.shape} have leading dimensions that do not broadcast"
         ) from None
     T = np.zeros(batch + (4, 4))
@@ -60,7 +62,7 @@ def inv_T(T: np.ndarray) -> np.ndarray:
     """
     T = np.asarray(T, dtype=float)
     if T.ndim < 2 or T.shape[-2:] != (4, 4):
-        raise ValueError(f"T must have shape (..., 4, 4), got {T.shape}")
+        raise InputError(f"T must have shape (..., 4, 4), got {T.shape}")
     Rt = np.swapaxes(T[..., :3, :3], -1, -2)
     return make_T(Rt, -np.einsum("...ij,...j->...i", Rt, T[..., :3, 3]))
 
@@ -74,16 +76,16 @@ def transform_points(T: np.ndarray, p: np.ndarray) -> np.ndarray:
     T = np.asarray(T, dtype=float)
     p = np.asarray(p, dtype=float)
     if T.ndim < 2 or T.shape[-2:] != (4, 4):
-        raise ValueError(f"T must have shape (4, 4) or (..., 4, 4), got {T.shape}")
+        raise InputError(f"T must have shape (4, 4) or (..., 4, 4), got {T.shape}")
     if p.ndim < 1 or p.shape[-1] != 3:
-        raise ValueError(f"p must have shape (..., N, 3), (N, 3) or (3,), got {p.shape}")
+        raise InputError(f"p must have shape (..., N, 3), (N, 3) or (3,), got {p.shape}")
     single = p.ndim == 1
     if single:
         p = p[None, :]
     try:
         np.broadcast_shapes(T.shape[:-2], p.shape[:-2])
     except ValueError:
-        raise ValueError(
+        raise InputError(
             f"T {T.shape} and p {p.shape} have leading dimensions that do not broadcast"
         ) from None
     out = np.einsum("...ij,...nj->...ni", T[..., :3, :3], p) + T[..., None, :3, 3]
@@ -92,12 +94,12 @@ def transform_points(T: np.ndarray, p: np.ndarray) -> np.ndarray:
 
 def check_point(p, name: str = "p") -> np.ndarray:
     """``p`` as a ``(3,)`` float array (``None``: the origin) after checking it is 3 finite numbers;
-    ``ValueError`` naming ``name`` otherwise."""
+    ``InputError`` naming ``name`` otherwise."""
     if p is None:
         return np.zeros(3)
     out = np.asarray(p, dtype=float).reshape(-1)
     if out.shape != (3,) or not np.all(np.isfinite(out)):
-        raise ValueError(f"{name} must be 3 finite numbers, got {p!r}")
+        raise InputError(f"{name} must be 3 finite numbers, got {p!r}")
     return out
 
 
@@ -105,17 +107,17 @@ def check_T(T: np.ndarray, name: str = "T", atol: float = 1e-5) -> np.ndarray:
     """Return ``T`` as a float array after checking it holds rigid transforms ``(..., 4, 4)``.
 
     Checks shape, finiteness, that the rotation block is a rotation (within ``atol``) and that
-    the last row is ``[0, 0, 0, 1]``. Raises ``ValueError`` naming ``name`` and the problem.
+    the last row is ``[0, 0, 0, 1]``. Raises ``InputError`` naming ``name`` and the problem.
     """
     T = np.asarray(T, dtype=float)
     if T.ndim < 2 or T.shape[-2:] != (4, 4):
-        raise ValueError(f"{name} must have shape (..., 4, 4), got {T.shape}")
+        raise InputError(f"{name} must have shape (..., 4, 4), got {T.shape}")
     if not np.all(np.isfinite(T)):
-        raise ValueError(f"{name} (shape {T.shape}) contains NaN or infinite values")
+        raise InputError(f"{name} (shape {T.shape}) contains NaN or infinite values")
     bad_row = np.any(np.abs(T[..., 3, :] - _LAST_ROW) > atol, axis=-1)
     if np.any(bad_row):
         idx = tuple(int(i) for i in np.argwhere(bad_row)[0]) if bad_row.ndim else ()
-        raise ValueError(
+        raise InputError(
             f"{name} (shape {T.shape}) last row must be [0, 0, 0, 1], got {T[idx][3].tolist()}"
             + (f" at index {idx}" if idx else "")
         )
@@ -130,7 +132,7 @@ def se3_exp(xi: np.ndarray) -> np.ndarray:
     """
     xi = np.asarray(xi, dtype=float)
     if xi.ndim < 1 or xi.shape[-1] != 6:
-        raise ValueError(f"xi must have shape (..., 6), got {xi.shape}")
+        raise InputError(f"xi must have shape (..., 6), got {xi.shape}")
     rho, phi = xi[..., :3], xi[..., 3:]
     V = so3.right_jacobian(-phi)
     return make_T(so3.exp(phi), np.einsum("...ij,...j->...i", V, rho))
@@ -143,7 +145,7 @@ def se3_log(T: np.ndarray) -> np.ndarray:
     """
     T = np.asarray(T, dtype=float)
     if T.ndim < 2 or T.shape[-2:] != (4, 4):
-        raise ValueError(f"T must have shape (..., 4, 4), got {T.shape}")
+        raise InputError(f"T must have shape (..., 4, 4), got {T.shape}")
     phi = so3.log(T[..., :3, :3])
     rho = np.einsum("...ij,...j->...i", so3.right_jacobian_inv(-phi), T[..., :3, 3])
     return np.concatenate([rho, phi], axis=-1)
@@ -159,7 +161,7 @@ def pose_error(T_a: np.ndarray, T_b: np.ndarray) -> tuple[np.ndarray, np.ndarray
     T_b = np.asarray(T_b, dtype=float)
     for name, T in (("T_a", T_a), ("T_b", T_b)):
         if T.ndim < 2 or T.shape[-2:] != (4, 4):
-            raise ValueError(f"{name} must have shape (..., 4, 4), got {T.shape}")
+            raise InputError(f"{name} must have shape (..., 4, 4), got {T.shape}")
     angle = so3.angle_between(T_a[..., :3, :3], T_b[..., :3, :3])
     dist = np.linalg.norm(T_a[..., :3, 3] - T_b[..., :3, 3], axis=-1)
     return angle, dist

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from activepose.errors import InputError
+
 __all__ = [
     "hat",
     "vee",
@@ -178,20 +180,20 @@ def is_rotation(R: np.ndarray, atol: float = 1e-5) -> np.ndarray:
 
 
 def check_rotation(R: np.ndarray, name: str = "R", atol: float = 1e-5) -> np.ndarray:
-    """Return ``R`` as float array after checking every matrix is a rotation; ``ValueError`` otherwise."""
+    """Return ``R`` as float array after checking every matrix is a rotation; ``InputError`` otherwise."""
     R = np.asarray(R, dtype=float)
     if R.ndim < 2 or R.shape[-2:] != (3, 3):
-        raise ValueError(f"{name} must have shape (..., 3, 3), got {R.shape}")
+        raise InputError(f"{name} must have shape (..., 3, 3), got {R.shape}")
     finite = np.all(np.isfinite(R), axis=(-2, -1))
     if not np.all(finite):
         n_bad = int(np.size(finite) - np.count_nonzero(finite))
-        raise ValueError(f"{name} (shape {R.shape}) contains NaN or infinite values in {n_bad} matrices")
+        raise InputError(f"{name} (shape {R.shape}) contains NaN or infinite values in {n_bad} matrices")
     ok = np.asarray(is_rotation(R, atol))
     if not np.all(ok):
         bad = tuple(int(i) for i in np.argwhere(~ok)[0]) if ok.ndim else ()
         Rb = R[bad]
         where = f" at index {bad}" if bad else ""
-        raise ValueError(
+        raise InputError(
             f"{name} (shape {R.shape}) is not a rotation matrix{where}: det={np.linalg.det(Rb):.6f}, "
             f"|RᵀR - I|max={np.abs(Rb.T @ Rb - np.eye(3)).max():.2e}"
         )

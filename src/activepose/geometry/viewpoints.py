@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from activepose.errors import InputError
+
 from . import so3
 from .se3 import make_T
 
@@ -41,29 +43,29 @@ def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = (0.0, 0.0, 1.0
     ``up`` is (anti)parallel to the viewing direction (sine of the angle below 1e-6) the roll is
     undefined and world ``+y`` is used as the up hint instead, or ``+x`` when the viewing
     direction is itself along y. Leading dimensions of the three arguments broadcast.
-    Raises ``ValueError`` where ``eye == target``.
+    Raises ``InputError`` where ``eye == target``.
     """
     eye = np.asarray(eye, dtype=float)
     target = np.asarray(target, dtype=float)
     up = np.asarray(up, dtype=float)
     for name, a in (("eye", eye), ("target", target), ("up", up)):
         if a.ndim < 1 or a.shape[-1] != 3:
-            raise ValueError(f"{name} must have shape (..., 3), got {a.shape}")
+            raise InputError(f"{name} must have shape (..., 3), got {a.shape}")
     try:
         batch = np.broadcast_shapes(eye.shape[:-1], target.shape[:-1], up.shape[:-1])
     except ValueError:
-        raise ValueError(
+        raise InputError(
             f"eye {eye.shape}, target {target.shape} and up {up.shape} do not broadcast"
         ) from None
     eye = np.broadcast_to(eye, batch + (3,))
     f = np.broadcast_to(target, batch + (3,)) - eye
     fn = np.linalg.norm(f, axis=-1, keepdims=True)
     if np.any(fn == 0.0):
-        raise ValueError(f"eye and target coincide for {int(np.count_nonzero(fn == 0.0))} poses")
+        raise InputError(f"eye and target coincide for {int(np.count_nonzero(fn == 0.0))} poses")
     z = f / fn
     upn = np.linalg.norm(up, axis=-1, keepdims=True)
     if np.any(upn == 0.0):
-        raise ValueError("up must be a non-zero vector")
+        raise InputError("up must be a non-zero vector")
     up = np.broadcast_to(up / upn, batch + (3,))
 
     x = np.cross(z, up)
@@ -89,9 +91,9 @@ def fibonacci_hemisphere(n: int, max_polar_deg: float = 90.0) -> np.ndarray:
     """
     n = int(n)
     if n < 1:
-        raise ValueError(f"n must be >= 1, got {n}")
+        raise InputError(f"n must be >= 1, got {n}")
     if not 0.0 < max_polar_deg <= 180.0:
-        raise ValueError(f"max_polar_deg must be in (0, 180], got {max_polar_deg}")
+        raise InputError(f"max_polar_deg must be in (0, 180], got {max_polar_deg}")
     i = np.arange(n)
     z = 1.0 - (1.0 - np.cos(np.radians(max_polar_deg))) * (i + 0.5) / n
     r = np.sqrt(np.clip(1.0 - z * z, 0.0, None))
@@ -125,7 +127,7 @@ def view_sphere_rotations(
     """
     n_inplane = int(n_inplane)
     if n_inplane < 1:
-        raise ValueError(f"n_inplane must be >= 1, got {n_inplane}")
+        raise InputError(f"n_inplane must be >= 1, got {n_inplane}")
     d = fibonacci_hemisphere(n_views, max_polar_deg)
     R_o_c = look_at(d, np.zeros(3), up=(0.0, 0.0, 1.0))[..., :3, :3]
     R_c_o = np.swapaxes(R_o_c, -1, -2)
@@ -160,12 +162,12 @@ def candidate_views(
     n = int(n)
     d_min, d_max = (float(v) for v in distance_range)
     if not 0.0 < d_min <= d_max:
-        raise ValueError(f"distance_range must satisfy 0 < min <= max, got {distance_range}")
+        raise InputError(f"distance_range must satisfy 0 < min <= max, got {distance_range}")
     if not 0.0 < max_polar_deg <= 90.0:
-        raise ValueError(f"max_polar_deg must be in (0, 90] to stay above the floor, got {max_polar_deg}")
+        raise InputError(f"max_polar_deg must be in (0, 90] to stay above the floor, got {max_polar_deg}")
     center = np.asarray(center, dtype=float)
     if center.shape != (3,):
-        raise ValueError(f"center must have shape (3,), got {center.shape}")
+        raise InputError(f"center must have shape (3,), got {center.shape}")
 
     dirs = fibonacci_hemisphere(n, max_polar_deg)
     offset = 0.5

@@ -27,6 +27,8 @@ from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 
+from activepose.errors import InputError
+
 from ..geometry.camera import back_project, intrinsics
 from ..geometry.viewpoints import view_sphere_rotations
 from ..render.edges import EdgeParams, edge_maps, outline_dense_edges
@@ -79,16 +81,16 @@ class TemplateConfig:
 
     def __post_init__(self):
         if self.n_views < 1 or self.n_inplane < 1 or self.n_features < 1:
-            raise ValueError(f"n_views, n_inplane, n_features must be >= 1, got {self.n_views}, "
+            raise InputError(f"n_views, n_inplane, n_features must be >= 1, got {self.n_views}, "
                              f"{self.n_inplane}, {self.n_features}")
         if self.n_edge_points < 1:
-            raise ValueError(f"n_edge_points must be >= 1, got {self.n_edge_points}")
+            raise InputError(f"n_edge_points must be >= 1, got {self.n_edge_points}")
         if self.n_features > 255:
-            raise ValueError(f"n_features must be <= 255 (stored as uint8 indices), got {self.n_features}")
+            raise InputError(f"n_features must be <= 255 (stored as uint8 indices), got {self.n_features}")
         if not self.dense_radius_mm >= 0:
-            raise ValueError(f"dense_radius_mm must be >= 0, got {self.dense_radius_mm}")
+            raise InputError(f"dense_radius_mm must be >= 0, got {self.dense_radius_mm}")
         if not 0.0 < self.fill <= 1.5:
-            raise ValueError(f"fill must be in (0, 1.5], got {self.fill}")
+            raise InputError(f"fill must be in (0, 1.5], got {self.fill}")
 
     def key_dict(self) -> dict:
         d = asdict(self)
@@ -187,11 +189,11 @@ def render_templates(model, z_r: float, roi_size: int, config: TemplateConfig, p
     """
     z_r, roi_size = float(z_r), int(roi_size)
     if not z_r > 0:
-        raise ValueError(f"z_r must be > 0 m, got {z_r}")
+        raise InputError(f"z_r must be > 0 m, got {z_r}")
     if roi_size < 16 or roi_size > 1024:
-        raise ValueError(f"roi_size must be in [16, 1024], got {roi_size}")
+        raise InputError(f"roi_size must be in [16, 1024], got {roi_size}")
     if z_r <= 0.5 * model.diameter:
-        raise ValueError(f"z_r = {z_r:.3f} m puts the camera inside the part (diameter {model.diameter:.3f} m)")
+        raise InputError(f"z_r = {z_r:.3f} m puts the camera inside the part (diameter {model.diameter:.3f} m)")
     t0 = time.perf_counter()
     focal = config.focal or config.fill * roi_size * z_r / model.diameter
     c = (roi_size - 1) / 2.0
@@ -256,7 +258,7 @@ def render_templates(model, z_r: float, roi_size: int, config: TemplateConfig, p
             view_idx.append(vi)
             roll_idx.append(j)
     if not R_list:
-        raise ValueError(f"{model.name}: no template has {config.min_features} features; is the part "
+        raise InputError(f"{model.name}: no template has {config.min_features} features; is the part "
                          f"visible at z_r = {z_r} m with focal {focal:.1f} px?")
     R_c_o = np.stack(R_list)
     view_idx = np.array(view_idx)

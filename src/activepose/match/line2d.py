@@ -30,6 +30,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from activepose.errors import InputError
+
 from .bins import N_BINS
 
 __all__ = [
@@ -75,12 +77,12 @@ class Line2DParams:
 def _check_edge(edge: np.ndarray, name: str = "edge") -> np.ndarray:
     edge = np.asarray(edge)
     if edge.ndim != 2 or min(edge.shape) < 3:
-        raise ValueError(f"{name} must be a 2-D edge map (H, W) with H, W >= 3, got shape {edge.shape}")
+        raise InputError(f"{name} must be a 2-D edge map (H, W) with H, W >= 3, got shape {edge.shape}")
     if edge.dtype == bool:
         return edge.astype(np.float32)
     edge = edge.astype(np.float32, copy=False)
     if not np.all(np.isfinite(edge)):
-        raise ValueError(f"{name} contains NaN or infinite values")
+        raise InputError(f"{name} contains NaN or infinite values")
     return edge
 
 
@@ -214,10 +216,10 @@ def spread_orientations(labels: np.ndarray, T: int) -> np.ndarray:
     """
     labels = np.asarray(labels)
     if labels.ndim != 2:
-        raise ValueError(f"labels must be (H, W), got {labels.shape}")
+        raise InputError(f"labels must be (H, W), got {labels.shape}")
     T = int(T)
     if T < 1:
-        raise ValueError(f"spread T must be >= 1, got {T}")
+        raise InputError(f"spread T must be >= 1, got {T}")
     bits = np.where(labels >= 0, np.left_shift(1, np.maximum(labels, 0)), 0).astype(np.uint8)
     lo = T // 2  # block offsets -lo .. T - 1 - lo
     H, W = bits.shape
@@ -239,7 +241,7 @@ def spread_responses(labels: np.ndarray, T: int) -> np.ndarray:
     """``response_maps(spread_orientations(labels, T))`` in one compiled pass: ``(8, H, W) uint8``."""
     labels = np.asarray(labels)
     if labels.ndim != 2:
-        raise ValueError(f"labels must be (H, W), got {labels.shape}")
+        raise InputError(f"labels must be (H, W), got {labels.shape}")
     k = _preprocess_kernels()
     if k is None or int(T) < 1:  # pragma: no cover
         return response_maps(spread_orientations(labels, T))
@@ -264,7 +266,7 @@ def response_maps(spread_bits: np.ndarray) -> np.ndarray:
     """``(8, H, W) uint8`` similarity of each orientation bin to the spread query bits (0, 1 or 4)."""
     spread_bits = np.asarray(spread_bits, dtype=np.uint8)
     if spread_bits.ndim != 2:
-        raise ValueError(f"spread_bits must be (H, W), got {spread_bits.shape}")
+        raise InputError(f"spread_bits must be (H, W), got {spread_bits.shape}")
     return _LUT[:, spread_bits]
 
 
@@ -280,12 +282,12 @@ def window_offsets(radius: int, step: int) -> np.ndarray:
 def _check_score_args(responses, xy, labels, n_valid, idx, base, window):
     responses = np.ascontiguousarray(responses, dtype=np.uint8)
     if responses.ndim != 3 or responses.shape[0] != N_BINS:
-        raise ValueError(f"responses must be ({N_BINS}, H, W) uint8, got {responses.shape}")
+        raise InputError(f"responses must be ({N_BINS}, H, W) uint8, got {responses.shape}")
     xy = np.asarray(xy)
     labels = np.asarray(labels)
     n_valid = np.asarray(n_valid)
     if xy.ndim != 3 or xy.shape[2] != 2 or labels.shape != xy.shape[:2] or n_valid.shape != xy.shape[:1]:
-        raise ValueError(f"need xy (N, F, 2), labels (N, F), n_valid (N,); got {xy.shape}, {labels.shape}, "
+        raise InputError(f"need xy (N, F, 2), labels (N, F), n_valid (N,); got {xy.shape}, {labels.shape}, "
                          f"{n_valid.shape}")
     idx = np.asarray(idx, dtype=np.int64).reshape(-1)
     base = np.asarray(base, dtype=np.int64)
@@ -293,9 +295,9 @@ def _check_score_args(responses, xy, labels, n_valid, idx, base, window):
         base = np.broadcast_to(base, (len(idx), 2))
     window = np.asarray(window, dtype=np.int64)
     if base.shape != (len(idx), 2) or window.ndim != 2 or window.shape[1] != 2:
-        raise ValueError(f"need base (M, 2) or (2,) and window (D, 2); got {base.shape}, {window.shape}")
+        raise InputError(f"need base (M, 2) or (2,) and window (D, 2); got {base.shape}, {window.shape}")
     if len(idx) and (idx.min() < 0 or idx.max() >= len(xy)):
-        raise ValueError(f"template indices out of range [0, {len(xy)})")
+        raise InputError(f"template indices out of range [0, {len(xy)})")
     return responses, xy, labels, n_valid, idx, base, window
 
 
@@ -383,9 +385,9 @@ def flat_feature_index(xy: np.ndarray, labels: np.ndarray, height: int, width: i
     """
     xy = np.asarray(xy)
     if xy.size and (xy.min() < 0 or xy[..., 0].max() >= width or xy[..., 1].max() >= height):
-        raise ValueError(f"feature pixels fall outside the {width}×{height} maps")
+        raise InputError(f"feature pixels fall outside the {width}×{height} maps")
     if N_BINS * height * width >= 2**31:
-        raise ValueError("response maps too large for int32 indices")
+        raise InputError("response maps too large for int32 indices")
     return (np.asarray(labels, np.int32) * (height * width) + xy[..., 1].astype(np.int32) * width
             + xy[..., 0].astype(np.int32))
 
@@ -401,13 +403,13 @@ def screen_templates(responses: np.ndarray, flat_idx: np.ndarray, n_valid: np.nd
     """
     responses = np.ascontiguousarray(responses, dtype=np.uint8)
     if responses.ndim != 3 or responses.shape[0] != N_BINS:
-        raise ValueError(f"responses must be ({N_BINS}, H, W) uint8, got {responses.shape}")
+        raise InputError(f"responses must be ({N_BINS}, H, W) uint8, got {responses.shape}")
     flat_idx = np.asarray(flat_idx)
     n_valid = np.asarray(n_valid)
     if flat_idx.ndim != 2 or n_valid.shape != flat_idx.shape[:1]:
-        raise ValueError(f"need flat_idx (N, F) and n_valid (N,), got {flat_idx.shape}, {n_valid.shape}")
+        raise InputError(f"need flat_idx (N, F) and n_valid (N,), got {flat_idx.shape}, {n_valid.shape}")
     if validate and flat_idx.size and (flat_idx.min() < 0 or flat_idx.max() >= responses.size):
-        raise ValueError("flat_idx does not index these response maps (built for another RoI size?)")
+        raise InputError("flat_idx does not index these response maps (built for another RoI size?)")
     max_f = flat_idx.shape[1] if max_features is None else int(max_features)
     flat = responses.reshape(-1)
     _, screen = _kernels()
@@ -463,7 +465,7 @@ def best_scores_reference(responses: np.ndarray, xy: np.ndarray, labels: np.ndar
 def _best_of(s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Each row's max of scores ``s (M, D)`` and its first argmax."""
     if s.shape[1] == 0:
-        raise ValueError("best_scores: the window is empty")
+        raise InputError("best_scores: the window is empty")
     arg = np.argmax(s, axis=1)
     return s[np.arange(len(s)), arg], arg
 
@@ -472,7 +474,7 @@ def _score(responses, xy, labels, n_valid, idx, base, window, max_features, kern
     """The compiled scores (``every``) or, where the grid kernel runs and not ``every``, ``(best, arg)``;
     None without numba."""
     if kernel not in ("auto", "gather", "grid"):
-        raise ValueError(f"score_templates: kernel must be 'auto', 'gather' or 'grid', got {kernel!r}")
+        raise InputError(f"score_templates: kernel must be 'auto', 'gather' or 'grid', got {kernel!r}")
     gather, _ = _kernels()
     if gather is None:  # pragma: no cover
         return None
@@ -480,7 +482,7 @@ def _score(responses, xy, labels, n_valid, idx, base, window, max_features, kern
         responses, xy, labels, n_valid, idx, base, window)
     grid = window_grid(window)
     if kernel == "grid" and grid is None:
-        raise ValueError(f"score_templates: kernel 'grid' needs a window of window_offsets(), got {window.tolist()}")
+        raise InputError(f"score_templates: kernel 'grid' needs a window of window_offsets(), got {window.tolist()}")
     if len(idx) == 0 or len(window) == 0:
         return np.zeros((len(idx), len(window)), dtype=np.float32)
     max_f = xy.shape[1] if max_features is None else int(max_features)

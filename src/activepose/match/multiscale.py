@@ -24,6 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
+from activepose.errors import InputError
+
 from ..geometry.camera import check_K
 from .build import TemplateConfig
 from .hypothesis import Match
@@ -38,7 +40,7 @@ log = logging.getLogger(__name__)
 def default_distances(z_min: float = 0.35, z_max: float = 0.9, n: int = 9) -> np.ndarray:
     """``(n,)`` geometric distances (m): equal scale steps (about 12.5 % for the defaults)."""
     if not 0 < z_min < z_max or n < 1:
-        raise ValueError(f"need 0 < z_min < z_max and n >= 1, got {z_min}, {z_max}, {n}")
+        raise InputError(f"need 0 < z_min < z_max and n >= 1, got {z_min}, {z_max}, {n}")
     return np.geomspace(z_min, z_max, n)
 
 
@@ -186,10 +188,10 @@ class MultiScaleBank:
         """
         K = check_K(K)
         if abs(K[0, 0] - self.focal) > 1e-3 * self.focal:
-            raise ValueError(f"this multi-scale bank was rendered for focal {self.focal:.2f} px, not {K[0, 0]:.2f}")
+            raise InputError(f"this multi-scale bank was rendered for focal {self.focal:.2f} px, not {K[0, 0]:.2f}")
         uv = np.asarray(center_uv, dtype=float)
         if uv.shape != (2,) or not np.all(np.isfinite(uv)):
-            raise ValueError(f"center_uv must be a finite (2,) pixel, got {center_uv!r}")
+            raise InputError(f"center_uv must be a finite (2,) pixel, got {center_uv!r}")
         ray = np.array([(uv[0] - K[0, 2] - K[0, 1] * (uv[1] - K[1, 2]) / K[1, 1]) / K[0, 0],
                         (uv[1] - K[1, 2]) / K[1, 1], 1.0])
         # Unit depth with z_r = 1 and the image focal: the canonical crop at the image's own scale.

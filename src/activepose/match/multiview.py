@@ -29,6 +29,9 @@ from dataclasses import dataclass, replace
 import numpy as np
 from scipy import ndimage
 
+from activepose.config import check_fields
+from activepose.errors import InputError
+
 from ..geometry import se3, so3
 from .refine import RerankParams, _sample, chamfer_costs, kernel_intrinsics, project_edges, query_edges
 from .roi import canonical_side
@@ -82,8 +85,13 @@ class MultiViewParams:
     numpy path it is tested against (same arithmetic)."""
 
     def __post_init__(self):
+        check_fields(self, iterations="index", truncate_px="positive", reverse_weight="non-negative",
+                     damping="non-negative", max_step_deg="positive", max_step_mm="positive", tol_deg="non-negative",
+                     tol_mm="non-negative", dedupe_deg="non-negative", max_points="count",
+                     silhouette_weight="non-negative", polish_iterations="index", polish_points="count",
+                     silhouette_top="index")
         if self.backend not in ("numba", "numpy"):
-            raise ValueError(f"backend must be 'numba' or 'numpy', got {self.backend!r}")
+            raise InputError(f"backend must be 'numba' or 'numpy', got {self.backend!r}")
 
     def rerank(self) -> RerankParams:
         """The :class:`~.refine.RerankParams` of the per-view crops and costs."""
@@ -378,7 +386,7 @@ def closing(mask: np.ndarray, iterations: int, backend: str = "numba") -> np.nda
     4-5 iterations), or scipy's ``2 · iterations`` passes (``"reference"``)."""
     mask = np.asarray(mask, bool)
     if mask.ndim != 2 or iterations < 1:
-        raise ValueError(f"closing: need a 2-D mask and iterations >= 1, got {mask.shape} and {iterations}")
+        raise InputError(f"closing: need a 2-D mask and iterations >= 1, got {mask.shape} and {iterations}")
     if backend == "reference":
         return ndimage.binary_closing(mask, iterations=int(iterations))
     from . import _compiled  # numba, imported on first use
@@ -423,7 +431,7 @@ class PoseAligner:
         if points_o is not None:
             self.points_o = np.asarray(points_o, float)
             if self.points_o.ndim != 2 or self.points_o.shape[1] != 3 or len(self.points_o) < 2:
-                raise ValueError(f"points_o must have shape (N >= 2, 3), got {self.points_o.shape}")
+                raise InputError(f"points_o must have shape (N >= 2, 3), got {self.points_o.shape}")
             self.spacing_m = point_spacing(self.points_o)
         self.seconds = 0.0
         self.calls = 0

@@ -36,6 +36,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
+from activepose.errors import InputError
+
 from ..geometry import so3
 from ..geometry.camera import check_K
 from . import line2d
@@ -84,11 +86,11 @@ class RerankParams:
 
     def __post_init__(self):
         if self.backend not in ("numba", "reference"):
-            raise ValueError(f"backend must be 'numba' or 'reference', got {self.backend!r}")
+            raise InputError(f"backend must be 'numba' or 'reference', got {self.backend!r}")
         if self.candidates < 1 or self.truncate_px <= 0 or self.iterations < 0:
-            raise ValueError("need candidates >= 1, truncate_px > 0, iterations >= 0")
+            raise InputError("need candidates >= 1, truncate_px > 0, iterations >= 0")
         if self.distance_cap < self.truncate_px + 3.0:
-            raise ValueError(f"distance_cap must be >= truncate_px + 3, got {self.distance_cap}")
+            raise InputError(f"distance_cap must be >= truncate_px + 3, got {self.distance_cap}")
 
 
 @dataclass(frozen=True)

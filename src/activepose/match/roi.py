@@ -32,6 +32,8 @@ import logging
 import numpy as np
 from scipy import ndimage
 
+from activepose.errors import InputError
+
 from ..geometry import so3
 from ..geometry.camera import check_K
 
@@ -45,9 +47,9 @@ WARPS = ("homography", "scale")
 def check_translation(t_c_o) -> np.ndarray:
     t = np.asarray(t_c_o, dtype=float)
     if t.shape != (3,) or not np.all(np.isfinite(t)):
-        raise ValueError(f"t_c_o must be a finite (3,) translation in metres, got {t_c_o!r}")
+        raise InputError(f"t_c_o must be a finite (3,) translation in metres, got {t_c_o!r}")
     if not t[2] > 0:
-        raise ValueError(f"t_c_o must lie in front of the camera (z > 0), got z = {t[2]}")
+        raise InputError(f"t_c_o must lie in front of the camera (z > 0), got z = {t[2]}")
     return t
 
 
@@ -101,10 +103,10 @@ def crop_edge_roi(edge_map: np.ndarray, t_c_o: np.ndarray, K: np.ndarray, z_r: f
         z_r, roi_size, focal_t: the template bank's canonical distance, RoI side and focal length.
     """
     if warp not in WARPS:
-        raise ValueError(f"warp must be one of {WARPS}, got {warp!r}")
+        raise InputError(f"warp must be one of {WARPS}, got {warp!r}")
     edge = np.asarray(edge_map)
     if edge.ndim != 2:
-        raise ValueError(f"edge_map must be (H, W), got shape {edge.shape}")
+        raise InputError(f"edge_map must be (H, W), got shape {edge.shape}")
     t = check_translation(t_c_o)
     K = check_K(K)
     H, W = edge.shape
@@ -121,7 +123,7 @@ def crop_edge_roi(edge_map: np.ndarray, t_c_o: np.ndarray, K: np.ndarray, z_r: f
     # RoI-centred pixel coordinates -> image pixels: (u, v) = (Hm[:2] @ g) / (Hm[2] @ g), g = (x - c, y - c, 1).
     corners = np.array([[-c, -c, 1.0], [c, -c, 1.0], [-c, c, 1.0], [c, c, 1.0]]) @ Hm.T
     if np.any(corners[:, 2] <= 1e-9):  # w is affine in the RoI, so positive at the corners means everywhere
-        raise ValueError("the canonical RoI reaches behind the camera; t_c_o is too far off-axis")
+        raise InputError("the canonical RoI reaches behind the camera; t_c_o is too far off-axis")
     uv = corners[:, :2] / corners[:, 2:]
     # Only the image window the RoI reads is filtered and sampled (cheap for a small part).
     x0 = int(np.clip(np.floor(uv[:, 0].min()) - 2, 0, W))

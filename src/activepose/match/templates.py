@@ -28,6 +28,8 @@ from pathlib import Path
 
 import numpy as np
 
+from activepose.errors import InputError
+
 from ..geometry import so3
 from ..geometry.camera import intrinsics
 from . import line2d
@@ -49,7 +51,7 @@ DEFAULT_ROI_SIZE = 128
 _DEFAULT_CONFIG = TemplateConfig()
 
 
-class StaleTemplateBank(ValueError):
+class StaleTemplateBank(InputError):
     """A template file that does not belong to the requested model/parameters or this code version."""
 
 
@@ -90,9 +92,9 @@ class MatchParams:
 
     def __post_init__(self):
         if self.backend not in ("numba", "reference"):
-            raise ValueError(f"backend must be 'numba' or 'reference', got {self.backend!r}")
+            raise InputError(f"backend must be 'numba' or 'reference', got {self.backend!r}")
         if self.candidates < 1:
-            raise ValueError(f"candidates must be >= 1, got {self.candidates}")
+            raise InputError(f"candidates must be >= 1, got {self.candidates}")
 
 
 class TemplateBank:
@@ -138,9 +140,9 @@ class TemplateBank:
                 or self.source.shape != (N, F) or self.view.shape != (N,) or self.distance.shape != (N,)
                 or self.edge_points_o.shape[0] != len(self.view_dirs) or self.n_edge.shape != (len(self.view_dirs),)
                 or self.edge_tangents_o.shape != self.edge_points_o.shape):
-            raise ValueError("template bank arrays have inconsistent shapes")
+            raise InputError("template bank arrays have inconsistent shapes")
         if N and (self.offsets.min() < 0 or self.offsets.max() >= self.roi_size):
-            raise ValueError(f"template feature offsets fall outside the {self.roi_size}² RoI")
+            raise InputError(f"template feature offsets fall outside the {self.roi_size}² RoI")
         self._flat = line2d.flat_feature_index(self.offsets, self.labels, self.roi_size, self.roi_size)
 
     # ------------------------------------------------------------------ properties
@@ -301,7 +303,7 @@ class TemplateBank:
     def _check_roi(self, edge_roi: np.ndarray) -> np.ndarray:
         edge_roi = np.asarray(edge_roi)
         if edge_roi.shape != (self.roi_size, self.roi_size):
-            raise ValueError(f"edge_roi must be ({self.roi_size}, {self.roi_size}) at the canonical scale, got "
+            raise InputError(f"edge_roi must be ({self.roi_size}, {self.roi_size}) at the canonical scale, got "
                              f"{edge_roi.shape}; use estimate_orientation() for a full image")
         return edge_roi
 

@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from activepose.errors import InputError
 from activepose.estimate import (
     SIMULATED_SCENE,
     Measurements,
@@ -73,9 +74,9 @@ class ActiveConfig:
 
     def __post_init__(self):
         if len(self.init_views) < 1:
-            raise ValueError("ActiveConfig.init_views needs at least one view (the paper starts from 2)")
+            raise InputError("ActiveConfig.init_views needs at least one view (the paper starts from 2)")
         if len(set(self.init_views)) != len(self.init_views):
-            raise ValueError(f"ActiveConfig.init_views has repeats: {self.init_views}")
+            raise InputError(f"ActiveConfig.init_views has repeats: {self.init_views}")
 
 
 @dataclass(frozen=True)
@@ -226,7 +227,7 @@ class ActiveSession:
         self.K = np.array(np.broadcast_to(np.asarray(K, float), (N, 3, 3)))
         bad = [v for v in config.init_views if not 0 <= v < N]
         if bad:
-            raise ValueError(f"initial views {bad} are not among the {N} candidates")
+            raise InputError(f"initial views {bad} are not among the {N} candidates")
         self.acquire = acquire
         self.model = model
         self.policy = policy
@@ -257,10 +258,10 @@ class ActiveSession:
         ``measurements="learned"`` needs ``frontend`` (a :class:`~activepose.pipeline.LearnedFrontEnd`);
         ground truth, when the scene has it, is only used to record accuracy."""
         if measurements not in MEASUREMENTS:
-            raise ValueError(f"unknown measurements {measurements!r}; choose one of {', '.join(MEASUREMENTS)}")
+            raise InputError(f"unknown measurements {measurements!r}; choose one of {', '.join(MEASUREMENTS)}")
         if measurements == "learned":
             if frontend is None:
-                raise ValueError("measurements='learned' needs a frontend (LearnedFrontEnd)")
+                raise InputError("measurements='learned' needs a frontend (LearnedFrontEnd)")
             gt = None
             if scene.gt and scene.gt[0]:
                 gt = scene_ground_truth(scene)
@@ -488,7 +489,7 @@ class learned_acquire:  # noqa: N801 - used like a function: acquire = learned_a
 def scene_ground_truth(scene) -> tuple[np.ndarray, np.ndarray]:
     """``T_w_o (G, 4, 4)`` and ``visib (V, G)`` of a ``BopScene`` (instances in ``scene_gt`` order)."""
     if not scene.gt or not scene.gt[0]:
-        raise ValueError(f"{scene.path}: no ground truth in view 0; simulated measurements need it")
+        raise InputError(f"{scene.path}: no ground truth in view 0; simulated measurements need it")
     if scene.T_w_o is not None:
         T_w_o = scene.T_w_o
     else:

@@ -22,6 +22,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from activepose.config import check_fields
+from activepose.errors import InputError
+
 __all__ = [
     "InformationConfig",
     "EdgePoints",
@@ -80,15 +83,17 @@ class InformationConfig:
     """σ (degrees) of the matching weak prior on orientation."""
 
     def __post_init__(self):
+        check_fields(self, min_intensity="fraction", g_t="non-negative", g_phi="non-negative",
+                     reference_depth_m="positive", resolution_px="positive")
         for name in ("sigma_px", "edge_sigma_px", "prior_sigma_t", "prior_sigma_rot_deg"):
             if not getattr(self, name) > 0:
-                raise ValueError(f"InformationConfig.{name} must be > 0, got {getattr(self, name)}")
+                raise InputError(f"InformationConfig.{name} must be > 0, got {getattr(self, name)}")
         if self.resolution_px is not None and not self.resolution_px > 0:
-            raise ValueError(f"InformationConfig.resolution_px must be > 0 or None, got {self.resolution_px}")
+            raise InputError(f"InformationConfig.resolution_px must be > 0 or None, got {self.resolution_px}")
         if self.reference_depth_m is not None and not self.reference_depth_m > 0:
-            raise ValueError(f"InformationConfig.reference_depth_m must be > 0 or None, got {self.reference_depth_m}")
+            raise InputError(f"InformationConfig.reference_depth_m must be > 0 or None, got {self.reference_depth_m}")
         if not 0 <= self.min_intensity < 1:
-            raise ValueError(f"InformationConfig.min_intensity must be in [0, 1), got {self.min_intensity}")
+            raise InputError(f"InformationConfig.min_intensity must be in [0, 1), got {self.min_intensity}")
 
     @property
     def prior_t(self) -> np.ndarray:
@@ -278,7 +283,7 @@ class EdgePoints:
     def __post_init__(self):
         d, p = np.asarray(self.dirs, float), np.asarray(self.points, float)
         if d.ndim != 2 or d.shape[1] != 3 or p.shape[:1] != d.shape[:1] or p.ndim != 3 or p.shape[2] != 3:
-            raise ValueError(f"EdgePoints: need dirs (B, 3) and points (B, P, 3), got {d.shape}, {p.shape}")
+            raise InputError(f"EdgePoints: need dirs (B, 3) and points (B, P, 3), got {d.shape}, {p.shape}")
         object.__setattr__(self, "dirs", d / np.linalg.norm(d, axis=1, keepdims=True))
         object.__setattr__(self, "points", p)
 
@@ -340,7 +345,7 @@ class SceneBelief:
                   "ids": (M,)}
         for name, shape in shapes.items():
             if getattr(self, name).shape != shape:
-                raise ValueError(f"SceneBelief.{name} must have shape {shape}, got {getattr(self, name).shape}")
+                raise InputError(f"SceneBelief.{name} must have shape {shape}, got {getattr(self, name).shape}")
 
     def __len__(self) -> int:
         return len(self.t)
@@ -442,7 +447,7 @@ def predict_entropy(belief: SceneBelief, T_w_c: np.ndarray, K: np.ndarray, edges
     if visib is not None:
         visib = np.asarray(visib, float)
         if visib.shape != (N, M):
-            raise ValueError(f"visib must have shape ({N}, {M}), got {visib.shape}")
+            raise InputError(f"visib must have shape ({N}, {M}), got {visib.shape}")
     if M == 0:
         z = np.zeros((N, 0))
         return PredictedEntropy(z, z, z)

@@ -16,6 +16,8 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from activepose.errors import InputError
+
 from .information import EdgePoints, InformationConfig, SceneBelief, current_entropy, predict_entropy
 
 __all__ = ["Decision", "Choice", "Policy", "NBVConfig", "NBVPolicy", "RandomPolicy", "MaxDistancePolicy",
@@ -76,7 +78,7 @@ def farthest_candidate(candidates: np.ndarray, remaining: np.ndarray, visited: n
     between optical axes (rad), i.e. the farthest *viewing direction*, whatever the distance.
     """
     if metric not in ("position", "angle"):
-        raise ValueError(f"metric must be 'position' or 'angle', got {metric!r}")
+        raise InputError(f"metric must be 'position' or 'angle', got {metric!r}")
     scores = np.full(len(candidates), np.nan)
     if len(visited) == 0:
         d = np.zeros(len(remaining))
@@ -131,7 +133,7 @@ class MaxDistancePolicy(Policy):
 
     def __init__(self, metric: str = "position"):
         if metric not in ("position", "angle"):
-            raise ValueError(f"metric must be 'position' or 'angle', got {metric!r}")
+            raise InputError(f"metric must be 'position' or 'angle', got {metric!r}")
         self.metric = metric
         self.name = "max-distance" if metric == "position" else "max-angle"
 
@@ -205,7 +207,7 @@ class StoppingRule:
 
     def __post_init__(self):
         if self.max_views < 1:
-            raise ValueError(f"StoppingRule.max_views must be >= 1, got {self.max_views}")
+            raise InputError(f"StoppingRule.max_views must be >= 1, got {self.max_views}")
 
     def reason(self, n_views: int, entropy: float) -> str | None:
         """Why to stop now, or ``None`` to go on."""
@@ -222,7 +224,7 @@ def make_policy(name: str, edges: EdgePoints | None = None, config: NBVConfig = 
     session for the predicted visibility of the parts), ``random``, ``max-distance`` or ``max-angle``."""
     if name in ("nbv", "nbv-occlusion"):
         if edges is None:
-            raise ValueError(f"the {name} policy needs the part's edge points (EdgePoints.from_bank or from_model)")
+            raise InputError(f"the {name} policy needs the part's edge points (EdgePoints.from_bank or from_model)")
         return NBVPolicy(edges, replace(config, occlusion_aware=True) if name == "nbv-occlusion" else config)
     if name == "random":
         return RandomPolicy(seed)
@@ -230,4 +232,4 @@ def make_policy(name: str, edges: EdgePoints | None = None, config: NBVConfig = 
         return MaxDistancePolicy()
     if name == "max-angle":
         return MaxDistancePolicy(metric="angle")
-    raise ValueError(f"unknown policy {name!r}; choose one of {', '.join(POLICIES)}")
+    raise InputError(f"unknown policy {name!r}; choose one of {', '.join(POLICIES)}")

@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from activepose.errors import InputError
 from activepose.geometry import camera
 
 __all__ = ["VisibilityConfig", "VisibilityPredictor", "scene_image_size"]
@@ -47,7 +48,7 @@ class VisibilityPredictor:
         from activepose.synth import BinSpec, bin_mesh
 
         if not 0 < config.scale <= 1:
-            raise ValueError(f"VisibilityConfig.scale must be in (0, 1], got {config.scale}")
+            raise InputError(f"VisibilityConfig.scale must be in (0, 1], got {config.scale}")
         self.config = config
         self.w = max(8, int(round(config.width * config.scale)))
         self.h = max(8, int(round(config.height * config.scale)))

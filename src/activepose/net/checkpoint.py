@@ -13,6 +13,8 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+from activepose.errors import InputError
+
 from ..detect.centernet import CenterNet, CenterNetConfig
 from ..nn.checkpoint import FORMAT, atomic_save, load_file, pack_state, unpack_state
 from ..nn.datasets import GENERIC_PART
@@ -39,17 +41,36 @@ def detector_from_arch(arch: dict) -> CenterNet:
 
 
 def build_network(kind: str, arch: dict, state: dict, source: str = "checkpoint"):
-    """Network of ``kind`` from its architecture dict and state; ValueError on any mismatch."""
+    """Network of ``kind`` from its architecture dict and state; InputError on any mismatch, a tensor of another
+    dtype or a NaN or infinite weight."""
+    import torch
+
     try:
         net = {"mecnet": mecnet_from_arch, "detector": detector_from_arch}[kind](arch)
     except KeyError as e:
-        raise ValueError(f"{source}: bad {kind} architecture entry (missing {e})") from None
-    state = unpack_state(state)
+        raise InputError(f"{source}: bad {kind} architecture entry (missing {e})") from None
+    except (TypeError, ValueError, AttributeError) as e:
+        raise InputError(f"{source}: bad {kind} architecture entry ({e})") from None
+    if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
+        raise InputError(f"{source}: the {kind} state is not a table of tensors")
+    for k, v in state.items():
+        if (k.endswith(".__scale") and not v.is_floating_point()) or (k.endswith(".__q8") and v.dtype != torch.int8):
+            raise InputError(f"{source}: {kind} tensor {k} is {v.dtype}, packed weights are int8 with float scales")
+    try:
+        state = unpack_state(state)
+    except (KeyError, RuntimeError, TypeError) as e:
+        raise InputError(f"{source}: {kind} weights are damaged (a packed tensor does not unpack: {e})") from None
+    own = net.state_dict()
+    for k, v in state.items():
+        if k in own and own[k].is_floating_point() != v.is_floating_point():
+            raise InputError(f"{source}: {kind} tensor {k} is {v.dtype}, the network's is {own[k].dtype}")
+        if v.is_floating_point() and not bool(torch.isfinite(v).all()):
+            raise InputError(f"{source}: {kind} tensor {k} holds NaN or infinite weights")
     try:
         net.load_state_dict(state, strict=True)
     except RuntimeError as e:
         first = str(e).splitlines()[0]
-        raise ValueError(f"{source}: {kind} weights do not fit the architecture they declare ({first})") from None
+        raise InputError(f"{source}: {kind} weights do not fit the architecture they declare ({first})") from None
     return net.eval()
 
 
@@ -61,14 +82,14 @@ def export_weights(detector_ckpt: str | os.PathLike, mecnet_ckpt: str | os.PathL
     """
     det, mec = load_file(detector_ckpt), load_file(mecnet_ckpt)
     if det.get("kind") != "detector" or mec.get("kind") != "mecnet":
-        raise ValueError("export_weights needs a detector checkpoint and a mecnet checkpoint")
+        raise InputError("export_weights needs a detector checkpoint and a mecnet checkpoint")
     det_parts, mec_parts = det.get("parts", [det["part"]]), mec.get("parts", [mec["part"]])
     same = det["part"] == mec["part"] and det.get("model_hash") == mec.get("model_hash") and det_parts == mec_parts
     if not same and not (det["part"] == GENERIC_PART and set(mec_parts) <= set(det_parts)):
-        raise ValueError(f"checkpoints were trained on different parts: detector {det['part']} {det_parts}, "
+        raise InputError(f"checkpoints were trained on different parts: detector {det['part']} {det_parts}, "
                          f"MEC-Net {mec['part']} {mec_parts} (the detector must have seen every part MEC-Net saw)")
     if "cov_scale" not in mec:  # exported as 1.0 it would make every Σ_u ~100x over-confident
-        raise ValueError(f"{mecnet_ckpt}: MEC-Net checkpoint without a Σ_u calibration (its training stopped "
+        raise InputError(f"{mecnet_ckpt}: MEC-Net checkpoint without a Σ_u calibration (its training stopped "
                          "before calibrating): run `activepose train --net calibrate` with the same --data "
                          "and --out first")
     w = {"format": FORMAT, "kind": "weights", "part": mec["part"], "model_hash": mec.get("model_hash"),

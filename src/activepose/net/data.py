@@ -22,6 +22,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from activepose.errors import InputError
+
 from ..data.bop import list_scenes, load_scene
 from ..io import atomic_path
 from ..render.edges import outline_dense_edges
@@ -76,7 +78,7 @@ class CropSetConfig:
         from ..objects.model import VOTE_POINTS
 
         if self.vote_point not in VOTE_POINTS:
-            raise ValueError(f"vote_point must be one of {VOTE_POINTS}, got {self.vote_point!r}")
+            raise InputError(f"vote_point must be one of {VOTE_POINTS}, got {self.vote_point!r}")
 
 
 @dataclass
@@ -127,7 +129,7 @@ def crop_tensor(images: torch.Tensor, windows: np.ndarray | torch.Tensor, S: int
     """Resample windows ``(N, 3)`` of ``images (1 or N, C, H, W)`` float into ``(N, C, S, S)`` (zeros outside)."""
     w = torch.as_tensor(np.asarray(windows, np.float32)).reshape(-1, 3)
     if images.ndim != 4 or images.shape[0] not in (1, len(w)):
-        raise ValueError(f"images must be (1 or {len(w)}, C, H, W), got {tuple(images.shape)}")
+        raise InputError(f"images must be (1 or {len(w)}, C, H, W), got {tuple(images.shape)}")
     H, W = images.shape[-2:]
     g = _grid(w, S, H, W).to(images.device)
     src = images.expand(len(w), -1, -1, -1) if images.shape[0] == 1 else images
@@ -265,7 +267,7 @@ def build_crop_set(dataset: str | os.PathLike, cfg: CropSetConfig = CropSetConfi
                 out["scene"].append(np.full(len(gts), sid, np.int32))
             bar.advance(task)
     if not out["rgb"]:
-        raise ValueError(f"{dataset}: no instance with visib_fract >= {cfg.min_visib}")
+        raise InputError(f"{dataset}: no instance with visib_fract >= {cfg.min_visib}")
     cs = CropSet(**{k: np.concatenate(v) for k, v in out.items()})
     if cache_file is not None:
         with atomic_path(cache_file, suffix=".npz") as tmp:

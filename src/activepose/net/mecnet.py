@@ -13,6 +13,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from activepose.errors import InputError
+
 from ..nn.layers import UpBlock, conv_bn_relu
 from ..nn.resnet import ResNetConfig, ResNetEncoder
 
@@ -36,7 +38,7 @@ class MECNetConfig:
 
     def __post_init__(self):
         if self.crop % 32 or self.crop < 32:
-            raise ValueError(f"crop must be a positive multiple of 32, got {self.crop}")
+            raise InputError(f"crop must be a positive multiple of 32, got {self.crop}")
 
 
 @dataclass
@@ -73,7 +75,7 @@ class MECNet(nn.Module):
     def forward(self, x: torch.Tensor) -> MECNetOutput:
         s = self.cfg.crop
         if x.ndim != 4 or tuple(x.shape[1:]) != (3, s, s):
-            raise ValueError(f"expected (B, 3, {s}, {s}) crops, got {tuple(x.shape)}")
+            raise InputError(f"expected (B, 3, {s}, {s}) crops, got {tuple(x.shape)}")
         f = self.encoder(x)
         y = self.up16(f[4], f[3])
         y = self.up8(y, f[2])

@@ -7,12 +7,15 @@ returns one :class:`Detection` per detected instance with a voted centre (DESIGN
 from __future__ import annotations
 
 import logging
+import math
 import os
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 import torch.nn.functional as F
+
+from activepose.errors import InputError
 
 from ..detect.centernet import CenterNetDetector
 from ..detect.protocol import Detector, check_image
@@ -129,26 +132,32 @@ class FramePredictor:
                                         "train them with `activepose train` and pass weights=PATH")
         w = load_file(weights)
         if w.get("kind") != "weights":
-            raise ValueError(f"{weights}: a training checkpoint ({w.get('kind')}), not a weights file; "
+            raise InputError(f"{weights}: a training checkpoint ({w.get('kind')}), not a weights file; "
                              "export one with `activepose train --export`")
+        if not isinstance(w.get("part"), str):
+            raise InputError(f"{weights}: names no part (got {w.get('part')!r})")
         if part is not None and w["part"] not in (part, GENERIC_PART):
-            raise ValueError(f"{weights}: weights are for part {w['part']!r}, not {part!r}")
+            raise InputError(f"{weights}: weights are for part {w['part']!r}, not {part!r}")
         for k in ("detector", "mecnet"):
-            if k not in w or "arch" not in w[k] or "state" not in w[k]:
-                raise ValueError(f"{weights}: missing the {k} network")
+            if not isinstance(w.get(k), dict) or "arch" not in w[k] or "state" not in w[k]:
+                raise InputError(f"{weights}: missing the {k} network")
+        for k, lo in (("cov_scale", 1e-9), ("edge_dense_radius_px", 0.0)):
+            v = w["mecnet"].get(k, 1.0 if k == "cov_scale" else 0.0)
+            if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v < lo:
+                raise InputError(f"{weights}: MEC-Net's {k} must be a finite number ≥ {lo:g}, got {v!r}")
         det = build_network("detector", w["detector"]["arch"], w["detector"]["state"], str(weights))
         mec = build_network("mecnet", w["mecnet"]["arch"], w["mecnet"]["state"], str(weights))
         det = det.to(memory_format=torch.channels_last)
         mec = mec.to(memory_format=torch.channels_last)
         if detector is not None and not isinstance(detector, Detector):
-            raise ValueError(f"detector must have detect(image) -> (boxes, scores), got {type(detector).__name__}")
+            raise InputError(f"detector must have detect(image) -> (boxes, scores), got {type(detector).__name__}")
         # MEC-Net works on crops of any image size; only the built-in detector has a fixed input size.
         out = cls(detector or CenterNetDetector(det, threshold, flip), mec, w["mecnet"].get("cov_scale", 1.0),
                   part=w["part"], image_size=None if detector is not None else det.cfg.image_size)
         out.edge_dense_radius_px = float(w["mecnet"].get("edge_dense_radius_px", 0.0))
         out.vote_point = str(w["mecnet"].get("vote_point", "origin"))
         if out.vote_point not in VOTE_POINTS:
-            raise ValueError(f"{weights}: MEC-Net votes for an unknown point {out.vote_point!r} "
+            raise InputError(f"{weights}: MEC-Net votes for an unknown point {out.vote_point!r} "
                              f"(known: {', '.join(VOTE_POINTS)})")
         return out
 
@@ -171,7 +180,7 @@ class FramePredictor:
         boxes = np.asarray(boxes, np.float64).reshape(-1, 4)
         scores = np.ones(len(boxes)) if scores is None else np.asarray(scores, np.float64).reshape(-1)
         if len(scores) != len(boxes):
-            raise ValueError(f"{len(boxes)} boxes but {len(scores)} scores")
+            raise InputError(f"{len(boxes)} boxes but {len(scores)} scores")
         if len(boxes) == 0:
             return []
         refine = self.refine if refine is None else refine

@@ -10,6 +10,7 @@ from dataclasses import replace
 import numpy as np
 import torch
 
+from activepose.errors import InputError
 from activepose.estimate.translation import CHI2_2DOF_95  # the 95 % ellipse
 
 from ..nn.checkpoint import MISSING_KEY_DEFAULTS, arch_dict, atomic_save, initial_state, load_file
@@ -151,7 +152,7 @@ def train_mecnet(dataset, checkpoint: str | os.PathLike, cfg: TrainConfig | None
 
     lw = tuple(float(x) for x in loss_weights)
     if len(lw) != 3 or not all(np.isfinite(x) and x >= 0 for x in lw) or not any(lw):
-        raise ValueError(f"loss_weights must be three finite numbers >= 0, not all 0, got {loss_weights}")
+        raise InputError(f"loss_weights must be three finite numbers >= 0, not all 0, got {loss_weights}")
     cfg, net_cfg = cfg or TrainConfig(), net_cfg or MECNetConfig()
     crops, aug = crops or CropSetConfig(crop=net_cfg.crop), aug or AugmentConfig()
     if vote_point is not None:
@@ -159,7 +160,7 @@ def train_mecnet(dataset, checkpoint: str | os.PathLike, cfg: TrainConfig | None
     datasets = as_datasets(dataset)
     part, model_hash, parts = training_part(datasets, part)
     if crops.crop != net_cfg.crop:
-        raise ValueError(f"crop size of the data ({crops.crop}) and of the network ({net_cfg.crop}) differ")
+        raise InputError(f"crop size of the data ({crops.crop}) and of the network ({net_cfg.crop}) differ")
     train_sets, val_sets = [], []
     for d in datasets:
         tr, va = split_scenes(len(list_scenes(d)))
@@ -201,15 +202,15 @@ def calibrate_checkpoint(dataset, checkpoint: str | os.PathLike,
 
     ck = load_file(checkpoint)
     if ck.get("kind") != "mecnet":
-        raise ValueError(f"{checkpoint}: not a MEC-Net checkpoint")
+        raise InputError(f"{checkpoint}: not a MEC-Net checkpoint")
     trained_on = ck.get("parts") or [ck["part"]]
     datasets = as_datasets(dataset)
     if not datasets:
-        raise ValueError("no dataset given to calibrate on")
+        raise InputError("no dataset given to calibrate on")
     for d in datasets:
         ds_part, _ = dataset_part(d)
         if ds_part is not None and ds_part not in trained_on:
-            raise ValueError(f"{d} holds part {ds_part!r}, the checkpoint {checkpoint} was trained on "
+            raise InputError(f"{d} holds part {ds_part!r}, the checkpoint {checkpoint} was trained on "
                              f"{', '.join(trained_on)}")
     model = build_network("mecnet", ck["arch"], ck["state"], str(checkpoint))
     crops = CropSetConfig(crop=model.cfg.crop, vote_point=ck.get("vote_point", MISSING_KEY_DEFAULTS["vote_point"]),

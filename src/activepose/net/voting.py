@@ -22,6 +22,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from activepose.errors import InputError
+
 __all__ = ["VoteConfig", "VoteResult", "vote", "vote_from_samples", "vote_from_samples_reference", "sample_votes"]
 
 
@@ -55,9 +57,9 @@ class VoteConfig:
 
     def __post_init__(self):
         if self.max_pixels < 2 or self.hypotheses < 1 or not 0 < self.good_ratio <= 1:
-            raise ValueError(f"bad voting parameters {self}")
+            raise InputError(f"bad voting parameters {self}")
         if self.covariance not in ("fisher", "spread"):
-            raise ValueError(f"covariance must be 'fisher' or 'spread', got {self.covariance!r}")
+            raise InputError(f"covariance must be 'fisher' or 'spread', got {self.covariance!r}")
 
 
 @dataclass
@@ -82,7 +84,7 @@ def sample_votes(prob: torch.Tensor, field: torch.Tensor, cfg: VoteConfig = Vote
     (x, y), ``vectors (B, P, 2)`` unit, ``valid (B, P)`` bool and ``pairs (B, H, 2)`` indices into P.
     """
     if prob.ndim != 3 or field.ndim != 4 or field.shape[1] != 2 or field.shape[2:] != prob.shape[1:]:
-        raise ValueError(f"expected prob (B, S, S) and field (B, 2, S, S), got {tuple(prob.shape)}, "
+        raise InputError(f"expected prob (B, S, S) and field (B, 2, S, S), got {tuple(prob.shape)}, "
                          f"{tuple(field.shape)}")
     B, S, W = prob.shape
     P = min(cfg.max_pixels, S * W)

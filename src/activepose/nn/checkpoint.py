@@ -17,6 +17,8 @@ from pathlib import Path
 
 import torch
 
+from activepose.errors import InputError
+
 from ..io import atomic_path
 
 __all__ = ["FORMAT", "MISSING_KEY_DEFAULTS", "atomic_save", "load_file", "arch_dict", "pack_state", "unpack_state",
@@ -45,7 +47,7 @@ def atomic_save(obj, path: str | os.PathLike, compress: bool = False) -> None:
 
 
 def load_file(path: str | os.PathLike) -> dict:
-    """Read a checkpoint or weights file of this project; ValueError if it is something else."""
+    """Read a checkpoint or weights file of this project; InputError if it is something else."""
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"{path}: no such weights file")
@@ -55,15 +57,16 @@ def load_file(path: str | os.PathLike) -> dict:
         src = io.BytesIO(gzip.decompress(path.read_bytes())) if gz else path
         obj = torch.load(src, map_location="cpu", weights_only=True)
     except Exception as e:  # a truncated or foreign file: say so, not a pickle traceback
-        raise ValueError(f"{path}: not a readable torch file ({type(e).__name__}: {e})") from None
+        first = str(e).strip().splitlines()[0] if str(e).strip() else ""
+        raise InputError(f"{path}: not a readable torch file ({type(e).__name__}: {first})") from None
     if not isinstance(obj, dict) or obj.get("format") != FORMAT:
-        raise ValueError(f"{path}: not an activepose network file (format {FORMAT!r} expected)")
+        raise InputError(f"{path}: not an activepose network file (format {FORMAT!r} expected)")
     return obj
 
 
 def initial_state(path: str | os.PathLike, kind: str, arch: dict, fresh: dict | None = None) -> dict:
     """State of the ``kind`` network in a weights file or training checkpoint, to start training from
-    (fine-tuning); ValueError if it holds no such network or its architecture differs from ``arch``.
+    (fine-tuning); InputError if it holds no such network or its architecture differs from ``arch``.
 
     ``fresh``: the state of the network being trained (its ``state_dict()``). With it, an ``arch`` whose
     encoder has more blocks per stage than the file's (and is otherwise the same) is allowed: the file's
@@ -74,12 +77,12 @@ def initial_state(path: str | os.PathLike, kind: str, arch: dict, fresh: dict | 
     ck = load_file(path)
     if ck.get("kind") == "weights":
         if kind not in ck:
-            raise ValueError(f"{path}: no {kind} network in this weights file")
+            raise InputError(f"{path}: no {kind} network in this weights file")
         net_arch, state = ck[kind]["arch"], unpack_state(ck[kind]["state"])
     elif ck.get("kind") == kind:
         net_arch, state = ck["arch"], ck["state"]
     else:
-        raise ValueError(f"{path}: a {ck.get('kind')} checkpoint, not a {kind} network or weights file")
+        raise InputError(f"{path}: a {ck.get('kind')} checkpoint, not a {kind} network or weights file")
     # The input scale resamples the images, not the weights: a detector may be fine-tuned at another one.
     def weights_arch(a, layers=None):
         a = {k: v for k, v in a.items() if k != "input_scale"}
@@ -95,13 +98,13 @@ def initial_state(path: str | os.PathLike, kind: str, arch: dict, fresh: dict | 
               and all(d >= s for s, d in zip(src_layers, dst_layers, strict=True))
               and weights_arch(net_arch, dst_layers) == weights_arch(arch, dst_layers))
     if not deeper:
-        raise ValueError(f"{path}: its {kind} architecture {net_arch} differs from the one trained {arch}"
+        raise InputError(f"{path}: its {kind} architecture {net_arch} differs from the one trained {arch}"
                          + ("" if fresh is None else " (only a deeper encoder, the rest equal, can start from it)"))
     added = {k for k in fresh if k not in state}
     for k in added:
         m = re.search(r"(?:^|\.)stages\.(\d+)\.(\d+)\.", k)
         if m is None or int(m.group(2)) < src_layers[int(m.group(1))]:
-            raise ValueError(f"{path}: {k} of the deeper {kind} is not in an added block")
+            raise InputError(f"{path}: {k} of the deeper {kind} is not in an added block")
     return {**state, **{k: fresh[k] for k in added}}
 
 

@@ -12,6 +12,8 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
+from activepose.errors import InputError
+
 __all__ = ["ResNetConfig", "BasicBlock", "ResNetEncoder"]
 
 
@@ -26,7 +28,7 @@ class ResNetConfig:
 
     def __post_init__(self):
         if self.width < 4 or len(self.layers) != 4 or min(self.layers) < 1:
-            raise ValueError(f"need width >= 4 and four stages of >= 1 block, got {self}")
+            raise InputError(f"need width >= 4 and four stages of >= 1 block, got {self}")
 
     @property
     def channels(self) -> tuple[int, ...]:
@@ -82,7 +84,7 @@ class ResNetEncoder(nn.Module):
 
     def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
         if x.ndim != 4 or x.shape[1] != 3 or x.shape[2] % 32 or x.shape[3] % 32:
-            raise ValueError(f"expected (B, 3, H, W) with H, W multiples of 32, got {tuple(x.shape)}")
+            raise InputError(f"expected (B, 3, H, W) with H, W multiples of 32, got {tuple(x.shape)}")
         feats = [self.stem(x)]
         y = self.pool(feats[0])
         for s in self.stages:

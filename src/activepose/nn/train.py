@@ -19,6 +19,8 @@ from pathlib import Path
 
 import torch
 
+from activepose.errors import InputError
+
 from .checkpoint import FORMAT, MISSING_KEY_DEFAULTS, atomic_save, load_file
 from .precision import bf16_is_native
 
@@ -59,13 +61,13 @@ class TrainConfig:
 
     def __post_init__(self):
         if self.device not in ("cpu", "cuda"):
-            raise ValueError(f"device must be cpu or cuda, got {self.device!r}")
+            raise InputError(f"device must be cpu or cuda, got {self.device!r}")
         if self.device == "cuda" and not torch.cuda.is_available():
-            raise ValueError("device cuda requested but this torch build has no CUDA device")
+            raise InputError("device cuda requested but this torch build has no CUDA device")
         if self.batch < 1 or self.minutes <= 0:
-            raise ValueError("batch must be >= 1 and minutes > 0")
+            raise InputError("batch must be >= 1 and minutes > 0")
         if self.max_steps is not None and self.max_steps < 0:
-            raise ValueError(f"max_steps must be >= 0 or None, got {self.max_steps}")
+            raise InputError(f"max_steps must be >= 0 or None, got {self.max_steps}")
 
 
 def _lr_factor(cfg: TrainConfig, step: int, elapsed: float) -> float:
@@ -100,7 +102,7 @@ def fit(model: torch.nn.Module, sample: Callable[[torch.Generator], tuple], loss
         for k in ("kind", "part", "arch", "loss_weights", "vote_point", "box_jitter"):
             have = ck.get(k, MISSING_KEY_DEFAULTS.get(k))
             if k in meta and have != meta[k]:
-                raise ValueError(f"{checkpoint}: cannot resume, its {k} differs ({have} vs {meta[k]})")
+                raise InputError(f"{checkpoint}: cannot resume, its {k} differs ({have} vs {meta[k]})")
         model.load_state_dict(ck["state"])
         opt.load_state_dict(ck["optimizer"])
         gen.set_state(ck["rng"])

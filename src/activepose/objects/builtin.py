@@ -31,6 +31,7 @@ import trimesh
 from shapely.geometry import LineString, Point, Polygon, box
 from shapely.ops import unary_union
 
+from activepose.errors import InputError
 from activepose.objects.groups import rotation_about
 from activepose.objects.model import ObjectModel
 
@@ -224,7 +225,7 @@ def _spec(name: str) -> _PartSpec:
     try:
         return _PARTS[name]
     except KeyError:
-        raise ValueError(f"unknown built-in part {name!r}; choose from {', '.join(BUILTIN_PARTS)}") from None
+        raise InputError(f"unknown built-in part {name!r}; choose from {', '.join(BUILTIN_PARTS)}") from None
 
 
 @functools.cache

@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from scipy.spatial import cKDTree
 
+from activepose.errors import InputError
 from activepose.geometry import so3
 
 if TYPE_CHECKING:
@@ -69,7 +70,7 @@ def close_group(
 
     Returns ``(S, 3, 3)``, ``(S, 3)``: identity first, then the given elements (deduplicated, in
     order), then products. ``atol`` compares matrix entries and ``t / length_scale``.
-    Raises ``ValueError`` when the set does not close within ``max_size`` elements (e.g. axes
+    Raises ``InputError`` when the set does not close within ``max_size`` elements (e.g. axes
     that share no fixed point, which generate translations).
     """
     R = np.asarray(R, dtype=float).reshape(-1, 3, 3)
@@ -93,7 +94,7 @@ def close_group(
         GR_arr = np.concatenate([GR_arr, frontier_R])
         Gt_arr = np.concatenate([Gt_arr, frontier_t])
         if len(GR_arr) > max_size:
-            raise ValueError(
+            raise InputError(
                 f"symmetry set does not close to a finite group within {max_size} elements "
                 "(do all axes pass through one point?)"
             )
@@ -196,9 +197,9 @@ def declared_group(
     where: str,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The group of declared symmetries: full group ``(S,3,3)``, ``(S,3)`` (continuous axes discretised every
-    ``step_deg``) and the discrete part completed to a group ``(D,4,4)``; ValueError names ``where``."""
+    ``step_deg``) and the discrete part completed to a group ``(D,4,4)``; InputError names ``where``."""
     if not (0.0 < step_deg <= 180.0):
-        raise ValueError(f"{where}: continuous_step_deg must be in (0, 180], got {step_deg}")
+        raise InputError(f"{where}: continuous_step_deg must be in (0, 180], got {step_deg}")
     # Printed files carry ~6 digits; 5e-4 (0.03°, 25 µm on a 50 mm part) still merges their products.
     atol = 5e-4
     try:
@@ -208,7 +209,7 @@ def declared_group(
             step_deg=step_deg, length_scale=length_scale, atol=atol,
         )
     except ValueError as exc:
-        raise ValueError(f"{where}: {exc}") from exc
+        raise InputError(f"{where}: {exc}") from exc
     disc_full = np.tile(np.eye(4), (len(Rd) - 1, 1, 1))
     disc_full[:, :3, :3] = Rd[1:]
     disc_full[:, :3, 3] = td[1:]

@@ -30,6 +30,7 @@ from typing import Any, Literal
 import numpy as np
 import trimesh
 
+from activepose.errors import InputError
 from activepose.objects.groups import bop_matrix, declared_group
 from activepose.objects.models_info import (
     as_continuous,
@@ -128,21 +129,29 @@ class ObjectModel:
 
         Raises:
             FileNotFoundError: the mesh or the models_info file does not exist.
-            ValueError: unreadable/empty/degenerate mesh, missing entry, bad symmetry.
+            InputError: unreadable/empty/degenerate mesh, missing entry, bad symmetry.
         """
         path = Path(path)
         if not path.exists():
             raise FileNotFoundError(f"{path}: mesh file does not exist")
         if not path.is_file():
-            raise ValueError(f"{path}: not a regular file")
+            raise InputError(f"{path}: not a regular file")
         if path.stat().st_size == 0:
-            raise ValueError(f"{path}: mesh file is empty")
+            raise InputError(f"{path}: mesh file is empty")
         try:
-            loaded = trimesh.load(str(path), force="mesh")
+            # unprocessed first: trimesh's processing drops NaN vertices and the faces on them without a word
+            loaded = trimesh.load(str(path), force="mesh", process=False)
         except Exception as exc:  # trimesh raises many types for corrupt files
-            raise ValueError(f"{path}: cannot read mesh ({type(exc).__name__}: {exc})") from exc
+            raise InputError(f"{path}: cannot read mesh ({type(exc).__name__}: {exc})") from exc
         if not isinstance(loaded, trimesh.Trimesh):
-            raise ValueError(f"{path}: file holds no triangle mesh (got {type(loaded).__name__})")
+            raise InputError(f"{path}: file holds no triangle mesh (got {type(loaded).__name__})")
+        raw_v, raw_f = np.asarray(loaded.vertices), np.asarray(loaded.faces)
+        if not np.all(np.isfinite(raw_v)):
+            bad = int(np.flatnonzero(~np.isfinite(raw_v).all(axis=1))[0])
+            raise InputError(f"{path}: vertex {bad} has NaN or infinite coordinates {raw_v[bad].tolist()}")
+        if raw_f.size and (raw_f.min() < 0 or raw_f.max() >= len(raw_v)):
+            raise InputError(f"{path}: a face names vertex {int(raw_f.max())}, the file has {len(raw_v)} vertices")
+        loaded.process()
 
         entry, entry_where = find_models_info_entry(path, models_info)
         obj_id = obj_id_from_name(path)
@@ -150,7 +159,7 @@ class ObjectModel:
         ext = np.asarray(loaded.extents, dtype=float) * scale if len(loaded.vertices) else np.zeros(3)
         size = float(np.linalg.norm(ext))
         if units == "auto" and np.isfinite(size) and not 0.003 <= size <= 1.0:
-            raise ValueError(f"{path}: read as {'millimetres' if scale == _MM else 'metres'}, the part is "
+            raise InputError(f"{path}: read as {'millimetres' if scale == _MM else 'metres'}, the part is "
                              f"{size:.3g} m across, not a bin-picking part's 3 mm to 1 m: state the file's units "
                              "(units='mm', 'm' or 'in'; CLI --units)")
         bodies = int(loaded.body_count) if len(loaded.faces) else 0
@@ -174,6 +183,9 @@ class ObjectModel:
             n_points=n_points,
             where=str(path),
         )
+        if not loaded.is_watertight and len(loaded.faces):
+            _LOG.warning("%s: the mesh is not closed (%d edges with one face): silhouettes and collision checks "
+                         "take it as it is; close its holes in the CAD export", path, _open_edges(loaded))
         if entry is not None and "diameter" in entry and scale == _MM:
             declared = float(entry["diameter"]) * _MM
             if abs(declared - model.diameter) > 0.05 * model.diameter:
@@ -206,7 +218,7 @@ class ObjectModel:
             units: ``"m"``, ``"mm"`` or ``"auto"`` (mm when the largest extent exceeds 1.0).
         """
         if not isinstance(mesh, trimesh.Trimesh):
-            raise ValueError(f"{name}: expected a trimesh.Trimesh, got {type(mesh).__name__}")
+            raise InputError(f"{name}: expected a trimesh.Trimesh, got {type(mesh).__name__}")
         scale = _resolve_scale(units, mesh, None, name)
         disc = as_rigid_array(symmetries_discrete, scale, name)
         cont = as_continuous(symmetries_continuous, scale, name)
@@ -264,7 +276,7 @@ class ObjectModel:
         if scale != 1.0:
             mesh.apply_scale(scale)
         if n_points < 1:
-            raise ValueError(f"{where}: n_points must be positive, got {n_points}")
+            raise InputError(f"{where}: n_points must be positive, got {n_points}")
         diameter = mesh_diameter(mesh.vertices)
         R, t, disc_full = declared_group(discrete, continuous, step_deg, diameter, where)
         points = sample_surface_points(mesh, n_points, seed=_POINTS_SEED)
@@ -368,7 +380,7 @@ def vote_point(mesh: trimesh.Trimesh, mode: str) -> np.ndarray:
         return np.zeros(3)
     if mode == "centroid":
         return np.asarray(mesh.centroid, dtype=float).copy()
-    raise ValueError(f"vote point must be one of {VOTE_POINTS}, got {mode!r}")
+    raise InputError(f"vote point must be one of {VOTE_POINTS}, got {mode!r}")
 
 
 def mesh_diameter(vertices: np.ndarray) -> float:
@@ -409,21 +421,28 @@ def sample_surface_points(mesh: trimesh.Trimesh, n: int, seed: int = _POINTS_SEE
     return np.ascontiguousarray(pts, dtype=float)
 
 
+def _open_edges(mesh: trimesh.Trimesh) -> int:
+    """Edges of ``mesh`` with a single face (a closed mesh has none)."""
+    e = np.sort(mesh.edges, axis=1)
+    _, counts = np.unique(e, axis=0, return_counts=True)
+    return int((counts == 1).sum())
+
+
 def checked_mesh(mesh: trimesh.Trimesh, where: str) -> trimesh.Trimesh:
     """Copy of ``mesh`` after rejecting what no renderer or metric can use."""
     if len(mesh.faces) == 0 or len(mesh.vertices) == 0:
-        raise ValueError(f"{where}: mesh has no faces")
+        raise InputError(f"{where}: mesh has no faces")
     v = np.asarray(mesh.vertices)
     if not np.all(np.isfinite(v)):
-        raise ValueError(f"{where}: mesh has NaN or infinite vertex coordinates")
+        raise InputError(f"{where}: mesh has NaN or infinite vertex coordinates")
     mesh = mesh.copy()
     ext = np.asarray(mesh.extents, dtype=float)
     if not np.isfinite(mesh.area) or mesh.area <= 0.0:
-        raise ValueError(f"{where}: degenerate mesh (zero surface area)")
+        raise InputError(f"{where}: degenerate mesh (zero surface area)")
     if ext.min() <= 1e-9 * ext.max():
-        raise ValueError(f"{where}: degenerate mesh (flat: zero extent along axis {int(ext.argmin())})")
+        raise InputError(f"{where}: degenerate mesh (flat: zero extent along axis {int(ext.argmin())})")
     if mesh.is_watertight and abs(mesh.volume) <= 1e-9 * float(np.prod(ext)):
-        raise ValueError(f"{where}: degenerate mesh (closed but zero volume)")
+        raise InputError(f"{where}: degenerate mesh (closed but zero volume)")
     return mesh
 
 
@@ -449,7 +468,7 @@ def _resolve_scale(units: str, mesh: trimesh.Trimesh, entry: Mapping[str, Any] |
     if units == "in":
         return 0.0254
     if units != "auto":
-        raise ValueError(f"{where}: units must be 'mm', 'm', 'in' or 'auto', got {units!r}")
+        raise InputError(f"{where}: units must be 'mm', 'm', 'in' or 'auto', got {units!r}")
     if entry is not None and "diameter" in entry:
         return _MM
     ext = np.asarray(mesh.extents, dtype=float) if len(mesh.vertices) else np.zeros(3)

@@ -16,6 +16,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from activepose.errors import InputError
 from activepose.geometry import so3
 from activepose.io import atomic_write_text
 
@@ -95,13 +96,13 @@ def _entry_for(
     table: Mapping[str, Any], obj_id: int | None, mesh_path: Path, label: str
 ) -> tuple[dict[str, Any], str]:
     if obj_id is None:
-        raise ValueError(
+        raise InputError(
             f"{mesh_path}: cannot pick an entry from {label}: the file name has no obj_NNNNNN id"
         )
     entry = table.get(str(obj_id), table.get(obj_id) if isinstance(obj_id, int) else None)
     if entry is None:
         ids = ", ".join(sorted(map(str, table.keys()))[:20])
-        raise ValueError(f"{label}: no entry for object {obj_id} ({mesh_path.name}); ids: {ids}")
+        raise InputError(f"{label}: no entry for object {obj_id} ({mesh_path.name}); ids: {ids}")
     where = f"{label} entry {obj_id}"
     return _checked_entry(entry, where), where
 
@@ -110,17 +111,17 @@ def read_models_info(path: Path) -> dict[str, Any]:
     try:
         table = json.loads(path.read_text())
     except json.JSONDecodeError as exc:
-        raise ValueError(f"{path}: invalid JSON ({exc})") from exc
+        raise InputError(f"{path}: invalid JSON ({exc})") from exc
     except OSError as exc:
-        raise ValueError(f"{path}: cannot read ({exc})") from exc
+        raise InputError(f"{path}: cannot read ({exc})") from exc
     if not isinstance(table, dict):
-        raise ValueError(f"{path}: expected a JSON object mapping object ids to entries")
+        raise InputError(f"{path}: expected a JSON object mapping object ids to entries")
     return table
 
 
 def _checked_entry(entry: Any, where: str) -> dict[str, Any]:
     if not isinstance(entry, Mapping):
-        raise ValueError(f"{where}: entry must be a JSON object, got {type(entry).__name__}")
+        raise InputError(f"{where}: entry must be a JSON object, got {type(entry).__name__}")
     return dict(entry)
 
 
@@ -130,13 +131,13 @@ def parse_bop_symmetries(
     """BOP symmetries (mm rows of 16 floats, axis/offset dicts) → metres."""
     raw_disc = entry.get("symmetries_discrete", []) or []
     if not isinstance(raw_disc, Sequence) or isinstance(raw_disc, str):
-        raise ValueError(f"{where}: symmetries_discrete must be a list")
+        raise InputError(f"{where}: symmetries_discrete must be a list")
     disc = np.zeros((len(raw_disc), 4, 4))
     for i, row in enumerate(raw_disc):
         disc[i] = rigid_from_any(row, scale, f"{where}: symmetries_discrete[{i}]")
     raw_cont = entry.get("symmetries_continuous", []) or []
     if not isinstance(raw_cont, Sequence) or isinstance(raw_cont, str):
-        raise ValueError(f"{where}: symmetries_continuous must be a list")
+        raise InputError(f"{where}: symmetries_continuous must be a list")
     cont = [_continuous_from_any(c, scale, f"{where}: symmetries_continuous[{i}]") for i, c in enumerate(raw_cont)]
     return disc, cont
 
@@ -146,18 +147,18 @@ def rigid_from_any(value: Any, scale: float, where: str) -> np.ndarray:
     try:
         a = np.asarray(value, dtype=float)
     except (TypeError, ValueError) as exc:
-        raise ValueError(f"{where}: not numeric ({exc})") from exc
+        raise InputError(f"{where}: not numeric ({exc})") from exc
     if a.size == 16:
         a = a.reshape(4, 4)
     elif a.size == 9:
         a = np.block([[a.reshape(3, 3), np.zeros((3, 1))], [np.zeros((1, 3)), np.ones((1, 1))]])
     else:
-        raise ValueError(f"{where}: expected 9 or 16 numbers (3x3 or 4x4), got {a.size}")
+        raise InputError(f"{where}: expected 9 or 16 numbers (3x3 or 4x4), got {a.size}")
     if not np.all(np.isfinite(a)):
-        raise ValueError(f"{where}: contains NaN or infinite values")
+        raise InputError(f"{where}: contains NaN or infinite values")
     R = a[:3, :3]
     if not bool(so3.is_rotation(R, atol=_ROT_ATOL)):
-        raise ValueError(
+        raise InputError(
             f"{where}: not a rotation (det={np.linalg.det(R):.6f}, "
             f"|RᵀR - I|max={np.abs(R.T @ R - np.eye(3)).max():.2e})"
         )
@@ -169,15 +170,15 @@ def rigid_from_any(value: Any, scale: float, where: str) -> np.ndarray:
 
 def _continuous_from_any(value: Any, scale: float, where: str) -> dict[str, np.ndarray]:
     if not isinstance(value, Mapping) or "axis" not in value:
-        raise ValueError(f"{where}: expected {{'axis': [x, y, z], 'offset': [x, y, z]}}")
+        raise InputError(f"{where}: expected {{'axis': [x, y, z], 'offset': [x, y, z]}}")
     try:
         axis = np.asarray(value["axis"], dtype=float).reshape(3)
         offset = np.asarray(value.get("offset", [0.0, 0.0, 0.0]), dtype=float).reshape(3) * scale
     except (TypeError, ValueError) as exc:
-        raise ValueError(f"{where}: axis and offset must be 3 numbers ({exc})") from exc
+        raise InputError(f"{where}: axis and offset must be 3 numbers ({exc})") from exc
     norm = float(np.linalg.norm(axis))
     if not np.isfinite(norm) or norm < 1e-9 or not np.all(np.isfinite(offset)):
-        raise ValueError(f"{where}: axis must be a finite non-zero vector, got {value['axis']}")
+        raise InputError(f"{where}: axis must be a finite non-zero vector, got {value['axis']}")
     return {"axis": axis / norm, "offset": offset}
 
 

@@ -46,6 +46,7 @@ from typing import Any
 import numpy as np
 import trimesh
 
+from activepose.errors import InputError
 from activepose.objects.axis_search import (
     DEFAULT_QUANTILE,
     Axis,
@@ -152,7 +153,7 @@ def _mesh_of(obj: Any, units: str) -> tuple[trimesh.Trimesh, float]:
         if units == "m":
             return obj, 1000.0
         if units != "auto":
-            raise ValueError(f"detect_symmetries: units must be 'mm', 'm' or 'auto', got {units!r}")
+            raise InputError(f"detect_symmetries: units must be 'mm', 'm' or 'auto', got {units!r}")
         return obj, (1.0 if float(np.max(obj.extents)) > 1.0 else 1000.0)
     raise TypeError(
         f"detect_symmetries expects an ObjectModel, a trimesh.Trimesh or a path, got {type(obj).__name__}"
@@ -186,7 +187,7 @@ def detect_symmetries(
     """
     t0 = time.perf_counter()
     if not tol > 0 or max_order < 2 or n_query < 100:
-        raise ValueError(f"detect_symmetries: need tol > 0, max_order >= 2, n_query >= 100 "
+        raise InputError(f"detect_symmetries: need tol > 0, max_order >= 2, n_query >= 100 "
                          f"(got {tol}, {max_order}, {n_query})")
     if continuous_step_deg is None:
         continuous_step_deg = (obj.continuous_step_deg if isinstance(obj, ObjectModel)
@@ -381,7 +382,7 @@ def symmetry_errors(
     else:
         mesh = obj
     if rotations is None:
-        raise ValueError("symmetry_errors needs rotations for a bare mesh")
+        raise InputError("symmetry_errors needs rotations for a bare mesh")
     R = np.asarray(rotations, dtype=float).reshape(-1, 3, 3)
     t = np.zeros((len(R), 3)) if translations is None else np.asarray(translations, dtype=float).reshape(-1, 3)
     sd = SurfaceDistance(mesh, mesh_diameter(mesh.vertices), None, n_query, seed)

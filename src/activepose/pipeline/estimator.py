@@ -7,7 +7,7 @@
 >>> for p in est.poses(): p.T_w_o, p.cov_t, p.cov_R, p.entropy_6d  # doctest: +SKIP
 
 A view that fails validation (image size against K, a non-rigid camera pose, NaNs) raises a
-``ValueError`` naming the problem and leaves the state as it was; a view without detections is
+``InputError`` naming the problem and leaves the state as it was; a view without detections is
 accepted (it is evidence of absence) and logged.
 """
 
@@ -20,6 +20,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from activepose.config import check_fields
+from activepose.errors import InputError, real_array
 from activepose.estimate import SceneConfig, SceneEstimator, ViewReport, part_volume
 from activepose.estimate import confident as keep_confident
 from activepose.geometry import camera, se3
@@ -59,6 +61,9 @@ class PipelineConfig:
     """Template edge points per part and view for the orientation Fisher information."""
     threads: int | None = None
     """torch CPU threads (``None``: torch's default)."""
+
+    def __post_init__(self):
+        check_fields(self, detector_threshold="fraction", edge_points="count", threads="count")
 
 
 @dataclass(frozen=True)
@@ -167,14 +172,15 @@ class ActivePoseEstimator:
         from activepose.nbv import EdgePoints
 
         self.model = load_part(model)
-        self.K = None if K is None else camera.check_K(np.asarray(K, float))
+        self.K = None
+        self.K = None if K is None else self._K(K)
         self.dist = check_dist(dist, "ActivePoseEstimator: dist")
         """``(5,)`` the camera's lens distortion, or ``None``."""
         self.config = config
         if predictor is None:
             self.frontend = load_frontend(self.model, weights, config, bank)
         elif weights is not None:
-            raise ValueError("give weights or a predictor, not both")
+            raise InputError("give weights or a predictor, not both")
         else:
             self.frontend = LearnedFrontEnd(predictor, TemplateBank.cached(self.model) if bank is None else bank,
                                             config.frontend, self.model)
@@ -222,24 +228,27 @@ class ActivePoseEstimator:
     def _K(self, K) -> np.ndarray:
         if K is None:
             if self.K is None:
-                raise ValueError("no intrinsics: pass K to ActivePoseEstimator(...) or to add_view")
+                raise InputError("no intrinsics: pass K to ActivePoseEstimator(...) or to add_view")
             return self.K
-        return camera.check_K(np.asarray(K, float))
+        K = camera.check_K(real_array(K, "K"))
+        if K.shape != (3, 3):
+            raise InputError(f"K must have shape (3, 3), got {K.shape}")
+        return K
 
     def add_view(self, image: np.ndarray, T_w_c: np.ndarray, K: np.ndarray | None = None, dist=None) -> ViewReport:
         """Add one view: ``image (H, W, 3)`` or ``(H, W)`` uint8 from a camera at ``T_w_c (4, 4)`` (camera-to-world,
         metres). ``K``, ``dist``: this view's intrinsics and lens distortion where they differ from the camera's
-        (``dist`` zeros: a pinhole view). Raises ``ValueError`` for invalid input, a camera more than 10 m from
+        (``dist`` zeros: a pinhole view). Raises ``InputError`` for invalid input, a camera more than 10 m from
         the origin included (a pose in millimetres); the state is unchanged then. An image already added is not
         added again: a warning (:attr:`warnings`) names the view, and its earlier report is returned."""
         t0 = time.perf_counter()
         where = f"view {len(self.frames)}"
-        T_w_c = np.asarray(T_w_c, float)
+        T_w_c = real_array(T_w_c, f"{where}: T_w_c")
         if T_w_c.shape != (4, 4):
-            raise ValueError(f"{where}: T_w_c must have shape (4, 4), got {T_w_c.shape}")
+            raise InputError(f"{where}: T_w_c must have shape (4, 4), got {T_w_c.shape}")
         se3.check_T(T_w_c, f"{where}: T_w_c")
         if np.linalg.norm(T_w_c[:3, 3]) > 10.0:  # no robot cell is that large: a pose in millimetres
-            raise ValueError(f"{where}: T_w_c puts the camera {np.linalg.norm(T_w_c[:3, 3]):.0f} m from the world "
+            raise InputError(f"{where}: T_w_c puts the camera {np.linalg.norm(T_w_c[:3, 3]):.0f} m from the world "
                              "origin; poses are in metres (millimetres given?)")
         K = self._K(K)
         dist = self.dist if dist is None else check_dist(dist, f"{where}: dist")
@@ -280,6 +289,10 @@ class ActivePoseEstimator:
         :func:`~activepose.estimate.confident` keeps (support >= 0.5, an edge fit and a translation σ at most
         1.3 × and 2 × the bin's median, and no more than 5 % of the volume inside a better-fitting estimate):
         what to pick from."""
+        if isinstance(min_support, bool) or not isinstance(min_support, int | float) or not 0 <= min_support <= 1:
+            raise InputError(f"min_support must be a number in [0, 1], got {min_support!r}")
+        if isinstance(min_views, bool) or not isinstance(min_views, int | np.integer) or min_views < 1:
+            raise InputError(f"min_views must be a whole number >= 1, got {min_views!r}")
         objs = self.estimator.objects()
         keep = keep_confident(objs, volume=self.volume) if confident else np.ones(len(objs), dtype=bool)
         return [PartPose.of(o) for o, k in zip(objs, keep, strict=True)
@@ -328,9 +341,9 @@ class ActivePoseEstimator:
         candidates that see nothing (it falls back to the farthest candidate and says so)."""
         from activepose.nbv import Decision, NBVConfig, make_policy
 
-        cands = np.asarray(candidate_T_w_c, float)
+        cands = real_array(candidate_T_w_c, "candidate_T_w_c")
         if cands.ndim != 3 or cands.shape[1:] != (4, 4):
-            raise ValueError(f"candidate_T_w_c must have shape (N, 4, 4), got {cands.shape}")
+            raise InputError(f"candidate_T_w_c must have shape (N, 4, 4), got {cands.shape}")
         N = len(cands)
         if N == 0:
             return NextView(None, None, np.zeros(0), np.zeros(0, int), "no candidates")

@@ -16,6 +16,9 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from activepose.config import check_fields
+from activepose.errors import InputError
+
 if TYPE_CHECKING:
     from activepose.nbv import InformationConfig
 
@@ -48,9 +51,11 @@ class EvaluationConfig:
     def __post_init__(self):
         from activepose.nbv import POLICIES
 
+        check_fields(self, view_counts="count", init_views="count", max_views="count", seeds="count")
+
         unknown = [p for p in self.policies if p not in POLICIES]
         if unknown:
-            raise ValueError(f"EvaluationConfig.policies: unknown {unknown}; choose from {', '.join(POLICIES)}")
+            raise InputError(f"EvaluationConfig.policies: unknown {unknown}; choose from {', '.join(POLICIES)}")
 
 
 @dataclass(frozen=True)
@@ -192,7 +197,7 @@ def scene_counts(records, mode: str, n: int, metric: str = "strict") -> tuple[li
     scene (``random#0``, ``random#1``) are summed into it: the scene, not the run, is the unit that
     :mod:`activepose.evaluate.intervals` resamples."""
     if metric not in ("add", "strict"):
-        raise ValueError(f"metric must be 'add' or 'strict', got {metric!r}")
+        raise InputError(f"metric must be 'add' or 'strict', got {metric!r}")
     acc: dict[str, list[float]] = {}
     for r in records:
         if r.mode.split("#")[0] != mode or n not in r.n_views:
@@ -273,7 +278,7 @@ def evaluate_dataset(dataset, model, config: EvaluationConfig = EvaluationConfig
     from .estimator import PipelineConfig
 
     if config.measurements == "learned" and frontend is None:
-        raise ValueError("learned measurements need a frontend (LearnedFrontEnd)")
+        raise InputError("learned measurements need a frontend (LearnedFrontEnd)")
     pipeline = PipelineConfig() if pipeline is None else pipeline
     information = pipeline.information
     if config.measurements == "learned":  # NBV's measurement model: the front end's resolution

@@ -15,6 +15,8 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from activepose.config import check_fields
+from activepose.errors import InputError
 from activepose.estimate import Measurements
 from activepose.geometry import camera
 from activepose.geometry.distortion import check_dist, undistort_image
@@ -68,10 +70,9 @@ class FrontEndConfig:
     its own is unset: a part imaged larger than MEC-Net's crop is measured no better; ``False``: the paper's."""
 
     def __post_init__(self):
-        if self.screen_radius is not None and not (isinstance(self.screen_radius, int) and self.screen_radius >= 0):
-            raise ValueError(f"FrontEndConfig: screen_radius must be an int >= 0 or None, got {self.screen_radius!r}")
-        if self.screen_sigmas is not None and not (np.isfinite(self.screen_sigmas) and self.screen_sigmas > 0):
-            raise ValueError(f"FrontEndConfig: screen_sigmas must be > 0 or None, got {self.screen_sigmas!r}")
+        check_fields(self, min_sigma_px="positive", edge_floor="fraction", ridge_threshold="fraction",
+                     dense_radius_px="non-negative", dense_min_fraction="fraction", top_k="count",
+                     screen_radius="index", screen_sigmas="positive", probe_box_scale="positive")
 
 
 @dataclass
@@ -276,20 +277,20 @@ def check_frame(image, K, where: str = "image") -> tuple[np.ndarray, np.ndarray]
     if image.ndim == 2:
         image = np.repeat(image[..., None], 3, axis=2)
     if image.ndim != 3 or image.shape[2] not in (3, 4):
-        raise ValueError(f"{where}: expected an (H, W, 3) image, got shape {image.shape}")
+        raise InputError(f"{where}: expected an (H, W, 3) image, got shape {image.shape}")
     if image.dtype != np.uint8:
-        raise ValueError(f"{where}: expected uint8 pixels, got {image.dtype}")
+        raise InputError(f"{where}: expected an image of uint8 pixels, got {image.dtype}")
     image = image[..., :3]
     K = camera.check_K(np.asarray(K, float))
     if K.shape != (3, 3):
-        raise ValueError(f"{where}: K must have shape (3, 3), got {K.shape}")
+        raise InputError(f"{where}: K must have shape (3, 3), got {K.shape}")
     H, W = image.shape[:2]
     cx, cy = K[0, 2], K[1, 2]
     # A principal point outside the image (or far off its centre) means K belongs to another camera
     # or resolution, e.g. a 1280×1024 K with a 640×480 image.
     off_centre = abs(cx - (W - 1) / 2) > 0.3 * W or abs(cy - (H - 1) / 2) > 0.3 * H
     if not (0 <= cx <= W - 1 and 0 <= cy <= H - 1) or off_centre:
-        raise ValueError(f"{where}: image size {W}×{H} disagrees with K (principal point {cx:.1f}, {cy:.1f})")
+        raise InputError(f"{where}: image size {W}×{H} disagrees with K (principal point {cx:.1f}, {cy:.1f})")
     return image, K
 
 
@@ -311,7 +312,7 @@ class LearnedFrontEnd:
         self.config = config
         mode = getattr(predictor, "vote_point", "origin")
         if model is None and mode != "origin":
-            raise ValueError(f"these weights vote for the part's {mode}: give the front end the part's model")
+            raise InputError(f"these weights vote for the part's {mode}: give the front end the part's model")
         self.center_o = np.zeros(3) if model is None else model.vote_point(mode)
         """``(3,)`` m, object frame: the point whose images the voted centres are (give it to the
         :class:`~activepose.estimate.SceneEstimator`)."""

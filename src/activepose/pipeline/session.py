@@ -8,6 +8,8 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+from activepose.errors import InputError
+
 from .estimator import PipelineConfig, load_frontend
 
 __all__ = ["SceneRun", "run_scene"]
@@ -42,7 +44,7 @@ def run_scene(dataset, scene_id: int, model, init_views: Sequence[int], max_view
     orientation information from the template bank's edge points (else the model's surface points, no bank
     to build); ``target``: a part id whose entropy NBV reduces; ``entropy_threshold``: stop below it (nats).
     ``out``: the results CSV; ``json_path`` (default: ``out`` with ``.json``). Each step is logged, and given
-    to ``log_step(StepRecord)``. Raises ``ValueError`` for views out of range and when no view could be read."""
+    to ``log_step(StepRecord)``. Raises ``InputError`` for views out of range and when no view could be read."""
     from activepose.data.bop import load_scene, scene_dir
     from activepose.match import TemplateBank
     from activepose.nbv import (
@@ -61,7 +63,8 @@ def run_scene(dataset, scene_id: int, model, init_views: Sequence[int], max_view
     V = len(scene.im_ids)
     bad = [v for v in init_views if not 0 <= v < V]
     if bad:
-        raise ValueError(f"{dataset} scene {scene_id}: views {bad} out of range (the scene has {V} views: 0-{V - 1})")
+        raise InputError(f"{dataset} scene {scene_id}: views {bad} out of range (the scene has {V} views: "
+                         f"0-{V - 1}; --views)")
     frontend = load_frontend(model, weights, config, progress=True) if measurements == "learned" else None
     if templates:
         bank = frontend.bank if frontend is not None else TemplateBank.cached(model)
@@ -96,7 +99,7 @@ def run_scene(dataset, scene_id: int, model, init_views: Sequence[int], max_view
             visibility.release()
     failed = getattr(session.acquire, "failed", {})
     if failed and len(failed) == len(result.views):
-        raise ValueError(f"{scene.path}: none of the views used could be read ({next(iter(failed.values()))}); "
+        raise InputError(f"{scene.path}: none of the views used could be read ({next(iter(failed.values()))}); "
                          "nothing written")
     out = Path(out)
     json_path = out.with_suffix(".json") if json_path is None else Path(json_path)

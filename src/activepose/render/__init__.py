@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import logging
 
+from activepose.errors import InputError
+
 from .edges import EdgeParams, edge_map_reference, edge_maps, outline_dense_edges
 from .overlay import STATUS_COLORS, draw_overlay, pose_contours, save_overlay_grid
 from .types import BACKGROUND_ID, Light, Material, RenderItem, RenderOutput
@@ -35,7 +37,7 @@ log = logging.getLogger(__name__)
 def make_renderer(backend: str = "auto", width: int = 640, height: int = 480, **kw):
     """A renderer of the named backend: ``"gl"`` (moderngl on EGL), ``"tiny"`` or ``"auto"``."""
     if backend not in ("auto", "gl", "tiny"):
-        raise ValueError(f"unknown renderer backend {backend!r}; choose 'auto', 'gl' or 'tiny'")
+        raise InputError(f"unknown renderer backend {backend!r}; choose 'auto', 'gl' or 'tiny'")
     if backend in ("auto", "gl"):
         from .gl import GLRenderer, RendererUnavailable
 

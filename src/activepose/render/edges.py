@@ -21,6 +21,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from activepose.config import check_fields
+from activepose.errors import InputError
+
 __all__ = ["EdgeParams", "edge_maps", "edge_map_reference", "outline_dense_edges"]
 
 from dataclasses import dataclass
@@ -34,6 +37,9 @@ class EdgeParams:
     """A normal turning by more than this between neighbouring pixels is a crease edge."""
     depth_jump_rel: float = 0.02
     """Relative depth step (fraction of z) that counts as a self-occlusion edge."""
+
+    def __post_init__(self):
+        check_fields(self, crease_deg="angle", depth_jump_rel="positive")
 
 
 def _neighbours(a: np.ndarray, fill) -> list[np.ndarray]:
@@ -62,7 +68,7 @@ def edge_maps(depth: np.ndarray, normals: np.ndarray, instance: np.ndarray,
     depth = np.asarray(depth, np.float32)
     inst = np.asarray(instance)
     if depth.shape != inst.shape or normals.shape != depth.shape + (3,):
-        raise ValueError(
+        raise InputError(
             f"edge_maps needs depth (H, W), normals (H, W, 3), instance (H, W); got "
             f"{depth.shape}, {normals.shape}, {inst.shape}"
         )
@@ -133,11 +139,11 @@ def outline_dense_edges(edge: np.ndarray, radius_px: float, threshold: float = 0
 
     edge = np.asarray(edge)
     if edge.ndim != 2:
-        raise ValueError(f"outline_dense_edges: expected an (H, W) edge map, got shape {edge.shape}")
+        raise InputError(f"outline_dense_edges: expected an (H, W) edge map, got shape {edge.shape}")
     on = edge > threshold
     lines = on if lines is None else np.asarray(lines) > 0
     if lines.shape != edge.shape:
-        raise ValueError(f"outline_dense_edges: lines {lines.shape} and edge {edge.shape} differ")
+        raise InputError(f"outline_dense_edges: lines {lines.shape} and edge {edge.shape} differ")
     if radius_px < 1 or not on.any():
         return lines.copy()
     disk = _disk(radius_px)

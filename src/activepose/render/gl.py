@@ -12,6 +12,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from activepose.errors import InputError
+
 from .projection import gl_projection_from_K
 from .types import Light, RenderItem, RenderOutput
 
@@ -285,7 +287,7 @@ class GLRenderer:
     def _render(self, K, items, light, background) -> RenderOutput:
         lights = [Light()] if light is None else [light] if isinstance(light, Light) else list(light)
         if not 1 <= len(lights) <= MAX_LIGHTS:
-            raise ValueError(f"render() takes 1 to {MAX_LIGHTS} lights, got {len(lights)}")
+            raise InputError(f"render() takes 1 to {MAX_LIGHTS} lights, got {len(lights)}")
         self._check_items(items)
         self._setup(K)
         if any(it.material.transparency > 0 for it in items):
@@ -358,7 +360,7 @@ class GLRenderer:
             if it.mesh_key not in self._meshes:
                 raise KeyError(f"mesh {it.mesh_key!r} was not registered with add_mesh()")
             if it.instance_id <= 0:
-                raise ValueError(f"instance ids must be > 0 (0 is background), got {it.instance_id}")
+                raise InputError(f"instance ids must be > 0 (0 is background), got {it.instance_id}")
 
     def release(self) -> None:
         self.ctx.release()

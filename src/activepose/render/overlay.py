@@ -16,6 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
+from activepose.errors import InputError
+
 from ..geometry.camera import check_K
 from ..io import atomic_write_bytes
 
@@ -36,16 +38,16 @@ _NEAR, _FAR = 0.005, 20.0
 def _check_poses(T_c_o) -> np.ndarray:
     T = np.asarray(T_c_o, dtype=float)
     if T.ndim != 3 or T.shape[1:] != (4, 4):
-        raise ValueError(f"T_c_o must have shape (M, 4, 4), got {T.shape}")
+        raise InputError(f"T_c_o must have shape (M, 4, 4), got {T.shape}")
     if not np.all(np.isfinite(T)):
-        raise ValueError(f"T_c_o (shape {T.shape}) contains NaN or infinite values")
+        raise InputError(f"T_c_o (shape {T.shape}) contains NaN or infinite values")
     return T
 
 
 def _check_K33(K) -> np.ndarray:
     K = check_K(K)
     if K.shape != (3, 3):
-        raise ValueError(f"K must have shape (3, 3), got {K.shape}")
+        raise InputError(f"K must have shape (3, 3), got {K.shape}")
     return K
 
 
@@ -53,16 +55,16 @@ def _check_size(size) -> tuple[int, int]:
     try:
         H, W = (int(s) for s in size)
     except (TypeError, ValueError):
-        raise ValueError(f"size must be (H, W), got {size!r}") from None
+        raise InputError(f"size must be (H, W), got {size!r}") from None
     if H <= 0 or W <= 0:
-        raise ValueError(f"size must be positive (H, W), got {(H, W)}")
+        raise InputError(f"size must be positive (H, W), got {(H, W)}")
     return H, W
 
 
 def _check_image(image) -> np.ndarray:
     image = np.asarray(image)
     if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
-        raise ValueError(f"image must be (H, W, 3) uint8, got shape {image.shape} dtype {image.dtype}")
+        raise InputError(f"image must be (H, W, 3) uint8, got shape {image.shape} dtype {image.dtype}")
     return image
 
 
@@ -140,9 +142,9 @@ def pose_contours(model, T_c_o, K, size, renderer=None, thickness: int = 2) -> n
     K = _check_K33(K)
     H, W = _check_size(size)
     if int(thickness) < 1:
-        raise ValueError(f"thickness must be >= 1 px, got {thickness}")
+        raise InputError(f"thickness must be >= 1 px, got {thickness}")
     if renderer is not None and (renderer.height, renderer.width) != (H, W):
-        raise ValueError(f"renderer is {renderer.height}x{renderer.width} (H x W) but size is {H}x{W}")
+        raise InputError(f"renderer is {renderer.height}x{renderer.width} (H x W) but size is {H}x{W}")
     if len(T) == 0:
         return np.zeros((0, H, W), dtype=bool)
     if renderer is not None:
@@ -165,10 +167,10 @@ def pose_contours(model, T_c_o, K, size, renderer=None, thickness: int = 2) -> n
 
 def _normalise_status(status, M: int) -> list[str]:
     if isinstance(status, (str, bytes)):
-        raise ValueError(f"status must be a sequence of length M={M}, got the single string {status!r}")
+        raise InputError(f"status must be a sequence of length M={M}, got the single string {status!r}")
     arr = np.asarray(status, dtype=object)
     if arr.ndim != 1 or len(arr) != M:
-        raise ValueError(f"status must have shape ({M},) to match T_c_o, got {arr.shape}")
+        raise InputError(f"status must have shape ({M},) to match T_c_o, got {arr.shape}")
     out = []
     for s in arr:
         if isinstance(s, (bool, np.bool_)):
@@ -178,7 +180,7 @@ def _normalise_status(status, M: int) -> list[str]:
         elif isinstance(s, str) and s in STATUS_COLORS:
             out.append(s)
         else:
-            raise ValueError(f"status entries must be 'correct', 'wrong', 'unknown', a bool or None; got {s!r}")
+            raise InputError(f"status entries must be 'correct', 'wrong', 'unknown', a bool or None; got {s!r}")
     return out
 
 
@@ -216,9 +218,9 @@ def draw_overlay(image, model, T_c_o, K, status, labels: Sequence[str] | None = 
     if labels is not None:
         labels = [str(s) for s in labels]
         if len(labels) != M:
-            raise ValueError(f"labels must have length M={M} to match T_c_o, got {len(labels)}")
+            raise InputError(f"labels must have length M={M} to match T_c_o, got {len(labels)}")
     if not (0.0 <= dim <= 1.0 and 0.0 <= desaturate <= 1.0):
-        raise ValueError(f"dim and desaturate must lie in [0, 1], got dim={dim}, desaturate={desaturate}")
+        raise InputError(f"dim and desaturate must lie in [0, 1], got dim={dim}, desaturate={desaturate}")
     palette = {**STATUS_COLORS, **(colors or {})}
     H, W = image.shape[:2]
     out = _dim(image, dim, desaturate)
@@ -266,17 +268,17 @@ def save_overlay_grid(images: Sequence[np.ndarray], path: str | os.PathLike, col
 
     images = list(images)
     if not images:
-        raise ValueError("save_overlay_grid needs at least one image, got none")
+        raise InputError("save_overlay_grid needs at least one image, got none")
     for i, im in enumerate(images):
         im = np.asarray(im)
         if im.ndim != 3 or im.shape[2] != 3 or im.dtype != np.uint8:
-            raise ValueError(f"images[{i}] must be (H, W, 3) uint8, got shape {im.shape} dtype {im.dtype}")
+            raise InputError(f"images[{i}] must be (H, W, 3) uint8, got shape {im.shape} dtype {im.dtype}")
     if int(columns) < 1:
-        raise ValueError(f"columns must be >= 1, got {columns}")
+        raise InputError(f"columns must be >= 1, got {columns}")
     if titles is not None:
         titles = [str(t) for t in titles]
         if len(titles) != len(images):
-            raise ValueError(f"titles has length {len(titles)} but there are {len(images)} images")
+            raise InputError(f"titles has length {len(titles)} but there are {len(images)} images")
     font = ImageFont.load_default()
     scratch = ImageDraw.Draw(Image.new("RGB", (1, 1)))
     title_h = 0

@@ -12,6 +12,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from activepose.errors import InputError
+
 from .projection import gl_projection_from_K
 from .types import BACKGROUND_ID, Light, RenderItem, RenderOutput
 
@@ -91,7 +93,7 @@ class TinyRenderer:
             if it.mesh_key not in self._meshes:
                 raise KeyError(f"mesh {it.mesh_key!r} was not registered with add_mesh()")
             if it.instance_id <= 0:
-                raise ValueError(f"instance ids must be > 0 (0 is background), got {it.instance_id}")
+                raise InputError(f"instance ids must be > 0 (0 is background), got {it.instance_id}")
             slot = used.get(it.mesh_key, 0)
             used[it.mesh_key] = slot + 1
             b = self._body(it.mesh_key, slot, list(it.material.albedo) + [1.0])
@@ -132,7 +134,7 @@ class TinyRenderer:
         """As :meth:`.gl.GLRenderer.render`; of several lights only the first shades (ambient terms add up)."""
         lights = [Light()] if light is None else [light] if isinstance(light, Light) else list(light)
         if not lights:
-            raise ValueError("render() needs at least one light, got an empty list")
+            raise InputError("render() needs at least one light, got an empty list")
         body_to_inst = self._place(items)
         ambient = lights[0].ambient if len(lights) == 1 else float(sum(lt.ambient for lt in lights))
         rgb, z, seg = self._shoot(K, lights[0], ambient)

@@ -26,6 +26,9 @@ import numpy as np
 import trimesh
 from PIL import Image
 
+from activepose.config import check_fields
+from activepose.errors import InputError
+
 from ..data.bop import atomic_write_json, bbox_xywh, camera_entry, gt_entry, write_png
 from ..geometry import se3, so3
 from ..geometry.camera import intrinsics
@@ -159,28 +162,39 @@ class SynthConfig:
     """Range of the drawn cameras' horizontal field of view, degrees (``randomise="world"``)."""
 
     def __post_init__(self):
+        check_fields(self, width="count", height="count", candidates="count", distance_range="positive",
+                     max_polar_deg="angle", roll_deg="angle", aim_offset_m="non-negative", seed="index",
+                     hfov_deg="positive")
+        if self.distance_range[0] > self.distance_range[1] or self.hfov_deg[0] > self.hfov_deg[1]:
+            raise InputError(f"SynthConfig: distance_range and hfov_deg are (min, max), got {self.distance_range} "
+                             f"and {self.hfov_deg}")
+        if self.max_polar_deg > 90 or self.hfov_deg[1] >= 180:
+            raise InputError(f"SynthConfig: max_polar_deg ≤ 90 and hfov_deg < 180 expected, got {self.max_polar_deg} "
+                             f"and {self.hfov_deg}")
+        if self.K is not None and len(self.K) != 9:
+            raise InputError(f"SynthConfig.K: 9 numbers (row-major 3×3) or None, got {len(self.K)}")
         if self.material not in MATERIALS:
-            raise ValueError(f"unknown material {self.material!r}; choose one of {', '.join(MATERIALS)}")
+            raise InputError(f"unknown material {self.material!r}; choose one of {', '.join(MATERIALS)}")
         if self.scenes < 1 or self.views < 1:
-            raise ValueError(f"need at least one scene and one view, got scenes={self.scenes}, views={self.views}")
+            raise InputError(f"need at least one scene and one view, got scenes={self.scenes}, views={self.views}")
         if self.views > self.candidates:
-            raise ValueError(f"views={self.views} exceeds the {self.candidates} candidate viewpoints")
+            raise InputError(f"views={self.views} exceeds the {self.candidates} candidate viewpoints")
         if self.image_format not in ("jpg", "png"):
-            raise ValueError(f"image_format must be 'jpg' or 'png', got {self.image_format!r}")
+            raise InputError(f"image_format must be 'jpg' or 'png', got {self.image_format!r}")
         if not 1 <= self.parts[0] <= self.parts[1]:
-            raise ValueError(f"parts range must satisfy 1 <= min <= max, got {self.parts}")
+            raise InputError(f"parts range must satisfy 1 <= min <= max, got {self.parts}")
         for name, value, allowed in (("randomise", self.randomise, RANDOMISE), ("pile", self.pile, PILES),
                                      ("renderer", self.renderer, SYNTH_RENDERERS)):
             if value not in allowed:
-                raise ValueError(f"unknown {name} {value!r}; choose one of {', '.join(allowed)}")
+                raise InputError(f"unknown {name} {value!r}; choose one of {', '.join(allowed)}")
         if self.distractors is not None and not 0 <= self.distractors[0] <= self.distractors[1]:
-            raise ValueError(f"distractors range must satisfy 0 <= min <= max, got {self.distractors}")
+            raise InputError(f"distractors range must satisfy 0 <= min <= max, got {self.distractors}")
         if not (np.isfinite(self.roll_deg) and 0.0 <= self.roll_deg <= 180.0):
-            raise ValueError(f"roll_deg must be in [0, 180], got {self.roll_deg}")
+            raise InputError(f"roll_deg must be in [0, 180], got {self.roll_deg}")
         if not (np.isfinite(self.aim_offset_m) and self.aim_offset_m >= 0.0):
-            raise ValueError(f"aim_offset_m must be finite and >= 0, got {self.aim_offset_m}")
+            raise InputError(f"aim_offset_m must be finite and >= 0, got {self.aim_offset_m}")
         if not 1.0 <= self.hfov_deg[0] <= self.hfov_deg[1] < 179.0:
-            raise ValueError(f"hfov_deg must satisfy 1 <= min <= max < 179, got {self.hfov_deg}")
+            raise InputError(f"hfov_deg must satisfy 1 <= min <= max < 179, got {self.hfov_deg}")
 
     def intrinsics(self) -> np.ndarray:
         if self.K is None:
@@ -358,7 +372,7 @@ def render_scene(model, cfg: SynthConfig, scene_id: int, out_dir: Path | None) -
         grey = True if cfg.monochrome else None  # None: drawn (never grey under "basic")
         rgb = apply_degradation(out.rgb, random_degradation(rng, "train" if world else "basic", grey), rng)
         if not (inst > 0).any() and not masks.any():
-            raise ValueError(f"scene {scene_id}, view {im_id}: the camera sees none of the {len(items)} parts "
+            raise InputError(f"scene {scene_id}, view {im_id}: the camera sees none of the {len(items)} parts "
                              "(check the model's units and the camera distance range)")
         cams[str(im_id)] = {**camera_entry(K, T_w_c, DEPTH_SCALE_MM), "view_index": int(vi)}
         gts[str(im_id)] = [gt_entry(1, it.T_c_o) for it in items]

@@ -14,6 +14,8 @@ from dataclasses import dataclass
 import numpy as np
 from PIL import Image, ImageFilter
 
+from activepose.errors import InputError
+
 __all__ = ["DEGRADATION_STRENGTHS", "Degradation", "apply_degradation", "random_degradation"]
 
 DEGRADATION_STRENGTHS = ("basic", "train")
@@ -47,14 +49,14 @@ class Degradation:
 
     def __post_init__(self):
         if self.jpeg_quality is not None and not 1 <= self.jpeg_quality <= 95:
-            raise ValueError(f"Degradation.jpeg_quality must be in 1..95 or None, got {self.jpeg_quality}")
+            raise InputError(f"Degradation.jpeg_quality must be in 1..95 or None, got {self.jpeg_quality}")
         if not 0.0 <= self.vignetting <= 1.0:
-            raise ValueError(f"Degradation.vignetting must be in [0, 1], got {self.vignetting}")
+            raise InputError(f"Degradation.vignetting must be in [0, 1], got {self.vignetting}")
         for name in ("noise_sigma", "blur_sigma_px", "motion_blur_px", "defocus_px"):
             if getattr(self, name) < 0:
-                raise ValueError(f"Degradation.{name} must be >= 0, got {getattr(self, name)}")
+                raise InputError(f"Degradation.{name} must be >= 0, got {getattr(self, name)}")
         if self.gain <= 0 or self.gamma <= 0:
-            raise ValueError(f"Degradation.gain and gamma must be > 0, got {self.gain}, {self.gamma}")
+            raise InputError(f"Degradation.gain and gamma must be > 0, got {self.gain}, {self.gamma}")
 
 
 def random_degradation(rng: np.random.Generator, strength: str = "train",
@@ -74,7 +76,7 @@ def random_degradation(rng: np.random.Generator, strength: str = "train",
         return Degradation(gain=gain, gamma=gamma, blur_sigma_px=blur, noise_sigma=rng.uniform(0.5, 6.0),
                            monochrome=bool(monochrome))
     if strength != "train":
-        raise ValueError(f"unknown degradation strength {strength!r}; choose one of {', '.join(DEGRADATION_STRENGTHS)}")
+        raise InputError(f"unknown degradation strength {strength!r}; choose one of {', '.join(DEGRADATION_STRENGTHS)}")
     strong = rng.uniform() < 0.25
     u = rng.uniform(size=5)  # whether each optional effect is on
 
@@ -137,7 +139,7 @@ def apply_degradation(rgb: np.ndarray, d: Degradation, rng: np.random.Generator)
     """
     rgb = np.asarray(rgb)
     if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
-        raise ValueError(f"apply_degradation: rgb must be (H, W, 3) uint8, got {rgb.shape} {rgb.dtype}")
+        raise InputError(f"apply_degradation: rgb must be (H, W, 3) uint8, got {rgb.shape} {rgb.dtype}")
     if d == Degradation():
         return rgb.copy()
     img = Image.fromarray(rgb).convert("L") if d.monochrome else Image.fromarray(rgb)

@@ -20,6 +20,9 @@ import numpy as np
 import trimesh
 from scipy.spatial.transform import Rotation
 
+from activepose.config import check_fields
+from activepose.errors import InputError
+
 from ..cache import cache_dir
 from ..geometry.so3 import random_rotation
 
@@ -40,6 +43,9 @@ class BinSpec:
     """Wall height above the floor (z = 0 is the floor's top surface)."""
     wall: float = 0.01
     """Wall and floor thickness."""
+
+    def __post_init__(self):
+        check_fields(self, size_x="positive", size_y="positive", height="positive", wall="positive")
 
 
 @dataclass(frozen=True)
@@ -155,9 +161,9 @@ def drop_pile(mesh: trimesh.Trimesh, n: int, spec: BinSpec = BinSpec(), seed: in
     import pybullet as p
 
     if n < 1:
-        raise ValueError(f"need at least one part to drop, got n={n}")
+        raise InputError(f"need at least one part to drop, got n={n}")
     if not 0.0 < settle_share <= 1.0:
-        raise ValueError(f"settle_share must be in (0, 1], got {settle_share}")
+        raise InputError(f"settle_share must be in (0, 1], got {settle_share}")
     rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
     decomposition = decomposition or convex_decomposition(mesh)
     cid = p.connect(p.DIRECT)

@@ -16,6 +16,8 @@ from dataclasses import dataclass, replace
 import numpy as np
 import trimesh
 
+from activepose.errors import InputError
+
 from ..geometry.camera import intrinsics
 from ..render.types import Light, Material
 from .physics import BinSpec
@@ -30,7 +32,7 @@ MATERIALS = ("matte", "metal", "transparent", "random")
 def random_part_material(kind: str, rng: np.random.Generator) -> Material:
     """A part material of family ``kind`` (one of :data:`MATERIALS`) with randomised parameters."""
     if kind not in MATERIALS:
-        raise ValueError(f"unknown material {kind!r}; choose one of {', '.join(MATERIALS)}")
+        raise InputError(f"unknown material {kind!r}; choose one of {', '.join(MATERIALS)}")
     if kind == "random":
         kind = str(rng.choice(["matte", "metal", "transparent"], p=[0.35, 0.45, 0.2]))
     if kind == "matte":
