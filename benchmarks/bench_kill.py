@@ -3,12 +3,13 @@ leave no orphan process and no leftover files.
 
     python benchmarks/bench_kill.py [--kills 20] [--commands synth,evaluate,train] [--seed 0] [--out DIR]
 
-Per command: one uninterrupted run gives the reference output and its wall time T. Then, ``--kills`` times: the
-same command line in a fresh folder, SIGKILL to the command's process (not its group: its workers must notice
-their parent is gone) after a time drawn uniformly in [0.1 T, 0.9 T], then a look for live processes that carry
-the trial's mark in their environment (orphans, 30 s allowed), then the same command line again to the end and a
-comparison with the reference (synth: every file's bytes; evaluate: the CSV tables; train: every tensor of the
-final checkpoint), then a look for leftovers beside the output (partial folders, locks, temporary files).
+Per command: one uninterrupted run gives the reference output and its wall time T. Then, ``--kills`` times: the same
+command line in a fresh folder, SIGKILL to the command's process (not its group: its workers must notice their parent
+is gone) after a time drawn uniformly in [0.1 T, 0.9 T], then a look for live processes that carry the trial's mark in
+their environment (orphans, 30 s allowed), then the same command line again to the end (train: with ``--resume`` once
+it wrote a checkpoint) and a comparison with the reference (synth: every file's bytes, timings aside; evaluate: the
+CSV tables, timings aside; train: every tensor of the final checkpoint), then a look for leftovers beside the output
+(partial folders, locks, temporary files).
 Written atomically to ``<out>/kill.md`` and ``kill.json``.
 """
 
@@ -40,17 +41,27 @@ def _argv(command: str, out: Path, data: Path) -> list[str]:
     if command == "evaluate":
         return [*cli, "evaluate", "--dataset", str(data), "--out", str(out), "--measurements", "simulated",
                 "--view-counts", "2,4", "--policies", "random,nbv", "--max-views", "4", "--seeds", "1"]
-    return [*cli, "train", "--data", str(data), "--out", str(out), "--net", "mecnet", "--max-steps", "60",
+    return [*cli, "train", "--data", str(data), "--out", str(out), "--net", "mecnet", "--max-steps", "30",
             "--mecnet-batch", "4", "--threads", "1", "--checkpoint-every", "1", "--quiet"]
 
 
 def fingerprint(command: str, out: Path) -> dict[str, str]:
     """What must be the same after a resume: file → digest."""
     if command == "synth":
-        files = [p for p in sorted(out.rglob("*")) if p.is_file()]
-        return {str(p.relative_to(out)): hashlib.sha256(p.read_bytes()).hexdigest() for p in files}
+        files = [p for p in sorted(out.rglob("*")) if p.is_file() and p.name != "dataset_info.json"]
+        got = {str(p.relative_to(out)): hashlib.sha256(p.read_bytes()).hexdigest() for p in files}
+        info = json.loads((out / "dataset_info.json").read_text())
+        info.pop("summary")  # its timings
+        got["dataset_info.json"] = hashlib.sha256(json.dumps(info, sort_keys=True).encode()).hexdigest()
+        return got
     if command == "evaluate":
-        return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(out.glob("*.csv"))}
+        got = {}
+        for p in sorted(out.glob("*.csv")):
+            rows = [line.split(",") for line in p.read_text().splitlines()]
+            drop = {i for i, name in enumerate(rows[0]) if "seconds" in name} if rows else set()
+            kept = "\n".join(",".join(v for i, v in enumerate(r) if i not in drop) for r in rows)
+            got[p.name] = hashlib.sha256(kept.encode()).hexdigest()
+        return got
     import torch
 
     from activepose.nn.checkpoint import load_file
@@ -114,8 +125,8 @@ def trial(command: str, work: Path, data: Path, reference: dict, wall: float, rn
     orphans = marked(mark)
     for line in orphans:  # do not let them disturb the next trials
         subprocess.run(["pkill", "-9", "-f", line.split()[-1]], check=False)
-    if command == "train" and not finished:
-        argv = [*argv, "--resume"]
+    if command == "train" and not finished and any(out.glob("*.pt")):  # killed before its first checkpoint:
+        argv = [*argv, "--resume"]                                     # a fresh start (--resume refuses)
     try:
         _run(argv, mark + "-resume")
         same = fingerprint(command, out) == reference
@@ -142,7 +153,8 @@ def _table(rows: list[dict], args, walls: dict) -> str:
     lines = ["# kill -9 and resume", "",
              f"`python benchmarks/bench_kill.py --kills {args.kills} --seed {args.seed}` on {platform.platform()}, "
              f"{os.cpu_count()} CPUs. Each trial kills the command's process at a random time in [0.1, 0.9] × the "
-             "uninterrupted run's wall time, then runs the same command line again (train: with --resume). "
+             "uninterrupted run's wall time, then runs the same command line again (train: with --resume once a "
+             "checkpoint was written). "
              "Target: every trial identical, 0 orphans, 0 leftovers.", "",
              "| command | uninterrupted (s) | trials | killed | identical | orphans | with leftovers |",
              "|---|---|---|---|---|---|---|"]

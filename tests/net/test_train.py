@@ -346,3 +346,35 @@ def test_zero_steps_keep_the_initial_weights(tmp_path):
     assert all(torch.equal(state[k], before[k]) for k in before)
     with pytest.raises(ValueError, match="max_steps"):
         TrainConfig(max_steps=-1)
+
+
+def test_a_run_stopped_between_checkpoints_resumes_to_the_same_weights(crops, tmp_path):
+    """A step budget, stopped after its 7th step (a checkpoint after every step) and resumed, ends with the
+    weights of the run that was never stopped: model, optimiser and sampler state travel in the checkpoint."""
+    sample = _crop_sampler(crops, 4, AugmentConfig(), 64)
+    cfg = TrainConfig(max_steps=12, lr=3e-3, checkpoint_every_s=0.0, **QUIET)
+    meta = {"kind": "mecnet", "part": "zigzag", "arch": {}}
+
+    def loss_fn(out, t):
+        return mecnet_loss(out, *t)
+
+    def run(ck, stop_at=None, resume=False):
+        torch.manual_seed(0)
+        model = MECNet(TINY)
+        calls = []
+
+        def sampler(gen):
+            calls.append(1)
+            if stop_at is not None and len(calls) > stop_at:
+                raise KeyboardInterrupt  # what kill -9 leaves: the last checkpoint
+            return sample(gen)
+
+        fit(model, sampler, loss_fn, cfg, ck, meta, resume=resume)
+        return load_file(ck)["state"]
+
+    whole = run(tmp_path / "whole.pt")
+    with pytest.raises(KeyboardInterrupt):
+        run(tmp_path / "stopped.pt", stop_at=7)
+    assert load_file(tmp_path / "stopped.pt")["progress"]["steps"] == 7
+    resumed = run(tmp_path / "stopped.pt", resume=True)
+    assert all(torch.equal(whole[k], resumed[k]) for k in whole)

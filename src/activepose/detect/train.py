@@ -36,6 +36,7 @@ def train_detector(dataset, checkpoint: str | os.PathLike, cfg: TrainConfig | No
         tr, _ = split_scenes(len(list_scenes(d)))
         sets.append(build_frame_set(d, net_cfg, tr, progress=cfg.progress))
     frames = FrameSet(torch.cat([f.images for f in sets]), [b for f in sets for b in f.boxes])
+    torch.manual_seed(cfg.seed)  # the initial weights: the same seed trains the same network
     model = CenterNet(net_cfg)
     meta = {"kind": "detector", "part": part, "model_hash": model_hash, "parts": parts, "arch": arch_dict(net_cfg),
             "crop": crop}

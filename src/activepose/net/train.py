@@ -168,6 +168,7 @@ def train_mecnet(dataset, checkpoint: str | os.PathLike, cfg: TrainConfig | None
         val_sets.append(build_crop_set(d, crops, va, cache=cache, progress=cfg.progress) if va else train_sets[-1])
     train_set, val_set = concat_crop_sets(train_sets), concat_crop_sets(val_sets)
     log.info("MEC-Net: %d training crops, %d held-out crops (%s)", len(train_set), len(val_set), ", ".join(parts))
+    torch.manual_seed(cfg.seed)  # the initial weights: the same seed trains the same network
     model = MECNet(net_cfg)
     meta = {"kind": "mecnet", "part": part, "model_hash": model_hash, "parts": parts, "arch": arch_dict(net_cfg),
             "edge_dense_radius_px": float(crops.dense_radius_px), "loss_weights": list(lw),
