@@ -287,3 +287,41 @@ def test_the_library_raises_input_error_for_bad_input():
     bare = [f"{p.relative_to(src)}:{i + 1}" for p in src.rglob("*.py")
             for i, line in enumerate(p.read_text().splitlines()) if "raise ValueError(" in line]
     assert not bare, bare
+
+
+@pytest.mark.parametrize("cmd", [
+    ["estimate", "--dataset", "DATA", "--scene", "0", "--views", "0,1", "--out", "OUT/o.csv"],
+    ["active", "--dataset", "DATA", "--scene", "0", "--out", "OUT/o.csv"],
+    ["evaluate", "--dataset", "DATA", "--out", "OUT"],
+    ["demo", "--out", "OUT"],
+    ["train", "--data", "DATA", "--out", "OUT"],
+])
+def test_device_cuda_without_cuda_fails_before_any_work_in_one_line(tmp_path, capsys, monkeypatch, cmd):
+    """No quiet fallback to the CPU: the run stops at once, naming --device, and writes nothing."""
+    import torch
+
+    import activepose.objects
+
+    def no_work(*a, **k):
+        raise AssertionError("work started before --device was checked")
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)  # this machine's case, on any machine
+    monkeypatch.setattr(activepose.objects, "builtin_part", no_work)
+    argv = [a.replace("DATA", str(tmp_path / "no_dataset")).replace("OUT", str(tmp_path / "out")) for a in cmd]
+    assert main([*argv, "--device", "cuda"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "--device cuda: CUDA is not available" in err and "Traceback" not in err
+    assert not (tmp_path / "out").exists()
+
+
+def test_device_auto_without_cuda_runs_on_the_cpu_and_says_so(tmp_path, capsys, monkeypatch, caplog):
+    import logging
+
+    import torch
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    with caplog.at_level(logging.INFO, logger="activepose.nn.device"):
+        rc = main(["estimate", "--dataset", str(tmp_path / "no_dataset"), "--scene", "0", "--views", "0",
+                   "--out", str(tmp_path / "o.csv"), "--device", "auto"])
+    assert "--device auto: cpu" in caplog.text
+    assert rc == 2 and "no_dataset" in capsys.readouterr().err  # past the device, to the missing dataset

@@ -62,3 +62,24 @@ def test_an_output_lock_stops_a_second_run_and_is_taken_over_from_a_dead_one(tmp
     lock.write_text(str(dead.pid))  # a killed run's lock
     with output_lock(out):
         assert lock.read_text() == str(os.getpid())
+
+
+def test_a_killed_writers_temporary_file_is_removed_by_the_next_write(tmp_path):
+    """kill -9 between write and rename leaves ``.NAME.PID.*.tmp``; the next atomic write of that file removes
+    it when its process is gone, and leaves a live writer's alone."""
+    import os
+    import subprocess
+    import sys
+
+    from activepose.io import atomic_write_text
+
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
+                          text=True, check=True)
+    stale = tmp_path / f".out.json.{int(dead.stdout)}.abc123.tmp"
+    live = tmp_path / f".out.json.{os.getpid()}.def456.tmp"
+    other = tmp_path / f".other.json.{int(dead.stdout)}.abc123.tmp"
+    for p in (stale, live, other):
+        p.write_text("half")
+    atomic_write_text(tmp_path / "out.json", "{}")
+    assert (tmp_path / "out.json").read_text() == "{}"
+    assert not stale.exists() and live.exists() and other.exists()

@@ -31,7 +31,8 @@ def atomic_path(path: str | os.PathLike, suffix: str = ".tmp") -> Iterator[Path]
     users and services that read a plain file written there."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix, dir=path.parent)
+    _remove_dead_siblings(path, suffix)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.{os.getpid()}.", suffix=suffix, dir=path.parent)
     os.close(fd)
     try:
         os.chmod(tmp, new_file_mode())
@@ -40,6 +41,19 @@ def atomic_path(path: str | os.PathLike, suffix: str = ".tmp") -> Iterator[Path]
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def _remove_dead_siblings(path: Path, suffix: str, legacy_age_s: float = 3600.0) -> None:
+    """Remove the temporary siblings of ``path`` that a killed writer left (``.NAME.PID.*`` of a process that is
+    gone; without a PID, older than ``legacy_age_s``): a kill -9 between write and rename leaves one each time."""
+    for p in path.parent.glob(f".{path.name}.*{suffix}"):
+        token = p.name[len(path.name) + 2:].split(".", 1)[0]
+        try:
+            dead = not pid_alive(int(token)) if token.isdigit() else time.time() - p.stat().st_mtime > legacy_age_s
+            if dead:
+                p.unlink()
+        except OSError:  # another run removed it first
+            continue
 
 
 def check_writable(path: str | os.PathLike, name: str | None = None) -> Path:

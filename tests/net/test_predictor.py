@@ -129,6 +129,42 @@ def test_missing_weights_is_a_clear_error(tmp_path):
         FramePredictor.load(tmp_path / "none.pt")
 
 
+@needs_weights
+def test_device_cpu_gives_the_detections_of_the_default_call(predictor):
+    import torch
+
+    from activepose.net import FramePredictor
+    from activepose.objects import builtin_part
+    from activepose.synth import SynthConfig, render_scene
+
+    r = render_scene(builtin_part(DEFAULT_PART), SynthConfig(views=1, parts=(6, 6), seed=4244), 0, None)
+    image = r["arrays"][0]["rgb"]
+    on_cpu = FramePredictor.load(device="cpu")
+    assert predictor.device == on_cpu.device == torch.device("cpu")
+    nets = (on_cpu.mecnet, on_cpu.detector.net)
+    assert all(t.device.type == "cpu" for net in nets for t in (*net.parameters(), *net.buffers()))
+    want, got = predictor(image), on_cpu(image)
+    assert len(got) == len(want) > 0
+    for a, b in zip(want, got, strict=True):
+        for k in ("box", "det_box", "center", "cov", "mask", "edge"):
+            np.testing.assert_array_equal(getattr(a, k), getattr(b, k), err_msg=k)
+        assert (a.score, a.inliers) == (b.score, b.inliers)
+        assert isinstance(b.center, np.ndarray) and isinstance(b.mask, np.ndarray)
+
+
+def test_device_cuda_without_cuda_fails_before_reading_the_weights(tmp_path, monkeypatch):
+    import torch
+
+    from activepose.errors import InputError
+    from activepose.net import FramePredictor
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    with pytest.raises(InputError, match="CUDA is not available"):  # not the missing file: nothing was read
+        FramePredictor.load(tmp_path / "none.pt", device="cuda")
+    with pytest.raises(InputError, match="'gpu'"):
+        FramePredictor.load(tmp_path / "none.pt", device="gpu")
+
+
 def test_mask_boxes_and_nms():
     import torch
 

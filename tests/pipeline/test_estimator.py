@@ -162,6 +162,25 @@ def test_each_part_gets_the_shipped_weights_trained_on_it_else_the_generic_ones(
         ActivePoseEstimator("gear")
 
 
+def test_device_is_a_constructor_argument_cpu_by_default(bin_dataset, frontend, monkeypatch):
+    import torch
+
+    from activepose.errors import InputError
+
+    scene = load_scene(scene_dir(bin_dataset, 0))
+    est = ActivePoseEstimator("zigzag", scene.K[0], bank=frontend.bank, device="cpu")
+    assert est.frontend.predictor.device == torch.device("cpu")
+    assert not any(f.name == "device" for f in dataclasses.fields(est.config))  # the machine's, not the method's
+    est.add_view(scene.rgb(0), scene.T_w_c[0])
+    assert len(est.frames[0]) > 0
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    with pytest.raises(InputError, match="CUDA is not available"):
+        ActivePoseEstimator("zigzag", scene.K[0], bank=frontend.bank, device="cuda")
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)  # no network runs: the mismatch stops it first
+    with pytest.raises(InputError, match="the given predictor runs on cpu"):
+        ActivePoseEstimator("zigzag", scene.K[0], bank=frontend.bank, predictor=frontend.predictor, device="cuda")
+
+
 def _drop_nearest(frame, uv):
     """``frame`` without its detection nearest ``uv (2,)`` px: the detector missed that part."""
     from activepose.estimate import Measurements

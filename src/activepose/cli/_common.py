@@ -9,10 +9,11 @@ from dataclasses import replace
 from pathlib import Path
 
 from activepose.errors import InputError
+from activepose.nn.device import DEVICES
 
-__all__ = ["POLICIES", "RENDERERS", "add_config", "add_measurements", "add_part", "add_quiet", "add_renderer",
-           "check_output", "dataset_model", "float_list", "index", "int_list", "non_negative_float", "positive_float",
-           "positive_int", "positive_int_list", "load_model", "pipeline_config"]
+__all__ = ["POLICIES", "RENDERERS", "add_config", "add_device", "add_measurements", "add_part", "add_quiet",
+           "add_renderer", "check_output", "dataset_model", "float_list", "index", "int_list", "non_negative_float",
+           "positive_float", "positive_int", "positive_int_list", "load_model", "pipeline_config", "resolve_device"]
 
 # activepose.nbv.POLICIES (a test keeps them equal): importing that package would cost `--help` 0.5 s.
 POLICIES = ("nbv", "nbv-occlusion", "random", "max-distance", "max-angle")
@@ -113,12 +114,27 @@ def add_config(p: argparse.ArgumentParser, what: str = "PipelineConfig") -> None
     p.add_argument("--config", metavar="TOML", help=f"expert settings: a {what} as TOML tables (see docs/tuning.md)")
 
 
+def add_device(p: argparse.ArgumentParser) -> None:
+    """``--device``: where the networks run (:data:`~activepose.nn.device.DEVICES`; read it with
+    :func:`resolve_device`)."""
+    p.add_argument("--device", choices=DEVICES, default="cpu", help="cpu (default), cuda, or auto (cuda if present)")
+
+
+def resolve_device(args):
+    """The ``torch.device`` of ``--device``; InputError naming ``--device`` for ``cuda`` without CUDA. Called before
+    any work, so that such a run stops at once."""
+    from activepose.nn.device import resolve_device
+
+    return resolve_device(getattr(args, "device", "cpu"), "--device")
+
+
 def add_measurements(p: argparse.ArgumentParser) -> None:
-    """``--measurements``, ``--weights``, ``--threads`` and ``--config`` (a :class:`PipelineConfig`)."""
+    """``--measurements``, ``--weights``, ``--threads``, ``--device`` and ``--config`` (a :class:`PipelineConfig`)."""
     p.add_argument("--measurements", choices=["learned", "simulated"], default="learned",
                    help="learned: detector + MEC-Net + LINE-2D (default); simulated: from the ground truth")
     p.add_argument("--weights", metavar="PT", help="weights from `activepose train --export` (default: shipped)")
     p.add_argument("--threads", type=positive_int, metavar="N", help="torch CPU threads")
+    add_device(p)
     p.add_argument("--camera-sigma", type=float_list, metavar="MM,DEG",
                    help="per-axis accuracy of your hand-eye calibration (default 1,0.1; 0,0: exact poses)")
     add_config(p)

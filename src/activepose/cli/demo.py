@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import sys
 
-from ._common import POLICIES, add_config, pipeline_config, positive_int
+from ._common import POLICIES, add_config, add_device, pipeline_config, positive_int, resolve_device
 
 HELP = "the whole pipeline on a fresh synthetic bin of the default part (offline, CPU)"
 USAGE = "activepose demo [--part NAME] [--policy P] [--out DIR] [options]"
@@ -29,6 +29,7 @@ def add_arguments(p) -> None:
     p.add_argument("--seed", type=int, default=d.seed, help=f"seed of the bin (default {d.seed})")
     p.add_argument("--weights", metavar="PT", help="weights file (default: the part's shipped ones)")
     p.add_argument("--threads", type=positive_int, metavar="N", help="torch CPU threads")
+    add_device(p)
     add_config(p)
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
@@ -43,6 +44,7 @@ def run(args) -> int:
     cfg = DemoConfig(part=args.part, parts=args.parts, init_views=args.init_views, max_views=args.max_views,
                      policy=args.policy, material=args.material, seed=args.seed, weights=args.weights,
                      pipeline=pipeline_config(args))
+    device = resolve_device(args)  # --device cuda without CUDA: stop before the bin is made
     # A log or pipe gets rich's 80 columns, which truncates the table: give it room there.
     console = Console(width=None if sys.stdout.isatty() else 120)
     console.print(f"[bold]activepose demo[/bold]: {cfg.parts} × {cfg.part} in a bin, 55 candidate views, "
@@ -53,7 +55,7 @@ def run(args) -> int:
         console.print(f"  {len(r.views)} views: {chosen}; {r.n_objects} parts; entropy {r.entropy:.1f} nats; "
                       f"ADD* {100 * r.add_rate:.1f} %, (5 mm, 10°) {100 * r.strict_rate:.1f} %")
 
-    res = run_demo(args.out, cfg, progress=not args.quiet, log_step=step)
+    res = run_demo(args.out, cfg, progress=not args.quiet, log_step=step, device=device)
     t = Table(box=box.SIMPLE_HEAD, pad_edge=False,
               title=f"{len(res.parts)} parts estimated ({res.n_gt} in the bin), world frame, after "
               f"{len(res.views)} views")

@@ -4,7 +4,16 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from ._common import add_measurements, add_part, check_output, dataset_model, index, int_list, pipeline_config
+from ._common import (
+    add_measurements,
+    add_part,
+    check_output,
+    dataset_model,
+    index,
+    int_list,
+    pipeline_config,
+    resolve_device,
+)
 
 HELP = "pose estimation of a dataset scene from given views"
 USAGE = "activepose estimate --dataset DIR --scene S --views 0,7,14,21 --out CSV\n       [options]"
@@ -41,6 +50,7 @@ def run_session(args, init_views, max_views: int, policy: str) -> int:
     from activepose.pipeline import run_scene
 
     config = pipeline_config(args)  # a bad --config fails here, before any work
+    device = resolve_device(args)  # and --device cuda without CUDA
     out = check_output(args.out, "--out")
     check_output(args.json or out.with_suffix(".json"), "--json")
     dataset = Path(args.dataset)
@@ -49,7 +59,7 @@ def run_session(args, init_views, max_views: int, policy: str) -> int:
                  entropy_threshold=getattr(args, "entropy_threshold", None), seed=args.seed)
     with output_lock(out):  # a second run into the same CSV while this one runs is an error
         got = run_scene(dataset, args.scene, model, init_views, max_views, policy, args.measurements, config,
-                        args.weights, out=args.out, json_path=args.json, **extra)
+                        args.weights, out=args.out, json_path=args.json, device=device, **extra)
     res = got.result
     Console(stderr=True).print(
         f"[green]wrote[/green] {got.csv} and {got.json}: views {[got.scene.im_ids[v] for v in res.views]} "

@@ -18,6 +18,7 @@ from ._common import (
     pipeline_config,
     positive_int,
     positive_int_list,
+    resolve_device,
 )
 
 HELP = "the paper's tables and curves for a dataset (markdown, CSV, PNG)"
@@ -67,6 +68,7 @@ def run(args) -> int:
     from activepose.pipeline import EvaluationConfig, evaluate_dataset, load_frontend, write_report
 
     config = pipeline_config(args)  # a bad --config fails here, before any work
+    device = resolve_device(args)  # and --device cuda without CUDA
     check_output(args.out, "--out", folder=True)
     loader = None
     if args.robi:
@@ -88,7 +90,9 @@ def run(args) -> int:
         model = dataset_model(args, dataset)
     if args.scenes:
         paths = paths[: args.scenes]
-    frontend = load_frontend(model, args.weights, config, progress=True) if args.measurements == "learned" else None
+    frontend = None
+    if args.measurements == "learned":
+        frontend = load_frontend(model, args.weights, config, progress=True, device=device)
     cfg = EvaluationConfig(view_counts=args.view_counts, policies=args.policies, init_views=args.init_views,
                            max_views=args.max_views, seeds=args.seeds, measurements=args.measurements)
     # Each finished bin is kept under the output: a stopped run resumes from them (same settings and weights).

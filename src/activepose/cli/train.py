@@ -9,7 +9,7 @@ from pathlib import Path
 
 from activepose.errors import InputError
 
-from ._common import add_quiet, float_list, index, positive_float, positive_int
+from ._common import add_device, add_quiet, float_list, index, positive_float, positive_int, resolve_device
 
 HELP = "train the detector and MEC-Net on a synthetic dataset (CPU-first)"
 USAGE = "activepose train --data DIR [DIR ...] --out RUN [--init PT] [--export PT]\n       [options]"
@@ -87,7 +87,7 @@ def add_arguments(p) -> None:
     p.add_argument("--checkpoint-every", type=positive_float, default=120.0, metavar="S",
                    help="seconds between checkpoints (default 120)")
     p.add_argument("--max-steps", type=positive_int, metavar="N", help="stop after N steps (quick checks)")
-    p.add_argument("--device", choices=["cpu", "cuda"], default="cpu", help="cpu (default) or cuda")
+    add_device(p)
     p.add_argument("--threads", type=positive_int, default=2, metavar="N", help="torch CPU threads (default 2)")
     p.add_argument("--seed", type=index, default=0, help="seed of the data order and the initial weights")
     add_quiet(p)
@@ -107,9 +107,10 @@ def run(args) -> int:
         train_mecnet,
     )
 
+    device = resolve_device(args)  # --device cuda without CUDA: stop before RUN is made
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    common = dict(device=args.device, threads=args.threads, seed=args.seed, progress=not args.quiet,
+    common = dict(device=str(device), threads=args.threads, seed=args.seed, progress=not args.quiet,
                   max_steps=args.max_steps, checkpoint_every_s=args.checkpoint_every,
                   **({} if args.lr is None else {"lr": args.lr}))
     det_ck, mec_ck = out / "detector.pt", out / "mecnet.pt"

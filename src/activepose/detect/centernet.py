@@ -141,7 +141,7 @@ def decode_centernet(out, threshold: float = 0.3, top_k: int = 100) -> list[tupl
         cy = (ys + off[b, 1].flatten()[idx] + 0.5) * STRIDE
         bw, bh = wh[b, 0].flatten()[idx].exp(), wh[b, 1].flatten()[idx].exp()
         boxes = torch.stack([cx - bw / 2, cy - bh / 2, cx + bw / 2, cy + bh / 2], 1)
-        res.append((boxes.numpy().astype(np.float64), s.numpy().astype(np.float64)))
+        res.append((boxes.cpu().numpy().astype(np.float64), s.cpu().numpy().astype(np.float64)))
     return res
 
 
@@ -161,7 +161,8 @@ def flip_average(out, out_flipped):
 
 
 class CenterNetDetector:
-    """:class:`~activepose.detect.Detector` over a trained :class:`CenterNet` (eval mode, CPU).
+    """:class:`~activepose.detect.Detector` over a trained :class:`CenterNet` (eval mode, fp32), run on the device
+    its weights are on (move the network first: ``net.to("cuda")``); boxes and scores come back as numpy.
 
     ``flip``: also run the network on each frame's mirror image and average the two outputs
     (:func:`flip_average`; twice the detector time).
@@ -180,7 +181,8 @@ class CenterNetDetector:
             raise InputError(f"expected (B, H, W, 3) images, got shape {images.shape}")
         for im in images[:1]:
             check_image(im, self.cfg.image_size)
-        x = prepare_frames(images, self.cfg).float() / 255.0
+        dev = next(self.net.parameters()).device
+        x = prepare_frames(images, self.cfg).to(dev).float() / 255.0  # uint8 over the bus: a quarter of the bytes
         x = ((x - 0.5) / 0.25).contiguous(memory_format=torch.channels_last)
         with torch.no_grad():
             out = self.net(x)

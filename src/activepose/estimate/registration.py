@@ -110,7 +110,12 @@ def correct_cameras(obs: Observations, config: SceneConfig, corrections: dict[in
     do not behave as stated: then nothing is corrected, or nothing left out)."""
     cam = config.camera
     views = np.flatnonzero(~obs.left_out)
-    objs = np.flatnonzero(obs.alive & ((obs.det[:, views] >= 0).sum(axis=1) >= 2))
+    seen = (obs.det[:, views] >= 0).sum(axis=1)
+    # Parts seen in three views or more: a wrong pairing of identical parts fits two views exactly wherever the
+    # cameras are, and in a dense pile such ghosts pull a shared correction to millimetres from exact poses.
+    objs = np.flatnonzero(obs.alive & (seen >= 3))
+    if len(objs) < cam.min_parts:
+        objs = np.flatnonzero(obs.alive & (seen >= 2))
     if len(objs) < cam.min_parts or len(views) < 2:
         return [], []
     valid = obs.det[np.ix_(objs, views)] >= 0
@@ -166,7 +171,7 @@ def correct_cameras(obs: Observations, config: SceneConfig, corrections: dict[in
         for o in obs.leave_out(w):
             if (obs.det[o] >= 0).sum() < 2:
                 obs.dissolve(o)
-    alive = objs[obs.alive[objs] & ((obs.det[objs] >= 0).sum(axis=1) >= 2)]
+    alive = np.flatnonzero(obs.alive & ((obs.det >= 0).sum(axis=1) >= 2))
     if len(alive):
         refit(obs, alive, config)
     return out, notes

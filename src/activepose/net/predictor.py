@@ -1,7 +1,8 @@
 """Per-frame measurements: detector -> 128² crops -> MEC-Net -> voting, mapped back to the image.
 
 ``FramePredictor.load()`` reads the weights shipped for the default part; ``predictor(image)``
-returns one :class:`Detection` per detected instance with a voted centre (DESIGN §5).
+returns one :class:`Detection` per detected instance with a voted centre (DESIGN §5). The networks and the
+voting run on the CPU by default, or on a GPU (``device="cuda"``); the detections are numpy either way.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from ..detect.centernet import CenterNetDetector
 from ..detect.protocol import Detector, check_image
 from ..nn.checkpoint import load_file
 from ..nn.datasets import GENERIC_PART
+from ..nn.device import resolve_device
 from ..nn.precision import bf16_is_native
 from ..objects.model import VOTE_POINTS
 from .checkpoint import build_network, default_weights, shipped_weights
@@ -82,9 +84,15 @@ class FramePredictor:
 
     def __init__(self, detector: Detector, mecnet: MECNet, cov_scale: float = 1.0, part: str | None = None,
                  image_size: tuple[int, int] | None = None, vote_cfg: VoteConfig | None = None, batch: int = 64,
-                 seed: int = 0, refine: bool = True, nms_iou: float = 0.7, bf16: bool | None = None):
+                 seed: int = 0, refine: bool = True, nms_iou: float = 0.7, bf16: bool | None = None,
+                 device: str | torch.device = "cpu"):
+        """``device``: where MEC-Net and the voting run (:func:`~activepose.nn.device.resolve_device`: cpu, cuda
+        or auto); ``mecnet`` is moved there. ``detector`` runs where it is (the built-in one: on its network's
+        device)."""
+        self.device = resolve_device(device)
+        """The ``torch.device`` MEC-Net and the voting run on."""
         self.detector = detector
-        self.mecnet = mecnet.eval()
+        self.mecnet = mecnet.to(self.device).eval()
         self.cov_scale = float(cov_scale)
         self.edge_dense_radius_px = 0.0
         """Dense-region outline of the edge targets MEC-Net was trained on (``CropSetConfig.dense_radius_px``;
@@ -99,13 +107,14 @@ class FramePredictor:
         self.seed = seed
         self.refine = refine
         self.nms_iou = nms_iou
-        self.bf16 = bf16_is_native("cpu") if bf16 is None else bool(bf16)
-        """MEC-Net under bf16 autocast; default only where the CPU computes bf16 natively
-        (:func:`~activepose.nn.precision.bf16_is_native`): emulated, it is 7× slower than fp32."""
+        self.bf16 = bf16_is_native(self.device) if bf16 is None else bool(bf16)
+        """MEC-Net under bf16 autocast; default only where the device computes bf16 natively
+        (:func:`~activepose.nn.precision.bf16_is_native`): emulated on a CPU, it is 7× slower than fp32."""
 
     @classmethod
     def load(cls, weights: str | os.PathLike | None = None, part: str | None = None, threshold: float = 0.4,
-             threads: int | None = None, detector: Detector | None = None, flip: bool = False) -> FramePredictor:
+             threads: int | None = None, detector: Detector | None = None, flip: bool = False,
+             device: str | torch.device = "cpu") -> FramePredictor:
         """Load a weights file (None: the weights shipped for ``part``, default the built-in default part;
         the shipped generic weights for a part without its own).
 
@@ -117,9 +126,13 @@ class FramePredictor:
         the training set's held-out scenes, trading found parts against false detections).
         ``flip``: the file's detector also reads each frame mirrored and averages the two
         (:func:`~activepose.detect.centernet.flip_average`).
+        ``device``: where both networks and the voting run: ``"cpu"`` (default), ``"cuda"`` (an
+        :class:`~activepose.errors.InputError` where CUDA is not available) or ``"auto"``
+        (:func:`~activepose.nn.device.resolve_device`). A given ``detector`` runs where it is.
         """
         from ..objects import DEFAULT_PART
 
+        device = resolve_device(device)  # before reading any file: a machine without CUDA fails at once
         if threads:
             torch.set_num_threads(threads)
         if weights is None:
@@ -147,13 +160,13 @@ class FramePredictor:
                 raise InputError(f"{weights}: MEC-Net's {k} must be a finite number ≥ {lo:g}, got {v!r}")
         det = build_network("detector", w["detector"]["arch"], w["detector"]["state"], str(weights))
         mec = build_network("mecnet", w["mecnet"]["arch"], w["mecnet"]["state"], str(weights))
-        det = det.to(memory_format=torch.channels_last)
-        mec = mec.to(memory_format=torch.channels_last)
+        det = det.to(device, memory_format=torch.channels_last)
+        mec = mec.to(device, memory_format=torch.channels_last)
         if detector is not None and not isinstance(detector, Detector):
             raise InputError(f"detector must have detect(image) -> (boxes, scores), got {type(detector).__name__}")
         # MEC-Net works on crops of any image size; only the built-in detector has a fixed input size.
         out = cls(detector or CenterNetDetector(det, threshold, flip), mec, w["mecnet"].get("cov_scale", 1.0),
-                  part=w["part"], image_size=None if detector is not None else det.cfg.image_size)
+                  part=w["part"], image_size=None if detector is not None else det.cfg.image_size, device=device)
         out.edge_dense_radius_px = float(w["mecnet"].get("edge_dense_radius_px", 0.0))
         out.vote_point = str(w["mecnet"].get("vote_point", "origin"))
         if out.vote_point not in VOTE_POINTS:
@@ -185,7 +198,8 @@ class FramePredictor:
             return []
         refine = self.refine if refine is None else refine
         H, W = image.shape[:2]
-        img_t = torch.from_numpy(np.array(image)).permute(2, 0, 1)[None].float() / 255.0
+        # uint8 to the device, then float: a quarter of the bytes over the bus.
+        img_t = torch.from_numpy(np.array(image)).to(self.device).permute(2, 0, 1)[None].float() / 255.0
         det_boxes = boxes
         r = self._run(img_t, boxes)
         if refine:
@@ -206,24 +220,25 @@ class FramePredictor:
         return sorted(dets, key=lambda d: -d.score)
 
     def _run(self, img_t: torch.Tensor, boxes: np.ndarray) -> dict:
-        """MEC-Net + voting on the crops of ``boxes`` of one image ``(1, 3, H, W)`` in [0, 1]."""
+        """MEC-Net + voting on the crops of ``boxes`` of one image ``(1, 3, H, W)`` in [0, 1] on ``self.device``;
+        the maps come back on the CPU, the rest as numpy."""
         S = self.mecnet.cfg.crop
         win = square_windows(boxes, INFERENCE_BOX_SCALE)
-        gen = torch.Generator().manual_seed(self.seed)
+        gen = torch.Generator(device=self.device).manual_seed(self.seed)  # voting draws on the device
         probs, edges, centers, covs, inl, valid = [], [], [], [], [], []
         with torch.no_grad():
             for i in range(0, len(win), self.batch):
                 x = to_input(crop_tensor(img_t, win[i:i + self.batch], S)).contiguous(memory_format=torch.channels_last)
-                with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.bf16):
+                with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.bf16):
                     o = self.mecnet(x)
                 p, e = torch.sigmoid(o.mask), torch.sigmoid(o.edge)
                 v = vote(p, o.field, self.vote_cfg, generator=gen)
-                probs.append(p)
-                edges.append(e)
-                centers.append(v.center.numpy())
-                covs.append(v.cov.numpy())
-                inl.append(v.inliers.numpy())
-                valid.append(v.valid.numpy())
+                probs.append(p.cpu())
+                edges.append(e.cpu())
+                centers.append(v.center.cpu().numpy())
+                covs.append(v.cov.cpu().numpy())
+                inl.append(v.inliers.cpu().numpy())
+                valid.append(v.valid.cpu().numpy())
         a2 = (win[:, 2].astype(np.float64) / S) ** 2
         cov = np.concatenate(covs).astype(np.float64) * (a2 * self.cov_scale)[:, None, None]
         return {"win": win, "prob": torch.cat(probs), "edge": torch.cat(edges), "cov": cov,

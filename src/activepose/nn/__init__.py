@@ -1,5 +1,5 @@
 """Torch building blocks shared by MEC-Net (:mod:`activepose.net`) and the detector (:mod:`activepose.detect`):
-convolution blocks, the ResNet encoder, the training loop, checkpoint files and the precision check.
+convolution blocks, the ResNet encoder, the training loop, checkpoint files, the device and precision checks.
 
 Submodules import torch; this package loads them on first attribute access.
 """
@@ -23,6 +23,8 @@ __all__ = [
     "load_file",
     "initial_state",
     "bf16_is_native",
+    "DEVICES",
+    "resolve_device",
 ]
 
 _LAZY = {
@@ -40,6 +42,8 @@ _LAZY = {
     "load_file": "checkpoint",
     "initial_state": "checkpoint",
     "bf16_is_native": "precision",
+    "DEVICES": "device",
+    "resolve_device": "device",
 }
 
 

@@ -22,6 +22,7 @@ import torch
 from activepose.errors import InputError
 
 from .checkpoint import FORMAT, MISSING_KEY_DEFAULTS, atomic_save, load_file
+from .device import resolve_device
 from .precision import bf16_is_native
 
 __all__ = ["TrainConfig", "fit", "split_scenes"]
@@ -47,7 +48,8 @@ class TrainConfig:
     warmup_steps: int = 30
     """Linear warm-up steps."""
     device: str = "cpu"
-    """cpu or cuda."""
+    """cpu, cuda (or cuda:N; an error where CUDA is not available) or auto (cuda where available, else cpu:
+    :func:`~activepose.nn.device.resolve_device`)."""
     threads: int = 2
     """torch CPU threads (the machine is shared)."""
     bf16: bool | None = None
@@ -60,10 +62,8 @@ class TrainConfig:
     """Rich progress bar."""
 
     def __post_init__(self):
-        if self.device not in ("cpu", "cuda"):
-            raise InputError(f"device must be cpu or cuda, got {self.device!r}")
-        if self.device == "cuda" and not torch.cuda.is_available():
-            raise InputError("device cuda requested but this torch build has no CUDA device")
+        if self.device != "auto":  # auto is always valid; fit() resolves it, and logs the choice, once
+            resolve_device(self.device)
         if self.batch < 1 or self.minutes <= 0:
             raise InputError("batch must be >= 1 and minutes > 0")
         if self.max_steps is not None and self.max_steps < 0:
@@ -89,9 +89,9 @@ def fit(model: torch.nn.Module, sample: Callable[[torch.Generator], tuple], loss
     Returns the progress dict (steps, elapsed_s, loss history).
     """
     torch.set_num_threads(cfg.threads)
-    dev = torch.device(cfg.device)
-    bf16 = bf16_is_native(cfg.device) if cfg.bf16 is None else cfg.bf16
-    log.info("training on %s in %s", cfg.device, "bf16 autocast" if bf16 else "fp32")
+    dev = resolve_device(cfg.device)
+    bf16 = bf16_is_native(dev) if cfg.bf16 is None else cfg.bf16
+    log.info("training on %s in %s", dev, "bf16 autocast" if bf16 else "fp32")
     checkpoint = Path(checkpoint)
     model.to(dev).to(memory_format=torch.channels_last)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)

@@ -88,8 +88,10 @@ class DemoResult:
     """Parts in the bin."""
 
 
-def run_demo(out_dir, config: DemoConfig = DemoConfig(), progress: bool = True, log_step=None) -> DemoResult:
-    """Make a bin, estimate it actively, write results and pictures under ``out_dir``."""
+def run_demo(out_dir, config: DemoConfig = DemoConfig(), progress: bool = True, log_step=None,
+             device="cpu") -> DemoResult:
+    """Make a bin, estimate it actively, write results and pictures under ``out_dir``; the networks on ``device``
+    (cpu, cuda or auto: :func:`~activepose.nn.device.resolve_device`)."""
     from activepose.data.bop import load_scene, scene_dir
     from activepose.estimate import confident
     from activepose.evaluate import match_estimates, within_5mm_10deg
@@ -103,9 +105,11 @@ def run_demo(out_dir, config: DemoConfig = DemoConfig(), progress: bool = True, 
         scene_ground_truth,
         write_results,
     )
+    from activepose.nn.device import resolve_device
     from activepose.objects import builtin_part
     from activepose.synth import SynthConfig, generate_dataset
 
+    device = resolve_device(device)  # no CUDA: fail before the output folder is made
     t_all = time.perf_counter()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -115,7 +119,7 @@ def run_demo(out_dir, config: DemoConfig = DemoConfig(), progress: bool = True, 
     # Load first: a missing weights file should fail before a minute of rendering.
     t0 = time.perf_counter()
     pcfg = config.pipeline
-    frontend = load_frontend(model, config.weights, pcfg, progress=progress)
+    frontend = load_frontend(model, config.weights, pcfg, progress=progress, device=device)
     bank = frontend.bank
     frontend.warmup()
     seconds["load"] = time.perf_counter() - t0

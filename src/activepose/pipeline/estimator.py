@@ -141,17 +141,18 @@ def load_part(model):
 
 
 def load_frontend(model, weights=None, config: PipelineConfig = PipelineConfig(), bank=None,
-                  progress: bool = False) -> LearnedFrontEnd:
+                  progress: bool = False, device="cpu") -> LearnedFrontEnd:
     """The learned front end of ``model``: ``weights`` (``None``: the shipped weights of the built-in part of
     that name, else the shipped generic ones) at ``config``'s detector threshold and threads, and the part's
-    cached template bank."""
+    cached template bank. ``device``: where the networks run, ``"cpu"`` (default), ``"cuda"`` or ``"auto"``
+    (:func:`~activepose.nn.device.resolve_device`); the template matching stays on the CPU."""
     from activepose.match import TemplateBank
     from activepose.net import FramePredictor
     from activepose.nn.datasets import GENERIC_PART
 
     predictor = FramePredictor.load(weights, part=None if weights is not None else model.name,
                                     threshold=config.detector_threshold, threads=config.threads,
-                                    flip=config.detector_flip)
+                                    flip=config.detector_flip, device=device)
     if weights is not None and predictor.part not in (model.name, GENERIC_PART):
         _LOG.warning("weights %s are for part %r, the model is %r", weights, predictor.part, model.name)
     bank = TemplateBank.cached(model, progress=progress) if bank is None else bank
@@ -162,15 +163,20 @@ class ActivePoseEstimator:
     """Poses of every instance of one part in a bin, view by view, and where to look next."""
 
     def __init__(self, model="zigzag", K: np.ndarray | None = None, weights=None,
-                 config: PipelineConfig = PipelineConfig(), bank=None, predictor=None, dist=None):
+                 config: PipelineConfig = PipelineConfig(), bank=None, predictor=None, dist=None, device="cpu"):
         """``model``: ``ObjectModel``, built-in part name or mesh path; ``K (3, 3)``: the camera's intrinsics
         (or give ``K`` per view); ``weights``: a weights file from ``activepose train --export`` (``None``:
         the weights shipped for a built-in part); ``bank``/``predictor``: prebuilt ones to share; ``dist``: the
         camera's lens distortion, OpenCV's ``k1, k2, p1, p2[, k3]`` (``None``: a pinhole camera; or give it per
-        view): each image is undistorted to the pinhole camera ``K`` before the front end."""
+        view): each image is undistorted to the pinhole camera ``K`` before the front end; ``device``: where the
+        networks run, ``"cpu"`` (default), ``"cuda"`` (an ``InputError`` where CUDA is not available) or
+        ``"auto"`` (CUDA where available, else the CPU, logged); a given ``predictor`` runs where it was loaded.
+        A property of the machine, not of the method: not a :class:`PipelineConfig` field."""
         from activepose.match import TemplateBank
         from activepose.nbv import EdgePoints
+        from activepose.nn.device import resolve_device
 
+        device = resolve_device(device)  # before the weights and the template bank: no CUDA fails at once
         self.model = load_part(model)
         self.K = None
         self.K = None if K is None else self._K(K)
@@ -178,9 +184,12 @@ class ActivePoseEstimator:
         """``(5,)`` the camera's lens distortion, or ``None``."""
         self.config = config
         if predictor is None:
-            self.frontend = load_frontend(self.model, weights, config, bank)
+            self.frontend = load_frontend(self.model, weights, config, bank, device=device)
         elif weights is not None:
             raise InputError("give weights or a predictor, not both")
+        elif getattr(predictor, "device", device).type != device.type:
+            raise InputError(f"device {device}: the given predictor runs on {predictor.device}; load it on "
+                             f"{device} (FramePredictor.load(device=...)) or pass device={str(predictor.device)!r}")
         else:
             self.frontend = LearnedFrontEnd(predictor, TemplateBank.cached(self.model) if bank is None else bank,
                                             config.frontend, self.model)

@@ -34,7 +34,8 @@ class SceneRun:
 def run_scene(dataset, scene_id: int, model, init_views: Sequence[int], max_views: int, policy: str = "random",
               measurements: str = "learned", config: PipelineConfig | None = None, weights=None, *,
               out, json_path=None, templates: bool = True, target: int | None = None,
-              entropy_threshold: float | None = None, seed: int = 0, log_step: Callable | None = None) -> SceneRun:
+              entropy_threshold: float | None = None, seed: int = 0, log_step: Callable | None = None,
+              device="cpu") -> SceneRun:
     """Estimate scene ``scene_id`` of the BOP-layout ``dataset`` from ``init_views`` (indices into its view
     list), then let ``policy`` (:data:`~activepose.nbv.POLICIES`) add views up to ``max_views``.
 
@@ -44,7 +45,9 @@ def run_scene(dataset, scene_id: int, model, init_views: Sequence[int], max_view
     orientation information from the template bank's edge points (else the model's surface points, no bank
     to build); ``target``: a part id whose entropy NBV reduces; ``entropy_threshold``: stop below it (nats).
     ``out``: the results CSV; ``json_path`` (default: ``out`` with ``.json``). Each step is logged, and given
-    to ``log_step(StepRecord)``. Raises ``InputError`` for views out of range and when no view could be read."""
+    to ``log_step(StepRecord)``. ``device``: where the networks run (cpu, cuda or auto; see
+    :func:`~activepose.nn.device.resolve_device`). Raises ``InputError`` for views out of range, ``cuda`` without
+    CUDA, and when no view could be read."""
     from activepose.data.bop import load_scene, scene_dir
     from activepose.match import TemplateBank
     from activepose.nbv import (
@@ -65,7 +68,9 @@ def run_scene(dataset, scene_id: int, model, init_views: Sequence[int], max_view
     if bad:
         raise InputError(f"{dataset} scene {scene_id}: views {bad} out of range (the scene has {V} views: "
                          f"0-{V - 1}; --views)")
-    frontend = load_frontend(model, weights, config, progress=True) if measurements == "learned" else None
+    frontend = None
+    if measurements == "learned":
+        frontend = load_frontend(model, weights, config, progress=True, device=device)
     if templates:
         bank = frontend.bank if frontend is not None else TemplateBank.cached(model)
         edges = EdgePoints.from_bank(bank, config.edge_points, model.symmetries)
