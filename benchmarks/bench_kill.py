@@ -128,7 +128,8 @@ def trial(command: str, work: Path, data: Path, reference: dict, wall: float, rn
     if command == "train" and not finished and any(out.glob("*.pt")):  # killed before its first checkpoint:
         argv = [*argv, "--resume"]                                     # a fresh start (--resume refuses)
     try:
-        _run(argv, mark + "-resume")
+        if not (command == "synth" and out.exists()):  # killed after its rename: the dataset is whole (a rerun
+            _run(argv, mark + "-resume")                # would refuse to replace it)
         same = fingerprint(command, out) == reference
         error = ""
     except subprocess.CalledProcessError as e:
