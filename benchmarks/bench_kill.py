@@ -36,8 +36,8 @@ COMMANDS = ("synth", "evaluate", "train")
 def _argv(command: str, out: Path, data: Path) -> list[str]:
     cli = [sys.executable, "-m", "activepose.cli"]
     if command == "synth":
-        return [*cli, "synth", "--part", "zigzag", "--out", str(out), "--scenes", "6", "--views", "2", "--width",
-                "160", "--height", "128", "--parts", "3-5", "--seed", "11", "--workers", "2", "--quiet"]
+        return [*cli, "synth", "--part", "zigzag", "--out", str(out), "--scenes", "12", "--views", "3", "--width",
+                "320", "--height", "240", "--parts", "3-5", "--seed", "11", "--workers", "2", "--quiet"]
     if command == "evaluate":
         return [*cli, "evaluate", "--dataset", str(data), "--out", str(out), "--measurements", "simulated",
                 "--view-counts", "2,4", "--policies", "random,nbv", "--max-views", "4", "--seeds", "1"]
