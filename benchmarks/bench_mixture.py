@@ -5,7 +5,7 @@
 Two sequences of ``--calls`` measurements of one object (no symmetry), each from a random camera with a
 random score in [0.5, 1]: *near-identical* (one pose, 1° of noise: one component that every call refits) and
 *scattered* (uniformly random rotations: a few hundred components). Each call is fed to the fast
-``OrientationMixture`` and to ``orientation._ReferenceMixture`` (the one-object ``MixtureBank``, as
+``OrientationMixture`` and to ``mixture._ReferenceMixture`` (the one-object ``MixtureBank``, as
 ``OrientationMixture`` was before) in one run: the fast path over the whole sequence, then the reference, then
 the fast path again (its times are the two passes together, so that both implementations share the machine's
 load; calls are not interleaved, which would let the reference's large arrays evict the fast path's).
@@ -31,7 +31,7 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from activepose.estimate import orientation as ori  # noqa: E402
+from activepose.estimate import mixture  # noqa: E402
 from activepose.geometry import se3, so3  # noqa: E402
 from activepose.io import atomic_write_text  # noqa: E402
 
@@ -90,7 +90,7 @@ def main() -> None:
         ap.error(f"--calls must be at least {max(AT) + args.window}")
 
     # Compile or load the kernels before any call is timed.
-    warm = ori.OrientationMixture(np.eye(3)[None])
+    warm = mixture.OrientationMixture(np.eye(3)[None])
     for R, T, s in sequence("scattered", 20, np.random.default_rng(1)):
         warm.add(R, T, s)
 
@@ -99,9 +99,10 @@ def main() -> None:
     rows, checks = [], []
     for kind in ("near-identical", "scattered"):
         calls = sequence(kind, args.calls, np.random.default_rng(args.seed))
-        mixes = {"fast": ori.OrientationMixture(np.eye(3)[None]), "reference": ori._ReferenceMixture(np.eye(3)[None])}
+        mixes = {"fast": mixture.OrientationMixture(np.eye(3)[None]),
+                 "reference": mixture._ReferenceMixture(np.eye(3)[None])}
         ms = {"fast": [timed_run(mixes["fast"], calls)], "reference": [timed_run(mixes["reference"], calls)]}
-        ms["fast"].append(timed_run(ori.OrientationMixture(np.eye(3)[None]), calls))
+        ms["fast"].append(timed_run(mixture.OrientationMixture(np.eye(3)[None]), calls))
         ms = {name: np.stack(v) for name, v in ms.items()}
         med = {name: [window_median(v, c, args.window) for c in at] for name, v in ms.items()}
         n_comp = len(mixes["fast"].components)
@@ -122,7 +123,7 @@ def main() -> None:
         f"`{command.strip()}` — {time.perf_counter() - t_start:.0f} s in all.",
         "",
         f"Median ms per call over {args.window} calls around each call number, in one run: the fast path over the "
-        "whole sequence, the reference (`orientation._ReferenceMixture`, the one-object `MixtureBank` that "
+        "whole sequence, the reference (`mixture._ReferenceMixture`, the one-object `MixtureBank` that "
         "`OrientationMixture` used to be), then the fast path again (both of its passes in its medians). "
         "Near-identical: one pose with 1° of noise; scattered: uniformly random rotations; no symmetry, random "
         f"cameras, scores in [0.5, 1], seed {args.seed}. Other work ran on the machine: compare within a row and "

@@ -8,6 +8,7 @@ from hypothesis import strategies as st
 from scipy.optimize import minimize
 
 from activepose.errors import InputError
+from activepose.estimate import mixture
 from activepose.estimate import orientation as ori
 from activepose.geometry import se3, so3, viewpoints
 from activepose.objects import builtin_part
@@ -97,7 +98,7 @@ def test_noise_free_views_recover_the_pose_exactly():
     rng = np.random.default_rng(2)
     R_w_o = so3.random_rotation(rng)
     T = cameras(6)
-    mix = ori.OrientationMixture(np.eye(3)[None])
+    mix = mixture.OrientationMixture(np.eye(3)[None])
     for R_c_o, T_w_c in zip(measure(R_w_o, T), T, strict=True):
         mix.add(R_c_o, T_w_c, 1.0)
     assert len(mix.components) == 1
@@ -114,7 +115,7 @@ def test_symmetric_equivalents_fuse_into_one_component(part):
     rng = np.random.default_rng(3)
     R_w_o = so3.random_rotation(rng)
     T = cameras(8, seed=4)
-    mix = ori.OrientationMixture(model, gate_deg=30)
+    mix = mixture.OrientationMixture(model, gate_deg=30)
     for R_c_o, T_w_c in zip(measure(R_w_o, T, np.radians(2.0), rng, S), T, strict=True):
         mix.add(R_c_o, T_w_c, 0.9)
     assert len(mix.components) == 1
@@ -141,7 +142,7 @@ def test_equivalent_reselected_at_every_iteration():
 def test_gate_opens_new_components_and_weights_are_score_shares():
     T = cameras(5)
     R_w_o = np.eye(3)
-    mix = ori.OrientationMixture(np.eye(3)[None], gate_deg=30)
+    mix = mixture.OrientationMixture(np.eye(3)[None], gate_deg=30)
     R_c_w = np.swapaxes(T[:, :3, :3], -1, -2)
     assert mix.add(R_c_w[0] @ R_w_o, T[0], 1.0) is False  # first measurement opens component 1
     assert mix.add(R_c_w[1] @ R_w_o @ rot_about([1, 0, 0], 29.0), T[1], 0.5) is True  # inside the gate
@@ -164,7 +165,7 @@ def test_gate_boundary():
     T = cameras(2)
     R_c_w = np.swapaxes(T[:, :3, :3], -1, -2)
     for deg, joins in ((29.5, True), (30.5, False)):
-        mix = ori.OrientationMixture(np.eye(3)[None], gate_deg=30)
+        mix = mixture.OrientationMixture(np.eye(3)[None], gate_deg=30)
         mix.add(R_c_w[0], T[0], 1.0)
         assert mix.add(R_c_w[1] @ rot_about([0, 0, 1], deg), T[1], 1e-6) is joins  # tiny score: mean stays
 
@@ -173,7 +174,7 @@ def test_outliers_do_not_win_with_enough_views():
     rng = np.random.default_rng(6)
     R_w_o = so3.random_rotation(rng)
     T = viewpoints.candidate_views(55, seed=1)[::6]
-    mix = ori.OrientationMixture(np.eye(3)[None])
+    mix = mixture.OrientationMixture(np.eye(3)[None])
     R = measure(R_w_o, T, np.radians(5.0), rng)
     R[[0, 3]] = so3.random_rotation(rng, 2)  # first measurement an outlier: it opens a component
     for R_c_o, T_w_c in zip(R, T, strict=True):
@@ -185,7 +186,7 @@ def test_outliers_do_not_win_with_enough_views():
 def test_covariance_scales_with_sigma():
     T = cameras(3)
     R_c_w = np.swapaxes(T[:, :3, :3], -1, -2)
-    mix = ori.OrientationMixture(np.eye(3)[None], sigma_deg=5.0)
+    mix = mixture.OrientationMixture(np.eye(3)[None], sigma_deg=5.0)
     for k in range(3):
         mix.add(R_c_w[k], T[k], 0.5)
     np.testing.assert_allclose(mix.components[0].cov, np.radians(5.0) ** 2 / 1.5 * np.eye(3), rtol=1e-9, atol=1e-15)
@@ -207,7 +208,7 @@ def test_mixture_entropy_upper_bound_formula():
 def test_components_partition_the_measurements(seed):
     rng = np.random.default_rng(seed)
     T = viewpoints.candidate_views(55, seed=seed % 1000)[:10]
-    mix = ori.OrientationMixture(cyclic(2), gate_deg=30)
+    mix = mixture.OrientationMixture(cyclic(2), gate_deg=30)
     R_w_o = so3.random_rotation(rng)
     R = measure(R_w_o, T, np.radians(5.0), rng, cyclic(2))
     out = rng.uniform(size=10) < 0.4
@@ -230,7 +231,7 @@ def test_bank_batches_many_objects_like_single_mixtures():
     R_w_o = so3.random_rotation(rng, 5)
     bank = ori.MixtureBank(np.eye(3)[None])
     bank.add_objects(5)
-    singles = [ori.OrientationMixture(np.eye(3)[None]) for _ in range(5)]
+    singles = [mixture.OrientationMixture(np.eye(3)[None]) for _ in range(5)]
     meas = [measure(R_w_o[i], T, np.radians(5.0), rng) for i in range(5)]
     for v in range(6):
         Ms = np.stack([T[v, :3, :3] @ meas[i][v] for i in range(5)])
@@ -261,7 +262,7 @@ def test_bank_batches_many_objects_like_single_mixtures():
     ],
 )
 def test_bad_input(args, message):
-    mix = ori.OrientationMixture(np.eye(3)[None])
+    mix = mixture.OrientationMixture(np.eye(3)[None])
     with pytest.raises(ValueError, match=message):
         mix.add(*args)
     assert mix.n_measurements == 0
@@ -269,22 +270,22 @@ def test_bad_input(args, message):
 
 def test_best_before_any_measurement_and_bad_symmetries():
     with pytest.raises(ValueError, match="no measurement"):
-        ori.OrientationMixture(np.eye(3)[None]).best()
+        mixture.OrientationMixture(np.eye(3)[None]).best()
     with pytest.raises(ValueError, match="not a rotation"):
-        ori.OrientationMixture(np.stack([np.eye(3), 2 * np.eye(3)]))
+        mixture.OrientationMixture(np.stack([np.eye(3), 2 * np.eye(3)]))
     with pytest.raises(ValueError, match="shape"):
-        ori.OrientationMixture(np.eye(4))
+        mixture.OrientationMixture(np.eye(4))
     with pytest.raises(ValueError, match="gate_deg"):
-        ori.OrientationMixture(np.eye(3)[None], gate_deg=0)
+        mixture.OrientationMixture(np.eye(3)[None], gate_deg=0)
     # identity missing: added first
-    mix = ori.OrientationMixture(rot_about([0, 0, 1], 180.0)[None])
+    mix = mixture.OrientationMixture(rot_about([0, 0, 1], 180.0)[None])
     assert np.allclose(mix.symmetries[0], np.eye(3)) and len(mix.symmetries) == 2
 
 
 def test_world_frame_measurement_uses_the_camera_rotation():
     T_w_c = se3.make_T(rot_about([1, 0, 0], 90.0), np.array([0.1, 0.2, 0.3]))
     R_c_o = rot_about([0, 1, 0], 30.0)
-    mix = ori.OrientationMixture(np.eye(3)[None])
+    mix = mixture.OrientationMixture(np.eye(3)[None])
     mix.add(R_c_o, T_w_c)
     np.testing.assert_allclose(mix.best(), T_w_c[:3, :3] @ R_c_o, atol=1e-12)
 
@@ -294,7 +295,7 @@ def test_offset_symmetry_axes_are_warned_about(caplog):
 
     model = SimpleNamespace(symmetries=np.stack([np.eye(3), rot_about([0, 0, 1], 180.0)]),
                             symmetry_offsets=np.array([[0.0, 0, 0], [0.01, 0, 0]]))
-    ori.OrientationMixture(model)
+    mixture.OrientationMixture(model)
     assert "do not pass through the object origin" in caplog.text
 
 
@@ -338,7 +339,7 @@ def assert_same_mixture(fast, ref):
 def feed_both(symmetries, R_w_o, rng, every=1, scores=None, **kw):
     """Feed the same measurements (random cameras, random scores unless given) to the fast mixture and the
     reference; compare the returned flags at every call and the state every ``every`` calls and at the end."""
-    fast, ref = ori.OrientationMixture(symmetries, **kw), ori._ReferenceMixture(symmetries, **kw)
+    fast, ref = mixture.OrientationMixture(symmetries, **kw), mixture._ReferenceMixture(symmetries, **kw)
     cams = so3.random_rotation(rng, len(R_w_o))
     scores = rng.uniform(0.2, 1.0, len(R_w_o)) if scores is None else scores
     for k, (R, C, s) in enumerate(zip(R_w_o, cams, scores, strict=True)):
@@ -423,7 +424,7 @@ def _assert_same_state(a, b):
 def test_rejected_call_leaves_the_state_as_it_was(args):
     rng = np.random.default_rng(15)
     seq = _world_sequence("outliers", 12, rng)
-    fast, ref = ori.OrientationMixture(np.eye(3)[None]), ori._ReferenceMixture(np.eye(3)[None])
+    fast, ref = mixture.OrientationMixture(np.eye(3)[None]), mixture._ReferenceMixture(np.eye(3)[None])
     for R in seq[:8]:
         fast.add(R, np.eye(4), 0.7)
         ref.add(R, np.eye(4), 0.7)
@@ -450,7 +451,7 @@ def test_inputs_near_the_check_tolerance_are_judged_as_before():
         T_noisy[3, 0] = 2 * eps
         for args in ((noisy, T, 1.0), (R, T_noisy, 1.0), (R, se3.make_T(noisy, np.zeros(3)), 1.0)):
             outcome = []
-            for mix in (ori.OrientationMixture(np.eye(3)[None]), ori._ReferenceMixture(np.eye(3)[None])):
+            for mix in (mixture.OrientationMixture(np.eye(3)[None]), mixture._ReferenceMixture(np.eye(3)[None])):
                 try:
                     mix.add(*args)
                     outcome.append(("ok", mix.best()))
@@ -472,7 +473,7 @@ def test_compiled_gauss_newton_matches_gauss_newton_orientation(seed, sym, sprea
     M = so3.exp(np.radians(spread_deg) / 2 * rng.normal(size=(n, 3))) @ so3.random_rotation(rng)
     w = rng.uniform(0.1, 1.0, n)
     R0 = so3.random_rotation(rng, 3)
-    k = ori._kernels()
+    k = mixture._kernels()
     M9 = np.ascontiguousarray(M.reshape(n, 9))
     R, H, cost = k.gauss_newton(R0, M9, np.arange(n), w, S, 20, 1e-7)
     k.polar(R)
@@ -487,7 +488,7 @@ def test_compiled_polar_matches_project_to_so3():
     rng = np.random.default_rng(17)
     X = so3.random_rotation(rng, 50) + 1e-5 * rng.normal(size=(50, 3, 3))
     Y = X.copy()
-    ori._kernels().polar(Y)
+    mixture._kernels().polar(Y)
     np.testing.assert_allclose(Y, so3.project_to_so3(X), atol=1e-14)
 
 
@@ -501,7 +502,8 @@ def test_compiled_gauss_newton_near_pi_residuals(gap):
     M = R0 @ so3.exp((np.pi - gap) * axes)
     w = np.array([1.0, 0.5, 0.25, 2.0])
     for S in (np.eye(3)[None], cyclic(2, axis=axes[0])):
-        R, H, cost = ori._kernels().gauss_newton(R0, np.ascontiguousarray(M.reshape(4, 9)), np.arange(4), w, S, 0, 1e-7)
+        R, H, cost = mixture._kernels().gauss_newton(R0, np.ascontiguousarray(M.reshape(4, 9)), np.arange(4), w, S,
+                                                     0, 1e-7)
         _, H_ref, cost_ref, _ = ori.gauss_newton_orientation(R0, M[None], w[None], S, max_iter=0)
         np.testing.assert_allclose(H, H_ref, rtol=1e-7, atol=1e-9)
         np.testing.assert_allclose(cost, cost_ref, rtol=1e-9)
@@ -512,7 +514,7 @@ def test_views_and_lists_are_taken_like_contiguous_arrays():
     rng = np.random.default_rng(19)
     R = so3.random_rotation(rng, 3)
     T = se3.make_T(so3.random_rotation(rng, 3), rng.normal(size=(3, 3)))
-    a, b = ori.OrientationMixture(np.eye(3)[None]), ori.OrientationMixture(np.eye(3)[None])
+    a, b = mixture.OrientationMixture(np.eye(3)[None]), mixture.OrientationMixture(np.eye(3)[None])
     inputs = [(np.asfortranarray(R[0]), np.asfortranarray(T[0])),
               (R[1].T.copy().T, np.stack([T[1], T[1]], axis=-1)[..., 0]),
               (R[2].tolist(), T[2].tolist())]

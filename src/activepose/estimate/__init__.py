@@ -23,7 +23,8 @@ from .config import (
     SceneConfig,
 )
 from .measurer import EdgeMaps, Measurements, Orientation, Probe, ViewMeasurer
-from .orientation import Component, MixtureBank, OrientationMixture, mixture_entropy_upper_bound
+from .mixture import OrientationMixture
+from .orientation import Component, MixtureBank, mixture_entropy_upper_bound
 from .scene import ObjectEstimate, SceneEstimator, ViewReport
 from .simulate import NoiseModel, SimulatedView, simulate_view, simulate_views
 from .translation import (
