@@ -963,3 +963,49 @@ def test_callback_threads_must_be_a_positive_int():
     for bad in (0, -1, 1.5, True):
         with pytest.raises(ValueError, match="callback_threads"):
             SceneConfig(callback_threads=bad)
+
+
+@dataclasses.dataclass
+class NearCallbacks(Callbacks):
+    """A measurer that can search near given hypotheses (``searches_near``): it records what it was given."""
+
+    searches_near = True
+    asked: list = dataclasses.field(default_factory=list)
+
+    def orient(self, detection, t_c_o, cov_t_c, near=None):
+        self.asked.append(near)
+        return self.orient_fn(self.view, detection, t_c_o, near)
+
+
+@pytest.mark.parametrize("low_score", [False, True])
+def test_a_settled_orientation_is_searched_near_its_components(low_score):
+    """From the third view of a part (two agreeing measurements, one component), ``orient`` gets the component in
+    the view's camera frame and the score a match there needs; a measurer whose near match scores lower (a view
+    unlike the hypotheses) searches the whole bank instead, as the frontend does."""
+    model, T_w_o, T_w_c, exact = _one_part_seen_exactly(2, 5)
+    est = SceneEstimator(model, CFG)
+    cbs = []
+    for v in range(5):
+        R_c_o = (se3.inv_T(T_w_c[v]) @ T_w_o[0])[:3, :3]
+
+        def orient(view, det, t_c_o, near, R_c_o=R_c_o):
+            if near is not None and low_score:
+                return R_c_o, 0.5 * near[2], None  # as if nothing near scored enough: the whole bank's answer
+            return R_c_o, 0.9, None
+
+        cbs.append(NearCallbacks(v, orient_fn=orient))
+        est.add_view(Measurements(exact[v][None], 1.5**2 * np.eye(2)[None]), T_w_c[v], K0, cbs[-1])
+    assert [c.asked[0] is None for c in cbs] == [True, True, False, False, False]
+    R_near, max_deg, min_score = cbs[2].asked[0]
+    assert max_deg == CFG.orientation.local_deg
+    R_c_o = (se3.inv_T(T_w_c[2]) @ T_w_o[0])[:3, :3]
+    assert R_near.shape == (1, 3, 3) and so3.angle_between(R_near[0], R_c_o) < 1e-6
+    assert min_score == pytest.approx(CFG.orientation.local_score_ratio * 0.9)
+    (o,) = est.objects()
+    assert so3.angle_between(o.R_w_o, T_w_o[0, :3, :3]) < 1e-6
+    off = SceneEstimator(model, dataclasses.replace(CFG, orientation=dataclasses.replace(CFG.orientation,
+                                                                                          local_deg=None)))
+    cb = NearCallbacks(0, orient_fn=lambda *a: None)
+    for v in range(3):
+        off.add_view(Measurements(exact[v][None], 1.5**2 * np.eye(2)[None]), T_w_c[v], K0, cb)
+    assert all(a is None for a in cb.asked)

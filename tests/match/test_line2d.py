@@ -192,3 +192,35 @@ def test_kernels_are_cacheable_module_globals_and_import_is_numba_free():
         assert k.py_func.__closure__ is None and getattr(_compiled, k.py_func.__name__) is k
     code = "import sys, activepose.match; sys.exit('numba' in sys.modules)"
     assert subprocess.run([sys.executable, "-c", code]).returncode == 0
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.integers(1, 5), st.integers(0, 4), st.integers(3, 30), st.integers(3, 30),
+       st.integers(-6, 6), st.integers(-6, 6), st.integers(1, 9))
+def test_screening_from_precomputed_runs_equals_the_reference(seed, step, k, H, W, sx, sy, max_f):
+    """The screening of a bank at one shift from grid_runs (some templates reach past the layout: the general
+    kernel takes those) gives the reference's best scores and first best shifts."""
+    rng = np.random.default_rng(seed)
+    responses, xy, labels, n_valid = _random_case(rng, N=12, F=9, H=H, W=W)
+    responses = np.minimum(responses, 1 + (seed % 4))  # ties too
+    win = line2d.window_offsets(k * step, step)
+    shift = np.array([sx, sy])
+    run, inside = line2d.grid_runs(xy, labels, n_valid, H, W, win, shift, max_f)
+    idx = rng.permutation(12)[: rng.integers(1, 13)]
+    best, arg = line2d.best_scores_grid(responses, run, inside, xy, labels, n_valid, idx, shift, win, max_f)
+    b_ref, a_ref = line2d.best_scores_reference(responses, xy, labels, n_valid, idx, shift, win, max_features=max_f)
+    np.testing.assert_array_equal(best, b_ref)
+    np.testing.assert_array_equal(arg, a_ref)
+
+
+def test_grid_runs_mark_templates_that_leave_the_layout():
+    xy = np.array([[[0, 0], [5, 5]], [[200, 5], [5, 5]]], np.int16)
+    labels = np.zeros((2, 2), np.uint8)
+    win = line2d.window_offsets(4, 4)
+    _, inside = line2d.grid_runs(xy, labels, np.array([2, 2]), 16, 16, win)
+    assert inside.tolist() == [True, False]
+    # a feature past n_valid does not count
+    _, inside = line2d.grid_runs(xy, labels, np.array([2, 1]), 16, 16, win)
+    assert inside.tolist() == [True, False]
+    _, inside = line2d.grid_runs(xy[:, ::-1], labels, np.array([2, 1]), 16, 16, win)
+    assert inside.tolist() == [True, True]

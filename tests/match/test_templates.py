@@ -224,3 +224,29 @@ def test_symmetric_views_are_pruned_and_still_matched():
             assert min(_err_deg(m.R_c_o, R, gear.symmetries) for m in ms) < 12.0
     finally:
         r.release()
+
+
+def test_near_pool_holds_exactly_the_templates_within_the_angle(bank, zigzag):
+    rng = np.random.default_rng(3)
+    R = so3.exp(rng.normal(size=(2, 3)))
+    pool = bank.near(R, 20.0)
+    ang = np.degrees(np.stack([so3.angle_between(bank.R_c_o[:, None], (R[h] @ zigzag.symmetries)[None]).min(1)
+                               for h in range(2)]).min(0))
+    assert set(pool.tolist()) == set(np.flatnonzero(ang < 20.0).tolist())
+    assert 0 < len(pool) < len(bank) // 10
+
+
+def test_search_near_a_hypothesis_stays_near_it_and_finds_the_pose_there(bank, renderer, zigzag):
+    R = _near_template(bank, 2222, 3.0, 5)
+    t = _t_at((W / 2 + 30, H / 2 + 10), 0.55)
+    e = _edges(renderer, "zigzag", _T(R, t))
+    wide = bank.with_params(screen_radius=8)
+    # Near the truth: found as the whole bank finds it.
+    near = estimate_orientation(e, t, K, wide, top_k=3, near=(so3.exp(np.radians(8.0) * np.array([1, 0, 0])) @ R,
+                                                                15.0))
+    assert _err_deg(near[0].R_c_o, R, zigzag.symmetries) < 10.0
+    # Near a wrong orientation: every hypothesis stays within the pool's angle (plus the re-ranking's refinement).
+    R_wrong = so3.exp(np.array([0.0, np.pi / 2, 0.0])) @ R
+    far = estimate_orientation(e, t, K, wide, top_k=3, near=(R_wrong, 15.0))
+    assert far and all(_err_deg(m.R_c_o, R_wrong, zigzag.symmetries) < 25.0 for m in far)
+    assert far[0].score < near[0].score

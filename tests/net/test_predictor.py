@@ -200,7 +200,7 @@ def test_mec_net_runs_in_fp32_where_the_cpu_would_emulate_bf16(monkeypatch):
     centers = {}
     for amx in (False, True):
         monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda amx=amx: amx)
-        p = FramePredictor.load()
+        p = FramePredictor.load(runtime="torch")  # the torch path: its modules run
         assert p.bf16 is amx
         conv = next(m for m in p.mecnet.modules() if isinstance(m, torch.nn.Conv2d))
         seen = []

@@ -12,8 +12,9 @@ from activepose.errors import InputError
 from activepose.nn.device import DEVICES
 
 __all__ = ["POLICIES", "RENDERERS", "add_config", "add_device", "add_measurements", "add_part", "add_quiet",
-           "add_renderer", "check_output", "dataset_model", "float_list", "index", "int_list", "non_negative_float",
-           "positive_float", "positive_int", "positive_int_list", "load_model", "pipeline_config", "resolve_device"]
+           "add_ray", "add_recorder", "add_renderer", "check_output", "connect_ray", "dataset_model", "float_list",
+           "index", "int_list", "non_negative_float", "open_recorder", "positive_float", "positive_int",
+           "positive_int_list", "load_model", "pipeline_config", "resolve_device"]
 
 # activepose.nbv.POLICIES (a test keeps them equal): importing that package would cost `--help` 0.5 s.
 POLICIES = ("nbv", "nbv-occlusion", "random", "max-distance", "max-angle")
@@ -102,8 +103,8 @@ def add_part(p: argparse.ArgumentParser, part_help: str = "built-in part (defaul
     g = p.add_mutually_exclusive_group()
     g.add_argument("--part", type=_part_name, metavar="NAME", help=part_help)
     g.add_argument("--model", metavar="MESH", help="PLY/STL/OBJ of your own part (mm)")
-    p.add_argument("--models-info", metavar="JSON", help="BOP models_info.json for --model (default: beside it)")
-    p.add_argument("--symmetry", metavar="JSON", help="symmetries for --model: a models_info entry as JSON")
+    p.add_argument("--models-info", metavar="JSON", help="--model's models_info.json (default: beside it)")
+    p.add_argument("--symmetry", metavar="JSON", help="--model's symmetries: a models_info entry (JSON)")
     p.add_argument("--units", choices=["auto", "mm", "m", "in"], default="auto", metavar="U",
                    help="--model's units: auto (default), mm, m, in")
     if dataset:
@@ -140,6 +141,20 @@ def add_measurements(p: argparse.ArgumentParser) -> None:
     add_config(p)
 
 
+def add_ray(p: argparse.ArgumentParser, what: str) -> None:
+    """``--ray auto|HOST:PORT``: spread the command's ``what`` over a Ray cluster (read it with :func:`connect_ray`)."""
+    p.add_argument("--ray", metavar="ADDR", help=f"spread the {what} over Ray: auto or HEAD:PORT")
+
+
+def connect_ray(args) -> None:
+    """Join ``--ray``'s cluster before any work (an :class:`InputError` naming ``--ray`` where none answers, or
+    without Ray installed); nothing without ``--ray``."""
+    if getattr(args, "ray", None) is not None:
+        from activepose.cluster import connect
+
+        connect(args.ray, name="--ray")
+
+
 def add_renderer(p: argparse.ArgumentParser) -> None:
     p.add_argument("--renderer", choices=RENDERERS, default="auto", help="OpenGL, the CPU one, or auto")
 
@@ -167,6 +182,25 @@ def pipeline_config(args):
             from activepose.estimate import EXACT_CAMERAS as cam
         cfg = replace(cfg, scene=replace(cfg.scene, camera=cam))
     return cfg
+
+
+def add_recorder(p: argparse.ArgumentParser) -> None:
+    """``--rerun PATH`` and ``--viewer``: a rerun recording of the run (read them with :func:`open_recorder`)."""
+    p.add_argument("--rerun", metavar="RRD", help="write a rerun recording (activepose[viewer])")
+    p.add_argument("--viewer", action="store_true", help="show the run live in the rerun viewer")
+
+
+def open_recorder(args):
+    """The :class:`~activepose.pipeline.RerunRecorder` of ``--rerun`` / ``--viewer``, or ``None``; made before any
+    work, so that a path that cannot be written (or rerun missing) stops the command at once. Close it (``with``)."""
+    path, spawn = getattr(args, "rerun", None), getattr(args, "viewer", False)
+    if path is None and not spawn:
+        return None
+    if path is not None:
+        check_output(path, "--rerun")
+    from activepose.pipeline.recorder import RerunRecorder
+
+    return RerunRecorder(path, spawn=spawn, what="--rerun")
 
 
 def check_output(path, flag: str, folder: bool = False) -> Path:

@@ -2,7 +2,16 @@
 
 from __future__ import annotations
 
-from ._common import POLICIES, add_measurements, add_part, index, int_list, non_negative_float, positive_int
+from ._common import (
+    POLICIES,
+    add_measurements,
+    add_part,
+    add_recorder,
+    index,
+    int_list,
+    non_negative_float,
+    positive_int,
+)
 from .estimate import add_output, add_scene, run_session
 
 HELP = "active pose estimation on a dataset scene, its views the candidates"
@@ -23,9 +32,9 @@ def add_arguments(p) -> None:
     p.add_argument("--target", type=index, metavar="ID", help="nbv: reduce the entropy of this object id only")
     p.add_argument("--entropy-threshold", type=non_negative_float, metavar="H",
                    help="stop once the entropy (nats) is below H")
-    p.add_argument("--no-templates", action="store_true", help="simulated: no template bank (NBV's orientation "
-                   "information from surface points)")
+    p.add_argument("--no-templates", action="store_true", help="simulated: no template bank (surface points)")
     add_output(p)
+    add_recorder(p)
     add_measurements(p)
     add_part(p)
 

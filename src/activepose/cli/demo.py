@@ -2,9 +2,19 @@
 
 from __future__ import annotations
 
+import contextlib
 import sys
 
-from ._common import POLICIES, add_config, add_device, pipeline_config, positive_int, resolve_device
+from ._common import (
+    POLICIES,
+    add_config,
+    add_device,
+    add_recorder,
+    open_recorder,
+    pipeline_config,
+    positive_int,
+    resolve_device,
+)
 
 HELP = "the whole pipeline on a fresh synthetic bin of the default part (offline, CPU)"
 USAGE = "activepose demo [--part NAME] [--policy P] [--out DIR] [options]"
@@ -31,6 +41,7 @@ def add_arguments(p) -> None:
     p.add_argument("--threads", type=positive_int, metavar="N", help="torch CPU threads")
     add_device(p)
     add_config(p)
+    add_recorder(p)
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
@@ -45,6 +56,7 @@ def run(args) -> int:
                      policy=args.policy, material=args.material, seed=args.seed, weights=args.weights,
                      pipeline=pipeline_config(args))
     device = resolve_device(args)  # --device cuda without CUDA: stop before the bin is made
+    recorder = open_recorder(args)  # and a --rerun path that cannot be written
     # A log or pipe gets rich's 80 columns, which truncates the table: give it room there.
     console = Console(width=None if sys.stdout.isatty() else 120)
     console.print(f"[bold]activepose demo[/bold]: {cfg.parts} × {cfg.part} in a bin, 55 candidate views, "
@@ -55,7 +67,8 @@ def run(args) -> int:
         console.print(f"  {len(r.views)} views: {chosen}; {r.n_objects} parts; entropy {r.entropy:.1f} nats; "
                       f"ADD* {100 * r.add_rate:.1f} %, (5 mm, 10°) {100 * r.strict_rate:.1f} %")
 
-    res = run_demo(args.out, cfg, progress=not args.quiet, log_step=step, device=device)
+    with recorder or contextlib.nullcontext():  # the recording is moved into place at the end, removed on an error
+        res = run_demo(args.out, cfg, progress=not args.quiet, log_step=step, device=device, recorder=recorder)
     t = Table(box=box.SIMPLE_HEAD, pad_edge=False,
               title=f"{len(res.parts)} parts estimated ({res.n_gt} in the bin), world frame, after "
               f"{len(res.views)} views")
@@ -85,4 +98,6 @@ def run(args) -> int:
                   f"{res.seconds['pictures']:.1f} s)")
     for k in ("overlays", "curves", "results", "json"):
         console.print(f"[green]wrote[/green] {res.paths[k]}")
+    if recorder is not None and recorder.path is not None:
+        console.print(f"[green]wrote[/green] {recorder.path} (rerun's recording)")
     return 0

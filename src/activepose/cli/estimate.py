@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 from pathlib import Path
 
 from ._common import (
@@ -11,6 +12,7 @@ from ._common import (
     dataset_model,
     index,
     int_list,
+    open_recorder,
     pipeline_config,
     resolve_device,
 )
@@ -53,15 +55,18 @@ def run_session(args, init_views, max_views: int, policy: str) -> int:
     device = resolve_device(args)  # and --device cuda without CUDA
     out = check_output(args.out, "--out")
     check_output(args.json or out.with_suffix(".json"), "--json")
-    dataset = Path(args.dataset)
-    model = dataset_model(args, dataset)
-    extra = dict(templates=not getattr(args, "no_templates", False), target=getattr(args, "target", None),
-                 entropy_threshold=getattr(args, "entropy_threshold", None), seed=args.seed)
-    with output_lock(out):  # a second run into the same CSV while this one runs is an error
-        got = run_scene(dataset, args.scene, model, init_views, max_views, policy, args.measurements, config,
-                        args.weights, out=args.out, json_path=args.json, device=device, **extra)
+    recorder = open_recorder(args)  # --rerun / --viewer (active): a path that cannot be written stops here
+    with recorder or contextlib.nullcontext():  # the recording is moved into place at the end, removed on an error
+        dataset = Path(args.dataset)
+        model = dataset_model(args, dataset)
+        extra = dict(templates=not getattr(args, "no_templates", False), target=getattr(args, "target", None),
+                     entropy_threshold=getattr(args, "entropy_threshold", None), seed=args.seed, recorder=recorder)
+        with output_lock(out):  # a second run into the same CSV while this one runs is an error
+            got = run_scene(dataset, args.scene, model, init_views, max_views, policy, args.measurements, config,
+                            args.weights, out=args.out, json_path=args.json, device=device, **extra)
     res = got.result
+    rrd = "" if recorder is None or recorder.path is None else f", recording {recorder.path}"
     Console(stderr=True).print(
-        f"[green]wrote[/green] {got.csv} and {got.json}: views {[got.scene.im_ids[v] for v in res.views]} "
+        f"[green]wrote[/green] {got.csv} and {got.json}{rrd}: views {[got.scene.im_ids[v] for v in res.views]} "
         f"({res.stop_reason}), {len(res.estimator.objects())} parts, {res.seconds:.2f} s")
     return 0

@@ -12,7 +12,9 @@ from ._common import (
     POLICIES,
     add_measurements,
     add_part,
+    add_ray,
     check_output,
+    connect_ray,
     dataset_model,
     load_model,
     pipeline_config,
@@ -42,7 +44,7 @@ def add_arguments(p) -> None:
     d = EvaluationConfig.__dataclass_fields__
     g = p.add_mutually_exclusive_group(required=True)
     g.add_argument("--dataset", metavar="DIR", help="BOP-layout dataset folder")
-    g.add_argument("--robi", metavar="DIR", help="ROBI dataset root (with --object and --part/--model)")
+    g.add_argument("--robi", metavar="DIR", help="ROBI root (with --object, --part/--model)")
     p.add_argument("--object", metavar="NAME", help="ROBI object folder, e.g. Zigzag")
     p.add_argument("--sensor", default="Ensenso", choices=["Ensenso", "RealSense"], help="ROBI sensor")
     p.add_argument("--scenes", type=positive_int, metavar="N", help="evaluate only the first N scenes")
@@ -57,6 +59,7 @@ def add_arguments(p) -> None:
     p.add_argument("--seeds", type=positive_int, default=d["seeds"].default, metavar="N",
                    help="runs of the random policy")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder (report.md, CSVs, PNGs)")
+    add_ray(p, "bins")
     add_measurements(p)
     add_part(p)
 
@@ -70,6 +73,7 @@ def run(args) -> int:
     config = pipeline_config(args)  # a bad --config fails here, before any work
     device = resolve_device(args)  # and --device cuda without CUDA
     check_output(args.out, "--out", folder=True)
+    connect_ray(args)  # and a --ray address where no cluster answers
     loader = None
     if args.robi:
         from activepose.data.robi import list_robi_scenes, load_robi_scene
@@ -104,8 +108,13 @@ def run(args) -> int:
     from activepose.io import output_lock
 
     with output_lock(args.out):
+        recipe = None
+        if args.ray is not None and frontend is not None:  # each Ray worker loads the same front end once
+            import functools
+
+            recipe = functools.partial(load_frontend, model, args.weights, config, device=device)
         result = evaluate_dataset(dataset, model, cfg, frontend, scenes=paths, loader=loader, pipeline=config,
-                                  resume_dir=resume, resume_key=key)
+                                  resume_dir=resume, resume_key=key, ray=args.ray, frontend_recipe=recipe)
         written = write_report(result, args.out)
         shutil.rmtree(resume, ignore_errors=True)
     console = Console()

@@ -5,7 +5,19 @@ from __future__ import annotations
 import argparse
 from dataclasses import replace
 
-from ._common import add_config, add_part, add_quiet, index, load_model, non_negative_float, positive_int
+from activepose.errors import InputError
+
+from ._common import (
+    add_config,
+    add_part,
+    add_quiet,
+    add_ray,
+    connect_ray,
+    index,
+    load_model,
+    non_negative_float,
+    positive_int,
+)
 
 HELP = "physics-made synthetic bins rendered from many views (BOP layout)"
 USAGE = "activepose synth [--part NAME | --model MESH] --out DIR [--scenes N]\n       [--views V] [options]"
@@ -48,7 +60,7 @@ def add_arguments(p) -> None:
     p.add_argument("--monochrome", action="store_true", default=None, help="grey images, like ROBI's Ensenso")
     p.add_argument("--width", type=positive_int, help=f"image width (default {d.width})")
     p.add_argument("--height", type=positive_int, help=f"image height (default {d.height})")
-    p.add_argument("--seed", type=index, help="the same seed gives the same data, whatever --workers (default 0)")
+    p.add_argument("--seed", type=index, help="the same seed gives the same data, whatever the workers (default 0)")
     p.add_argument("--renderer", choices=SYNTH_RENDERERS, help="OpenGL, CPU, auto (default), mixed per bin")
     p.add_argument("--randomise", choices=RANDOMISE, help="world: trays, lights, cameras, clutter vary")
     p.add_argument("--pile", choices=PILES, help="one layer (default), several, or mixed")
@@ -58,6 +70,7 @@ def add_arguments(p) -> None:
                    help="aimed up to ±M m off centre")
     p.add_argument("--image-format", choices=["jpg", "png"], help=f"rgb/ format (default {d.image_format})")
     p.add_argument("--workers", type=positive_int, default=1, metavar="N", help="parallel processes (one scene each)")
+    add_ray(p, "scenes")
     p.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
     add_config(p, "SynthConfig (camera ring, bin, edges)")
     add_quiet(p)
@@ -78,9 +91,12 @@ def run(args) -> int:
     from activepose.synth import generate_dataset
 
     cfg = synth_config(args)
+    if args.ray is not None and args.workers > 1:
+        raise InputError("--workers and --ray: choose one (--ray runs one scene per worker of the cluster)")
+    connect_ray(args)  # an address that does not answer fails here, before any work
     model = load_model(args)
     s = generate_dataset(model, args.out, cfg, workers=args.workers, overwrite=args.overwrite,
-                         progress=not args.quiet)
+                         progress=not args.quiet, ray=args.ray)
     Console(stderr=True).print(
         f"[green]wrote[/green] {args.out}: {s['scenes']} scenes, {s['views']} views, {s['parts_total']} parts, "
         f"{s['s_per_view'] * 1000:.0f} ms per view ({s['workers']} worker{'s' if s['workers'] > 1 else ''})")

@@ -173,6 +173,20 @@ class CenterNetDetector:
         self.cfg = net.cfg
         self.threshold = threshold
         self.flip = bool(flip)
+        self._rt = None  # the network compiled by another runtime (use_runtime), or None: the torch module
+
+    def use_runtime(self, runtime: str) -> None:
+        """Run the network with ``runtime`` (:func:`~activepose.nn.runtime.compile_network`; ``"torch"``: itself)."""
+        from activepose.nn.runtime import compile_network
+
+        W, H = self.cfg.image_size
+        example = prepare_frames(np.zeros((1, H, W, 3), np.uint8), self.cfg).float()
+        self._rt = None if runtime == "torch" else compile_network(self.net, example, runtime, "centernet")
+
+    def _forward(self, x):
+        if self._rt is not None:
+            return self._rt(x)
+        return self.net(x.contiguous(memory_format=torch.channels_last))
 
     def detect_batch(self, images: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
         """``images (B, H, W, 3) uint8`` -> per image (boxes (N, 4) xyxy image px, scores (N,))."""
@@ -183,11 +197,11 @@ class CenterNetDetector:
             check_image(im, self.cfg.image_size)
         dev = next(self.net.parameters()).device
         x = prepare_frames(images, self.cfg).to(dev).float() / 255.0  # uint8 over the bus: a quarter of the bytes
-        x = ((x - 0.5) / 0.25).contiguous(memory_format=torch.channels_last)
+        x = (x - 0.5) / 0.25
         with torch.no_grad():
-            out = self.net(x)
+            out = self._forward(x)
             if self.flip:
-                out = flip_average(out, self.net(x.flip(-1).contiguous(memory_format=torch.channels_last)))
+                out = flip_average(out, self._forward(x.flip(-1).contiguous()))
         W, H = self.cfg.image_size
         res = []
         for boxes, scores in decode_centernet(out, self.threshold):

@@ -20,7 +20,7 @@ from .measurer import Orientation
 from .observations import Observations
 from .orientation import Component
 
-__all__ = ["PoseRefiner", "AlignedPose", "RefinerInputs", "PoseAlignment"]
+__all__ = ["PoseRefiner", "AlignedPose", "RefinerInputs", "RefinerView", "PoseAlignment"]
 
 _LOG = logging.getLogger(__name__)
 
@@ -28,6 +28,22 @@ PoseRefiner = Callable[[np.ndarray, np.ndarray, list], "tuple[np.ndarray, np.nda
 """``refine(R_w_o (H, 3, 3) hypotheses, q_w (3,), [(edge_map (H, W), T_w_c (4, 4), K (3, 3)[, mask]), ...])``
 -> the best ``(R_w_o (3, 3), t_w_o (3,), cost)`` or ``None``: given the vote point's position ``q_w``, the
 object frame's pose; ``mask``: the ``(H, W)`` visible-mask probability, in the views whose maps have one."""
+
+
+class RefinerView(tuple):
+    """One view of the refiner's input, ``(edge_map, T_w_c, K[, mask])``, and its ``scratch``: a dict that is the same
+    object each time the same detection's maps are given (for the life of the :class:`PoseAlignment`), where the
+    refiner may keep what it derives from the maps alone (they never change; the camera pose may)."""
+
+    scratch: dict
+
+    def __new__(cls, items, scratch: dict):
+        self = super().__new__(cls, items)
+        self.scratch = scratch
+        return self
+
+    def __reduce__(self):
+        return (RefinerView, (tuple(self), self.scratch))
 
 
 class AlignedPose(NamedTuple):
@@ -73,6 +89,7 @@ class PoseAlignment:
         self.center_o = center_o
         self.diameter = diameter
         self.cache: dict[int, tuple] = {}  # object -> (key, AlignedPose or None) of its last refinement
+        self.scratch: dict[tuple[int, int], tuple] = {}  # (view, detection) -> (measurer, index, RefinerView.scratch)
 
     def inputs(self, o: int, comps: tuple[Component, ...]) -> RefinerInputs | None:
         """Object ``o``'s :class:`RefinerInputs`, or ``None`` when the refiner is not to be asked (no refiner, no
@@ -87,6 +104,12 @@ class PoseAlignment:
         slots = np.flatnonzero(obs.bank.assign[o, : obs.bank.n_slots] >= 0)
         key = (tuple(views), tuple(int(x) for x in slots), tuple(np.round(obs.t[o] * 1e5).astype(int)))
         return RefinerInputs(key, views, np.concatenate([np.stack([c.R_w_o for c in comps]), obs.bank.meas[o, slots]]))
+
+    def lookup(self, o: int, comps: tuple[Component, ...]):
+        """What :meth:`pose` would answer without refining: ``None`` when the refiner is not to be asked, the cached
+        pose (or ``None``) when object ``o``'s inputs did not change, else :data:`MISS`."""
+        inputs = self.inputs(o, comps)
+        return None if inputs is None else cached(self.cache, o, inputs.key)
 
     def pose(self, o: int, comps: tuple[Component, ...]) -> AlignedPose | None:
         """Object ``o``'s refined pose from the centres' fit, or ``None`` (not asked, or the refiner failed)."""
@@ -104,9 +127,9 @@ class PoseAlignment:
         self.cache[o] = (inputs.key, got)
         return got
 
-    def edge_views(self, views: list[tuple[int, int]]) -> list[tuple]:
+    def edge_views(self, views: list[tuple[int, int]]) -> list[RefinerView]:
         """The refiner's per-view inputs ``(edge_map, T_w_c, K[, mask])`` of ``views`` from their measurers'
-        :class:`~activepose.estimate.EdgeMaps`; views without maps are left out."""
+        :class:`~activepose.estimate.EdgeMaps`, each with its detection's scratch; views without maps are left out."""
         obs = self.obs
         out = []
         for w, d in views:
@@ -115,7 +138,10 @@ class PoseAlignment:
             if got is None:
                 continue
             edges, mask = got
-            out.append((edges, obs.T_w_c[w], obs.K[w]) + (() if mask is None else (mask,)))
+            hit = self.scratch.get((w, d))
+            if hit is None or hit[0] is not measurer or hit[1] != i:
+                hit = self.scratch[(w, d)] = (measurer, i, {})
+            out.append(RefinerView((edges, obs.T_w_c[w], obs.K[w]) + (() if mask is None else (mask,)), hit[2]))
         return out
 
     def align_from(self, hyps: np.ndarray, start: np.ndarray, views: list, anchor: np.ndarray) -> AlignedPose | None:

@@ -48,8 +48,20 @@ class OrientationConfig:
     """Ask ``orient`` again for an observation once its object's translation moved more than this (mm), since the
     canonical re-crop's scale and viewing ray come from it; ``None``: each observation is asked once."""
 
+    local_deg: float | None = 20.0
+    """Once an object's heaviest component holds at least ``local_weight`` of its mixture, from at least two
+    measurements, a new view's orientation is searched only among the templates within this angle (degrees) of
+    its components (measurers that can: ``ViewMeasurer.searches_near``), falling back to the whole bank when the
+    best match there scores under ``local_score_ratio`` × the component's mean measurement score; ``None``:
+    always the whole bank."""
+    local_weight: float = 0.7
+    """See ``local_deg``."""
+    local_score_ratio: float = 0.8
+    """See ``local_deg``: a view that sees the part unlike its hypotheses (a wrong mode) scores lower there."""
+
     def __post_init__(self):
-        check_fields(self, gate_deg="positive", sigma_deg="positive", reorient_mm="non-negative")
+        check_fields(self, gate_deg="positive", sigma_deg="positive", reorient_mm="non-negative",
+                     local_deg="angle", local_weight="fraction", local_score_ratio="non-negative")
 
 
 @dataclass(frozen=True)

@@ -108,6 +108,10 @@ class ViewMeasurer(Protocol):
         """The orientation of ``detection`` for a part whose vote point is at ``t_c_o (3,)`` m (camera frame) with
         covariance ``cov_t_c (3, 3)`` m² (how far its projection may be off: a search radius); ``None``: none."""
 
+    # Optional: a measurer with ``searches_near = True`` also takes ``orient(..., near=(R_c_o (k, 3, 3), max_deg,
+    # min_score))``: search within ``max_deg`` of these orientations first, the whole range only where the best
+    # match there scores under ``min_score`` (``OrientationConfig.local_deg``).
+
     def maps(self, detection: int) -> EdgeMaps | None:
         """The edge map (and visible mask) of ``detection`` for the pose refiner; ``None``: none."""
 

@@ -20,7 +20,7 @@ from .measurer import Orientation, call_each
 from .observations import Observations
 from .refit import refit
 
-__all__ = ["forget_stale_orientations", "add_orientations", "adopt_refined_centre"]
+__all__ = ["forget_stale_orientations", "add_orientations", "adopt_refined_centre", "local_priors"]
 
 _LOG = logging.getLogger(__name__)
 
@@ -57,12 +57,17 @@ def add_orientations(obs: Observations, cells: np.ndarray, config: SceneConfig, 
     who = {(int(o), int(w)): obs.measurer_of(int(w), int(obs.det[o, w]))
            for w in views if obs.meas[w].R_c_o is None for o in cells[cells[:, 1] == w, 0]}
     asks = [cell for cell, m in who.items() if m is not None]
+    priors = local_priors(obs, np.unique([o for o, _ in asks]), config) if asks else {}
 
     def ask(cell):  # the measurers change no state the next one reads, so they may run at once
         o, w = cell
         measurer, d = who[cell]
-        return measurer.orient(d, obs.R_c_w[w] @ obs.t[o] + obs.t_c_w[w],
-                               obs.R_c_w[w] @ np.linalg.inv(obs.H[o]) @ obs.R_c_w[w].T)
+        t_c, cov_c = obs.R_c_w[w] @ obs.t[o] + obs.t_c_w[w], obs.R_c_w[w] @ np.linalg.inv(obs.H[o]) @ obs.R_c_w[w].T
+        prior = priors.get(o)
+        if prior is None or not getattr(measurer, "searches_near", False):
+            return measurer.orient(d, t_c, cov_c)
+        R_w_o, max_deg, min_score = prior
+        return measurer.orient(d, t_c, cov_c, near=(obs.R_c_w[w] @ R_w_o, max_deg, min_score))
 
     answers = dict(zip(asks, call_each(ask, asks, config.callback_threads), strict=True))
     for w in views:
@@ -106,6 +111,23 @@ def add_orientations(obs: Observations, cells: np.ndarray, config: SceneConfig, 
     if refined:
         # Views failing the deletion test now go back to the pool (for the next views' new objects).
         refit(obs, np.unique(refined), config)
+
+
+def local_priors(obs: Observations, objs: np.ndarray, config: SceneConfig) -> dict[int, tuple]:
+    """``object -> (R_w_o (k, 3, 3), max_deg, min_score)`` for the objects whose orientation is settled enough to
+    search near it (``OrientationConfig.local_deg``): the components holding at least a tenth of the weight, and
+    the score a match near them needs before the whole bank is searched instead."""
+    oc = config.orientation
+    if oc.local_deg is None or len(objs) == 0:
+        return {}
+    out = {}
+    for o, comps in zip(objs, obs.bank.components_of(objs), strict=True):
+        if not comps or comps[0].weight < oc.local_weight or len(comps[0].measurements) < 2:
+            continue
+        keep = [c for c in comps if c.weight >= 0.1]
+        mean_score = comps[0].score / len(comps[0].measurements)
+        out[int(o)] = (np.stack([c.R_w_o for c in keep]), oc.local_deg, oc.local_score_ratio * mean_score)
+    return out
 
 
 def adopt_refined_centre(obs: Observations, o: int, w: int, d: int, u_new, config: SceneConfig,

@@ -42,7 +42,7 @@ import numpy as np
 from activepose.errors import InputError
 from activepose.geometry import camera, se3
 
-from .alignment import PoseAlignment, PoseRefiner
+from .alignment import MISS, PoseAlignment, PoseRefiner
 from .association import associate
 from .cameras import ViewResidual
 from .collision import part_volume
@@ -343,12 +343,14 @@ class SceneEstimator:
         misses = obs.misses(alive)
         all_comps = [tuple(c) for c in self.bank.components_of(alive)]
         t0 = time.perf_counter()  # wall time, which the threads' summed times would overstate
-        aligned = []
-        for got, err in call_each(lambda i: self.alignment.pose(int(alive[i]), all_comps[i]), range(len(alive)),
-                                  cfg.callback_threads):
+        # the poses cached since the last call answered here; the threads refine the others
+        aligned = [self.alignment.lookup(int(o), all_comps[i]) for i, o in enumerate(alive)]
+        todo = [i for i, got in enumerate(aligned) if got is MISS]
+        for i, (got, err) in zip(todo, call_each(lambda i: self.alignment.pose(int(alive[i]), all_comps[i]), todo,
+                                                 cfg.callback_threads), strict=True):
             if err is not None:  # PoseAlignment.pose catches the refiner's failures: this is a bug of ours
                 raise err
-            aligned.append(got)
+            aligned[i] = got
         ratio = cfg.rescue.fit_ratio
         costs = np.array([np.nan if g is None else g.cost for g in aligned])
         if rescue and ratio is not None and np.isfinite(costs).sum() >= 3:

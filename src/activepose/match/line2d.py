@@ -360,7 +360,7 @@ def _make_kernel():
     except ImportError:  # pragma: no cover - numba is a declared dependency
         log.warning("numba is not installed: LINE-2D scoring falls back to the slow numpy reference")
         return None
-    return _compiled.score, _compiled.screen, (_compiled.grid_layout, _compiled.score_grid)
+    return _compiled.score, _compiled.screen, (_compiled.grid_layout, _compiled.score_grid, _compiled.screen_grid)
 
 
 _KERNEL = None
@@ -498,12 +498,73 @@ def _score(responses, xy, labels, n_valid, idx, base, window, max_features, kern
         out = np.zeros((len(idx), len(window)), dtype=np.float32)
         gather(responses, *args, window, max_f, out)
         return out
-    layout, score_grid = _GRID
+    layout, score_grid, _ = _GRID
     step, k = grid
     out = np.zeros((len(idx) if every else 0, len(window)), dtype=np.float32)
     best, arg = np.zeros(0 if every else len(idx), np.float32), np.zeros(0 if every else len(idx), np.int64)
     score_grid(layout(responses, step, k), *args, k, max_f, out, best, arg)
     return out if every else (best, arg)
+
+
+def grid_runs(xy: np.ndarray, labels: np.ndarray, n_valid: np.ndarray, height: int, width: int, window: np.ndarray,
+              shift=(0, 0), max_features: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Where each feature's shifts start in the grid layout of ``(8, height, width)`` maps for a ``window`` of
+    :func:`window_offsets` (:func:`~activepose.match._compiled.grid_layout`), for templates ``xy (N, F, 2)``,
+    ``labels (N, F)`` placed at ``shift (2,)``: ``run (N, F) int64`` flat indices, and ``inside (N,)``, whether
+    every used feature's window lies inside the padded layout (the others need the general kernel). Fixed by
+    the bank, the window and the shift: computed once, it spares each query the index arithmetic
+    (:func:`best_scores_grid`)."""
+    grid = window_grid(window)
+    if grid is None:
+        raise InputError("grid_runs needs a window of window_offsets()")
+    step, k = grid
+    xy = np.asarray(xy)
+    F = xy.shape[1] if max_features is None else min(int(max_features), xy.shape[1])
+    s, n, pad = int(step), 2 * int(k) + 1, int(k) + 1
+    hc = (int(height) + s - 1) // s + 2 * pad
+    wc = (int(width) + s - 1) // s + 2 * pad
+    x = xy[:, :F, 0].astype(np.int64) + int(shift[0])
+    y = xy[:, :F, 1].astype(np.int64) + int(shift[1])
+    x0, y0 = x // s + pad - k, y // s + pad - k
+    plane = (np.asarray(labels)[:, :F].astype(np.int64) * s + y % s) * s + x % s
+    used = np.arange(F)[None] < np.asarray(n_valid)[:, None]
+    fits = (x0 >= 0) & (x0 + n <= wc) & (y0 >= 0) & (y0 + n <= hc)
+    run = np.where(fits & used, ((plane * hc + y0) * wc + x0) * n, 0)
+    return run, np.all(fits | ~used, axis=1)
+
+
+def best_scores_grid(responses: np.ndarray, run: np.ndarray, inside: np.ndarray, xy: np.ndarray, labels: np.ndarray,
+                     n_valid: np.ndarray, idx: np.ndarray, shift, window: np.ndarray,
+                     max_features: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`best_scores` of templates ``idx (M,)`` all at ``shift (2,)`` over a ``window`` of
+    :func:`window_offsets`, from the :func:`grid_runs` of that shift and grid (``run``, ``inside``): the screening
+    of a whole bank around one point. Same scores as :func:`best_scores_reference`."""
+    grid = window_grid(window)
+    _kernels()
+    if grid is None or _GRID is None:
+        raise InputError("best_scores_grid needs numba and a window of window_offsets()")
+    responses = np.ascontiguousarray(responses, dtype=np.uint8)
+    layout, score_grid, screen_grid = _GRID
+    step, k = grid
+    idx = np.asarray(idx, np.int64)
+    max_f = xy.shape[1] if max_features is None else int(max_features)
+    lin = layout(responses, step, k)
+    best, arg = np.zeros(len(idx), np.float32), np.zeros(len(idx), np.int64)
+    fast = np.asarray(inside)[idx]
+    if fast.any():
+        b, a = np.zeros(int(fast.sum()), np.float32), np.zeros(int(fast.sum()), np.int64)
+        screen_grid(lin.reshape(-1), run, np.ascontiguousarray(n_valid, dtype=np.int32), idx[fast], max_f,
+                    2 * k + 1, b, a)
+        best[fast], arg[fast] = b, a
+    if not fast.all():
+        rest = idx[~fast]
+        b, a = np.zeros(len(rest), np.float32), np.zeros(len(rest), np.int64)
+        base = np.ascontiguousarray(np.broadcast_to(np.asarray(shift, np.int64), (len(rest), 2)))
+        score_grid(lin, np.ascontiguousarray(xy, dtype=np.int16), np.ascontiguousarray(labels, dtype=np.uint8),
+                   np.ascontiguousarray(n_valid, dtype=np.int32), rest, base, k, max_f,
+                   np.zeros((0, len(window)), np.float32), b, a)
+        best[~fast], arg[~fast] = b, a
+    return best, arg
 
 
 def window_grid(window: np.ndarray) -> tuple[int, int] | None:

@@ -14,7 +14,9 @@ hypothesis the template view of the bank nearest to the part's viewing direction
 (over the part's symmetries) supplies them, as in :func:`.refine.rerank`; they are re-picked at each
 Gauss-Newton step since the rotation moves. :func:`align_poses_reference` is the slow, obviously
 correct version (one hypothesis, one view at a time, scipy's exact distance transform); tests
-compare the two.
+compare the two. ``MultiViewParams.backend``: ``numba`` runs the whole refinement and scoring of all hypotheses
+on all views in one compiled kernel (:func:`_align_compiled`) and the silhouettes' splats in another; ``numpy``
+is the batched numpy path they are tested against (same arithmetic).
 
 Edges alone barely separate some poses (the eye bolt's ring face-on and edge-on, or turned 15°
 about its shank, differ by ~2 % in chamfer cost): :class:`PoseAligner` chooses among the refined
@@ -23,6 +25,7 @@ hypotheses with the silhouettes' agreement with MEC-Net's visible masks too (:fu
 
 from __future__ import annotations
 
+import functools
 import time
 from dataclasses import dataclass, replace
 
@@ -37,7 +40,8 @@ from .refine import RerankParams, _sample, chamfer_costs, kernel_intrinsics, pro
 from .roi import canonical_side
 
 __all__ = ["MultiViewParams", "PoseAligner", "PoseView", "pose_view", "distinct_rotations", "nearest_template_views",
-           "align_poses", "align_poses_reference", "multiview_costs", "silhouette_iou", "point_spacing"]
+           "distinct_rotations_reference", "align_poses", "align_poses_reference", "multiview_costs", "silhouette_iou",
+           "point_spacing"]
 
 
 @dataclass(frozen=True)
@@ -81,8 +85,8 @@ class MultiViewParams:
     """Only the hypotheses with the lowest chamfer costs are scored by silhouette (each costs a projection
     and a splat per view; the lowest few choose as well as all of them)."""
     backend: str = "numba"
-    """``numba``: the Gauss-Newton normal equations by one compiled kernel per view; ``numpy``: the batched
-    numpy path it is tested against (same arithmetic)."""
+    """``numba``: the refinement and scoring of every hypothesis on every view by one compiled kernel, the
+    silhouettes' IoU by another; ``numpy``: the batched numpy path they are tested against (same arithmetic)."""
 
     def __post_init__(self):
         check_fields(self, iterations="index", truncate_px="positive", reverse_weight="non-negative",
@@ -121,10 +125,19 @@ def pose_view(edge_map: np.ndarray, T_w_c: np.ndarray, K: np.ndarray, t_w_o: np.
     if t_c_o[2] <= 1e-6:
         return None
     uv = K[:2, :2] @ (t_c_o[:2] / t_c_o[2]) + K[:2, 2]
-    side = canonical_side(t_c_o, K, bank.z_r, bank.roi_size, bank.focal).max()
-    rp = params.rerank()
+    # canonical_side(t_c_o, K, ...).max(), its arithmetic without its checks (they raise where this is not finite)
+    a = bank.roi_size * (bank.z_r / t_c_o[2])
+    side = max(a * K[0, 0] / bank.focal, a * K[1, 1] / bank.focal)
+    if not (np.isfinite(side) and side > 0):
+        side = canonical_side(t_c_o, K, bank.z_r, bank.roi_size, bank.focal).max()
+    rp = _rerank_params(params)
     q = query_edges(edge_map, uv, 0.5 * side + 2.0 * rp.truncate_px, rp, bank.line2d_params)
     return None if q is None else PoseView(q, T_c_w, np.asarray(K, float))
+
+
+@functools.lru_cache(maxsize=16)
+def _rerank_params(params: MultiViewParams) -> RerankParams:
+    return params.rerank()
 
 
 def _view_axes(bank) -> np.ndarray:
@@ -179,6 +192,8 @@ def multiview_costs(views: list[PoseView], bank, R_w_o: np.ndarray, t_w_o: np.nd
                     params: MultiViewParams = MultiViewParams()) -> np.ndarray:
     """``(H,)`` mean over ``views`` of the two-way truncated chamfer cost of hypotheses ``R_w_o (H, 3, 3)``,
     ``t_w_o (H, 3)`` (in units of the truncation: 0 perfect, ~1 + reverse_weight nothing aligned)."""
+    if params.backend == "numba":
+        return _align_compiled(_pack(views), bank, R_w_o, t_w_o, params, iterations=0)[2]
     R_w_o = np.asarray(R_w_o, float).reshape(-1, 3, 3)
     t_w_o = np.asarray(t_w_o, float).reshape(-1, 3)
     total = np.zeros(len(R_w_o))
@@ -196,10 +211,92 @@ def _moving(delta: np.ndarray, params: MultiViewParams) -> np.ndarray:
         (np.linalg.norm(delta[:, 3:], axis=1) > 1e-3 * params.tol_mm)
 
 
-def _normal_kernel():
+@dataclass(frozen=True)
+class _Packed:
+    """The views of :func:`_align_compiled`'s kernel: every view's maps flat, one after another."""
+
+    dist: np.ndarray
+    """``(N,)`` the views' distance maps, each ``(h, w)`` row-major from ``off``."""
+    gx: np.ndarray
+    """``(N,)`` their x gradients."""
+    gy: np.ndarray
+    """``(N,)`` their y gradients."""
+    off: np.ndarray
+    """``(V,)`` where each view's maps start."""
+    h: np.ndarray
+    """``(V,)`` their heights."""
+    w: np.ndarray
+    """``(V,)`` their widths."""
+    origin: np.ndarray
+    """``(V, 2)`` image pixel (x, y) of each crop's top-left pixel."""
+    qpts: np.ndarray
+    """``(Q, 2)`` the views' query edge pixels (image px), view v's from ``qoff[v]`` to ``qoff[v + 1]``."""
+    qoff: np.ndarray
+    """``(V + 1,)``."""
+    R_c_w: np.ndarray
+    """``(V, 3, 3)``."""
+    t_c_w: np.ndarray
+    """``(V, 3)``."""
+    Kf: np.ndarray
+    """``(V, 5)`` :func:`~.refine.kernel_intrinsics` of each view."""
+
+    def __len__(self) -> int:
+        return len(self.off)
+
+
+def _pack(views: list[PoseView]) -> _Packed:
+    """The :class:`_Packed` form of ``views``."""
+    qs = [v.query for v in views]
+    sizes = np.array([q.dist.size for q in qs], np.int64)
+    off = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64) if qs else np.zeros(0, np.int64)
+    nq = np.array([len(q.points) for q in qs], np.int64)
+
+    def flat(arrays):
+        return np.concatenate([np.ravel(a) for a in arrays]).astype(np.float64, copy=False) if qs else np.zeros(0)
+
+    return _Packed(
+        dist=flat(q.dist for q in qs), gx=flat(q.grad[0] for q in qs), gy=flat(q.grad[1] for q in qs), off=off,
+        h=np.array([q.dist.shape[0] for q in qs], np.int64), w=np.array([q.dist.shape[1] for q in qs], np.int64),
+        origin=np.array([q.origin for q in qs], np.float64).reshape(-1, 2),
+        qpts=np.concatenate([q.points + q.origin for q in qs]).reshape(-1, 2) if qs else np.zeros((0, 2)),
+        qoff=np.concatenate([[0], np.cumsum(nq)]).astype(np.int64),
+        R_c_w=np.array([v.T_c_w[:3, :3] for v in views], np.float64).reshape(-1, 3, 3),
+        t_c_w=np.array([v.T_c_w[:3, 3] for v in views], np.float64).reshape(-1, 3),
+        Kf=np.array([kernel_intrinsics(v.K) for v in views], np.float64).reshape(-1, 5))
+
+
+def _bank_arrays(bank) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``edge_points_o (V, P, 3)``, ``n_edge (V,)``, :func:`_view_axes` and the symmetries ``(S, 3, 3)`` as the
+    kernels take them (cached on the bank)."""
+    got = getattr(bank, "_mv_arrays", None)
+    if got is None:
+        got = (np.ascontiguousarray(bank.edge_points_o), np.ascontiguousarray(bank.n_edge, np.int64),
+               np.ascontiguousarray(_view_axes(bank), np.float64),
+               np.ascontiguousarray(np.asarray(bank.symmetries, np.float64)))
+        bank._mv_arrays = got
+    return got
+
+
+def _align_compiled(packed: _Packed, bank, R_w_o: np.ndarray, t_w_o: np.ndarray, params: MultiViewParams,
+                    iterations: int | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`align_poses` (``iterations``: default ``params.iterations``; 0: :func:`multiview_costs`) by one
+    compiled kernel over all hypotheses, views and steps: the arithmetic of :func:`_align_numpy`."""
     from . import _compiled  # numba, imported on first use
 
-    return _compiled.mv_normal
+    R = np.array(R_w_o, np.float64, order="C").reshape(-1, 3, 3)
+    t = np.array(t_w_o, np.float64, order="C").reshape(-1, 3)
+    cost = np.zeros(len(R))
+    if len(packed) == 0 or len(R) == 0:
+        return R, t, cost
+    epts, n_edge, axes, syms = _bank_arrays(bank)
+    step = max(1, int(np.ceil(epts.shape[1] / params.max_points)))
+    _compiled.mv_align(packed.dist, packed.gx, packed.gy, packed.off, packed.h, packed.w, packed.origin,
+                       packed.qpts, packed.qoff, packed.R_c_w, packed.t_c_w, packed.Kf, epts, n_edge, axes, syms,
+                       step, R, t, int(params.iterations if iterations is None else iterations),
+                       float(params.truncate_px), float(params.reverse_weight), float(params.damping),
+                       float(np.radians(params.max_step_deg)), 1e-3 * float(params.max_step_mm),
+                       float(np.radians(params.tol_deg)), 1e-3 * float(params.tol_mm), cost)
+    return R, t, cost
 
 
 def align_poses(views: list[PoseView], bank, R_w_o: np.ndarray, t_w_o: np.ndarray,
@@ -209,15 +306,23 @@ def align_poses(views: list[PoseView], bank, R_w_o: np.ndarray, t_w_o: np.ndarra
     Gauss-Newton on the summed truncated model → image distance over the views; unknowns per hypothesis a
     world-frame rotation ``ω`` about the part's origin (``R_w_o ← exp(ω) R_w_o``) and ``t_w_o``. Points
     beyond the truncation have no gradient (a robust step). Returns refined ``R_w_o``, ``t_w_o`` and
-    :func:`multiview_costs` of the refined poses ``(H,)``.
+    :func:`multiview_costs` of the refined poses ``(H,)``. ``params.backend``: one compiled kernel
+    (``numba``) or the batched numpy path (``numpy``, :func:`_align_numpy`).
     """
+    if params.backend == "numba":
+        return _align_compiled(_pack(views), bank, R_w_o, t_w_o, params)
+    return _align_numpy(views, bank, R_w_o, t_w_o, params)
+
+
+def _align_numpy(views: list[PoseView], bank, R_w_o: np.ndarray, t_w_o: np.ndarray,
+                 params: MultiViewParams = MultiViewParams()) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`align_poses` batched over the hypotheses in numpy, view by view (the compiled kernel's reference)."""
     R_w_o = np.array(R_w_o, float).reshape(-1, 3, 3)
     t_w_o = np.array(t_w_o, float).reshape(-1, 3)
     H = len(R_w_o)
     tau = params.truncate_px
     lim_r, lim_t = np.radians(params.max_step_deg), 1e-3 * params.max_step_mm
     active = np.ones(H, bool)
-    kernel = _normal_kernel() if params.backend == "numba" else None
     for _ in range(params.iterations if views else 0):
         idx = np.flatnonzero(active)
         if len(idx) == 0:
@@ -228,13 +333,6 @@ def align_poses(views: list[PoseView], bank, R_w_o: np.ndarray, t_w_o: np.ndarra
         for v in views:
             R, t = _in_camera(v, Ra, ta)
             pts, valid = _edges_for(bank, R, t, params.max_points)
-            if kernel is not None:
-                q = v.query
-                kernel(q.dist, q.grad[0], q.grad[1], float(q.origin[0]), float(q.origin[1]),
-                       kernel_intrinsics(v.K),
-                       np.ascontiguousarray(v.T_c_w[:3, :3]), np.ascontiguousarray(v.T_c_w[:3, 3]),
-                       np.ascontiguousarray(Ra), np.ascontiguousarray(ta), np.ascontiguousarray(pts), valid, tau, A, b)
-                continue
             q_w = pts @ np.swapaxes(Ra, -1, -2)  # object points about the part's origin, world axes
             p = q_w @ v.T_c_w[:3, :3].T + t[:, None, :]
             uv = project_edges(R, t, v.K, pts)
@@ -266,7 +364,7 @@ def align_poses(views: list[PoseView], bank, R_w_o: np.ndarray, t_w_o: np.ndarra
         R_w_o[idx] = so3.exp(delta[:, :3]) @ Ra
         t_w_o[idx] = ta + delta[:, 3:]
         active[idx] = _moving(delta, params)
-    return R_w_o, t_w_o, multiview_costs(views, bank, R_w_o, t_w_o, params)
+    return R_w_o, t_w_o, multiview_costs(views, bank, R_w_o, t_w_o, replace(params, backend="numpy"))
 
 
 def align_poses_reference(views: list[PoseView], bank, R_w_o: np.ndarray, t_w_o: np.ndarray,
@@ -309,12 +407,28 @@ def align_poses_reference(views: list[PoseView], bank, R_w_o: np.ndarray, t_w_o:
             if not _moving(delta[None], params)[0]:
                 break
         R_w_o[h], t_w_o[h] = R0, t0
-    return R_w_o, t_w_o, multiview_costs(views, bank, R_w_o, t_w_o, params)
+    return R_w_o, t_w_o, multiview_costs(views, bank, R_w_o, t_w_o, replace(params, backend="numpy"))
 
 
 def distinct_rotations(R: np.ndarray, symmetries: np.ndarray, min_deg: float) -> np.ndarray:
     """The rotations of ``R (H, 3, 3)``, in order, that are at least ``min_deg`` from every earlier kept
-    one up to ``symmetries (S, 3, 3)``."""
+    one up to ``symmetries (S, 3, 3)``: every pair's angle in one batched call, then the greedy choice of
+    :func:`distinct_rotations_reference`."""
+    R = np.asarray(R, float)
+    S = np.asarray(symmetries, float)
+    if len(R) < 2:
+        return R.copy()
+    deg = np.degrees(so3.angle_between(R[:, None, None], (R[:, None] @ S[None])[None]).min(axis=2))  # (H, H)
+    keep: list[int] = []
+    for i in range(len(R)):
+        if keep and deg[i, keep].min() < min_deg:
+            continue
+        keep.append(i)
+    return R[keep]
+
+
+def distinct_rotations_reference(R: np.ndarray, symmetries: np.ndarray, min_deg: float) -> np.ndarray:
+    """:func:`distinct_rotations` one rotation at a time against the kept ones (the reference)."""
     keep: list[int] = []
     S = np.asarray(symmetries, float)
     for i in range(len(R)):
@@ -327,7 +441,8 @@ def distinct_rotations(R: np.ndarray, symmetries: np.ndarray, min_deg: float) ->
 
 
 def silhouette_iou(points_o: np.ndarray, R_w_o: np.ndarray, t_w_o: np.ndarray, mask: np.ndarray,
-                   T_w_c: np.ndarray, K: np.ndarray, spacing_m: float, threshold: float = 0.5) -> float:
+                   T_w_c: np.ndarray, K: np.ndarray, spacing_m: float, threshold: float = 0.5,
+                   backend: str = "numba") -> float:
     """IoU of the silhouette of a part at ``R_w_o (3, 3)``, ``t_w_o (3,)`` (m) with a visible-mask
     probability ``mask (H, W)`` (pixels above ``threshold``) of a camera ``T_w_c (4, 4)``, ``K (3, 3)``.
 
@@ -336,9 +451,15 @@ def silhouette_iou(points_o: np.ndarray, R_w_o: np.ndarray, t_w_o: np.ndarray, m
     points' projected spacing. Against the rendered silhouette of the eye bolt it scores 0.85–0.95 at
     0.4–0.8 m on the 640×480 camera (a splat on whole pixels: 0.77–0.91, its border pixels are only
     partly covered). NaN when the mask is empty or the part is behind the camera.
+    ``backend``: ``"numba"`` (one compiled kernel) or ``"numpy"`` (the reference it is tested against).
     """
     win = _mask_window(mask, threshold)
-    return float("nan") if win is None else _window_iou(points_o, R_w_o, t_w_o, win, T_w_c, K, spacing_m)
+    if win is None:
+        return float("nan")
+    if backend == "numpy":
+        return _window_iou(points_o, R_w_o, t_w_o, win, T_w_c, K, spacing_m)
+    return _window_iou_compiled(np.asarray(points_o, float), R_w_o, t_w_o, win, np.asarray(T_w_c, float),
+                                np.linalg.inv(np.asarray(T_w_c, float)), np.asarray(K, float), spacing_m)
 
 
 def _mask_window(mask: np.ndarray, threshold: float):
@@ -347,10 +468,27 @@ def _mask_window(mask: np.ndarray, threshold: float):
     rows, cols = np.flatnonzero(on.any(1)), np.flatnonzero(on.any(0))
     if len(rows) == 0:
         return None
-    return on[rows[0]:rows[-1] + 1, cols[0]:cols[-1] + 1], int(cols[0]), int(rows[0])
+    return np.ascontiguousarray(on[rows[0]:rows[-1] + 1, cols[0]:cols[-1] + 1]), int(cols[0]), int(rows[0])
+
+
+def _window_iou_compiled(points_o, R_w_o, t_w_o, win, T_w_c, T_c_w, K, spacing_m) -> float:
+    """:func:`_window_iou` by one compiled kernel; ``T_c_w (4, 4)`` is ``inv(T_w_c)``. The reference answers
+    where the splat's window is not finite."""
+    from . import _compiled  # numba, imported on first use
+
+    on, mx, my = win
+    Rc = T_c_w[:3, :3] @ R_w_o
+    tc = T_c_w[:3, :3] @ t_w_o + T_c_w[:3, 3]
+    got = _compiled.window_iou(np.ascontiguousarray(points_o, np.float64), np.ascontiguousarray(Rc),
+                               np.ascontiguousarray(tc), np.ascontiguousarray(K, np.float64),
+                               np.ascontiguousarray(on, np.bool_), int(mx), int(my), float(spacing_m), 2)
+    if got == -1.0:
+        return _window_iou(points_o, R_w_o, t_w_o, win, T_w_c, K, spacing_m)
+    return float(got)
 
 
 def _window_iou(points_o, R_w_o, t_w_o, win, T_w_c, K, spacing_m) -> float:
+    """The IoU of :func:`silhouette_iou` with the mask's window ``win`` (:func:`_mask_window`): the reference."""
     on, mx, my = win
     T_c_w = np.linalg.inv(np.asarray(T_w_c, float))
     X = (points_o @ (T_c_w[:3, :3] @ R_w_o).T) + (T_c_w[:3, :3] @ t_w_o + T_c_w[:3, 3])
@@ -404,6 +542,12 @@ def point_spacing(points_o: np.ndarray) -> float:
     return float(np.median(d[:, 1]))
 
 
+@functools.lru_cache(maxsize=16)
+def _polish_params(params: MultiViewParams) -> MultiViewParams:
+    """The parameters of :class:`PoseAligner`'s polishing steps."""
+    return replace(params, max_points=params.polish_points, iterations=params.polish_iterations)
+
+
 class PoseAligner:
     """The multi-view pose refiner of a part (its template bank): the ``pose_refiner`` of a
     :class:`~activepose.estimate.SceneEstimator`.
@@ -415,6 +559,9 @@ class PoseAligner:
     ``params.silhouette_weight · (1 - IoU)`` with the views' visible masks (:func:`silhouette_iou`)
     when ``points_o (N, 3)`` (the part's surface points, object frame, m) are given and views carry a
     mask. ``seconds`` adds up its time.
+
+    A view may carry a ``scratch`` dict (:class:`~activepose.estimate.alignment.RefinerView`: the same dict for the
+    same maps, call after call), where the aligner keeps what it derives from the maps alone (the mask's window).
 
     ``center_o (3,)`` (m, object frame; default the origin): the ``t_w_o`` the aligner is given is the world
     position of this point of the part (the voted centres' point, :func:`~activepose.objects.model.vote_point`);
@@ -429,7 +576,7 @@ class PoseAligner:
         self.center_o = se3.check_point(center_o, "center_o")
         self.points_o = None
         if points_o is not None:
-            self.points_o = np.asarray(points_o, float)
+            self.points_o = np.ascontiguousarray(points_o, float)
             if self.points_o.ndim != 2 or self.points_o.shape[1] != 3 or len(self.points_o) < 2:
                 raise InputError(f"points_o must have shape (N >= 2, 3), got {self.points_o.shape}")
             self.spacing_m = point_spacing(self.points_o)
@@ -449,17 +596,33 @@ class PoseAligner:
             if len(pvs) < self.min_views or len(R_w_o) == 0:
                 return None
             R_w_o = distinct_rotations(R_w_o, self.bank.symmetries, self.params.dedupe_deg)
-            R, t, cost = align_poses(pvs, self.bank, R_w_o, t_w_o - R_w_o @ self.center_o, self.params)
+            if self.params.backend == "numba":
+                packed = _pack(pvs)  # once for both refinements
+
+                def align(R, t, params):
+                    return _align_compiled(packed, self.bank, R, t, params)
+            else:
+                def align(R, t, params):
+                    return align_poses(pvs, self.bank, R, t, params)
+            R, t, cost = align(R_w_o, t_w_o - R_w_o @ self.center_o, self.params)
             i = self._choose(R, t, cost, [v for v in views if len(v) > 3 and v[3] is not None])
             if self.params.polish_iterations > 0:
-                polish = replace(self.params, max_points=self.params.polish_points,
-                                 iterations=self.params.polish_iterations)
-                Rp, tp, cp = align_poses(pvs, self.bank, R[i:i + 1], t[i:i + 1], polish)
+                Rp, tp, cp = align(R[i:i + 1], t[i:i + 1], _polish_params(self.params))
                 return Rp[0], tp[0], float(cp[0])
             return R[i], t[i], float(cost[i])
         finally:
             self.seconds += time.perf_counter() - t0
             self.calls += 1
+
+    @staticmethod
+    def _window(view):
+        """:func:`_mask_window` of a view's mask, kept in its ``scratch`` when it has one."""
+        scratch = getattr(view, "scratch", None)
+        if scratch is None:
+            return _mask_window(view[3], 0.5)
+        if "mask_window" not in scratch:
+            scratch["mask_window"] = _mask_window(view[3], 0.5)
+        return scratch["mask_window"]
 
     def _choose(self, R: np.ndarray, t: np.ndarray, cost: np.ndarray, masked: list) -> int:
         """Index of the best of the refined hypotheses (see the class doc)."""
@@ -467,10 +630,18 @@ class PoseAligner:
         if self.points_o is None or w <= 0 or not masked or len(cost) < 2:
             return int(np.argmin(cost))
         top = np.argsort(cost)[: max(1, self.params.silhouette_top)]
-        wins = [(win, v[1], v[2]) for v in masked if (win := _mask_window(v[3], 0.5)) is not None]
+        wins = [(win, np.asarray(v[1], float), np.asarray(v[2], float)) for v in masked
+                if (win := self._window(v)) is not None]
+        compiled = self.params.backend == "numba"
+        if compiled:
+            inv = [np.linalg.inv(T) for _, T, _ in wins]
         miss = np.zeros(len(top))
         for k, i in enumerate(top):
-            iou = [_window_iou(self.points_o, R[i], t[i], win, T, Kv, self.spacing_m) for win, T, Kv in wins]
+            if compiled:
+                iou = [_window_iou_compiled(self.points_o, R[i], t[i], win, T, T_c_w, Kv, self.spacing_m)
+                       for (win, T, Kv), T_c_w in zip(wins, inv, strict=True)]
+            else:
+                iou = [_window_iou(self.points_o, R[i], t[i], win, T, Kv, self.spacing_m) for win, T, Kv in wins]
             iou = [x for x in iou if np.isfinite(x)]
             miss[k] = 1.0 - np.mean(iou) if iou else 0.0
         return int(top[np.argmin(cost[top] + w * miss)])

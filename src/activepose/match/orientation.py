@@ -21,7 +21,7 @@ _DEFAULT_RERANK = object()
 
 def estimate_orientation(edge_map: np.ndarray, t_c_o: np.ndarray, K: np.ndarray, bank, top_k: int = 5,
                          ray_correction: bool = True, warp: str = "homography", params=None,
-                         rerank=_DEFAULT_RERANK) -> list:
+                         rerank=_DEFAULT_RERANK, near=None) -> list:
     """Orientation hypotheses of the part at ``t_c_o`` from a full-image edge map (DESIGN §5).
 
     Canonical re-crop, :meth:`TemplateBank.match`, then ``R_c_o = R_ray · R_template``.
@@ -36,6 +36,9 @@ def estimate_orientation(edge_map: np.ndarray, t_c_o: np.ndarray, K: np.ndarray,
         rerank: :class:`~activepose.match.refine.RerankParams` of the chamfer refinement and
             re-ranking of the top LINE-2D hypotheses at image resolution (default: its defaults;
             LINE-2D's own ``refine_deg`` is then turned off); None returns LINE-2D's own ranking.
+        near: ``(R_c_o (k, 3, 3), max_deg)``: search only the templates within ``max_deg`` of these orientations
+            (camera frame; :meth:`TemplateBank.near` after the viewing-ray correction), e.g. an object's
+            hypotheses from earlier views; ``None``: the whole bank.
 
     Returns:
         ``Match`` items, best first, unpacking as ``(R_c_o, score)``; each also has ``offset_px``
@@ -50,10 +53,14 @@ def estimate_orientation(edge_map: np.ndarray, t_c_o: np.ndarray, K: np.ndarray,
         # The chamfer stage refines each hypothesis itself; LINE-2D's score-weighted mean of neighbouring
         # templates would only move its starting points (at ~2 ms for parts with many symmetries): off.
         params = replace(params or bank.match_params, refine_deg=0.0)
-    matches = bank.match(roi, top_k=max(top_k, rerank.candidates) if rerank else top_k, params=params)
+    R_ray = ray_rotation(t) if ray_correction else np.eye(3)
+    pool = None
+    if near is not None:
+        R_near, max_deg = near
+        pool = bank.near(R_ray.T @ np.asarray(R_near, float).reshape(-1, 3, 3), max_deg)
+    matches = bank.match(roi, top_k=max(top_k, rerank.candidates) if rerank else top_k, params=params, pool=pool)
     if not matches:
         return []
-    R_ray = ray_rotation(t) if ray_correction else np.eye(3)
     step = canonical_side(t, K, bank.z_r, bank.roi_size, bank.focal) / bank.roi_size
     out = []
     for m in matches:

@@ -120,6 +120,7 @@ class TemplateBank:
 
     def __init__(self, arrays: dict[str, np.ndarray], meta: dict, match_params: MatchParams = MatchParams()):
         self.meta = meta
+        self._runs: dict = {}  # _grid_runs per map size, grid, shift and feature count
         self.R_c_o = np.asarray(arrays["R_c_o"], dtype=np.float64)
         self.offsets = np.ascontiguousarray(arrays["offsets"], dtype=np.int16)
         self.labels = np.ascontiguousarray(arrays["labels"], dtype=np.uint8)
@@ -320,12 +321,15 @@ class TemplateBank:
     def line2d_params(self) -> line2d.Line2DParams:
         return line2d.Line2DParams(**self.meta["config"]["line2d"])
 
-    def match(self, edge_roi: np.ndarray, top_k: int = 5, params: MatchParams | None = None) -> list[Match]:
+    def match(self, edge_roi: np.ndarray, top_k: int = 5, params: MatchParams | None = None,
+              pool: np.ndarray | None = None) -> list[Match]:
         """Best ``top_k`` templates for an edge RoI already at canonical scale, best first.
 
         Args:
             edge_roi: ``(l_r, l_r)`` edge map (bool or float in [0, 1]); the object's projected
                 centre near the RoI centre.
+
+            pool: ``(M,)`` indices of the templates to search (default: every one), e.g. :meth:`near`'s.
 
         Returns:
             ``Match`` items (unpack as ``(R_c_o, score)``), at least ``nms_deg`` apart; ``[]`` when
@@ -334,12 +338,12 @@ class TemplateBank:
         p = params or self.match_params
         edge_roi = self._check_roi(edge_roi)
         full, screen, n_px = self.responses(edge_roi, p)
-        return self.match_responses(full, screen, n_px, top_k, p)
+        return self.match_responses(full, screen, n_px, top_k, p, pool=pool)
 
     def match_responses(self, full: np.ndarray, screen: np.ndarray, n_px: int, top_k: int = 5,
-                        params: MatchParams | None = None, shift=(0, 0)) -> list[Match]:
+                        params: MatchParams | None = None, shift=(0, 0), pool: np.ndarray | None = None) -> list[Match]:
         """:meth:`match` on precomputed response maps; ``shift`` (dx, dy) places the bank's RoI inside
-        larger maps (the position there of the RoI's top-left pixel)."""
+        larger maps (the position there of the RoI's top-left pixel); ``pool``: the templates to search."""
         p = params or self.match_params
         if n_px < p.min_edge_pixels:
             log.info("no match: the edge RoI has %d oriented edge pixels (< %d)", n_px, p.min_edge_pixels)
@@ -347,28 +351,60 @@ class TemplateBank:
         score = line2d.score_templates if p.backend == "numba" else line2d.score_templates_reference
         shift = np.asarray(shift, dtype=np.int64)
         win = line2d.window_offsets(p.search_radius, p.search_step)
+        pool = np.arange(len(self)) if pool is None else np.unique(np.asarray(pool, np.int64))
+        if len(pool) == 0:
+            return []
         if p.exhaustive:
-            idx = np.arange(len(self))
+            idx = pool
             base = np.broadcast_to(shift, (len(idx), 2))
         else:
-            if p.screen_radius == 0 and screen.shape[1:] == (self.roi_size, self.roi_size) and not shift.any():
+            whole = len(pool) == len(self)
+            if p.screen_radius == 0 and whole and screen.shape[1:] == (self.roi_size, self.roi_size) \
+                    and not shift.any():
                 best = line2d.screen_templates(screen, self._flat, self.n_valid, p.screen_features, p.backend,
                                                validate=False)  # checked in __init__
                 best_off = np.zeros((len(self), 2), np.int64)
-            else:  # shifted or inside larger maps (multi-scale): the general kernel
+            else:  # shifted, inside larger maps (multi-scale) or a pool: the general kernels
                 swin = line2d.window_offsets(p.screen_radius, p.screen_step)
                 best_of = line2d.best_scores if p.backend == "numba" else line2d.best_scores_reference
-                best, best_d = best_of(screen, self.offsets, self.labels, self.n_valid, np.arange(len(self)), shift,
-                                       swin, max_features=p.screen_features)
+                grid = line2d.window_grid(swin) if p.backend == "numba" and whole else None
+                if grid is not None:
+                    run, inside = self._grid_runs(screen.shape[1:], swin, grid, shift, p.screen_features)
+                    best, best_d = line2d.best_scores_grid(screen, run, inside, self.offsets, self.labels,
+                                                           self.n_valid, pool, shift, swin, p.screen_features)
+                else:
+                    best, best_d = best_of(screen, self.offsets, self.labels, self.n_valid, pool, shift,
+                                           swin, max_features=p.screen_features)
                 best_off = swin[best_d]
-            n_c = min(p.candidates, len(self))
-            idx = np.argpartition(-best, n_c - 1)[:n_c]
-            base = best_off[idx] + shift
+            n_c = min(p.candidates, len(pool))
+            top = np.argpartition(-best, n_c - 1)[:n_c]
+            idx = pool[top]
+            base = best_off[top] + shift
         s = score(full, self.offsets, self.labels, self.n_valid, idx, base, win)
         best_d = np.argmax(s, axis=1)
         best = s[np.arange(len(idx)), best_d]
         offs = base - shift + win[best_d]
         return self._top_k(idx, best, offs, top_k, p)
+
+    def _grid_runs(self, size: tuple[int, int], window: np.ndarray, grid: tuple[int, int], shift: np.ndarray,
+                   max_features: int):
+        """:func:`~activepose.match.line2d.grid_runs` of this bank's templates, made once per map size, grid, shift
+        and feature count (shared by the copies :meth:`with_params` makes)."""
+        key = (*size, *grid, int(shift[0]), int(shift[1]), int(max_features))
+        got = self._runs.get(key)
+        if got is None:
+            got = self._runs[key] = line2d.grid_runs(self.offsets, self.labels, self.n_valid, size[0], size[1],
+                                                     window, shift, max_features)
+        return got
+
+    def near(self, R_c_o: np.ndarray, max_deg: float) -> np.ndarray:
+        """Indices ``(M,)`` of the templates within ``max_deg`` of any of ``R_c_o (k, 3, 3)`` (template frame: the
+        object at the RoI centre), over the part's symmetries: the pool of a search near known hypotheses."""
+        R = np.asarray(R_c_o, float).reshape(-1, 3, 3)
+        # tr(R_tᵀ R_h S) for every template t, hypothesis h and symmetry S: one (N, 9) @ (9, k S) product.
+        Q = (R[:, None] @ np.swapaxes(self.symmetries, -1, -2)[None]).reshape(-1, 9)
+        cos = (self.R_c_o.reshape(-1, 9) @ Q.T - 1.0) / 2.0
+        return np.flatnonzero(cos.max(axis=1) > np.cos(np.radians(max_deg)))
 
     def _aligned(self, R: np.ndarray, others: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """For ``others (M, 3, 3)``: the symmetric copy ``R' S`` closest to ``R`` and its angle's cosine."""

@@ -214,14 +214,16 @@ class ActiveSession:
     def __init__(self, candidates: np.ndarray, K: np.ndarray, acquire: Callable[[int], Acquired | Measurements],
                  model, policy: Policy, edges: EdgePoints, config: ActiveConfig = ActiveConfig(),
                  visibility=None, ground_truth: tuple[np.ndarray, np.ndarray] | None = None, pose_refiner=None,
-                 center_o: np.ndarray | None = None):
+                 center_o: np.ndarray | None = None, recorder=None):
         """``candidates (N, 4, 4)`` camera poses, ``K (3, 3)`` or ``(N, 3, 3)``; ``acquire(index)`` moves
         the camera there and returns its measurements (a live camera, or a dataset); ``visibility``:
         a :class:`~activepose.nbv.visibility.VisibilityPredictor` for policies that need it;
         ``ground_truth``: ``(T_w_o (G, 4, 4), visib (N, G))`` to record accuracy; ``pose_refiner``: the
         estimator's multi-view pose refiner (:meth:`~activepose.pipeline.LearnedFrontEnd.pose_aligner`);
         ``center_o (3,)``: the point of the part whose images the centres are (the learned front end's
-        :attr:`~activepose.pipeline.LearnedFrontEnd.center_o`; default the origin)."""
+        :attr:`~activepose.pipeline.LearnedFrontEnd.center_o`; default the origin); ``recorder``: a
+        :class:`~activepose.pipeline.RerunRecorder` that logs each view added, the estimates of each step and each
+        choice with the candidates' scores."""
         self.candidates = se3.check_T(np.asarray(candidates, float).reshape(-1, 4, 4), "candidates")
         N = len(self.candidates)
         self.K = np.array(np.broadcast_to(np.asarray(K, float), (N, 3, 3)))
@@ -248,11 +250,12 @@ class ActiveSession:
         """One :class:`~activepose.estimate.ViewReport` per view added (the estimator's stage timings)."""
         self.acquired: list[Acquired] = []
         """What was acquired, per view added (front-end timings in ``.seconds``)."""
+        self.recorder = recorder
 
     @classmethod
     def from_scene(cls, scene, model, policy: Policy, edges: EdgePoints, config: ActiveConfig = ActiveConfig(),
                    measurements: str = "simulated", noise: NoiseModel | None = None, seed: int = 0,
-                   visibility=None, frontend=None) -> ActiveSession:
+                   visibility=None, frontend=None, recorder=None) -> ActiveSession:
         """A dataset scene (``activepose.data.bop.BopScene``): its views are the candidates.
 
         ``measurements="learned"`` needs ``frontend`` (a :class:`~activepose.pipeline.LearnedFrontEnd`);
@@ -266,18 +269,20 @@ class ActiveSession:
             if scene.gt and scene.gt[0]:
                 gt = scene_ground_truth(scene)
             return cls(scene.T_w_c, scene.K, learned_acquire(scene, frontend), model, policy, edges, config,
-                       visibility, gt, frontend.pose_aligner(model), frontend.center_o)
+                       visibility, gt, frontend.pose_aligner(model), frontend.center_o, recorder=recorder)
         T_w_o, visib = scene_ground_truth(scene)
-        return cls.simulated(scene.T_w_c, scene.K, T_w_o, visib, model, policy, edges, config, noise, seed, visibility)
+        return cls.simulated(scene.T_w_c, scene.K, T_w_o, visib, model, policy, edges, config, noise, seed, visibility,
+                             recorder=recorder)
 
     @classmethod
     def simulated(cls, T_w_c: np.ndarray, K: np.ndarray, T_w_o: np.ndarray, visib: np.ndarray, model,
                   policy: Policy, edges: EdgePoints, config: ActiveConfig = ActiveConfig(),
-                  noise: NoiseModel | None = None, seed: int = 0, visibility=None) -> ActiveSession:
+                  noise: NoiseModel | None = None, seed: int = 0, visibility=None, recorder=None) -> ActiveSession:
         """Candidates ``T_w_c (N, 4, 4)`` over parts ``T_w_o (G, 4, 4)`` with visible fractions ``visib (N, G)``;
         measurements drawn once per view (:func:`simulated_acquisitions`)."""
         acq = simulated_acquisitions(T_w_o, T_w_c, K, visib, model, noise, seed)
-        return cls(T_w_c, K, lambda v: acq[v], model, policy, edges, config, visibility, (T_w_o, visib))
+        return cls(T_w_c, K, lambda v: acq[v], model, policy, edges, config, visibility, (T_w_o, visib),
+                   recorder=recorder)
 
     # -- state ---------------------------------------------------------------------
 
@@ -290,6 +295,10 @@ class ActiveSession:
         self._intensity.append(got.intensity)
         self.reports.append(report)
         self.acquired.append(got)
+        if self.recorder is not None:
+            frame = got.measurer if hasattr(got.measurer, "boxes") else None  # the learned front end's frame
+            self.recorder.log_view(len(self.views) - 1, self.candidates[v], self.K[v], frame=frame,
+                                   measurements=got.measurements, label=f"candidate {int(v)}")
         return dt
 
     def belief(self, estimator: SceneEstimator | None = None, views: list[int] | None = None,
@@ -410,6 +419,11 @@ class ActiveSession:
                           ev.add_rate, ev.strict_rate, reason, seconds, ev.n_trials, ev.n_false,
                           int(confident.sum()), int((ev.false_est & confident).sum()), int((correct & confident).sum()))
 
+    def _log_step(self, r: StepRecord) -> None:
+        if self.recorder is not None:
+            k = len(self.views) - 1
+            self.recorder.log_estimates(k, self.estimator.objects(rescue=False), self.model, r.entropy)
+
     def run(self, progress: Callable[[StepRecord], None] | None = None) -> ActiveResult:
         """Initial views, then policy-chosen views until the stopping rule; never raises on bad candidates."""
         t_start = time.perf_counter()
@@ -422,6 +436,7 @@ class ActiveSession:
             belief = self.belief()
             steps.append(self._record(None, float("nan"), float("nan"), "initial views",
                                       {"acquire": t_acq, "update": t_upd, "belief": time.perf_counter() - t0}, belief))
+            self._log_step(steps[-1])
             if progress:
                 progress(steps[-1])
         else:
@@ -435,6 +450,9 @@ class ActiveSession:
             t0 = time.perf_counter()
             choice = self.policy.choose(dec)
             t_choose = time.perf_counter() - t0
+            if self.recorder is not None:
+                self.recorder.log_candidates(len(self.views) - 1, self.candidates, choice.scores, choice.index, self.K,
+                                             choice.reason)
             if choice.index is None:
                 stop = f"no view chosen: {choice.reason}"
                 break
@@ -451,9 +469,13 @@ class ActiveSession:
             steps.append(self._record(v, pred, same, choice.reason,
                                       {"visibility": t_vis, "choose": t_choose, "acquire": t_acq, "update": t_upd,
                                        "belief": t_bel}, belief))
+            self._log_step(steps[-1])
             if progress:
                 progress(steps[-1])
         _LOG.info("active loop stopped: %s", stop)
+        if self.recorder is not None and self.views:  # the final poses, the rescue's included: what is reported
+            self.recorder.log_estimates(len(self.views) - 1, self.estimator.objects(), self.model,
+                                        steps[-1].entropy if steps else None)
         return ActiveResult(tuple(steps), stop, self.estimator, belief, time.perf_counter() - t_start)
 
 

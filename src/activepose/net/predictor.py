@@ -85,6 +85,7 @@ class FramePredictor:
     def __init__(self, detector: Detector, mecnet: MECNet, cov_scale: float = 1.0, part: str | None = None,
                  image_size: tuple[int, int] | None = None, vote_cfg: VoteConfig | None = None, batch: int = 64,
                  seed: int = 0, refine: bool = True, nms_iou: float = 0.7, bf16: bool | None = None,
+                 refine_iou: float = 1.0,
                  device: str | torch.device = "cpu"):
         """``device``: where MEC-Net and the voting run (:func:`~activepose.nn.device.resolve_device`: cpu, cuda
         or auto); ``mecnet`` is moved there. ``detector`` runs where it is (the built-in one: on its network's
@@ -106,7 +107,13 @@ class FramePredictor:
         self.batch = batch
         self.seed = seed
         self.refine = refine
+        self.refine_iou = float(refine_iou)
+        """The second pass (``refine``) re-runs only the crops whose mask box overlaps the box they were cut for
+        at IoU below this (1: every crop)."""
         self.nms_iou = nms_iou
+        self.runtime = "torch"
+        """What runs MEC-Net's inference (:meth:`use_runtime`): ``torch`` or ``openvino``."""
+        self._mecnet_rt = None
         self.bf16 = bf16_is_native(self.device) if bf16 is None else bool(bf16)
         """MEC-Net under bf16 autocast; default only where the device computes bf16 natively
         (:func:`~activepose.nn.precision.bf16_is_native`): emulated on a CPU, it is 7× slower than fp32."""
@@ -114,7 +121,7 @@ class FramePredictor:
     @classmethod
     def load(cls, weights: str | os.PathLike | None = None, part: str | None = None, threshold: float = 0.4,
              threads: int | None = None, detector: Detector | None = None, flip: bool = False,
-             device: str | torch.device = "cpu") -> FramePredictor:
+             device: str | torch.device = "cpu", runtime: str = "auto") -> FramePredictor:
         """Load a weights file (None: the weights shipped for ``part``, default the built-in default part;
         the shipped generic weights for a part without its own).
 
@@ -129,10 +136,14 @@ class FramePredictor:
         ``device``: where both networks and the voting run: ``"cpu"`` (default), ``"cuda"`` (an
         :class:`~activepose.errors.InputError` where CUDA is not available) or ``"auto"``
         (:func:`~activepose.nn.device.resolve_device`). A given ``detector`` runs where it is.
+        ``runtime``: what runs the networks' inference on the CPU (:mod:`activepose.nn.runtime`): ``"auto"``
+        (OpenVINO where installed, else torch), ``"torch"`` (the reference) or ``"openvino"``.
         """
+        from ..nn.runtime import resolve_runtime
         from ..objects import DEFAULT_PART
 
         device = resolve_device(device)  # before reading any file: a machine without CUDA fails at once
+        runtime = resolve_runtime(runtime, device)
         if threads:
             torch.set_num_threads(threads)
         if weights is None:
@@ -169,10 +180,25 @@ class FramePredictor:
                   part=w["part"], image_size=None if detector is not None else det.cfg.image_size, device=device)
         out.edge_dense_radius_px = float(w["mecnet"].get("edge_dense_radius_px", 0.0))
         out.vote_point = str(w["mecnet"].get("vote_point", "origin"))
+        if runtime != "torch":
+            out.use_runtime(runtime)
         if out.vote_point not in VOTE_POINTS:
             raise InputError(f"{weights}: MEC-Net votes for an unknown point {out.vote_point!r} "
                              f"(known: {', '.join(VOTE_POINTS)})")
         return out
+
+    def use_runtime(self, runtime: str) -> None:
+        """Run MEC-Net (and the built-in detector) with ``runtime`` (:func:`~activepose.nn.runtime.compile_network`;
+        ``"torch"``: the modules themselves)."""
+        from ..nn.runtime import compile_network, resolve_runtime
+
+        runtime = resolve_runtime(runtime, self.device)
+        S = self.mecnet.cfg.crop
+        self._mecnet_rt = None if runtime == "torch" else compile_network(
+            self.mecnet, torch.zeros(1, 3, S, S), runtime, "mecnet")
+        if isinstance(self.detector, CenterNetDetector):
+            self.detector.use_runtime(runtime)
+        self.runtime = runtime
 
     def __call__(self, image: np.ndarray) -> list[Detection]:
         """``image (H, W, 3) uint8`` -> detections sorted by score (empty list when nothing is found)."""
@@ -205,8 +231,14 @@ class FramePredictor:
         if refine:
             mb = self._mask_boxes(r["prob"], r["win"])
             ok = np.isfinite(mb).all(1)
-            boxes = np.where(ok[:, None], mb, boxes)
-            r = self._run(img_t, boxes)
+            new = np.where(ok[:, None], mb, boxes)
+            # A crop whose mask box is the box it was cut for would be cut again the same: keep its output.
+            redo = np.flatnonzero(box_iou(new, boxes) < self.refine_iou)
+            boxes = new
+            if len(redo):
+                again = self._run(img_t, boxes[redo])
+                for k, v in again.items():
+                    r[k][torch.from_numpy(redo) if torch.is_tensor(r[k]) else redo] = v
         keep = np.flatnonzero(r["valid"])
         if len(keep) < len(boxes):
             log.debug("%d of %d detections without a voted centre dropped", len(boxes) - len(keep), len(boxes))
@@ -228,11 +260,15 @@ class FramePredictor:
         probs, edges, centers, covs, inl, valid = [], [], [], [], [], []
         with torch.no_grad():
             for i in range(0, len(win), self.batch):
-                x = to_input(crop_tensor(img_t, win[i:i + self.batch], S)).contiguous(memory_format=torch.channels_last)
-                with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.bf16):
-                    o = self.mecnet(x)
-                p, e = torch.sigmoid(o.mask), torch.sigmoid(o.edge)
-                v = vote(p, o.field, self.vote_cfg, generator=gen)
+                x = to_input(crop_tensor(img_t, win[i:i + self.batch], S))
+                if self._mecnet_rt is not None:
+                    mask, edge, fld = self._mecnet_rt(x)
+                else:
+                    with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.bf16):
+                        o = self.mecnet(x.contiguous(memory_format=torch.channels_last))
+                    mask, edge, fld = o.mask, o.edge, o.field
+                p, e = torch.sigmoid(mask), torch.sigmoid(edge)
+                v = vote(p, fld, self.vote_cfg, generator=gen)
                 probs.append(p.cpu())
                 edges.append(e.cpu())
                 centers.append(v.center.cpu().numpy())
@@ -260,6 +296,15 @@ class FramePredictor:
             c = crop_to_image(corners, win[n:n + 1], S)[0] + 0.5
             out[n] = [c[0, 0], c[0, 1], c[1, 0], c[1, 1]]
         return out
+
+
+def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``(N,)`` IoU of boxes ``a (N, 4)`` and ``b (N, 4)`` xyxy, row by row (0 for empty boxes)."""
+    iw = np.clip(np.minimum(a[:, 2], b[:, 2]) - np.maximum(a[:, 0], b[:, 0]), 0, None)
+    ih = np.clip(np.minimum(a[:, 3], b[:, 3]) - np.maximum(a[:, 1], b[:, 1]), 0, None)
+    inter = iw * ih
+    union = (a[:, 2] - a[:, 0]) * (a[:, 3] - a[:, 1]) + (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1]) - inter
+    return np.where(union > 0, inter / np.where(union > 0, union, 1.0), 0.0)
 
 
 def _nms(boxes: np.ndarray, scores: np.ndarray, idx: np.ndarray, thr: float) -> np.ndarray:

@@ -6,6 +6,7 @@
 - :func:`evaluate_dataset` / :func:`write_report`: the paper's tables and curves on a dataset.
 - :func:`run_scene`: one dataset scene from given or chosen views (``activepose estimate``, ``active``).
 - :func:`run_demo`: ``activepose demo``.
+- :class:`RerunRecorder`: views, detections, estimates and choices as a rerun recording (``activepose[viewer]``).
 """
 
 from .demo import DemoConfig, DemoPart, DemoResult, run_demo
@@ -27,6 +28,7 @@ from .frontend import (
     check_frame,
     ridges,
 )
+from .recorder import RerunRecorder
 from .session import SceneRun, run_scene
 
 __all__ = [
@@ -55,4 +57,5 @@ __all__ = [
     "DemoPart",
     "DemoResult",
     "run_demo",
+    "RerunRecorder",
 ]

@@ -89,9 +89,10 @@ class DemoResult:
 
 
 def run_demo(out_dir, config: DemoConfig = DemoConfig(), progress: bool = True, log_step=None,
-             device="cpu") -> DemoResult:
+             device="cpu", recorder=None) -> DemoResult:
     """Make a bin, estimate it actively, write results and pictures under ``out_dir``; the networks on ``device``
-    (cpu, cuda or auto: :func:`~activepose.nn.device.resolve_device`)."""
+    (cpu, cuda or auto: :func:`~activepose.nn.device.resolve_device`); ``recorder``: a
+    :class:`~activepose.pipeline.RerunRecorder` to log the views, estimates and choices to."""
     from activepose.data.bop import load_scene, scene_dir
     from activepose.estimate import confident
     from activepose.evaluate import match_estimates, within_5mm_10deg
@@ -145,7 +146,7 @@ def run_demo(out_dir, config: DemoConfig = DemoConfig(), progress: bool = True, 
         H, W = scene.rgb(0).shape[:2]
         visibility = VisibilityPredictor(model, VisibilityConfig(width=W, height=H, bin=synth.bin))
     session = ActiveSession.from_scene(scene, model, policy, edges, acfg, "learned", frontend=frontend,
-                                       visibility=visibility)
+                                       visibility=visibility, recorder=recorder)
     try:
         res = session.run(log_step)
     finally:

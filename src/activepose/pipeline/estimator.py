@@ -42,6 +42,10 @@ class PipelineConfig:
     detector_threshold: float = 0.25
     """Detector score cut, below the single-image optimum (0.4): the multi-view estimator rejects false
     detections that do not triangulate, while a missed part cannot be recovered."""
+    refine_iou: float = 0.8
+    """MEC-Net's second pass (on the box of its first pass's visible mask) re-runs only the crops whose mask box
+    overlaps their detector box at IoU below this (:attr:`~activepose.net.FramePredictor.refine_iou`); a crop cut
+    for nearly the box it gets would be cut again the same. 1: every crop."""
     detector_flip: bool = False
     """The built-in detector also reads each frame mirrored and averages the two outputs (test-time flip,
     :func:`~activepose.detect.centernet.flip_average`): twice the detector's time per frame."""
@@ -63,7 +67,8 @@ class PipelineConfig:
     """torch CPU threads (``None``: torch's default)."""
 
     def __post_init__(self):
-        check_fields(self, detector_threshold="fraction", edge_points="count", threads="count")
+        check_fields(self, detector_threshold="fraction", refine_iou="fraction", edge_points="count",
+                     threads="count")
 
 
 @dataclass(frozen=True)
@@ -141,18 +146,20 @@ def load_part(model):
 
 
 def load_frontend(model, weights=None, config: PipelineConfig = PipelineConfig(), bank=None,
-                  progress: bool = False, device="cpu") -> LearnedFrontEnd:
+                  progress: bool = False, device="cpu", runtime: str = "auto") -> LearnedFrontEnd:
     """The learned front end of ``model``: ``weights`` (``None``: the shipped weights of the built-in part of
     that name, else the shipped generic ones) at ``config``'s detector threshold and threads, and the part's
     cached template bank. ``device``: where the networks run, ``"cpu"`` (default), ``"cuda"`` or ``"auto"``
-    (:func:`~activepose.nn.device.resolve_device`); the template matching stays on the CPU."""
+    (:func:`~activepose.nn.device.resolve_device`); the template matching stays on the CPU. ``runtime``: what runs
+    the networks' CPU inference (:mod:`activepose.nn.runtime`: ``auto``, ``torch``, ``openvino``)."""
     from activepose.match import TemplateBank
     from activepose.net import FramePredictor
     from activepose.nn.datasets import GENERIC_PART
 
     predictor = FramePredictor.load(weights, part=None if weights is not None else model.name,
                                     threshold=config.detector_threshold, threads=config.threads,
-                                    flip=config.detector_flip, device=device)
+                                    flip=config.detector_flip, device=device, runtime=runtime)
+    predictor.refine_iou = config.refine_iou
     if weights is not None and predictor.part not in (model.name, GENERIC_PART):
         _LOG.warning("weights %s are for part %r, the model is %r", weights, predictor.part, model.name)
     bank = TemplateBank.cached(model, progress=progress) if bank is None else bank
@@ -163,7 +170,8 @@ class ActivePoseEstimator:
     """Poses of every instance of one part in a bin, view by view, and where to look next."""
 
     def __init__(self, model="zigzag", K: np.ndarray | None = None, weights=None,
-                 config: PipelineConfig = PipelineConfig(), bank=None, predictor=None, dist=None, device="cpu"):
+                 config: PipelineConfig = PipelineConfig(), bank=None, predictor=None, dist=None, device="cpu",
+                 recorder=None):
         """``model``: ``ObjectModel``, built-in part name or mesh path; ``K (3, 3)``: the camera's intrinsics
         (or give ``K`` per view); ``weights``: a weights file from ``activepose train --export`` (``None``:
         the weights shipped for a built-in part); ``bank``/``predictor``: prebuilt ones to share; ``dist``: the
@@ -171,7 +179,9 @@ class ActivePoseEstimator:
         view): each image is undistorted to the pinhole camera ``K`` before the front end; ``device``: where the
         networks run, ``"cpu"`` (default), ``"cuda"`` (an ``InputError`` where CUDA is not available) or
         ``"auto"`` (CUDA where available, else the CPU, logged); a given ``predictor`` runs where it was loaded.
-        A property of the machine, not of the method: not a :class:`PipelineConfig` field."""
+        A property of the machine, not of the method: not a :class:`PipelineConfig` field. ``recorder``: a
+        :class:`~activepose.pipeline.RerunRecorder` (``pip install activepose[viewer]``) that logs each view, the
+        estimates after it and each next-best-view choice; closing it is the caller's."""
         from activepose.match import TemplateBank
         from activepose.nbv import EdgePoints
         from activepose.nn.device import resolve_device
@@ -211,6 +221,8 @@ class ActivePoseEstimator:
         self.frames_T_w_c: list[np.ndarray] = []
         """The camera pose each view was added with (as stated)."""
         self._notes: list[str] = []
+        self.recorder = recorder
+        """Logs views, estimates and choices (a :class:`~activepose.pipeline.RerunRecorder`), or ``None``."""
 
     @property
     def T_w_c(self) -> np.ndarray:
@@ -289,6 +301,10 @@ class ActivePoseEstimator:
         timing["orientation"] = report.seconds.get("orientation", 0.0)
         timing["total"] = time.perf_counter() - t0
         self.timings.append(timing)
+        if self.recorder is not None:
+            k = len(self.frames) - 1
+            self.recorder.log_view(k, T_w_c, K, image, frame)
+            self.recorder.log_estimates(k, self.estimator.objects(rescue=False), self.model)
         return report
 
     def poses(self, min_support: float = 0.0, min_views: int = 2, confident: bool = False) -> list[PartPose]:
@@ -368,5 +384,7 @@ class ActivePoseEstimator:
         fin = np.flatnonzero(np.isfinite(scores))
         ranking = fin[np.argsort(scores[fin], kind="stable")]
         i = choice.index
+        if self.recorder is not None:
+            self.recorder.log_candidates(max(len(self.frames) - 1, 0), cands, scores, i, Kc, choice.reason)
         return NextView(None if i is None else int(i), None if i is None else cands[int(i)].copy(), scores, ranking,
                         choice.reason)

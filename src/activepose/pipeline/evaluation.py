@@ -242,9 +242,154 @@ def _run_key(dataset, model, config, pipeline, paths, extra) -> dict:
             "pipeline": asdict(pipeline), "scenes": [str(p) for p in paths], "extra": extra}
 
 
+_FRONTENDS: dict[str, object] = {}  # a Ray worker's front end, made once by its recipe (the last one only)
+
+
+def _worker_frontend(key: str, recipe: Callable):
+    if key not in _FRONTENDS:
+        _FRONTENDS.clear()
+        _FRONTENDS[key] = recipe()
+    return _FRONTENDS[key]
+
+
+@dataclass(eq=False)
+class _BinWork:
+    """What every bin's evaluation shares: built once, shipped once to Ray workers, without the renderers (they
+    hold a GL context: each process makes its own) and, given a recipe, without the front end (its compiled
+    networks do not pickle: each worker makes its own once)."""
+
+    model: object
+    config: EvaluationConfig
+    frontend: object
+    loader: Callable
+    scene_cfg: object
+    information: object
+    nbv: object
+    edges: object
+    aligner: object
+    center_o: object
+    bin_spec: object
+    frontend_recipe: Callable | None = None
+    frontend_key: str = ""
+    renderers: dict = field(default_factory=dict)
+
+    def __getstate__(self):
+        state = {**self.__dict__, "renderers": {}}
+        if self.frontend_recipe is not None:
+            state.update(frontend=None, aligner=None)
+        return state
+
+    def ensure_frontend(self) -> None:
+        """In a worker: the front end of the recipe (and its pose aligner), made once per process."""
+        if self.frontend is None and self.frontend_recipe is not None:
+            self.frontend = _worker_frontend(self.frontend_key, self.frontend_recipe)
+            self.aligner = self.frontend.pose_aligner(self.model)
+
+    def visibility(self, scene, policy):
+        """The occlusion-aware policy's renderer of the estimated bin, one per image size (a GL context)."""
+        if not policy.needs_visibility:
+            return None
+        from activepose.nbv import VisibilityConfig, VisibilityPredictor
+        from activepose.nbv.visibility import scene_image_size
+
+        W, H = scene_image_size(scene)
+        if (W, H) not in self.renderers:
+            # The bin is an occluder only where it is known: the datasets of `activepose synth` record it.
+            self.renderers[(W, H)] = VisibilityPredictor(self.model, VisibilityConfig(width=W, height=H,
+                                                                                      bin=self.bin_spec))
+        return self.renderers[(W, H)]
+
+    def session(self, scene, acquire, gt, init, max_views, policy):
+        from activepose.nbv import ActiveConfig, ActiveSession, StoppingRule
+
+        # every policy's belief and entropies with NBV's measurement model, so that the curves compare
+        cfg = ActiveConfig(init_views=tuple(init), stop=StoppingRule(max_views), information=self.information,
+                           scene=self.scene_cfg)
+        return ActiveSession(scene.T_w_c, scene.K, acquire, self.model, policy, self.edges, cfg,
+                             self.visibility(scene, policy), gt, self.aligner, self.center_o)
+
+    def release(self) -> None:
+        for r in self.renderers.values():
+            r.release()
+        self.renderers.clear()
+
+
+def _evaluate_bin(k: int, path, work: _BinWork) -> dict:
+    """Every run of the ``k``-th bin (folder ``path``): its records, views measured and updated, and summed stage
+    timings, as a JSON-ready dict (what a stopped run keeps per bin). Depends on ``k`` and the bin only, so bins
+    can run in any order, or in other processes."""
+    from dataclasses import asdict
+
+    from activepose.nbv import learned_acquire, make_policy, scene_ground_truth, simulated_acquisitions
+
+    config, model = work.config, work.model
+    part = EvaluationResult(part=model.name, config=config)
+    scene = work.loader(path)
+    gt = scene_ground_truth(scene)
+    V = len(scene.im_ids)
+    if config.measurements == "learned":
+        acquire = learned_acquire(scene, work.frontend)
+    else:
+        acq = simulated_acquisitions(gt[0], scene.T_w_c, scene.K, gt[1], model, seed=0)
+        acquire = acq.__getitem__
+    for n in config.view_counts:
+        if n > V:
+            _LOG.warning("%s: %d views asked, the scene has %d; skipped", path, n, V)
+            continue
+        views = fixed_views(V, n)
+        t0 = time.perf_counter()
+        s = work.session(scene, acquire, gt, views, len(views), make_policy("random"))
+        last = s.run().steps[-1]
+        part.add_updates(s)
+        part.records.append(SceneRecord.of_steps(Path(path).name, "fixed", [last], time.perf_counter() - t0,
+                                                 views=tuple(views)))
+    if config.policies and V > config.init_views:
+        init = list(range(config.init_views))
+        for name in config.policies:
+            for seed in range(config.seeds if name == "random" else 1):
+                t0 = time.perf_counter()
+                s = work.session(scene, acquire, gt, init, min(config.max_views, V),
+                                 make_policy(name, work.edges, work.nbv, seed=1000 * k + seed))
+                res = s.run()
+                part.add_updates(s)
+                mode = f"random#{seed}" if name == "random" else name
+                part.records.append(SceneRecord.of_steps(
+                    Path(path).name, mode, res.steps, time.perf_counter() - t0,
+                    tuple(r.entropy for r in res.steps), res.views))
+    if config.measurements == "learned":
+        for got in acquire.cache.values():
+            if got.seconds is None:  # a view that could not be read
+                continue
+            part.views_measured += 1
+            for name, x in (got.seconds or {}).items():
+                part.timings[name] = part.timings.get(name, 0.0) + x
+    return {"records": [asdict(r) for r in part.records], "views_measured": part.views_measured,
+            "views_updated": part.views_updated, "timings": part.timings, "update_timings": part.update_timings}
+
+
+def _ray_bin(item, work: _BinWork) -> dict:
+    """A Ray task: :func:`_evaluate_bin` of ``item = (k, path)``, its renderers released after."""
+    work.ensure_frontend()
+    try:
+        return _evaluate_bin(*item, work)
+    finally:
+        work.release()
+
+
+def _merge(result: EvaluationResult, d: dict) -> None:
+    """Add one bin's :func:`_evaluate_bin` dict to ``result``."""
+    result.records += [_record_of(r) for r in d["records"]]
+    result.views_measured += d["views_measured"]
+    result.views_updated += d["views_updated"]
+    for name, acc in (("timings", result.timings), ("update_timings", result.update_timings)):
+        for key_, x in d[name].items():
+            acc[key_] = acc.get(key_, 0.0) + x
+
+
 def evaluate_dataset(dataset, model, config: EvaluationConfig = EvaluationConfig(), frontend=None,
                      scenes: list | None = None, loader: Callable | None = None,
-                     progress: bool = True, pipeline=None, resume_dir=None, resume_key=None) -> EvaluationResult:
+                     progress: bool = True, pipeline=None, resume_dir=None, resume_key=None,
+                     ray: str | None = None, frontend_recipe: Callable | None = None) -> EvaluationResult:
     """Evaluate every scene (or ``scenes``, folder paths) of a BOP-layout ``dataset`` folder.
 
     ``frontend``: a :class:`~activepose.pipeline.LearnedFrontEnd` for ``measurements="learned"``;
@@ -256,68 +401,52 @@ def evaluate_dataset(dataset, model, config: EvaluationConfig = EvaluationConfig
     (``resume_key``: what else must be equal, e.g. the weights file) takes those scenes from there instead of
     measuring them again, with the same result (the scenes' runs are seeded by their index). Other settings
     empty it first.
+
+    ``ray``: spread the bins over the Ray cluster at that address (``"auto"`` or ``"HOST:PORT"``,
+    :func:`activepose.cluster.connect`), one task per bin (with a GPU where the front end runs on CUDA); the
+    results are merged in bin order, the same as a serial run's but for the timings. Every worker must be able to
+    read the bins (a shared folder) and ``loader`` must pickle. ``frontend_recipe``: how a worker makes its own
+    ``frontend``, once (a picklable callable, e.g. ``functools.partial(load_frontend, model, weights, config,
+    device=device)``); without it the front end itself is shipped, which a compiled (OpenVINO) one cannot be.
     """
     import json
 
     from activepose.data.bop import list_scenes, load_scene
     from activepose.io import atomic_write_json, resume_folder
     from activepose.match import TemplateBank
-    from activepose.nbv import (
-        ActiveConfig,
-        ActiveSession,
-        EdgePoints,
-        NBVConfig,
-        StoppingRule,
-        learned_acquire,
-        make_policy,
-        scene_ground_truth,
-        simulated_acquisitions,
-    )
+    from activepose.nbv import EdgePoints, NBVConfig
     from activepose.synth import recorded_bin
 
     from .estimator import PipelineConfig
 
     if config.measurements == "learned" and frontend is None:
         raise InputError("learned measurements need a frontend (LearnedFrontEnd)")
+    if ray is not None:  # an address that does not answer fails before any work
+        from activepose.cluster import connect
+
+        connect(ray)
     pipeline = PipelineConfig() if pipeline is None else pipeline
     information = pipeline.information
     if config.measurements == "learned":  # NBV's measurement model: the front end's resolution
         information = frontend.information(information)
-    nbv = NBVConfig(information=information)
-    loader = loader or load_scene
     paths = list(scenes) if scenes is not None else list_scenes(dataset)
     if not paths:
         raise FileNotFoundError(f"{dataset}: no scenes to evaluate")
     bank = frontend.bank if frontend is not None else TemplateBank.cached(model)
-    edges = EdgePoints.from_bank(bank, pipeline.edge_points, model.symmetries)
+    learned = config.measurements == "learned"
+    work = _BinWork(model=model, config=config, frontend=frontend, loader=loader or load_scene,
+                    scene_cfg=pipeline.scene, information=information, nbv=NBVConfig(information=information),
+                    edges=EdgePoints.from_bank(bank, pipeline.edge_points, model.symmetries),
+                    aligner=frontend.pose_aligner(model) if learned else None,
+                    center_o=frontend.center_o if learned else None,
+                    bin_spec=(recorded_bin(dataset) if dataset is not None else None) or False)
+    if ray is not None and learned and frontend_recipe is not None:
+        import hashlib
+        import pickle
+
+        work.frontend_recipe = frontend_recipe
+        work.frontend_key = hashlib.sha1(pickle.dumps(frontend_recipe)).hexdigest()
     result = EvaluationResult(part=model.name, config=config, information=information)
-    scene_cfg = pipeline.scene
-
-    aligner = frontend.pose_aligner(model) if config.measurements == "learned" else None
-    center_o = frontend.center_o if config.measurements == "learned" else None
-
-    renderers: dict[tuple[int, int], object] = {}
-    bin_spec = (recorded_bin(dataset) if dataset is not None else None) or False
-
-    def visibility(scene, policy):
-        """The occlusion-aware policy's renderer of the estimated bin, one per image size (a GL context)."""
-        if not policy.needs_visibility:
-            return None
-        from activepose.nbv import VisibilityConfig, VisibilityPredictor
-        from activepose.nbv.visibility import scene_image_size
-
-        W, H = scene_image_size(scene)
-        if (W, H) not in renderers:
-            # The bin is an occluder only where it is known: the datasets of `activepose synth` record it.
-            renderers[(W, H)] = VisibilityPredictor(model, VisibilityConfig(width=W, height=H, bin=bin_spec))
-        return renderers[(W, H)]
-
-    def session(scene, acquire, gt, init, max_views, policy):
-        # every policy's belief and entropies with NBV's measurement model, so that the curves compare
-        cfg = ActiveConfig(init_views=tuple(init), stop=StoppingRule(max_views), information=information,
-                           scene=scene_cfg)
-        return ActiveSession(scene.T_w_c, scene.K, acquire, model, policy, edges, cfg, visibility(scene, policy), gt,
-                             aligner, center_o)
 
     done: dict[int, dict] = {}
     if resume_dir is not None:
@@ -331,74 +460,32 @@ def evaluate_dataset(dataset, model, config: EvaluationConfig = EvaluationConfig
         if done:
             _LOG.info("resuming: %d of %d scenes done", len(done), len(paths))
 
+    def finished(k: int, d: dict) -> None:
+        if resume_dir is not None:
+            atomic_write_json(resume_dir / f"scene_{k:05d}.json", d)
+        done[k] = d
+
     from rich.progress import Progress
 
     with Progress(disable=not progress, transient=True) as bar:
-        task = bar.add_task(f"evaluating {model.name}", total=len(paths))
-        for k, path in enumerate(paths):
-            if k in done:
-                d = done[k]
-                result.records += [_record_of(r) for r in d["records"]]
-                result.views_measured += d["views_measured"]
-                result.views_updated += d["views_updated"]
-                for name, acc in (("timings", result.timings), ("update_timings", result.update_timings)):
-                    for key_, x in d[name].items():
-                        acc[key_] = acc.get(key_, 0.0) + x
-                bar.advance(task)
-                continue
-            before = (len(result.records), result.views_measured, result.views_updated, dict(result.timings),
-                      dict(result.update_timings))
-            scene = loader(path)
-            gt = scene_ground_truth(scene)
-            V = len(scene.im_ids)
-            if config.measurements == "learned":
-                acquire = learned_acquire(scene, frontend)
-            else:
-                acq = simulated_acquisitions(gt[0], scene.T_w_c, scene.K, gt[1], model, seed=0)
-                acquire = acq.__getitem__
-            for n in config.view_counts:
-                if n > V:
-                    _LOG.warning("%s: %d views asked, the scene has %d; skipped", path, n, V)
-                    continue
-                views = fixed_views(V, n)
-                t0 = time.perf_counter()
-                s = session(scene, acquire, gt, views, len(views), make_policy("random"))
-                last = s.run().steps[-1]
-                result.add_updates(s)
-                result.records.append(SceneRecord.of_steps(Path(path).name, "fixed", [last], time.perf_counter() - t0,
-                                                           views=tuple(views)))
-            if config.policies and V > config.init_views:
-                init = list(range(config.init_views))
-                for name in config.policies:
-                    for seed in range(config.seeds if name == "random" else 1):
-                        t0 = time.perf_counter()
-                        s = session(scene, acquire, gt, init, min(config.max_views, V),
-                                    make_policy(name, edges, nbv, seed=1000 * k + seed))
-                        res = s.run()
-                        result.add_updates(s)
-                        mode = f"random#{seed}" if name == "random" else name
-                        result.records.append(SceneRecord.of_steps(
-                            Path(path).name, mode, res.steps, time.perf_counter() - t0,
-                            tuple(r.entropy for r in res.steps), res.views))
-            if config.measurements == "learned":
-                for got in acquire.cache.values():
-                    if got.seconds is None:  # a view that could not be read
-                        continue
-                    result.views_measured += 1
-                    for name, x in (got.seconds or {}).items():
-                        result.timings[name] = result.timings.get(name, 0.0) + x
-            if resume_dir is not None:
-                from dataclasses import asdict
+        task = bar.add_task(f"evaluating {model.name}", total=len(paths), completed=len(done))
+        todo = [(k, path) for k, path in enumerate(paths) if k not in done]
+        try:
+            if ray is not None and todo:
+                from activepose.cluster import ray_imap, task_gpus
 
-                n0, vm0, vu0, t0_, u0 = before
-                atomic_write_json(resume_dir / f"scene_{k:05d}.json", {
-                    "records": [asdict(r) for r in result.records[n0:]], "views_measured": result.views_measured - vm0,
-                    "views_updated": result.views_updated - vu0,
-                    "timings": {n: x - t0_.get(n, 0.0) for n, x in result.timings.items()},
-                    "update_timings": {n: x - u0.get(n, 0.0) for n, x in result.update_timings.items()}})
-            bar.advance(task)
-    for r in renderers.values():
-        r.release()
+                gpus = task_gpus(getattr(getattr(frontend, "predictor", None), "device", "cpu")) if learned else 0.0
+                for i, d in ray_imap(_ray_bin, todo, address=ray, args=(work,), num_gpus=gpus):
+                    finished(todo[i][0], d)
+                    bar.advance(task)
+            else:
+                for k, path in todo:
+                    finished(k, _evaluate_bin(k, path, work))
+                    bar.advance(task)
+        finally:
+            work.release()
+    for k in range(len(paths)):  # in bin order, whatever order they finished in
+        _merge(result, done[k])
     return result
 
 

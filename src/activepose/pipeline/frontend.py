@@ -138,6 +138,8 @@ class FrameMeasurement:
     _frontend: LearnedFrontEnd | None = field(repr=False, default=None)
     orientations: dict[int, tuple[np.ndarray, float]] = field(default_factory=dict)
     """Detection → ``(R_c_o, score)`` of the orientations computed so far."""
+    searches: dict[str, int] = field(default_factory=dict)
+    """How :meth:`orient` searched when given hypotheses: ``near`` them only, or the whole bank after a ``fallback``."""
 
     def __len__(self) -> int:
         return len(self.boxes)
@@ -154,13 +156,18 @@ class FrameMeasurement:
         """``(edge_map, mask_map)`` of detection ``det``: what the multi-view pose refiner uses."""
         return self.edge_map(det), self.mask_map(det)
 
-    def orient(self, det: int, t_c_o: np.ndarray, cov_t_c: np.ndarray | None = None
+    searches_near = True
+    """:meth:`orient` takes ``near`` (:class:`~activepose.estimate.ViewMeasurer`)."""
+
+    def orient(self, det: int, t_c_o: np.ndarray, cov_t_c: np.ndarray | None = None, near=None
                ) -> tuple[np.ndarray, float, np.ndarray | None] | None:
         """``(R_c_o (3, 3), score, u (2,) or None)`` of detection ``det`` for a part whose vote point is at
         ``t_c_o (3,)`` m (camera frame): the best orientation and the vote point's image refined by aligning
         the template's edges with the edge map (chamfer, full resolution); ``None`` if no match.
         ``cov_t_c (3, 3)`` m²: the translation's covariance, which narrows the screening search
-        (``FrontEndConfig.screen_sigmas``)."""
+        (``FrontEndConfig.screen_sigmas``). ``near``: ``(R_c_o (k, 3, 3), max_deg, min_score)``, search the
+        templates within ``max_deg`` of these first and the whole bank only where the best match there scores under
+        ``min_score`` (:attr:`~activepose.estimate.OrientationConfig.local_deg`)."""
         from activepose.match import estimate_orientation
 
         t0 = time.perf_counter()
@@ -169,7 +176,17 @@ class FrameMeasurement:
             if not np.all(np.isfinite(t_c_o)) or t_c_o[2] <= 0:
                 return None
             bank = self._screened_bank(t_c_o, cov_t_c)
-            ms = estimate_orientation(self.edge_map(det), t_c_o, self.K, bank, top_k=self._config.top_k)
+            edge = self.edge_map(det)
+            ms = []
+            if near is not None and hasattr(bank, "near"):
+                R_near, max_deg, min_score = near
+                ms = estimate_orientation(edge, t_c_o, self.K, bank, top_k=self._config.top_k,
+                                          near=(R_near, max_deg))
+                if ms and ms[0].score < min_score:
+                    ms = []
+                self.searches["near" if ms else "fallback"] = self.searches.get("near" if ms else "fallback", 0) + 1
+            if not ms:
+                ms = estimate_orientation(edge, t_c_o, self.K, bank, top_k=self._config.top_k)
             if not ms:
                 return None
             R, score = ms[0]
@@ -389,9 +406,11 @@ class LearnedFrontEnd:
         t_c_o = np.array([0.0, 0.0, float(self.bank.z_r)])
         frame.orient(0, t_c_o)
         if self.config.multiview is not None:  # the multi-view alignment's kernel too
+            # with surface points and a mask: the silhouette's kernel too
+            points = np.asarray(self.bank.edge_points_o[0, : max(int(self.bank.n_edge[0]), 1)], float)
             aligner = PoseAligner(self.bank, replace(self.config.multiview, iterations=1, polish_iterations=0),
-                                  min_views=1)
-            aligner(np.eye(3)[None], t_c_o, [(edge, np.eye(4), np.asarray(K, float))])
+                                  min_views=1, points_o=points)
+            aligner(np.eye(3)[None], t_c_o, [(edge, np.eye(4), np.asarray(K, float), (edge > 0).astype(np.float32))])
         return time.perf_counter() - t0
 
     def measure(self, image: np.ndarray, K: np.ndarray, where: str = "image", dist=None) -> FrameMeasurement:

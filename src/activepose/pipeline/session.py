@@ -35,7 +35,7 @@ def run_scene(dataset, scene_id: int, model, init_views: Sequence[int], max_view
               measurements: str = "learned", config: PipelineConfig | None = None, weights=None, *,
               out, json_path=None, templates: bool = True, target: int | None = None,
               entropy_threshold: float | None = None, seed: int = 0, log_step: Callable | None = None,
-              device="cpu") -> SceneRun:
+              device="cpu", recorder=None) -> SceneRun:
     """Estimate scene ``scene_id`` of the BOP-layout ``dataset`` from ``init_views`` (indices into its view
     list), then let ``policy`` (:data:`~activepose.nbv.POLICIES`) add views up to ``max_views``.
 
@@ -46,7 +46,8 @@ def run_scene(dataset, scene_id: int, model, init_views: Sequence[int], max_view
     to build); ``target``: a part id whose entropy NBV reduces; ``entropy_threshold``: stop below it (nats).
     ``out``: the results CSV; ``json_path`` (default: ``out`` with ``.json``). Each step is logged, and given
     to ``log_step(StepRecord)``. ``device``: where the networks run (cpu, cuda or auto; see
-    :func:`~activepose.nn.device.resolve_device`). Raises ``InputError`` for views out of range, ``cuda`` without
+    :func:`~activepose.nn.device.resolve_device`); ``recorder``: a :class:`~activepose.pipeline.RerunRecorder` to log
+    the views, estimates and choices to. Raises ``InputError`` for views out of range, ``cuda`` without
     CUDA, and when no view could be read."""
     from activepose.data.bop import load_scene, scene_dir
     from activepose.match import TemplateBank
@@ -90,7 +91,8 @@ def run_scene(dataset, scene_id: int, model, init_views: Sequence[int], max_view
     active = ActiveConfig(init_views=tuple(init_views), stop=StoppingRule(max_views, entropy_threshold),
                           information=info, scene=config.scene)
     session = ActiveSession.from_scene(scene, model, chooser, edges, active, measurements, seed=seed,
-                                       visibility=visibility, frontend=frontend)
+                                       visibility=visibility, frontend=frontend, recorder=recorder)
+
     def step(r):
         _LOG.info("views %s: entropy %.1f nats, %d parts, (5 mm, 10°) %.3f", [scene.im_ids[v] for v in r.views],
                   r.entropy, r.n_objects, r.strict_rate)

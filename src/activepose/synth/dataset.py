@@ -456,18 +456,54 @@ def scene_geometry(model, cfg: SynthConfig, scene_id: int, cache: str | None = N
     return out
 
 
-def _scene_job(args):
-    model, cfg, scene_id, out_dir = args
-    # Written under a hidden name and renamed when whole, with its counts beside it: a run stopped at any point
-    # leaves only finished scenes, which the next run keeps.
+def _scene_part(out_dir: Path) -> Path:
+    """The hidden folder a scene is written in before it is renamed to ``out_dir``."""
     part = out_dir.parent / f".{out_dir.name}.part"
     if part.exists():
         shutil.rmtree(part)
-    res = render_scene(model, cfg, scene_id, part)
+    return part
+
+
+def _commit_scene(out_dir: Path, part: Path, res: dict) -> dict:
+    """Rename a whole scene into place, with its counts beside it: a run stopped at any point leaves only finished
+    scenes, which the next run keeps."""
     counts = {k: res[k] for k in ("views", "parts", "t_physics", "t_render")}
     atomic_write_json(out_dir.parent / f".{out_dir.name}.json", counts)
     os.replace(part, out_dir)
     return counts
+
+
+def _scene_job(args):
+    model, cfg, scene_id, out_dir = args
+    part = _scene_part(out_dir)
+    return _commit_scene(out_dir, part, render_scene(model, cfg, scene_id, part))
+
+
+def _scene_files(scene_id: int, model, cfg: SynthConfig) -> tuple[dict, list[tuple[str, bytes | None]]]:
+    """A Ray task: :func:`render_scene` into a folder of the worker's machine; its result and every file and
+    folder it wrote (``(relative path, bytes)``, ``None`` for a folder), for this process to write (a worker of
+    another node does not see the output folder)."""
+    import tempfile
+
+    with tempfile.TemporaryDirectory(prefix="activepose-scene-") as tmp:
+        root = Path(tmp) / "scene"
+        res = render_scene(model, cfg, scene_id, root)
+        files = [(p.relative_to(root).as_posix(), None if p.is_dir() else p.read_bytes())
+                 for p in sorted(root.rglob("*"))]
+    return res, files
+
+
+def _write_scene_files(out_dir: Path, res: dict, files: list[tuple[str, bytes | None]]) -> dict:
+    """Write what :func:`_scene_files` returned as the scene ``out_dir`` (as :func:`_scene_job` does)."""
+    part = _scene_part(out_dir)
+    part.mkdir()
+    for rel, data in files:
+        if data is None:
+            (part / rel).mkdir(parents=True, exist_ok=True)
+        else:
+            (part / rel).parent.mkdir(parents=True, exist_ok=True)
+            (part / rel).write_bytes(data)
+    return _commit_scene(out_dir, part, res)
 
 
 def _write_models(model, models_dir: Path) -> None:
@@ -479,19 +515,28 @@ def _write_models(model, models_dir: Path) -> None:
 
 
 def generate_dataset(model, out: str | os.PathLike, cfg: SynthConfig, workers: int = 1,
-                     overwrite: bool = False, progress: bool = True) -> dict:
+                     overwrite: bool = False, progress: bool = True, ray: str | None = None) -> dict:
     """Write a BOP-layout dataset of ``cfg.scenes`` scenes of ``model`` to ``out``.
+
+    ``workers``: processes on this machine, one scene each; ``ray``: instead, one Ray task per scene on the cluster
+    at that address (``"auto"`` or ``"HOST:PORT"``, :func:`activepose.cluster.connect`), each task rendering on its
+    own node and sending the files back to be written here. Either way the files are those of ``workers=1``.
 
     Raises:
         FileExistsError: ``out`` exists and ``overwrite`` is False; ``out`` is a file, or a folder that is not a
             dataset of this function (``overwrite`` replaces only those); ``out`` changed while the run worked.
         PermissionError: ``out`` cannot be written.
+        InputError: ``ray`` is given and no Ray cluster answers there, or Ray is not installed.
 
     The dataset is written in a hidden folder beside ``out`` and renamed into place at the end. A run that was
     stopped (killed, interrupted) is resumed from the scenes it finished when the settings are the same (the scenes
     are those an uninterrupted run writes: each is seeded by its index); one of other settings is removed.
     """
     out = Path(out)
+    if ray is not None:  # an address that does not answer fails before any work
+        from activepose.cluster import connect
+
+        connect(ray)
     replaces = check_output(out, overwrite)
     out.parent.mkdir(parents=True, exist_ok=True)
     remove_leftovers(out)
@@ -507,7 +552,13 @@ def generate_dataset(model, out: str | os.PathLike, cfg: SynthConfig, workers: i
         with Progress("[progress.description]{task.description}", BarColumn(), MofNCompleteColumn(),
                       TimeRemainingColumn(), disable=not progress, transient=False) as bar:
             task = bar.add_task(f"synth {model.name}", total=cfg.scenes, completed=len(done))
-            if workers <= 1:
+            if ray is not None and jobs:
+                from activepose.cluster import ray_imap
+
+                for i, (res, files) in ray_imap(_scene_files, [j[2] for j in jobs], address=ray, args=(model, cfg)):
+                    results.append(_write_scene_files(jobs[i][3], res, files))
+                    bar.advance(task)
+            elif workers <= 1:
                 for j in jobs:
                     results.append(_scene_job(j))
                     bar.advance(task)
@@ -528,6 +579,10 @@ def generate_dataset(model, out: str | os.PathLike, cfg: SynthConfig, workers: i
             "s_per_view": wall / n_views, "physics_s": sum(r["t_physics"] for r in results),
             "render_s": sum(r["t_render"] for r in results), "workers": workers,
         }
+        if ray is not None:
+            from activepose.cluster import cluster_cpus
+
+            summary.update(workers=cluster_cpus(), ray=ray)
         cfg_dict = asdict(cfg)
         per_scene_K = cfg.randomise == "world" and cfg.K is None  # each scene_camera.json holds its own
         cfg_dict["K"] = None if per_scene_K else cfg.intrinsics().ravel().tolist()

@@ -1,0 +1,88 @@
+"""The networks' CPU runtimes: OpenVINO against the torch reference on the shipped weights and a rendered bin;
+the converted model's cache; the second MEC-Net pass only where the mask moved the box."""
+
+import numpy as np
+import pytest
+
+from activepose.errors import InputError
+from activepose.net.checkpoint import default_weights
+from activepose.objects import DEFAULT_PART
+
+ov = pytest.importorskip("openvino")
+needs_weights = pytest.mark.skipif(not default_weights(DEFAULT_PART).exists(), reason="shipped weights file absent")
+
+
+@pytest.fixture(scope="module")
+def image():
+    from activepose.objects import builtin_part
+    from activepose.synth import SynthConfig, render_scene
+
+    r = render_scene(builtin_part(DEFAULT_PART), SynthConfig(views=1, parts=(12, 16), seed=4244), 0, None)
+    return r["arrays"][0]["rgb"]
+
+
+def test_runtime_names_and_devices():
+    import torch
+
+    from activepose.nn.runtime import resolve_runtime
+
+    cpu, cuda = torch.device("cpu"), torch.device("cuda")
+    assert resolve_runtime("auto", cpu) == "openvino"
+    assert resolve_runtime("torch", cpu) == "torch"
+    assert resolve_runtime("auto", cuda) == "torch"  # a GPU runs torch
+    with pytest.raises(InputError, match="runs on the CPU"):
+        resolve_runtime("openvino", cuda)
+    with pytest.raises(InputError, match="expected one of auto, torch, openvino"):
+        resolve_runtime("onnx", cpu)
+
+
+@needs_weights
+def test_openvino_finds_what_torch_finds(image, tmp_path, monkeypatch):
+    """Same detections, centres, covariances and maps as the torch reference, to float32 rounding."""
+    from activepose.net import FramePredictor
+
+    monkeypatch.setenv("ACTIVEPOSE_CACHE", str(tmp_path))
+    ref = FramePredictor.load(runtime="torch")
+    fast = FramePredictor.load(runtime="openvino")
+    assert (ref.runtime, fast.runtime) == ("torch", "openvino")
+    a, b = ref(image), fast(image)
+    assert len(a) == len(b) >= 5
+    for x, y in zip(a, b, strict=True):
+        np.testing.assert_allclose(x.box, y.box, atol=0.05)
+        np.testing.assert_allclose(x.center, y.center, atol=0.01)
+        np.testing.assert_allclose(x.cov, y.cov, rtol=1e-2, atol=1e-3)
+        assert np.abs(x.edge - y.edge).max() < 1e-3 and np.abs(x.mask - y.mask).max() < 1e-3
+    # The converted models are kept: a second load reads them and converts nothing.
+    assert len(list((tmp_path / "openvino").glob("*/model.xml"))) == 2
+
+    def no_conversion(*a, **k):
+        raise AssertionError("converted again")
+
+    monkeypatch.setattr(ov, "convert_model", no_conversion)
+    again = FramePredictor.load(runtime="openvino")
+    assert len(again(image)) == len(b)
+    assert not list((tmp_path / "openvino").glob(".*"))  # no temporary folder left
+
+
+@needs_weights
+def test_second_pass_runs_only_where_the_mask_moved_the_box(image):
+    from activepose.net import FramePredictor
+
+    calls = []
+    p = FramePredictor.load(runtime="torch")
+    run = p._run
+
+    def counting(img_t, boxes):
+        calls.append(len(boxes))
+        return run(img_t, boxes)
+
+    p._run = counting
+    p.refine_iou = 1.0
+    every = p(image)
+    assert calls[1] == calls[0]  # every crop again
+    calls.clear()
+    p.refine_iou = 0.8
+    some = p(image)
+    assert calls[0] > calls[1] > 0
+    matched = sum(min(np.linalg.norm(d.center - e.center) for e in every) < 1.0 for d in some)
+    assert matched >= 0.8 * len(every)
