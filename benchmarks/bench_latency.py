@@ -164,8 +164,8 @@ def demo_seconds() -> dict:
 
 
 def run_baseline(args) -> dict:
-    """This file's measurements (bins only) on the activepose of ``args.baseline``, in a subprocess: a checkout's
-    ``src`` folder, or a git revision (checked out into a temporary worktree, removed after)."""
+    """This file's measurements (640x480 bins only) on the activepose of ``args.baseline``, in a subprocess: a
+    checkout's ``src`` folder, or a git revision (checked out into a temporary worktree, removed after)."""
     import sys
     import tempfile
 
@@ -178,7 +178,7 @@ def run_baseline(args) -> dict:
             src = tree / "src"
         try:
             cmd = [sys.executable, __file__, "--part", args.part, "--scenes", str(args.scenes), "--views",
-                   str(args.views), "--hires", str(args.hires), "--live", "0", "--no-demo", "--seed", str(args.seed),
+                   str(args.views), "--hires", "0", "--live", "0", "--no-demo", "--seed", str(args.seed),
                    "--label", "before", "--out", str(Path(tmp) / "base")]
             if args.threads:
                 cmd += ["--threads", str(args.threads)]
@@ -281,6 +281,7 @@ def main() -> None:
              f"(views {views} of 55). Set-up (weights, templates, warm-up): {setup:.1f} s.", ""]
     lines += table(rows)
     if args.baseline:
+        lines += ["", "The baseline's rows are 640x480 only: its built-in detector took no other image size."]
         for name in ("640x480", "1280x1024"):
             if name in baseline and name in result:
                 b, a = baseline[name]["summary"], result[name]["summary"]

@@ -56,8 +56,11 @@ def test_detector_protocol_and_bad_input():
     assert isinstance(det, Detector)
     boxes, scores = det.detect(np.zeros((128, 160, 3), np.uint8))
     assert boxes.shape[1:] == (4,) and scores.shape == (len(boxes),)
+    # another camera's size is fitted into the network's (detect_batch keeps the strict size check)
+    boxes, _ = det.detect(np.zeros((480, 640, 3), np.uint8))
+    assert boxes.shape[1:] == (4,)
     with pytest.raises(ValueError, match="trained on 160×128"):
-        det.detect(np.zeros((480, 640, 3), np.uint8))
+        det.detect_batch(np.zeros((1, 480, 640, 3), np.uint8))
     with pytest.raises(ValueError, match="uint8"):
         check_image(np.zeros((4, 4, 3), np.float32))
     with pytest.raises(ValueError, match="RGB"):

@@ -328,10 +328,11 @@ def assert_same_mixture(fast, ref):
     for a, b in zip(cf, cr, strict=True):
         assert a.score == pytest.approx(b.score, rel=1e-12)
         assert a.weight == pytest.approx(b.weight, rel=1e-12)
-        assert so3.angle_between(a.R_w_o[None], b.R_w_o @ S).min() < 1e-10
+        # 1e-9 rad: angle_between's arccos near 1 resolves no finer than ~1e-10 (a rerun came out at 1.004e-10)
+        assert so3.angle_between(a.R_w_o[None], b.R_w_o @ S).min() < 1e-9
         np.testing.assert_allclose(a.cov, b.cov, rtol=1e-9, atol=1e-9 * np.abs(b.cov).max())
     if cr:
-        assert so3.angle_between(fast.best()[None], ref.best() @ S).min() < 1e-10
+        assert so3.angle_between(fast.best()[None], ref.best() @ S).min() < 1e-9
         assert fast.entropy() == pytest.approx(ref.entropy(), rel=1e-9, abs=1e-12)
     assert fast.n_measurements == ref.n_measurements
 

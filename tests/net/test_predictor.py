@@ -84,8 +84,7 @@ def test_flipped_detector_finds_the_same_parts(predictor):
 
 @needs_weights
 def test_bad_input_is_a_clear_error_or_empty(predictor, zigzag_only_weights):
-    with pytest.raises(ValueError, match="640×480"):
-        predictor(np.zeros((240, 320, 3), np.uint8))
+    assert isinstance(predictor(np.zeros((240, 320, 3), np.uint8)), list)  # another size is fitted in
     with pytest.raises(ValueError, match="uint8"):
         predictor(np.zeros((480, 640, 3), np.float64))
     with pytest.raises(ValueError, match="RGB"):
@@ -211,3 +210,29 @@ def test_mec_net_runs_in_fp32_where_the_cpu_would_emulate_bf16(monkeypatch):
         centers[amx] = np.array([d.center for d in dets])
     assert len(centers[False]) == len(boxes) > 0
     np.testing.assert_allclose(centers[False], centers[True], atol=1.5)
+
+
+@needs_weights
+def test_a_larger_camera_finds_the_same_parts(predictor):
+    """The same bin at 1280×1024 (ROBI's size; another aspect): the built-in 640×480 detector reads it fitted into
+    its own size, MEC-Net reads the full-resolution crops, and the parts are found where they are."""
+    from activepose.geometry.camera import project
+    from activepose.objects import builtin_part
+    from activepose.synth import SynthConfig, render_scene
+
+    r = render_scene(builtin_part(DEFAULT_PART), SynthConfig(views=1, parts=(10, 12), seed=4245, width=1280,
+                                                              height=1024), 0, None)
+    image = r["arrays"][0]["rgb"]
+    dets = predictor(image)
+    T_c_w = np.linalg.inv(r["T_w_c"][0])
+    gts = [(i, g) for i, g in enumerate(r["info"]["0"]) if g["visib_fract"] > 0.75]
+    found, errs = 0, []
+    for i, g in gts:
+        x, y, w, h = g["bbox_visib"]
+        box = np.array([x, y, x + w, y + h], float)
+        best = max(dets, key=lambda d: _iou(d.box, box))
+        if _iou(best.box, box) > 0.5:
+            found += 1
+            errs.append(np.linalg.norm(best.center - project(r["K"], (T_c_w @ r["T_w_o"][i])[:3, 3])))
+    assert found >= 0.7 * len(gts) and len(gts) >= 4
+    assert np.median(errs) < 6.0

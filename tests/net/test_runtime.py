@@ -1,5 +1,5 @@
 """The networks' CPU runtimes: OpenVINO against the torch reference on the shipped weights and a rendered bin;
-the converted model's cache; the second MEC-Net pass only where the mask moved the box."""
+the converted model's cache."""
 
 import numpy as np
 import pytest
@@ -62,27 +62,3 @@ def test_openvino_finds_what_torch_finds(image, tmp_path, monkeypatch):
     again = FramePredictor.load(runtime="openvino")
     assert len(again(image)) == len(b)
     assert not list((tmp_path / "openvino").glob(".*"))  # no temporary folder left
-
-
-@needs_weights
-def test_second_pass_runs_only_where_the_mask_moved_the_box(image):
-    from activepose.net import FramePredictor
-
-    calls = []
-    p = FramePredictor.load(runtime="torch")
-    run = p._run
-
-    def counting(img_t, boxes):
-        calls.append(len(boxes))
-        return run(img_t, boxes)
-
-    p._run = counting
-    p.refine_iou = 1.0
-    every = p(image)
-    assert calls[1] == calls[0]  # every crop again
-    calls.clear()
-    p.refine_iou = 0.8
-    some = p(image)
-    assert calls[0] > calls[1] > 0
-    matched = sum(min(np.linalg.norm(d.center - e.center) for e in every) < 1.0 for d in some)
-    assert matched >= 0.8 * len(every)

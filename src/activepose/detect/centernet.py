@@ -212,5 +212,21 @@ class CenterNetDetector:
         return res
 
     def detect(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        check_image(image, self.cfg.image_size)
-        return self.detect_batch(np.asarray(image)[None])[0]
+        """``image (H, W, 3) uint8`` of any size -> (boxes (N, 4) xyxy image px, scores (N,)). An image of another
+        size than the network's is fitted into it first (scaled with its aspect kept, then padded), as a camera
+        of another resolution sees the same parts larger or smaller."""
+        a = check_image(image)
+        W, H = self.cfg.image_size
+        if (a.shape[1], a.shape[0]) == (W, H):
+            return self.detect_batch(a[None])[0]
+        s = min(W / a.shape[1], H / a.shape[0])
+        w, h = max(1, round(a.shape[1] * s)), max(1, round(a.shape[0] * s))
+        t = F.interpolate(torch.from_numpy(np.ascontiguousarray(a)).permute(2, 0, 1)[None].float(), size=(h, w),
+                          mode="bilinear", antialias=True, align_corners=False)
+        fitted = np.zeros((H, W, 3), np.uint8)
+        fitted[:h, :w] = t[0].permute(1, 2, 0).round().clamp(0, 255).to(torch.uint8).numpy()
+        boxes, scores = self.detect_batch(fitted[None])[0]
+        boxes = boxes / s
+        boxes[:, 0::2] = boxes[:, 0::2].clip(0, a.shape[1] - 1)
+        boxes[:, 1::2] = boxes[:, 1::2].clip(0, a.shape[0] - 1)
+        return boxes, scores

@@ -85,7 +85,6 @@ class FramePredictor:
     def __init__(self, detector: Detector, mecnet: MECNet, cov_scale: float = 1.0, part: str | None = None,
                  image_size: tuple[int, int] | None = None, vote_cfg: VoteConfig | None = None, batch: int = 64,
                  seed: int = 0, refine: bool = True, nms_iou: float = 0.7, bf16: bool | None = None,
-                 refine_iou: float = 1.0,
                  device: str | torch.device = "cpu"):
         """``device``: where MEC-Net and the voting run (:func:`~activepose.nn.device.resolve_device`: cpu, cuda
         or auto); ``mecnet`` is moved there. ``detector`` runs where it is (the built-in one: on its network's
@@ -107,9 +106,6 @@ class FramePredictor:
         self.batch = batch
         self.seed = seed
         self.refine = refine
-        self.refine_iou = float(refine_iou)
-        """The second pass (``refine``) re-runs only the crops whose mask box overlaps the box they were cut for
-        at IoU below this (1: every crop)."""
         self.nms_iou = nms_iou
         self.runtime = "torch"
         """What runs MEC-Net's inference (:meth:`use_runtime`): ``torch`` or ``openvino``."""
@@ -202,7 +198,7 @@ class FramePredictor:
 
     def __call__(self, image: np.ndarray) -> list[Detection]:
         """``image (H, W, 3) uint8`` -> detections sorted by score (empty list when nothing is found)."""
-        image = check_image(image, self.image_size)
+        image = check_image(image)  # the built-in detector fits another size into its own
         boxes, scores = self.detector.detect(image)
         return self.predict_boxes(image, boxes, scores)
 
@@ -231,14 +227,8 @@ class FramePredictor:
         if refine:
             mb = self._mask_boxes(r["prob"], r["win"])
             ok = np.isfinite(mb).all(1)
-            new = np.where(ok[:, None], mb, boxes)
-            # A crop whose mask box is the box it was cut for would be cut again the same: keep its output.
-            redo = np.flatnonzero(box_iou(new, boxes) < self.refine_iou)
-            boxes = new
-            if len(redo):
-                again = self._run(img_t, boxes[redo])
-                for k, v in again.items():
-                    r[k][torch.from_numpy(redo) if torch.is_tensor(r[k]) else redo] = v
+            boxes = np.where(ok[:, None], mb, boxes)
+            r = self._run(img_t, boxes)
         keep = np.flatnonzero(r["valid"])
         if len(keep) < len(boxes):
             log.debug("%d of %d detections without a voted centre dropped", len(boxes) - len(keep), len(boxes))
@@ -296,15 +286,6 @@ class FramePredictor:
             c = crop_to_image(corners, win[n:n + 1], S)[0] + 0.5
             out[n] = [c[0, 0], c[0, 1], c[1, 0], c[1, 1]]
         return out
-
-
-def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """``(N,)`` IoU of boxes ``a (N, 4)`` and ``b (N, 4)`` xyxy, row by row (0 for empty boxes)."""
-    iw = np.clip(np.minimum(a[:, 2], b[:, 2]) - np.maximum(a[:, 0], b[:, 0]), 0, None)
-    ih = np.clip(np.minimum(a[:, 3], b[:, 3]) - np.maximum(a[:, 1], b[:, 1]), 0, None)
-    inter = iw * ih
-    union = (a[:, 2] - a[:, 0]) * (a[:, 3] - a[:, 1]) + (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1]) - inter
-    return np.where(union > 0, inter / np.where(union > 0, union, 1.0), 0.0)
 
 
 def _nms(boxes: np.ndarray, scores: np.ndarray, idx: np.ndarray, thr: float) -> np.ndarray:

@@ -1,9 +1,9 @@
 """Where a trained network runs its inference on the CPU: torch, or OpenVINO (the default where it is installed).
 
-Measured side by side on a 2-core AVX2 CPU (``benchmarks/bench_runtimes.py``: MEC-Net on 1 to 16 crops of 128²,
-the detector on one 640×480 frame), OpenVINO and onnxruntime took 1.2–1.6× less time than torch, OpenVINO
-without an export step or another package; bf16 is emulated on such CPUs and slower. Torch stays the reference: :func:`compile_network` with
-``runtime="torch"`` returns the module itself, and the tests compare the two.
+Measured side by side on a 2-core AVX2 CPU (``benchmarks/bench_runtimes.py``: MEC-Net on 1 to 16 crops of
+128², the detector on one 640×480 frame), OpenVINO and onnxruntime took 1.2–1.6× less time than torch, OpenVINO
+without an export step or another package; bf16 is emulated on such CPUs and slower. Torch stays the reference:
+:func:`compile_network` with ``runtime="torch"`` returns the module itself, and the tests compare the two.
 
 The network is converted from the torch module once (``openvino.convert_model``, a trace, seconds) and the result
 kept under the cache folder, keyed by the weights and the versions (a later load reads it in well under a second).

@@ -42,10 +42,6 @@ class PipelineConfig:
     detector_threshold: float = 0.25
     """Detector score cut, below the single-image optimum (0.4): the multi-view estimator rejects false
     detections that do not triangulate, while a missed part cannot be recovered."""
-    refine_iou: float = 0.8
-    """MEC-Net's second pass (on the box of its first pass's visible mask) re-runs only the crops whose mask box
-    overlaps their detector box at IoU below this (:attr:`~activepose.net.FramePredictor.refine_iou`); a crop cut
-    for nearly the box it gets would be cut again the same. 1: every crop."""
     detector_flip: bool = False
     """The built-in detector also reads each frame mirrored and averages the two outputs (test-time flip,
     :func:`~activepose.detect.centernet.flip_average`): twice the detector's time per frame."""
@@ -67,8 +63,7 @@ class PipelineConfig:
     """torch CPU threads (``None``: torch's default)."""
 
     def __post_init__(self):
-        check_fields(self, detector_threshold="fraction", refine_iou="fraction", edge_points="count",
-                     threads="count")
+        check_fields(self, detector_threshold="fraction", edge_points="count", threads="count")
 
 
 @dataclass(frozen=True)
@@ -159,7 +154,6 @@ def load_frontend(model, weights=None, config: PipelineConfig = PipelineConfig()
     predictor = FramePredictor.load(weights, part=None if weights is not None else model.name,
                                     threshold=config.detector_threshold, threads=config.threads,
                                     flip=config.detector_flip, device=device, runtime=runtime)
-    predictor.refine_iou = config.refine_iou
     if weights is not None and predictor.part not in (model.name, GENERIC_PART):
         _LOG.warning("weights %s are for part %r, the model is %r", weights, predictor.part, model.name)
     bank = TemplateBank.cached(model, progress=progress) if bank is None else bank
