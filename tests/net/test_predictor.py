@@ -20,6 +20,24 @@ def _iou(a, b):
     return inter / ((a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter)
 
 
+def _matched(dets, r, min_visib: float = 0.75):
+    """The ground truths of a rendered view visible above ``min_visib``, the detection matching each (IoU > 0.5 with
+    its visible box) and its centre's error (px) from the projected origin."""
+    from activepose.geometry.camera import project
+
+    T_c_w = np.linalg.inv(r["T_w_c"][0])
+    gts = [(i, g) for i, g in enumerate(r["info"]["0"]) if g["visib_fract"] > min_visib]
+    matched, errs = [], []
+    for i, g in gts:
+        x, y, w, h = g["bbox_visib"]
+        box = np.array([x, y, x + w, y + h], float)
+        best = max(dets, key=lambda d: _iou(d.box, box))
+        if _iou(best.box, box) > 0.5:
+            matched.append(best)
+            errs.append(np.linalg.norm(best.center - project(r["K"], (T_c_w @ r["T_w_o"][i])[:3, 3])))
+    return gts, matched, errs
+
+
 def test_import_stays_light():
     code = "import sys, activepose, activepose.net, activepose.detect; sys.exit('torch' in sys.modules)"
     assert subprocess.run([sys.executable, "-c", code]).returncode == 0
@@ -34,7 +52,6 @@ def predictor():
 
 @needs_weights
 def test_shipped_weights_find_parts_in_a_fresh_bin(predictor):
-    from activepose.geometry.camera import project
     from activepose.objects import builtin_part
     from activepose.synth import SynthConfig, render_scene
 
@@ -42,19 +59,11 @@ def test_shipped_weights_find_parts_in_a_fresh_bin(predictor):
     image = r["arrays"][0]["rgb"]
     dets = predictor(image)
     assert dets and all(d.mask.shape == image.shape[:2] and d.edge.shape == image.shape[:2] for d in dets)
-    T_c_w = np.linalg.inv(r["T_w_c"][0])
-    found, errs = 0, []
-    gts = [(i, g) for i, g in enumerate(r["info"]["0"]) if g["visib_fract"] > 0.75]
-    for i, g in gts:
-        x, y, w, h = g["bbox_visib"]
-        box = np.array([x, y, x + w, y + h], float)
-        best = max(dets, key=lambda d: _iou(d.box, box))
-        if _iou(best.box, box) > 0.5:
-            found += 1
-            errs.append(np.linalg.norm(best.center - project(r["K"], (T_c_w @ r["T_w_o"][i])[:3, 3])))
-            assert np.all(np.linalg.eigvalsh(best.cov) > 0)
-            assert 0 <= best.mask.min() and best.mask.max() <= 1
-    assert found >= 0.7 * len(gts)
+    gts, matched, errs = _matched(dets, r)
+    for best in matched:
+        assert np.all(np.linalg.eigvalsh(best.cov) > 0)
+        assert 0 <= best.mask.min() and best.mask.max() <= 1
+    assert len(matched) >= 0.7 * len(gts)
     assert np.median(errs) < 4.0
 
 
@@ -216,7 +225,6 @@ def test_mec_net_runs_in_fp32_where_the_cpu_would_emulate_bf16(monkeypatch):
 def test_a_larger_camera_finds_the_same_parts(predictor):
     """The same bin at 1280×1024 (ROBI's size; another aspect): the built-in 640×480 detector reads it fitted into
     its own size, MEC-Net reads the full-resolution crops, and the parts are found where they are."""
-    from activepose.geometry.camera import project
     from activepose.objects import builtin_part
     from activepose.synth import SynthConfig, render_scene
 
@@ -224,15 +232,6 @@ def test_a_larger_camera_finds_the_same_parts(predictor):
                                                               height=1024), 0, None)
     image = r["arrays"][0]["rgb"]
     dets = predictor(image)
-    T_c_w = np.linalg.inv(r["T_w_c"][0])
-    gts = [(i, g) for i, g in enumerate(r["info"]["0"]) if g["visib_fract"] > 0.75]
-    found, errs = 0, []
-    for i, g in gts:
-        x, y, w, h = g["bbox_visib"]
-        box = np.array([x, y, x + w, y + h], float)
-        best = max(dets, key=lambda d: _iou(d.box, box))
-        if _iou(best.box, box) > 0.5:
-            found += 1
-            errs.append(np.linalg.norm(best.center - project(r["K"], (T_c_w @ r["T_w_o"][i])[:3, 3])))
-    assert found >= 0.7 * len(gts) and len(gts) >= 4
+    gts, matched, errs = _matched(dets, r)
+    assert len(matched) >= 0.7 * len(gts) and len(gts) >= 4
     assert np.median(errs) < 6.0
