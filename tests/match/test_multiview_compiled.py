@@ -12,7 +12,7 @@ from activepose.estimate.alignment import RefinerView
 from activepose.geometry import so3
 from activepose.geometry.viewpoints import look_at
 from activepose.match import TemplateBank
-from activepose.match import _compiled as C
+from activepose.match import _multiview_kernels as C
 from activepose.match.multiview import (
     MultiViewParams,
     PoseAligner,

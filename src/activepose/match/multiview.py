@@ -281,7 +281,7 @@ def _align_compiled(packed: _Packed, bank, R_w_o: np.ndarray, t_w_o: np.ndarray,
                     iterations: int | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """:func:`align_poses` (``iterations``: default ``params.iterations``; 0: :func:`multiview_costs`) by one
     compiled kernel over all hypotheses, views and steps: the arithmetic of :func:`_align_numpy`."""
-    from . import _compiled  # numba, imported on first use
+    from . import _multiview_kernels as _kernels  # numba, imported on first use
 
     R = np.array(R_w_o, np.float64, order="C").reshape(-1, 3, 3)
     t = np.array(t_w_o, np.float64, order="C").reshape(-1, 3)
@@ -290,7 +290,7 @@ def _align_compiled(packed: _Packed, bank, R_w_o: np.ndarray, t_w_o: np.ndarray,
         return R, t, cost
     epts, n_edge, axes, syms = _bank_arrays(bank)
     step = max(1, int(np.ceil(epts.shape[1] / params.max_points)))
-    _compiled.mv_align(packed.dist, packed.gx, packed.gy, packed.off, packed.h, packed.w, packed.origin,
+    _kernels.mv_align(packed.dist, packed.gx, packed.gy, packed.off, packed.h, packed.w, packed.origin,
                        packed.qpts, packed.qoff, packed.R_c_w, packed.t_c_w, packed.Kf, epts, n_edge, axes, syms,
                        step, R, t, int(params.iterations if iterations is None else iterations),
                        float(params.truncate_px), float(params.reverse_weight), float(params.damping),
@@ -474,12 +474,12 @@ def _mask_window(mask: np.ndarray, threshold: float):
 def _window_iou_compiled(points_o, R_w_o, t_w_o, win, T_w_c, T_c_w, K, spacing_m) -> float:
     """:func:`_window_iou` by one compiled kernel; ``T_c_w (4, 4)`` is ``inv(T_w_c)``. The reference answers
     where the splat's window is not finite."""
-    from . import _compiled  # numba, imported on first use
+    from . import _multiview_kernels as _kernels  # numba, imported on first use
 
     on, mx, my = win
     Rc = T_c_w[:3, :3] @ R_w_o
     tc = T_c_w[:3, :3] @ t_w_o + T_c_w[:3, 3]
-    got = _compiled.window_iou(np.ascontiguousarray(points_o, np.float64), np.ascontiguousarray(Rc),
+    got = _kernels.window_iou(np.ascontiguousarray(points_o, np.float64), np.ascontiguousarray(Rc),
                                np.ascontiguousarray(tc), np.ascontiguousarray(K, np.float64),
                                np.ascontiguousarray(on, np.bool_), int(mx), int(my), float(spacing_m), 2)
     if got == -1.0:
