@@ -23,18 +23,9 @@ import torch
 
 from activepose.io import atomic_write_text
 from activepose.net import FramePredictor
+from activepose.nn.runtime import _Tupled  # the module OpenVINO converts: outputs as a tuple
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-class Tupled(torch.nn.Module):
-    def __init__(self, net):
-        super().__init__()
-        self.net = net
-
-    def forward(self, x):
-        o = self.net(x)
-        return tuple(o) if isinstance(o, tuple | list) else tuple(vars(o).values())
 
 
 def median_ms(f, n: int = 15) -> float:
@@ -50,7 +41,7 @@ def median_ms(f, n: int = 15) -> float:
 
 def runtimes(net: torch.nn.Module, example: torch.Tensor, threads: int) -> dict:
     """name -> callable(x numpy) -> tuple of numpy outputs."""
-    net = Tupled(net).eval()
+    net = _Tupled(net)
     out = {}
 
     def torch_plain(x):

@@ -16,17 +16,19 @@ from activepose.match import _multiview_kernels as C
 from activepose.match.multiview import (
     MultiViewParams,
     PoseAligner,
-    _mask_window,
-    _window_iou,
-    _window_iou_compiled,
     align_poses,
-    closing,
     distinct_rotations,
     distinct_rotations_reference,
     multiview_costs,
     nearest_template_views,
-    point_spacing,
     pose_view,
+)
+from activepose.match.silhouette import (
+    _mask_window,
+    _window_iou,
+    _window_iou_compiled,
+    closing,
+    point_spacing,
     silhouette_iou,
 )
 from activepose.objects import builtin_part

@@ -7,7 +7,8 @@ from hypothesis import strategies as st
 
 from activepose.geometry import so3
 from activepose.match import TemplateBank
-from activepose.match.multiview import MultiViewParams, PoseAligner, closing, point_spacing, silhouette_iou
+from activepose.match.multiview import MultiViewParams, PoseAligner
+from activepose.match.silhouette import closing, point_spacing, silhouette_iou
 from activepose.objects import builtin_part
 from activepose.pipeline.frontend import silhouette_points
 from activepose.render import RenderItem, make_renderer

@@ -368,7 +368,7 @@ def l1_closing_sep(on, k, out):  # pragma: no cover - compiled; l1_closing with 
 
 
 @numba.njit(cache=True, nogil=True, boundscheck=False)
-def window_iou(pts, Rc, tc, K, on, mx, my, spacing, sub):  # pragma: no cover - compiled; multiview._window_iou
+def window_iou(pts, Rc, tc, K, on, mx, my, spacing, sub):  # pragma: no cover - compiled; silhouette._window_iou
     """IoU of the splat of ``pts (N, 3)`` at ``Rc``, ``tc`` (camera frame) with the mask window ``on (mh, mw)`` at
     ``(mx, my)``; NaN behind the camera or with an empty union, -1 where the window is not finite (the caller's
     reference decides)."""

@@ -19,8 +19,8 @@ from .evaluation import (
     fixed_views,
     paired_counts,
     scene_counts,
-    write_report,
 )
+from .evaluation_report import write_report
 from .frontend import (
     FrameMeasurement,
     FrontEndConfig,
