@@ -59,7 +59,7 @@ def measure(model, frontend, material: str, args) -> list[dict]:
     data = bins(model, material, args.scenes)
     ablations = args.ablations if material in args.ablations_on else ()
     cfg = EvaluationConfig(view_counts=(4, 8), policies=(), methods=args.methods, ablations=ablations,
-                           depth_sensor="ensenso")
+                           depth_sensor="ensenso", pvnet_weights=args.pvnet_weights)
     t0 = time.perf_counter()
     res = evaluate_dataset(data, model, cfg, frontend, scenes=list_scenes(data)[: args.scenes], progress=True,
                            pipeline=PipelineConfig(threads=args.threads),
@@ -174,7 +174,9 @@ def main(argv=None) -> None:
     p.add_argument("--part", default="zigzag")
     p.add_argument("--scenes", type=int, default=16)
     p.add_argument("--materials", default="matte,metal,transparent")
-    p.add_argument("--methods", default=",".join(BASELINES))
+    p.add_argument("--methods", default=",".join(m for m in BASELINES if m != "cosypose-pvnet"),
+                   help="baselines (cosypose-pvnet needs --pvnet-weights: none are shipped)")
+    p.add_argument("--pvnet-weights", default=None, help="cosypose-pvnet's weights file (docs/training.md)")
     p.add_argument("--ablations", default=",".join(DEFAULT_ABLATIONS))
     p.add_argument("--ablations-on", default="metal", help="materials whose bins the ablations run on (they cost "
                    "a run of ours each)")

@@ -65,8 +65,8 @@ class MethodFactory:
 
     ``model``: the :class:`~activepose.objects.ObjectModel`; ``frontend``: the
     :class:`~activepose.pipeline.LearnedFrontEnd` whose measurements the methods share (its canonical bank and vote
-    point serve the LINE-2D baselines); ``pvnet_weights``: the PVNet weights file (``None``: the shipped one of the
-    part, when there is one)."""
+    point serve the LINE-2D baselines); ``pvnet_weights``: the part's PVNet weights file, which ``cosypose-pvnet``
+    needs (none are shipped: :func:`~activepose.baselines.pvnet.load_pvnet_for`)."""
 
     model: object
     frontend: object
@@ -108,10 +108,13 @@ def _pvnet():
     return pvnet
 
 
-def require(names: Sequence[str]) -> None:
-    """An InputError before any work when a method of ``names`` cannot be built here (PVNet's module)."""
+def require(names: Sequence[str], model=None, pvnet_weights=None) -> None:
+    """An InputError before any work when a method of ``names`` cannot be built here for ``model`` (the
+    :class:`~activepose.objects.ObjectModel`): for ``cosypose-pvnet``, PVNet's module and ``pvnet_weights``, a
+    readable PVNet weights file of that part (``None``: none given, and none are shipped; FileNotFoundError for a
+    missing file), as :class:`MethodFactory` will load them."""
     if "cosypose-pvnet" in names:
-        _pvnet()
+        _pvnet().load_pvnet_for(pvnet_weights, model)
 
 
 def run_method(method: CosyPose, views: Sequence[ViewInput], clock: Callable[[], float] = time.perf_counter

@@ -97,6 +97,7 @@ def add_arguments(p) -> None:
                    help="NBV policies (default: all; none: no active runs)")
     p.add_argument("--methods", type=_methods, default=(OURS,), metavar="M,M",
                    help="ours (default), cosypose-{line2d-multiscale,line2d-depth,pvnet}")
+    p.add_argument("--pvnet-weights", metavar="PT", help="cosypose-pvnet's weights file (none are shipped)")
     p.add_argument("--ablations", type=_ablations, default=(), metavar="A,A",
                    help="ours with a switch off: edge,sequential,ray,mixture,align[+..]")
     p.add_argument("--init-views", type=positive_int, default=d["init_views"].default, metavar="N",
@@ -163,7 +164,10 @@ def run(args) -> int:
     cfg = EvaluationConfig(view_counts=args.view_counts, policies=args.policies, init_views=args.init_views,
                            max_views=args.max_views, seeds=args.seeds, measurements=args.measurements,
                            methods=tuple(m for m in args.methods if m != OURS), ablations=args.ablations,
-                           depth_sensor=depth)
+                           depth_sensor=depth, pvnet_weights=args.pvnet_weights)
+    from activepose.baselines.methods import require
+
+    require(cfg.methods, model, cfg.pvnet_weights)  # before the front end loads
     frontend = None
     if args.measurements == "learned":
         frontend = load_frontend(model, args.weights, config, progress=True, device=device)
@@ -175,6 +179,9 @@ def run(args) -> int:
            "robi": [str(args.robi), args.object, args.sensor] if getattr(args, "robi", None) else None}
     if getattr(args, "tod", None):
         key["tod"] = [str(args.tod), args.object]
+    if args.pvnet_weights and Path(args.pvnet_weights).exists():  # retrained in place: the kept bins are stale
+        pw = Path(args.pvnet_weights)
+        key["pvnet_weights"] = [str(pw.resolve()), pw.stat().st_size, pw.stat().st_mtime_ns]
     from activepose.io import output_lock
 
     with output_lock(args.out):

@@ -58,6 +58,9 @@ class EvaluationConfig:
     depth_sensor: str | None = "ensenso"
     """The depth the RGB-D methods read: a sensor's (``synth --sensors``: ``ensenso``, ``realsense``) or ``None``,
     the renderer's exact ``depth/``."""
+    pvnet_weights: str | None = None
+    """The part's PVNet weights file (``export_pvnet_weights``), which method ``cosypose-pvnet`` needs: none are
+    shipped (docs/training.md, "PVNet baseline")."""
 
     def __post_init__(self):
         from activepose.baselines import OURS, check_methods
@@ -76,6 +79,8 @@ class EvaluationConfig:
             if unknown or len(set(self.ablations)) != len(self.ablations):
                 raise InputError(f"EvaluationConfig.ablations: expected distinct names from {', '.join(ABLATIONS)}, "
                                  f"got {', '.join(self.ablations)}")
+        if self.pvnet_weights is not None:  # a str: the resume key and the report keep the config as JSON
+            object.__setattr__(self, "pvnet_weights", str(self.pvnet_weights))
         if self.depth_sensor not in (None, "ensenso", "realsense"):
             raise InputError(f"EvaluationConfig.depth_sensor must be None, 'ensenso' or 'realsense', got "
                              f"{self.depth_sensor!r}")
@@ -291,7 +296,7 @@ class _BinWork:
         if self.methods is None:
             from activepose.baselines import MethodFactory
 
-            self.methods = MethodFactory(self.model, self.frontend)
+            self.methods = MethodFactory(self.model, self.frontend, self.config.pvnet_weights)
         return self.methods(name, K)
 
     def visibility(self, scene, policy):
@@ -482,7 +487,7 @@ def evaluate_dataset(dataset, model, config: EvaluationConfig = EvaluationConfig
         raise FileNotFoundError(f"{dataset}: no scenes to evaluate")
     from activepose.baselines.methods import require
 
-    require(config.methods)
+    require(config.methods, model, config.pvnet_weights)
     if "cosypose-line2d-depth" in config.methods:  # a dataset without that depth fails before any work
         _depth((loader or load_scene)(paths[0]), 0, config.depth_sensor, "cosypose-line2d-depth")
     bank = frontend.bank if frontend is not None else TemplateBank.cached(model)
