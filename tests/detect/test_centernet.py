@@ -118,6 +118,21 @@ def test_crop_sampler_puts_every_target_on_its_part():
         frame_sampler(frames, 2, TINY, crop=48)
 
 
+def test_windows_on_parts_hold_a_part_where_random_windows_mostly_miss_it():
+    """One small part in a corner of the frame (a small bin seen from afar): windows placed on parts all hold it,
+    whole, while windows anywhere in the frame mostly hold nothing."""
+    W, H = TINY.input_size  # 96 × 64, of which 80 × 64 is image
+    img = torch.zeros(1, 3, H, W, dtype=torch.uint8)
+    box = np.array([[64.0, 48.0, 72.0, 56.0]])
+    img[0, :, 48:56, 64:72] = 255
+    frames = FrameSet(img, [box])
+    gen = torch.Generator().manual_seed(0)
+    on = frame_sampler(frames, 64, TINY, color=0.0, crop=32, on_part=1.0)(gen)
+    anywhere = frame_sampler(frames, 64, TINY, color=0.0, crop=32, on_part=0.0)(gen)
+    assert int(on[1][3].sum()) == 64 and bool(((on[0][:, 0] > 1.0).sum((1, 2)) > 0).all())
+    assert int(anywhere[1][3].sum()) < 16
+
+
 def test_train_detector_refuses_a_bad_crop_before_it_reads_the_data(tmp_path):
     from activepose.detect.train import train_detector
 

@@ -198,3 +198,18 @@ def test_consistent_shift_tells_a_moved_view_from_one_with_parts_hidden():
     shift, n, still, _ = consistent_shift(P, hidden, 6.0)
     assert still == 6 and n == 6
     assert consistent_shift(P[:0], moved, 6.0)[1] == 0
+
+
+@pytest.mark.parametrize("seed", [4, 6])
+def test_exact_cameras_stay_as_stated_where_the_evidence_prefers_them(seed):
+    """With exact poses a correction only fits the centres' noise: its evidence loses to the stated poses', so no
+    view is moved; the same bin with a 2 mm / 0.3° calibration error is corrected with the default σ."""
+    model = builtin_part("zigzag")
+    T_w_o = _bin(np.random.default_rng(seed))
+    T_w_c = viewpoints.candidate_views(55, seed=21)[::7]
+    cfg = dataclasses.replace(CFG, camera=CameraConfig())
+    est = _run(model, T_w_o, T_w_c, T_w_c, cfg)
+    assert all(r.parts == 0 for r in est.view_residuals), est.view_residuals
+    stated = perturb_cameras(T_w_c, 2.0, 0.3, np.random.default_rng(9), shared=True)
+    moved = _run(model, T_w_o, T_w_c, stated, cfg)
+    assert sum(r.parts > 0 for r in moved.view_residuals) >= len(T_w_c) - 1

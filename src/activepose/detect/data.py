@@ -62,13 +62,17 @@ def check_crop(crop: int | None) -> None:
         raise InputError(f"detector crop must be a positive multiple of 32 (the encoder's stride), got {crop}")
 
 
-def frame_sampler(fs: FrameSet, batch: int, cfg: CenterNetConfig, color: float = 0.2, crop: int | None = None):
+def frame_sampler(fs: FrameSet, batch: int, cfg: CenterNetConfig, color: float = 0.2, crop: int | None = None,
+                  on_part: float = 0.5):
     """Batches (normalised inputs, CenterNet targets) with horizontal flips and colour jitter.
 
     ``crop``: train on random ``crop × crop`` windows (network-input pixels, a multiple of 32) of the
     frames instead of whole frames. The detector is fully convolutional, so a window teaches it what
     the whole frame does around each part, at a fraction of the cost of a step; a window holds the
     parts whose box centre falls inside it (their boxes unclipped: the size target is the part's).
+    ``on_part``: the share of windows placed at random around a random part's box centre instead of anywhere in
+    the frame; a small bin seen from afar (a dense pile in a 14 cm tray fills a tenth of the frame) would
+    otherwise give mostly empty windows.
     """
     from .centernet import STRIDE, centernet_targets
 
@@ -91,6 +95,17 @@ def frame_sampler(fs: FrameSet, batch: int, cfg: CenterNetConfig, color: float =
         else:  # windows cut from the stored uint8 frames: no copy or conversion of whole frames
             ox = (torch.randint(nx, (batch,), generator=gen) * STRIDE).tolist()
             oy = (torch.randint(ny, (batch,), generator=gen) * STRIDE).tolist()
+            near = (torch.rand(batch, generator=gen) < on_part).tolist()
+            pick = torch.rand(batch, 3, generator=gen).tolist()
+            for k in range(batch):
+                if near[k] and len(bxs[k]):
+                    b = bxs[k][min(int(pick[k][0] * len(bxs[k])), len(bxs[k]) - 1)]
+                    c = 0.5 * (b[:2] + b[2:])  # window offsets that keep this centre inside, on the cell grid
+                    lo = np.maximum(np.floor((c - [cw, ch]) / STRIDE) + 1, 0)  # o > c - side
+                    hi = np.minimum(np.floor(c / STRIDE), [nx - 1, ny - 1])
+                    if np.all(hi >= lo):
+                        ox[k], oy[k] = (int(lo[j] + np.floor(pick[k][1 + j] * (hi[j] - lo[j] + 1))) * STRIDE
+                                        for j in (0, 1))
             wins = []
             for k, (i, x0, y0) in enumerate(zip(idx, ox, oy, strict=True)):
                 wins.append(fs.images[i, :, y0:y0 + ch, x0:x0 + cw])

@@ -100,6 +100,15 @@ def check_views(obs: Observations, config: SceneConfig, found: dict[int, float],
     return out
 
 
+_HELD = 1e-9
+"""σ (m and rad) that holds a correction at the stated pose: the stated poses' model in :func:`correct_cameras`."""
+
+
+def _held_evidence(q_w, u, W, valid, T_c_w, K) -> float:
+    """Log evidence of the cameras as stated (``T_c_w (V, 4, 4)``), the points refitted: ``-½`` their robust cost."""
+    return bundle_adjust(q_w, u, W, valid, T_c_w[:, :3, :3], T_c_w[:, :3, 3], K, (_HELD, _HELD)).log_evidence
+
+
 def correct_cameras(obs: Observations, config: SceneConfig, corrections: dict[int, tuple[ViewCorrection, int]]
                     ) -> tuple[list[int], list[str]]:
     """Correct the stated poses of the views in use together with the positions of the parts seen in two of them
@@ -134,16 +143,27 @@ def correct_cameras(obs: Observations, config: SceneConfig, corrections: dict[in
                              obs.K[views], (scale * shared[0], scale * shared[1]), own)
 
     ad = adjust(1.0)
-    notes_wide: list[str] = []
-    # A shared correction beyond its σ's expectation (χ²(6) mean 6) may mean a calibration worse than stated:
-    # its σ doubled is kept if the evidence prefers it clearly (a Bayes factor over e²; the prior then shrinks the
-    # correction less).
-    if ad.shared is not None and ad.shared.mahalanobis2 > 6.0:
-        wide = adjust(2.0)
-        if wide.log_evidence > ad.log_evidence + 2.0:
-            ad = wide
-            notes_wide = ["the hand-eye calibration's error looks larger than stated (about twice its σ): state it "
-                          "(--camera-sigma MM,DEG)"]
+    # A shared correction beyond its σ's expectation (χ²(6) mean 6) may mean a calibration worse than stated: the
+    # user is told when the evidence clearly prefers a doubled σ (a Bayes factor over e²). The correction keeps the
+    # stated σ: biases the cameras do not cause (transparent parts' centres, shifted alike in each view) prefer the
+    # doubled σ too, and fitting them moves every part of such a bin by millimetres.
+    wide = adjust(2.0) if ad.shared is not None and ad.shared.mahalanobis2 > 6.0 else None
+    best = max(ad.log_evidence, wide.log_evidence if wide is not None else -np.inf)
+    # The stated poses as a model of their own: the cameras are corrected only where a correction's Laplace
+    # evidence beats theirs (it pays for the freedom it takes); with exact poses a correction fits the centres' noise.
+    held = _held_evidence(obs.t[objs], obs.u[np.ix_(objs, views)], W, valid, T_c_w, obs.K[views])
+    _LOG.debug("cameras: log evidence %.1f corrected (shared χ² %.1f), %.1f at best, %.1f as stated",
+               ad.log_evidence, ad.shared.mahalanobis2 if ad.shared is not None else float("nan"), best, held)
+    if held >= best:
+        moved = [int(w) for w in views if not np.allclose(obs.T_w_c[w], obs.T_w_c_stated[w], rtol=0, atol=1e-12)]
+        for w in moved:  # an earlier update's correction, no longer preferred
+            obs.set_camera(w, se3.inv_T(obs.T_w_c_stated[w]))
+        alive = np.flatnonzero(obs.alive & ((obs.det >= 0).sum(axis=1) >= 2)) if moved else []
+        if len(alive):
+            refit(obs, alive, config)
+        return [], []
+    notes_wide = ["the hand-eye calibration's error looks larger than stated (about twice its σ): state it "
+                  "(--camera-sigma MM,DEG)"] if wide is not None and wide.log_evidence > ad.log_evidence + 2.0 else []
     parts = valid.sum(axis=0)
     judged = [j for j in range(len(views)) if parts[j] >= cam.min_parts]
     beyond = [j for j in judged if max(own) > 0 and ad.views[j].mahalanobis2 > cam.gate]
