@@ -84,12 +84,14 @@ def run_bin(path: Path, model, frontend, views: list[int], pipeline: PipelineCon
     """One bin through the live API: per-view stage seconds, orient calls, ADD* counts after the last view."""
     scene = load_scene(path)
     est = ActivePoseEstimator(model, predictor=frontend.predictor, bank=frontend.bank, config=pipeline)
-    per_view, calls = [], []
+    per_view, calls, rescue_calls = [], [], []
     for v in views:
+        # the orientation stage's calls apart from those of the rescue in poses(): the stage's time is add_view's
         with OrientCalls() as c:
             t0 = time.perf_counter()
             est.add_view(scene.rgb(v), scene.T_w_c[v], scene.K[v])
             t1 = time.perf_counter()
+        with OrientCalls() as r:
             poses = est.poses()
             t2 = time.perf_counter()
         st = {k: est.timings[-1].get(k, 0.0) for k in FRONT + UPDATE}
@@ -97,12 +99,14 @@ def run_bin(path: Path, model, frontend, views: list[int], pipeline: PipelineCon
         st["view"] = t2 - t0
         per_view.append(st)
         calls.append(c.n)
+        rescue_calls.append(r.n)
     T_gt, visib = scene_ground_truth(scene)
     T_est = np.stack([p.T_w_o for p in poses]) if poses else np.zeros((0, 4, 4))
     ev = evaluate_scene(T_est, T_gt, model.points, model.symmetries, model.diameter, visib=visib[views])
     counted = ev.gt_counted > 0
     searches = {k: sum(getattr(f, "searches", {}).get(k, 0) for f in est.frames) for k in ("near", "fallback")}
-    return {"scene": path.name, "views": views, "per_view": per_view, "orient_calls": calls, "searches": searches,
+    return {"scene": path.name, "views": views, "per_view": per_view, "orient_calls": calls,
+            "rescue_orient_calls": rescue_calls, "searches": searches,
             "add_ok": int((ev.add_ok & counted).sum()), "strict_ok": int((ev.strict_ok & counted).sum()),
             "trials": int(counted.sum()), "detections": [len(f) for f in est.frames]}
 
@@ -115,10 +119,12 @@ def summary(bins: list[dict]) -> dict:
         stages[k] = float(np.median(per_bin))
     orient = [1000 * sum(v["orientation"] for v in b["per_view"]) / max(sum(b["orient_calls"]), 1) for b in bins]
     all_views = [1000 * v["view"] for b in bins for v in b["per_view"]]
+    rescue = [c for b in bins for c in b.get("rescue_orient_calls", [])]
     trials = sum(b["trials"] for b in bins)
     return {"stages_ms": stages, "orientation_ms_per_call": float(np.median(orient)),
             "orient_calls_per_view": float(np.mean([c for b in bins for c in b["orient_calls"]])),
-            "view_ms_p90": float(np.percentile(all_views, 90)),
+            "view_ms_p90": float(np.percentile(all_views, 90)), "view_ms_mean": float(np.mean(all_views)),
+            "rescue_orient_calls_per_view": float(np.mean(rescue)) if rescue else float("nan"),
             "add": 100 * sum(b["add_ok"] for b in bins) / max(trials, 1),
             "strict": 100 * sum(b["strict_ok"] for b in bins) / max(trials, 1), "trials": trials,
             "detections_per_view": float(np.mean([d for b in bins for d in b["detections"]]))}
@@ -191,12 +197,15 @@ def run_baseline(args) -> dict:
 
 
 def table(rows: list[tuple[str, dict]]) -> list[str]:
-    head = ["run", "bins", "view ms", "p90", *STAGES, "orient ms/part", "ADD*", "(5 mm, 10°)", "trials"]
+    head = ["run", "bins", "view ms", "mean", "p90", *STAGES, "orient ms/part", "rescue orients", "ADD*",
+            "(5 mm, 10°)", "trials"]
     out = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for label, r in rows:
         s = r["stages_ms"]
-        out.append("| " + " | ".join([label, str(r["bins"]), f"**{s['view']:.0f}**", f"{r['view_ms_p90']:.0f}",
+        out.append("| " + " | ".join([label, str(r["bins"]), f"**{s['view']:.0f}**",
+                                      f"{r.get('view_ms_mean', float('nan')):.0f}", f"{r['view_ms_p90']:.0f}",
                                       *(f"{s[k]:.0f}" for k in STAGES), f"{r['orientation_ms_per_call']:.1f}",
+                                      f"{r.get('rescue_orient_calls_per_view', float('nan')):.1f}",
                                       f"{r['add']:.1f}", f"{r['strict']:.1f}", str(r["trials"])]) + " |")
     return out
 
@@ -277,8 +286,10 @@ def main() -> None:
     lines = [f"# Latency of one view ({result['machine']}, torch threads {args.threads or 'default'})", "",
              f"`python benchmarks/bench_latency.py --part {args.part} --scenes {args.scenes} --views {args.views} "
              f"--hires {args.hires} --live {args.live}` at {result['commit']}; ms, median over bins of each bin's "
-             "mean per view; a view is `add_view` + `poses()` on held-out 16-part bins "
-             f"(views {views} of 55). Set-up (weights, templates, warm-up): {setup:.1f} s.", ""]
+             "mean per view (mean: over every view of every bin); a view is `add_view` + `poses()` on held-out "
+             f"16-part bins (views {views} of 55); orient ms/part: the orientation stage's time over its calls, "
+             "rescue orients: the calls of `poses()`'s rescue per view (its time is in align). Set-up (weights, "
+             f"templates, warm-up): {setup:.1f} s.", ""]
     lines += table(rows)
     if args.baseline:
         lines += ["", "The baseline's rows are 640x480 only: its built-in detector took no other image size."]

@@ -1,6 +1,8 @@
 """Association: epipolar geometry, Hungarian matching with gating, new objects from the pool, taking
 detections back from wrongly paired young objects."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -80,6 +82,28 @@ def test_supported_hypothesis_takes_detections_from_a_wrong_young_object():
     assert h.steals == (7,)
     np.testing.assert_allclose(h.t_w_o, A[0], atol=1e-9)
 
+
+
+def test_views_outside_the_pool_change_nothing():
+    """A long session's older views, which the pool no longer draws on, leave the hypotheses as they are (and the
+    fits run over the pool's views only)."""
+    rng = np.random.default_rng(5)
+    views = viewpoints.candidate_views(55, seed=6)
+    T = views[[0, 12, 24, 36]]
+    t = rng.uniform(-0.05, 0.05, (5, 3)) * [1, 1, 0.3]
+    entries = [(w, u + rng.normal(scale=0.5, size=2), -1, w == 3) for w in range(4) for u in project(T[w], t)]
+    pool = _pool(entries)
+    hyps = asc.propose_objects(pool, T, *tr.cameras_from_poses(T), np.broadcast_to(K0, (4, 3, 3)))
+    assert len(hyps) == 5 and all(len(h.views) == 4 for h in hyps)
+    # the same detections as views 40..43 of a 44-view session
+    T_long = np.concatenate([views[rng.integers(0, 55, 40)], T])
+    shifted = dataclasses.replace(pool, view=pool.view + 40)
+    long = asc.propose_objects(shifted, T_long, *tr.cameras_from_poses(T_long), np.broadcast_to(K0, (44, 3, 3)))
+    assert len(long) == len(hyps)
+    for a, b in zip(hyps, long, strict=True):
+        assert (b.views - 40).tolist() == a.views.tolist() and b.dets.tolist() == a.dets.tolist()
+        np.testing.assert_allclose(b.t_w_o, a.t_w_o, atol=1e-12)
+        np.testing.assert_allclose(b.H, a.H, rtol=1e-9)
 
 def test_two_view_pairs_are_one_to_one_and_respect_the_workspace():
     T = viewpoints.candidate_views(55, seed=4)[[0, 25]]

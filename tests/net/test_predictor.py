@@ -67,6 +67,36 @@ def test_shipped_weights_find_parts_in_a_fresh_bin(predictor):
     assert np.median(errs) < 4.0
 
 
+
+@needs_weights
+def test_refined_windows_near_the_first_are_not_run_again(predictor, monkeypatch):
+    """A mask-refined window within ``refine_tol`` of the detector's is not cropped and run again; the parts' centres
+    are those of re-running every window, to a pixel."""
+    from activepose.net import predictor as module
+    from activepose.objects import builtin_part
+    from activepose.synth import SynthConfig, render_scene
+
+    r = render_scene(builtin_part(DEFAULT_PART), SynthConfig(views=1, parts=(12, 16), seed=4246), 0, None)
+    image = r["arrays"][0]["rgb"]
+    boxes, scores = predictor.detector.detect(image)
+    crops = []
+    run = module.FramePredictor._run
+    monkeypatch.setattr(module.FramePredictor, "_run", lambda self, img, b: crops.append(len(b)) or run(self, img, b))
+    got = {}
+    for tol in (0.0, module.REFINE_TOL):
+        monkeypatch.setattr(predictor, "refine_tol", tol)
+        crops.clear()
+        got[tol] = predictor.predict_boxes(image, boxes, scores)
+        assert crops[0] == len(boxes)
+        if tol == 0.0:
+            assert crops[1] >= len(boxes) - 2  # every window with a mask moved a little
+        else:
+            assert len(crops) == 1 or crops[1] < 0.8 * len(boxes)
+    _gts, every, errs_every = _matched(got[0.0], r)
+    _gts, some, errs_some = _matched(got[module.REFINE_TOL], r)
+    assert abs(len(every) - len(some)) <= 1 and len(some) >= 6
+    assert abs(np.median(errs_some) - np.median(errs_every)) < 1.0
+
 @needs_weights
 def test_flipped_detector_finds_the_same_parts(predictor):
     from activepose.net import FramePredictor

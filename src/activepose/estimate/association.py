@@ -229,7 +229,6 @@ def propose_objects(
     N = len(pool.view)
     if N < 2:
         return []
-    V = len(T_w_c)
     pending = pool.owner < 0
     starter = pool.fresh & pending
 
@@ -266,11 +265,14 @@ def propose_objects(
     if P == 0:
         return []
 
-    # -- two-view fits
-    sel = np.zeros((P, V), dtype=int) - 1      # pool row per (candidate, view)
-    sel[np.arange(P), va] = pa
-    sel[np.arange(P), vb] = pb
-    t, H, cost, ok = _fit(t0, sel, pool, R_c_w, t_c_w, K)
+    # -- two-view fits, over the pool's views only: a long session's older views would make every fit cost more
+    col = np.searchsorted(views, pool.view)  # each pool row's column
+    Rp, tp, Kp = R_c_w[views], t_c_w[views], K[views]
+    ca, cb = col[pa], col[pb]
+    sel = np.zeros((P, len(views)), dtype=int) - 1      # pool row per (candidate, pool view)
+    sel[np.arange(P), ca] = pa
+    sel[np.arange(P), cb] = pb
+    t, H, cost, ok = _fit(t0, sel, pool, Rp, tp, Kp)
 
     # -- support from the other views: the best gated detection of each
     cov_t = np.linalg.inv(np.where(ok[:, None, None], H, np.eye(3)))
@@ -280,27 +282,27 @@ def propose_objects(
         d2_all[:, rows] = innovation_chi2(t, cov_t, pool.u[rows], pool.cov[rows], R_c_w[w], t_c_w[w], K[w])
     d2_all[~ok] = np.inf
     support = sel.copy()
-    for w in views:
+    for j, w in enumerate(views):
         rows = np.flatnonzero(pool.view == w)
         d = d2_all[:, rows]
         k = np.argmin(d, axis=1)
-        good = (d[np.arange(P), k] < config.gate) & (sel[:, w] < 0)
-        support[good, w] = rows[k[good]]
+        good = (d[np.arange(P), k] < config.gate) & (sel[:, j] < 0)
+        support[good, j] = rows[k[good]]
     n_views = (support >= 0).sum(axis=1)
     grown = n_views > 2
     if grown.any():
-        t2, H2, cost2, ok2 = _fit(t[grown], support[grown], pool, R_c_w, t_c_w, K)
+        t2, H2, cost2, ok2 = _fit(t[grown], support[grown], pool, Rp, tp, Kp)
         # Drop support that fails against the others, once, then require a consistent whole.
         valid = support[grown] >= 0
-        d2 = _deletion(t2, H2, support[grown], pool, R_c_w, t_c_w, K)
+        d2 = _deletion(t2, H2, support[grown], pool, Rp, tp, Kp)
         bad = valid & (d2 > config.gate)
-        bad[np.arange(len(bad)), va[grown]] = False  # the pair itself stays; the whole is judged below
-        bad[np.arange(len(bad)), vb[grown]] = False
+        bad[np.arange(len(bad)), ca[grown]] = False  # the pair itself stays; the whole is judged below
+        bad[np.arange(len(bad)), cb[grown]] = False
         if bad.any():
             sup = support[grown]
             sup[bad] = -1
             support[grown] = sup
-            t2, H2, cost2, ok2 = _fit(t2, sup, pool, R_c_w, t_c_w, K)
+            t2, H2, cost2, ok2 = _fit(t2, sup, pool, Rp, tp, Kp)
         t[grown], H[grown], cost[grown], ok[grown] = t2, H2, cost2, ok[grown] & ok2
         n_views = (support >= 0).sum(axis=1)
     dof = 2 * n_views - 3

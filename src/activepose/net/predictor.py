@@ -34,6 +34,11 @@ __all__ = ["Detection", "FramePredictor", "paste_crops"]
 
 log = logging.getLogger(__name__)
 
+REFINE_TOL = 0.05
+"""A mask-refined window is run again only where it moved by more than this share of its side: MEC-Net's training
+windows are jittered by about as much (centre σ ≈ 3.5 % of the side, side ±10 %), so a nearer window is one more
+crop of the kind it was trained on, and running it costs a second pass for the same answer (held-out zigzag bins:
+MEC-Net 288 → 208 ms a view, ADD* 93.5 → 93.1 % of 231 trials)."""
 INFERENCE_BOX_SCALE = 1.22  # window side / box side: the mean of the training jitter range (1.1, 1.35)
 
 
@@ -106,6 +111,9 @@ class FramePredictor:
         self.batch = batch
         self.seed = seed
         self.refine = refine
+        self.refine_tol = REFINE_TOL
+        """Share of its side by which a refined window must move (centre or side) to be run again
+        (:data:`REFINE_TOL`; 0: every refined window)."""
         self.nms_iou = nms_iou
         self.runtime = "torch"
         """What runs MEC-Net's inference (:meth:`use_runtime`): ``torch`` or ``openvino``."""
@@ -228,7 +236,10 @@ class FramePredictor:
             mb = self._mask_boxes(r["prob"], r["win"])
             ok = np.isfinite(mb).all(1)
             boxes = np.where(ok[:, None], mb, boxes)
-            r = self._run(img_t, boxes)
+            redo = np.flatnonzero(ok & _window_moved(r["win"], square_windows(boxes, INFERENCE_BOX_SCALE),
+                                                     self.refine_tol))
+            if len(redo):
+                r = _replace_rows(r, redo, self._run(img_t, boxes[redo]))
         keep = np.flatnonzero(r["valid"])
         if len(keep) < len(boxes):
             log.debug("%d of %d detections without a voted centre dropped", len(boxes) - len(keep), len(boxes))
@@ -286,6 +297,23 @@ class FramePredictor:
             c = crop_to_image(corners, win[n:n + 1], S)[0] + 0.5
             out[n] = [c[0, 0], c[0, 1], c[1, 0], c[1, 1]]
         return out
+
+
+def _window_moved(a: np.ndarray, b: np.ndarray, tol: float) -> np.ndarray:
+    """``(N,)`` whether windows ``b (N, 3)`` (cx, cy, L) differ from ``a`` by more than ``tol`` of ``a``'s side in
+    centre or in side."""
+    shift = np.linalg.norm(b[:, :2] - a[:, :2], axis=1) / a[:, 2]
+    return (shift > tol) | (np.abs(np.log(b[:, 2] / a[:, 2])) > tol)
+
+
+def _replace_rows(r: dict, rows: np.ndarray, new: dict) -> dict:
+    """``r`` (a :meth:`FramePredictor._run` result) with ``rows`` replaced by ``new``'s, in order."""
+    out = {}
+    for k, v in r.items():
+        v = v.clone() if isinstance(v, torch.Tensor) else v.copy()
+        v[torch.as_tensor(rows) if isinstance(v, torch.Tensor) else rows] = new[k]
+        out[k] = v
+    return out
 
 
 def _nms(boxes: np.ndarray, scores: np.ndarray, idx: np.ndarray, thr: float) -> np.ndarray:
