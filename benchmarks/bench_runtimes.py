@@ -1,5 +1,5 @@
 """The networks' CPU inference side by side: torch (plain, channels-last, TorchScript-frozen), onnxruntime and
-OpenVINO, on the shipped weights of the default part, in one process and one run.
+OpenVINO (fp32, and int8 for MEC-Net), on the shipped weights of the default part, in one process and one run.
 
     pip install onnxruntime onnx        # only for this comparison; OpenVINO is a dependency of activepose
     python benchmarks/bench_runtimes.py  # benchmarks/results/runtimes.md
@@ -99,11 +99,20 @@ def main() -> None:
 
     frame = prepare_frames(np.random.default_rng(0).integers(0, 255, (1, H, W, 3), dtype=np.uint8), p.detector.cfg)
     cases.append((f"detector, one {W}×{H} frame", p.detector.net, (frame.float() / 255 - 0.5) / 0.25))
+    # OpenVINO int8 of MEC-Net as the pipeline loads it (NNCF, calibrated on the part's rendered bins; cached); the
+    # detector stays fp32 there
+    from activepose.objects import DEFAULT_PART, builtin_part
+    from activepose.pipeline import PipelineConfig, load_frontend
+
+    int8 = load_frontend(builtin_part(DEFAULT_PART), None, PipelineConfig(threads=args.threads),
+                         runtime="int8").predictor._mecnet_rt
     built = {}
     for label, net, x in cases:
         key = id(net)
         if key not in built:
             built[key] = runtimes(net, x[:1].contiguous(), args.threads)
+            if net is p.mecnet:
+                built[key]["OpenVINO int8"] = lambda x: [t.numpy() for t in int8(torch.from_numpy(x))]
         fns = built[key]
         xn = x.numpy()
         ref = fns["torch"](xn)
@@ -118,12 +127,13 @@ def main() -> None:
     lines = [f"# Networks' CPU inference, side by side ({platform.machine()}, {os.cpu_count()} cores, "
              f"{args.threads} threads)", "",
              "`python benchmarks/bench_runtimes.py`: ms, median of 15 calls; in brackets the largest difference of "
-             "any output from plain torch; × the speed-up over plain torch, same run.", "",
+             "any output from plain torch; × the speed-up over plain torch, same run. OpenVINO int8: MEC-Net as the "
+             "pipeline runs it (the detector stays fp32).", "",
              "| case | " + " | ".join(names) + " |", "|" + "---|" * (len(names) + 1)]
     for r in rows:
         base = r["torch"][0]
         lines.append(f"| {r['case']} | " + " | ".join(
-            f"{r[n][0]:.1f} ({r[n][1]:.0e}) ×{base / r[n][0]:.2f}" for n in names) + " |")
+            f"{r[n][0]:.1f} ({r[n][1]:.0e}) ×{base / r[n][0]:.2f}" if n in r else "—" for n in names) + " |")
     atomic_write_text(Path(args.out), "\n".join(lines) + "\n")
     print("\n".join(lines))
 

@@ -1,6 +1,8 @@
 """The networks' CPU runtimes: OpenVINO against the torch reference on the shipped weights and a rendered bin;
 the converted model's cache."""
 
+import importlib.util
+
 import numpy as np
 import pytest
 
@@ -27,7 +29,8 @@ def test_runtime_names_and_devices():
     from activepose.nn.runtime import resolve_runtime
 
     cpu, cuda = torch.device("cpu"), torch.device("cuda")
-    assert resolve_runtime("auto", cpu) == "openvino"
+    assert resolve_runtime("auto", cpu) == ("int8" if importlib.util.find_spec("nncf") else "openvino")
+    assert resolve_runtime("openvino", cpu) == "openvino"
     assert resolve_runtime("torch", cpu) == "torch"
     assert resolve_runtime("auto", cuda) == "torch"  # a GPU runs torch
     with pytest.raises(InputError, match="runs on the CPU"):
@@ -62,3 +65,30 @@ def test_openvino_finds_what_torch_finds(image, tmp_path, monkeypatch):
     again = FramePredictor.load(runtime="openvino")
     assert len(again(image)) == len(b)
     assert not list((tmp_path / "openvino").glob(".*"))  # no temporary folder left
+
+
+@needs_weights
+def test_int8_finds_what_torch_finds(image):
+    """The int8 networks (NNCF, calibrated on the part's own rendered bins) find the parts the torch reference finds,
+    their centres to a pixel and their masks nearly the same; without calibration frames ``auto`` runs fp32 and
+    ``int8`` says what it needs."""
+    pytest.importorskip("nncf")
+    from activepose.net import FramePredictor
+    from activepose.objects import builtin_part
+    from activepose.pipeline import PipelineConfig, load_frontend
+
+    ref = FramePredictor.load(runtime="torch")
+    fast = load_frontend(builtin_part(DEFAULT_PART), None, PipelineConfig()).predictor
+    assert fast.runtime == "int8"
+    a, b = ref(image), fast(image)
+    assert len(a) >= 5 and abs(len(a) - len(b)) <= 1
+    errs, ious = [], []
+    for x in a:
+        y = min(b, key=lambda d: np.linalg.norm(d.center - x.center))
+        errs.append(np.linalg.norm(y.center - x.center))
+        mx, my = x.mask > 0.5, y.mask > 0.5
+        ious.append((mx & my).sum() / max((mx | my).sum(), 1))
+    assert np.median(errs) < 1.0 and np.median(ious) > 0.9
+    assert FramePredictor.load(runtime="auto").runtime == "openvino"  # no frames to calibrate on
+    with pytest.raises(InputError, match="calibrated on images"):
+        FramePredictor.load(runtime="int8")

@@ -116,7 +116,7 @@ class FramePredictor:
         (:data:`REFINE_TOL`; 0: every refined window)."""
         self.nms_iou = nms_iou
         self.runtime = "torch"
-        """What runs MEC-Net's inference (:meth:`use_runtime`): ``torch`` or ``openvino``."""
+        """What runs MEC-Net's inference (:meth:`use_runtime`): ``torch``, ``openvino`` or ``int8``."""
         self._mecnet_rt = None
         self.bf16 = bf16_is_native(self.device) if bf16 is None else bool(bf16)
         """MEC-Net under bf16 autocast; default only where the device computes bf16 natively
@@ -125,7 +125,7 @@ class FramePredictor:
     @classmethod
     def load(cls, weights: str | os.PathLike | None = None, part: str | None = None, threshold: float = 0.4,
              threads: int | None = None, detector: Detector | None = None, flip: bool = False,
-             device: str | torch.device = "cpu", runtime: str = "auto") -> FramePredictor:
+             device: str | torch.device = "cpu", runtime: str = "auto", frames=None) -> FramePredictor:
         """Load a weights file (None: the weights shipped for ``part``, default the built-in default part;
         the shipped generic weights for a part without its own).
 
@@ -141,13 +141,15 @@ class FramePredictor:
         :class:`~activepose.errors.InputError` where CUDA is not available) or ``"auto"``
         (:func:`~activepose.nn.device.resolve_device`). A given ``detector`` runs where it is.
         ``runtime``: what runs the networks' inference on the CPU (:mod:`activepose.nn.runtime`): ``"auto"``
-        (OpenVINO where installed, else torch), ``"torch"`` (the reference) or ``"openvino"``.
+        (OpenVINO int8 where NNCF is installed and ``frames`` are given, else OpenVINO fp32 where installed, else
+        torch), ``"torch"`` (the reference), ``"openvino"`` (fp32) or ``"int8"``; ``frames``: what int8 is
+        calibrated on (:meth:`use_runtime`).
         """
         from ..nn.runtime import resolve_runtime
         from ..objects import DEFAULT_PART
 
         device = resolve_device(device)  # before reading any file: a machine without CUDA fails at once
-        runtime = resolve_runtime(runtime, device)
+        asked, runtime = runtime, resolve_runtime(runtime, device)
         if threads:
             torch.set_num_threads(threads)
         if weights is None:
@@ -185,23 +187,36 @@ class FramePredictor:
         out.edge_dense_radius_px = float(w["mecnet"].get("edge_dense_radius_px", 0.0))
         out.vote_point = str(w["mecnet"].get("vote_point", "origin"))
         if runtime != "torch":
-            out.use_runtime(runtime)
+            out.use_runtime(asked, frames)
         if out.vote_point not in VOTE_POINTS:
             raise InputError(f"{weights}: MEC-Net votes for an unknown point {out.vote_point!r} "
                              f"(known: {', '.join(VOTE_POINTS)})")
         return out
 
-    def use_runtime(self, runtime: str) -> None:
+    def use_runtime(self, runtime: str, frames=None) -> None:
         """Run MEC-Net (and the built-in detector) with ``runtime`` (:func:`~activepose.nn.runtime.compile_network`;
-        ``"torch"``: the modules themselves)."""
-        from ..nn.runtime import compile_network, resolve_runtime
+        ``"torch"``: the modules themselves). ``frames``: a :class:`~activepose.nn.runtime.Calibration` whose
+        ``make()`` returns ``(image (H, W, 3) uint8, boxes (N, 4) xyxy)`` pairs of the part's bins: ``int8`` (and
+        ``auto`` where NNCF is installed) quantizes MEC-Net on the boxes' crops (the detector runs OpenVINO fp32).
+        Without ``frames``, ``auto`` runs OpenVINO fp32 and ``int8`` is an :class:`InputError`."""
+        from ..nn.runtime import Calibration, compile_network, resolve_runtime
 
+        asked = runtime
         runtime = resolve_runtime(runtime, self.device)
+        if runtime == "int8" and frames is None:
+            if asked == "int8":
+                raise InputError("runtime int8: the networks are calibrated on images of the part's bins; load "
+                                 "them through load_frontend(model, ...) or pass frames")
+            runtime = "openvino"
         S = self.mecnet.cfg.crop
+        crops = None if runtime != "int8" else Calibration(f"{frames.key}/crops{S}",
+                                                            lambda: _crop_inputs(frames.make(), S))
         self._mecnet_rt = None if runtime == "torch" else compile_network(
-            self.mecnet, torch.zeros(1, 3, S, S), runtime, "mecnet")
+            self.mecnet, torch.zeros(1, 3, S, S), runtime, "mecnet", calibration=crops)
         if isinstance(self.detector, CenterNetDetector):
-            self.detector.use_runtime(runtime)
+            # The detector stays fp32: its heatmap's peaks did not survive NNCF's int8 (a 14-part test bin gave
+            # 2 to 60 boxes, by preset), and it is a fifth of the networks' time.
+            self.detector.use_runtime("openvino" if runtime == "int8" else runtime)
         self.runtime = runtime
 
     def __call__(self, image: np.ndarray) -> list[Detection]:
@@ -298,6 +313,19 @@ class FramePredictor:
             out[n] = [c[0, 0], c[0, 1], c[1, 0], c[1, 1]]
         return out
 
+
+def _crop_inputs(pairs, S: int, limit: int = 300) -> list[np.ndarray]:
+    """MEC-Net's normalised inputs ``(1, 3, S, S)`` of the windows around ``boxes`` in each ``(image, boxes)`` pair,
+    at most ``limit``, spread over the pairs (calibration inputs of the int8 network)."""
+    out = []
+    for image, boxes in pairs:
+        if len(boxes) == 0:
+            continue
+        img_t = torch.from_numpy(np.array(image)).permute(2, 0, 1)[None].float() / 255.0
+        x = to_input(crop_tensor(img_t, square_windows(np.asarray(boxes, float), INFERENCE_BOX_SCALE), S))
+        out += [c[None].numpy() for c in x]
+    step = max(1, len(out) // limit)
+    return out[::step][:limit]
 
 def _window_moved(a: np.ndarray, b: np.ndarray, tol: float) -> np.ndarray:
     """``(N,)`` whether windows ``b (N, 3)`` (cx, cy, L) differ from ``a`` by more than ``tol`` of ``a``'s side in

@@ -1,23 +1,31 @@
-"""Where a trained network runs its inference on the CPU: torch, or OpenVINO (the default where it is installed).
+"""Where a trained network runs its inference on the CPU: torch, or OpenVINO in int8 or fp32.
 
 Measured side by side on a 2-core AVX2 CPU (``benchmarks/bench_runtimes.py``: MEC-Net on 1 to 16 crops of
 128², the detector on one 640×480 frame), OpenVINO and onnxruntime took 1.2–1.6× less time than torch, OpenVINO
-without an export step or another package; bf16 is emulated on such CPUs and slower. Torch stays the reference:
-:func:`compile_network` with ``runtime="torch"`` returns the module itself, and the tests compare the two.
+without an export step or another package; bf16 is emulated on such CPUs and slower. OpenVINO's int8, quantized
+after training with NNCF on frames of the part's own rendered bins, takes about half fp32's time again
+(MEC-Net at the roofline of fp32 FMA on two AVX2 cores, ~1 GFLOP a crop) at the same accuracy (held-out bins).
+Torch stays the reference: :func:`compile_network` with ``runtime="torch"`` returns the module itself, and the
+tests compare the others with it.
 
-The network is converted from the torch module once (``openvino.convert_model``, a trace, seconds) and the result
-kept under the cache folder, keyed by the weights and the versions (a later load reads it in well under a second).
-GPU inference stays with torch.
+The network is converted from the torch module once (``openvino.convert_model``, a trace, seconds; int8: NNCF's
+post-training quantization on the calibration inputs, tens of seconds) and the result kept under the cache
+folder, keyed by the weights, the calibration inputs' key and the versions (a later load reads it in well under a
+second). GPU inference stays with torch.
 """
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
+import io
 import logging
 import os
 import shutil
 import tempfile
 import warnings
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -26,35 +34,56 @@ from activepose.errors import InputError
 if TYPE_CHECKING:
     import torch
 
-__all__ = ["RUNTIMES", "resolve_runtime", "compile_network", "OpenVINONetwork"]
+__all__ = ["RUNTIMES", "Calibration", "resolve_runtime", "compile_network", "OpenVINONetwork"]
 
 log = logging.getLogger(__name__)
 
-RUNTIMES = ("auto", "torch", "openvino")
-"""``auto``: OpenVINO on the CPU where it is installed, else torch; ``torch``; ``openvino`` (an error without it)."""
+RUNTIMES = ("auto", "torch", "openvino", "int8")
+"""``auto``: OpenVINO int8 on the CPU where NNCF is installed and calibration inputs are given, else OpenVINO fp32
+where it is installed, else torch; ``torch``; ``openvino`` (fp32); ``int8`` (an error without OpenVINO or NNCF)."""
 
 
-def _openvino_available() -> bool:
+@dataclass(frozen=True)
+class Calibration:
+    """What an int8 network is calibrated on: ``make()`` returns the inputs (a list of float arrays, each of the
+    network's input shape with a batch of 1), called only when the quantized network is not cached; ``key``
+    names them in the cache (the same key must mean the same inputs)."""
+
+    key: str
+    make: Callable[[], list]
+
+
+def _available(module: str) -> bool:
     try:
-        import openvino  # noqa: F401
+        __import__(module)
     except ImportError:
         return False
     return True
 
 
+def _openvino_available() -> bool:
+    return _available("openvino")
+
+
 def resolve_runtime(runtime: str, device) -> str:
-    """``"torch"`` or ``"openvino"`` for ``runtime`` (one of :data:`RUNTIMES`) on the torch ``device``: a GPU always
-    runs torch; ``openvino`` without the package is an :class:`~activepose.errors.InputError`."""
+    """``"torch"``, ``"openvino"`` or ``"int8"`` for ``runtime`` (one of :data:`RUNTIMES`) on the torch ``device``:
+    a GPU always runs torch; ``auto`` is int8 where OpenVINO and NNCF are installed (the caller falls back to
+    ``openvino`` where it has no calibration inputs); ``openvino`` or ``int8`` without the packages is an
+    :class:`~activepose.errors.InputError`."""
     if runtime not in RUNTIMES:
         raise InputError(f"runtime: expected one of {', '.join(RUNTIMES)}, got {runtime!r}")
     if getattr(device, "type", str(device)) != "cpu":
-        if runtime == "openvino":
-            raise InputError(f"runtime openvino runs on the CPU, not on {device}; use runtime='torch' or 'auto'")
+        if runtime in ("openvino", "int8"):
+            raise InputError(f"runtime {runtime} runs on the CPU, not on {device}; use runtime='torch' or 'auto'")
         return "torch"
     if runtime == "auto":
-        return "openvino" if _openvino_available() else "torch"
-    if runtime == "openvino" and not _openvino_available():
-        raise InputError("runtime openvino: the openvino package is not installed (pip install openvino)")
+        if not _openvino_available():
+            return "torch"
+        return "int8" if _available("nncf") else "openvino"
+    if runtime in ("openvino", "int8") and not _openvino_available():
+        raise InputError(f"runtime {runtime}: the openvino package is not installed (pip install openvino)")
+    if runtime == "int8" and not _available("nncf"):
+        raise InputError("runtime int8: the nncf package is not installed (pip install nncf)")
     return runtime
 
 
@@ -114,22 +143,30 @@ class _Tupled:
 
 
 def compile_network(net: torch.nn.Module, example: torch.Tensor, runtime: str, name: str, threads: int | None = None,
-                    dynamic_batch: bool = True):
+                    dynamic_batch: bool = True, calibration: Calibration | None = None):
     """``net`` itself (``runtime="torch"``), or an :class:`OpenVINONetwork` converted from it on ``example`` (a
     float tensor of the input's shape; its batch size stays free with ``dynamic_batch``), compiled for the CPU with
-    ``threads`` (default: torch's). The converted model is cached by ``name``, the weights and the versions.
-    Outputs: those of ``net`` as a tuple, or the fields of its output dataclass, in order."""
+    ``threads`` (default: torch's); ``runtime="int8"``: quantized with NNCF on ``calibration``'s inputs (required).
+    The converted model is cached by ``name``, the weights, the calibration's key and the versions. Outputs: those
+    of ``net`` as a tuple, or the fields of its output dataclass, in order."""
     if runtime == "torch":
         return net
-    if runtime != "openvino":
-        raise InputError(f"runtime: expected torch or openvino, got {runtime!r}")
+    if runtime not in ("openvino", "int8"):
+        raise InputError(f"runtime: expected torch, openvino or int8, got {runtime!r}")
+    if runtime == "int8" and calibration is None:
+        raise InputError(f"{name}: runtime int8 needs calibration inputs")
     import openvino as ov
     import torch
 
     from activepose.cache import cache_dir
 
     net = net.eval()
-    folder = cache_dir("openvino") / f"{name}_{_key(net, example, name)}"
+    key = _key(net, example, name)
+    if runtime == "int8":
+        import nncf
+
+        key = hashlib.sha256(f"{key} int8 {nncf.__version__} {calibration.key}".encode()).hexdigest()[:20]
+    folder = cache_dir("openvino") / f"{name}{'_int8' if runtime == 'int8' else ''}_{key}"
     xml = folder / "model.xml"
     core = ov.Core()
     wrapped = _Tupled(net)
@@ -142,12 +179,30 @@ def compile_network(net: torch.nn.Module, example: torch.Tensor, runtime: str, n
         with torch.no_grad(), warnings.catch_warnings():
             warnings.simplefilter("ignore", torch.jit.TracerWarning)  # shape checks, constant in a trace
             model = ov.convert_model(wrapped, example_input=example, input=[ov.PartialShape(shape)])
+        if runtime == "int8":
+            model = _quantize(model, calibration, name)
         _save(ov, model, folder)
-        log.info("%s: converted for OpenVINO (cached in %s)", name, folder)
+        log.info("%s: converted for OpenVINO%s (cached in %s)", name, " int8" if runtime == "int8" else "", folder)
     threads = threads or torch.get_num_threads()
     compiled = core.compile_model(model, "CPU", {"INFERENCE_NUM_THREADS": int(threads),
                                                  "PERFORMANCE_HINT": "LATENCY"})
     return OpenVINONetwork(compiled, n_outputs, net)
+
+
+def _quantize(model, calibration: Calibration, name: str):
+    """``model`` (an OpenVINO model) quantized to int8 by NNCF's post-training quantization on ``calibration``."""
+    import nncf
+
+    inputs = calibration.make()
+    if not inputs:
+        raise InputError(f"{name}: no calibration inputs ({calibration.key})")
+    log.info("%s: quantizing to int8 on %d calibration inputs (once; cached)", name, len(inputs))
+    nncf.set_log_level(logging.ERROR)
+    # NNCF draws its own progress bars on the console: the user sees the one line above instead
+    with warnings.catch_warnings(), contextlib.redirect_stdout(io.StringIO()), \
+            contextlib.redirect_stderr(io.StringIO()):
+        warnings.simplefilter("ignore")
+        return nncf.quantize(model, nncf.Dataset(inputs), subset_size=len(inputs))
 
 
 def _save(ov, model, folder: Path) -> None:

@@ -140,20 +140,49 @@ def load_part(model):
     return ObjectModel.from_file(model)
 
 
+CALIBRATION_SEED = 7001
+"""Seed of the bins the int8 networks are calibrated on (not one the benchmarks hold out)."""
+
+
+def calibration_frames(model, views: int = 6):
+    """What the int8 networks of ``model``'s weights are calibrated on (:class:`~activepose.nn.runtime.Calibration`):
+    ``(image, boxes)`` of ``views`` views of two bins of the part rendered by ``synth``, one as the networks were
+    trained on and one of ``randomise="world"`` (other trays, lights, cameras, degradations), so that the int8 ranges
+    hold beyond the training look; the boxes are the parts' visible boxes. Rendered only where the quantized
+    networks are not cached."""
+    from activepose.nn.runtime import Calibration
+
+    def make():
+        from activepose.synth import SynthConfig, render_scene
+
+        out = []
+        for scene, randomise in enumerate(("basic", "world")):
+            cfg = SynthConfig(views=views, parts=(8, 16), seed=CALIBRATION_SEED, randomise=randomise)
+            r = render_scene(model, cfg, scene, None)
+            for v, arrays in enumerate(r["arrays"]):
+                boxes = [[x, y, x + w, y + h] for g in r["info"][str(v)] if g["visib_fract"] > 0.3
+                         for x, y, w, h in [g["bbox_visib"]]]
+                out.append((arrays["rgb"], np.array(boxes, float).reshape(-1, 4)))
+        return out
+
+    return Calibration(f"{model.model_hash[:16]}_synth{CALIBRATION_SEED}x{views}", make)
+
 def load_frontend(model, weights=None, config: PipelineConfig = PipelineConfig(), bank=None,
                   progress: bool = False, device="cpu", runtime: str = "auto") -> LearnedFrontEnd:
     """The learned front end of ``model``: ``weights`` (``None``: the shipped weights of the built-in part of
     that name, else the shipped generic ones) at ``config``'s detector threshold and threads, and the part's
     cached template bank. ``device``: where the networks run, ``"cpu"`` (default), ``"cuda"`` or ``"auto"``
     (:func:`~activepose.nn.device.resolve_device`); the template matching stays on the CPU. ``runtime``: what runs
-    the networks' CPU inference (:mod:`activepose.nn.runtime`: ``auto``, ``torch``, ``openvino``)."""
+    the networks' CPU inference (:mod:`activepose.nn.runtime`: ``auto``, ``torch``, ``openvino``, ``int8``; int8 is
+    calibrated on :func:`calibration_frames` of ``model``)."""
     from activepose.match import TemplateBank
     from activepose.net import FramePredictor
     from activepose.nn.datasets import GENERIC_PART
 
     predictor = FramePredictor.load(weights, part=None if weights is not None else model.name,
                                     threshold=config.detector_threshold, threads=config.threads,
-                                    flip=config.detector_flip, device=device, runtime=runtime)
+                                    flip=config.detector_flip, device=device, runtime=runtime,
+                                    frames=calibration_frames(model))
     if weights is not None and predictor.part not in (model.name, GENERIC_PART):
         _LOG.warning("weights %s are for part %r, the model is %r", weights, predictor.part, model.name)
     bank = TemplateBank.cached(model, progress=progress) if bank is None else bank
