@@ -14,6 +14,7 @@ accepted (it is evidence of absence) and logged.
 from __future__ import annotations
 
 import hashlib
+import itertools
 import logging
 import time
 from dataclasses import dataclass, field
@@ -144,20 +145,22 @@ CALIBRATION_SEED = 7001
 """Seed of the bins the int8 networks are calibrated on (not one the benchmarks hold out)."""
 
 
-def calibration_frames(model, views: int = 6):
+def calibration_frames(model, views: int = 3):
     """What the int8 networks of ``model``'s weights are calibrated on (:class:`~activepose.nn.runtime.Calibration`):
-    ``(image, boxes)`` of ``views`` views of two bins of the part rendered by ``synth``, one as the networks were
-    trained on and one of ``randomise="world"`` (other trays, lights, cameras, degradations), so that the int8 ranges
-    hold beyond the training look; the boxes are the parts' visible boxes. Rendered only where the quantized
-    networks are not cached."""
+    ``(image, boxes)`` of ``views`` views of six bins of the part rendered by ``synth``: each material (matte,
+    metal, transparent) as the networks were trained on, and again under ``randomise="world"`` (other trays,
+    lights, cameras, degradations), so that the int8 ranges hold for every look the networks know; the boxes are
+    the parts' visible boxes. Rendered only where the quantized networks are not cached."""
     from activepose.nn.runtime import Calibration
 
     def make():
         from activepose.synth import SynthConfig, render_scene
 
         out = []
-        for scene, randomise in enumerate(("basic", "world")):
-            cfg = SynthConfig(views=views, parts=(8, 16), seed=CALIBRATION_SEED, randomise=randomise)
+        for scene, (randomise, material) in enumerate(itertools.product(("basic", "world"),
+                                                                        ("matte", "metal", "transparent"))):
+            cfg = SynthConfig(views=views, parts=(8, 16), seed=CALIBRATION_SEED, randomise=randomise,
+                              material=material)
             r = render_scene(model, cfg, scene, None)
             for v, arrays in enumerate(r["arrays"]):
                 boxes = [[x, y, x + w, y + h] for g in r["info"][str(v)] if g["visib_fract"] > 0.3
@@ -165,7 +168,7 @@ def calibration_frames(model, views: int = 6):
                 out.append((arrays["rgb"], np.array(boxes, float).reshape(-1, 4)))
         return out
 
-    return Calibration(f"{model.model_hash[:16]}_synth{CALIBRATION_SEED}x{views}", make)
+    return Calibration(f"{model.model_hash[:16]}_synth{CALIBRATION_SEED}x6x{views}", make)
 
 def load_frontend(model, weights=None, config: PipelineConfig = PipelineConfig(), bank=None,
                   progress: bool = False, device="cpu", runtime: str = "auto") -> LearnedFrontEnd:
