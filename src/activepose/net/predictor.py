@@ -37,8 +37,7 @@ log = logging.getLogger(__name__)
 REFINE_TOL = 0.05
 """A mask-refined window is run again only where it moved by more than this share of its side: MEC-Net's training
 windows are jittered by about as much (centre σ ≈ 3.5 % of the side, side ±10 %), so a nearer window is one more
-crop of the kind it was trained on, and running it costs a second pass for the same answer (held-out zigzag bins:
-MEC-Net 288 → 208 ms a view, ADD* 93.5 → 93.1 % of 231 trials)."""
+crop of the kind it was trained on, and a second pass there costs its time for the same answer."""
 INFERENCE_BOX_SCALE = 1.22  # window side / box side: the mean of the training jitter range (1.1, 1.35)
 
 
@@ -326,6 +325,7 @@ def _crop_inputs(pairs, S: int, limit: int = 300) -> list[np.ndarray]:
         out += [c[None].numpy() for c in x]
     step = max(1, len(out) // limit)
     return out[::step][:limit]
+
 
 def _window_moved(a: np.ndarray, b: np.ndarray, tol: float) -> np.ndarray:
     """``(N,)`` whether windows ``b (N, 3)`` (cx, cy, L) differ from ``a`` by more than ``tol`` of ``a``'s side in

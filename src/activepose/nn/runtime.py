@@ -2,9 +2,10 @@
 
 Measured side by side on a 2-core AVX2 CPU (``benchmarks/bench_runtimes.py``: MEC-Net on 1 to 16 crops of
 128², the detector on one 640×480 frame), OpenVINO and onnxruntime took 1.2–1.6× less time than torch, OpenVINO
-without an export step or another package; bf16 is emulated on such CPUs and slower. OpenVINO's int8, quantized
-after training with NNCF on frames of the part's own rendered bins, takes about half fp32's time again
-(MEC-Net at the roofline of fp32 FMA on two AVX2 cores, ~1 GFLOP a crop) at the same accuracy (held-out bins).
+without an export step or another package; bf16 is emulated on such CPUs and slower. MEC-Net in OpenVINO int8,
+quantized after training with NNCF on frames of the part's own rendered bins, takes 0.5–0.7× fp32's time (fp32
+is at the roofline of two AVX2 cores, ~1 GFLOP a crop) at the accuracy of fp32 on held-out bins; the detector
+stays fp32 (its heatmap's peaks did not survive int8).
 Torch stays the reference: :func:`compile_network` with ``runtime="torch"`` returns the module itself, and the
 tests compare the others with it.
 
