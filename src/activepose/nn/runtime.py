@@ -17,9 +17,7 @@ second). GPU inference stays with torch.
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
-import io
 import logging
 import os
 import shutil
@@ -190,20 +188,40 @@ def compile_network(net: torch.nn.Module, example: torch.Tensor, runtime: str, n
     return OpenVINONetwork(compiled, n_outputs, net)
 
 
+_QUANTIZE = """
+import logging, sys, warnings
+import numpy as np, nncf, openvino as ov
+nncf.set_log_level(logging.ERROR)
+warnings.simplefilter("ignore")
+folder = sys.argv[1]
+data = np.load(folder + "/inputs.npy")
+model = ov.Core().read_model(folder + "/fp32.xml")
+q = nncf.quantize(model, nncf.Dataset([x[None] for x in data]), subset_size=len(data))
+ov.save_model(q, folder + "/int8.xml", compress_to_fp16=False)
+"""
+
+
 def _quantize(model, calibration: Calibration, name: str):
-    """``model`` (an OpenVINO model) quantized to int8 by NNCF's post-training quantization on ``calibration``."""
-    import nncf
+    """``model`` (an OpenVINO model) quantized to int8 by NNCF's post-training quantization on ``calibration``, in
+    a child process: NNCF changes process-wide state (logging among it) that the caller's process should not
+    inherit, and draws its own progress bars."""
+    import subprocess
+    import sys
+
+    import numpy as np
+    import openvino as ov
 
     inputs = calibration.make()
     if not inputs:
         raise InputError(f"{name}: no calibration inputs ({calibration.key})")
     log.info("%s: quantizing to int8 on %d calibration inputs (once; cached)", name, len(inputs))
-    nncf.set_log_level(logging.ERROR)
-    # NNCF draws its own progress bars on the console: the user sees the one line above instead
-    with warnings.catch_warnings(), contextlib.redirect_stdout(io.StringIO()), \
-            contextlib.redirect_stderr(io.StringIO()):
-        warnings.simplefilter("ignore")
-        return nncf.quantize(model, nncf.Dataset(inputs), subset_size=len(inputs))
+    with tempfile.TemporaryDirectory(prefix="activepose-int8-") as tmp:
+        np.save(Path(tmp) / "inputs.npy", np.concatenate([np.asarray(x, np.float32) for x in inputs]))
+        ov.save_model(model, Path(tmp) / "fp32.xml", compress_to_fp16=False)
+        done = subprocess.run([sys.executable, "-c", _QUANTIZE, tmp], capture_output=True, text=True)
+        if done.returncode != 0:
+            raise RuntimeError(f"{name}: int8 quantization failed:\n{done.stderr[-2000:]}")
+        return ov.Core().read_model(Path(tmp) / "int8.xml")
 
 
 def _save(ov, model, folder: Path) -> None:
