@@ -18,6 +18,8 @@ second). GPU inference stays with torch.
 from __future__ import annotations
 
 import hashlib
+import importlib.metadata
+import importlib.util
 import logging
 import os
 import shutil
@@ -53,11 +55,8 @@ class Calibration:
 
 
 def _available(module: str) -> bool:
-    try:
-        __import__(module)
-    except ImportError:
-        return False
-    return True
+    # found, not imported: importing NNCF changes process-wide state (it runs in a child process, _quantize)
+    return importlib.util.find_spec(module) is not None
 
 
 def _openvino_available() -> bool:
@@ -162,9 +161,8 @@ def compile_network(net: torch.nn.Module, example: torch.Tensor, runtime: str, n
     net = net.eval()
     key = _key(net, example, name)
     if runtime == "int8":
-        import nncf
-
-        key = hashlib.sha256(f"{key} int8 {nncf.__version__} {calibration.key}".encode()).hexdigest()[:20]
+        nncf_version = importlib.metadata.version("nncf")
+        key = hashlib.sha256(f"{key} int8 {nncf_version} {calibration.key}".encode()).hexdigest()[:20]
     folder = cache_dir("openvino") / f"{name}{'_int8' if runtime == 'int8' else ''}_{key}"
     xml = folder / "model.xml"
     core = ov.Core()
