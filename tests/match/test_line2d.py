@@ -151,6 +151,16 @@ def test_window_grid_rejects_other_windows():
                                [1], [0], (0, 0), [[0, 0]], kernel="fast")
 
 
+def test_window_offsets_are_shared_and_read_only():
+    """Every orientation call asks for the same two windows: one array each, which no caller may change."""
+    a, b = line2d.window_offsets(8, 4), line2d.window_offsets(8.0, 4)
+    assert a is b and not a.flags.writeable
+    with pytest.raises(ValueError):
+        a[0, 0] = 1
+    assert line2d.window_grid(a.astype(float)) == (4, 2)
+    assert line2d.window_grid(a + 0.5) is None  # the same shape, not whole pixels: not a grid
+
+
 def test_screening_gather_equals_scoring_at_zero_shift():
     rng = np.random.default_rng(1)
     responses, xy, labels, n_valid = _random_case(rng)

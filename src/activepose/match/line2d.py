@@ -25,6 +25,7 @@ to test the kernel against. Scores are exactly equal (integer sums, same normali
 
 from __future__ import annotations
 
+import functools
 import logging
 from dataclasses import dataclass
 
@@ -271,12 +272,19 @@ def response_maps(spread_bits: np.ndarray) -> np.ndarray:
 
 
 def window_offsets(radius: int, step: int) -> np.ndarray:
-    """Shifts ``(D, 2)`` int (dx, dy) on a square grid ``-radius..radius`` with ``step``; (0, 0) included."""
-    radius, step = int(radius), max(int(step), 1)
+    """Shifts ``(D, 2)`` int (dx, dy) on a square grid ``-radius..radius`` with ``step``; (0, 0) included.
+    Read-only: the same array for the same arguments (every orientation call asks for two)."""
+    return _window_offsets(int(radius), max(int(step), 1))
+
+
+@functools.lru_cache(maxsize=64)
+def _window_offsets(radius: int, step: int) -> np.ndarray:
     r = np.arange(0, radius + 1, step)
     r = np.unique(np.concatenate([-r, r]))
     dy, dx = np.meshgrid(r, r, indexing="ij")
-    return np.stack([dx.ravel(), dy.ravel()], axis=1).astype(np.int64)
+    out = np.stack([dx.ravel(), dy.ravel()], axis=1).astype(np.int64)
+    out.flags.writeable = False
+    return out
 
 
 def _check_score_args(responses, xy, labels, n_valid, idx, base, window):
@@ -572,6 +580,14 @@ def window_grid(window: np.ndarray) -> tuple[int, int] | None:
     window = np.asarray(window)
     if window.ndim != 2 or window.shape[1] != 2:
         return None
+    if window.dtype.kind not in "iu" and not np.array_equal(window, np.round(window)):
+        return None
+    return _window_grid(np.ascontiguousarray(window, np.int64).tobytes())
+
+
+@functools.lru_cache(maxsize=64)
+def _window_grid(key: bytes) -> tuple[int, int] | None:
+    window = np.frombuffer(key, np.int64).reshape(-1, 2)
     n = int(round(np.sqrt(len(window))))
     if n * n != len(window) or n % 2 == 0:
         return None

@@ -406,13 +406,11 @@ class TemplateBank:
         cos = (self.R_c_o.reshape(-1, 9) @ Q.T - 1.0) / 2.0
         return np.flatnonzero(cos.max(axis=1) > np.cos(np.radians(max_deg)))
 
-    def _aligned(self, R: np.ndarray, others: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """For ``others (M, 3, 3)``: the symmetric copy ``R' S`` closest to ``R`` and its angle's cosine."""
+    def _cos_to(self, R: np.ndarray, others: np.ndarray) -> np.ndarray:
+        """``(M,)`` cosine of the symmetry-aware angle between ``R (3, 3)`` and each of ``others (M, 3, 3)``."""
         # tr(Rᵀ R' S) = <R' , R Sᵀ>_F: one (M, 9) @ (9, S) product scores every template and symmetry.
         Q = (R[None] @ np.swapaxes(self.symmetries, -1, -2)).reshape(-1, 9)
-        tr = others.reshape(-1, 9) @ Q.T
-        k = np.argmax(tr, axis=1)
-        return others @ self.symmetries[k], (tr[np.arange(len(others)), k] - 1.0) / 2.0
+        return ((others.reshape(-1, 9) @ Q.T).max(axis=1) - 1.0) / 2.0
 
     def _top_k(self, idx: np.ndarray, scores: np.ndarray, offs: np.ndarray, top_k: int, p: MatchParams) -> list[Match]:
         order = np.argsort(-scores, kind="stable")
@@ -434,8 +432,7 @@ class TemplateBank:
             chosen.append(int(order[pos]))
             suppressed[pos] = True
             if p.nms_deg > 0:
-                _, cos = self._aligned(R_ord[pos], R_ord[pos:])
-                suppressed[pos:] |= cos > cos_nms
+                suppressed[pos:] |= self._cos_to(R_ord[pos], R_ord[pos:]) > cos_nms
         R_out = R_all[chosen]
         if p.refine_deg > 0 and chosen:
             R_out = self._refine(R_out, R_all, scores, scores[chosen], p)
