@@ -207,3 +207,30 @@ def test_aligner_needs_two_views_with_edges_and_is_shared_by_copies(scene, bank)
     behind = T_w_c[1] @ _T(so3.exp(np.array([0.0, np.pi, 0.0])), [0, 0, 0])  # looks away from the part
     assert pose_view(maps[1], behind, K, t_w_o, bank) is None
     assert copy.deepcopy({"a": aligner})["a"] is aligner
+
+
+def test_truncation_in_edge_map_pixels_keeps_the_cost_at_twice_the_resolution(scene, bank):
+    """The same edge maps at twice the resolution (each edge pixel 2 × 2 image px, as MEC-Net's maps of a large
+    window are): in image px the cost of the true pose grows by half; in the maps' own pixels it stays near the
+    low-resolution cost, and the aligner still ranks a pose 3° and 1 mm off after it. Where the maps' pixel is
+    an image pixel, nothing changes."""
+    R_w_o, t_w_o, T_w_c, maps = scene
+    K2 = K.copy()
+    K2[:2, :2] *= 2.0
+    K2[:2, 2] = 2.0 * K[:2, 2] + 0.5
+    lo = [(e, T, K) for e, T in zip(maps, T_w_c, strict=True)]
+    hi = [(np.kron(e, np.ones((2, 2), np.float32)), T, K2) for e, T in zip(maps, T_w_c, strict=True)]
+    depth = np.median([(np.linalg.inv(T) @ np.r_[t_w_o, 1.0])[2] for T in T_w_c])
+    params = MultiViewParams(iterations=0, polish_iterations=0)
+    plain, scaled = PoseAligner(bank, params), PoseAligner(bank, params, edge_scale_m=depth / K[0, 0])
+    assert scaled.params_at(t_w_o, lo) is params and scaled.params_at(t_w_o, hi).truncate_px == 2 * params.truncate_px
+    off_R = so3.exp(np.radians(3.0) * np.array([0.6, 0.0, 0.8])) @ R_w_o
+    off_t = t_w_o + np.array([0.001, 0.0, 0.0])
+    for R, t in ((R_w_o, t_w_o), (off_R, off_t)):
+        low = plain(R[None], t, lo)[2]
+        assert scaled(R[None], t, lo)[2] == low
+        assert plain(R[None], t, hi)[2] > 1.4 * low
+        assert scaled(R[None], t, hi)[2] == pytest.approx(low, rel=0.2)
+    assert scaled(R_w_o[None], t_w_o, hi)[2] < scaled(off_R[None], off_t, hi)[2]
+    with pytest.raises(ValueError, match="edge_scale_m"):
+        PoseAligner(bank, edge_scale_m=0.0)

@@ -52,7 +52,8 @@ class MultiViewParams:
     """Gauss-Newton steps on the full pose (0: score only); more steps pay up to about 8. Extra spread
     hypotheses are not added: the cost then picks a wrong one as often as it finds a better one."""
     truncate_px: float = 3.0
-    """Chamfer truncation (image px), as :attr:`.refine.RerankParams.truncate_px`."""
+    """Chamfer truncation (image px, or the edge map's own pixels where :class:`PoseAligner` knows them), as
+    :attr:`.refine.RerankParams.truncate_px`."""
     reverse_weight: float = 1.0
     """Weight of the image → model term in the score (see :mod:`.refine`)."""
     damping: float = 1e-2
@@ -135,7 +136,7 @@ def pose_view(edge_map: np.ndarray, T_w_c: np.ndarray, K: np.ndarray, t_w_o: np.
     return None if q is None else PoseView(q, T_c_w, np.asarray(K, float))
 
 
-@functools.lru_cache(maxsize=16)
+@functools.lru_cache(maxsize=64)
 def _rerank_params(params: MultiViewParams) -> RerankParams:
     return params.rerank()
 
@@ -440,7 +441,13 @@ def distinct_rotations_reference(R: np.ndarray, symmetries: np.ndarray, min_deg:
     return R[keep]
 
 
-@functools.lru_cache(maxsize=16)
+@functools.lru_cache(maxsize=64)
+def _scaled_params(params: MultiViewParams, scale: float) -> MultiViewParams:
+    """``params`` with ``truncate_px`` × ``scale`` (:meth:`PoseAligner.params_at`; few scales: cached)."""
+    return replace(params, truncate_px=params.truncate_px * scale)
+
+
+@functools.lru_cache(maxsize=64)
 def _polish_params(params: MultiViewParams) -> MultiViewParams:
     """The parameters of :class:`PoseAligner`'s polishing steps."""
     return replace(params, max_points=params.polish_points, iterations=params.polish_iterations)
@@ -464,12 +471,22 @@ class PoseAligner:
     ``center_o (3,)`` (m, object frame; default the origin): the ``t_w_o`` the aligner is given is the world
     position of this point of the part (the voted centres' point, :func:`~activepose.objects.model.vote_point`);
     each hypothesis starts at ``t_w_o - R_w_o · center_o`` and the result is the object frame's pose.
+
+    ``edge_scale_m`` (m; default ``None``: image pixels): the pixel of the views' edge maps, in image px, is
+    ``f · edge_scale_m / z`` for a part at depth ``z`` seen with focal length ``f`` (px) where that is above one
+    image pixel, as for MEC-Net's maps, predicted over a window about the part's size and resampled to the image.
+    ``params.truncate_px`` is then in those pixels (:meth:`params_at`): the chamfer cost, and every threshold on it,
+    means the same at 640×480 and at 1280×1024, for a near part and a far one.
     """
 
     def __init__(self, bank, params: MultiViewParams = MultiViewParams(), min_views: int = 2,
-                 points_o: np.ndarray | None = None, center_o: np.ndarray | None = None):
+                 points_o: np.ndarray | None = None, center_o: np.ndarray | None = None,
+                 edge_scale_m: float | None = None):
         self.bank = bank
         self.params = params
+        if edge_scale_m is not None and not (np.isfinite(edge_scale_m) and edge_scale_m > 0):
+            raise InputError(f"edge_scale_m must be a positive number of metres or None, got {edge_scale_m}")
+        self.edge_scale_m = edge_scale_m
         self.min_views = int(min_views)
         self.center_o = se3.check_point(center_o, "center_o")
         self.points_o = None
@@ -484,12 +501,30 @@ class PoseAligner:
     def __deepcopy__(self, memo):  # stateless apart from timings: copies of an estimator share it
         return self
 
+    def params_at(self, t_w_o: np.ndarray, views: list) -> MultiViewParams:
+        """The parameters for a part at ``t_w_o (3,)`` (world, m) in ``views``: ``params`` with ``truncate_px`` in
+        edge-map pixels (``edge_scale_m``), the median over the views of their size in image px, in steps of 1/8
+        (the rescue compares the costs of nearby starts: they keep one unit) and never below one image px."""
+        if self.edge_scale_m is None or not views:
+            return self.params
+        T_w_c = np.array([np.asarray(v[1], float) for v in views])
+        z = np.einsum("vi,vi->v", T_w_c[:, :3, 2], t_w_o - T_w_c[:, :3, 3])  # depth along each optical axis
+        f = np.array([0.5 * (np.asarray(v[2])[0, 0] + np.asarray(v[2])[1, 1]) for v in views])
+        ok = z > 1e-6
+        if not ok.any():
+            return self.params
+        scale = np.round(8.0 * float(np.median(f[ok] * self.edge_scale_m / z[ok]))) / 8.0
+        if not scale > 1.0:
+            return self.params
+        return _scaled_params(self.params, float(scale))
+
     def __call__(self, R_w_o: np.ndarray, t_w_o: np.ndarray, views: list):
         t0 = time.perf_counter()
         try:
             R_w_o = np.asarray(R_w_o, float).reshape(-1, 3, 3)
             t_w_o = np.asarray(t_w_o, float).reshape(3)
-            pvs = [pose_view(v[0], v[1], v[2], t_w_o, self.bank, self.params) for v in views]
+            params = self.params_at(t_w_o, views)
+            pvs = [pose_view(v[0], v[1], v[2], t_w_o, self.bank, params) for v in views]
             pvs = [p for p in pvs if p is not None]
             if len(pvs) < self.min_views or len(R_w_o) == 0:
                 return None
@@ -502,10 +537,10 @@ class PoseAligner:
             else:
                 def align(R, t, params):
                     return align_poses(pvs, self.bank, R, t, params)
-            R, t, cost = align(R_w_o, t_w_o - R_w_o @ self.center_o, self.params)
+            R, t, cost = align(R_w_o, t_w_o - R_w_o @ self.center_o, params)
             i = self._choose(R, t, cost, [v for v in views if len(v) > 3 and v[3] is not None])
-            if self.params.polish_iterations > 0:
-                Rp, tp, cp = align(R[i:i + 1], t[i:i + 1], _polish_params(self.params))
+            if params.polish_iterations > 0:
+                Rp, tp, cp = align(R[i:i + 1], t[i:i + 1], _polish_params(params))
                 return Rp[0], tp[0], float(cp[0])
             return R[i], t[i], float(cost[i])
         finally:

@@ -192,6 +192,14 @@ class FramePredictor:
                              f"(known: {', '.join(VOTE_POINTS)})")
         return out
 
+    @property
+    def edge_pixels(self) -> int:
+        """Side, in its own pixels, of the edge map MEC-Net predicts over a window (the decoder's last stage: the
+        crop's side at full resolution, half of it otherwise): a window of side ``L`` image px resolves edges to
+        ``L / edge_pixels`` px, however finely its map is resampled into the image."""
+        c = self.mecnet.cfg
+        return int(c.crop if c.full_res else c.crop // 2)
+
     def use_runtime(self, runtime: str, frames=None) -> None:
         """Run MEC-Net (and the built-in detector) with ``runtime`` (:func:`~activepose.nn.runtime.compile_network`;
         ``"torch"``: the modules themselves). ``frames``: a :class:`~activepose.nn.runtime.Calibration` whose

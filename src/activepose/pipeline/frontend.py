@@ -433,7 +433,20 @@ class LearnedFrontEnd:
         if self.config.multiview is None:
             return None
         points = None if model is None else silhouette_points(model)
-        return PoseAligner(self.bank, self.config.multiview, points_o=points, center_o=self.center_o)
+        return PoseAligner(self.bank, self.config.multiview, points_o=points, center_o=self.center_o,
+                           edge_scale_m=self.edge_scale_m(model))
+
+    def edge_scale_m(self, model=None) -> float | None:
+        """:class:`~activepose.match.multiview.PoseAligner`'s ``edge_scale_m`` of MEC-Net's edge maps: its window
+        (``INFERENCE_BOX_SCALE`` × a box about the part's diameter) over :attr:`FramePredictor.edge_pixels`;
+        ``None`` without the part's diameter."""
+        from activepose.net.predictor import INFERENCE_BOX_SCALE
+
+        diameter = self.bank.meta.get("diameter") if model is None else model.diameter
+        pixels = getattr(self.predictor, "edge_pixels", None)
+        if diameter is None or not pixels:
+            return None
+        return INFERENCE_BOX_SCALE * float(diameter) / pixels
 
     def warmup(self, K: np.ndarray | None = None, size: tuple[int, int] | None = None) -> float:
         """Run every stage once on a synthetic frame of ``size`` ``(W, H)`` (default: the network's input
