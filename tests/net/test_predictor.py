@@ -43,6 +43,33 @@ def test_import_stays_light():
     assert subprocess.run([sys.executable, "-c", code]).returncode == 0
 
 
+def test_windowed_maps_are_the_full_maps_cut_to_their_windows():
+    """paste_windows gives each crop map over its window's image pixels: placed in a full image it is paste_crops'
+    map, a window over the image's edge is cut there, one outside it is empty; the front end's stored map of a
+    window is that of its full map."""
+    import torch
+
+    from activepose.net.predictor import paste_crops, paste_windows
+    from activepose.pipeline.maps import _Edge
+
+    rng = np.random.default_rng(0)
+    maps = torch.from_numpy(rng.random((3, 16, 16)).astype(np.float32))
+    windows = np.array([[20.0, 15.0, 12.0], [2.0, 28.0, 10.0], [100.0, 100.0, 8.0]])  # inside, a corner, outside
+    H, W = 30, 40
+    full, wins = paste_crops(maps, windows, H, W), paste_windows(maps, windows, H, W)
+    for f, (y0, x0, patch) in zip(full, wins, strict=True):
+        assert y0 >= 0 and x0 >= 0 and y0 + patch.shape[0] <= H and x0 + patch.shape[1] <= W
+        placed = np.zeros((H, W), np.float32)
+        placed[y0:y0 + patch.shape[0], x0:x0 + patch.shape[1]] = patch
+        np.testing.assert_array_equal(placed, f)
+        for thin in (False, True):
+            a, ia = _Edge.of(f, thin)
+            b, ib = _Edge.of(patch, thin, origin=(y0, x0))
+            assert (a.y0, a.x0, ia) == (b.y0, b.x0, ib)
+            np.testing.assert_array_equal(a.patch, b.patch)
+    assert full[0].any() and full[1][:, 0].any() and full[1][-1].any() and wins[2][2].size == 0 and not full[2].any()
+
+
 @pytest.fixture(scope="module")
 def predictor():
     from activepose.net import FramePredictor

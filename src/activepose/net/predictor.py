@@ -30,7 +30,7 @@ from .data import crop_tensor, crop_to_image, square_windows, to_input
 from .mecnet import MECNet
 from .voting import VoteConfig, vote
 
-__all__ = ["Detection", "FramePredictor", "paste_crops"]
+__all__ = ["Detection", "FramePredictor", "paste_crops", "paste_windows"]
 
 log = logging.getLogger(__name__)
 
@@ -53,24 +53,47 @@ class Detection:
     """(2,) voted projection of the object origin, image pixels."""
     cov: np.ndarray
     """(2, 2) covariance of ``center``, pixels²."""
-    mask: np.ndarray
-    """(H, W) float32 visible-mask probability (0 outside the crop window)."""
-    edge: np.ndarray
-    """(H, W) float32 edge-map probability (0 outside the crop window)."""
+    mask_window: tuple[int, int, np.ndarray]
+    """``(y0, x0, patch (h, w) float32)``: the visible-mask probability over the crop window's pixels in the image,
+    the patch's top-left pixel at row ``y0``, column ``x0``; 0 elsewhere (:attr:`mask`)."""
+    edge_window: tuple[int, int, np.ndarray]
+    """The edge-map probability, as ``mask_window`` (:attr:`edge`)."""
+    image_size: tuple[int, int]
+    """``(H, W)`` of the image."""
     inliers: int
     """Votes of the best centre hypothesis."""
     det_box: np.ndarray
     """(4,) the box as it came in (the detector's); ``box`` is the mask-refined one when refining."""
 
+    @property
+    def mask(self) -> np.ndarray:
+        """(H, W) float32 visible-mask probability (0 outside the crop window), made on each access."""
+        return _full(self.mask_window, self.image_size)
 
-def paste_crops(maps: torch.Tensor, windows: np.ndarray, H: int, W: int) -> np.ndarray:
-    """Resample crop maps ``(N, S, S)`` back into ``(N, H, W)`` float32 images (0 outside each window)."""
-    N, S = maps.shape[0], maps.shape[-1]
-    out = np.zeros((N, H, W), np.float32)
+    @property
+    def edge(self) -> np.ndarray:
+        """(H, W) float32 edge-map probability (0 outside the crop window), made on each access."""
+        return _full(self.edge_window, self.image_size)
+
+
+def _full(window: tuple[int, int, np.ndarray], size: tuple[int, int]) -> np.ndarray:
+    y0, x0, patch = window
+    out = np.zeros(size, np.float32)
+    out[y0:y0 + patch.shape[0], x0:x0 + patch.shape[1]] = patch
+    return out
+
+
+def paste_windows(maps: torch.Tensor, windows: np.ndarray, H: int, W: int) -> list[tuple[int, int, np.ndarray]]:
+    """Resample crop maps ``(N, S, S)`` into the image pixels of their windows ``(N, 3)`` ``(cx, cy, side)``: per
+    window ``(y0, x0, patch (h, w) float32)``, its part inside an ``H`` × ``W`` image (``(0, 0)`` patch if none).
+    A detection's maps are a window's worth of pixels: at 1280×1024 full-image maps would be 5 MB each."""
+    S = maps.shape[-1]
+    out = []
     for n, (cx, cy, L) in enumerate(np.asarray(windows, np.float64)):
         x0, x1 = max(int(np.floor(cx - L / 2)), 0), min(int(np.ceil(cx + L / 2)), W - 1)
         y0, y1 = max(int(np.floor(cy - L / 2)), 0), min(int(np.ceil(cy + L / 2)), H - 1)
         if x1 < x0 or y1 < y0:
+            out.append((0, 0, np.zeros((0, 0), np.float32)))
             continue
         a = L / S
         xc = (np.arange(x0, x1 + 1) - cx + L / 2) / a - 0.5  # crop pixel coordinates of image pixels
@@ -79,8 +102,15 @@ def paste_crops(maps: torch.Tensor, windows: np.ndarray, H: int, W: int) -> np.n
         gy = torch.as_tensor((2 * yc + 1) / S - 1, dtype=torch.float32)
         g = torch.stack([gx[None, :].expand(len(gy), -1), gy[:, None].expand(-1, len(gx))], -1)[None]
         v = F.grid_sample(maps[n][None, None].float(), g, mode="bilinear", padding_mode="zeros", align_corners=False)
-        out[n, y0:y1 + 1, x0:x1 + 1] = v[0, 0].numpy()
+        out.append((y0, x0, v[0, 0].numpy()))
     return out
+
+
+def paste_crops(maps: torch.Tensor, windows: np.ndarray, H: int, W: int) -> np.ndarray:
+    """Resample crop maps ``(N, S, S)`` back into ``(N, H, W)`` float32 images (0 outside each window):
+    :func:`paste_windows`, each in a full image."""
+    return np.stack([_full(w, (H, W)) for w in paste_windows(maps, windows, H, W)]) if len(maps) else \
+        np.zeros((0, H, W), np.float32)
 
 
 class FramePredictor:
@@ -267,10 +297,11 @@ class FramePredictor:
             log.debug("%d of %d detections without a voted centre dropped", len(boxes) - len(keep), len(boxes))
         if refine and len(keep) > 1:
             keep = _nms(boxes, scores, keep, self.nms_iou)
-        masks = paste_crops(r["prob"][keep], r["win"][keep], H, W)
-        edge_maps = paste_crops(r["edge"][keep], r["win"][keep], H, W)
+        masks = paste_windows(r["prob"][keep], r["win"][keep], H, W)
+        edge_maps = paste_windows(r["edge"][keep], r["win"][keep], H, W)
         dets = [Detection(box=boxes[k], score=float(scores[k]), center=r["center"][k], cov=r["cov"][k],
-                          mask=masks[j], edge=edge_maps[j], inliers=int(r["inliers"][k]), det_box=det_boxes[k])
+                          mask_window=masks[j], edge_window=edge_maps[j], image_size=(H, W),
+                          inliers=int(r["inliers"][k]), det_box=det_boxes[k])
                 for j, k in enumerate(keep)]
         return sorted(dets, key=lambda d: -d.score)
 

@@ -517,10 +517,12 @@ class LearnedFrontEnd:
         edges, masks, inten = [], [], np.ones(D)
         dense_r = self.dense_radius_px
         for i, d in enumerate(dets):
-            e, inten[i] = _Edge.of(np.asarray(d.edge, np.float32), self.config.thin, self.config.ridge_threshold,
-                                   self.config.edge_floor, dense_r)
+            y0, x0, patch = d.edge_window
+            e, inten[i] = _Edge.of(np.asarray(patch, np.float32), self.config.thin, self.config.ridge_threshold,
+                                   self.config.edge_floor, dense_r, origin=(y0, x0))
             edges.append(e)
-            masks.append(_Edge.of(np.asarray(d.mask, np.float32))[0])
+            y0, x0, patch = d.mask_window
+            masks.append(_Edge.of(np.asarray(patch, np.float32), origin=(y0, x0))[0])
         t3 = time.perf_counter()
         ok = np.all(np.isfinite(u), axis=1) & np.all(np.isfinite(cov), axis=(1, 2))
         if not ok.all():

@@ -22,22 +22,24 @@ class _Edge:
 
     @classmethod
     def of(cls, edge: np.ndarray, thin: bool = False, threshold: float = 0.3, floor: float = 0.1,
-           dense_radius_px: float = 0.0) -> tuple[_Edge, float]:
-        """The stored edge map of a full-image ``edge (H, W)`` and its intensity: the mean probability
-        of its pixels above ``floor`` (0 without any). ``thin``: ridges above ``threshold``, with regions
-        denser than ``dense_radius_px`` outlined (see :class:`FrontEndConfig`); else the probability."""
+           dense_radius_px: float = 0.0, origin: tuple[int, int] = (0, 0)) -> tuple[_Edge, float]:
+        """The stored edge map of ``edge (h, w)``, a window of an image whose top-left pixel is at row, column
+        ``origin`` (a full image by default; zero outside it), and its intensity: the mean probability of its
+        pixels above ``floor`` (0 without any). ``thin``: ridges above ``threshold``, with regions denser than
+        ``dense_radius_px`` outlined (see :class:`FrontEndConfig`); else the probability."""
         rows, cols = np.flatnonzero(edge.any(1)), np.flatnonzero(edge.any(0))
         if len(rows) == 0:
             return cls(0, 0, np.zeros((0, 0), np.float32)), 0.0
         patch = edge[rows[0]:rows[-1] + 1, cols[0]:cols[-1] + 1]
         on = patch[patch > floor]
         inten = float(on.mean()) if len(on) else 0.0
+        y0, x0 = int(rows[0]) + int(origin[0]), int(cols[0]) + int(origin[1])
         if not thin:
-            return cls(int(rows[0]), int(cols[0]), patch.copy()), inten
+            return cls(y0, x0, patch.copy()), inten
         out = ridges(patch, threshold)
         if dense_radius_px > 0:
             out = outline_dense_edges(patch, dense_radius_px, 0.5, out).astype(np.float32)
-        return cls(int(rows[0]), int(cols[0]), out), inten
+        return cls(y0, x0, out), inten
 
     def full(self, H: int, W: int) -> np.ndarray:
         out = np.zeros((H, W), np.float32)
