@@ -325,3 +325,25 @@ def test_device_auto_without_cuda_runs_on_the_cpu_and_says_so(tmp_path, capsys, 
                    "--out", str(tmp_path / "o.csv"), "--device", "auto"])
     assert "--device auto: cpu" in caplog.text
     assert rc == 2 and "no_dataset" in capsys.readouterr().err  # past the device, to the missing dataset
+
+
+def test_train_narrows_mecnet_and_exports_with_the_init_detector(tiny_dataset, tmp_path):
+    import torch
+
+    from activepose.net.checkpoint import shipped_weights
+    from activepose.nn.checkpoint import load_file
+
+    out = tmp_path / "narrow.pt"
+    assert main(["train", "--data", str(tiny_dataset), "--out", str(tmp_path / "run"), "--net", "mecnet",
+                 "--init", "builtin", "--decoder-width", "8", "--max-steps", "1", "--mecnet-batch", "4",
+                 "--threads", "1", "--export", str(out), "--quiet"]) == 0
+    got, shipped = load_file(out), load_file(shipped_weights("builtin"))
+    assert got["mecnet"]["arch"]["decoder_width"] == 8
+    assert got["mecnet"]["state"]["head.weight"].shape[1] == 8
+    assert got["detector"]["arch"] == shipped["detector"]["arch"]  # no detector trained: the init's is kept
+    for k, v in shipped["detector"]["state"].items():
+        assert torch.equal(got["detector"]["state"][k], v), k
+    # resumed without the flag: the run's width, not the default
+    assert main(["train", "--data", str(tiny_dataset), "--out", str(tmp_path / "run"), "--net", "mecnet",
+                 "--resume", "--max-steps", "2", "--mecnet-batch", "4", "--threads", "1", "--quiet"]) == 0
+    assert load_file(tmp_path / "run" / "mecnet.pt")["arch"]["decoder_width"] == 8

@@ -64,3 +64,36 @@ def test_loss_weights_scale_each_term():
     assert parts["field"] > 0
     expected = 0.5 * parts["mask"] + 2.0 * parts["edge"] + 7.0 * parts["field"]
     assert float(total.detach()) == pytest.approx(expected, rel=1e-5)
+
+
+def test_a_narrowed_decoder_is_the_wide_one_where_the_dropped_channels_are_dead():
+    from dataclasses import replace
+
+    from activepose.net.mecnet import _DECODER, narrow_decoder_state
+
+    torch.manual_seed(0)
+    cfg = TINY
+    wide = MECNet(cfg).eval()
+    bns = [getattr(wide, name).body[j][1] for name, _ in _DECODER for j in (0, 1)]
+    for bn in bns:  # trained-looking statistics, so a wrong channel shows in the outputs
+        bn.weight.data.uniform_(0.5, 1.5)
+        bn.bias.data.uniform_(-0.2, 0.2)
+        bn.running_mean.uniform_(-0.1, 0.1)
+        bn.running_var.uniform_(0.5, 2.0)
+    x = torch.randn(2, 3, 64, 64)
+    same = MECNet(cfg).eval()
+    same.load_state_dict(narrow_decoder_state(wide.state_dict(), cfg, 8))
+    with torch.no_grad():
+        assert torch.equal(same.head_maps(x), wide.head_maps(x))
+        # a channel whose batch norm gives 0 (γ = β = 0) is 0 after the ReLU: dropping it changes nothing
+        for (_, mult), pair in zip(_DECODER, zip(bns[::2], bns[1::2], strict=True), strict=True):
+            for bn in pair:
+                drop = torch.randperm(bn.weight.shape[0])[: bn.weight.shape[0] - mult * 4]
+                bn.weight.data[drop] = 0.0
+                bn.bias.data[drop] = 0.0
+        narrow = MECNet(replace(cfg, decoder_width=4)).eval()
+        narrow.load_state_dict(narrow_decoder_state(wide.state_dict(), cfg, 4))
+        assert sum(p.numel() for p in narrow.parameters()) < sum(p.numel() for p in wide.parameters())
+        torch.testing.assert_close(narrow.head_maps(x), wide.head_maps(x), atol=1e-5, rtol=1e-4)
+    with pytest.raises(ValueError, match="decoder width 16"):
+        narrow_decoder_state(wide.state_dict(), cfg, 16)

@@ -378,3 +378,22 @@ def test_a_run_stopped_between_checkpoints_resumes_to_the_same_weights(crops, tm
     assert load_file(tmp_path / "stopped.pt")["progress"]["steps"] == 7
     resumed = run(tmp_path / "stopped.pt", resume=True)
     assert all(torch.equal(whole[k], resumed[k]) for k in whole)
+
+
+def test_a_narrower_decoder_trains_from_the_wide_one(tiny_dataset, tmp_path):
+    from dataclasses import asdict, replace
+
+    from activepose.net.mecnet import narrow_decoder_state
+    from activepose.nn.checkpoint import initial_state
+
+    wide_ck = tmp_path / "wide.pt"
+    train_mecnet(tiny_dataset, wide_ck, TrainConfig(max_steps=2, batch=4, **QUIET), TINY, CropSetConfig(crop=64))
+    narrow_cfg = replace(TINY, decoder_width=4)
+    got = initial_state(wide_ck, "mecnet", asdict(narrow_cfg), adapt=lambda st, a: narrow_decoder_state(st, TINY, 4))
+    assert got["head.weight"].shape[1] == 4
+    p = train_mecnet(tiny_dataset, tmp_path / "narrow.pt", TrainConfig(max_steps=1, batch=4, **QUIET), narrow_cfg,
+                     CropSetConfig(crop=64), init=wide_ck)
+    assert p["steps"] == 1 and load_file(tmp_path / "narrow.pt")["arch"]["decoder_width"] == 4
+    with pytest.raises(ValueError, match="differs"):  # wider than the file's: nothing to start from
+        train_mecnet(tiny_dataset, tmp_path / "w16.pt", TrainConfig(max_steps=1, batch=4, **QUIET),
+                     replace(TINY, decoder_width=16), CropSetConfig(crop=64), init=wide_ck)

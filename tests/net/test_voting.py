@@ -75,3 +75,22 @@ def test_empty_mask_is_invalid_not_a_crash():
     assert not bool(r.valid[0]) and torch.isnan(r.center[0]).all()
     with pytest.raises(ValueError):
         vote(prob, field[:, :1])
+
+
+def test_expanded_vote_test_is_the_cosine_test():
+    from activepose.net.voting import _votes_for
+
+    g = torch.Generator().manual_seed(3)
+    hyp = torch.rand(3, 50, 2, generator=g) * 200 - 40  # inside and outside a 128-pixel crop
+    hyp[0, :5] = torch.tensor([1e4, -3e4])  # the far intersections of nearly parallel rays
+    points = torch.rand(3, 300, 2, generator=g) * 128
+    vectors = torch.nn.functional.normalize(torch.randn(3, 300, 2, generator=g), dim=-1)
+    hyp[1, :20] = points[1, :20] + 7.0 * vectors[1, :20]  # hypotheses right on some pixels' rays
+    d = (hyp.unsqueeze(2) - points.unsqueeze(1)).double()
+    cos = (d * vectors.unsqueeze(1).double()).sum(-1) / d.norm(dim=-1).clamp(min=1e-6)
+    got = _votes_for(hyp, points, vectors, 0.99)
+    assert got.sum() > 50
+    differ = got != (cos > 0.99)
+    assert torch.all((cos[differ] - 0.99).abs() < 1e-5)  # only where float32 cannot tell
+    with pytest.raises(ValueError, match="voting parameters"):
+        VoteConfig(cos_threshold=0.0)

@@ -51,6 +51,23 @@ def _crop(text: str) -> int:
     return v
 
 
+def _decoder_width(path) -> int | None:
+    """MEC-Net's decoder width in a weights file or MEC-Net checkpoint (None: no path, or no MEC-Net in it)."""
+    from activepose.nn.checkpoint import load_file
+
+    if path is None or not Path(path).exists():
+        return None
+    ck = load_file(path)  # a file that is not a network: load_file's InputError names it
+    arch = ck.get("mecnet", {}).get("arch") if ck.get("kind") == "weights" else ck.get("arch")
+    return int(arch["decoder_width"]) if ck.get("kind") in ("weights", "mecnet") and arch else None
+
+
+def _kind(path) -> str | None:
+    from activepose.nn.checkpoint import load_file
+
+    return load_file(path).get("kind")
+
+
 def add_arguments(p) -> None:
     from activepose.objects import VOTE_POINTS
 
@@ -77,12 +94,14 @@ def add_arguments(p) -> None:
     p.add_argument("--detector-layers", type=_four_blocks, default=(1, 1, 1, 1), metavar="A,B,C,D",
                    help="ResNet blocks per stage (default 1,1,1,1)")
     p.add_argument("--width", type=positive_int, default=32, metavar="W", help="MEC-Net's ResNet-18 width (default 32)")
+    p.add_argument("--decoder-width", type=positive_int, metavar="W",
+                   help="MEC-Net's decoder width (default --init's)")
     p.add_argument("--vote-point", choices=VOTE_POINTS, default="origin", metavar="P",
                    help=f"MEC-Net's vote point: {' or '.join(VOTE_POINTS)} (default origin)")
     p.add_argument("--mecnet-loss-weights", type=_three_floats, default=(1.0, 1.0, 1.0), metavar="M,E,F",
                    help="mask, edge, field loss weights (default 1,1,1)")
     p.add_argument("--box-jitter", type=_box_jitter, metavar="F",
-                   help="std of box side offsets / box size (CropSetConfig's)")
+                   help="box side offset std / box size")
     p.add_argument("--lr", type=positive_float, metavar="LR", help="peak AdamW learning rate")
     p.add_argument("--checkpoint-every", type=positive_float, default=120.0, metavar="S",
                    help="seconds between checkpoints (default 120)")
@@ -134,7 +153,8 @@ def run(args) -> int:
         log.info("detector: %d steps in %.1f min -> %s", got["steps"], got["elapsed_s"] / 60, det_ck)
     if args.net in ("mecnet", "both"):
         cfg = TrainConfig(minutes=args.mecnet_minutes, batch=args.mecnet_batch, **common)
-        net_cfg = MECNetConfig(encoder=ResNetConfig(width=args.width))
+        width = args.decoder_width or _decoder_width(mec_ck if args.resume else init) or 32
+        net_cfg = MECNetConfig(encoder=ResNetConfig(width=args.width), decoder_width=width)
         crops = CropSetConfig(crop=net_cfg.crop)
         if args.box_jitter is not None:
             crops = replace(crops, box_jitter=args.box_jitter)
@@ -145,6 +165,10 @@ def run(args) -> int:
     if args.net == "calibrate":
         calibrate_checkpoint(args.data, mec_ck, cache=out / "crop_cache", progress=not args.quiet)
     if args.export:
-        export_weights(det_ck, mec_ck, args.export)
+        det_src = det_ck
+        if not det_ck.exists() and args.net == "mecnet" and init is not None and _kind(init) == "weights":
+            det_src = init  # MEC-Net alone fine-tuned from a weights file: its detector goes with it
+            log.info("no %s: the detector of %s is exported", det_ck, init)
+        export_weights(det_src, mec_ck, args.export)
         log.info("wrote weights %s (%.1f MB)", args.export, Path(args.export).stat().st_size / 1e6)
     return 0

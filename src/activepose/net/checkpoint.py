@@ -89,10 +89,17 @@ def load_checked_state(net, kind: str, state: dict, source: str = "checkpoint"):
 def export_weights(detector_ckpt: str | os.PathLike, mecnet_ckpt: str | os.PathLike, out: str | os.PathLike) -> dict:
     """Write a shipped weights file from two training checkpoints (packed, gzipped).
 
-    The detector must have been trained on every part MEC-Net was (the same ones, or more: a detector
-    of several parts serves a MEC-Net fine-tuned on some of them); the file is then for MEC-Net's part(s).
+    ``detector_ckpt`` may be a weights file: its detector is kept (MEC-Net alone was fine-tuned). The detector
+    must have been trained on every part MEC-Net was (the same ones, or more: a detector of several parts serves
+    a MEC-Net fine-tuned on some of them); the file is then for MEC-Net's part(s).
     """
     det, mec = load_file(detector_ckpt), load_file(mecnet_ckpt)
+    det_summary = None
+    if det.get("kind") == "weights" and "detector" in det:
+        det_summary = det.get("train", {}).get("detector", {})
+        det = {"kind": "detector", "part": det["part"], "parts": det.get("parts", [det["part"]]),
+               "model_hash": det.get("model_hash"), "arch": det["detector"]["arch"],
+               "state": unpack_state(det["detector"]["state"])}
     if det.get("kind") != "detector" or mec.get("kind") != "mecnet":
         raise InputError("export_weights needs a detector checkpoint and a mecnet checkpoint")
     det_parts, mec_parts = det.get("parts", [det["part"]]), mec.get("parts", [mec["part"]])
@@ -111,7 +118,7 @@ def export_weights(detector_ckpt: str | os.PathLike, mecnet_ckpt: str | os.PathL
                     "cov_scale": float(mec["cov_scale"]),
                     "edge_dense_radius_px": float(mec.get("edge_dense_radius_px", 0.0)),
                     "vote_point": str(mec.get("vote_point", "origin"))},
-         "train": {"detector": _summary(det), "mecnet": _summary(mec)}}
+         "train": {"detector": _summary(det) if det_summary is None else det_summary, "mecnet": _summary(mec)}}
     atomic_save(w, out, compress=True)
     return w
 

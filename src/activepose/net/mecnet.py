@@ -18,7 +18,7 @@ from activepose.errors import InputError
 from ..nn.layers import UpBlock, conv_bn_relu
 from ..nn.resnet import ResNetConfig, ResNetEncoder
 
-__all__ = ["MECNetConfig", "MECNet", "MECNetOutput", "mecnet_loss", "masked_field_loss"]
+__all__ = ["MECNetConfig", "MECNet", "MECNetOutput", "mecnet_loss", "masked_field_loss", "narrow_decoder_state"]
 
 
 @dataclass(frozen=True)
@@ -94,6 +94,42 @@ class MECNet(nn.Module):
         if not self.cfg.full_res:
             o = F.interpolate(o, size=(s, s), mode="bilinear", align_corners=False)
         return o
+
+
+_DECODER = (("up16", 4), ("up8", 2), ("up4", 2), ("up2", 1))
+"""The decoder's blocks, fine to coarse reversed, and their output width in units of ``decoder_width``."""
+
+
+def narrow_decoder_state(state: dict, cfg: MECNetConfig, width: int) -> dict:
+    """The state of a MEC-Net of ``cfg`` with ``decoder_width=width`` (at most ``cfg``'s) made from ``state``,
+    a state of ``cfg``'s network: each decoder convolution keeps the output channels whose batch norm has
+    the largest |γ| (network slimming, Liu et al. 2017), the convolution after it the matching input channels;
+    the encoder is kept whole. A start for fine-tuning: the narrower network's outputs are not the wider's.
+    """
+    if cfg.full_res:
+        raise InputError("narrowing a full-resolution decoder (full_res=True) is not supported")
+    if not 1 <= width <= cfg.decoder_width:
+        raise InputError(f"decoder width {width}: expected 1 to the network's {cfg.decoder_width}")
+    out = dict(state)
+    kept = None  # channels kept of the previous block's output (None: the encoder's, all of them)
+    n_up = 0  # the previous block's output channels, in the wide network
+    for name, mult in _DECODER:
+        for j in (0, 1):
+            conv, bn = f"{name}.body.{j}.0.weight", f"{name}.body.{j}.1."
+            w = state[conv]
+            if kept is None:
+                cols = torch.arange(w.shape[1])
+            elif j == 0:  # input: the upsampled previous output, then the encoder's skip (whole)
+                cols = torch.cat([kept, torch.arange(n_up, w.shape[1])])
+            else:
+                cols = kept
+            kept = torch.sort(state[bn + "weight"].abs().topk(mult * width).indices).values
+            out[conv] = w[kept][:, cols].clone()
+            for k in ("weight", "bias", "running_mean", "running_var"):
+                out[bn + k] = state[bn + k][kept].clone()
+        n_up = mult * cfg.decoder_width
+    out["head.weight"] = state["head.weight"][:, kept].clone()
+    return out
 
 
 def mecnet_loss(out: MECNetOutput, mask: torch.Tensor, edge: torch.Tensor, field: torch.Tensor,

@@ -17,7 +17,7 @@ from ..nn.checkpoint import MISSING_KEY_DEFAULTS, arch_dict, atomic_save, initia
 from ..nn.datasets import as_datasets, dataset_part, training_part
 from ..nn.precision import bf16_is_native
 from ..nn.train import TrainConfig, fit, split_scenes
-from .checkpoint import build_network
+from .checkpoint import build_network, mecnet_config_from_arch
 from .data import (
     AugmentConfig,
     CropSet,
@@ -28,7 +28,7 @@ from .data import (
     field_targets,
     to_input,
 )
-from .mecnet import MECNet, MECNetConfig, mecnet_loss
+from .mecnet import MECNet, MECNetConfig, mecnet_loss, narrow_decoder_state
 from .voting import VoteConfig, vote
 
 __all__ = ["train_mecnet", "calibrate_cov", "calibrate_checkpoint", "evaluate_crops"]
@@ -132,6 +132,16 @@ def _calibrate_and_evaluate(model: MECNet, val: CropSet, vote_cfg: VoteConfig | 
     return _cov_scale(d2), {"mask_iou": float(np.mean(iou))}
 
 
+def _narrowed(state: dict, arch: dict, cfg: MECNetConfig) -> dict | None:
+    """``state`` of a MEC-Net of ``arch`` narrowed to ``cfg``'s decoder width, where that is the only difference."""
+    src = mecnet_config_from_arch(arch)
+    if src.decoder_width <= cfg.decoder_width or replace(src, decoder_width=cfg.decoder_width) != cfg:
+        return None
+    log.info("MEC-Net: decoder narrowed from width %d to %d (channels of the largest batch-norm scale kept)",
+             src.decoder_width, cfg.decoder_width)
+    return narrow_decoder_state(state, src, cfg.decoder_width)
+
+
 def train_mecnet(dataset, checkpoint: str | os.PathLike, cfg: TrainConfig | None = None,
                  net_cfg: MECNetConfig | None = None, crops: CropSetConfig | None = None,
                  aug: AugmentConfig | None = None,
@@ -176,7 +186,8 @@ def train_mecnet(dataset, checkpoint: str | os.PathLike, cfg: TrainConfig | None
             "edge_dense_radius_px": float(crops.dense_radius_px), "loss_weights": list(lw),
             "vote_point": crops.vote_point, "box_jitter": float(crops.box_jitter)}
     if init is not None:
-        model.load_state_dict(initial_state(init, "mecnet", meta["arch"], fresh=model.state_dict()))
+        model.load_state_dict(initial_state(init, "mecnet", meta["arch"], fresh=model.state_dict(),
+                                            adapt=lambda st, a: _narrowed(st, a, net_cfg)))
         meta["init"] = str(init)
     sample = _crop_sampler(train_set, cfg.batch, aug, net_cfg.crop)
 

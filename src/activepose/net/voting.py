@@ -56,7 +56,8 @@ class VoteConfig:
     there, and without it a handful of pixels next to the centre would carry all the weight."""
 
     def __post_init__(self):
-        if self.max_pixels < 2 or self.hypotheses < 1 or not 0 < self.good_ratio <= 1:
+        if (self.max_pixels < 2 or self.hypotheses < 1 or not 0 < self.good_ratio <= 1
+                or not 0 < self.cos_threshold < 1):
             raise InputError(f"bad voting parameters {self}")
         if self.covariance not in ("fisher", "spread"):
             raise InputError(f"covariance must be 'fisher' or 'spread', got {self.covariance!r}")
@@ -125,9 +126,7 @@ def vote_from_samples(points: torch.Tensor, vectors: torch.Tensor, valid: torch.
     ok = ok & (s > 0) & (t > 0) & valid.gather(1, gi) & valid.gather(1, gj) & (gi != gj)
     hyp = pi + s.unsqueeze(-1) * vi  # (B, H, 2)
 
-    d = hyp.unsqueeze(2) - points.unsqueeze(1)  # (B, H, P, 2)
-    cos = (d * vectors.unsqueeze(1)).sum(-1) / d.norm(dim=-1).clamp(min=1e-6)
-    votes = ((cos > cfg.cos_threshold) & valid.unsqueeze(1)).sum(-1).float()
+    votes = (_votes_for(hyp, points, vectors, cfg.cos_threshold) & valid.unsqueeze(1)).sum(-1).float()
     votes = torch.where(ok, votes, torch.zeros_like(votes))
     best = votes.max(1).values
     good = ok & (votes >= cfg.good_ratio * best.unsqueeze(1)) & (votes > 0)
@@ -147,6 +146,17 @@ def vote_from_samples(points: torch.Tensor, vectors: torch.Tensor, valid: torch.
     mean = torch.where(res_valid.unsqueeze(-1), mean, nan)
     cov = torch.where(res_valid.view(B, 1, 1), cov, torch.full_like(cov, float("nan")))
     return VoteResult(center=mean, cov=cov, inliers=best, valid=res_valid)
+
+
+def _votes_for(hyp: torch.Tensor, points: torch.Tensor, vectors: torch.Tensor, cos_threshold: float) -> torch.Tensor:
+    """``(B, H, P)`` bool: the vector of pixel p points at hypothesis h, cos(h − p, v_p) > ``cos_threshold`` (> 0).
+
+    Written as d·v > 0 and (d·v)² > c²|d|² with d·v and |d|² expanded into (B, H, 2) × (B, 2, P) products:
+    no (B, H, P, 2) array of differences and no square root, which made this the voting's largest cost."""
+    dv = torch.baddbmm(-(points * vectors).sum(-1).unsqueeze(1), hyp, vectors.transpose(1, 2))
+    sq = (hyp * hyp).sum(-1, keepdim=True) + (points * points).sum(-1).unsqueeze(1)
+    d2 = torch.baddbmm(sq, hyp, points.transpose(1, 2), alpha=-2.0).clamp_(min=1e-12)
+    return (dv > 0) & (dv * dv > (cos_threshold * cos_threshold) * d2)
 
 
 def _refine(u0, points, vectors, valid, ok, cfg: VoteConfig):

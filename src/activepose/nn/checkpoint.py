@@ -12,6 +12,7 @@ import gzip
 import io
 import os
 import re
+from collections.abc import Callable
 from dataclasses import asdict
 from pathlib import Path
 
@@ -64,7 +65,8 @@ def load_file(path: str | os.PathLike) -> dict:
     return obj
 
 
-def initial_state(path: str | os.PathLike, kind: str, arch: dict, fresh: dict | None = None) -> dict:
+def initial_state(path: str | os.PathLike, kind: str, arch: dict, fresh: dict | None = None,
+                  adapt: Callable[[dict, dict], dict | None] | None = None) -> dict:
     """State of the ``kind`` network in a weights file or training checkpoint, to start training from
     (fine-tuning); InputError if it holds no such network or its architecture differs from ``arch``.
 
@@ -73,6 +75,9 @@ def initial_state(path: str | os.PathLike, kind: str, arch: dict, fresh: dict | 
     blocks fill their places and each added block keeps ``fresh``'s, which a new
     :class:`~activepose.nn.resnet.ResNetEncoder` initialises as the identity, so the deeper network starts as
     the file's network to the bit.
+
+    ``adapt(state, file_arch)``: the state for ``arch`` made from the file's of another architecture, or
+    ``None`` where it cannot be (e.g. MEC-Net's decoder narrowed, :func:`~activepose.net.mecnet.narrow_decoder_state`).
     """
     ck = load_file(path)
     if ck.get("kind") == "weights":
@@ -94,6 +99,9 @@ def initial_state(path: str | os.PathLike, kind: str, arch: dict, fresh: dict | 
     dst_layers = [int(n) for n in arch.get("encoder", {}).get("layers", ())]
     if weights_arch(net_arch) == weights_arch(arch):
         return state
+    adapted = None if adapt is None else adapt(state, net_arch)
+    if adapted is not None:
+        return adapted
     deeper = (fresh is not None and len(src_layers) == len(dst_layers) == 4
               and all(d >= s for s, d in zip(src_layers, dst_layers, strict=True))
               and weights_arch(net_arch, dst_layers) == weights_arch(arch, dst_layers))
