@@ -10,7 +10,8 @@ random score in [0.5, 1]: *near-identical* (one pose, 1° of noise: one componen
 the fast path again (its times are the two passes together, so that both implementations share the machine's
 load; calls are not interleaved, which would let the reference's large arrays evict the fast path's).
 Reported: the median ms per call over a window of ``--window`` calls around calls 10, 100, 1,000 and the
-last, and whether the two ended with the same components. One thread for numpy. Not run by CI.
+last, the first read after the last call (``components``: the fast path refits there what it moved by single
+steps), and whether the two ended with the same components. One thread for numpy. Not run by CI.
 
 Writes benchmarks/results/mixture.md (atomically).
 """
@@ -102,16 +103,22 @@ def main() -> None:
         mixes = {"fast": mixture.OrientationMixture(np.eye(3)[None]),
                  "reference": mixture._ReferenceMixture(np.eye(3)[None])}
         ms = {"fast": [timed_run(mixes["fast"], calls)], "reference": [timed_run(mixes["reference"], calls)]}
-        ms["fast"].append(timed_run(mixture.OrientationMixture(np.eye(3)[None]), calls))
+        again = mixture.OrientationMixture(np.eye(3)[None])
+        ms["fast"].append(timed_run(again, calls))
+        read_ms = {}
+        for name, mix in (("fast", again), ("reference", mixes["reference"])):
+            t0 = time.perf_counter()
+            mix.components  # noqa: B018 - the read is what is timed
+            read_ms[name] = 1e3 * (time.perf_counter() - t0)
         ms = {name: np.stack(v) for name, v in ms.items()}
         med = {name: [window_median(v, c, args.window) for c in at] for name, v in ms.items()}
         n_comp = len(mixes["fast"].components)
         for name in mixes:
             m = med[name]
             rows.append(f"| {kind} | {name} | " + " | ".join(f"{x:.3f}" for x in m)
-                        + f" | {m[-1] / m[0]:.1f}× | {n_comp} |")
+                        + f" | {m[-1] / m[0]:.1f}× | {read_ms[name]:.2f} | {n_comp} |")
         ratio = [r / f for r, f in zip(med["reference"], med["fast"], strict=True)]
-        rows.append(f"| {kind} | reference / fast | " + " | ".join(f"{x:.0f}×" for x in ratio) + " | | |")
+        rows.append(f"| {kind} | reference / fast | " + " | ".join(f"{x:.0f}×" for x in ratio) + " | | | |")
         checks.append(f"* {kind}: same components at the end: {same_components(mixes['fast'], mixes['reference'])}.")
         print(rows[-3], rows[-2], rows[-1], checks[-1], sep="\n", file=sys.stderr)
 
@@ -124,13 +131,16 @@ def main() -> None:
         "",
         f"Median ms per call over {args.window} calls around each call number, in one run: the fast path over the "
         "whole sequence, the reference (`mixture._ReferenceMixture`, the one-object `MixtureBank` that "
-        "`OrientationMixture` used to be), then the fast path again (both of its passes in its medians). "
+        "`OrientationMixture` used to be), then the fast path again (both of its passes in its medians); the first "
+        "read: `components` once after the last call (the second fast pass's; the fast path refits there the "
+        "components it moved by single Gauss-Newton steps). "
         "Near-identical: one pose with 1° of noise; scattered: uniformly random rotations; no symmetry, random "
         f"cameras, scores in [0.5, 1], seed {args.seed}. Other work ran on the machine: compare within a row and "
         "the ratios, not across runs.",
         "",
-        "| sequence | implementation | " + " | ".join(f"call {c:,}" for c in at) + f" | {at[-1]:,} / 10 | components |",
-        "|---|---|" + "---|" * len(at) + "---|---|",
+        "| sequence | implementation | " + " | ".join(f"call {c:,}" for c in at)
+        + f" | {at[-1]:,} / 10 | first read ms | components |",
+        "|---|---|" + "---|" * len(at) + "---|---|---|",
         *rows,
         "",
         *checks,

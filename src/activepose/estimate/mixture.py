@@ -4,8 +4,9 @@ The rules are :class:`~activepose.estimate.orientation.MixtureBank`'s (paper §3
 learnt between calls: each measurement's closest component, each component's symmetry-expanded rotation, and the
 pairs close enough to merge. It updates them only for the components that moved, in compiled kernels (numba,
 cached on disk, compiled on first use). A call therefore costs the same whatever the number of components, plus
-one pass over the members of the component it refits. ``_ReferenceMixture``, the interface on a one-object
-bank as it used to be, is the reference it is tested against.
+one pass over the members of the component it refits; a large component takes one Gauss-Newton step instead and
+is refitted when its count doubles and before a read (:data:`INCREMENTAL_MIN`). ``_ReferenceMixture``, the
+interface on a one-object bank as it used to be, is the reference it is tested against.
 """
 
 from __future__ import annotations
@@ -47,6 +48,14 @@ def _world_measurement(R_c_o, T_w_c, score, rigid_ok=None) -> tuple[np.ndarray, 
     return T_w_c[:3, :3] @ R_c_o, score
 
 
+INCREMENTAL_MIN = 32
+"""Members from which a measurement that a component accepts moves it by one Gauss-Newton step from the kept
+information (the other members' gradient is zero at the last fit) instead of a refit over every member. The
+component is refitted over all its members when its count has doubled since its last refit, and before any read
+(:meth:`_SingleMixture.components`, :meth:`~_SingleMixture.best`), so what a caller sees is the refit's; a call
+then costs the same at the 10th member as at the 2,000th."""
+
+
 class _SingleMixture:
     """One object's max-mixture under :class:`MixtureBank`'s rules, at a cost per measurement that does not grow
     with the number of components.
@@ -61,7 +70,8 @@ class _SingleMixture:
       components lie within the merge distance (``close``, with the pair count ``n_close``).
 
     Components keep the bank's row numbering (appended, never reused): ties between equal scores and the
-    order of merges depend on it. A component's Gauss-Newton runs over its members only.
+    order of merges depend on it. A component's Gauss-Newton runs over its members only, and for a large one
+    only now and then (:data:`INCREMENTAL_MIN`).
     """
 
     def __init__(self, symmetries, gate_deg: float, sigma_deg: float | None):
@@ -77,6 +87,7 @@ class _SingleMixture:
         self.n_alive = 0
         self.n_close = 0
         self.stale: set[int] = set()
+        self.stepped: set[int] = set()  # components moved by single steps since their last refit
         self._grow_measurements(16)
         self._grow_components(8)
 
@@ -98,13 +109,17 @@ class _SingleMixture:
         nc, nS = self.nc, len(self.S)
         R = np.tile(np.eye(3), (cap, 1, 1))
         H = np.zeros((cap, 3, 3))
+        info = np.zeros((cap, 3, 3))  # Σ w JᵀJ, without the σ's scale
+        n_fit = np.zeros(cap, dtype=int)  # members at the last refit
         K = np.zeros((cap, 9 * nS))
         alive = np.zeros(cap, dtype=bool)
         close = np.zeros((cap, cap), dtype=bool)
         if nc:
             R[:nc], H[:nc], K[:nc], alive[:nc] = self.R[:nc], self.H[:nc], self.K[:nc], self.alive[:nc]
+            info[:nc], n_fit[:nc] = self.info[:nc], self.n_fit[:nc]
             close[:nc, :nc] = self.close[:nc, :nc]
         self.R, self.H, self.K, self.alive, self.close = R, H, K, alive, close
+        self.info, self.n_fit = info, n_fit
         self.R9 = R.reshape(cap, 9)
 
     def _set_mean(self, c: int, R: np.ndarray) -> None:
@@ -135,9 +150,36 @@ class _SingleMixture:
             self.alive[c] = True
             self._set_mean(c, M)
         self.assign[n] = c
+        if accepted and not self.multimodal and self.n_fit[c] >= INCREMENTAL_MIN:
+            members = int(np.count_nonzero(self.assign[: self.n] == c))
+            if members < 2 * self.n_fit[c] and self._step(c, n):
+                self._reassign()
+                return accepted
         self._optimise([c])
         self._reassign()
         return accepted
+
+    def _step(self, c: int, k: int) -> bool:
+        """Move component ``c`` by one Gauss-Newton step for its new member ``k``: its other members' gradient is
+        taken as zero (their fit's) and their information as kept; the error is second order in the step. False
+        (nothing done) where the member lies beyond 90° of the mean."""
+        R_new, info = np.empty((1, 3, 3)), np.empty((3, 3))
+        if not _kernels().step(self.R[c], self.m9[k], self.w[k], self.S, self.info[c], R_new[0], info):
+            return False
+        _kernels().polar(R_new)
+        self._set_mean(c, R_new[0])
+        self.info[c] = info
+        self.H[c] = info * self.info_scale
+        self.stepped.add(c)
+        self.stale.add(c)
+        self.n_close += _kernels().pairs(self.R9[: self.nc], self.K, c, self.alive, self.merge, self.close)
+        return True
+
+    def settle(self) -> None:
+        """Refit the components moved by single steps over all their members (before a read)."""
+        if self.stepped:
+            self._optimise(sorted(self.stepped))
+            self._reassign()
 
     def _optimise(self, comps) -> None:
         """``MixtureBank._optimise``: refit each alive component of ``comps`` to its members; drop empty ones."""
@@ -167,7 +209,9 @@ class _SingleMixture:
                 if cost2[k] < cost[0] - 1e-12:
                     R, H = R2[k], H2[k]
             self._set_mean(c, R)
+            self.info[c], self.n_fit[c] = H, len(members)
             self.H[c] = H * self.info_scale
+            self.stepped.discard(c)
             self.stale.add(c)
             self.n_close += _kernels().pairs(self.R9[: self.nc], self.K, c, self.alive, self.merge, self.close)
 
@@ -192,6 +236,7 @@ class _SingleMixture:
             self.alive[c] = False
             self.n_alive -= 1
             self.stale.discard(c)
+            self.stepped.discard(c)
             self.n_close += _kernels().pairs(self.R9[: self.nc], self.K, c, self.alive, self.merge, self.close)
         rows = np.flatnonzero(np.isin(self.near[: self.n], comps))
         if len(rows):
@@ -243,6 +288,7 @@ class _SingleMixture:
 
     def components(self) -> list[Component]:
         """``MixtureBank.components``: heaviest first."""
+        self.settle()
         rows = np.flatnonzero(self.alive[: self.nc])
         if len(rows) == 0:
             return []
@@ -263,6 +309,7 @@ class _SingleMixture:
 
     def best(self) -> np.ndarray | None:
         """Mean ``(3, 3)`` of the heaviest component (first row on ties), ``None`` before any measurement."""
+        self.settle()
         rows = np.flatnonzero(self.alive[: self.nc])
         if len(rows) == 0:
             return None

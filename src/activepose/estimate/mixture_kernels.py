@@ -386,6 +386,60 @@ def _k_moves(n, near, assign, c_near, c_cur, gate):  # pragma: no cover - compil
     return out[:m]
 
 
+def _k_step(R, m, w, S, info, R_out, info_out):  # pragma: no cover - compiled
+    """One Gauss-Newton step of the mean ``R (3, 3)`` for one more measurement ``m (9,)`` (a row of ``M``) of weight
+    ``w``, the other members' gradient taken as zero and their information ``info (3, 3)`` as kept: ``info_out =
+    info + w JᵀJ``, ``R_out = exp(-info_out⁻¹ w Jᵀ r) R`` (not re-orthonormalised: ``_k_polar``), with ``r``, ``J``
+    of :func:`~activepose.estimate.orientation.symmetric_residual` / ``orientation_jacobian``. Returns False (and
+    writes nothing) for a residual beyond π/2, where the caller refits instead."""
+    nS = S.shape[0]
+    A = np.empty((3, 3))  # Mᵀ R
+    for i in range(3):
+        for j in range(3):
+            A[i, j] = m[i] * R[0, j] + m[3 + i] * R[1, j] + m[6 + i] * R[2, j]
+    best, jb = -np.inf, 0
+    for k in range(nS):
+        t = 0.0
+        for a in range(3):
+            for b in range(3):
+                t += S[k, a, b] * A[a, b]
+        if t > best:
+            best, jb = t, k
+    E = np.empty((3, 3))  # S_jᵀ Mᵀ R
+    for i in range(3):
+        for j in range(3):
+            E[i, j] = S[jb, 0, i] * A[0, j] + S[jb, 1, i] * A[1, j] + S[jb, 2, i] * A[2, j]
+    cs = 0.5 * (E[0, 0] + E[1, 1] + E[2, 2] - 1.0)
+    if cs < 0.0:
+        return False
+    v0, v1, v2 = 0.5 * (E[2, 1] - E[1, 2]), 0.5 * (E[0, 2] - E[2, 0]), 0.5 * (E[1, 0] - E[0, 1])
+    sn = np.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
+    th = np.arctan2(sn, cs)
+    f = th / sn if sn > 1e-12 else 1.0
+    r = np.array([v0 * f, v1 * f, v2 * f])
+    if th < 1e-4:
+        c = 1.0 / 12.0 + th * th / 720.0
+    else:
+        c = 1.0 / (th * th) - np.cos(0.5 * th) / (2.0 * th * np.sin(0.5 * th))
+    W = np.array([[0.0, -r[2], r[1]], [r[2], 0.0, -r[0]], [-r[1], r[0], 0.0]])
+    Ji = np.eye(3) + 0.5 * W + c * (W @ W)  # J_r⁻¹(r)
+    J = Ji @ R.T
+    H = info + w * (J.T @ J)
+    g = w * (J.T @ r)
+    d = -np.linalg.solve(H, g)
+    t2 = d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
+    t = np.sqrt(t2)
+    D = np.array([[0.0, -d[2], d[1]], [d[2], 0.0, -d[0]], [-d[1], d[0], 0.0]])
+    if t < 1e-8:
+        a, b = 1.0 - t2 / 6.0, 0.5 - t2 / 24.0
+    else:
+        a, b = np.sin(t) / t, (1.0 - np.cos(t)) / t2
+    X = (np.eye(3) + a * D + b * (D @ D)) @ R
+    R_out[:, :] = X
+    info_out[:, :] = H
+    return True
+
+
 _KERNELS = None
 
 
@@ -398,5 +452,5 @@ def _kernels():
         jit = numba.njit(cache=True, nogil=True)
         _KERNELS = SimpleNamespace(rigid_ok=jit(_k_rigid_ok), polar=jit(_k_polar), gauss_newton=jit(_k_gauss_newton),
                                    refresh=jit(_k_refresh), column=jit(_k_column), pairs=jit(_k_pairs),
-                                   moves=jit(_k_moves))
+                                   moves=jit(_k_moves), step=jit(_k_step))
     return _KERNELS
