@@ -77,15 +77,24 @@ def test_empty_mask_is_invalid_not_a_crash():
         vote(prob, field[:, :1])
 
 
+def so3_2d(angle):
+    """``(N, 2, 2)`` rotations of the plane by ``angle (N,)`` rad."""
+    c, s = torch.cos(angle), torch.sin(angle)
+    return torch.stack([torch.stack([c, -s], -1), torch.stack([s, c], -1)], -2)
+
+
 def test_expanded_vote_test_is_the_cosine_test():
     from activepose.net.voting import _votes_for
 
     g = torch.Generator().manual_seed(3)
-    hyp = torch.rand(3, 50, 2, generator=g) * 200 - 40  # inside and outside a 128-pixel crop
+    hyp = torch.rand(3, 300, 2, generator=g) * 200 - 40  # inside and outside a 128-pixel crop
     hyp[0, :5] = torch.tensor([1e4, -3e4])  # the far intersections of nearly parallel rays
     points = torch.rand(3, 300, 2, generator=g) * 128
     vectors = torch.nn.functional.normalize(torch.randn(3, 300, 2, generator=g), dim=-1)
     hyp[1, :20] = points[1, :20] + 7.0 * vectors[1, :20]  # hypotheses right on some pixels' rays
+    # and a pixel or two from others, near the threshold's angle: there |d|² expanded would lose the answer
+    turn = so3_2d(torch.rand(300, generator=g) * 0.3 - 0.15)
+    hyp[2] = points[2] + (1.0 + torch.rand(300, 1, generator=g)) * (turn @ vectors[2, :, :, None])[..., 0]
     d = (hyp.unsqueeze(2) - points.unsqueeze(1)).double()
     cos = (d * vectors.unsqueeze(1).double()).sum(-1) / d.norm(dim=-1).clamp(min=1e-6)
     got = _votes_for(hyp, points, vectors, 0.99)

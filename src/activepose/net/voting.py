@@ -151,12 +151,15 @@ def vote_from_samples(points: torch.Tensor, vectors: torch.Tensor, valid: torch.
 def _votes_for(hyp: torch.Tensor, points: torch.Tensor, vectors: torch.Tensor, cos_threshold: float) -> torch.Tensor:
     """``(B, H, P)`` bool: the vector of pixel p points at hypothesis h, cos(h − p, v_p) > ``cos_threshold`` (> 0).
 
-    Written as d·v > 0 and (d·v)² > c²|d|² with d·v and |d|² expanded into (B, H, 2) × (B, 2, P) products:
-    no (B, H, P, 2) array of differences and no square root, which made this the voting's largest cost."""
-    dv = torch.baddbmm(-(points * vectors).sum(-1).unsqueeze(1), hyp, vectors.transpose(1, 2))
-    sq = (hyp * hyp).sum(-1, keepdim=True) + (points * points).sum(-1).unsqueeze(1)
-    d2 = torch.baddbmm(sq, hyp, points.transpose(1, 2), alpha=-2.0).clamp_(min=1e-12)
-    return (dv > 0) & (dv * dv > (cos_threshold * cos_threshold) * d2)
+    With d = h − p, ``a = d·v`` and ``b = d·n`` (``n`` the vector turned 90°) as (B, H, 2) × (B, 2, P) products:
+    cos > c ⇔ a > 0 and (1 − c²) a² > c² b². No (B, H, P, 2) array of differences and no square root, which made
+    this the voting's largest cost; each product is a difference of terms of the crop's size, so it is exact to
+    ~1e-5 px whatever |d| (|d|² expanded the same way would lose the pixels next to the hypothesis)."""
+    normals = torch.stack([-vectors[..., 1], vectors[..., 0]], -1)
+    a = torch.baddbmm(-(points * vectors).sum(-1).unsqueeze(1), hyp, vectors.transpose(1, 2))
+    b = torch.baddbmm(-(points * normals).sum(-1).unsqueeze(1), hyp, normals.transpose(1, 2))
+    c2 = cos_threshold * cos_threshold
+    return (a > 0) & ((1.0 - c2) * (a * a) > c2 * (b * b))
 
 
 def _refine(u0, points, vectors, valid, ok, cfg: VoteConfig):
