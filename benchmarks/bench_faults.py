@@ -682,7 +682,7 @@ class CliTarget:
             (act, "--target", ["abc", "-1"]), (act, "--entropy-threshold", [*floats, "-1"]),
             (trn, "--detector-batch", pos), (trn, "--mecnet-batch", pos), (trn, "--threads", pos),
             (trn, "--detector-minutes", [*floats, "-1"]), (trn, "--mecnet-minutes", [*floats, "-1"]),
-            (trn, "--lr", [*floats, "-1", "0"]), (trn, "--max-steps", [*ints, "0"]),
+            (trn, "--lr", [*floats, "-1", "0"]), (trn, "--max-steps", ints),
             (trn, "--detector-crop", [*ints, "0", "33"]), (trn, "--detector-scale", [*floats, "-1", "0"]),
             (trn, "--detector-width", [*ints, "0"]), (trn, "--width", [*ints, "0"]),
             (trn, "--detector-layers", ["1,1,1", "a,b,c,d", "0,0,0,0", "-1,1,1,1"]),

@@ -347,3 +347,23 @@ def test_train_narrows_mecnet_and_exports_with_the_init_detector(tiny_dataset, t
     assert main(["train", "--data", str(tiny_dataset), "--out", str(tmp_path / "run"), "--net", "mecnet",
                  "--resume", "--max-steps", "2", "--mecnet-batch", "4", "--threads", "1", "--quiet"]) == 0
     assert load_file(tmp_path / "run" / "mecnet.pt")["arch"]["decoder_width"] == 8
+
+
+def test_train_zero_steps_writes_the_init_network_as_a_checkpoint(tiny_dataset, tmp_path):
+    """``--max-steps 0``: the ``--init`` file's network as a training checkpoint, untrained (docs/training.md's
+    recipes take the detector of a weights file so)."""
+    import torch
+
+    from activepose.net.checkpoint import shipped_weights
+    from activepose.nn.checkpoint import load_file, unpack_state
+
+    run = tmp_path / "run"
+    assert main(["train", "--data", str(tiny_dataset), "--out", str(run), "--net", "mecnet", "--init", "builtin",
+                 "--max-steps", "0", "--threads", "1", "--quiet"]) == 0
+    got = load_file(run / "mecnet.pt")
+    shipped = unpack_state(load_file(shipped_weights("builtin"))["mecnet"]["state"])
+    assert got["progress"]["steps"] == 0
+    for k, v in shipped.items():
+        assert torch.equal(got["state"][k].float(), v), k
+    with pytest.raises(SystemExit):  # argparse: "expected a whole number >= 0"
+        main(["train", "--data", str(tiny_dataset), "--out", str(run), "--max-steps", "-1", "--quiet"])

@@ -105,7 +105,7 @@ def add_arguments(p) -> None:
     p.add_argument("--lr", type=positive_float, metavar="LR", help="peak AdamW learning rate")
     p.add_argument("--checkpoint-every", type=positive_float, default=120.0, metavar="S",
                    help="seconds between checkpoints (default 120)")
-    p.add_argument("--max-steps", type=positive_int, metavar="N", help="stop after N steps (quick checks)")
+    p.add_argument("--max-steps", type=index, metavar="N", help="stop after N steps (0: --init as a checkpoint)")
     add_device(p)
     p.add_argument("--threads", type=positive_int, default=2, metavar="N", help="torch CPU threads (default 2)")
     p.add_argument("--seed", type=index, default=0, help="seed of the data order and the initial weights")
