@@ -38,7 +38,7 @@ from activepose.net.data import (
 from activepose.net.mecnet import MECNetConfig
 from activepose.net.train import _crop_sampler
 from activepose.net.voting import VoteConfig
-from activepose.nn.checkpoint import atomic_save, initial_state, load_file, unpack_state
+from activepose.nn.checkpoint import atomic_save, initial_state, load_file, network_arch, unpack_state
 from activepose.nn.datasets import training_part
 from activepose.nn.precision import bf16_is_native
 from activepose.nn.train import TrainConfig, fit, split_scenes
@@ -147,8 +147,8 @@ def train_pvnet(dataset: str | os.PathLike, run_dir: str | os.PathLike, minutes:
                 raise InputError(f"init {init}: no such weights file, nor shipped weights of that name")
             path = shipped_weights(str(init))
         ck = load_file(path)
-        arch = ck["mecnet"]["arch"] if ck.get("kind") == "weights" and "mecnet" in ck else ck.get("arch")
-        if not isinstance(arch, dict):
+        arch = network_arch(ck, "mecnet")
+        if arch is None:
             raise InputError(f"{path}: no MEC-Net network to start from")
         net_cfg = mecnet_config_from_arch(arch)
         mec_state = initial_state(path, "mecnet", arch)

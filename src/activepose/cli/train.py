@@ -53,13 +53,12 @@ def _crop(text: str) -> int:
 
 def _decoder_width(path) -> int | None:
     """MEC-Net's decoder width in a weights file or MEC-Net checkpoint (None: no path, or no MEC-Net in it)."""
-    from activepose.nn.checkpoint import load_file
+    from activepose.nn.checkpoint import load_file, network_arch
 
     if path is None or not Path(path).exists():
         return None
-    ck = load_file(path)  # a file that is not a network: load_file's InputError names it
-    arch = ck.get("mecnet", {}).get("arch") if ck.get("kind") == "weights" else ck.get("arch")
-    return int(arch["decoder_width"]) if ck.get("kind") in ("weights", "mecnet") and arch else None
+    arch = network_arch(load_file(path), "mecnet")  # a file that is not a network: load_file's InputError names it
+    return None if arch is None else int(arch["decoder_width"])
 
 
 def _kind(path) -> str | None:

@@ -22,8 +22,8 @@ from activepose.errors import InputError
 
 from ..io import atomic_path
 
-__all__ = ["FORMAT", "MISSING_KEY_DEFAULTS", "atomic_save", "load_file", "arch_dict", "pack_state", "unpack_state",
-           "initial_state"]
+__all__ = ["FORMAT", "MISSING_KEY_DEFAULTS", "atomic_save", "load_file", "arch_dict", "network_arch", "pack_state",
+           "unpack_state", "initial_state"]
 
 FORMAT = "activepose-net/1"
 
@@ -114,6 +114,14 @@ def initial_state(path: str | os.PathLike, kind: str, arch: dict, fresh: dict | 
         if m is None or int(m.group(2)) < src_layers[int(m.group(1))]:
             raise InputError(f"{path}: {k} of the deeper {kind} is not in an added block")
     return {**state, **{k: fresh[k] for k in added}}
+
+
+def network_arch(ck: dict, kind: str) -> dict | None:
+    """The architecture dict of the ``kind`` network in a loaded weights file or training checkpoint (``None``: it
+    holds no such network)."""
+    arch = ck.get(kind, {}).get("arch") if ck.get("kind") == "weights" else ck.get("arch") if ck.get("kind") == kind \
+        else None
+    return arch if isinstance(arch, dict) else None
 
 
 def pack_state(state: dict, min_numel: int = 4096) -> dict:
