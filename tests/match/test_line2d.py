@@ -209,10 +209,11 @@ def test_kernels_are_cacheable_module_globals_and_import_is_numba_free():
        st.integers(-6, 6), st.integers(-6, 6), st.integers(1, 9))
 def test_screening_from_precomputed_runs_equals_the_reference(seed, step, k, H, W, sx, sy, max_f):
     """The screening of a bank at one shift from grid_runs (some templates reach past the layout: the general
-    kernel takes those) gives the reference's best scores and first best shifts."""
+    kernel takes those) gives the reference's best scores and first best shifts, also for responses whose sums
+    would pass a byte (the word kernel's sums; not LINE-2D's maps, at most 4)."""
     rng = np.random.default_rng(seed)
     responses, xy, labels, n_valid = _random_case(rng, N=12, F=9, H=H, W=W)
-    responses = np.minimum(responses, 1 + (seed % 4))  # ties too
+    responses = np.minimum(responses, 1 + (seed % 4)) * (60 if seed % 5 == 0 else 1)  # ties too
     win = line2d.window_offsets(k * step, step)
     shift = np.array([sx, sy])
     run, inside = line2d.grid_runs(xy, labels, n_valid, H, W, win, shift, max_f)

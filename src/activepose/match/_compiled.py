@@ -131,15 +131,17 @@ def score(resp, xy, labels, n_valid, idx, base, window, max_f, out):  # pragma: 
 @numba.njit(cache=True, nogil=True, boundscheck=False)
 def grid_layout(resp, s, k):  # pragma: no cover - compiled
     # score_grid's layout of (8, H, W) maps for shifts (2k+1)² on a grid of step s (LINE-MOD's linearised
-    # memory, one step further): lin[b, py, px, yc, xc, i] = resp[b, (yc + i - pad) s + py, (xc - pad) s + px],
-    # zero where that pixel is outside the maps. A feature at (x, y) then reads its (2k+1)² shifts as one
-    # contiguous run: lin[b, y % s, x % s, y // s + pad - k, x // s + pad - k + j, i] over j, i.
+    # memory, one step further): lin[b, py, px, yc, xc, i] = resp[b, (yc + i - pad) s + py, (xc - pad) s + px]
+    # for i < 2k+1, zero where that pixel is outside the maps and in the block's padding. A feature at (x, y)
+    # then reads its (2k+1)² shifts as one contiguous run of 2k+1 blocks: lin[b, y % s, x % s,
+    # y // s + pad - k, x // s + pad - k + j, i] over j, i. A block is padded to whole 8-byte words so that
+    # screen_grid adds a block's 2k+1 bytes as one word.
     n_bins, H, W = resp.shape
     n = 2 * k + 1
     pad = k + 1
     hc = (H + s - 1) // s + 2 * pad
     wc = (W + s - 1) // s + 2 * pad
-    lin = np.zeros((n_bins, s, s, hc, wc, n), np.uint8)
+    lin = np.zeros((n_bins, s, s, hc, wc, 8 * ((n + 7) // 8)), np.uint8)
     for b in range(n_bins):
         for py in range(s):
             for px in range(s):
@@ -158,14 +160,15 @@ def grid_layout(resp, s, k):  # pragma: no cover - compiled
 @numba.njit(cache=True, nogil=True, boundscheck=False)
 def score_grid(lin, xy, labels, n_valid, idx, base, k, max_f, out, best, arg):  # pragma: no cover - compiled
     # `score` for the window line2d.window_offsets(k * s, s) on grid_layout(resp, s, k): the same sums,
-    # 2-3x faster on a bank's screening at +-16 px: the contiguous run vectorises,
+    # 2-3x faster on a bank's screening at +-16 px: each block's contiguous run vectorises,
     # where `score` gathers (2k+1)² scattered bytes per feature. Only a window that leaves the padded
     # layout is bounds-checked, and what lies outside it is outside the maps, which counts 0 as in the
     # reference. uint16 sums: a feature adds at most 4 and a template has far fewer than 2**14 features.
     # `out (M, D)` gets every score, or, when it has no rows, `best (M,)` and `arg (M,)` get each
     # template's best and its first shift in window order (np.argmax's), without the (M, D) array a
     # whole bank's screening would fill.
-    _, s, _, hc, wc, n = lin.shape
+    _, s, _, hc, wc, B = lin.shape
+    n = 2 * k + 1
     pad = k + 1
     nn = n * n
     every = out.shape[0] > 0
@@ -182,9 +185,11 @@ def score_grid(lin, xy, labels, n_valid, idx, base, k, max_f, out, best, arg):  
             y0 = y // s + pad - k
             plane = (np.int64(labels[t, f]) * s + y % s) * s + x % s
             if x0 >= 0 and x0 + n <= wc and y0 >= 0 and y0 + n <= hc:
-                r = np.uint64(((plane * hc + y0) * wc + x0) * n)  # unsigned: no wraparound test, so it vectorises
-                for q in range(nn):
-                    acc[q] += flat[r + np.uint64(q)]
+                r = np.uint64(((plane * hc + y0) * wc + x0) * B)  # unsigned: no wraparound test, so it vectorises
+                for j in range(n):
+                    rj = r + np.uint64(j * B)
+                    for i in range(n):
+                        acc[j * n + i] += flat[rj + np.uint64(i)]
             else:
                 for j in range(n):
                     xx = x0 + j
@@ -192,7 +197,7 @@ def score_grid(lin, xy, labels, n_valid, idx, base, k, max_f, out, best, arg):  
                         for i in range(n):
                             yy = y0 + i
                             if 0 <= yy < hc:
-                                acc[j * n + i] += flat[((plane * hc + yy) * wc + xx) * n]
+                                acc[j * n + i] += flat[((plane * hc + yy) * wc + xx) * B]
         sc = 1.0 / (4.0 * F) if F > 0 else 0.0
         if every:
             for i in range(n):
@@ -209,26 +214,57 @@ def score_grid(lin, xy, labels, n_valid, idx, base, k, max_f, out, best, arg):  
 
 
 @numba.njit(cache=True, nogil=True, boundscheck=False)
-def screen_grid(flat, run, n_valid, templates, max_f, n, best, arg):  # pragma: no cover - compiled
-    # score_grid's best/arg for templates all at one base shift, whose features' runs `run (N, F)` (the flat
-    # index of each feature's first shift in the layout, fixed by the bank, the grid and the shift) lie inside
-    # the padded layout: the per-feature index arithmetic and bounds tests are done once per bank, not per query.
-    nn = n * n
-    acc = np.zeros(nn, np.uint16)
+def screen_grid(words, run, n_valid, templates, max_f, n, best, arg):  # pragma: no cover - compiled
+    # score_grid's best/arg for templates all at one base shift, on grid_layout's maps as 8-byte words
+    # `words`, whose features' runs `run (N, F)` (the word index of each feature's first block, fixed by the bank,
+    # the grid and the shift) lie inside the padded layout: the per-feature index arithmetic and bounds tests are
+    # done once per bank, not per query. A block's 2k+1 shifts are the bytes of one word, so one word add sums
+    # them all: the caller makes sure no byte's sum passes 255 (a feature adds at most 4). For 2k+1 <= 7 the
+    # block sums are locals: in an array, each feature's adds would wait on the previous feature's stores
+    # (2x slower at 3x3 shifts).
+    nw = (n + 7) // 8
+    acc = np.zeros(n * nw, np.uint64)
     for m in range(templates.shape[0]):
         t = templates[m]
         F = min(n_valid[t], max_f)
-        acc[:] = 0
-        for f in range(F):
-            r = np.uint64(run[t, f])
-            for q in range(nn):
-                acc[q] += flat[r + np.uint64(q)]
+        if n <= 7:
+            a0 = a1 = a2 = a3 = a4 = a5 = a6 = np.uint64(0)
+            for f in range(F):  # the tests on n are loop-invariant: compiled as one loop per n
+                r = np.uint64(run[t, f])
+                a0 += words[r]
+                if n > 1:
+                    a1 += words[r + np.uint64(1)]
+                    a2 += words[r + np.uint64(2)]
+                    if n > 3:
+                        a3 += words[r + np.uint64(3)]
+                        a4 += words[r + np.uint64(4)]
+                        if n > 5:
+                            a5 += words[r + np.uint64(5)]
+                            a6 += words[r + np.uint64(6)]
+            acc[0] = a0
+            if n > 1:
+                acc[1] = a1
+                acc[2] = a2
+                if n > 3:
+                    acc[3] = a3
+                    acc[4] = a4
+                    if n > 5:
+                        acc[5] = a5
+                        acc[6] = a6
+        else:
+            acc[:] = 0
+            for f in range(F):
+                r = np.uint64(run[t, f])
+                for q in range(n * nw):
+                    acc[q] += words[r + np.uint64(q)]
         sc = 1.0 / (4.0 * F) if F > 0 else 0.0
         top, at = -1, 0
         for i in range(n):
+            w, sh = i // 8, np.uint64(8 * (i % 8))
             for j in range(n):
-                if acc[j * n + i] > top:  # window order, the first of equal sums (np.argmax's), as score_grid
-                    top, at = np.int64(acc[j * n + i]), i * n + j
+                v = np.int64((acc[j * nw + w] >> sh) & np.uint64(0xFF))
+                if v > top:  # window order, the first of equal sums (np.argmax's), as score_grid
+                    top, at = v, i * n + j
         best[m] = top * sc
         arg[m] = at
 

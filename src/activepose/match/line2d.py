@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import functools
 import logging
+import sys
 from dataclasses import dataclass
 
 import numpy as np
@@ -518,7 +519,8 @@ def grid_runs(xy: np.ndarray, labels: np.ndarray, n_valid: np.ndarray, height: i
               shift=(0, 0), max_features: int | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Where each feature's shifts start in the grid layout of ``(8, height, width)`` maps for a ``window`` of
     :func:`window_offsets` (:func:`~activepose.match._compiled.grid_layout`), for templates ``xy (N, F, 2)``,
-    ``labels (N, F)`` placed at ``shift (2,)``: ``run (N, F) int64`` flat indices, and ``inside (N,)``, whether
+    ``labels (N, F)`` placed at ``shift (2,)``: ``run (N, F) int64`` indices of 8-byte words, and ``inside (N,)``,
+    whether
     every used feature's window lies inside the padded layout (the others need the general kernel). Fixed by
     the bank, the window and the shift: computed once, it spares each query the index arithmetic
     (:func:`best_scores_grid`)."""
@@ -529,6 +531,7 @@ def grid_runs(xy: np.ndarray, labels: np.ndarray, n_valid: np.ndarray, height: i
     xy = np.asarray(xy)
     F = xy.shape[1] if max_features is None else min(int(max_features), xy.shape[1])
     s, n, pad = int(step), 2 * int(k) + 1, int(k) + 1
+    words = (n + 7) // 8  # per block of the layout
     hc = (int(height) + s - 1) // s + 2 * pad
     wc = (int(width) + s - 1) // s + 2 * pad
     x = xy[:, :F, 0].astype(np.int64) + int(shift[0])
@@ -537,7 +540,9 @@ def grid_runs(xy: np.ndarray, labels: np.ndarray, n_valid: np.ndarray, height: i
     plane = (np.asarray(labels)[:, :F].astype(np.int64) * s + y % s) * s + x % s
     used = np.arange(F)[None] < np.asarray(n_valid)[:, None]
     fits = (x0 >= 0) & (x0 + n <= wc) & (y0 >= 0) & (y0 + n <= hc)
-    run = np.where(fits & used, ((plane * hc + y0) * wc + x0) * n, 0)
+    run = np.where(fits & used, ((plane * hc + y0) * wc + x0) * words, 0)
+    if run.size and run.max() < 2**31:  # half the memory the screening streams through per query
+        run = run.astype(np.int32)
     return run, np.all(fits | ~used, axis=1)
 
 
@@ -558,11 +563,15 @@ def best_scores_grid(responses: np.ndarray, run: np.ndarray, inside: np.ndarray,
     max_f = xy.shape[1] if max_features is None else int(max_features)
     lin = layout(responses, step, k)
     best, arg = np.zeros(len(idx), np.float32), np.zeros(len(idx), np.int64)
-    fast = np.asarray(inside)[idx]
+    # The word kernel sums a block's shifts as the bytes of one word: no byte may pass 255, and the bytes must
+    # be in the words' order. Otherwise every template takes the general kernel.
+    F = min(max_f, xy.shape[1])
+    bytewise = sys.byteorder == "little" and (len(idx) == 0 or int(responses.max(initial=0)) * F <= 255)
+    fast = np.asarray(inside)[idx] & bytewise
     if fast.any():
         b, a = np.zeros(int(fast.sum()), np.float32), np.zeros(int(fast.sum()), np.int64)
-        screen_grid(lin.reshape(-1), run, np.ascontiguousarray(n_valid, dtype=np.int32), idx[fast], max_f,
-                    2 * k + 1, b, a)
+        screen_grid(lin.reshape(-1).view(np.uint64), run, np.ascontiguousarray(n_valid, dtype=np.int32), idx[fast],
+                    max_f, 2 * k + 1, b, a)
         best[fast], arg[fast] = b, a
     if not fast.all():
         rest = idx[~fast]
