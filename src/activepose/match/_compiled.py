@@ -106,24 +106,33 @@ def score(resp, xy, labels, n_valid, idx, base, window, max_f, out):  # pragma: 
         wx_lo, wx_hi = min(wx_lo, window[d, 0]), max(wx_hi, window[d, 0])
         wy_lo, wy_hi = min(wy_lo, window[d, 1]), max(wy_hi, window[d, 1])
     acc = np.empty(D, np.int64)
+    rows = np.empty(xy.shape[1], np.int64)
     for m in range(idx.shape[0]):
         n = idx[m]
         F = min(n_valid[n], max_f)
         for d in range(D):
             acc[d] = 0
+        k = 0
         for f in range(F):
             x = np.int64(xy[n, f, 0]) + base[m, 0]
             y = np.int64(xy[n, f, 1]) + base[m, 1]
             plane = np.int64(labels[n, f]) * (H * W)
             if x + wx_lo >= 0 and x + wx_hi < W and y + wy_lo >= 0 and y + wy_hi < H:
-                r = plane + y * W + x
-                for d in range(D):
-                    acc[d] += flat[r + woff[d]]
+                rows[k] = plane + y * W + x
+                k += 1
             else:  # the window reaches past the map: outside counts 0, as in the reference
                 for d in range(D):
                     xd, yd = x + window[d, 0], y + window[d, 1]
                     if 0 <= xd < W and 0 <= yd < H:
                         acc[d] += flat[plane + yd * W + xd]
+        # Shift by shift over the features whose window lies inside: one sum in a register per shift, where
+        # adding feature by feature into acc made each add wait on the previous feature's store.
+        for d in range(D):
+            o = woff[d]
+            a = np.int64(0)
+            for i in range(k):
+                a += flat[rows[i] + o]
+            acc[d] += a
         s = 1.0 / (4.0 * F) if F > 0 else 0.0
         for d in range(D):
             out[m, d] = acc[d] * s
@@ -446,13 +455,14 @@ def refine_score(dist, gx, gy, ox, oy, Kf, R, t, pts, nval, qpts, tau, w_rev, it
     k = R.shape[0]
     A = np.empty((5, 5))
     b = np.empty(5)
-    J = np.empty(5)
     uv = np.empty((pts.shape[1], 2))
     for hh in range(k):
         P = nval[hh]
         for _ in range(iters):
-            A[:] = 0.0
-            b[:] = 0.0
+            # The normal equations' sums in locals: in A and b each point's adds waited on the previous point's
+            # stores.
+            a00 = a01 = a02 = a03 = a04 = a11 = a12 = a13 = a14 = a22 = a23 = a24 = a33 = a34 = a44 = 0.0
+            b0 = b1 = b2 = b3 = b4 = 0.0
             for p in range(P):
                 q0 = R[hh, 0, 0] * pts[hh, p, 0] + R[hh, 0, 1] * pts[hh, p, 1] + R[hh, 0, 2] * pts[hh, p, 2]
                 q1 = R[hh, 1, 0] * pts[hh, p, 0] + R[hh, 1, 1] * pts[hh, p, 1] + R[hh, 1, 2] * pts[hh, p, 2]
@@ -461,17 +471,36 @@ def refine_score(dist, gx, gy, ox, oy, Kf, R, t, pts, nval, qpts, tau, w_rev, it
                                                  q0 + t[hh, 0], q1 + t[hh, 1], q2 + t[hh, 2])
                 if not ok:
                     continue
-                J[0] = q1 * p2 - q2 * p1
-                J[1] = q2 * p0 - q0 * p2
-                J[2] = q0 * p1 - q1 * p0
-                J[3] = p0
-                J[4] = p1
-                for i in range(5):
-                    b[i] += J[i] * d
-                    for j in range(i, 5):  # upper triangle; mirrored below
-                        A[i, j] += J[i] * J[j]
-            for i in range(5):
-                b[i] = -b[i]
+                j0 = q1 * p2 - q2 * p1
+                j1 = q2 * p0 - q0 * p2
+                j2 = q0 * p1 - q1 * p0
+                b0 += j0 * d
+                b1 += j1 * d
+                b2 += j2 * d
+                b3 += p0 * d
+                b4 += p1 * d
+                a00 += j0 * j0
+                a01 += j0 * j1
+                a02 += j0 * j2
+                a03 += j0 * p0
+                a04 += j0 * p1
+                a11 += j1 * j1
+                a12 += j1 * j2
+                a13 += j1 * p0
+                a14 += j1 * p1
+                a22 += j2 * j2
+                a23 += j2 * p0
+                a24 += j2 * p1
+                a33 += p0 * p0
+                a34 += p0 * p1
+                a44 += p1 * p1
+            b[0], b[1], b[2], b[3], b[4] = -b0, -b1, -b2, -b3, -b4
+            A[0, 0], A[0, 1], A[0, 2], A[0, 3], A[0, 4] = a00, a01, a02, a03, a04
+            A[1, 1], A[1, 2], A[1, 3], A[1, 4] = a11, a12, a13, a14
+            A[2, 2], A[2, 3], A[2, 4] = a22, a23, a24
+            A[3, 3], A[3, 4] = a33, a34
+            A[4, 4] = a44
+            for i in range(5):  # the lower triangle mirrors the upper
                 for j in range(i):
                     A[i, j] = A[j, i]
             diag = np.empty(5)
