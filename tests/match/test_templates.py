@@ -250,3 +250,33 @@ def test_search_near_a_hypothesis_stays_near_it_and_finds_the_pose_there(bank, r
     far = estimate_orientation(e, t, K, wide, top_k=3, near=(R_wrong, 15.0))
     assert far and all(_err_deg(m.R_c_o, R_wrong, zigzag.symmetries) < 25.0 for m in far)
     assert far[0].score < near[0].score
+
+
+@pytest.mark.parametrize("two_fold", [False, True])
+def test_compiled_nms_keeps_what_the_reference_keeps_and_grid_neighbours_count_as_one(bank, two_fold):
+    """The compiled greedy NMS against the numpy one on runs of consecutive templates (a view's in-plane rolls,
+    exactly one step apart) with tied scores; at an NMS angle of one roll step no two kept hypotheses are that
+    close, whatever the last bit of their products."""
+    import copy
+
+    b = copy.copy(bank)
+    if two_fold:
+        b.symmetries = np.stack([np.eye(3), so3.exp(np.array([0.0, 0.0, np.pi]))])
+    step = 360.0 / SMALL.n_inplane
+    rng = np.random.default_rng(7)
+    for trial in range(12):
+        start = int(rng.integers(0, len(b) - 300))
+        idx = np.arange(start, start + 300)
+        scores = np.round(rng.uniform(0.3, 0.9, len(idx)), 2)  # ties
+        offs = np.zeros((len(idx), 2))
+        for nms_deg in (0.0, 10.0, step):
+            for top_k in (1, 5, 16):
+                got = [m.template for m in b._top_k(idx, scores, offs, top_k, MatchParams(nms_deg=nms_deg))]
+                ref = [m.template for m in b._top_k(idx, scores, offs, top_k,
+                                                    MatchParams(nms_deg=nms_deg, backend="reference"))]
+                assert got == ref, (trial, nms_deg, top_k)
+                if nms_deg == step and len(got) > 1:
+                    R = b.R_c_o[got]
+                    ang = np.degrees(so3.angle_between(R[:, None, None], R[None, :, None] @ b.symmetries[None, None]))
+                    ang = ang.min(-1)[~np.eye(len(got), dtype=bool)]
+                    assert ang.min() > step + 1e-6

@@ -288,6 +288,42 @@ def screen(flat_resp, flat_idx, n_valid, max_f, out):  # pragma: no cover - comp
         out[n] = acc / (4.0 * F) if F > 0 else 0.0
 
 
+# Greedy NMS of LINE-2D's hypotheses over the part's symmetries (TemplateBank._top_k).
+
+@numba.njit(cache=True, nogil=True, boundscheck=False)
+def nms_symmetric(R, syms, cos_nms, suppress, top_k, out):  # pragma: no cover - compiled; TemplateBank._nms_reference
+    # R (M, 3, 3) best first: each is kept unless a kept one lies within the angle (its symmetric cosine above
+    # cos_nms); up to top_k kept, their positions into out. Returns how many.
+    M, S = R.shape[0], syms.shape[0]
+    Q = np.empty((max(top_k, 1), S, 3, 3))  # R_kept S_sᵀ: tr(R_iᵀ R_kept S_sᵀ) = <R_i, Q>_F
+    n = 0
+    for i in range(M):
+        if n >= top_k:
+            break
+        keep = True
+        if suppress:
+            for a in range(n):
+                best = -np.inf
+                for s in range(S):
+                    tr = 0.0
+                    for u in range(3):
+                        for v in range(3):
+                            tr += R[i, u, v] * Q[a, s, u, v]
+                    best = max(best, tr)
+                if (best - 1.0) / 2.0 > cos_nms:
+                    keep = False
+                    break
+        if keep:
+            out[n] = i
+            for s in range(S):
+                for u in range(3):
+                    for v in range(3):
+                        Q[n, s, u, v] = (R[i, u, 0] * syms[s, v, 0] + R[i, u, 1] * syms[s, v, 1]
+                                         + R[i, u, 2] * syms[s, v, 2])
+            n += 1
+    return n
+
+
 # Binary closing by the 4-neighbour cross (multiview.closing).
 
 @numba.njit(cache=True, nogil=True, boundscheck=False)

@@ -6,7 +6,7 @@ edge points, in-plane rolls). Matching screens, then scores. Every template is s
 which also absorbs a few pixels of translation error); the best ``candidates`` are then scored with all
 their features at the finer spread over a window of shifts. ``exhaustive=True`` scores every template in
 full instead (plain LINE-2D). A coarse-to-fine rotation hierarchy is not used: a 15° roll moves the RoI's
-rim by 13 px, more than a coarse spread forgives. Each of the top-k (at least ``nms_deg`` apart) is then
+rim by 13 px, more than a coarse spread forgives. Each of the top-k (more than ``nms_deg`` apart) is then
 refined to the score-weighted mean of the scored templates within ``refine_deg`` of it, an estimate
 between the grid points (~8.6° × 10°).
 
@@ -77,7 +77,8 @@ class MatchParams:
     search_step: int = 2
     """Step of that shift grid (px)."""
     nms_deg: float = 10.0
-    """Top-k results are at least this far apart (symmetry-aware), so they are distinct hypotheses."""
+    """Top-k results are more than this far apart (symmetry-aware), so they are distinct hypotheses; templates
+    exactly this far apart (in-plane neighbours at a 10° step) count as one."""
     refine_deg: float = 16.0
     """Each result is refined to the score-weighted mean of the scored templates within this angle
     (symmetry-aware) of it: an estimate between grid points. 0 turns refinement off."""
@@ -95,6 +96,21 @@ class MatchParams:
             raise InputError(f"backend must be 'numba' or 'reference', got {self.backend!r}")
         if self.candidates < 1:
             raise InputError(f"candidates must be >= 1, got {self.candidates}")
+
+
+def _nms_cosine(nms_deg: float) -> float:
+    """The symmetric cosine above which NMS suppresses: templates exactly ``nms_deg`` apart (neighbours on a grid of
+    that step) are suppressed whatever the last bit of their products says."""
+    return float(np.cos(np.radians(nms_deg))) - 1e-9
+
+
+def _nms_kernel():
+    """The compiled NMS (:func:`~activepose.match._compiled.nms_symmetric`), or None without numba."""
+    try:
+        from . import _compiled
+    except ImportError:  # pragma: no cover
+        return None
+    return _compiled.nms_symmetric
 
 
 class TemplateBank:
@@ -332,7 +348,7 @@ class TemplateBank:
             pool: ``(M,)`` indices of the templates to search (default: every one), e.g. :meth:`near`'s.
 
         Returns:
-            ``Match`` items (unpack as ``(R_c_o, score)``), at least ``nms_deg`` apart; ``[]`` when
+            ``Match`` items (unpack as ``(R_c_o, score)``), more than ``nms_deg`` apart; ``[]`` when
             the RoI holds fewer than ``min_edge_pixels`` oriented edge pixels (logged).
         """
         p = params or self.match_params
@@ -412,27 +428,39 @@ class TemplateBank:
         Q = (R[None] @ np.swapaxes(self.symmetries, -1, -2)).reshape(-1, 9)
         return ((others.reshape(-1, 9) @ Q.T).max(axis=1) - 1.0) / 2.0
 
-    def _top_k(self, idx: np.ndarray, scores: np.ndarray, offs: np.ndarray, top_k: int, p: MatchParams) -> list[Match]:
-        order = np.argsort(-scores, kind="stable")
+    def _nms_reference(self, R_ord: np.ndarray, top_k: int, nms_deg: float) -> list[int]:
+        """Positions of the hypotheses ``R_ord (M, 3, 3)`` (best first) that greedy NMS keeps, best first: each
+        accepted one suppresses everything after it within ``nms_deg`` (symmetry-aware; :func:`_nms_cosine`); at
+        most ``top_k``."""
         chosen: list[int] = []
-        cos_nms = np.cos(np.radians(p.nms_deg))
-        R_all = self.R_c_o[idx]
-        # Greedy NMS by suppression: each accepted hypothesis suppresses everything within nms_deg of it
-        # (one product per accepted one). Same result as testing each candidate against the accepted
-        # ones (the symmetry-aware angle is symmetric), but a symmetric part, whose candidates collapse
-        # onto few distinct orientations, no longer scans hundreds of them one numpy call at a time.
-        suppressed = np.zeros(len(order), dtype=bool)
-        R_ord = R_all[order]
+        cos_nms = _nms_cosine(nms_deg)
+        # Suppression by each accepted hypothesis (one product each) gives the same result as testing each
+        # candidate against the accepted ones (the symmetric angle is symmetric), without scanning hundreds of
+        # candidates one numpy call at a time where a symmetric part's candidates collapse onto few orientations.
+        suppressed = np.zeros(len(R_ord), dtype=bool)
         pos = 0
         while len(chosen) < top_k:
             free = np.flatnonzero(~suppressed[pos:])
             if len(free) == 0:
                 break
             pos += int(free[0])
-            chosen.append(int(order[pos]))
+            chosen.append(pos)
             suppressed[pos] = True
-            if p.nms_deg > 0:
+            if nms_deg > 0:
                 suppressed[pos:] |= self._cos_to(R_ord[pos], R_ord[pos:]) > cos_nms
+        return chosen
+
+    def _top_k(self, idx: np.ndarray, scores: np.ndarray, offs: np.ndarray, top_k: int, p: MatchParams) -> list[Match]:
+        order = np.argsort(-scores, kind="stable")
+        R_all = self.R_c_o[idx]
+        kern = _nms_kernel() if p.backend == "numba" else None
+        if kern is None:
+            chosen = order[self._nms_reference(R_all[order], top_k, p.nms_deg)].tolist()
+        else:
+            pos = np.empty(max(top_k, 0), np.int64)
+            n = kern(np.ascontiguousarray(R_all[order], np.float64), np.ascontiguousarray(self.symmetries, np.float64),
+                     _nms_cosine(p.nms_deg), p.nms_deg > 0, int(top_k), pos)
+            chosen = order[pos[:n]].tolist()
         R_out = R_all[chosen]
         if p.refine_deg > 0 and chosen:
             R_out = self._refine(R_out, R_all, scores, scores[chosen], p)
