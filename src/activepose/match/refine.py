@@ -56,7 +56,7 @@ class RerankParams:
     """How the top LINE-2D hypotheses are refined and re-ranked (see module doc)."""
 
     candidates: int = 16
-    """LINE-2D hypotheses (at least ``nms_deg`` apart) re-ranked: more candidates hold the right one more
+    """LINE-2D hypotheses (more than ``nms_deg`` apart) re-ranked: more candidates hold the right one more
     often, each for ~0.1 ms."""
     truncate_px: float = 3.0
     """Chamfer distances are truncated here (image px): farther points count as missed, so clutter or a
