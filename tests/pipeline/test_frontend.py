@@ -2,12 +2,15 @@
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from scipy import ndimage
 
 from activepose.data.bop import load_scene, scene_dir
 from activepose.geometry import se3, so3
 from activepose.nbv import scene_ground_truth
 from activepose.pipeline import check_frame, ridges
+from activepose.pipeline.maps import ridges_reference
 
 
 def test_ridges_thin_a_blurred_line_onto_its_centre():
@@ -24,6 +27,28 @@ def test_ridges_thin_a_blurred_line_onto_its_centre():
     per_row = np.bincount(ys)[12:52]
     assert per_row.max() <= 2  # one or two pixels wide, where the blurred band is ~7 px
     assert (blurred > 0.3).sum(axis=1)[12:52].mean() > 2 * per_row.mean()
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.integers(1, 70), st.integers(1, 70), st.floats(0.3, 1.5), st.floats(0.05, 0.7),
+       st.sampled_from(["noise", "smooth", "plateaus"]))
+def test_compiled_ridges_are_the_reference_pixels(seed, H, W, sigma, threshold, kind):
+    """Noise, smoothed noise and quantised maps (ties between a pixel and its neighbours), maps smaller than the
+    filter (the reference runs) and NaN pixels: the same ridge pixels as scipy's and numpy's."""
+    rng = np.random.default_rng(seed)
+    e = rng.random((H, W)).astype(np.float32)
+    if kind != "noise":
+        e = ndimage.gaussian_filter(e, 1.5) * 3
+    if kind == "plateaus":
+        e = np.round(e * 4) / 4
+    e[rng.random((H, W)) < 0.01] = np.nan
+    np.testing.assert_array_equal(ridges(e, threshold, sigma), ridges_reference(e, threshold, sigma))
+
+
+def test_the_ridges_kernel_is_a_cacheable_module_global():
+    from activepose.pipeline import _compiled
+
+    assert _compiled.ridges_kernel.py_func.__closure__ is None
 
 
 def test_check_frame_errors_name_the_problem():

@@ -9,7 +9,7 @@ import numpy as np
 
 from activepose.render.edges import outline_dense_edges
 
-__all__ = ["mask_outline", "ridges", "silhouette_points"]
+__all__ = ["mask_outline", "ridges", "ridges_reference", "silhouette_points"]
 
 
 @dataclass
@@ -66,8 +66,34 @@ def silhouette_points(model, n: int = 3000) -> np.ndarray:
 
 def ridges(edge: np.ndarray, threshold: float = 0.3, sigma: float = 0.7) -> np.ndarray:
     """``(H, W)`` float32 0/1 ridge lines of an edge probability map ``(H, W)``: pixels above ``threshold``
-    that are maxima of the smoothed map along its direction of strongest (most negative) curvature."""
+    that are maxima of the smoothed map along its direction of strongest (most negative) curvature. The compiled
+    kernel (:func:`~activepose.pipeline._compiled.ridges_kernel`, the same pixels as :func:`ridges_reference`,
+    about 5× faster on a detection's window), or the reference for a map no larger than the filter."""
+    edge = np.asarray(edge, np.float32)
+    radius = int(4.0 * sigma + 0.5)  # gaussian_filter's, truncated at 4 σ
+    kern = _ridges_kernel()
+    if kern is None or edge.ndim != 2 or not sigma > 0 or min(edge.shape) <= radius:
+        return ridges_reference(edge, threshold, sigma)
+    x = np.arange(-radius, radius + 1)
+    w = np.exp(-0.5 / sigma ** 2 * x ** 2)
+    return kern(np.ascontiguousarray(edge), float(threshold), w / w.sum(), np.empty(edge.shape, np.float32))
+
+
+def _ridges_kernel():
+    try:
+        from . import _compiled
+    except ImportError:  # pragma: no cover
+        return None
+    return _compiled.ridges_kernel
+
+
+def ridges_reference(edge: np.ndarray, threshold: float = 0.3, sigma: float = 0.7) -> np.ndarray:
+    """:func:`ridges` with scipy and numpy (the reference). A map one pixel high or wide has no curvature across
+    it: no ridges."""
     from scipy import ndimage
+
+    if min(np.shape(edge)) < 2:
+        return np.zeros(np.shape(edge), np.float32)
 
     e = ndimage.gaussian_filter(np.asarray(edge, np.float32), sigma)
     gy, gx = np.gradient(e)
