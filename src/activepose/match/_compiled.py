@@ -154,15 +154,16 @@ def grid_layout(resp, s, k):  # pragma: no cover - compiled
     for b in range(n_bins):
         for py in range(s):
             for px in range(s):
+                nx = (W - px + s - 1) // s  # the columns x = px, px + s, ... < W
                 for yc in range(hc):
                     for i in range(n):
                         y = (yc + i - pad) * s + py
                         if y < 0 or y >= H:
                             continue
-                        for xc in range(pad, wc - pad):
-                            x = (xc - pad) * s + px
-                            if x < W:
-                                lin[b, py, px, yc, xc, i] = resp[b, y, x]
+                        row = resp[b, y]
+                        dst = lin[b, py, px, yc]
+                        for j in range(nx):
+                            dst[pad + j, i] = row[px + j * s]
     return lin
 
 
