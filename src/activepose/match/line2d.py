@@ -568,6 +568,10 @@ def best_scores_grid(responses: np.ndarray, run: np.ndarray, inside: np.ndarray,
     F = min(max_f, xy.shape[1])
     bytewise = sys.byteorder == "little" and (len(idx) == 0 or int(responses.max(initial=0)) * F <= 255)
     fast = np.asarray(inside)[idx] & bytewise
+    if fast.all():  # a whole bank's screening: no masks to gather and scatter through
+        screen_grid(lin.reshape(-1).view(np.uint64), run, np.ascontiguousarray(n_valid, dtype=np.int32), idx, max_f,
+                    2 * k + 1, best, arg)
+        return best, arg
     if fast.any():
         b, a = np.zeros(int(fast.sum()), np.float32), np.zeros(int(fast.sum()), np.int64)
         screen_grid(lin.reshape(-1).view(np.uint64), run, np.ascontiguousarray(n_valid, dtype=np.int32), idx[fast],

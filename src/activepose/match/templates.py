@@ -379,7 +379,7 @@ class TemplateBank:
                     and not shift.any():
                 best = line2d.screen_templates(screen, self._flat, self.n_valid, p.screen_features, p.backend,
                                                validate=False)  # checked in __init__
-                best_off = np.zeros((len(self), 2), np.int64)
+                swin, best_d = np.zeros((1, 2), np.int64), np.zeros(len(self), np.int64)
             else:  # shifted, inside larger maps (multi-scale) or a pool: the general kernels
                 swin = line2d.window_offsets(p.screen_radius, p.screen_step)
                 best_of = line2d.best_scores if p.backend == "numba" else line2d.best_scores_reference
@@ -391,11 +391,10 @@ class TemplateBank:
                 else:
                     best, best_d = best_of(screen, self.offsets, self.labels, self.n_valid, pool, shift,
                                            swin, max_features=p.screen_features)
-                best_off = swin[best_d]
             n_c = min(p.candidates, len(pool))
             top = np.argpartition(-best, n_c - 1)[:n_c]
             idx = pool[top]
-            base = best_off[top] + shift
+            base = swin[best_d[top]] + shift  # the best screening shift of the candidates alone
         s = score(full, self.offsets, self.labels, self.n_valid, idx, base, win)
         best_d = np.argmax(s, axis=1)
         best = s[np.arange(len(idx)), best_d]
