@@ -191,15 +191,18 @@ def test_a_template_matches_its_own_edge_map_perfectly():
 def test_kernels_are_cacheable_module_globals_and_import_is_numba_free():
     # numba's disk cache keys a closure by its pickled free variables, which differ per process for a
     # jitted callee: a kernel defined inside a function would recompile in every new process.
+    import importlib
     import subprocess
     import sys
 
-    from activepose.match import _compiled, refine, roi
+    from activepose.match import _compiled, _refine_kernels, refine, roi, scoring
 
-    kernels = [*line2d._preprocess_kernels(), *line2d._kernels(), refine._dt_kernel(), refine._reverse_kernel(),
+    kernels = [*line2d._preprocess_kernels(), *scoring._kernels(), refine._dt_kernel(), refine._reverse_kernel(),
                refine._refine_kernel(), roi._warp_kernel()]
     for k in kernels:
-        assert k.py_func.__closure__ is None and getattr(_compiled, k.py_func.__name__) is k
+        module = importlib.import_module(k.py_func.__module__)
+        assert k.py_func.__closure__ is None and getattr(module, k.py_func.__name__) is k
+        assert module.__name__ in (_compiled.__name__, _refine_kernels.__name__)
     code = "import sys, activepose.match; sys.exit('numba' in sys.modules)"
     assert subprocess.run([sys.executable, "-c", code]).returncode == 0
 

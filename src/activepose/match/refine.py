@@ -147,10 +147,10 @@ def _dt_kernel():
         return _DT
     _DT_TRIED = True
     try:
-        from . import _compiled
+        from . import _refine_kernels
     except ImportError:  # pragma: no cover
         return None
-    _DT = _compiled.capped_dt
+    _DT = _refine_kernels.capped_dt
     return _DT
 
 
@@ -232,10 +232,10 @@ def _reverse_kernel():
         return _REV
     _REV_TRIED = True
     try:
-        from . import _compiled
+        from . import _refine_kernels
     except ImportError:  # pragma: no cover
         return None
-    _REV = _compiled.reverse
+    _REV = _refine_kernels.reverse
     return _REV
 
 
@@ -321,10 +321,10 @@ def _refine_kernel():
         return _RS
     _RS_TRIED = True
     try:
-        from . import _compiled
+        from . import _refine_kernels
     except ImportError:  # pragma: no cover
         return None
-    _RS = _compiled.refine_score
+    _RS = _refine_kernels.refine_score
     return _RS
 
 
