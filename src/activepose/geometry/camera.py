@@ -12,6 +12,8 @@ against those of the points.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from activepose.errors import InputError
@@ -36,6 +38,11 @@ def check_K(K: np.ndarray, name: str = "K") -> np.ndarray:
     K = np.asarray(K, dtype=float)
     if K.ndim < 2 or K.shape[-2:] != (3, 3):
         raise InputError(f"{name} must have shape (3, 3) or (N, 3, 3), got {K.shape}")
+    if K.ndim == 2:  # one matrix, checked on its nine floats (the hot paths check one K many times a view)
+        (fx, _, _), (k10, fy, _), last = k = K.tolist()
+        if all(map(math.isfinite, k[0] + k[1] + last)) and last == [0.0, 0.0, 1.0] and k10 == 0.0 \
+                and fx > 0.0 and fy > 0.0:
+            return K
     if not np.all(np.isfinite(K)):
         raise InputError(f"{name} (shape {K.shape}) contains NaN or infinite values")
     if np.any(K[..., 2, :] != np.array([0.0, 0.0, 1.0])):
