@@ -238,3 +238,12 @@ def test_grid_runs_mark_templates_that_leave_the_layout():
     assert inside.tolist() == [True, False]
     _, inside = line2d.grid_runs(xy[:, ::-1], labels, np.array([2, 1]), 16, 16, win)
     assert inside.tolist() == [True, True]
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.integers(1, 40), st.integers(1, 40), st.integers(1, 11), st.floats(0.0, 1.0))
+def test_compiled_spread_responses_are_the_reference_maps(seed, H, W, T, density):
+    rng = np.random.default_rng(seed)
+    labels = np.where(rng.random((H, W)) < density, rng.integers(0, 8, (H, W)), -1).astype(np.int8)
+    np.testing.assert_array_equal(line2d.spread_responses(labels, T),
+                                  line2d.response_maps(line2d.spread_orientations(labels, T)))

@@ -82,15 +82,18 @@ def spread_resp(labels, T, lut, out):  # pragma: no cover - compiled
                     xx = x - (T - 1 - lo) + k  # pixels this one reaches: x - (T-1-lo) .. x + lo
                     if 0 <= xx < W:
                         row[y, xx] |= b
-    for y in range(H):
+    bits = np.empty(W, np.uint8)
+    for y in range(H):  # the column OR of a row at once, then each bin's plane written along the row
         for x in range(W):
-            b = np.uint8(0)
-            for k in range(T):
-                yy = y - lo + k
-                if 0 <= yy < H:
-                    b |= row[yy, x]
-            for o in range(N_BINS):
-                out[o, y, x] = lut[o, b]
+            bits[x] = 0
+        for k in range(T):
+            yy = y - lo + k
+            if 0 <= yy < H:
+                for x in range(W):
+                    bits[x] |= row[yy, x]
+        for o in range(N_BINS):
+            for x in range(W):
+                out[o, y, x] = lut[o, bits[x]]
 
 
 # LINE-2D scoring (line2d.score_templates, line2d.screen_templates).
