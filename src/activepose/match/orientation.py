@@ -11,7 +11,7 @@ import numpy as np
 from .hypothesis import Match
 from .refine import RerankParams
 from .refine import rerank as rerank_matches
-from .roi import canonical_side, check_translation, crop_edge_roi, ray_rotation
+from .roi import _ray_rotation, canonical_side, check_translation, crop_edge_roi
 
 __all__ = ["estimate_orientation"]
 
@@ -53,7 +53,7 @@ def estimate_orientation(edge_map: np.ndarray, t_c_o: np.ndarray, K: np.ndarray,
         # The chamfer stage refines each hypothesis itself; LINE-2D's score-weighted mean of neighbouring
         # templates would only move its starting points (at ~2 ms for parts with many symmetries): off.
         params = replace(params or bank.match_params, refine_deg=0.0)
-    R_ray = ray_rotation(t) if ray_correction else np.eye(3)
+    R_ray = _ray_rotation(*t.tolist()) if ray_correction else np.eye(3)
     pool = None
     if near is not None:
         R_near, max_deg = near

@@ -27,6 +27,7 @@ edges survive the resampling.
 
 from __future__ import annotations
 
+import functools
 import logging
 
 import numpy as np
@@ -62,13 +63,19 @@ def canonical_side(t_c_o: np.ndarray, K: np.ndarray, z_r: float, roi_size: int, 
 
 def ray_rotation(t_c_o: np.ndarray) -> np.ndarray:
     """``(3, 3)`` smallest rotation taking the optical axis ``e_z`` onto ``t_c_o / |t_c_o|``."""
-    t = check_translation(t_c_o)
+    return _ray_rotation(*check_translation(t_c_o).tolist()).copy()
+
+
+@functools.lru_cache(maxsize=256)
+def _ray_rotation(x: float, y: float, z: float) -> np.ndarray:
+    # Cached (read-only) per translation: an orientation estimate asks for it twice, its crop and its answer.
+    t = np.array([x, y, z])
     r = t / np.linalg.norm(t)
     axis = np.cross([0.0, 0.0, 1.0], r)
     s = np.linalg.norm(axis)
-    if s < 1e-12:
-        return np.eye(3)
-    return so3.exp(axis / s * np.arctan2(s, r[2]))
+    R = np.eye(3) if s < 1e-12 else so3.exp(axis / s * np.arctan2(s, r[2]))
+    R.flags.writeable = False
+    return R
 
 
 def _sample_bilinear(img: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -119,7 +126,7 @@ def crop_edge_roi(edge_map: np.ndarray, t_c_o: np.ndarray, K: np.ndarray, z_r: f
     else:
         # Homography of the virtual camera: image pixel ~ K R_ray K_v⁻¹ (RoI pixel), K_v centred on the RoI.
         f_v = focal_t * np.linalg.norm(t) / z_r
-        Hm = K @ ray_rotation(t) @ np.diag([1.0 / f_v, 1.0 / f_v, 1.0])
+        Hm = K @ _ray_rotation(*t.tolist()) @ np.diag([1.0 / f_v, 1.0 / f_v, 1.0])
     # RoI-centred pixel coordinates -> image pixels: (u, v) = (Hm[:2] @ g) / (Hm[2] @ g), g = (x - c, y - c, 1).
     corners = np.array([[-c, -c, 1.0], [c, -c, 1.0], [-c, c, 1.0], [c, c, 1.0]]) @ Hm.T
     if np.any(corners[:, 2] <= 1e-9):  # w is affine in the RoI, so positive at the corners means everywhere
