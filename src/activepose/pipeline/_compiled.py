@@ -82,6 +82,8 @@ def ridges_kernel(edge, threshold, w, out):  # pragma: no cover - compiled; maps
                 nx, ny = np.float32(1.0), np.float32(0.0)
             else:
                 nx, ny = nx / norm, ny / norm
+            if np.isnan(nx) or np.isnan(ny):  # NaN nearby: map_coordinates samples NaN there, never below the pixel
+                continue
             top = True
             for sgn in (np.float32(1.0), np.float32(-1.0)):
                 # map_coordinates, order 1, mode 'nearest': float32 coordinates, float64 weights, a float32 value
